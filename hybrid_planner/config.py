@@ -1,0 +1,165 @@
+"""Planner configuration: nested frozen dataclasses with the paper's values as defaults.
+
+``PlannerConfig.from_dict`` / ``from_yaml`` reject unknown keys and wrong types with a message
+that names the offending key path, e.g. ``fast.horizon_s: expected float, got str``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from solvers.dynamics import VehicleParams
+
+
+class ConfigError(ValueError):
+    """A configuration key is unknown or has the wrong type or value."""
+
+
+@dataclass(frozen=True, slots=True)
+class FastConfig:
+    """Rule-based fast pathway (PDM-style proposals)."""
+
+    horizon_s: float = 4.0  # [s] planning horizon
+    dt: float = 0.1  # [s] planning step
+    lateral_offsets: tuple[float, ...] = (-0.5, 0.0, 0.5)  # [m] offsets from lane centreline
+    use_neighbor_lanes: bool = True  # also propose the left and right neighbour lanes
+    target_speed_factors: tuple[float, ...] = (0.2, 0.5, 0.8, 1.0, 1.1)  # x the desired speed
+    desired_speed: float = 30.0  # [m/s] cruise speed when no limit is signed
+    idm_time_headway: float = 1.5  # [s] IDM T
+    idm_min_gap: float = 2.0  # [m] IDM s0
+    idm_accel: float = 1.5  # [m/s^2] IDM a
+    idm_decel: float = 3.0  # [m/s^2] IDM comfortable b
+    max_decel: float = 8.0  # [m/s^2] hardest braking a proposal may use
+    lookahead_gain: float = 0.6  # [s] pure-pursuit look-ahead per m/s
+    lookahead_min: float = 4.0  # [m] minimum look-ahead distance
+    stop_margin: float = 1.0  # [m] ego front stays this far before a stop line
+
+
+@dataclass(frozen=True, slots=True)
+class PredictionConfig:
+    """Prediction of other agents over the horizon."""
+
+    method: str = "kalman"  # "kalman" (CV/CTRV filterpy KF), "lane_cv", or "recorded" (privileged)
+    process_noise_accel: float = 1.0  # [m/s^2] white-noise acceleration std of the CV model
+    process_noise_yaw_rate: float = 0.2  # [rad/s^2] yaw acceleration std of the CTRV model
+    measurement_noise_pos: float = 0.3  # [m] position measurement std
+    ctrv_min_yaw_rate: float = 0.05  # [rad/s] below it the CV model is used
+
+
+@dataclass(frozen=True, slots=True)
+class ScoringConfig:
+    """First reward of the foundation (collision, drivable area, progress, comfort)."""
+
+    w_collision: float = 1000.0  # [-] cost of a predicted collision
+    w_offroad: float = 200.0  # [-] cost of leaving the drivable area
+    w_progress: float = 1.0  # [1/m] reward per metre of progress along the route
+    w_comfort: float = 0.5  # [s^4/m^2] cost per squared jerk and lateral acceleration
+    w_speed_limit: float = 5.0  # [s/m] cost per m/s above the speed limit
+    w_stop_line: float = 500.0  # [-] cost of crossing an active stop line
+    safety_margin: float = 0.3  # [m] boxes are inflated by this for the collision test
+    ttc_margin: float = 1.0  # [s] below this time to collision costs grow
+
+
+@dataclass(frozen=True, slots=True)
+class PlannerConfig:
+    """Top-level configuration of :class:`hybrid_planner.planner.HybridPlanner`."""
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    fast: FastConfig = field(default_factory=FastConfig)
+    prediction: PredictionConfig = field(default_factory=PredictionConfig)
+    scoring: ScoringConfig = field(default_factory=ScoringConfig)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PlannerConfig:
+        """Build from a nested dict; unknown keys and wrong types raise :class:`ConfigError`."""
+        return _from_dict(cls, data, "")
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> PlannerConfig:
+        """Load a YAML file (see :meth:`from_dict`)."""
+        import yaml
+
+        p = Path(path)
+        try:
+            data = yaml.safe_load(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{p}: no such file")
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: not valid YAML ({exc})")
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"{p}: top level must be a mapping")
+        return cls.from_dict(data)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (round-trips through :meth:`from_dict`)."""
+        return dataclasses.asdict(self)
+
+
+T = TypeVar("T")
+
+
+def _from_dict(cls: type[T], data: Any, prefix: str) -> T:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{prefix}{unknown[0]}: unknown key (known: {', '.join(sorted(fields))})"
+        )
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        kwargs[name] = _coerce(hints[name], value, f"{prefix}{name}")
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{prefix or 'config'}: {exc}")
+
+
+def _coerce(tp: Any, value: Any, path: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _from_dict(tp, value, path + ".")  # type: ignore[arg-type]
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        last: ConfigError | None = None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(a, value, path)
+            except ConfigError as exc:
+                last = exc
+        raise last or ConfigError(f"{path}: bad value {value!r}")
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{path}: expected a list, got {type(value).__name__}")
+        (elem, *_rest) = typing.get_args(tp)
+        return tuple(_coerce(elem, v, f"{path}[{i}]") for i, v in enumerate(value))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{path}: expected float, got {type(value).__name__}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: expected int, got {type(value).__name__}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected bool, got {type(value).__name__}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected str, got {type(value).__name__}")
+        return value
+    return value
