@@ -127,7 +127,9 @@ def ks_derivative(ks: FloatArray, u: FloatArray, p: VehicleParams) -> FloatArray
     )
 
 
-def ks_step(ks: FloatArray, u: FloatArray, dt: float, p: VehicleParams, substeps: int = 4) -> FloatArray:
+def ks_step(
+    ks: FloatArray, u: FloatArray, dt: float, p: VehicleParams, substeps: int = 4
+) -> FloatArray:
     """Integrate KS states ``(..., 5)`` over ``dt`` [s] with inputs ``u (..., 2)`` held constant.
 
     Inputs are clipped once at the start of the step (as the checker's forward simulation does)
@@ -157,7 +159,7 @@ def ks_rollout(ks0: FloatArray, u: FloatArray, dt: float, p: VehicleParams) -> F
 
 
 def centre_state_to_ks(state: FloatArray, steer: FloatArray, p: VehicleParams) -> FloatArray:
-    """Centre states ``(..., 4)`` [x, y, yaw, v] and steering ``(...)`` -> KS states ``(..., 5)``."""
+    """Centre states ``(..., 4)`` [x, y, yaw, v] and steering ``(...)`` -> KS ``(..., 5)``."""
     yaw = state[..., 2]
     rear = centre_to_rear(state[..., :2], yaw, p.b)
     return np.concatenate((rear, state[..., 2:4], np.asarray(steer)[..., None]), axis=-1)
@@ -210,3 +212,78 @@ def cg_bicycle_step(
         ),
         axis=-1,
     )
+
+
+def ks_jacobians(ks: FloatArray, u: FloatArray, p: VehicleParams) -> tuple[FloatArray, FloatArray]:
+    """Continuous-time Jacobians of :func:`ks_derivative`.
+
+    Args:
+        ks: ``(..., 5)`` KS states (rear axle).
+        u: ``(..., 2)`` already-clipped inputs (accel [m/s^2], steering rate [rad/s]).
+        p: vehicle parameters.
+
+    Returns:
+        ``A (..., 5, 5)`` = d f / d ks and ``B (..., 5, 2)`` = d f / d u.
+    """
+    yaw = ks[..., KSIdx.YAW]
+    v = ks[..., KSIdx.V]
+    steer = ks[..., KSIdx.STEER]
+    lead = ks.shape[:-1]
+    a_mat = np.zeros((*lead, 5, 5))
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    a_mat[..., 0, KSIdx.YAW] = -v * sy
+    a_mat[..., 0, KSIdx.V] = cy
+    a_mat[..., 1, KSIdx.YAW] = v * cy
+    a_mat[..., 1, KSIdx.V] = sy
+    a_mat[..., 2, KSIdx.V] = np.tan(steer) / p.wheelbase
+    a_mat[..., 2, KSIdx.STEER] = v / (p.wheelbase * np.cos(steer) ** 2)
+    b_mat = np.zeros((*lead, 5, 2))
+    b_mat[..., 3, KSInputIdx.ACCEL] = 1.0
+    b_mat[..., 4, KSInputIdx.STEER_RATE] = 1.0
+    return a_mat, b_mat
+
+
+def ks_step_linearised(
+    ks: FloatArray, u: FloatArray, dt: float, p: VehicleParams, substeps: int = 4
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One :func:`ks_step` and its exact analytic Jacobians, batched over any leading axes.
+
+    The sensitivities are propagated through the same RK4 stages as :func:`ks_step` (forward-mode
+    chain rule with :func:`ks_jacobians`), so they are the derivatives of the discrete map the
+    rollout uses, not of an Euler approximation. Input clipping is treated as the identity
+    (the smoother keeps inputs inside the clip bounds).
+
+    Args:
+        ks: ``(..., 5)`` KS states.
+        u: ``(..., 2)`` inputs (accel [m/s^2], steering rate [rad/s]); clipped as in ks_step.
+        dt: step [s].
+        p: vehicle parameters.
+        substeps: RK4 sub-steps (must match ks_step's default to linearise the rollout).
+
+    Returns:
+        ``next (..., 5)`` (equal to ``ks_step(ks, u, dt, p, substeps)``), ``A (..., 5, 5)`` =
+        d next / d ks and ``B (..., 5, 2)`` = d next / d u.
+    """
+    uc = clip_inputs(ks, u, p)
+    h = dt / substeps
+    lead = ks.shape[:-1]
+    x = ks
+    # S = d x / d [ks, u], shape (..., 5, 7)
+    sens = np.zeros((*lead, 5, 7))
+    sens[..., :, :5] = np.eye(5)
+    du = np.zeros((*lead, 2, 7))
+    du[..., 0, 5] = 1.0
+    du[..., 1, 6] = 1.0
+
+    def stage(xs: FloatArray, ss: FloatArray) -> tuple[FloatArray, FloatArray]:
+        a_c, b_c = ks_jacobians(xs, uc, p)
+        return ks_derivative(xs, uc, p), a_c @ ss + b_c @ du
+
+    for _ in range(substeps):
+        k1, d1 = stage(x, sens)
+        k2, d2 = stage(x + 0.5 * h * k1, sens + 0.5 * h * d1)
+        k3, d3 = stage(x + 0.5 * h * k2, sens + 0.5 * h * d2)
+        k4, d4 = stage(x + h * k3, sens + h * d3)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        sens = sens + (h / 6.0) * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
+    return x, sens[..., :, :5], sens[..., :, 5:]

@@ -1,0 +1,410 @@
+"""Constraint library: dataclasses with a pure ``evaluate`` returning per-step violations.
+
+Every constraint takes centre-referenced trajectories, states ``(K, T+1, 4)`` = x [m], y [m],
+yaw [rad], v [m/s] and controls ``(K, T, 2)`` = accel [m/s^2], steering angle [rad] (the angle
+at state i, moving linearly to the next over the step, held over the last one), and returns a
+violation array ``>= 0`` (0 = satisfied) of shape ``(K, T+1)`` for state constraints or
+``(K, T)`` for control constraints, in the constraint's own unit.
+
+The smoother (:mod:`solvers.qp_smoother`) and the refiner (:mod:`solvers.nlp_refiner`) read the
+same objects: bounds on states/controls are hard; :class:`Corridor` and :class:`KeepOut` are soft
+(slack-penalised); :class:`StopLine`, :class:`Terminal`, :class:`LateralAccelBound` and
+:class:`FrictionCircle` are hard but linearised around the current iterate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from solvers.collision import signed_distance
+from solvers.dynamics import VehicleParams, steer_rates
+from solvers.geometry import check_polyline, interp_along, project_to_polyline
+
+FloatArray = NDArray[np.float64]
+
+
+def check_trajectories(states: Any, controls: Any) -> tuple[FloatArray, FloatArray]:
+    """Validate ``states (K, T+1, 4)`` and ``controls (K, T, 2)``; raise ValueError naming them."""
+    s = np.asarray(states, dtype=np.float64)
+    c = np.asarray(controls, dtype=np.float64)
+    if s.ndim != 3 or s.shape[-1] != 4 or s.shape[1] < 2:
+        raise ValueError(f"states must have shape (K, T+1, 4) with T >= 1, got {s.shape}")
+    if c.shape != (s.shape[0], s.shape[1] - 1, 2):
+        raise ValueError(
+            f"controls must have shape {(s.shape[0], s.shape[1] - 1, 2)}, got {c.shape}"
+        )
+    return s, c
+
+
+def _pos(x: FloatArray) -> FloatArray:
+    return np.maximum(x, 0.0)
+
+
+def _check_range(lo: float, hi: float, name: str) -> None:
+    if not lo <= hi:
+        raise ValueError(f"{name}: need lower <= upper, got {lo} > {hi}")
+
+
+@dataclass(frozen=True, slots=True)
+class SpeedBounds:
+    """``v_min <= v <= v_max`` [m/s] at every state (hard)."""
+
+    v_min: float = 0.0
+    v_max: float = 50.8
+
+    def __post_init__(self) -> None:
+        _check_range(self.v_min, self.v_max, "SpeedBounds")
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T+1)`` [m/s]."""
+        v = states[..., 3]
+        return _pos(self.v_min - v) + _pos(v - self.v_max)
+
+
+@dataclass(frozen=True, slots=True)
+class AccelBounds:
+    """``a_min <= a <= a_max`` [m/s^2] (hard), plus CommonRoad's engine-power limit
+    ``a <= a_max v_switch / v`` above ``v_switch`` [m/s] when ``v_switch`` is given."""
+
+    a_min: float = -11.5
+    a_max: float = 11.5
+    v_switch: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_range(self.a_min, self.a_max, "AccelBounds")
+
+    def upper(self, v: FloatArray) -> FloatArray:
+        """Upper acceleration bound [m/s^2] at speeds ``v`` [m/s]."""
+        if self.v_switch is None:
+            return np.full_like(v, self.a_max)
+        return np.where(
+            v > self.v_switch, self.a_max * self.v_switch / np.maximum(v, 1e-9), self.a_max
+        )
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T)`` [m/s^2]."""
+        a = controls[..., 0]
+        return _pos(self.a_min - a) + _pos(a - self.upper(states[:, :-1, 3]))
+
+
+@dataclass(frozen=True, slots=True)
+class SteerBounds:
+    """``steer_min <= delta <= steer_max`` [rad] (hard)."""
+
+    steer_min: float = -1.066
+    steer_max: float = 1.066
+
+    def __post_init__(self) -> None:
+        _check_range(self.steer_min, self.steer_max, "SteerBounds")
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T)`` [rad]."""
+        d = controls[..., 1]
+        return _pos(self.steer_min - d) + _pos(d - self.steer_max)
+
+
+@dataclass(frozen=True, slots=True)
+class SteerRateBounds:
+    """``rate_min <= d delta / dt <= rate_max`` [rad/s] (hard; rates as in ``steer_rates``)."""
+
+    rate_min: float = -0.4
+    rate_max: float = 0.4
+
+    def __post_init__(self) -> None:
+        _check_range(self.rate_min, self.rate_max, "SteerRateBounds")
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T)`` [rad/s]."""
+        r = steer_rates(controls[..., 1], dt)
+        return _pos(self.rate_min - r) + _pos(r - self.rate_max)
+
+
+@dataclass(frozen=True, slots=True)
+class JerkBounds:
+    """``j_min <= (a[i+1] - a[i]) / dt <= j_max`` [m/s^3] (hard; the last step has no jerk)."""
+
+    j_min: float = -8.0
+    j_max: float = 8.0
+
+    def __post_init__(self) -> None:
+        _check_range(self.j_min, self.j_max, "JerkBounds")
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T)`` [m/s^3] (last column always 0)."""
+        j = np.zeros_like(controls[..., 0])
+        j[:, :-1] = np.diff(controls[..., 0], axis=-1) / dt
+        return _pos(self.j_min - j) + _pos(j - self.j_max)
+
+
+@dataclass(frozen=True, slots=True)
+class LateralAccelBound:
+    """``|v^2 tan(delta) / l_wb| <= a_lat_max`` [m/s^2] (hard, linearised in the smoother)."""
+
+    a_lat_max: float
+    wheelbase: float
+
+    def __post_init__(self) -> None:
+        if not (self.a_lat_max > 0.0 and self.wheelbase > 0.0):
+            raise ValueError("LateralAccelBound: a_lat_max and wheelbase must be > 0")
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T)`` [m/s^2]."""
+        ay = states[:, :-1, 3] ** 2 * np.tan(controls[..., 1]) / self.wheelbase
+        return _pos(np.abs(ay) - self.a_lat_max)
+
+
+@dataclass(frozen=True, slots=True)
+class FrictionCircle:
+    """CommonRoad's ``a^2 + (v psi')^2 <= a_max^2`` with ``psi' = v tan(delta) / l_wb``.
+
+    The smoother enforces the inscribed diamond ``|a| + |v psi'| <= a_max`` (linearised), which
+    implies the circle.
+    """
+
+    a_max: float
+    wheelbase: float
+
+    def __post_init__(self) -> None:
+        if not (self.a_max > 0.0 and self.wheelbase > 0.0):
+            raise ValueError("FrictionCircle: a_max and wheelbase must be > 0")
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T)`` [m/s^2] of the circle itself."""
+        ay = states[:, :-1, 3] ** 2 * np.tan(controls[..., 1]) / self.wheelbase
+        return _pos(np.hypot(controls[..., 0], ay) - self.a_max)
+
+
+@dataclass(frozen=True, slots=True)
+class Corridor:
+    """Road corridor: the ego centre's signed lateral offset from ``ref_xy`` stays within
+    ``[right_offset(s), left_offset(s)]`` (soft). Offsets are per polyline vertex, linear in
+    between; left positive, so usually ``right_offset < 0 < left_offset``.
+
+    Attributes:
+        ref_xy: ``(P, 2)`` reference polyline [m].
+        left_offset: ``(P,)`` [m] upper lateral bound.
+        right_offset: ``(P,)`` [m] lower lateral bound.
+    """
+
+    ref_xy: FloatArray
+    left_offset: FloatArray
+    right_offset: FloatArray
+
+    def __post_init__(self) -> None:
+        ref = check_polyline(self.ref_xy, "Corridor.ref_xy")
+        left = np.asarray(self.left_offset, dtype=np.float64)
+        right = np.asarray(self.right_offset, dtype=np.float64)
+        for name, arr in (("left_offset", left), ("right_offset", right)):
+            if arr.shape != (ref.shape[0],):
+                raise ValueError(
+                    f"Corridor.{name} must have shape ({ref.shape[0]},), got {arr.shape}"
+                )
+        if np.any(right > left):
+            raise ValueError("Corridor: right_offset must be <= left_offset")
+        object.__setattr__(self, "ref_xy", ref)
+        object.__setattr__(self, "left_offset", left)
+        object.__setattr__(self, "right_offset", right)
+
+    def bounds_at(self, xy: FloatArray) -> tuple[FloatArray, FloatArray, Any]:
+        """Lower/upper offset bounds ``(...)`` [m] at the projections of ``xy (..., 2)``."""
+        proj = project_to_polyline(self.ref_xy, xy)
+        lo = interp_along(self.ref_xy, self.right_offset, proj.s)
+        hi = interp_along(self.ref_xy, self.left_offset, proj.s)
+        return lo, hi, proj
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T+1)`` [m]."""
+        lo, hi, proj = self.bounds_at(states[..., :2])
+        return _pos(lo - proj.d) + _pos(proj.d - hi)
+
+
+@dataclass(frozen=True, slots=True)
+class SpeedLimit:
+    """``v <= v_max`` [m/s] (hard), a scalar or one value per state ``(T+1,)``."""
+
+    v_max: float | FloatArray
+
+    def __post_init__(self) -> None:
+        arr = np.asarray(self.v_max, dtype=np.float64)
+        if arr.ndim > 1 or not np.all(arr >= 0.0):
+            raise ValueError("SpeedLimit.v_max must be a scalar or (T+1,) array of values >= 0")
+
+    def values(self, n_states: int) -> FloatArray:
+        """Limit per state ``(T+1,)`` [m/s]."""
+        arr = np.asarray(self.v_max, dtype=np.float64)
+        if arr.ndim == 0:
+            return np.full(n_states, float(arr))
+        if arr.shape != (n_states,):
+            raise ValueError(f"SpeedLimit.v_max must have shape ({n_states},), got {arr.shape}")
+        return arr
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T+1)`` [m/s]."""
+        return _pos(states[..., 3] - self.values(states.shape[1])[None])
+
+
+@dataclass(frozen=True, slots=True)
+class StopLine:
+    """The ego centre's arc length along ``ref_xy (P, 2)`` stays ``<= s_stop`` [m] while active
+    (hard, linearised in the smoother)."""
+
+    ref_xy: FloatArray
+    s_stop: float
+    active: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "ref_xy", check_polyline(self.ref_xy, "StopLine.ref_xy"))
+        if not np.isfinite(self.s_stop):
+            raise ValueError("StopLine.s_stop must be finite")
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T+1)`` [m]."""
+        if not self.active:
+            return np.zeros(states.shape[:2])
+        s = project_to_polyline(self.ref_xy, states[..., :2]).s
+        return _pos(s - self.s_stop)
+
+
+@dataclass(frozen=True, slots=True)
+class KeepOut:
+    """Keep a distance of at least ``margin`` [m] from every valid predicted agent box (soft).
+
+    Attributes:
+        agent_boxes: ``(T+1, M, 5)`` x, y, yaw, length, width per state index.
+        valid: ``(T+1, M)`` bool.
+        margin: [m] required box-to-box distance.
+        ego_length, ego_width: [m] ego box (BMW 320i by default).
+    """
+
+    agent_boxes: FloatArray
+    valid: NDArray[np.bool_]
+    margin: float = 0.5
+    ego_length: float = 4.508
+    ego_width: float = 1.610
+
+    def __post_init__(self) -> None:
+        boxes = np.asarray(self.agent_boxes, dtype=np.float64)
+        valid = np.asarray(self.valid, dtype=bool)
+        if boxes.ndim != 3 or boxes.shape[-1] != 5:
+            raise ValueError(f"KeepOut.agent_boxes must have shape (T+1, M, 5), got {boxes.shape}")
+        if valid.shape != boxes.shape[:2]:
+            raise ValueError(f"KeepOut.valid must have shape {boxes.shape[:2]}, got {valid.shape}")
+        if not np.all(np.isfinite(boxes[valid])):
+            raise ValueError("KeepOut.agent_boxes must be finite where valid")
+        if self.margin < 0.0:
+            raise ValueError("KeepOut.margin must be >= 0")
+        object.__setattr__(self, "agent_boxes", np.where(valid[..., None], boxes, 0.0))
+        object.__setattr__(self, "valid", valid)
+
+    def ego_boxes(self, states: FloatArray) -> FloatArray:
+        """Ego boxes ``(K, T+1, 5)`` of centre states ``(K, T+1, 4)``."""
+        k, n = states.shape[:2]
+        dims = np.broadcast_to(np.array([self.ego_length, self.ego_width]), (k, n, 2))
+        return np.concatenate((states[..., :3], dims), axis=-1)
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T+1)`` [m]: ``max(0, margin - min_m distance)``."""
+        if self.agent_boxes.shape[0] != states.shape[1]:
+            raise ValueError(
+                f"KeepOut.agent_boxes has {self.agent_boxes.shape[0]} steps, "
+                f"states have {states.shape[1]}"
+            )
+        if self.agent_boxes.shape[1] == 0:
+            return np.zeros(states.shape[:2])
+        d = signed_distance(self.ego_boxes(states), self.agent_boxes, self.valid)
+        return _pos(self.margin - d.min(axis=-1))
+
+
+@dataclass(frozen=True, slots=True)
+class Terminal:
+    """Terminal constraints at the last state (hard): speed window [m/s] and, optionally, the
+    centre within ``xy_tol`` [m] (per axis) of ``xy``."""
+
+    v_min: float = -np.inf
+    v_max: float = np.inf
+    xy: tuple[float, float] | None = None
+    xy_tol: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check_range(self.v_min, self.v_max, "Terminal")
+        if self.xy is not None and not self.xy_tol > 0.0:
+            raise ValueError("Terminal.xy_tol must be > 0")
+
+    def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Violation ``(K, T+1)``, non-zero only in the last column ([m/s] + [m])."""
+        out = np.zeros(states.shape[:2])
+        v = states[:, -1, 3]
+        viol = _pos(self.v_min - v) + _pos(v - self.v_max)
+        if self.xy is not None:
+            err = np.abs(states[:, -1, :2] - np.asarray(self.xy)[None])
+            viol = viol + _pos(err - self.xy_tol).sum(axis=-1)
+        out[:, -1] = viol
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class ConstraintSet:
+    """The constraints of one cycle; ``None`` = not imposed. Built with
+    :meth:`from_vehicle` and extended with :meth:`with_` (dataclasses.replace)."""
+
+    speed: SpeedBounds | None = None
+    accel: AccelBounds | None = None
+    steer: SteerBounds | None = None
+    steer_rate: SteerRateBounds | None = None
+    jerk: JerkBounds | None = None
+    lateral_accel: LateralAccelBound | None = None
+    friction: FrictionCircle | None = None
+    corridor: Corridor | None = None
+    speed_limit: SpeedLimit | None = None
+    stop_line: StopLine | None = None
+    keep_out: KeepOut | None = None
+    terminal: Terminal | None = None
+    extra: tuple[Any, ...] = field(default=())  # more objects with an ``evaluate`` (check only)
+
+    @classmethod
+    def from_vehicle(cls, params: VehicleParams, allow_reverse: bool = False) -> ConstraintSet:
+        """The vehicle's own bounds as CommonRoad's feasibility checker sees them.
+
+        Speed ``[0 or v_min, v_max]``, acceleration ``[-a_max, a_max]`` with the engine limit,
+        steering angle and rate, and the friction circle.
+        """
+        return cls(
+            speed=SpeedBounds(params.v_min if allow_reverse else 0.0, params.v_max),
+            accel=AccelBounds(-params.a_max, params.a_max, params.v_switch),
+            steer=SteerBounds(params.steer_min, params.steer_max),
+            steer_rate=SteerRateBounds(params.steer_rate_min, params.steer_rate_max),
+            friction=FrictionCircle(params.a_max, params.wheelbase),
+        )
+
+    def with_(self, **changes: Any) -> ConstraintSet:
+        """A copy with some fields replaced, e.g. ``cs.with_(stop_line=StopLine(...))``."""
+        return replace(self, **changes)
+
+    def items(self) -> list[tuple[str, Any]]:
+        """``(name, constraint)`` of every imposed constraint (``extra`` as ``extra[i]``)."""
+        out = [(f.name, getattr(self, f.name)) for f in fields(self) if f.name != "extra"]
+        out = [(n, c) for n, c in out if c is not None]
+        out += [(f"extra[{i}]", c) for i, c in enumerate(self.extra)]
+        return out
+
+    def evaluate(
+        self, states: FloatArray, controls: FloatArray, dt: float
+    ) -> dict[str, FloatArray]:
+        """Violations of every imposed constraint by name (see the classes for shapes)."""
+        s, c = check_trajectories(states, controls)
+        if not dt > 0.0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        return {name: con.evaluate(s, c, dt) for name, con in self.items()}
+
+    def max_violation(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+        """Largest violation ``(K,)`` over all constraints and steps (mixed units; 0 = all met)."""
+        s, _ = check_trajectories(states, controls)
+        viol = self.evaluate(states, controls, dt)
+        out = np.zeros(s.shape[0])
+        for v in viol.values():
+            out = np.maximum(out, v.max(axis=1))
+        return out

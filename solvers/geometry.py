@@ -1,0 +1,131 @@
+"""Small vectorised geometry helpers: polyline projection, oriented boxes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+def wrap_angle(angle: FloatArray) -> FloatArray:
+    """Wrap angles [rad] to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
+
+
+@dataclass(frozen=True, slots=True)
+class Projection:
+    """Projection of points ``(...)`` onto a polyline.
+
+    Attributes:
+        s: ``(...)`` arc length [m] of the foot point (extrapolated beyond both ends).
+        d: ``(...)`` signed lateral offset [m], positive to the left of the direction of travel.
+        tangent: ``(..., 2)`` unit tangent of the segment used.
+        normal: ``(..., 2)`` unit left normal of the segment used.
+        foot: ``(..., 2)`` foot point [m] (on the extended segment).
+    """
+
+    s: FloatArray
+    d: FloatArray
+    tangent: FloatArray
+    normal: FloatArray
+    foot: FloatArray
+
+
+def check_polyline(ref_xy: FloatArray, name: str) -> FloatArray:
+    """Validate a ``(P, 2)`` polyline with P >= 2 and no zero-length segments."""
+    ref = np.asarray(ref_xy, dtype=np.float64)
+    if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < 2:
+        raise ValueError(f"{name} must have shape (P>=2, 2), got {ref.shape}")
+    if not np.all(np.isfinite(ref)):
+        raise ValueError(f"{name} must be finite")
+    if np.any(np.linalg.norm(np.diff(ref, axis=0), axis=1) <= 1e-9):
+        raise ValueError(f"{name} has a zero-length segment")
+    return ref
+
+
+def project_to_polyline(ref_xy: FloatArray, pts: FloatArray) -> Projection:
+    """Project points ``(..., 2)`` [m] onto the polyline ``ref_xy (P, 2)`` [m].
+
+    The nearest segment (clamped distance) is chosen; on the first and last segment the foot
+    point may lie on the extension, so arc length and offset stay continuous beyond the ends.
+    """
+    seg = np.diff(ref_xy, axis=0)  # (P-1, 2)
+    seg_len = np.linalg.norm(seg, axis=1)
+    tang = seg / seg_len[:, None]
+    cum = np.concatenate(([0.0], np.cumsum(seg_len)))
+    flat = pts.reshape(-1, 2)
+    rel = flat[:, None, :] - ref_xy[None, :-1, :]  # (N, P-1, 2)
+    t = np.einsum("nsk,sk->ns", rel, tang)
+    t_cl = np.clip(t, 0.0, seg_len[None, :])
+    dist2 = np.sum((rel - t_cl[..., None] * tang[None]) ** 2, axis=-1)
+    j = np.argmin(dist2, axis=1)
+    n_idx = np.arange(flat.shape[0])
+    tj = t[n_idx, j]
+    last = seg.shape[0] - 1
+    lo = np.where(j == 0, -np.inf, 0.0)
+    hi = np.where(j == last, np.inf, seg_len[j])
+    tj = np.clip(tj, lo, hi)
+    tg = tang[j]
+    nm = np.stack((-tg[:, 1], tg[:, 0]), axis=-1)
+    foot = ref_xy[j] + tj[:, None] * tg
+    d = np.sum((flat - foot) * nm, axis=-1)
+    shape = pts.shape[:-1]
+    return Projection(
+        s=(cum[j] + tj).reshape(shape),
+        d=d.reshape(shape),
+        tangent=tg.reshape(*shape, 2),
+        normal=nm.reshape(*shape, 2),
+        foot=foot.reshape(*shape, 2),
+    )
+
+
+def interp_along(ref_xy: FloatArray, values: FloatArray, s: FloatArray) -> FloatArray:
+    """Linear interpolation of per-vertex ``values (P,)`` at arc lengths ``s (...)``."""
+    cum = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(ref_xy, axis=0), axis=1))))
+    return np.interp(s, cum, values)
+
+
+def box_closest_point(
+    pts: FloatArray, boxes: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Signed distance from points to oriented boxes and the outward direction.
+
+    Args:
+        pts: ``(..., 2)`` [m].
+        boxes: ``(..., 5)`` x, y, yaw, length, width (broadcast against ``pts``).
+
+    Returns:
+        ``dist (...)`` [m] (negative inside), ``normal (..., 2)`` unit outward direction (from the
+        box towards the point; the nearest face normal when inside) and ``foot (..., 2)`` the
+        closest point on the box boundary.
+    """
+    c, s = np.cos(boxes[..., 2]), np.sin(boxes[..., 2])
+    dx = pts[..., 0] - boxes[..., 0]
+    dy = pts[..., 1] - boxes[..., 1]
+    lx = c * dx + s * dy
+    ly = -s * dx + c * dy
+    hl, hw = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
+    qx = np.clip(lx, -hl, hl)
+    qy = np.clip(ly, -hw, hw)
+    ex, ey = lx - qx, ly - qy
+    out_d = np.hypot(ex, ey)
+    inside = out_d <= 0.0
+    # inside: the nearest face
+    fx = hl - np.abs(lx)
+    fy = hw - np.abs(ly)
+    use_x = fx <= fy
+    in_d = -np.minimum(fx, fy)
+    sx = np.where(lx >= 0.0, 1.0, -1.0)
+    sy = np.where(ly >= 0.0, 1.0, -1.0)
+    safe = np.where(inside, 1.0, out_d)
+    nlx = np.where(inside, np.where(use_x, sx, 0.0), ex / safe)
+    nly = np.where(inside, np.where(use_x, 0.0, sy), ey / safe)
+    qx = np.where(inside & use_x, sx * hl, qx)
+    qy = np.where(inside & ~use_x, sy * hw, qy)
+    dist = np.where(inside, in_d, out_d)
+    normal = np.stack((c * nlx - s * nly, s * nlx + c * nly), axis=-1)
+    foot = np.stack((boxes[..., 0] + c * qx - s * qy, boxes[..., 1] + s * qx + c * qy), axis=-1)
+    return dist, normal, foot
