@@ -1,0 +1,551 @@
+"""CommonRoad adapter: scenario files -> :class:`~hybrid_planner.types.Scene`, solutions back.
+
+The only module (with its ``_commonroad_*`` helpers) that touches CommonRoad types.
+
+* :func:`load_scenario` reads a scenario file and warns when its ``timeStepSize`` disagrees with
+  the recorded motion (:func:`check_time_step`).
+* :class:`CommonRoadWorld` turns scenario + planning problem + time step into a ``Scene`` with
+  only what is observable at that step. Static parts (lanes, route, goal, stop-line positions)
+  and all obstacle states are converted once, into dense arrays, so a scene is a few slices.
+* :func:`plan_route` searches the lanelet graph (successors plus same-direction lane changes).
+* :func:`write_solution`, :func:`check_solution` and :func:`collision_and_offroad` write and
+  check CommonRoad solution files with commonroad_dc (in ``_commonroad_solution``).
+
+Scene time is ``t = time_step * dt`` with ``dt`` read from the file.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import shapely
+from commonroad.common.file_reader import CommonRoadFileReader
+from commonroad.geometry.shape import Circle, Polygon, Rectangle, Shape, ShapeGroup
+from commonroad.planning.planning_problem import PlanningProblem, PlanningProblemSet
+from commonroad.prediction.prediction import TrajectoryPrediction
+from commonroad.scenario.obstacle import DynamicObstacle, Obstacle, ObstacleType
+from commonroad.scenario.scenario import Scenario
+from numpy.typing import ArrayLike
+
+from hybrid_planner.adapters._commonroad_map import (
+    StopLineTemplate,
+    convert_goal,
+    convert_lanes,
+    lane_polygon,
+    light_state,
+    plan_route,
+    planning_problem_route,
+    stop_line_templates,
+)
+from hybrid_planner.adapters._commonroad_solution import (
+    CollisionResult,
+    ScenarioCollisionChecker,
+    check_solution,
+    collision_and_offroad,
+    make_solution,
+    vehicle_params,
+    write_solution,
+)
+from hybrid_planner.types import (
+    AgentKind,
+    Agents,
+    BoolArray,
+    EgoState,
+    FloatArray,
+    GoalRegion,
+    Lane,
+    Scene,
+    StopLine,
+    wrap_angle,
+)
+from solvers.dynamics import VehicleParams
+
+__all__ = [
+    "CollisionResult",
+    "CommonRoadWorld",
+    "ScenarioCollisionChecker",
+    "ScenarioFileError",
+    "check_solution",
+    "check_time_step",
+    "collision_and_offroad",
+    "load_scenario",
+    "make_solution",
+    "plan_route",
+    "vehicle_params",
+    "write_solution",
+]
+
+#: Relative disagreement between file dt and recorded displacement/velocity that warns.
+DT_TOLERANCE = 0.2
+#: Obstacles slower than this [m/s] are not used to infer the time step (noise dominates).
+_DT_MIN_SPEED = 1.0
+
+_KIND_MAP = {
+    ObstacleType.CAR: AgentKind.CAR,
+    ObstacleType.TAXI: AgentKind.CAR,
+    ObstacleType.PRIORITY_VEHICLE: AgentKind.CAR,
+    ObstacleType.TRUCK: AgentKind.TRUCK,
+    ObstacleType.BUS: AgentKind.BUS,
+    ObstacleType.MOTORCYCLE: AgentKind.MOTORCYCLE,
+    ObstacleType.BICYCLE: AgentKind.BICYCLE,
+    ObstacleType.PEDESTRIAN: AgentKind.PEDESTRIAN,
+    ObstacleType.PARKED_VEHICLE: AgentKind.STATIC,
+    ObstacleType.CONSTRUCTION_ZONE: AgentKind.STATIC,
+    ObstacleType.ROAD_BOUNDARY: AgentKind.STATIC,
+    ObstacleType.BUILDING: AgentKind.STATIC,
+    ObstacleType.PILLAR: AgentKind.STATIC,
+    ObstacleType.MEDIAN_STRIP: AgentKind.STATIC,
+}
+
+
+class ScenarioFileError(ValueError):
+    """A scenario file is missing, unreadable or malformed; the message is one line."""
+
+
+# --------------------------------------------------------------------------------------------
+# loading
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def load_scenario(path: str | os.PathLike[str]) -> tuple[Scenario, PlanningProblemSet]:
+    """Read a CommonRoad scenario file.
+
+    Emits each :func:`check_time_step` finding with ``warnings.warn`` (``UserWarning``).
+
+    Args:
+        path: ``*.xml`` CommonRoad scenario.
+
+    Returns:
+        ``(scenario, planning_problem_set)``.
+
+    Raises:
+        ScenarioFileError: the file is missing, not a file, unreadable or not a valid
+            CommonRoad scenario (one-line message naming the file).
+    """
+    p = Path(path)
+    if not p.exists():
+        raise ScenarioFileError(f"scenario file not found: {p}")
+    if not p.is_file():
+        raise ScenarioFileError(f"scenario path is not a file: {p}")
+    try:
+        with open(p, "rb") as fh:
+            fh.read(1)
+    except OSError as exc:
+        raise ScenarioFileError(f"cannot read scenario file {p}: {_one_line(exc)}") from None
+    try:
+        scenario, pps = CommonRoadFileReader(str(p)).open()
+    except Exception as exc:  # the reader raises anything from ParseError to AttributeError
+        raise ScenarioFileError(f"malformed CommonRoad scenario {p}: {_one_line(exc)}") from None
+    if scenario.dt is None or not (float(scenario.dt) > 0.0):
+        raise ScenarioFileError(f"malformed CommonRoad scenario {p}: timeStepSize must be > 0")
+    for msg in check_time_step(scenario):
+        warnings.warn(f"{p.name}: {msg}", UserWarning, stacklevel=2)
+    return scenario, pps
+
+
+def check_time_step(scenario: Scenario, tolerance: float = DT_TOLERANCE) -> list[str]:
+    """Compare the file's dt with the recorded motion of its dynamic obstacles.
+
+    For each obstacle moving faster than 1 m/s, the step implied by its recording is the median
+    over consecutive states of displacement / mean recorded speed; the median over obstacles is
+    compared with ``scenario.dt``.
+
+    Args:
+        scenario: a loaded scenario.
+        tolerance: relative disagreement that produces a warning (0.2 = 20 %).
+
+    Returns:
+        Warning messages, empty when the file's dt is consistent (or nothing moves).
+    """
+    implied: list[float] = []
+    for obs in scenario.dynamic_obstacles:
+        pred = obs.prediction
+        if not isinstance(pred, TrajectoryPrediction):
+            continue
+        states = [obs.initial_state, *pred.trajectory.state_list]
+        if len(states) < 3 or any(getattr(s, "velocity", None) is None for s in states):
+            continue
+        ts = np.array([s.time_step for s in states], dtype=np.float64)
+        xy = np.array([s.position for s in states], dtype=np.float64)
+        v = np.array([s.velocity for s in states], dtype=np.float64)
+        steps = np.diff(ts)
+        vm = 0.5 * (np.abs(v[1:]) + np.abs(v[:-1]))
+        ok = (vm > _DT_MIN_SPEED) & (steps > 0)
+        if ok.sum() < 2:
+            continue
+        disp = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        implied.append(float(np.median(disp[ok] / (vm[ok] * steps[ok]))))
+    if not implied:
+        return []
+    dt_rec = float(np.median(implied))
+    dt = float(scenario.dt)
+    if abs(dt_rec - dt) > tolerance * dt:
+        return [
+            f"timeStepSize={dt:g} s disagrees with the recorded motion: displacement / velocity "
+            f"gives {dt_rec:.3f} s per step (median over {len(implied)} moving obstacles); "
+            "the file's dt is probably wrong"
+        ]
+    return []
+
+
+# --------------------------------------------------------------------------------------------
+# obstacles as dense arrays
+
+
+def _shape_size(shape: Shape) -> tuple[float, float]:
+    """(length, width) [m] of an obstacle's shape (its bounding box for polygons, groups)."""
+    if isinstance(shape, Rectangle):
+        return float(shape.length), float(shape.width)
+    if isinstance(shape, Circle):
+        return 2.0 * float(shape.radius), 2.0 * float(shape.radius)
+    if isinstance(shape, Polygon | ShapeGroup):
+        shapes = shape.shapes if isinstance(shape, ShapeGroup) else [shape]
+        pts = np.concatenate([_shape_points(s) for s in shapes], axis=0)
+        ext = pts.max(axis=0) - pts.min(axis=0)
+        return max(float(ext[0]), 0.1), max(float(ext[1]), 0.1)
+    return 1.0, 1.0
+
+
+def _shape_points(shape: Shape) -> FloatArray:
+    if isinstance(shape, Rectangle | Polygon):
+        return np.asarray(shape.vertices, dtype=np.float64)
+    if isinstance(shape, Circle):
+        c = np.asarray(shape.center, dtype=np.float64)
+        return np.array([c - shape.radius, c + shape.radius])
+    return np.zeros((1, 2))
+
+
+def _static_centre(shape: Shape) -> tuple[float, float, float]:
+    """(x, y, yaw) of a static obstacle's shape placed at the origin state."""
+    if isinstance(shape, Rectangle):
+        return float(shape.center[0]), float(shape.center[1]), float(shape.orientation)
+    if isinstance(shape, Circle):
+        return float(shape.center[0]), float(shape.center[1]), 0.0
+    pts = (
+        np.concatenate([_shape_points(s) for s in shape.shapes])
+        if isinstance(shape, ShapeGroup)
+        else _shape_points(shape)
+    )
+    c = 0.5 * (pts.max(axis=0) + pts.min(axis=0))
+    return float(c[0]), float(c[1]), 0.0
+
+
+class _ObstacleTable:
+    """All obstacles' recorded states ``(M, T, 4)`` [x, y, yaw, v] with ``valid (M, T)``.
+
+    Steps are scenario time steps 0..T-1. Static obstacles are valid at every step.
+    """
+
+    def __init__(self, scenario: Scenario, n_steps: int) -> None:
+        obstacles: list[Obstacle] = [*scenario.dynamic_obstacles, *scenario.static_obstacles]
+        m = len(obstacles)
+        self.n_steps = n_steps
+        self.ids = np.array([o.obstacle_id for o in obstacles], dtype=np.int64)
+        self.kinds = np.array(
+            [
+                AgentKind.STATIC
+                if not isinstance(o, DynamicObstacle)
+                else _KIND_MAP.get(o.obstacle_type, AgentKind.UNKNOWN)
+                for o in obstacles
+            ],
+            dtype=np.int64,
+        )
+        self.size = np.array([_shape_size(o.obstacle_shape) for o in obstacles]).reshape(m, 2)
+        self.states = np.zeros((m, n_steps, 4))
+        self.valid = np.zeros((m, n_steps), dtype=bool)
+        for i, o in enumerate(obstacles):
+            if not isinstance(o, DynamicObstacle):
+                st = o.initial_state
+                x0, y0, yaw0 = _static_centre(o.obstacle_shape)
+                px, py = np.asarray(getattr(st, "position", (0.0, 0.0)), dtype=np.float64)
+                yaw = float(getattr(st, "orientation", 0.0) or 0.0)
+                cy, sy = math.cos(yaw), math.sin(yaw)
+                self.states[i, :] = (
+                    px + cy * x0 - sy * y0,
+                    py + sy * x0 + cy * y0,
+                    yaw + yaw0,
+                    0.0,
+                )
+                self.valid[i, :] = True
+                continue
+            states = [o.initial_state]
+            if isinstance(o.prediction, TrajectoryPrediction):
+                states += list(o.prediction.trajectory.state_list)
+            ts = np.array([s.time_step for s in states], dtype=np.int64)
+            xy = np.array([s.position for s in states], dtype=np.float64).reshape(-1, 2)
+            yaw_l = [getattr(s, "orientation", None) for s in states]
+            v_l = [getattr(s, "velocity", None) for s in states]
+            if any(y is None for y in yaw_l) or any(v is None for v in v_l):
+                d = np.diff(xy, axis=0)
+                fd_yaw = np.arctan2(d[:, 1], d[:, 0]) if len(d) else np.zeros(0)
+                fd_v = np.linalg.norm(d, axis=1) / (np.maximum(np.diff(ts), 1) * scenario.dt)
+                fd_yaw = np.concatenate((fd_yaw[:1], fd_yaw)) if len(d) else np.zeros(1)
+                fd_v = np.concatenate((fd_v[:1], fd_v)) if len(d) else np.zeros(1)
+                yaw_l = [fd_yaw[k] if y is None else y for k, y in enumerate(yaw_l)]
+                v_l = [fd_v[k] if v is None else v for k, v in enumerate(v_l)]
+            keep = (ts >= 0) & (ts < n_steps)
+            ts = ts[keep]
+            self.states[i, ts, 0:2] = xy[keep]
+            self.states[i, ts, 2] = wrap_angle(np.asarray(yaw_l, dtype=np.float64)[keep])
+            self.states[i, ts, 3] = np.asarray(v_l, dtype=np.float64)[keep]
+            self.valid[i, ts] = True
+
+    def window(self, rows: np.ndarray, start: int, stop: int) -> tuple[FloatArray, BoolArray]:
+        """States ``(n, stop-start, 4)`` and valid mask for steps ``start..stop-1`` (any range)."""
+        n, length = rows.shape[0], stop - start
+        out = np.zeros((n, length, 4))
+        ok = np.zeros((n, length), dtype=bool)
+        lo, hi = max(start, 0), min(stop, self.n_steps)
+        if hi > lo:
+            out[:, lo - start : hi - start] = self.states[rows, lo:hi]
+            ok[:, lo - start : hi - start] = self.valid[rows, lo:hi]
+        return out, ok
+
+
+# --------------------------------------------------------------------------------------------
+# the world
+
+
+class CommonRoadWorld:
+    """Scenario + planning problem -> a :class:`Scene` at any time step.
+
+    Args:
+        scenario: loaded scenario.
+        planning_problem_set: its planning problems.
+        planning_problem_id: which one; None = the first (by id).
+        history_len: H, number of agent history rows (the last row is the current step).
+        lane_radius: [m] lanes farther than this from the ego are left out of a scene (route
+            lanes are always in).
+        include_recorded_future: default for :meth:`scene`: fill ``Agents.future`` with the
+            *recorded* future (privileged; only the ``recorded`` prediction may use it).
+        future_len: F, number of future steps (steps ``k+1 .. k+F``) when the future is included.
+
+    Raises:
+        ScenarioFileError: the set has no planning problem, or not the requested one.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        planning_problem_set: PlanningProblemSet,
+        planning_problem_id: int | None = None,
+        *,
+        history_len: int = 10,
+        lane_radius: float = 150.0,
+        include_recorded_future: bool = False,
+        future_len: int = 30,
+    ) -> None:
+        pps = planning_problem_set.planning_problem_dict
+        if not pps:
+            raise ScenarioFileError(f"scenario {scenario.scenario_id} has no planning problem")
+        if planning_problem_id is None:
+            planning_problem_id = min(pps)
+        if planning_problem_id not in pps:
+            raise ScenarioFileError(
+                f"scenario {scenario.scenario_id} has no planning problem {planning_problem_id} "
+                f"(has {sorted(pps)})"
+            )
+        if history_len < 1 or future_len < 1:
+            raise ValueError("CommonRoadWorld: history_len and future_len must be >= 1")
+        self.scenario = scenario
+        self.planning_problem_set = planning_problem_set
+        self.planning_problem_id = int(planning_problem_id)
+        self.planning_problem: PlanningProblem = pps[planning_problem_id]
+        self.dt = float(scenario.dt)
+        self.history_len = int(history_len)
+        self.lane_radius = float(lane_radius)
+        self.include_recorded_future = bool(include_recorded_future)
+        self.future_len = int(future_len)
+        self.initial_time_step = int(self.planning_problem.initial_state.time_step)
+
+        network = scenario.lanelet_network
+        self._network = network
+        self.lanes: dict[int, Lane] = convert_lanes(network)
+        self.route, goal_ids = planning_problem_route(network, self.planning_problem, self.lanes)
+        self.goal: GoalRegion = convert_goal(
+            self.planning_problem.goal, network, self.lanes, self.dt
+        )
+        self.goal_lane_ids = goal_ids
+        self._stop_lines: list[StopLineTemplate] = stop_line_templates(network, self.lanes)
+
+        # last step with any recorded obstacle or goal time; the table covers it
+        last = self.initial_time_step
+        for o in scenario.dynamic_obstacles:
+            if isinstance(o.prediction, TrajectoryPrediction):
+                last = max(last, int(o.prediction.final_time_step))
+            last = max(last, int(o.initial_state.time_step))
+        self.final_time_step = last
+        self._obs = _ObstacleTable(scenario, last + 1)
+
+        # lane lookup: every boundary/centre vertex with its lane's index, for radius queries
+        self._lane_ids = np.array(list(self.lanes), dtype=np.int64)
+        verts, owner = [], []
+        for k, lane in enumerate(self.lanes.values()):
+            pts = np.concatenate((lane.centerline, lane.left, lane.right))
+            verts.append(pts)
+            owner.append(np.full(pts.shape[0], k))
+        self._lane_verts = np.concatenate(verts) if verts else np.zeros((0, 2))
+        self._lane_owner = np.concatenate(owner) if owner else np.zeros(0, dtype=np.int64)
+        # half the longest segment: a lane is within r of a point if a vertex is within r + pad
+        seg = [
+            np.linalg.norm(np.diff(np.concatenate((ln.left, ln.right)), axis=0), axis=1).max()
+            for ln in self.lanes.values()
+        ]
+        self._lane_pad = 0.5 * float(max(seg)) if seg else 0.0
+        self._lane_polys = np.array([lane_polygon(ln) for ln in self.lanes.values()], dtype=object)
+        self._route_set = set(self.route)
+
+    # ---------------------------------------------------------------- ego
+
+    def initial_ego(self, params: VehicleParams | None = None) -> EgoState:
+        """Ego state at the planning problem's initial state (empty history).
+
+        Args:
+            params: vehicle geometry; default :func:`vehicle_params` ("BMW_320i").
+        """
+        p = params if params is not None else vehicle_params()
+        st = self.planning_problem.initial_state
+        x, y = (float(c) for c in st.position)
+        return EgoState(
+            state=np.array([x, y, float(wrap_angle(st.orientation)), float(st.velocity)]),
+            length=p.length,
+            width=p.width,
+            accel=float(getattr(st, "acceleration", 0.0) or 0.0),
+        )
+
+    def time_of(self, time_step: int) -> float:
+        """Scene time [s] of a scenario time step."""
+        return time_step * self.dt
+
+    # ---------------------------------------------------------------- lanes
+
+    def lanes_near(self, xy: ArrayLike, radius: float | None = None) -> tuple[int, ...]:
+        """Ids of lanes with a vertex within ``radius`` [m] (+ half a segment) of ``xy``."""
+        r = self.lane_radius if radius is None else float(radius)
+        d2 = np.sum((self._lane_verts - np.asarray(xy, dtype=np.float64)) ** 2, axis=1)
+        near = np.unique(self._lane_owner[d2 <= (r + self._lane_pad) ** 2])
+        return tuple(int(i) for i in self._lane_ids[near])
+
+    def lanes_at(self, xy: ArrayLike) -> tuple[int, ...]:
+        """Ids of the lanes whose polygon contains the point ``xy`` [m]."""
+        p = np.asarray(xy, dtype=np.float64)
+        inside = shapely.contains_xy(self._lane_polys, float(p[0]), float(p[1]))
+        return tuple(int(i) for i in self._lane_ids[np.asarray(inside, dtype=bool)])
+
+    def _route_from(self, ego_lanes: tuple[int, ...]) -> tuple[int, ...]:
+        """The route from the first route lanelet the ego is on (the whole route if none)."""
+        for i, lid in enumerate(self.route):
+            if lid in ego_lanes:
+                return self.route[i:]
+        return self.route
+
+    # ---------------------------------------------------------------- scene
+
+    def agents_at(
+        self,
+        time_step: int,
+        *,
+        include_recorded_future: bool | None = None,
+        future_len: int | None = None,
+    ) -> Agents:
+        """Agents whose recorded state exists at ``time_step``, with H steps of history.
+
+        ``history[:, -1]`` is the current step; rows before an agent's first recorded step are
+        invalid (zeros). The recorded future (steps ``k+1 .. k+F``) is added only when asked.
+        """
+        k = int(time_step)
+        obs = self._obs
+        if 0 <= k < obs.n_steps:
+            rows = np.flatnonzero(obs.valid[:, k])
+        else:
+            rows = np.zeros(0, dtype=np.int64)
+        hist, hist_ok = obs.window(rows, k - self.history_len + 1, k + 1)
+        now = hist[:, -1]
+        boxes = np.concatenate((now[:, :3], obs.size[rows]), axis=1)
+        fut = fut_ok = None
+        want = (
+            self.include_recorded_future
+            if include_recorded_future is None
+            else include_recorded_future
+        )
+        if want:
+            f = self.future_len if future_len is None else int(future_len)
+            fut, fut_ok = obs.window(rows, k + 1, k + 1 + f)
+        return Agents(
+            ids=obs.ids[rows],
+            kinds=obs.kinds[rows],
+            boxes=boxes,
+            velocity=now[:, 3],
+            history=hist,
+            history_valid=hist_ok,
+            future=fut,
+            future_valid=fut_ok,
+        )
+
+    def stop_lines_at(
+        self, time_step: int, lane_ids: set[int] | None = None
+    ) -> tuple[StopLine, ...]:
+        """Stop lines (on ``lane_ids``, or all) with their lights' states at ``time_step``."""
+        out = []
+        for tpl in self._stop_lines:
+            if lane_ids is not None and tpl.lane_id not in lane_ids:
+                continue
+            light = light_state(self._network, tpl.light_ids, time_step) if tpl.light_ids else None
+            out.append(
+                StopLine(
+                    lane_id=tpl.lane_id,
+                    points=tpl.points,
+                    light=light,
+                    light_id=tpl.light_ids[0] if tpl.light_ids else None,
+                )
+            )
+        return tuple(out)
+
+    def scene(
+        self,
+        time_step: int,
+        ego: EgoState,
+        *,
+        include_recorded_future: bool | None = None,
+        future_len: int | None = None,
+    ) -> Scene:
+        """The scene observable at ``time_step`` with the caller's ego.
+
+        Args:
+            time_step: scenario time step k (scene time ``k * dt``).
+            ego: the simulated ego (state and history come from the caller).
+            include_recorded_future: override the world's default (privileged input).
+            future_len: override F.
+
+        Returns:
+            Scene with the agents present at k, lanes within ``lane_radius`` of the ego plus
+            the route, the route from the ego's current route lanelet on, stop lines on those
+            lanes with light states at k, the goal and the speed limit at the ego.
+        """
+        xy = ego.state[:2]
+        near = set(self.lanes_near(xy)) | self._route_set
+        lanes = tuple(self.lanes[i] for i in self._lane_ids if int(i) in near)
+        ego_lanes = self.lanes_at(xy)
+        route = self._route_from(ego_lanes)
+        limits = [self.lanes[i].speed_limit for i in ego_lanes]
+        return Scene(
+            t=self.time_of(time_step),
+            dt=self.dt,
+            ego=ego,
+            agents=self.agents_at(
+                time_step, include_recorded_future=include_recorded_future, future_len=future_len
+            ),
+            lanes=lanes,
+            route=route,
+            stop_lines=self.stop_lines_at(time_step, near),
+            goal=self.goal,
+            speed_limit=min(limits) if limits else float("inf"),
+        )
