@@ -28,7 +28,7 @@ class FastConfig:
     dt: float = 0.1  # [s] planning step
     lateral_offsets: tuple[float, ...] = (-0.5, 0.0, 0.5)  # [m] offsets from lane centreline
     use_neighbor_lanes: bool = True  # also propose the left and right neighbour lanes
-    target_speed_factors: tuple[float, ...] = (0.2, 0.5, 0.8, 1.0, 1.1)  # x the desired speed
+    target_speed_factors: tuple[float, ...] = (0.0, 0.3, 0.6, 0.85, 1.0)  # x the desired speed
     desired_speed: float = 30.0  # [m/s] cruise speed when no limit is signed
     idm_time_headway: float = 1.5  # [s] IDM T
     idm_min_gap: float = 2.0  # [m] IDM s0
@@ -61,6 +61,8 @@ class ScoringConfig:
     w_comfort: float = 0.5  # [s^4/m^2] cost per squared jerk and lateral acceleration
     w_speed_limit: float = 5.0  # [s/m] cost per m/s above the speed limit
     w_stop_line: float = 500.0  # [-] cost of crossing an active stop line
+    w_route: float = 30.0  # [-] cost of a candidate whose lanes leave the route
+    w_lane_offset: float = 2.0  # [1/m] cost per metre of mean offset from the lane centre
     safety_margin: float = 0.3  # [m] boxes are inflated by this for the collision test
     ttc_margin: float = 1.0  # [s] below this time to collision costs grow
 

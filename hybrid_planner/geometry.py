@@ -1,0 +1,110 @@
+"""Polylines with arc length: projection, interpolation and resampling (vectorised)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class Polyline:
+    """A 2-D polyline ``xy (P, 2)`` [m] with cumulative arc length ``s (P,)`` [m]."""
+
+    xy: FloatArray
+    s: FloatArray
+    _index: list[Any] = field(default_factory=list, repr=False, compare=False)
+
+    @staticmethod
+    def from_points(xy: FloatArray) -> Polyline:
+        """Build from points, dropping consecutive duplicates (needs >= 2 distinct points)."""
+        pts = np.asarray(xy, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            raise ValueError(f"polyline: expected (P, 2) points, got {pts.shape}")
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        keep = np.concatenate(([True], seg > 1e-6))
+        pts = pts[keep]
+        if pts.shape[0] < 2:
+            raise ValueError("polyline: needs at least 2 distinct points")
+        s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))))
+        return Polyline(pts, s)
+
+    @property
+    def length(self) -> float:
+        """Total arc length [m]."""
+        return float(self.s[-1])
+
+    def resample(self, ds: float) -> Polyline:
+        """Uniformly spaced copy with spacing close to ``ds`` [m]."""
+        n = max(2, int(np.ceil(self.length / ds)) + 1)
+        return Polyline.from_points(self.interpolate(np.linspace(0.0, self.length, n)))
+
+    def interpolate(self, s: FloatArray) -> FloatArray:
+        """Points ``(..., 2)`` at arc lengths ``s (...)``; linear extrapolation past the ends."""
+        s = np.asarray(s, dtype=np.float64)
+        idx = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2)
+        s0 = self.s[idx]
+        seg = self.xy[idx + 1] - self.xy[idx]
+        seg_len = self.s[idx + 1] - s0
+        frac = (s - s0) / seg_len
+        return self.xy[idx] + seg * frac[..., None]
+
+    def heading(self, s: FloatArray) -> FloatArray:
+        """Tangent heading [rad] at arc lengths ``s``."""
+        s = np.asarray(s, dtype=np.float64)
+        idx = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2)
+        d = self.xy[idx + 1] - self.xy[idx]
+        return np.arctan2(d[..., 1], d[..., 0])
+
+    def _segment_index(self) -> tuple[Any, NDArray[np.int64]]:
+        """KD-tree over points sampled every <= 1 m, and the segment each sample lies on."""
+        if not self._index:
+            seg_len = np.diff(self.s)
+            n_sub = np.maximum(1, np.ceil(seg_len / 1.0).astype(np.int64))
+            seg = np.repeat(np.arange(len(seg_len)), n_sub)
+            starts = np.repeat(np.cumsum(n_sub) - n_sub, n_sub)
+            frac = (np.arange(seg.shape[0]) - starts) / n_sub[seg]
+            pts = self.xy[seg] + (self.xy[seg + 1] - self.xy[seg]) * frac[:, None]
+            pts = np.concatenate((pts, self.xy[-1:]))
+            seg = np.concatenate((seg, [len(seg_len) - 1]))
+            self._index.extend((cKDTree(pts), seg))
+        return self._index[0], self._index[1]
+
+    def project(self, pts: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Arc length and signed lateral offset (left positive) [m] of points ``(..., 2)``.
+
+        The nearest of the segments around the nearest sample point (KD-tree) is used; before
+        the start and past the end the projection is clamped to the end points.
+        """
+        pts = np.asarray(pts, dtype=np.float64)
+        flat = pts.reshape(-1, 2)
+        tree, seg_of = self._segment_index()
+        _, nearest = tree.query(flat)
+        n_seg = self.xy.shape[0] - 1
+        cand = np.clip(seg_of[nearest][:, None] + np.array([-1, 0, 1]), 0, n_seg - 1)  # (N, 3)
+        a = self.xy[cand]
+        d = self.xy[cand + 1] - a
+        seg_len2 = np.maximum(np.sum(d * d, axis=-1), 1e-12)
+        rel = flat[:, None, :] - a
+        u = np.clip(np.sum(rel * d, axis=-1) / seg_len2, 0.0, 1.0)
+        foot = a + u[..., None] * d
+        dist2 = np.sum((flat[:, None, :] - foot) ** 2, axis=-1)
+        j = np.argmin(dist2, axis=1)
+        n = np.arange(flat.shape[0])
+        seg = cand[n, j]
+        s = self.s[seg] + u[n, j] * np.sqrt(seg_len2[n, j])
+        cross = d[n, j, 0] * rel[n, j, 1] - d[n, j, 1] * rel[n, j, 0]
+        lat = np.where(cross < 0.0, -1.0, 1.0) * np.sqrt(dist2[n, j])
+        return s.reshape(pts.shape[:-1]), lat.reshape(pts.shape[:-1])
+
+
+def offset_points(line: Polyline, offset: float) -> FloatArray:
+    """Points of ``line`` shifted by ``offset`` [m] to the left (negative: right)."""
+    yaw = line.heading(line.s)
+    normal = np.stack((-np.sin(yaw), np.cos(yaw)), axis=-1)
+    return line.xy + offset * normal

@@ -1,0 +1,155 @@
+"""Lane look-ups over a scene's lanes: nearest lane, paths along successors, road corridor."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from hybrid_planner.geometry import FloatArray, Polyline
+from hybrid_planner.types import Lane, wrap_angle
+
+
+@dataclass(frozen=True, slots=True)
+class LanePath:
+    """A reference path along consecutive lanes.
+
+    Attributes:
+        lane_ids: lanes it runs through, in order.
+        line: the concatenated centreline, resampled to uniform spacing.
+        left: ``(P,)`` [m] lateral offset of the road's left edge (>= 0) at each point.
+        right: ``(P,)`` [m] lateral offset of the road's right edge (<= 0) at each point.
+        speed_limit: ``(P,)`` [m/s] limit at each point (inf where none).
+    """
+
+    lane_ids: tuple[int, ...]
+    line: Polyline
+    left: FloatArray
+    right: FloatArray
+    speed_limit: FloatArray
+
+
+class LaneGraph:
+    """Static look-ups over a tuple of lanes; build once per map and reuse."""
+
+    def __init__(self, lanes: tuple[Lane, ...], ds: float = 1.0) -> None:
+        self.lanes = {lane.id: lane for lane in lanes}
+        self.ds = ds
+        pts, owner = [], []
+        self._lines: dict[int, Polyline] = {}
+        for lane in lanes:
+            line = Polyline.from_points(lane.centerline)
+            self._lines[lane.id] = line
+            dense = line.resample(min(ds, max(line.length / 2.0, 0.1)))
+            pts.append(dense.xy)
+            owner.append(np.full(dense.xy.shape[0], lane.id))
+        self._owner = np.concatenate(owner) if owner else np.zeros(0, dtype=np.int64)
+        self._tree = cKDTree(np.concatenate(pts)) if pts else None
+        self._path_cache: dict[tuple[int, ...], LanePath] = {}
+
+    def centreline(self, lane_id: int) -> Polyline:
+        """The lane's centreline as a polyline."""
+        return self._lines[lane_id]
+
+    def nearest_lane(
+        self, xy: FloatArray, yaw: float | None = None, max_dist: float = 10.0
+    ) -> int | None:
+        """Id of the lane whose centreline is nearest to ``xy`` and points along ``yaw``.
+
+        Lanes whose heading differs from ``yaw`` by more than 60 degrees are skipped. Returns
+        None when no lane is within ``max_dist`` [m].
+        """
+        if self._tree is None:
+            return None
+        k = min(32, len(self._owner))
+        dist, idx = self._tree.query(np.asarray(xy, dtype=np.float64), k=k)
+        dist, idx = np.atleast_1d(dist), np.atleast_1d(idx)
+        best: tuple[float, int] | None = None
+        seen: set[int] = set()
+        for d, i in zip(dist, idx, strict=True):
+            if not np.isfinite(d) or d > max_dist:
+                break
+            lid = int(self._owner[i])
+            if lid in seen:
+                continue
+            seen.add(lid)
+            line = self._lines[lid]
+            s, lat = line.project(np.asarray(xy, dtype=np.float64)[None])
+            cost = abs(float(lat[0]))
+            if yaw is not None:
+                dyaw = abs(wrap_angle(float(line.heading(s)[0]) - yaw))
+                if dyaw > np.pi / 3:
+                    continue
+                cost += 2.0 * dyaw
+            # being beyond a lane's ends counts as distance too
+            cost += max(0.0, -float(s[0])) + max(0.0, float(s[0]) - line.length)
+            if best is None or cost < best[0]:
+                best = (cost, lid)
+        return None if best is None else best[1]
+
+    def lane_sequence(
+        self, start: int, min_length: float, route: tuple[int, ...] = ()
+    ) -> tuple[int, ...]:
+        """Lanes from ``start`` along successors until ``min_length`` [m] is covered.
+
+        At a fork the successor on ``route`` is taken, else the first listed.
+        """
+        seq = [start]
+        total = self._lines[start].length
+        on_route = set(route)
+        while total < min_length:
+            succ = [s for s in self.lanes[seq[-1]].successors if s in self.lanes and s not in seq]
+            if not succ:
+                break
+            nxt = next((s for s in succ if s in on_route), succ[0])
+            seq.append(nxt)
+            total += self._lines[nxt].length
+        return tuple(seq)
+
+    def path(self, lane_ids: tuple[int, ...]) -> LanePath:
+        """The reference path along ``lane_ids`` (cached), with road edges and speed limits."""
+        cached = self._path_cache.get(lane_ids)
+        if cached is not None:
+            return cached
+        pts, limits = [], []
+        for n, lid in enumerate(lane_ids):
+            c = self.lanes[lid].centerline
+            c = c if n == 0 else c[1:]
+            pts.append(c)
+            limits.append(np.full(c.shape[0], self.lanes[lid].speed_limit))
+        raw = Polyline.from_points(np.concatenate(pts))
+        line = raw.resample(self.ds)
+        # speed limit: nearest raw vertex
+        lim_raw = np.concatenate(limits)
+        raw_s = np.concatenate(
+            ([0.0], np.cumsum(np.linalg.norm(np.diff(np.concatenate(pts), axis=0), axis=1)))
+        )
+        j = np.clip(np.searchsorted(raw_s, line.s), 0, len(lim_raw) - 1)
+        left, right = self._edges(lane_ids, line)
+        lp = LanePath(lane_ids, line, left, right, lim_raw[j])
+        self._path_cache[lane_ids] = lp
+        return lp
+
+    def _edges(self, lane_ids: tuple[int, ...], line: Polyline) -> tuple[FloatArray, FloatArray]:
+        """Lateral offsets of the outermost same-direction boundaries along ``line``."""
+        left_pts, right_pts = [], []
+        for lid in lane_ids:
+            lane = self.lanes[lid]
+            lft, rgt = lane, lane
+            guard = 0
+            while lft.left_neighbor is not None and lft.left_neighbor in self.lanes and guard < 8:
+                lft = self.lanes[lft.left_neighbor]
+                guard += 1
+            guard = 0
+            while (
+                rgt.right_neighbor is not None and rgt.right_neighbor in self.lanes and guard < 8
+            ):
+                rgt = self.lanes[rgt.right_neighbor]
+                guard += 1
+            left_pts.append(lft.left)
+            right_pts.append(rgt.right)
+        # exact distance to the boundary polylines; a small floor keeps the corridor non-empty
+        _, dl = Polyline.from_points(np.concatenate(left_pts)).project(line.xy)
+        _, dr = Polyline.from_points(np.concatenate(right_pts)).project(line.xy)
+        return np.maximum(np.abs(dl), 0.5), -np.maximum(np.abs(dr), 0.5)

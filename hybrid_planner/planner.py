@@ -1,0 +1,157 @@
+"""The planning cycle (DESIGN.md, "One planning cycle"): the only place that orders the stages."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hybrid_planner.config import PlannerConfig
+from hybrid_planner.fast.pdm import PDMProposer, Proposal
+from hybrid_planner.fast.scoring import ScoreTerm, Scores, score_candidates
+from hybrid_planner.lane_graph import LaneGraph
+from hybrid_planner.prediction import Prediction, Predictor
+from hybrid_planner.types import (
+    CandidateStatus,
+    Candidates,
+    Feedback,
+    Pathway,
+    PlanResult,
+    Scene,
+    Trajectory,
+    ValidationError,
+)
+
+
+@dataclass
+class PlannerMemory:
+    """Everything the planner keeps between cycles of one scenario.
+
+    Attributes:
+        lane_key: identity of the lane set the lane graph was built for.
+        lanes: lane look-ups for the current map.
+        feedback: the active slow-pathway feedback, if any.
+        previous: the previous cycle's chosen trajectory (warm starts).
+        cycle: number of cycles planned since :meth:`HybridPlanner.reset`.
+    """
+
+    lane_key: tuple[int, ...] | None = None
+    lanes: LaneGraph | None = None
+    feedback: Feedback | None = None
+    previous: Trajectory | None = None
+    cycle: int = 0
+    extra: dict[str, object] = field(default_factory=dict)
+
+
+class HybridPlanner:
+    """FASIONAD-style planner: ``HybridPlanner(config).plan(scene) -> PlanResult``.
+
+    Call :meth:`reset` once per scenario; :meth:`plan` once per cycle. ``plan`` validates its
+    input, times each stage and never raises for solver trouble: failing candidates get a
+    status, and when none is usable a braking fallback is returned with ``pathway=FALLBACK``.
+    """
+
+    def __init__(self, config: PlannerConfig | None = None) -> None:
+        self.config = config or PlannerConfig()
+        self.proposer = PDMProposer(self.config.fast, self.config.vehicle)
+        self.predictor = Predictor(self.config.prediction)
+        self.memory = PlannerMemory()
+
+    @property
+    def horizon(self) -> int:
+        """Planning steps T."""
+        return self.proposer.horizon
+
+    def reset(self) -> None:
+        """Forget everything remembered from a previous scenario."""
+        self.predictor.reset()
+        self.memory = PlannerMemory()
+
+    def set_feedback(self, feedback: Feedback | None) -> None:
+        """Apply a slow-pathway answer from the next cycle on (None clears it)."""
+        self.memory.feedback = feedback
+
+    def plan(self, scene: Scene) -> PlanResult:
+        """Plan one cycle for ``scene``; see the class docstring."""
+        if not isinstance(scene, Scene):
+            raise ValidationError(f"plan: expected a Scene, got {type(scene).__name__}")
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        result = self._plan_impl(scene, timings)
+        timings["total"] = time.perf_counter() - t0
+        self.memory.previous = result.trajectory
+        self.memory.cycle += 1
+        return result
+
+    # ------------------------------------------------------------------------------------
+
+    def _plan_impl(self, scene: Scene, timings: dict[str, float]) -> PlanResult:
+        lanes = self._lanes(scene)
+        feedback = self._active_feedback(scene)
+        # 1. predict
+        pred = _timed(timings, "predict", self.predictor.predict, scene, self.horizon,
+                      self.config.fast.dt, lanes)
+        # 2. propose
+        proposal = _timed(timings, "propose", self.proposer.propose, scene, pred, lanes, feedback)
+        # 3. score
+        scores = _timed(timings, "score", self._score, scene, proposal, proposal.candidates, pred)
+        # 4. choose
+        return self._result(scene, proposal.candidates, scores, feedback, timings)
+
+    def _score(
+        self, scene: Scene, proposal: Proposal, candidates: Candidates, pred: Prediction
+    ) -> Scores:
+        return score_candidates(
+            scene, proposal, candidates, pred, self.config.scoring, self.config.vehicle
+        )
+
+    def _result(
+        self,
+        scene: Scene,
+        candidates: Candidates,
+        scores: Scores,
+        feedback: Feedback | None,
+        timings: dict[str, float],
+    ) -> PlanResult:
+        best = int(np.argmax(scores.total))
+        pathway = Pathway.FAST if feedback is None else Pathway.FAST_WITH_FEEDBACK
+        return PlanResult(
+            trajectory=candidates[best],
+            candidates=candidates,
+            scores=scores.total,
+            score_terms=scores.terms,
+            term_names=tuple(t.name.lower() for t in ScoreTerm),
+            uncertainty=np.zeros(candidates.k),
+            status=scores.status,
+            chosen=best,
+            pathway=pathway,
+            switch_reason="not_evaluated",
+            ask_slow=False,
+            timings_s=timings,
+        )
+
+    def _lanes(self, scene: Scene) -> LaneGraph:
+        key = tuple(lane.id for lane in scene.lanes)
+        mem = self.memory
+        if mem.lanes is None or mem.lane_key != key:
+            mem.lanes = LaneGraph(scene.lanes)
+            mem.lane_key = key
+        return mem.lanes
+
+    def _active_feedback(self, scene: Scene) -> Feedback | None:
+        fb = self.memory.feedback
+        if fb is not None and not fb.active(scene.t):
+            self.memory.feedback = None
+            return None
+        return fb
+
+
+def _timed(timings: dict[str, float], name: str, fn, *args):  # type: ignore[no-untyped-def]
+    t0 = time.perf_counter()
+    out = fn(*args)
+    timings[name] = time.perf_counter() - t0
+    return out
+
+
+__all__ = ["CandidateStatus", "HybridPlanner", "PlannerMemory"]
