@@ -1,0 +1,845 @@
+"""Reward of candidate trajectories (FASIONAD, supplementary "Reward Model"), its distribution
+over candidates, and its Laplace uncertainty.
+
+The reward of a candidate is minus a weighted sum of non-negative costs,
+
+    F = -(alpha_safety C_safety + alpha_comfort C_comfort + alpha_efficiency C_efficiency
+          + alpha_economic C_economic),
+
+with the paper's alphas (2, 1, 1, 1) as defaults. Each component is itself a weighted sum of raw
+terms, named by :class:`RewardTerm`. :func:`reward_terms` returns the *raw* terms ``(K, n_terms)``
+(each in its own unit, see the enum); :func:`combine` is the one place where the weights ``W``,
+``k``, ``c`` and ``alpha`` of :class:`RewardConfig` are applied. Everything is computed over
+steps ``1..T`` of the trajectories: state 0 is the common present and no candidate can change it.
+
+Distances to agents are the signed box distances of :mod:`solvers.collision` (negative =
+penetration), so the reward sees exactly the geometry the smoothed candidates have.
+
+Uncertainty (:func:`reward_uncertainty`): a Laplace scale ``b`` per candidate, the spread of the
+reward under the prediction uncertainty of the agents, either sampled (default) or from a
+first-order analytic bound; see ``docs/reward.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hybrid_planner.types import BoxIdx, StateIdx, ValidationError, _array, wrap_angle
+from solvers.collision import signed_distance
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
+
+
+class RewardTerm(IntEnum):
+    """Columns of the raw term array ``(K, n_terms)`` returned by :func:`reward_terms`."""
+
+    COLLISION = 0  # safety   [-]     exp(-d_coll / sigma_coll), d_coll closest signed distance
+    AGENT_CLEARANCE = 1  # safety   [m]     mean_t max(0, margin - d_t) to the nearest agent
+    EDGE_CLEARANCE = 2  # safety   [m]     mean_t max(0, margin - clearance) to both road edges
+    HEADING = 3  # safety   [-]     sum_t (1 - cos(yaw_t - yaw_ref_t))
+    OVERSPEED = 4  # safety   [m/s]   mean_t max(0, v_t - speed_limit_t)
+    LAT_ACCEL = 5  # comfort  [-]     mean_t (d''_t / lat_limit)^2, d = offset from the route
+    LON_ACCEL = 6  # comfort  [-]     mean_t (a_t / lon_limit)^2, accel and decel limits apart
+    CENTRIFUGAL = 7  # comfort  [-]     mean_t (v_t^2 kappa_t / cent_limit)^2
+    SPEED_ERROR = 8  # efficiency [m/s] mean_t |v_t - v_target|
+    PROGRESS = 9  # efficiency [-]   max(0, 1 - progress / (v_target T dt)), route shortfall
+    ENERGY_SPEED = 10  # economy  [m/s]   mean_t |v_t|
+    ENERGY_ACCEL = 11  # economy  [m/s^2] mean_t |a_t|
+
+
+class RewardComponent(IntEnum):
+    """The paper's four reward components."""
+
+    SAFETY = 0
+    COMFORT = 1
+    EFFICIENCY = 2
+    ECONOMY = 3
+
+
+TERM_NAMES: tuple[str, ...] = tuple(t.name.lower() for t in RewardTerm)
+"""Names of the :class:`RewardTerm` columns, in order (for ``PlanResult.term_names``)."""
+
+TERM_COMPONENT: dict[RewardTerm, RewardComponent] = {
+    RewardTerm.COLLISION: RewardComponent.SAFETY,
+    RewardTerm.AGENT_CLEARANCE: RewardComponent.SAFETY,
+    RewardTerm.EDGE_CLEARANCE: RewardComponent.SAFETY,
+    RewardTerm.HEADING: RewardComponent.SAFETY,
+    RewardTerm.OVERSPEED: RewardComponent.SAFETY,
+    RewardTerm.LAT_ACCEL: RewardComponent.COMFORT,
+    RewardTerm.LON_ACCEL: RewardComponent.COMFORT,
+    RewardTerm.CENTRIFUGAL: RewardComponent.COMFORT,
+    RewardTerm.SPEED_ERROR: RewardComponent.EFFICIENCY,
+    RewardTerm.PROGRESS: RewardComponent.EFFICIENCY,
+    RewardTerm.ENERGY_SPEED: RewardComponent.ECONOMY,
+    RewardTerm.ENERGY_ACCEL: RewardComponent.ECONOMY,
+}
+"""Which component each raw term belongs to."""
+
+UNCERTAINTY_METHODS = ("sampled", "analytic")
+
+
+@dataclass(frozen=True, slots=True)
+class RewardConfig:
+    """Weights and limits of the reward; alphas are the paper's, the rest are ours."""
+
+    alpha_safety: float = 2.0  # [-] weight of C_safety (paper)
+    alpha_comfort: float = 1.0  # [-] weight of C_comfort (paper)
+    alpha_efficiency: float = 1.0  # [-] weight of C_efficiency (paper)
+    alpha_economic: float = 1.0  # [-] weight of C_economic (paper)
+    # safety
+    w_coll: float = 100.0  # [-] W_coll, weight of exp(-d_coll / sigma_coll)
+    sigma_coll: float = 0.5  # [m] decay length of the collision risk
+    w_dist: float = 10.0  # [1/m] W_dist, weight of both clearance terms
+    margin_agent: float = 1.0  # [m] clearance to agents below which C_dist grows
+    margin_vulnerable: float = 1.0  # [m] extra clearance to pedestrians, cyclists, motorcycles
+    margin_edge: float = 0.3  # [m] clearance to road edges below which C_dist grows
+    distance_cutoff: float = 5.0  # [m] exact box distances only below this circle-bound gap
+    w_dev: float = 1.0  # [-] W_deviation, weight of sum (1 - cos(heading error))
+    w_overspeed: float = 2.0  # [s/m] W_speed of safety, per m/s above the limit
+    # comfort (limits after nuPlan's comfort thresholds where it has one)
+    w_lat: float = 1.0  # [-] W_lat, weight of the squared normalised lateral acceleration
+    w_lon: float = 1.0  # [-] W_lon, weight of the squared normalised longitudinal acceleration
+    w_cent: float = 1.0  # [-] W_cent, weight of the squared normalised centrifugal acceleration
+    lat_accel_limit: float = 2.0  # [m/s^2] comfortable acceleration across the route
+    lon_accel_limit: float = 2.4  # [m/s^2] comfortable acceleration (nuPlan max_lon_accel)
+    lon_decel_limit: float = 4.05  # [m/s^2] comfortable deceleration (nuPlan -min_lon_accel)
+    cent_accel_limit: float = 4.89  # [m/s^2] comfortable v^2 kappa (nuPlan max_lat_accel)
+    # efficiency
+    w_speed_error: float = 0.2  # [s/m] W_speed of efficiency, per m/s from V_target
+    w_time: float = 1.0  # [-] W_time, weight of the relative progress shortfall
+    # economy: per-step energy model k * x + c
+    k_v: float = 0.01  # [s/m] energy per m/s of speed
+    c_v: float = 0.0  # [-] baseline energy of the speed part
+    k_a: float = 0.05  # [s^2/m] energy per m/s^2 of |acceleration|
+    c_a: float = 0.0  # [-] baseline energy of the acceleration part
+    # uncertainty
+    uncertainty_method: str = "sampled"  # "sampled" (default) or "analytic" first-order bound
+    uncertainty_samples: int = 8  # [-] S, samples of the agents' predicted positions per cycle
+
+    def __post_init__(self) -> None:
+        for f in (
+            "alpha_safety alpha_comfort alpha_efficiency alpha_economic w_coll w_dist margin_agent"
+            " margin_vulnerable margin_edge w_dev w_overspeed w_lat w_lon w_cent w_speed_error"
+            " w_time k_v c_v k_a c_a"
+        ).split():
+            v = getattr(self, f)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"RewardConfig.{f}: must be finite and >= 0, got {v}")
+        for (
+            f
+        ) in "sigma_coll lat_accel_limit lon_accel_limit lon_decel_limit cent_accel_limit".split():
+            v = getattr(self, f)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"RewardConfig.{f}: must be finite and > 0, got {v}")
+        if self.distance_cutoff < self.margin_agent + self.margin_vulnerable:
+            raise ValueError(
+                "RewardConfig.distance_cutoff: must be >= margin_agent + margin_vulnerable, "
+                f"got {self.distance_cutoff}"
+            )
+        if self.uncertainty_method not in UNCERTAINTY_METHODS:
+            raise ValueError(
+                f"RewardConfig.uncertainty_method: one of {UNCERTAINTY_METHODS}, "
+                f"got {self.uncertainty_method!r}"
+            )
+        if self.uncertainty_samples < 2:
+            raise ValueError(
+                f"RewardConfig.uncertainty_samples: must be >= 2, got {self.uncertainty_samples}"
+            )
+
+
+@dataclass(frozen=True, slots=True)
+class RewardInputs:
+    """What the reward needs besides the candidates; the planner fills it each cycle.
+
+    Attributes:
+        ego_length: [m] ego bounding-box length.
+        ego_width: [m] ego bounding-box width.
+        agent_boxes: ``(T+1, M, 5)`` predicted agent boxes x [m], y [m], yaw [rad], length [m],
+            width [m] at the candidates' time steps (row 0 = now).
+        agent_valid: ``(T+1, M)`` which predicted boxes exist.
+        ref_xy: ``(P, 2)`` [m] route reference polyline (P >= 2), in driving direction.
+        ref_yaw: ``(P,)`` [rad] reference heading at each point.
+        left_offset: ``(P,)`` [m] signed lateral offset of the left road edge from the reference
+            (left of the reference is positive).
+        right_offset: ``(P,)`` [m] signed lateral offset of the right road edge (usually < 0);
+            ``right_offset <= left_offset``. Use ``+-inf`` where there is no edge.
+        speed_limit: ``(T+1,)`` [m/s] limit at each step, ``inf`` where none.
+        v_target: [m/s] target speed (scene or slow-pathway feedback), >= 0.
+        dt: [s] step of the candidates.
+        agent_vulnerable: ``(M,)`` pedestrians, cyclists, motorcyclists get the extra margin;
+            None = none is.
+    """
+
+    ego_length: float
+    ego_width: float
+    agent_boxes: FloatArray
+    agent_valid: BoolArray
+    ref_xy: FloatArray
+    ref_yaw: FloatArray
+    left_offset: FloatArray
+    right_offset: FloatArray
+    speed_limit: FloatArray
+    v_target: float
+    dt: float
+    agent_vulnerable: BoolArray | None = None
+    # derived from ref_xy in __post_init__
+    ref_s: FloatArray = field(init=False, repr=False)  # (P,) [m] arc length at each point
+    seg_vec: FloatArray = field(init=False, repr=False)  # (P-1, 2) [m] segment vectors
+    seg_len: FloatArray = field(init=False, repr=False)  # (P-1,) [m] segment lengths
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        for name in ("ego_length", "ego_width", "dt"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValidationError(f"reward_inputs.{name}: must be finite and > 0, got {v}")
+            set_(self, name, v)
+        vt = float(self.v_target)
+        if not (math.isfinite(vt) and vt >= 0.0):
+            raise ValidationError(f"reward_inputs.v_target: must be finite and >= 0, got {vt}")
+        set_(self, "v_target", vt)
+        boxes = _array("reward_inputs.agent_boxes", self.agent_boxes, (None, None, 5))
+        t1, m = boxes.shape[:2]
+        if t1 < 2:
+            raise ValidationError("reward_inputs.agent_boxes: needs T+1 >= 2 steps")
+        if np.any(boxes[..., BoxIdx.LENGTH : BoxIdx.WIDTH + 1] <= 0.0):
+            raise ValidationError("reward_inputs.agent_boxes: length and width must be > 0")
+        set_(self, "agent_boxes", boxes)
+        set_(
+            self,
+            "agent_valid",
+            _array("reward_inputs.agent_valid", self.agent_valid, (t1, m), dtype=np.bool_),
+        )
+        vul = np.zeros(m, dtype=bool) if self.agent_vulnerable is None else self.agent_vulnerable
+        set_(
+            self,
+            "agent_vulnerable",
+            _array("reward_inputs.agent_vulnerable", vul, (m,), dtype=np.bool_),
+        )
+        ref = _array("reward_inputs.ref_xy", self.ref_xy, (None, 2))
+        p = ref.shape[0]
+        if p < 2:
+            raise ValidationError("reward_inputs.ref_xy: needs at least 2 points")
+        seg = np.diff(ref, axis=0)
+        seg_len = np.hypot(seg[:, 0], seg[:, 1])
+        if np.any(seg_len <= 1e-9):
+            raise ValidationError("reward_inputs.ref_xy: repeated consecutive points")
+        set_(self, "ref_xy", ref)
+        set_(self, "ref_yaw", _array("reward_inputs.ref_yaw", self.ref_yaw, (p,)))
+        left = _array("reward_inputs.left_offset", self.left_offset, (p,), finite=False)
+        right = _array("reward_inputs.right_offset", self.right_offset, (p,), finite=False)
+        if np.any(np.isnan(left)) or np.any(np.isnan(right)):
+            raise ValidationError("reward_inputs.left_offset/right_offset: NaN")
+        if np.any(right > left):
+            raise ValidationError("reward_inputs.right_offset: must be <= left_offset")
+        set_(self, "left_offset", left)
+        set_(self, "right_offset", right)
+        lim = _array("reward_inputs.speed_limit", self.speed_limit, (t1,), finite=False)
+        if np.any(np.isnan(lim)) or np.any(lim <= 0.0):
+            raise ValidationError("reward_inputs.speed_limit: must be > 0 or inf, no NaN")
+        set_(self, "speed_limit", lim)
+        s = np.concatenate([[0.0], np.cumsum(seg_len)])
+        for name, arr in (("ref_s", s), ("seg_vec", seg), ("seg_len", seg_len)):
+            arr.setflags(write=False)
+            set_(self, name, arr)
+
+    @property
+    def horizon(self) -> int:
+        """Number of steps T."""
+        return int(self.agent_boxes.shape[0] - 1)
+
+    @property
+    def vulnerable(self) -> BoolArray:
+        """``(M,)`` which agents are vulnerable (all False when none was given)."""
+        assert self.agent_vulnerable is not None  # set in __post_init__
+        return self.agent_vulnerable
+
+    @property
+    def n_agents(self) -> int:
+        """Number of agents M."""
+        return int(self.agent_boxes.shape[1])
+
+
+@dataclass(frozen=True, slots=True)
+class DistributionStats:
+    """The reward distribution over the candidates of one cycle (the "distribution check").
+
+    Statistics are over the *admissible* candidates: feasible with a finite score.
+
+    Attributes:
+        best: [reward] highest admissible score, ``-inf`` when none is admissible.
+        margin_top2: [reward] best minus second best, ``inf`` when fewer than two.
+        spread: [reward] best minus worst admissible score (0 when fewer than two).
+        entropy: [-] entropy of softmax(score / temperature) over the admissible candidates,
+            divided by log(number admissible): 1 = all equal (flat), 0 = one dominates (or at
+            most one admissible).
+        share_infeasible: [-] share of all K candidates that are infeasible.
+        share_colliding: [-] share of all K candidates that collide.
+    """
+
+    best: float
+    margin_top2: float
+    spread: float
+    entropy: float
+    share_infeasible: float
+    share_colliding: float
+
+
+# --------------------------------------------------------------------------------------------
+# geometry helpers
+
+
+@dataclass(frozen=True, slots=True)
+class _Frenet:
+    """Projection of ego positions onto the reference, ``(K, T+1)`` each."""
+
+    s: FloatArray  # [m] arc length
+    lat: FloatArray  # [m] signed lateral offset, left positive
+    ref_yaw: FloatArray  # [rad] reference heading at the projection
+    left: FloatArray  # [m] left edge offset at the projection
+    right: FloatArray  # [m] right edge offset at the projection
+
+
+def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
+    """Project ``xy (..., 2)`` onto the reference polyline.
+
+    The segment is the better of the two next to the nearest vertex (exact unless the
+    polyline comes back close to itself within a segment length). Beyond the first and last
+    point the end segments are extended, so progress keeps counting past the reference's end.
+    """
+    shape = xy.shape[:-1]
+    ref = inputs.ref_xy
+    origin = ref[0]
+    q = xy.reshape(-1, 2) - origin  # local origin: no cancellation with large map coordinates
+    r = ref - origin
+    # nearest vertex through one small matrix product
+    d2 = np.sum(q * q, axis=1)[:, None] - 2.0 * (q @ r.T) + np.sum(r * r, axis=1)[None, :]
+    v = np.argmin(d2, axis=1)
+    last = inputs.seg_len.shape[0] - 1
+    cand = np.stack((np.clip(v - 1, 0, last), np.clip(v, 0, last)), axis=1)  # (N, 2) segments
+    seg, seg_len = inputs.seg_vec[cand], inputs.seg_len[cand]
+    rel = q[:, None, :] - r[cand]  # (N, 2, 2)
+    u = np.sum(rel * seg, axis=-1) / (seg_len * seg_len)
+    uc = np.clip(u, 0.0, 1.0)
+    foot = rel - uc[..., None] * seg
+    pick = np.argmin(np.sum(foot * foot, axis=-1), axis=1)
+    n = np.arange(q.shape[0])
+    idx = cand[n, pick]
+    u_i = u[n, pick]
+    u_i = np.where(
+        (idx == 0) & (u_i < 0.0), u_i, np.where((idx == last) & (u_i > 1.0), u_i, uc[n, pick])
+    )
+    rel_i = rel[n, pick]
+    seg_i, len_i = seg[n, pick], seg_len[n, pick]
+    lat = (seg_i[:, 0] * rel_i[:, 1] - seg_i[:, 1] * rel_i[:, 0]) / len_i
+    s = inputs.ref_s[idx] + u_i * len_i
+    w = np.clip(u_i, 0.0, 1.0)
+    y0, y1 = inputs.ref_yaw[idx], inputs.ref_yaw[idx + 1]
+    ref_yaw = y0 + w * wrap_angle(y1 - y0)
+
+    def interp(a: FloatArray) -> FloatArray:
+        a0, a1 = a[idx], a[idx + 1]
+        # an infinite offset (no edge) is taken from the nearer point, never inf - inf = nan
+        both = np.isfinite(a0) & np.isfinite(a1)
+        nearer = np.where(w < 0.5, a0, a1)
+        return np.where(both, a0 + w * np.where(both, a1 - a0, 0.0), nearer)
+
+    return _Frenet(
+        s=s.reshape(shape),
+        lat=lat.reshape(shape),
+        ref_yaw=np.asarray(ref_yaw).reshape(shape),
+        left=interp(inputs.left_offset).reshape(shape),
+        right=interp(inputs.right_offset).reshape(shape),
+    )
+
+
+def _ego_boxes(states: FloatArray, inputs: RewardInputs) -> FloatArray:
+    """``(K, T, 5)`` ego boxes at steps 1..T."""
+    k, t1 = states.shape[:2]
+    boxes = np.empty((k, t1 - 1, 5))
+    boxes[..., :3] = states[:, 1:, : StateIdx.YAW + 1]
+    boxes[..., BoxIdx.LENGTH] = inputs.ego_length
+    boxes[..., BoxIdx.WIDTH] = inputs.ego_width
+    return boxes
+
+
+def _check_states(states: FloatArray, inputs: RewardInputs) -> FloatArray:
+    s = np.asarray(states, dtype=np.float64)
+    if s.ndim != 3 or s.shape[2] != 4 or s.shape[0] < 1:
+        raise ValidationError(f"states: expected shape (K, T+1, 4), got {s.shape}")
+    if s.shape[1] != inputs.horizon + 1:
+        raise ValidationError(
+            f"states: {s.shape[1]} steps, but reward inputs have T+1 = {inputs.horizon + 1}"
+        )
+    if not np.all(np.isfinite(s)):
+        raise ValidationError("states: non-finite value")
+    return s
+
+
+def _agent_terms(
+    d: FloatArray, inputs: RewardInputs, config: RewardConfig
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Collision and agent-clearance terms from signed distances ``(K, T, ..., M)``.
+
+    Returns:
+        ``(collision, clearance, d_eff)``: the two raw terms with shape ``(K, ...)`` and the
+        effective distances (vulnerable agents' extra margin subtracted), shape of ``d``.
+    """
+    d_eff = d - config.margin_vulnerable * inputs.vulnerable
+    d_t = np.min(d_eff, axis=-1, initial=np.inf)  # (K, T, ...) nearest agent per step
+    d_coll = np.min(d_t, axis=1)  # (K, ...) closest approach over the horizon
+    # exp(-inf) = 0 without agents; the clip only guards against overflow for deep overlaps
+    coll = np.exp(np.minimum(-d_coll / config.sigma_coll, 50.0))
+    clear = np.mean(np.maximum(config.margin_agent - d_t, 0.0), axis=1)
+    return coll, clear, d_eff
+
+
+def _agent_distances(
+    ego_boxes: FloatArray, agent_boxes: FloatArray, agent_valid: BoolArray, cutoff: float
+) -> FloatArray:
+    """``(K, T, M)`` signed distances [m] from the ego boxes to the agent boxes.
+
+    Exact (:func:`solvers.collision.signed_distance`) for every pair whose bounding circles
+    come closer than ``cutoff``; for the others the circle lower bound (>= ``cutoff``) stands
+    in, where the collision and clearance terms are negligible (see ``RewardConfig``). Invalid
+    agents: +inf.
+
+    Args:
+        ego_boxes: ``(K, T, 5)`` ego boxes.
+        agent_boxes: ``(T, M, 5)`` agent boxes at the same steps.
+        agent_valid: ``(T, M)`` which agent boxes exist.
+        cutoff: [m] circle-bound distance below which the exact distance is computed.
+    """
+    k, t = ego_boxes.shape[:2]
+    m = agent_boxes.shape[1]
+    dx = agent_boxes[None, :, :, BoxIdx.X] - ego_boxes[:, :, None, BoxIdx.X]
+    dy = agent_boxes[None, :, :, BoxIdx.Y] - ego_boxes[:, :, None, BoxIdx.Y]
+    r_ego = 0.5 * np.hypot(ego_boxes[..., BoxIdx.LENGTH], ego_boxes[..., BoxIdx.WIDTH])
+    r_ag = 0.5 * np.hypot(agent_boxes[..., BoxIdx.LENGTH], agent_boxes[..., BoxIdx.WIDTH])
+    d = np.hypot(dx, dy) - r_ego[:, :, None] - r_ag[None]
+    d = np.where(agent_valid[None], d, np.inf)
+    ki, ti, mi = np.nonzero(d < cutoff)
+    n = ki.shape[0]
+    if n:
+        # each near pair is one "step" of a K=1, M=1 query, so only those pairs are computed
+        exact = signed_distance(
+            ego_boxes[ki, ti][None], agent_boxes[ti, mi][:, None], np.ones((n, 1), dtype=bool)
+        )
+        d[ki, ti, mi] = np.asarray(exact, dtype=np.float64)[0, :, 0]
+    assert d.shape == (k, t, m)
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# terms and their combination
+
+
+def reward_terms(states: FloatArray, inputs: RewardInputs, config: RewardConfig) -> FloatArray:
+    """Raw cost terms of each candidate, all >= 0 (units in :class:`RewardTerm`).
+
+    Args:
+        states: ``(K, T+1, 4)`` candidate states x [m], y [m], yaw [rad], v [m/s]; row 0 is now.
+        inputs: agents, reference and limits of this cycle (same T and dt as ``states``).
+        config: margins and comfort limits (the weights are applied in :func:`combine`).
+
+    Returns:
+        ``(K, len(RewardTerm))`` raw terms, columns indexed by :class:`RewardTerm`.
+    """
+    states = _check_states(states, inputs)
+    k, t1 = states.shape[:2]
+    t = t1 - 1
+    dt = inputs.dt
+    out = np.empty((k, len(RewardTerm)))
+    yaw = states[..., StateIdx.YAW]
+    v = states[..., StateIdx.V]
+    fr = _project(states[..., : StateIdx.Y + 1], inputs)
+
+    # safety
+    d = _agent_distances(
+        _ego_boxes(states, inputs),
+        inputs.agent_boxes[1:],
+        inputs.agent_valid[1:],
+        config.distance_cutoff,
+    )
+    out[:, RewardTerm.COLLISION], out[:, RewardTerm.AGENT_CLEARANCE], _ = _agent_terms(
+        d, inputs, config
+    )
+    head_err = yaw[:, 1:] - fr.ref_yaw[:, 1:]
+    half_lat = 0.5 * (
+        inputs.ego_length * np.abs(np.sin(head_err)) + inputs.ego_width * np.abs(np.cos(head_err))
+    )
+    lat = fr.lat[:, 1:]
+    clear_left = fr.left[:, 1:] - (lat + half_lat)
+    clear_right = (lat - half_lat) - fr.right[:, 1:]
+    out[:, RewardTerm.EDGE_CLEARANCE] = np.mean(
+        np.maximum(config.margin_edge - clear_left, 0.0)
+        + np.maximum(config.margin_edge - clear_right, 0.0),
+        axis=1,
+    )
+    out[:, RewardTerm.HEADING] = np.sum(1.0 - np.cos(head_err), axis=1)
+    out[:, RewardTerm.OVERSPEED] = np.mean(np.maximum(v[:, 1:] - inputs.speed_limit[1:], 0.0), 1)
+
+    # comfort
+    accel = np.diff(v, axis=1) / dt  # (K, T) over each step
+    lon_lim = np.where(accel >= 0.0, config.lon_accel_limit, config.lon_decel_limit)
+    out[:, RewardTerm.LON_ACCEL] = np.mean((accel / lon_lim) ** 2, axis=1)
+    if t >= 2:
+        lat_acc = np.diff(fr.lat, n=2, axis=1) / (dt * dt)  # (K, T-1) across the route
+        out[:, RewardTerm.LAT_ACCEL] = np.mean((lat_acc / config.lat_accel_limit) ** 2, axis=1)
+    else:
+        out[:, RewardTerm.LAT_ACCEL] = 0.0
+    # v^2 kappa = v * yaw rate (kappa = dyaw/ds, ds = v dt), well defined also near standstill
+    v_mid = 0.5 * (np.abs(v[:, 1:]) + np.abs(v[:, :-1]))
+    cent = v_mid * wrap_angle(np.diff(yaw, axis=1)) / dt
+    out[:, RewardTerm.CENTRIFUGAL] = np.mean((cent / config.cent_accel_limit) ** 2, axis=1)
+
+    # efficiency
+    out[:, RewardTerm.SPEED_ERROR] = np.mean(np.abs(v[:, 1:] - inputs.v_target), axis=1)
+    wanted = inputs.v_target * t * dt
+    if wanted > 0.0:
+        progress = fr.s[:, -1] - fr.s[:, 0]
+        out[:, RewardTerm.PROGRESS] = np.maximum(1.0 - progress / wanted, 0.0)
+    else:
+        out[:, RewardTerm.PROGRESS] = 0.0
+
+    # economy
+    out[:, RewardTerm.ENERGY_SPEED] = np.mean(np.abs(v[:, 1:]), axis=1)
+    out[:, RewardTerm.ENERGY_ACCEL] = np.mean(np.abs(accel), axis=1)
+    return out
+
+
+def _weights(config: RewardConfig) -> tuple[FloatArray, FloatArray]:
+    """Per-term weight ``W * alpha`` and offset ``c * alpha`` (the only place weights live)."""
+    alpha = {
+        RewardComponent.SAFETY: config.alpha_safety,
+        RewardComponent.COMFORT: config.alpha_comfort,
+        RewardComponent.EFFICIENCY: config.alpha_efficiency,
+        RewardComponent.ECONOMY: config.alpha_economic,
+    }
+    w = {
+        RewardTerm.COLLISION: config.w_coll,
+        RewardTerm.AGENT_CLEARANCE: config.w_dist,
+        RewardTerm.EDGE_CLEARANCE: config.w_dist,
+        RewardTerm.HEADING: config.w_dev,
+        RewardTerm.OVERSPEED: config.w_overspeed,
+        RewardTerm.LAT_ACCEL: config.w_lat,
+        RewardTerm.LON_ACCEL: config.w_lon,
+        RewardTerm.CENTRIFUGAL: config.w_cent,
+        RewardTerm.SPEED_ERROR: config.w_speed_error,
+        RewardTerm.PROGRESS: config.w_time,
+        RewardTerm.ENERGY_SPEED: config.k_v,
+        RewardTerm.ENERGY_ACCEL: config.k_a,
+    }
+    c = {RewardTerm.ENERGY_SPEED: config.c_v, RewardTerm.ENERGY_ACCEL: config.c_a}
+    scale = np.array([w[term] * alpha[TERM_COMPONENT[term]] for term in RewardTerm])
+    offset = np.array([c.get(term, 0.0) * alpha[TERM_COMPONENT[term]] for term in RewardTerm])
+    return scale, offset
+
+
+def weighted_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
+    """Each raw term times its weight and alpha, plus its alpha-weighted constant.
+
+    Args:
+        terms: ``(..., len(RewardTerm))`` raw terms from :func:`reward_terms`.
+        config: the weights.
+
+    Returns:
+        ``(..., len(RewardTerm))`` weighted costs [reward units], >= 0; their sum is ``-combine``.
+    """
+    scale, offset = _weights(config)
+    return np.asarray(terms, dtype=np.float64) * scale + offset
+
+
+def combine(terms: FloatArray, config: RewardConfig) -> FloatArray:
+    """The reward: minus the weighted sum of the raw terms (higher is better).
+
+    Args:
+        terms: ``(K, len(RewardTerm))`` (or any leading shape) raw terms.
+        config: the weights.
+
+    Returns:
+        ``(K,)`` reward [reward units], <= 0.
+    """
+    return -np.sum(weighted_costs(terms, config), axis=-1)
+
+
+def component_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
+    """The paper's C_safety, C_comfort, C_efficiency, C_economic (W applied, alpha not).
+
+    Args:
+        terms: ``(K, len(RewardTerm))`` raw terms.
+        config: the weights.
+
+    Returns:
+        ``(K, 4)`` component costs, columns indexed by :class:`RewardComponent`.
+    """
+    alpha = np.array(
+        [config.alpha_safety, config.alpha_comfort, config.alpha_efficiency, config.alpha_economic]
+    )
+    wc = weighted_costs(terms, config)
+    out = np.zeros((*wc.shape[:-1], len(RewardComponent)))
+    for term in RewardTerm:
+        comp = TERM_COMPONENT[term]
+        a = alpha[comp]
+        # divide the alpha back out; a zero alpha leaves a zero component either way
+        out[..., comp] += wc[..., term] / a if a > 0.0 else 0.0
+    return out
+
+
+def score(
+    states: FloatArray, inputs: RewardInputs, config: RewardConfig
+) -> tuple[FloatArray, FloatArray]:
+    """Raw terms and reward of each candidate.
+
+    Args:
+        states: ``(K, T+1, 4)`` candidate states.
+        inputs: this cycle's reward inputs.
+        config: reward configuration.
+
+    Returns:
+        ``(terms (K, len(RewardTerm)), reward (K,))``.
+    """
+    terms = reward_terms(states, inputs, config)
+    return terms, combine(terms, config)
+
+
+# --------------------------------------------------------------------------------------------
+# top-K and the distribution check
+
+
+def top_k(scores: FloatArray, k: int) -> IntArray:
+    """Indices of the ``k`` highest scores, best first; ties keep the lower index first.
+
+    Args:
+        scores: ``(K,)`` rewards (``-inf`` allowed for rejected candidates, NaN is not).
+        k: how many; clipped to K.
+
+    Returns:
+        ``(min(k, K),)`` int64 indices.
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    if s.ndim != 1:
+        raise ValueError(f"top_k: scores must be (K,), got shape {s.shape}")
+    if np.any(np.isnan(s)):
+        raise ValueError("top_k: NaN score")
+    if k < 0:
+        raise ValueError(f"top_k: k must be >= 0, got {k}")
+    return np.argsort(-s, kind="stable")[:k].astype(np.int64)
+
+
+def distribution_stats(
+    scores: FloatArray, feasible: BoolArray, colliding: BoolArray, temperature: float
+) -> DistributionStats:
+    """The reward distribution check over the candidates.
+
+    Args:
+        scores: ``(K,)`` rewards, higher is better (``-inf`` for rejected candidates).
+        feasible: ``(K,)`` which candidates are dynamically feasible.
+        colliding: ``(K,)`` which candidates collide.
+        temperature: [reward] softmax temperature, > 0: reward differences well below it count
+            as "flat".
+
+    Returns:
+        The statistics (see :class:`DistributionStats`).
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    feas = np.asarray(feasible, dtype=bool)
+    coll = np.asarray(colliding, dtype=bool)
+    if s.ndim != 1 or s.shape[0] < 1:
+        raise ValueError(f"distribution_stats: scores must be (K,) with K >= 1, got {s.shape}")
+    if feas.shape != s.shape or coll.shape != s.shape:
+        raise ValueError("distribution_stats: feasible and colliding must have the shape of scores")
+    if np.any(np.isnan(s)):
+        raise ValueError("distribution_stats: NaN score")
+    if not (math.isfinite(temperature) and temperature > 0.0):
+        raise ValueError(f"distribution_stats: temperature must be > 0, got {temperature}")
+    adm = np.sort(s[feas & np.isfinite(s)])[::-1]
+    n = adm.shape[0]
+    if n == 0:
+        best, margin, spread, entropy = -math.inf, math.inf, 0.0, 0.0
+    else:
+        best = float(adm[0])
+        margin = float(adm[0] - adm[1]) if n > 1 else math.inf
+        spread = float(adm[0] - adm[-1])
+        if n > 1:
+            z = (adm - adm[0]) / temperature
+            p = np.exp(z)
+            p /= p.sum()
+            h = -float(np.sum(p * np.log(np.where(p > 0.0, p, 1.0))))
+            entropy = min(max(h / math.log(n), 0.0), 1.0)
+        else:
+            entropy = 0.0
+    return DistributionStats(
+        best=best,
+        margin_top2=margin,
+        spread=spread,
+        entropy=entropy,
+        share_infeasible=float(np.mean(~feas)),
+        share_colliding=float(np.mean(coll)),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Laplace uncertainty
+
+
+def laplace_scale(samples: FloatArray, axis: int = -1) -> FloatArray:
+    """Maximum-likelihood Laplace scale: mean absolute deviation from the median.
+
+    Args:
+        samples: reward samples, any shape.
+        axis: the sample axis.
+
+    Returns:
+        ``b`` [units of the samples] with ``axis`` removed, >= 0.
+    """
+    x = np.asarray(samples, dtype=np.float64)
+    med = np.median(x, axis=axis, keepdims=True)
+    return np.asarray(np.mean(np.abs(x - med), axis=axis))
+
+
+def laplace_nll(residual: FloatArray, b: FloatArray, eps: float = 1e-6) -> FloatArray:
+    """Negative log-likelihood of a Laplace(0, b): ``log(2 b) + |residual| / b``, elementwise.
+
+    The loss of a learned reward head that predicts a reward and its scale; ``b`` is floored at
+    ``eps`` so a collapsing scale gives a large finite loss, not inf.
+
+    Args:
+        residual: reward minus predicted reward [reward], any shape.
+        b: predicted scale [reward], broadcastable to ``residual``, > 0.
+        eps: [reward] floor on ``b``.
+
+    Returns:
+        Elementwise NLL [nats], broadcast shape (average it for a loss).
+    """
+    bb = np.maximum(np.asarray(b, dtype=np.float64), eps)
+    return np.asarray(np.log(2.0 * bb) + np.abs(np.asarray(residual, dtype=np.float64)) / bb)
+
+
+def _cov_sqrt(cov: FloatArray) -> FloatArray:
+    """Symmetric square roots of ``(..., 2, 2)`` PSD matrices (zero matrices allowed)."""
+    sym = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    w, vec = np.linalg.eigh(sym)
+    if np.any(w < -1e-9 * np.maximum(1.0, np.abs(w).max(initial=0.0))):
+        raise ValidationError("cov: position covariances must be positive semi-definite")
+    return np.asarray((vec * np.sqrt(np.maximum(w, 0.0))[..., None, :]) @ np.swapaxes(vec, -1, -2))
+
+
+def _check_cov(cov: FloatArray, inputs: RewardInputs) -> FloatArray:
+    want = (inputs.horizon + 1, inputs.n_agents, 2, 2)
+    c = np.asarray(cov, dtype=np.float64)
+    if c.shape != want:
+        raise ValidationError(f"cov: expected shape {want}, got {c.shape}")
+    if not np.all(np.isfinite(c[inputs.agent_valid])):
+        raise ValidationError("cov: non-finite covariance of a valid agent")
+    return np.where(inputs.agent_valid[..., None, None], c, 0.0)
+
+
+def reward_uncertainty(
+    states: FloatArray,
+    inputs: RewardInputs,
+    cov: FloatArray,
+    config: RewardConfig,
+    rng: np.random.Generator,
+) -> FloatArray:
+    """Laplace scale b of each candidate's reward under the agents' prediction uncertainty.
+
+    Only the agent-dependent safety terms (collision, agent clearance) depend on the agents'
+    positions; the other terms are deterministic given the candidate.
+
+    ``"sampled"`` (default): S joint samples of the agents' positions, the centre of agent m at
+    step t shifted by ``cov[t, m]^(1/2) eps_m`` with one standard-normal ``eps_m`` per sample
+    and agent, shared over the horizon (a prediction error persists along a predicted
+    trajectory; independent per-step draws would make the closest approach spuriously small).
+    The reward is re-evaluated per sample and b is the ML Laplace scale of the S rewards.
+
+    ``"analytic"``: first order in the distances. A distance moves by at most
+    ``sqrt(lambda_max(cov))`` per unit of eps, the reward's sensitivity to it is the derivative
+    of the collision and clearance terms at the nominal distances; summing the absolute
+    contributions (errors shared over the horizon) gives a bound on the reward's std sigma_r,
+    reported as the Laplace-scale estimate of a Gaussian, ``b = sqrt(2 / pi) sigma_r``.
+
+    Args:
+        states: ``(K, T+1, 4)`` candidate states.
+        inputs: this cycle's reward inputs.
+        cov: ``(T+1, M, 2, 2)`` [m^2] position covariance of each predicted agent centre
+            (ignored where the agent is invalid).
+        config: reward configuration (method and S).
+        rng: the cycle's generator; seed it per cycle for reproducible plans.
+
+    Returns:
+        ``(K,)`` b [reward units], >= 0; exactly 0 without agents or with zero covariance.
+    """
+    states = _check_states(states, inputs)
+    c = _check_cov(cov, inputs)
+    k = states.shape[0]
+    m = inputs.n_agents
+    if m == 0:
+        return np.zeros(k)
+    ego = _ego_boxes(states, inputs)
+    scale, _ = _weights(config)
+    w_coll, w_clear = scale[RewardTerm.COLLISION], scale[RewardTerm.AGENT_CLEARANCE]
+    if config.uncertainty_method == "analytic":
+        return _uncertainty_analytic(ego, inputs, c, config, w_coll, w_clear)
+
+    n_s = config.uncertainty_samples
+    root = _cov_sqrt(c[1:])  # (T, M, 2, 2)
+    eps = rng.standard_normal((n_s, m, 2))
+    shift = np.einsum("tmij,smj->tsmi", root, eps)  # (T, S, M, 2)
+    boxes = np.broadcast_to(inputs.agent_boxes[1:, None], (inputs.horizon, n_s, m, 5)).copy()
+    boxes[..., : BoxIdx.Y + 1] += shift
+    valid = np.broadcast_to(inputs.agent_valid[1:, None], (inputs.horizon, n_s, m))
+    d = _agent_distances(
+        ego,
+        boxes.reshape(inputs.horizon, n_s * m, 5),
+        valid.reshape(inputs.horizon, n_s * m),
+        config.distance_cutoff,
+    ).reshape(k, inputs.horizon, n_s, m)
+    coll, clear, _ = _agent_terms(d, inputs, config)  # (K, S) each
+    # The other terms are the same in every sample and cancel in the deviation from the median.
+    samples = -(w_coll * coll + w_clear * clear)
+    return laplace_scale(samples, axis=-1)
+
+
+def _uncertainty_analytic(
+    ego: FloatArray,
+    inputs: RewardInputs,
+    cov: FloatArray,
+    config: RewardConfig,
+    w_coll: float,
+    w_clear: float,
+) -> FloatArray:
+    """First-order bound of :func:`reward_uncertainty` (see there)."""
+    k, t = ego.shape[:2]
+    d = _agent_distances(
+        ego, inputs.agent_boxes[1:], inputs.agent_valid[1:], config.distance_cutoff
+    )
+    _, _, d_eff = _agent_terms(d, inputs, config)
+    # per (t, m): largest std of the position along any direction, bounds the distance's std
+    sig = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[1:])[..., -1], 0.0))  # (T, M)
+    sig = np.where(inputs.agent_valid[1:], sig, 0.0)
+    # the nearest agent per step, and the closest approach over the horizon
+    m_t = np.argmin(d_eff, axis=-1)  # (K, T)
+    d_t = np.take_along_axis(d_eff, m_t[..., None], axis=-1)[..., 0]
+    sig_t = sig[np.arange(t)[None, :], m_t]  # (K, T)
+    t_star = np.argmin(d_t, axis=1)  # (K,)
+    d_star = d_t[np.arange(k), t_star]
+    sig_star = sig_t[np.arange(k), t_star]
+    finite = np.isfinite(d_star)
+    slope_coll = np.where(
+        finite,
+        w_coll
+        * np.exp(np.minimum(-np.where(finite, d_star, 0.0) / config.sigma_coll, 50.0))
+        / config.sigma_coll,
+        0.0,
+    )
+    active = np.isfinite(d_t) & (d_t < config.margin_agent)
+    sigma_r = slope_coll * sig_star + w_clear / t * np.sum(np.where(active, sig_t, 0.0), axis=1)
+    return np.asarray(math.sqrt(2.0 / math.pi) * sigma_r)

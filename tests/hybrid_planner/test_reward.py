@@ -1,0 +1,534 @@
+"""Reward terms, their combination, the distribution check and the Laplace uncertainty."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from scipy import stats as sps
+
+from hybrid_planner.reward import (
+    TERM_COMPONENT,
+    TERM_NAMES,
+    RewardComponent,
+    RewardConfig,
+    RewardInputs,
+    RewardTerm,
+    combine,
+    component_costs,
+    distribution_stats,
+    laplace_nll,
+    laplace_scale,
+    reward_terms,
+    reward_uncertainty,
+    score,
+    top_k,
+    weighted_costs,
+)
+from hybrid_planner.types import ValidationError
+
+T = 30
+DT = 0.1
+EGO_L, EGO_W = 4.5, 1.8
+CFG = RewardConfig()
+
+
+# --------------------------------------------------------------------------------------------
+# builders
+
+
+def straight_ref(
+    x0: float = -20.0, length: float = 300.0, spacing: float = 2.0
+) -> tuple[np.ndarray, np.ndarray]:
+    n = int(length / spacing) + 1
+    x = x0 + spacing * np.arange(n)
+    return np.stack([x, np.zeros(n)], axis=-1), np.zeros(n)
+
+
+def make_inputs(
+    agent_boxes: np.ndarray | None = None,
+    *,
+    valid: np.ndarray | None = None,
+    vulnerable: np.ndarray | None = None,
+    ref: tuple[np.ndarray, np.ndarray] | None = None,
+    half_road: float = 5.25,
+    speed_limit: float = 33.0,
+    v_target: float = 25.0,
+    horizon: int = T,
+) -> RewardInputs:
+    ref_xy, ref_yaw = straight_ref() if ref is None else ref
+    p = ref_xy.shape[0]
+    boxes = np.zeros((horizon + 1, 0, 5)) if agent_boxes is None else agent_boxes
+    m = boxes.shape[1]
+    return RewardInputs(
+        ego_length=EGO_L,
+        ego_width=EGO_W,
+        agent_boxes=boxes,
+        agent_valid=np.ones((horizon + 1, m), dtype=bool) if valid is None else valid,
+        ref_xy=ref_xy,
+        ref_yaw=ref_yaw,
+        left_offset=np.full(p, half_road),
+        right_offset=np.full(p, -half_road),
+        speed_limit=np.full(horizon + 1, speed_limit),
+        v_target=v_target,
+        dt=DT,
+        agent_vulnerable=vulnerable,
+    )
+
+
+def const_speed(v: float, y: float = 0.0, yaw: float = 0.0, horizon: int = T) -> np.ndarray:
+    """(T+1, 4) straight line along +x at constant speed."""
+    t = np.arange(horizon + 1) * DT
+    return np.stack([v * t, np.full_like(t, y), np.full_like(t, yaw), np.full_like(t, v)], -1)
+
+
+def const_accel(v0: float, a: float, horizon: int = T) -> np.ndarray:
+    t = np.arange(horizon + 1) * DT
+    v = np.maximum(v0 + a * t, 0.0)
+    x = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * DT)])
+    return np.stack([x, np.zeros_like(t), np.zeros_like(t), v], -1)
+
+
+def lane_change(v: float, dy: float, horizon: int = T) -> np.ndarray:
+    """Quintic lateral move of dy over the horizon at constant speed, yaw from the path."""
+    t = np.arange(horizon + 1) * DT
+    tau = t / t[-1]
+    x = v * t
+    y = dy * (10 * tau**3 - 15 * tau**4 + 6 * tau**5)
+    dydt = dy * (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / t[-1]
+    return np.stack([x, y, np.arctan2(dydt, v), np.full_like(t, v)], -1)
+
+
+def box_track(x: np.ndarray, y: np.ndarray, yaw: float = 0.0, length: float = 4.5) -> np.ndarray:
+    """(T+1, 5) boxes of one agent along given positions."""
+    n = x.shape[0]
+    return np.stack(
+        [x, y, np.full(n, yaw), np.full(n, length), np.full(n, 1.8)], axis=-1
+    ).astype(float)
+
+
+def highway_scene(seed: int = 0, m: int = 30) -> tuple[np.ndarray, RewardInputs]:
+    """18 candidates (3 lanes x 6 speeds) in dense 3-lane traffic of ``m`` agents."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(T + 1) * DT
+    lanes = np.array([-3.5, 0.0, 3.5])
+    per_lane = m // 3
+    boxes = np.zeros((T + 1, m, 5))
+    for j, lane_y in enumerate(lanes):
+        # gaps of ~25-40 m; the ego's own lane leaves room around the ego
+        xs = -120.0 + np.cumsum(rng.uniform(25.0, 40.0, per_lane))
+        if lane_y == 0.0:
+            xs = np.where(np.abs(xs) < 20.0, xs + np.sign(xs + 1e-9) * 20.0, xs)
+        v = rng.uniform(22.0, 28.0, per_lane)
+        for i in range(per_lane):
+            boxes[:, j * per_lane + i] = box_track(xs[i] + v[i] * t, np.full(T + 1, lane_y))
+    cands = []
+    for dy in (-3.5, 0.0, 3.5):
+        for a in (-3.0, -1.5, 0.0, 0.5, 1.0, 1.5):
+            s = const_accel(25.0, a)
+            s[:, 1:3] = lane_change(25.0, dy)[:, 1:3]
+            cands.append(s)
+    ref_xy, ref_yaw = straight_ref(x0=-50.0, length=200.0)
+    return np.array(cands), make_inputs(boxes, ref=(ref_xy, ref_yaw), v_target=28.0)
+
+
+# --------------------------------------------------------------------------------------------
+# terms on analytic cases
+
+
+def test_term_names_and_components_cover_every_term() -> None:
+    assert TERM_NAMES == tuple(t.name.lower() for t in RewardTerm)
+    assert set(TERM_COMPONENT) == set(RewardTerm)
+    assert set(TERM_COMPONENT.values()) == set(RewardComponent)
+
+
+def test_straight_at_target_speed_has_zero_comfort_and_efficiency_cost() -> None:
+    inputs = make_inputs(v_target=20.0)
+    terms = reward_terms(const_speed(20.0)[None], inputs, CFG)[0]
+    for term in RewardTerm:
+        comp = TERM_COMPONENT[term]
+        if comp in (RewardComponent.COMFORT, RewardComponent.EFFICIENCY):
+            assert terms[term] == pytest.approx(0.0, abs=1e-12), term.name
+    # and the rest of a free straight road costs nothing but energy
+    for term in (RewardTerm.COLLISION, RewardTerm.AGENT_CLEARANCE, RewardTerm.EDGE_CLEARANCE):
+        assert terms[term] == 0.0
+    assert terms[RewardTerm.HEADING] == pytest.approx(0.0, abs=1e-12)
+    assert terms[RewardTerm.OVERSPEED] == 0.0
+    assert terms[RewardTerm.ENERGY_SPEED] == pytest.approx(20.0)
+    assert terms[RewardTerm.ENERGY_ACCEL] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_speed_error_progress_and_overspeed_values() -> None:
+    inputs = make_inputs(v_target=20.0, speed_limit=15.0)
+    terms = reward_terms(np.stack([const_speed(10.0), const_speed(25.0)]), inputs, CFG)
+    assert terms[:, RewardTerm.SPEED_ERROR] == pytest.approx([10.0, 5.0])
+    # half the wanted distance -> shortfall 0.5; faster than wanted -> no shortfall
+    assert terms[:, RewardTerm.PROGRESS] == pytest.approx([0.5, 0.0])
+    assert terms[:, RewardTerm.OVERSPEED] == pytest.approx([0.0, 10.0])
+
+
+def test_heading_deviation_is_sum_of_one_minus_cos() -> None:
+    delta = 0.2
+    terms = reward_terms(const_speed(10.0, yaw=delta)[None], make_inputs(), CFG)[0]
+    assert terms[RewardTerm.HEADING] == pytest.approx(T * (1.0 - math.cos(delta)))
+
+
+def test_longitudinal_acceleration_against_accel_and_decel_limits() -> None:
+    cfg = RewardConfig()
+    terms = reward_terms(
+        np.stack([const_accel(10.0, cfg.lon_accel_limit), const_accel(20.0, -cfg.lon_decel_limit)]),
+        make_inputs(),
+        cfg,
+    )
+    # exactly at each limit: normalised squared acceleration 1 on every step
+    assert terms[:, RewardTerm.LON_ACCEL] == pytest.approx([1.0, 1.0])
+    assert terms[:, RewardTerm.ENERGY_ACCEL] == pytest.approx(
+        [cfg.lon_accel_limit, cfg.lon_decel_limit]
+    )
+
+
+def test_curve_at_constant_offset_is_centrifugal_not_lateral() -> None:
+    radius, v = 100.0, 15.0
+    phi = np.linspace(-0.3, 2.0, 400)  # reference arc, 0.58 m spacing
+    ref_xy = radius * np.stack([np.sin(phi), 1.0 - np.cos(phi)], -1)
+    ref = (ref_xy, phi.copy())
+    t = np.arange(T + 1) * DT
+    ang = v * t / radius
+    s = np.stack(
+        [radius * np.sin(ang), radius * (1 - np.cos(ang)), ang, np.full_like(t, v)], -1
+    )
+    terms = reward_terms(s[None], make_inputs(ref=ref, v_target=v), CFG)[0]
+    expect = (v * v / radius / CFG.cent_accel_limit) ** 2
+    assert terms[RewardTerm.CENTRIFUGAL] == pytest.approx(expect, rel=1e-3)
+    # following the route at a constant offset: (almost) no acceleration across it
+    assert terms[RewardTerm.LAT_ACCEL] < 0.02 * expect
+    assert terms[RewardTerm.HEADING] < 1e-6
+    assert terms[RewardTerm.PROGRESS] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_lane_change_costs_lateral_comfort() -> None:
+    terms = reward_terms(
+        np.stack([const_speed(20.0), lane_change(20.0, 3.5)]), make_inputs(v_target=20.0), CFG
+    )
+    assert terms[0, RewardTerm.LAT_ACCEL] == 0.0
+    assert terms[1, RewardTerm.LAT_ACCEL] > 0.01
+    assert terms[1, RewardTerm.CENTRIFUGAL] > 0.0
+
+
+def test_edge_clearance_grows_towards_and_past_the_road_edge() -> None:
+    half_road = 3.0
+    ys = [0.0, 1.8, 2.5, 4.0]  # ego half width 0.9: clearances 2.1, 0.3, -0.4, -1.9
+    states = np.stack([const_speed(10.0, y=y) for y in ys])
+    terms = reward_terms(states, make_inputs(half_road=half_road), CFG)
+    got = terms[:, RewardTerm.EDGE_CLEARANCE]
+    m = CFG.margin_edge
+    assert got == pytest.approx([0.0, 0.0, m + 0.4, m + 1.9])
+
+
+def test_collision_gives_the_largest_safety_cost() -> None:
+    # a stopped car 40 m ahead in the ego lane of a wide road
+    t1 = T + 1
+    agent = box_track(np.full(t1, 40.0), np.zeros(t1))[:, None, :]
+    inputs = make_inputs(agent, v_target=20.0, half_road=10.0)
+    states = np.stack(
+        [
+            const_speed(20.0),  # runs into it
+            const_speed(20.0, y=2.8),  # passes with 1.0 m lateral gap
+            const_speed(20.0, y=3.5),  # passes with 1.7 m gap
+            const_speed(20.0, y=7.0),  # far
+            const_accel(20.0, -7.0),  # brakes to a stop 7 m before it
+        ]
+    )
+    terms = reward_terms(states, inputs, CFG)
+    safety = component_costs(terms, CFG)[:, RewardComponent.SAFETY]
+    assert np.argmax(safety) == 0
+    assert safety[0] > 10.0 * max(safety[1:])
+    assert terms[0, RewardTerm.COLLISION] > 1.0  # d_coll < 0
+    assert np.all(terms[1:, RewardTerm.COLLISION] < 1.0)
+    # closer passes cost more
+    assert safety[1] > safety[2] > safety[3]
+    assert terms[3, RewardTerm.COLLISION] < 1e-4  # exp(-5.2 m / 0.5 m)
+
+
+def test_vulnerable_agents_get_the_extra_margin() -> None:
+    t1 = T + 1
+    agent = box_track(np.full(t1, 30.0), np.full(t1, 3.3), length=0.6)[:, None, :]
+    states = const_speed(15.0)[None]  # passes with 3.3 - 0.9 - 0.9 = 1.5 m lateral gap
+    plain = reward_terms(states, make_inputs(agent), CFG)[0]
+    vul = reward_terms(states, make_inputs(agent, vulnerable=np.array([True])), CFG)[0]
+    assert plain[RewardTerm.AGENT_CLEARANCE] == 0.0  # 1.5 m > margin 1 m
+    assert vul[RewardTerm.AGENT_CLEARANCE] > 0.0  # 1.5 m < 1 m + 1 m
+    assert vul[RewardTerm.COLLISION] > plain[RewardTerm.COLLISION]
+
+
+def test_invalid_agents_are_ignored() -> None:
+    t1 = T + 1
+    agent = box_track(np.full(t1, 30.0), np.zeros(t1))[:, None, :]
+    states = const_speed(20.0)[None]
+    terms = reward_terms(states, make_inputs(agent, valid=np.zeros((t1, 1), dtype=bool)), CFG)
+    assert terms[0, RewardTerm.COLLISION] == 0.0
+    assert terms[0, RewardTerm.AGENT_CLEARANCE] == 0.0
+
+
+def test_economy_grows_with_speed_and_acceleration_as_configured() -> None:
+    inputs = make_inputs()
+    speeds = np.stack([const_speed(v) for v in (5.0, 10.0, 20.0, 30.0)])
+    accels = np.stack([const_accel(10.0, a) for a in (0.0, 0.5, 1.0, 2.0)])
+    for states in (speeds, accels):
+        econ = component_costs(reward_terms(states, inputs, CFG), CFG)[:, RewardComponent.ECONOMY]
+        assert np.all(np.diff(econ) > 0.0)
+    # exact per-step energy model k * x + c
+    cfg = dataclasses.replace(CFG, k_v=0.3, c_v=2.0, k_a=0.7, c_a=1.5)
+    econ = component_costs(reward_terms(speeds, inputs, cfg), cfg)[:, RewardComponent.ECONOMY]
+    assert econ == pytest.approx(0.3 * np.array([5.0, 10.0, 20.0, 30.0]) + 2.0 + 1.5)
+    # with k_v = 0 speed no longer costs energy
+    flat = dataclasses.replace(CFG, k_v=0.0)
+    econ = component_costs(reward_terms(speeds, inputs, flat), flat)[:, RewardComponent.ECONOMY]
+    assert np.ptp(econ) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_combine_is_minus_the_alpha_weighted_components() -> None:
+    states, inputs = highway_scene()
+    terms = reward_terms(states, inputs, CFG)
+    comps = component_costs(terms, CFG)
+    alpha = np.array([2.0, 1.0, 1.0, 1.0])  # the paper's
+    assert combine(terms, CFG) == pytest.approx(-(comps @ alpha))
+    assert combine(terms, CFG) == pytest.approx(-weighted_costs(terms, CFG).sum(axis=1))
+    terms2, reward = score(states, inputs, CFG)
+    assert np.array_equal(terms2, terms)
+    assert np.array_equal(reward, combine(terms, CFG))
+    # doubling alpha_safety doubles only the safety share
+    cfg4 = dataclasses.replace(CFG, alpha_safety=4.0)
+    assert combine(terms, cfg4) - combine(terms, CFG) == pytest.approx(
+        -2.0 * comps[:, RewardComponent.SAFETY]
+    )
+
+
+def test_cut_in_scene_ranking_prefers_the_safe_candidate() -> None:
+    # A slower car cuts in from the left lane into the ego lane 25 m ahead of the ego.
+    t = np.arange(T + 1) * DT
+    v_agent = 15.0
+    x = 25.0 + v_agent * t
+    y = 3.5 * np.clip(1.0 - t / 1.5, 0.0, 1.0)  # reaches the ego lane after 1.5 s
+    yaw = np.zeros_like(t)
+    agent = np.stack([x, y, yaw, np.full_like(t, 4.5), np.full_like(t, 1.8)], -1)[:, None]
+    inputs = make_inputs(agent, v_target=25.0)
+    cands = {
+        "keep_speed": const_speed(25.0),
+        "accelerate": const_accel(25.0, 1.5),
+        "mild_brake": const_accel(25.0, -1.0),
+        "brake": const_accel(25.0, -3.5),
+        "change_left": lane_change(25.0, 3.5),  # into the lane the agent leaves
+    }
+    states = np.stack(list(cands.values()))
+    terms, reward = score(states, inputs, CFG)
+    names = list(cands)
+    best = names[int(top_k(reward, 1)[0])]
+    assert best == "brake", dict(zip(names, np.round(reward, 2), strict=True))
+    # the colliding ones are ranked last
+    coll = terms[:, RewardTerm.COLLISION] >= 1.0
+    assert set(np.array(names)[coll]) >= {"keep_speed", "accelerate"}
+    assert np.all(reward[coll][:, None] < reward[~coll][None, :])
+
+
+# --------------------------------------------------------------------------------------------
+# properties
+
+
+finite_states = arrays(
+    np.float64,
+    (3, 11, 4),
+    elements=st.floats(-50.0, 50.0, allow_nan=False, allow_infinity=False),
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(states=finite_states, seed=st.integers(0, 2**16))
+def test_terms_are_finite_and_non_negative(states: np.ndarray, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    m = 3
+    boxes = np.zeros((11, m, 5))
+    boxes[..., :2] = rng.uniform(-40.0, 40.0, (11, m, 2))
+    boxes[..., 2] = rng.uniform(-math.pi, math.pi, (11, m))
+    boxes[..., 3:] = rng.uniform(0.5, 6.0, (11, m, 2))
+    valid = rng.random((11, m)) < 0.8
+    inputs = make_inputs(boxes, valid=valid, horizon=10, v_target=float(rng.uniform(0, 30)))
+    terms = reward_terms(states, inputs, CFG)
+    assert terms.shape == (3, len(RewardTerm))
+    assert np.all(np.isfinite(terms))
+    assert np.all(terms >= 0.0)
+    reward = combine(terms, CFG)
+    assert np.all(np.isfinite(reward)) and np.all(reward <= 0.0)
+    cov = np.broadcast_to(np.eye(2) * rng.uniform(0.0, 2.0), (11, m, 2, 2))
+    b = reward_uncertainty(states, inputs, cov, CFG, np.random.default_rng(seed))
+    assert b.shape == (3,) and np.all(np.isfinite(b)) and np.all(b >= 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+
+
+def test_bad_inputs_raise_naming_the_field() -> None:
+    with pytest.raises(ValidationError, match="agent_valid"):
+        RewardInputs(
+            EGO_L, EGO_W, np.zeros((T + 1, 2, 5)) + 1.0, np.ones((T, 2), dtype=bool),
+            *straight_ref(), np.full(151, 3.0), np.full(151, -3.0), np.full(T + 1, 30.0),
+            20.0, DT,
+        )  # fmt: skip
+    with pytest.raises(ValidationError, match="right_offset"):
+        make_inputs(half_road=-1.0)
+    with pytest.raises(ValidationError, match="states"):
+        reward_terms(const_speed(10.0, horizon=T - 1)[None], make_inputs(), CFG)
+    with pytest.raises(ValueError, match="uncertainty_method"):
+        RewardConfig(uncertainty_method="bootstrap")
+
+
+# --------------------------------------------------------------------------------------------
+# top-K and the distribution check
+
+
+def test_top_k_orders_best_first_and_puts_rejected_last() -> None:
+    s = np.array([-3.0, -1.0, -np.inf, -1.0, -2.0])
+    assert list(top_k(s, 3)) == [1, 3, 4]
+    assert list(top_k(s, 10)) == [1, 3, 4, 0, 2]
+    with pytest.raises(ValueError, match="NaN"):
+        top_k(np.array([0.0, np.nan]), 1)
+
+
+def test_distribution_stats_values() -> None:
+    s = np.array([-1.0, -3.0, -2.0, -np.inf, -10.0])
+    feas = np.array([True, True, True, True, False])
+    coll = np.array([False, True, False, False, False])
+    d = distribution_stats(s, feas, coll, temperature=1.0)
+    assert d.best == -1.0
+    assert d.margin_top2 == 1.0
+    assert d.spread == 2.0  # over the admissible -1, -2, -3
+    assert d.share_infeasible == pytest.approx(0.2)
+    assert d.share_colliding == pytest.approx(0.2)
+    p = np.exp([0.0, -1.0, -2.0])
+    p /= p.sum()
+    assert d.entropy == pytest.approx(-np.sum(p * np.log(p)) / math.log(3))
+
+
+def test_distribution_entropy_flat_vs_peaked_and_degenerate() -> None:
+    k = 18
+    yes, no = np.ones(k, dtype=bool), np.zeros(k, dtype=bool)
+    flat = distribution_stats(np.full(k, -5.0), yes, no, 1.0)
+    assert flat.entropy == pytest.approx(1.0) and flat.spread == 0.0 and flat.margin_top2 == 0.0
+    peaked = distribution_stats(np.r_[0.0, np.full(k - 1, -100.0)], yes, no, 1.0)
+    assert peaked.entropy < 1e-6
+    # a higher temperature flattens the same scores
+    s = np.linspace(-5.0, 0.0, k)
+    assert distribution_stats(s, yes, no, 10.0).entropy > distribution_stats(s, yes, no, 0.5).entropy
+    none = distribution_stats(np.full(k, -1.0), no, no, 1.0)
+    assert none.best == -math.inf and none.share_infeasible == 1.0
+    one = distribution_stats(np.r_[-1.0, np.full(k - 1, -np.inf)], yes, no, 1.0)
+    assert one.best == -1.0 and one.margin_top2 == math.inf and one.entropy == 0.0
+
+
+# --------------------------------------------------------------------------------------------
+# uncertainty
+
+
+def _cut_in_inputs() -> tuple[np.ndarray, RewardInputs]:
+    """An agent passing 1.5 m beside the ego lane: distances matter, nothing collides."""
+    t = np.arange(T + 1) * DT
+    agent = box_track(3.0 + 20.0 * t, np.full(T + 1, 3.2))[:, None]
+    states = np.stack([const_speed(20.0), const_speed(20.0, y=-1.0), const_speed(20.0, y=-6.0)])
+    return states, make_inputs(agent, v_target=20.0)
+
+
+@pytest.mark.parametrize("method", ["sampled", "analytic"])
+def test_uncertainty_is_zero_without_covariance_and_grows_with_it(method: str) -> None:
+    states, inputs = _cut_in_inputs()
+    cfg = dataclasses.replace(CFG, uncertainty_method=method, uncertainty_samples=32)
+    eye = np.broadcast_to(np.eye(2), (T + 1, 1, 2, 2))
+    b0 = reward_uncertainty(states, inputs, 0.0 * eye, cfg, np.random.default_rng(0))
+    assert np.all(b0 == 0.0)
+    bs = [
+        reward_uncertainty(states, inputs, s**2 * eye, cfg, np.random.default_rng(0))
+        for s in (0.05, 0.2, 0.5)
+    ]
+    for small, big in zip(bs, bs[1:], strict=False):
+        assert np.all(big[:2] > small[:2])
+    # the candidate 7.4 m from the agent stays (nearly) certain
+    assert bs[-1][2] < 0.01 * bs[-1][0]
+
+
+def test_sampled_and_analytic_agree_in_the_linear_regime() -> None:
+    states, inputs = _cut_in_inputs()
+    cov = np.broadcast_to(0.03**2 * np.eye(2), (T + 1, 1, 2, 2))
+    cfg = dataclasses.replace(CFG, uncertainty_samples=400)
+    sampled = reward_uncertainty(states, inputs, cov, cfg, np.random.default_rng(0))
+    cfg_a = dataclasses.replace(cfg, uncertainty_method="analytic")
+    analytic = reward_uncertainty(states, inputs, cov, cfg_a, np.random.default_rng(0))
+    assert sampled[:2] == pytest.approx(analytic[:2], rel=0.25)
+
+
+def test_uncertainty_is_reproducible_with_the_cycle_seed() -> None:
+    states, inputs = highway_scene()
+    cov = np.broadcast_to(0.5 * np.eye(2), (T + 1, inputs.n_agents, 2, 2))
+    a = reward_uncertainty(states, inputs, cov, CFG, np.random.default_rng(7))
+    b = reward_uncertainty(states, inputs, cov, CFG, np.random.default_rng(7))
+    assert np.array_equal(a, b)
+
+
+def test_uncertainty_without_agents_is_zero() -> None:
+    inputs = make_inputs()
+    b = reward_uncertainty(
+        const_speed(10.0)[None], inputs, np.zeros((T + 1, 0, 2, 2)), CFG, np.random.default_rng(0)
+    )
+    assert np.array_equal(b, [0.0])
+
+
+def test_laplace_scale_and_nll_match_scipy() -> None:
+    rng = np.random.default_rng(0)
+    x = sps.laplace.rvs(loc=1.0, scale=2.0, size=501, random_state=rng)
+    loc, scale = sps.laplace.fit(x)
+    assert laplace_scale(x) == pytest.approx(scale, rel=1e-9)
+    r = rng.normal(size=20)
+    b = rng.uniform(0.1, 3.0, size=20)
+    assert laplace_nll(r, b) == pytest.approx(-sps.laplace.logpdf(r, scale=b))
+    # the NLL of a residual is smallest at b = |residual|
+    grid = np.linspace(0.05, 3.0, 600)
+    assert grid[np.argmin(laplace_nll(0.7, grid))] == pytest.approx(0.7, abs=0.01)
+    assert np.isfinite(laplace_nll(1.0, 0.0))
+
+
+# --------------------------------------------------------------------------------------------
+# timing (measured and printed, not asserted: shared CI machines vary)
+
+
+def test_reward_timing_k18_t30_m30(capsys: pytest.CaptureFixture[str]) -> None:
+    states, inputs = highway_scene()
+    assert states.shape == (18, T + 1, 4) and inputs.n_agents == 30
+    cov = np.broadcast_to(0.5 * np.eye(2), (T + 1, 30, 2, 2))
+    analytic = dataclasses.replace(CFG, uncertainty_method="analytic")
+
+    def best_of(fn: object, n: int = 50) -> float:
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()  # type: ignore[operator]
+            times.append(time.perf_counter() - t0)
+        return 1e3 * float(np.median(times))
+
+    ms_score = best_of(lambda: score(states, inputs, CFG))
+    ms_sampled = best_of(
+        lambda: reward_uncertainty(states, inputs, cov, CFG, np.random.default_rng(0)), 20
+    )
+    ms_analytic = best_of(
+        lambda: reward_uncertainty(states, inputs, cov, analytic, np.random.default_rng(0)), 20
+    )
+    with capsys.disabled():
+        print(
+            f"\nreward K=18 T=30 M=30: score {ms_score:.2f} ms, uncertainty sampled "
+            f"(S={CFG.uncertainty_samples}) {ms_sampled:.2f} ms, analytic {ms_analytic:.2f} ms "
+            "(median of repeated runs)"
+        )
