@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -158,7 +159,9 @@ def ks_rollout(ks0: FloatArray, u: FloatArray, dt: float, p: VehicleParams) -> F
     return out
 
 
-def centre_state_to_ks(state: FloatArray, steer: FloatArray, p: VehicleParams) -> FloatArray:
+def centre_state_to_ks(
+    state: FloatArray, steer: FloatArray | float, p: VehicleParams
+) -> FloatArray:
     """Centre states ``(..., 4)`` [x, y, yaw, v] and steering ``(...)`` -> KS ``(..., 5)``."""
     yaw = state[..., 2]
     rear = centre_to_rear(state[..., :2], yaw, p.b)
@@ -287,3 +290,172 @@ def ks_step_linearised(
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         sens = sens + (h / 6.0) * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
     return x, sens[..., :, :5], sens[..., :, 5:]
+
+
+def ks_rollout_fast(
+    ks0: FloatArray, u: FloatArray, dt: float, p: VehicleParams, substeps: int = 4
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`ks_rollout` vectorised over time, and the inputs after clipping.
+
+    In the KS model v and delta have constant derivatives over a step and yaw' does not depend
+    on the position or yaw, so every RK4 stage of :func:`ks_step` is known in closed form once the
+    (clipped) inputs are: the rollout becomes cumulative sums over the sub-step grid. Clipping
+    depends on the state, so it is iterated to its fixed point (usually one pass), which is the
+    sequential result. Agrees with :func:`ks_rollout` to rounding (~1e-12).
+
+    Args:
+        ks0: ``(K, 5)`` initial KS states.
+        u: ``(K, T, 2)`` inputs (accel [m/s^2], steering rate [rad/s]).
+        dt: step [s].
+        p: vehicle parameters.
+        substeps: RK4 sub-steps per step (as ks_step).
+
+    Returns:
+        ``states (K, T+1, 5)`` and ``u_clipped (K, T, 2)``, the inputs the rollout applied.
+    """
+    k_n, t_n = u.shape[0], u.shape[1]
+    h = dt / substeps
+    l_wb = p.wheelbase
+    uc = np.array(u, dtype=np.float64, copy=True)
+    v0 = ks0[:, KSIdx.V, None]
+    d0 = ks0[:, KSIdx.STEER, None]
+    for _ in range(t_n + 1):
+        v_st = np.concatenate((v0, v0 + dt * np.cumsum(uc[..., 0], axis=1)), axis=1)
+        d_st = np.concatenate((d0, d0 + dt * np.cumsum(uc[..., 1], axis=1)), axis=1)
+        ks_pre = np.stack((v_st[:, :-1], d_st[:, :-1]), axis=-1)
+        full = np.zeros((k_n, t_n, 5))
+        full[..., KSIdx.V] = ks_pre[..., 0]
+        full[..., KSIdx.STEER] = ks_pre[..., 1]
+        new = clip_inputs(full, u, p)
+        if np.array_equal(new, uc):
+            break
+        uc = new
+    a = np.repeat(uc[..., 0], substeps, axis=1)  # (K, N)
+    r = np.repeat(uc[..., 1], substeps, axis=1)
+    v_s = np.concatenate((v0, v0 + h * np.cumsum(a, axis=1)[:, :-1]), axis=1)
+    d_s = np.concatenate((d0, d0 + h * np.cumsum(r, axis=1)[:, :-1]), axis=1)
+    v_m, d_m = v_s + 0.5 * h * a, d_s + 0.5 * h * r
+    v_e, d_e = v_s + h * a, d_s + h * r
+    g1 = v_s * np.tan(d_s) / l_wb
+    g2 = v_m * np.tan(d_m) / l_wb
+    g4 = v_e * np.tan(d_e) / l_wb
+    dpsi = (h / 6.0) * (g1 + 4.0 * g2 + g4)
+    psi0 = ks0[:, KSIdx.YAW, None]
+    psi_s = np.concatenate((psi0, psi0 + np.cumsum(dpsi, axis=1)[:, :-1]), axis=1)
+    p2 = psi_s + 0.5 * h * g1
+    p3 = psi_s + 0.5 * h * g2
+    p4 = psi_s + h * g2
+    dx = (h / 6.0) * (
+        v_s * np.cos(psi_s) + 2.0 * v_m * np.cos(p2) + 2.0 * v_m * np.cos(p3) + v_e * np.cos(p4)
+    )
+    dy = (h / 6.0) * (
+        v_s * np.sin(psi_s) + 2.0 * v_m * np.sin(p2) + 2.0 * v_m * np.sin(p3) + v_e * np.sin(p4)
+    )
+    out = np.empty((k_n, t_n + 1, 5))
+    out[:, 0] = ks0
+    step = slice(substeps - 1, None, substeps)
+    out[:, 1:, KSIdx.X] = ks0[:, None, KSIdx.X] + np.cumsum(dx, axis=1)[:, step]
+    out[:, 1:, KSIdx.Y] = ks0[:, None, KSIdx.Y] + np.cumsum(dy, axis=1)[:, step]
+    out[:, 1:, KSIdx.YAW] = psi0 + np.cumsum(dpsi, axis=1)[:, step]
+    out[:, 1:, KSIdx.V] = v0 + dt * np.cumsum(uc[..., 0], axis=1)
+    out[:, 1:, KSIdx.STEER] = d0 + dt * np.cumsum(uc[..., 1], axis=1)
+    return out, uc
+
+
+def ks_linearise(
+    ks: FloatArray, u: FloatArray, dt: float, p: VehicleParams, substeps: int = 4
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Same result as :func:`ks_step_linearised`, in closed form and vectorised over sub-steps.
+
+    Uses the structure exploited by :func:`ks_rollout_fast` (v and delta linear in time within a
+    step, yaw' independent of position and yaw): the RK4 stages and their gradients with respect
+    to (yaw, v, delta, accel, steering rate) are written out directly, which is several times
+    faster than propagating 5x7 sensitivities through every stage.
+
+    Args:
+        ks: ``(..., 5)`` KS states at the start of the steps.
+        u: ``(..., 2)`` inputs (clipped as in ks_step).
+        dt: step [s].
+        p: vehicle parameters.
+        substeps: RK4 sub-steps (as ks_step).
+
+    Returns:
+        ``next (..., 5)``, ``A (..., 5, 5)``, ``B (..., 5, 2)`` as :func:`ks_step_linearised`.
+    """
+    uc = clip_inputs(ks, u, p)
+    h = dt / substeps
+    l_wb = p.wheelbase
+    # (..., 1) operands against the sub-step axis (n,)
+    psi = ks[..., KSIdx.YAW, None]
+    v = ks[..., KSIdx.V, None]
+    d = ks[..., KSIdx.STEER, None]
+    a = uc[..., KSInputIdx.ACCEL, None]
+    r = uc[..., KSInputIdx.STEER_RATE, None]
+    tau: FloatArray = h * np.arange(substeps, dtype=np.float64)
+
+    def g_and_grad(t: Any) -> tuple[FloatArray, FloatArray]:
+        vt = v + t * a
+        dt_ = d + t * r
+        tn = np.tan(dt_)
+        gv = tn / l_wb
+        gd = vt / (l_wb * np.cos(dt_) ** 2)
+        zero = np.zeros_like(vt)
+        # gradient basis: (yaw, v, delta, accel, rate), stacked on the last axis
+        return vt * gv, np.stack((zero, gv, gd, t * gv, t * gd), axis=-1)
+
+    g1, dg1 = g_and_grad(tau)
+    g2, dg2 = g_and_grad(tau + 0.5 * h)
+    g4, dg4 = g_and_grad(tau + h)
+    dpsi = (h / 6.0) * (g1 + 4.0 * g2 + g4)
+    ddpsi = (h / 6.0) * (dg1 + 4.0 * dg2 + dg4)
+    e_psi = np.zeros(5)
+    e_psi[0] = 1.0
+    psi_j = psi + np.cumsum(dpsi, axis=-1) - dpsi
+    dpsi_j = e_psi + np.cumsum(ddpsi, axis=-2) - ddpsi
+    stages = (
+        (psi_j, dpsi_j, tau, 1.0),
+        (psi_j + 0.5 * h * g1, dpsi_j + 0.5 * h * dg1, tau + 0.5 * h, 2.0),
+        (psi_j + 0.5 * h * g2, dpsi_j + 0.5 * h * dg2, tau + 0.5 * h, 2.0),
+        (psi_j + h * g2, dpsi_j + h * dg2, tau + h, 1.0),
+    )
+    dx = np.zeros_like(dpsi)
+    dy = np.zeros_like(dpsi)
+    ddx = np.zeros_like(ddpsi)
+    ddy = np.zeros_like(ddpsi)
+    for ps, dps, ts, w in stages:
+        vs = v + ts * a
+        c, s = np.cos(ps), np.sin(ps)
+        dvs = np.zeros((*vs.shape, 5))
+        dvs[..., 1] = 1.0
+        dvs[..., 3] = ts
+        dx += w * vs * c
+        dy += w * vs * s
+        ddx += w * (c[..., None] * dvs - (vs * s)[..., None] * dps)
+        ddy += w * (s[..., None] * dvs + (vs * c)[..., None] * dps)
+    k6 = h / 6.0
+    lead = ks.shape[:-1]
+    nxt = np.empty((*lead, 5))
+    nxt[..., KSIdx.X] = ks[..., KSIdx.X] + k6 * dx.sum(axis=-1)
+    nxt[..., KSIdx.Y] = ks[..., KSIdx.Y] + k6 * dy.sum(axis=-1)
+    nxt[..., KSIdx.YAW] = ks[..., KSIdx.YAW] + dpsi.sum(axis=-1)
+    nxt[..., KSIdx.V] = ks[..., KSIdx.V] + dt * uc[..., KSInputIdx.ACCEL]
+    nxt[..., KSIdx.STEER] = ks[..., KSIdx.STEER] + dt * uc[..., KSInputIdx.STEER_RATE]
+    grad_x = k6 * ddx.sum(axis=-2)  # (..., 5) over (yaw, v, delta, accel, rate)
+    grad_y = k6 * ddy.sum(axis=-2)
+    grad_psi = ddpsi.sum(axis=-2)
+    a_mat = np.zeros((*lead, 5, 5))
+    b_mat = np.zeros((*lead, 5, 2))
+    a_mat[..., 0, 0] = 1.0
+    a_mat[..., 1, 1] = 1.0
+    a_mat[..., 0, 2:] = grad_x[..., :3]
+    a_mat[..., 1, 2:] = grad_y[..., :3]
+    a_mat[..., 2, 2] = 1.0
+    a_mat[..., 2, 3:] = grad_psi[..., 1:3]
+    a_mat[..., 3, 3] = 1.0
+    a_mat[..., 4, 4] = 1.0
+    b_mat[..., 0, :] = grad_x[..., 3:]
+    b_mat[..., 1, :] = grad_y[..., 3:]
+    b_mat[..., 2, :] = grad_psi[..., 3:]
+    b_mat[..., 3, 0] = dt
+    b_mat[..., 4, 1] = dt
+    return nxt, a_mat, b_mat

@@ -1,0 +1,1082 @@
+"""Batched LTV-QP smoothing of K candidate trajectories with OSQP (SQP over the KS model).
+
+Per candidate, each SQP iteration linearises the KS model (:mod:`solvers.dynamics`, exact RK4
+Jacobians) around the current nominal (s_bar, u_bar) = (rollout of u_bar, u_bar) and solves
+
+    min  sum_i  w_xy |p_i - p_ref|^2 + w_yaw (psi_i - psi_ref)^2 + w_v (v_i - v_ref)^2
+              + w_steer (delta_i - delta_ref)^2 + w_accel (a_i - a_ref)^2 + w_rate r_i^2
+              + w_jerk ((a_i+1 - a_i)/dt)^2 + w_steer_acc ((r_i+1 - r_i)/dt)^2
+              + w_slack_l2 |slack|^2 + w_slack_l1 sum(slack)
+    s.t. s_0 = x0 (with steer0),  s_i+1 = A_i s_i + B_i u_i + c_i,
+         hard: accel (incl. the engine limit at v_bar), steering rate (0 on the last step),
+               steering angle, speed (bounds, speed limit, terminal), jerk, lateral
+               acceleration and the friction diamond |a| + |v psi'| <= a_max (linearised),
+               stop line and terminal position (linearised);
+         soft: corridor (lateral offset of the centre, one slack per step) and keep-out (ego as
+               three covering discs vs agent boxes, half-planes through the nearest box point,
+               ``keepout_slots`` rows per step, one slack per step), slack >= 0.
+
+Variables: KS states s_0..s_T (rear axle, 5 each), inputs u_0..u_T-1 (accel, steering rate),
+then the slacks. The sparsity pattern depends only on the *structure* (T, dt, which
+constraints are present, the back end), so one OSQP object per candidate slot is set up once
+per structure and cached; each solve only calls ``update(q, l, u, Ax)`` and ``warm_start``
+(P is constant). After each QP the inputs are rolled out through the nonlinear model (clipped
+as CommonRoad's checker does), so the returned states are exactly the KS rollout of the
+returned controls; the *dynamics residual* is the largest gap between the linearised model's
+prediction for those inputs and that rollout.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from solvers._osqp_compat import new_solver, osqp_settings, osqp_status
+from solvers.constraints import ConstraintSet, check_trajectories
+from solvers.dynamics import (
+    KSIdx,
+    VehicleParams,
+    centre_state_to_ks,
+    centre_to_rear,
+    ks_linearise,
+    ks_rollout_fast,
+    ks_to_centre_state,
+    steer_rates,
+)
+from solvers.geometry import box_closest_point, project_to_polyline, wrap_angle
+from solvers.status import SolveStatus
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+NX = 5
+NU = 2
+_INF = np.inf
+# structural non-zeros (row, col) of the KS step Jacobians A (5x5) and B (5x2)
+_A_PATTERN = (
+    np.array([0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 3, 4]),
+    np.array([0, 2, 3, 4, 1, 2, 3, 4, 2, 3, 4, 3, 4]),
+)
+_B_PATTERN = (np.array([0, 0, 1, 1, 2, 2, 3, 4]), np.array([0, 1, 0, 1, 0, 1, 0, 1]))
+
+
+@dataclass(frozen=True, slots=True)
+class SmootherConfig:
+    """Weights and solver settings of the QP smoother (defaults tuned for T=30, dt=0.1 s)."""
+
+    w_xy: float = 1.0  # [1/m^2] position tracking (rear axle of the reference)
+    w_yaw: float = 2.0  # [1/rad^2] heading tracking
+    w_v: float = 0.5  # [s^2/m^2] speed tracking
+    w_steer: float = 0.5  # [1/rad^2] steering-angle tracking
+    w_accel: float = 0.05  # [s^4/m^2] acceleration tracking
+    w_rate: float = 1.0  # [s^2/rad^2] steering rate
+    w_jerk: float = 0.02  # [s^6/m^2] jerk
+    w_steer_acc: float = 0.05  # [s^4/rad^2] steering acceleration
+    terminal_factor: float = 2.0  # [-] multiplies the state weights at the last step
+    w_slack_l2: float = 1.0e3  # [1/m^2] quadratic slack penalty
+    w_slack_l1: float = 1.0e3  # [1/m] linear (exact-penalty) slack weight
+    keepout_slots: int = 3  # [-] keep-out rows per step (nearest disc/agent pairs)
+    keepout_activation: float = 6.0  # [m] only pairs closer than this (plus radius) get rows
+    n_sqp_iter: int = 2  # [-] SQP iterations (1-3)
+    converged_tol: float = 1e-9  # [-] stop iterating a candidate below this dynamics residual
+    residual_tol: float = 1e-4  # [-] above this final residual the status is INACCURATE
+    eps_abs: float = 1e-5  # OSQP absolute tolerance
+    eps_rel: float = 1e-5  # OSQP relative tolerance
+    check_termination: int = 10  # OSQP: check convergence every this many iterations
+    max_iter: int = 4000  # OSQP iterations per QP
+    rho: float = 0.1  # OSQP initial step size
+    polish: bool = False  # OSQP solution polishing
+    time_limit: float = 0.0  # [s] OSQP time limit per QP (0 = none)
+    backend: str = "osqp"  # "osqp" or "qpsolvers:<name>" (e.g. "qpsolvers:proxqp")
+    osqp_extra: tuple[tuple[str, Any], ...] = field(default=())  # more OSQP settings
+
+    def __post_init__(self) -> None:
+        for name in (
+            "w_xy",
+            "w_yaw",
+            "w_v",
+            "w_steer",
+            "w_accel",
+            "w_rate",
+            "w_jerk",
+            "w_steer_acc",
+            "terminal_factor",
+            "w_slack_l2",
+            "w_slack_l1",
+        ):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"SmootherConfig.{name} must be >= 0")
+        if not self.w_slack_l2 > 0.0:
+            raise ValueError("SmootherConfig.w_slack_l2 must be > 0 (keeps the QP strictly convex)")
+        if not 1 <= self.n_sqp_iter <= 10:
+            raise ValueError("SmootherConfig.n_sqp_iter must be in 1..10")
+        if self.keepout_slots < 1:
+            raise ValueError("SmootherConfig.keepout_slots must be >= 1")
+        if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0 and self.max_iter > 0):
+            raise ValueError("SmootherConfig: bad OSQP tolerances / max_iter")
+        if not (self.backend == "osqp" or self.backend.startswith("qpsolvers:")):
+            raise ValueError(
+                f"SmootherConfig.backend must be 'osqp' or 'qpsolvers:<name>', got {self.backend!r}"
+            )
+
+
+@dataclass(frozen=True, slots=True)
+class SmoothResult:
+    """Smoothed candidates.
+
+    Attributes:
+        states: ``(K, T+1, 4)`` centre states x, y [m], yaw [rad, wrapped], v [m/s]: the KS
+            rollout of ``controls`` from x0/steer0.
+        controls: ``(K, T, 2)`` accel [m/s^2] (as applied after clipping), steering angle [rad]
+            at each state.
+        status: ``(K,)`` int, :class:`SolveStatus` values.
+        dynamics_residual: ``(K,)`` max |linearised prediction - nonlinear rollout| over the KS
+            state components of the last QP (m, rad, m/s mixed).
+        iterations: ``(K,)`` SQP iterations done.
+        solve_time_s: [s] wall time of the whole call.
+        qp_iterations: ``(K,)`` solver iterations summed over the SQP iterations.
+    """
+
+    states: FloatArray
+    controls: FloatArray
+    status: IntArray
+    dynamics_residual: FloatArray
+    iterations: IntArray
+    solve_time_s: float
+    qp_iterations: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
+def shift_controls(controls: FloatArray) -> FloatArray:
+    """Previous-cycle controls ``(K, T, 2)`` shifted by one step (last step repeated), for
+    ``QPSmoother.smooth(..., warm_controls=...)``."""
+    c = np.asarray(controls, dtype=np.float64)
+    return np.concatenate((c[:, 1:], c[:, -1:]), axis=1)
+
+
+# --------------------------------------------------------------------------- problem layout
+
+
+@dataclass(frozen=True, slots=True)
+class _Layout:
+    t: int
+    has_jerk: bool
+    has_lat: bool
+    has_fric: bool
+    has_corr: bool
+    has_stop: bool
+    has_keep: bool
+    has_term_xy: bool
+    slots: int
+
+    @property
+    def ns(self) -> int:
+        return NX * (self.t + 1)
+
+    @property
+    def n_corr(self) -> int:
+        return self.t if self.has_corr else 0
+
+    @property
+    def n_keep(self) -> int:
+        return self.t if self.has_keep else 0
+
+    @property
+    def n(self) -> int:
+        return self.ns + NU * self.t + self.n_corr + self.n_keep
+
+    def s(self, i: Any, j: Any) -> Any:
+        return NX * np.asarray(i) + np.asarray(j)
+
+    def u(self, i: Any, j: Any) -> Any:
+        return self.ns + NU * np.asarray(i) + np.asarray(j)
+
+    def sc(self, i: Any) -> Any:  # corridor slack of state i (1..T)
+        return self.ns + NU * self.t + np.asarray(i) - 1
+
+    def sk(self, i: Any) -> Any:  # keep-out slack of state i (1..T)
+        return self.ns + NU * self.t + self.n_corr + np.asarray(i) - 1
+
+
+class _Blocks:
+    """Accumulates constraint rows as COO pattern + per-candidate values and bounds."""
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+        self.m = 0
+        self.rows: list[IntArray] = []
+        self.cols: list[IntArray] = []
+        self.vals: list[FloatArray] = []
+        self.lo: list[FloatArray] = []
+        self.hi: list[FloatArray] = []
+
+    def add(self, rows: Any, cols: Any, vals: Any, lo: Any, hi: Any, n_rows: int) -> None:
+        """``rows``/``cols`` (nnz,) local row / column indices; ``vals`` (K, nnz);
+        ``lo``/``hi`` (K, n_rows)."""
+        r = np.asarray(rows, dtype=np.int64).ravel()
+        self.rows.append(r + self.m)
+        self.cols.append(np.asarray(cols, dtype=np.int64).ravel())
+        self.vals.append(np.broadcast_to(vals, (self.k, r.size)).reshape(self.k, r.size))
+        self.lo.append(np.broadcast_to(lo, (self.k, n_rows)).reshape(self.k, n_rows))
+        self.hi.append(np.broadcast_to(hi, (self.k, n_rows)).reshape(self.k, n_rows))
+        self.m += n_rows
+
+    def finish(self) -> tuple[IntArray, IntArray, FloatArray, FloatArray, FloatArray]:
+        return (
+            np.concatenate(self.rows),
+            np.concatenate(self.cols),
+            np.concatenate(self.vals, axis=1),
+            np.concatenate(self.lo, axis=1),
+            np.concatenate(self.hi, axis=1),
+        )
+
+
+@dataclass
+class _Structure:
+    """Cached per structure: the CSC pattern of A, P, and one solver per candidate slot."""
+
+    layout: _Layout
+    perm: IntArray  # COO value order -> CSC data order
+    a_indices: IntArray
+    a_indptr: IntArray
+    m: int
+    p_triu: sp.csc_matrix
+    p_full: sp.csc_matrix
+    solvers: list[Any] = field(default_factory=list)
+
+
+def _disc_geometry(length: float, width: float) -> tuple[FloatArray, float]:
+    """Three discs covering an ``length x width`` box: centre offsets (3,) [m], radius [m]."""
+    offsets = np.array([-length / 3.0, 0.0, length / 3.0])
+    return offsets, float(np.hypot(length / 6.0, width / 2.0))
+
+
+class QPSmoother:
+    """Batched OSQP LTV-QP smoother; see the module docstring for the problem.
+
+    Args:
+        params: vehicle parameters (the rollout and the hard vehicle limits).
+        config: weights and solver settings.
+    """
+
+    def __init__(self, params: VehicleParams, config: SmootherConfig | None = None) -> None:
+        self.params = params
+        self.config = config if config is not None else SmootherConfig()
+        self._cache: dict[tuple[Any, ...], _Structure] = {}
+        self._settings = osqp_settings(
+            {
+                "verbose": False,
+                "eps_abs": self.config.eps_abs,
+                "eps_rel": self.config.eps_rel,
+                "max_iter": self.config.max_iter,
+                "rho": self.config.rho,
+                "polish": self.config.polish,
+                "warm_start": True,
+                "adaptive_rho": True,
+                "adaptive_rho_interval": 25,  # fixed (not time-based) so results are repeatable
+                "time_limit": self.config.time_limit,
+                "check_termination": self.config.check_termination,
+                **dict(self.config.osqp_extra),
+            }
+        )
+        #: last call's prepared QP data per candidate (for benchmarks: bare-solve baselines).
+        self.last_qp: list[dict[str, FloatArray]] = []
+
+    # ------------------------------------------------------------------ public API
+
+    def smooth(
+        self,
+        x0: FloatArray,
+        steer0: float,
+        ref_states: FloatArray,
+        ref_controls: FloatArray,
+        dt: float,
+        constraints: ConstraintSet,
+        warm_controls: FloatArray | None = None,
+    ) -> SmoothResult:
+        """Smooth K candidates from the same initial state.
+
+        Args:
+            x0: ``(4,)`` centre state x, y [m], yaw [rad], v [m/s] the trajectories start from.
+            steer0: [rad] current steering angle.
+            ref_states: ``(K, T+1, 4)`` candidate centre states to track.
+            ref_controls: ``(K, T, 2)`` candidate accel [m/s^2], steering angle [rad].
+            dt: [s] step.
+            constraints: hard/soft constraints (vehicle limits from ``params`` always apply).
+            warm_controls: optional ``(K, T, 2)`` controls (accel, steering angle) to linearise
+                around first, e.g. :func:`shift_controls` of the previous cycle's result.
+
+        Returns:
+            :class:`SmoothResult`; infeasible / max-iterations / non-finite candidates come back
+            as a status (their trajectory is the rollout of their last linearisation point).
+
+        Raises:
+            ValueError: on bad shapes, dt or constraint types (misuse), never for a hard problem.
+        """
+        t_start = time.perf_counter()
+        x0a, ref_s, ref_c = self._validate(x0, steer0, ref_states, ref_controls, dt, constraints)
+        if warm_controls is not None:
+            warm = np.asarray(warm_controls, dtype=np.float64)
+            if warm.shape != ref_c.shape:
+                raise ValueError(f"warm_controls must have shape {ref_c.shape}, got {warm.shape}")
+        else:
+            warm = None
+        cfg = self.config
+        p = self.params
+        k_n, t_n = ref_c.shape[0], ref_c.shape[1]
+
+        status = np.full(k_n, SolveStatus.SOLVED, dtype=np.int64)
+        finite = (
+            np.all(np.isfinite(ref_s), axis=(1, 2))
+            & np.all(np.isfinite(ref_c), axis=(1, 2))
+            & (np.all(np.isfinite(warm), axis=(1, 2)) if warm is not None else True)
+        )
+        if not (np.all(np.isfinite(x0a)) and np.isfinite(steer0)):
+            finite[:] = False
+        status[~finite] = SolveStatus.NON_FINITE
+        ref_s = np.where(np.isfinite(ref_s), ref_s, 0.0)
+        ref_c = np.where(np.isfinite(ref_c), ref_c, 0.0)
+        x0f = np.where(np.isfinite(x0a), x0a, 0.0)
+        steer0f = float(steer0) if np.isfinite(steer0) else 0.0
+
+        ks0 = np.broadcast_to(centre_state_to_ks(x0f, np.asarray(steer0f), p), (k_n, NX)).copy()
+        targets = self._targets(x0f, ref_s, ref_c)
+        # initial nominal: the given angles, starting from steer0, as rates
+        base = warm if warm is not None else ref_c
+        base = np.where(np.isfinite(base), base, 0.0)
+        angles = base[..., 1].copy()
+        angles[:, 0] = steer0f
+        u_bar = np.stack((base[..., 0], steer_rates(angles, dt)), axis=-1)
+        u_bar[:, -1, 1] = 0.0
+        s_bar, u_bar = ks_rollout_fast(ks0, u_bar, dt, p)
+
+        layout = self._layout(t_n, constraints)
+        struct = self._structure(layout, dt, k_n)
+        active = status == SolveStatus.SOLVED
+        residual = np.zeros(k_n)
+        iters = np.zeros(k_n, dtype=np.int64)
+        qp_iters = np.zeros(k_n, dtype=np.int64)
+        duals: list[FloatArray | None] = [None] * k_n
+        primals: list[FloatArray | None] = [None] * k_n
+        q_vec = self._q(layout, targets, struct)
+        self.last_qp = []
+
+        for sqp in range(cfg.n_sqp_iter):
+            if not np.any(active):
+                break
+            nxt, a_mat, b_mat = ks_linearise(s_bar[:, :-1], u_bar, dt, p)
+            aff = nxt - np.einsum("ktij,ktj->kti", a_mat, s_bar[:, :-1])
+            aff -= np.einsum("ktij,ktj->kti", b_mat, u_bar)
+            vals, lo, hi = self._constraint_values(
+                layout, constraints, ks0, s_bar, u_bar, a_mat, b_mat, aff, dt
+            )
+            ax = vals[:, struct.perm]
+            u_new = u_bar.copy()
+            if sqp == 0:
+                self.last_qp = [{} for _ in range(k_n)]
+            for k in np.flatnonzero(active):
+                z_init = np.concatenate(
+                    (s_bar[k].ravel(), u_bar[k].ravel(), np.zeros(layout.n - layout.ns - NU * t_n))
+                )
+                prev = primals[k]
+                if prev is not None:
+                    z_init[layout.ns + NU * t_n :] = prev[layout.ns + NU * t_n :]
+                st, z, y, n_it = self._solve_one(
+                    struct, int(k), q_vec[k], lo[k], hi[k], ax[k], z_init, duals[k]
+                )
+                self.last_qp[k] = {"q": q_vec[k], "l": lo[k], "u": hi[k], "Ax": ax[k], "x0": z_init}
+                qp_iters[k] += n_it
+                iters[k] += 1
+                if st in (SolveStatus.SOLVED, SolveStatus.INACCURATE) and z is not None:
+                    if not np.all(np.isfinite(z)):
+                        status[k] = SolveStatus.NON_FINITE
+                        active[k] = False
+                        continue
+                    u_new[k] = z[layout.ns : layout.ns + NU * t_n].reshape(t_n, NU)
+                    duals[k] = y
+                    primals[k] = z
+                    if st == SolveStatus.INACCURATE:
+                        status[k] = SolveStatus.INACCURATE
+                else:
+                    status[k] = st
+                    active[k] = False
+            # nonlinear rollout of the new inputs, and the linear model's prediction for them
+            upd = active.copy()
+            if np.any(upd):
+                u_cand = u_new[upd]
+                u_cand[:, -1, 1] = 0.0
+                s_roll, u_roll = ks_rollout_fast(ks0[upd], u_cand, dt, p)
+                s_lin = self._linear_prediction(ks0[upd], a_mat[upd], b_mat[upd], aff[upd], u_cand)
+                res = np.abs(s_lin - s_roll).max(axis=(1, 2))
+                s_bar[upd] = s_roll
+                u_bar[upd] = u_roll
+                residual[upd] = res
+                conv = np.zeros(k_n, dtype=bool)
+                conv[upd] = res < cfg.converged_tol
+                active &= ~conv
+
+        solved_like = (status == SolveStatus.SOLVED) & (residual > cfg.residual_tol)
+        status[solved_like] = SolveStatus.INACCURATE
+        centre = ks_to_centre_state(s_bar, p)
+        centre[..., 2] = wrap_angle(centre[..., 2])
+        controls = np.stack((u_bar[..., 0], s_bar[:, :-1, KSIdx.STEER]), axis=-1)
+        return SmoothResult(
+            states=centre,
+            controls=controls,
+            status=status,
+            dynamics_residual=residual,
+            iterations=iters,
+            solve_time_s=time.perf_counter() - t_start,
+            qp_iterations=qp_iters,
+        )
+
+    # ------------------------------------------------------------------ validation
+
+    def _validate(
+        self,
+        x0: Any,
+        steer0: Any,
+        ref_states: Any,
+        ref_controls: Any,
+        dt: float,
+        constraints: Any,
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        x0a = np.asarray(x0, dtype=np.float64)
+        if x0a.shape != (4,):
+            raise ValueError(f"x0 must have shape (4,), got {x0a.shape}")
+        if np.ndim(steer0) != 0:
+            raise ValueError("steer0 must be a scalar [rad]")
+        ref_s, ref_c = check_trajectories(ref_states, ref_controls)
+        if ref_s.shape[0] < 1:
+            raise ValueError("ref_states must hold at least one candidate (K >= 1)")
+        if not (isinstance(dt, (int, float, np.floating)) and dt > 0.0 and np.isfinite(dt)):
+            raise ValueError(f"dt must be a finite scalar > 0, got {dt}")
+        if not isinstance(constraints, ConstraintSet):
+            raise ValueError(f"constraints must be a ConstraintSet, got {type(constraints)}")
+        ko = constraints.keep_out
+        if ko is not None and ko.agent_boxes.shape[0] != ref_s.shape[1]:
+            raise ValueError(
+                f"constraints.keep_out.agent_boxes has {ko.agent_boxes.shape[0]} steps, "
+                f"need T+1 = {ref_s.shape[1]}"
+            )
+        if constraints.speed_limit is not None:
+            constraints.speed_limit.values(ref_s.shape[1])  # raises on a bad length
+        return x0a, ref_s, ref_c
+
+    # ------------------------------------------------------------------ structure
+
+    def _layout(self, t_n: int, cs: ConstraintSet) -> _Layout:
+        return _Layout(
+            t=t_n,
+            has_jerk=cs.jerk is not None,
+            has_lat=cs.lateral_accel is not None,
+            has_fric=cs.friction is not None,
+            has_corr=cs.corridor is not None,
+            has_stop=cs.stop_line is not None and cs.stop_line.active,
+            has_keep=cs.keep_out is not None and cs.keep_out.agent_boxes.shape[1] > 0,
+            has_term_xy=cs.terminal is not None and cs.terminal.xy is not None,
+            slots=self.config.keepout_slots,
+        )
+
+    def _structure(self, layout: _Layout, dt: float, k_n: int) -> _Structure:
+        key = (layout, float(dt))
+        st = self._cache.get(key)
+        if st is None:
+            st = self._build_structure(layout, dt)
+            self._cache[key] = st
+        while len(st.solvers) < k_n:
+            st.solvers.append(None)  # set up lazily with the first data
+        return st
+
+    def _build_structure(self, layout: _Layout, dt: float) -> _Structure:
+        rows, cols = self._pattern(layout)
+        m = int(rows.max()) + 1
+        coo = sp.coo_matrix(
+            (np.arange(rows.size, dtype=np.float64) + 1.0, (rows, cols)), shape=(m, layout.n)
+        )
+        csc = coo.tocsc()
+        csc.sort_indices()
+        if csc.nnz != rows.size:
+            raise RuntimeError("internal: duplicate entries in the QP pattern")
+        perm = (csc.data - 1.0).astype(np.int64)
+        p_full = self._p_matrix(layout, dt)
+        p_triu = sp.triu(p_full, format="csc")
+        p_triu.sort_indices()
+        return _Structure(
+            layout=layout,
+            perm=perm,
+            a_indices=csc.indices.astype(np.int64),
+            a_indptr=csc.indptr.astype(np.int64),
+            m=m,
+            p_triu=p_triu,
+            p_full=p_full,
+        )
+
+    def _pattern(self, layout: _Layout) -> tuple[IntArray, IntArray]:
+        """The (row, col) pattern, built by the same code path as the values."""
+        t_n = layout.t
+        ks0 = np.zeros((1, NX))
+        s_bar = np.zeros((1, t_n + 1, NX))
+        s_bar[..., KSIdx.V] = 1.0
+        u_bar = np.zeros((1, t_n, NU))
+        a_mat = np.zeros((1, t_n, NX, NX))
+        b_mat = np.zeros((1, t_n, NX, NU))
+        aff = np.zeros((1, t_n, NX))
+        blocks = self._assemble(layout, None, ks0, s_bar, u_bar, a_mat, b_mat, aff, 0.1)
+        rows, cols, _, _, _ = blocks.finish()
+        return rows, cols
+
+    def _p_matrix(self, layout: _Layout, dt: float) -> sp.csc_matrix:
+        cfg = self.config
+        t_n = layout.t
+        diag = np.zeros(layout.n)
+        wf = np.ones(t_n + 1)
+        wf[-1] = cfg.terminal_factor
+        i = np.arange(1, t_n + 1)
+        diag[layout.s(i, KSIdx.X)] = cfg.w_xy * wf[i]
+        diag[layout.s(i, KSIdx.Y)] = cfg.w_xy * wf[i]
+        diag[layout.s(i, KSIdx.YAW)] = cfg.w_yaw * wf[i]
+        diag[layout.s(i, KSIdx.V)] = cfg.w_v * wf[i]
+        diag[layout.s(i, KSIdx.STEER)] = cfg.w_steer * wf[i]
+        j = np.arange(t_n)
+        diag[layout.u(j, 0)] = cfg.w_accel
+        diag[layout.u(j, 1)] = cfg.w_rate
+        n_sl = layout.n - layout.ns - NU * t_n
+        diag[layout.n - n_sl :] = cfg.w_slack_l2
+        p = sp.diags(2.0 * diag, format="csc")
+        # jerk and steering-acceleration differences: w ((x_i+1 - x_i)/dt)^2
+        for w, comp, n_pairs in ((cfg.w_jerk, 0, t_n - 1), (cfg.w_steer_acc, 1, t_n - 2)):
+            if w <= 0.0 or n_pairs <= 0:
+                continue
+            a_idx = layout.u(np.arange(n_pairs), comp)
+            b_idx = layout.u(np.arange(1, n_pairs + 1), comp)
+            d = sp.coo_matrix(
+                (
+                    np.concatenate((-np.ones(n_pairs), np.ones(n_pairs))),
+                    (np.r_[np.arange(n_pairs), np.arange(n_pairs)], np.r_[a_idx, b_idx]),
+                ),
+                shape=(n_pairs, layout.n),
+            ).tocsc()
+            p = p + (2.0 * w / dt**2) * (d.T @ d)
+        p = sp.csc_matrix(p)
+        p.sort_indices()
+        return p
+
+    # ------------------------------------------------------------------ data
+
+    def _targets(self, x0: FloatArray, ref_s: FloatArray, ref_c: FloatArray) -> dict[str, Any]:
+        """Tracking targets in KS coordinates: rear-axle position, unwrapped yaw, speed, angle."""
+        p = self.params
+        yaw = np.unwrap(ref_s[..., 2], axis=1)
+        yaw += 2.0 * np.pi * np.round((x0[2] - yaw[:, :1]) / (2.0 * np.pi))
+        rear = centre_to_rear(ref_s[..., :2], ref_s[..., 2], p.b)
+        steer = np.concatenate((ref_c[..., 1], ref_c[:, -1:, 1]), axis=1)  # (K, T+1)
+        return {
+            "rear": rear,
+            "yaw": yaw,
+            "v": ref_s[..., 3],
+            "steer": steer,
+            "accel": ref_c[..., 0],
+        }
+
+    def _q(self, layout: _Layout, tg: dict[str, Any], struct: _Structure) -> FloatArray:
+        cfg = self.config
+        k_n = tg["v"].shape[0]
+        t_n = layout.t
+        z_ref = np.zeros((k_n, layout.n))
+        s_ref = np.zeros((k_n, t_n + 1, NX))
+        s_ref[..., KSIdx.X] = tg["rear"][..., 0]
+        s_ref[..., KSIdx.Y] = tg["rear"][..., 1]
+        s_ref[..., KSIdx.YAW] = tg["yaw"]
+        s_ref[..., KSIdx.V] = tg["v"]
+        s_ref[..., KSIdx.STEER] = tg["steer"]
+        z_ref[:, : layout.ns] = s_ref.reshape(k_n, -1)
+        z_ref[:, layout.u(np.arange(t_n), 0)] = tg["accel"]
+        # q = -P z_ref for the tracking part (the jerk/rate parts have zero targets except accel)
+        q = -(struct.p_full @ z_ref.T).T
+        # the difference terms should not pull toward the reference accel differences: remove
+        # their contribution by using only the diagonal accel weight for the accel target
+        acc_idx = layout.u(np.arange(t_n), 0)
+        q[:, acc_idx] = -2.0 * cfg.w_accel * tg["accel"]
+        n_sl = layout.n - layout.ns - NU * t_n
+        if n_sl:
+            q[:, layout.n - n_sl :] = cfg.w_slack_l1
+        return np.ascontiguousarray(q)
+
+    def _linear_prediction(
+        self,
+        ks0: FloatArray,
+        a_mat: FloatArray,
+        b_mat: FloatArray,
+        aff: FloatArray,
+        u: FloatArray,
+    ) -> FloatArray:
+        k_n, t_n = u.shape[:2]
+        out = np.empty((k_n, t_n + 1, NX))
+        out[:, 0] = ks0
+        bu = np.einsum("ktij,ktj->kti", b_mat, u) + aff
+        for i in range(t_n):
+            out[:, i + 1] = np.einsum("kij,kj->ki", a_mat[:, i], out[:, i]) + bu[:, i]
+        return out
+
+    def _constraint_values(
+        self,
+        layout: _Layout,
+        cs: ConstraintSet,
+        ks0: FloatArray,
+        s_bar: FloatArray,
+        u_bar: FloatArray,
+        a_mat: FloatArray,
+        b_mat: FloatArray,
+        aff: FloatArray,
+        dt: float,
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        blocks = self._assemble(layout, cs, ks0, s_bar, u_bar, a_mat, b_mat, aff, dt)
+        _, _, vals, lo, hi = blocks.finish()
+        return vals, np.ascontiguousarray(lo), np.ascontiguousarray(hi)
+
+    def _assemble(
+        self,
+        lay: _Layout,
+        cs: ConstraintSet | None,
+        ks0: FloatArray,
+        s_bar: FloatArray,
+        u_bar: FloatArray,
+        a_mat: FloatArray,
+        b_mat: FloatArray,
+        aff: FloatArray,
+        dt: float,
+    ) -> _Blocks:
+        """All constraint rows. With ``cs=None`` only the pattern matters (dummy values)."""
+        p = self.params
+        k_n = s_bar.shape[0]
+        t_n = lay.t
+        blk = _Blocks(k_n)
+        i_all = np.arange(t_n)
+        i_st = np.arange(1, t_n + 1)
+        v_bar = s_bar[..., KSIdx.V]
+        d_bar = s_bar[..., KSIdx.STEER]
+        psi_bar = s_bar[..., KSIdx.YAW]
+
+        # 1. initial state
+        blk.add(np.arange(NX), lay.s(0, np.arange(NX)), 1.0, ks0, ks0, NX)
+
+        # 2. dynamics: s_i+1 - A s_i - B u_i = c_i (only the structural non-zeros of A, B)
+        ar, ac = _A_PATTERN
+        br, bc = _B_PATTERN
+        per = np.concatenate((np.arange(NX), ar, br))  # row within the step's 5 rows
+        r_dyn = NX * i_all[:, None] + per[None, :]
+        c_dyn = np.concatenate(
+            (
+                lay.s(i_all[:, None] + 1, np.arange(NX)[None, :]),
+                lay.s(i_all[:, None], ac[None, :]),
+                lay.u(i_all[:, None], bc[None, :]),
+            ),
+            axis=1,
+        )
+        v_dyn = np.concatenate(
+            (np.ones((k_n, t_n, NX)), -a_mat[:, :, ar, ac], -b_mat[:, :, br, bc]), axis=2
+        )
+        blk.add(
+            r_dyn,
+            c_dyn,
+            v_dyn.reshape(k_n, -1),
+            aff.reshape(k_n, -1),
+            aff.reshape(k_n, -1),
+            NX * t_n,
+        )
+
+        # 3. input bounds (the last steering rate is 0: the angle is held over the last step)
+        a_lo = np.full((k_n, t_n), -p.a_max)
+        a_hi = np.where(
+            v_bar[:, :-1] > p.v_switch,
+            p.a_max * p.v_switch / np.maximum(v_bar[:, :-1], 1e-9),
+            p.a_max,
+        )
+        r_lo = np.full((k_n, t_n), p.steer_rate_min)
+        r_hi = np.full((k_n, t_n), p.steer_rate_max)
+        if cs is not None:
+            if cs.accel is not None:
+                a_lo = np.maximum(a_lo, cs.accel.a_min)
+                a_hi = np.minimum(a_hi, cs.accel.upper(v_bar[:, :-1]))
+            if cs.steer_rate is not None:
+                r_lo = np.maximum(r_lo, cs.steer_rate.rate_min)
+                r_hi = np.minimum(r_hi, cs.steer_rate.rate_max)
+        r_lo[:, -1] = 0.0
+        r_hi[:, -1] = 0.0
+        n_u = NU * t_n
+        blk.add(
+            np.arange(n_u),
+            lay.u(i_all[:, None], np.arange(NU)[None]),
+            1.0,
+            np.stack((a_lo, r_lo), axis=-1).reshape(k_n, -1),
+            np.stack((a_hi, r_hi), axis=-1).reshape(k_n, -1),
+            n_u,
+        )
+
+        # 4. state bounds on v and delta at states 1..T
+        v_lo = np.full((k_n, t_n), p.v_min)
+        v_hi = np.full((k_n, t_n), p.v_max)
+        d_lo = np.full((k_n, t_n), p.steer_min)
+        d_hi = np.full((k_n, t_n), p.steer_max)
+        if cs is not None:
+            if cs.speed is not None:
+                v_lo = np.maximum(v_lo, cs.speed.v_min)
+                v_hi = np.minimum(v_hi, cs.speed.v_max)
+            if cs.speed_limit is not None:
+                v_hi = np.minimum(v_hi, cs.speed_limit.values(t_n + 1)[None, 1:])
+            if cs.terminal is not None:
+                v_lo[:, -1] = np.maximum(v_lo[:, -1], cs.terminal.v_min)
+                v_hi[:, -1] = np.minimum(v_hi[:, -1], cs.terminal.v_max)
+            if cs.steer is not None:
+                d_lo = np.maximum(d_lo, cs.steer.steer_min)
+                d_hi = np.minimum(d_hi, cs.steer.steer_max)
+        blk.add(
+            np.arange(2 * t_n),
+            lay.s(i_st[:, None], np.array([KSIdx.V, KSIdx.STEER])[None]),
+            1.0,
+            np.stack((v_lo, d_lo), axis=-1).reshape(k_n, -1),
+            np.stack((v_hi, d_hi), axis=-1).reshape(k_n, -1),
+            2 * t_n,
+        )
+
+        # 5. jerk
+        if lay.has_jerk and t_n > 1:
+            jl, jh = (cs.jerk.j_min, cs.jerk.j_max) if cs is not None and cs.jerk else (-1, 1)
+            n_j = t_n - 1
+            rj = np.repeat(np.arange(n_j), 2)
+            cj = np.stack((lay.u(np.arange(n_j), 0), lay.u(np.arange(1, t_n), 0)), axis=1)
+            vj = np.tile(np.array([-1.0, 1.0]), n_j)
+            blk.add(rj, cj, vj, jl * dt, jh * dt, n_j)
+
+        # lateral acceleration linearisation ay = v^2 tan(delta) / l at states 0..T-1
+        vb, db = v_bar[:, :-1], d_bar[:, :-1]
+        ay_bar = vb**2 * np.tan(db) / p.wheelbase
+        cv = 2.0 * vb * np.tan(db) / p.wheelbase
+        cd = vb**2 / (p.wheelbase * np.cos(db) ** 2)
+        ay_const = ay_bar - cv * vb - cd * db  # ay ~ ay_const + cv v + cd delta
+        cols_vd = lay.s(i_all[:, None], np.array([KSIdx.V, KSIdx.STEER])[None])  # (T, 2)
+
+        # 6. lateral acceleration bound
+        if lay.has_lat:
+            lim = cs.lateral_accel.a_lat_max if cs is not None and cs.lateral_accel else 1.0
+            blk.add(
+                np.repeat(np.arange(t_n), 2),
+                cols_vd,
+                np.stack((cv, cd), -1).reshape(k_n, -1),
+                -lim - ay_const,
+                lim - ay_const,
+                t_n,
+            )
+
+        # 7. friction diamond |a| + |ay| <= a_max  as  a +- ay in [-a_max, a_max]
+        if lay.has_fric:
+            am = cs.friction.a_max if cs is not None and cs.friction else 1.0
+            rows = np.repeat(np.arange(2 * t_n), 3)
+            cols = np.concatenate(
+                (
+                    lay.u(i_all, 0)[:, None, None].repeat(2, axis=1),
+                    np.broadcast_to(cols_vd[:, None, :], (t_n, 2, 2)),
+                ),
+                axis=2,
+            )
+            sgn = np.array([1.0, -1.0])
+            vals = np.stack(
+                (np.ones((k_n, t_n, 2)), sgn * cv[..., None], sgn * cd[..., None]), axis=-1
+            )
+            const = sgn * ay_const[..., None]
+            blk.add(
+                rows,
+                cols,
+                vals.reshape(k_n, -1),
+                (-am - const).reshape(k_n, -1),
+                (am - const).reshape(k_n, -1),
+                2 * t_n,
+            )
+
+        # centre position linearisation at states 1..T:  c = rear + b (cos psi, sin psi)
+        psi_s = psi_bar[:, 1:]
+        rear_s = s_bar[:, 1:, :2]
+        cen_s = rear_s + p.b * np.stack((np.cos(psi_s), np.sin(psi_s)), axis=-1)
+        dcen = p.b * np.stack((-np.sin(psi_s), np.cos(psi_s)), axis=-1)  # d c / d psi
+        cols_xyp = lay.s(i_st[:, None], np.array([KSIdx.X, KSIdx.Y, KSIdx.YAW])[None])
+
+        def line_row(nrm: FloatArray, grad_psi: FloatArray) -> tuple[FloatArray, FloatArray]:
+            """Coefficients (K, T, 3) of nrm . c(s) on (x, y, psi), and the constant term
+            nrm . c_bar - coeffs . (x_bar, y_bar, psi_bar)."""
+            g = np.sum(nrm * grad_psi, axis=-1)
+            coef = np.concatenate((nrm, g[..., None]), axis=-1)
+            const = np.sum(nrm * cen_s, axis=-1) - np.sum(nrm * rear_s, axis=-1) - g * psi_s
+            return coef, const
+
+        # 8. corridor (soft): lo <= d + sc,  d - sc <= hi
+        if lay.has_corr:
+            if cs is not None and cs.corridor is not None:
+                c_lo, c_hi, proj = cs.corridor.bounds_at(cen_s)
+                nrm = proj.normal
+                coef, const = line_row(nrm, dcen)
+                const = const - np.sum(nrm * proj.foot, axis=-1)
+            else:
+                coef, const = np.zeros((k_n, t_n, 3)), np.zeros((k_n, t_n))
+                c_lo, c_hi = np.zeros((k_n, t_n)), np.zeros((k_n, t_n))
+            rows = np.repeat(np.arange(2 * t_n), 4)
+            cols = np.concatenate(
+                (
+                    np.broadcast_to(cols_xyp[:, None, :], (t_n, 2, 3)),
+                    lay.sc(i_st)[:, None, None].repeat(2, axis=1),
+                ),
+                axis=2,
+            )
+            sgn = np.array([1.0, -1.0])
+            vals = np.concatenate(
+                (
+                    np.broadcast_to(coef[:, :, None, :], (k_n, t_n, 2, 3)),
+                    np.broadcast_to(sgn[None, None, :, None], (k_n, t_n, 2, 1)),
+                ),
+                axis=3,
+            )
+            lo = np.stack((c_lo - const, np.full((k_n, t_n), -_INF)), axis=-1)
+            hi = np.stack((np.full((k_n, t_n), _INF), c_hi - const), axis=-1)
+            blk.add(
+                rows, cols, vals.reshape(k_n, -1), lo.reshape(k_n, -1), hi.reshape(k_n, -1), 2 * t_n
+            )
+
+        # 9. stop line (hard, linearised arc length): s_bar + t . (c - c_bar) <= s_stop
+        if lay.has_stop:
+            if cs is not None and cs.stop_line is not None:
+                proj = project_to_polyline(cs.stop_line.ref_xy, cen_s)
+                coef, const = line_row(proj.tangent, dcen)
+                const = const + proj.s - np.sum(proj.tangent * cen_s, axis=-1)
+                s_stop = cs.stop_line.s_stop
+            else:
+                coef, const, s_stop = np.zeros((k_n, t_n, 3)), np.zeros((k_n, t_n)), 0.0
+            blk.add(
+                np.repeat(np.arange(t_n), 3),
+                cols_xyp,
+                coef.reshape(k_n, -1),
+                -_INF,
+                s_stop - const,
+                t_n,
+            )
+
+        # 10. keep-out (soft): disc-to-box distance (linearised) + sk >= radius + margin
+        if lay.has_keep:
+            n_sl = lay.slots
+            rows = np.repeat(np.arange(t_n * n_sl), 4)
+            cols = np.concatenate(
+                (
+                    np.broadcast_to(cols_xyp[:, None, :], (t_n, n_sl, 3)),
+                    lay.sk(i_st)[:, None, None].repeat(n_sl, axis=1),
+                ),
+                axis=2,
+            )
+            if cs is not None and cs.keep_out is not None:
+                coef, lo = self._keepout_rows(cs, rear_s, psi_s, cen_s, n_sl)
+            else:
+                coef, lo = np.zeros((k_n, t_n, n_sl, 3)), np.full((k_n, t_n, n_sl), -_INF)
+            vals = np.concatenate((coef, np.ones((k_n, t_n, n_sl, 1))), axis=3)
+            blk.add(rows, cols, vals.reshape(k_n, -1), lo.reshape(k_n, -1), _INF, t_n * n_sl)
+
+        # 11. terminal centre position box
+        if lay.has_term_xy:
+            if cs is not None and cs.terminal is not None and cs.terminal.xy is not None:
+                tol = cs.terminal.xy_tol
+                xy = np.asarray(cs.terminal.xy, dtype=np.float64)
+            else:
+                tol, xy = 1.0, np.zeros(2)
+            rows = np.repeat(np.arange(2), 2)
+            cols = np.array(
+                [
+                    lay.s(t_n, KSIdx.X),
+                    lay.s(t_n, KSIdx.YAW),
+                    lay.s(t_n, KSIdx.Y),
+                    lay.s(t_n, KSIdx.YAW),
+                ]
+            )
+            g = dcen[:, -1]  # (K, 2)
+            vals = np.stack((np.ones(k_n), g[:, 0], np.ones(k_n), g[:, 1]), axis=-1)
+            const = cen_s[:, -1] - rear_s[:, -1] - g * psi_s[:, -1, None]
+            blk.add(rows, cols, vals, xy - tol - const, xy + tol - const, 2)
+
+        # 12. slack >= 0
+        n_slack = lay.n - lay.ns - NU * t_n
+        if n_slack:
+            first = lay.ns + NU * t_n
+            blk.add(np.arange(n_slack), first + np.arange(n_slack), 1.0, 0.0, _INF, n_slack)
+        return blk
+
+    def _keepout_rows(
+        self,
+        cs: ConstraintSet,
+        rear_s: FloatArray,
+        psi_s: FloatArray,
+        cen_s: FloatArray,
+        n_slots: int,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Half-plane rows (K, T, slots, 3) on (x, y, psi) and lower bounds (K, T, slots)."""
+        ko = cs.keep_out
+        assert ko is not None
+        k_n, t_n = psi_s.shape
+        offsets, radius = _disc_geometry(ko.ego_length, ko.ego_width)
+        heading = np.stack((np.cos(psi_s), np.sin(psi_s)), axis=-1)  # (K, T, 2)
+        discs = cen_s[:, :, None, :] + offsets[None, None, :, None] * heading[:, :, None, :]
+        boxes = ko.agent_boxes[1:]  # (T, M, 5) at states 1..T
+        valid = ko.valid[1:]
+        m_n = boxes.shape[1]
+        dist, nrm, foot = box_closest_point(
+            discs[:, :, :, None, :], boxes[None, :, None, :, :]
+        )  # (K, T, 3, M)
+        need = radius + ko.margin
+        dist = np.where(valid[None, :, None, :], dist, _INF)
+        flat = dist.reshape(k_n, t_n, 3 * m_n)
+        n_take = min(n_slots, 3 * m_n)
+        pick = np.argsort(flat, axis=-1)[..., :n_take]  # (K, T, n_take)
+        d_pick = np.take_along_axis(flat, pick, axis=-1)
+        disc_idx = pick // m_n
+        nrm_pick = np.take_along_axis(nrm.reshape(k_n, t_n, 3 * m_n, 2), pick[..., None], axis=2)
+        foot_pick = np.take_along_axis(foot.reshape(k_n, t_n, 3 * m_n, 2), pick[..., None], axis=2)
+        lever = self.params.b + offsets[disc_idx]  # rear axle to disc centre [m]
+        dpos = lever[..., None] * np.stack((-np.sin(psi_s), np.cos(psi_s)), -1)[:, :, None, :]
+        g = np.sum(nrm_pick * dpos, axis=-1)
+        coef = np.concatenate((nrm_pick, g[..., None]), axis=-1)  # (K, T, n_take, 3)
+        disc_pick = np.take_along_axis(discs, disc_idx[..., None], axis=2)
+        # n . (disc(s) - foot) >= need  with  disc(s) ~ disc_bar + d/d(x,y,psi) * delta
+        lin_const = (
+            np.sum(nrm_pick * (disc_pick - foot_pick), axis=-1)
+            - np.sum(nrm_pick * rear_s[:, :, None, :], axis=-1)
+            - g * psi_s[..., None]
+        )
+        lo = need - lin_const
+        act = d_pick < need + self.config.keepout_activation
+        coef = np.where(act[..., None], coef, 0.0)
+        lo = np.where(act, lo, -_INF)
+        if n_take < n_slots:
+            pad = n_slots - n_take
+            coef = np.concatenate((coef, np.zeros((k_n, t_n, pad, 3))), axis=2)
+            lo = np.concatenate((lo, np.full((k_n, t_n, pad), -_INF)), axis=2)
+        return coef, lo
+
+    # ------------------------------------------------------------------ solvers
+
+    def _solve_one(
+        self,
+        struct: _Structure,
+        k: int,
+        q: FloatArray,
+        lo: FloatArray,
+        hi: FloatArray,
+        ax: FloatArray,
+        z_init: FloatArray,
+        y_init: FloatArray | None,
+    ) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
+        if self.config.backend == "osqp":
+            return self._solve_osqp(struct, k, q, lo, hi, ax, z_init, y_init)
+        return self._solve_qpsolvers(struct, q, lo, hi, ax, z_init)
+
+    def _solve_osqp(
+        self,
+        struct: _Structure,
+        k: int,
+        q: FloatArray,
+        lo: FloatArray,
+        hi: FloatArray,
+        ax: FloatArray,
+        z_init: FloatArray,
+        y_init: FloatArray | None,
+    ) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
+        solver = struct.solvers[k]
+        if solver is None:
+            a = sp.csc_matrix(
+                (ax, struct.a_indices, struct.a_indptr), shape=(struct.m, struct.layout.n)
+            )
+            solver = new_solver()
+            solver.setup(P=struct.p_triu, q=q, A=a, l=lo, u=hi, **self._settings)
+            struct.solvers[k] = solver
+        else:
+            solver.update(q=q, l=lo, u=hi, Ax=ax)
+        y0 = y_init if y_init is not None else np.zeros(struct.m)
+        solver.warm_start(x=z_init, y=y0)
+        res = solver.solve()
+        st = osqp_status(res.info)
+        return st, res.x, res.y, int(res.info.iter)
+
+    def _solve_qpsolvers(
+        self,
+        struct: _Structure,
+        q: FloatArray,
+        lo: FloatArray,
+        hi: FloatArray,
+        ax: FloatArray,
+        z_init: FloatArray,
+    ) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
+        return solve_qpsolvers(
+            self.config.backend.split(":", 1)[1],
+            struct.p_full,
+            q,
+            sp.csc_matrix(
+                (ax, struct.a_indices, struct.a_indptr), shape=(struct.m, struct.layout.n)
+            ),
+            lo,
+            hi,
+            z_init,
+        )
+
+
+def solve_qpsolvers(
+    name: str,
+    p: sp.csc_matrix,
+    q: FloatArray,
+    a: sp.csc_matrix,
+    lo: FloatArray,
+    hi: FloatArray,
+    z_init: FloatArray | None = None,
+) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
+    """Solve ``min 1/2 z'Pz + q'z, lo <= A z <= hi`` through qpsolvers with solver ``name``.
+
+    Rows with ``lo == hi`` become equalities, the finite sides of the others inequalities.
+    Every sparse matrix is handed over in canonical form (sorted indices): PIQP through
+    qpsolvers returns wrong answers marked solved on unsorted indices.
+
+    Returns:
+        status (SOLVED when qpsolvers reports a found solution, else INFEASIBLE; NON_FINITE on
+        NaN), the primal solution or None, None (no duals), 0 (iterations not reported).
+    """
+    import qpsolvers
+
+    a_csr = sp.csr_matrix(a)
+    eq = lo == hi
+    up = ~eq & np.isfinite(hi)
+    dn = ~eq & np.isfinite(lo)
+    g = sp.vstack((a_csr[up], -a_csr[dn]), format="csc")
+    h = np.concatenate((hi[up], -lo[dn]))
+    a_eq = sp.csc_matrix(a_csr[eq])
+    p_c = sp.csc_matrix(p)
+    for mat in (g, a_eq, p_c):
+        mat.sum_duplicates()
+        mat.sort_indices()
+    problem = qpsolvers.Problem(p_c, q, g, h, a_eq, lo[eq])
+    kwargs: dict[str, Any] = {"eps_abs": 1e-8} if name in ("proxqp", "piqp") else {}
+    if name == "daqp":  # dense-only solver
+        problem = qpsolvers.Problem(p_c.toarray(), q, g.toarray(), h, a_eq.toarray(), lo[eq])
+    try:
+        sol = qpsolvers.solve_problem(problem, solver=name, initvals=z_init, **kwargs)
+    except Exception:  # noqa: BLE001 - a back end failure is a status, never an exception
+        return SolveStatus.NON_FINITE, None, None, 0
+    if sol.x is None or not sol.found:
+        return SolveStatus.INFEASIBLE, None, None, 0
+    if not np.all(np.isfinite(sol.x)):
+        return SolveStatus.NON_FINITE, None, None, 0
+    return SolveStatus.SOLVED, np.asarray(sol.x, dtype=np.float64), None, 0
+
+
+__all__ = [
+    "QPSmoother",
+    "SmoothResult",
+    "SmootherConfig",
+    "shift_controls",
+    "solve_qpsolvers",
+]
