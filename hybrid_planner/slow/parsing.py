@@ -243,10 +243,9 @@ def meta_actions_from_text(text: str) -> tuple[MetaAction, ...] | None:
         if up in MetaAction.__members__:
             actions.append(MetaAction[up])
             continue
+        # "stop line" and "stop sign" are nouns, not actions
+        c = re.sub(r"\bstop[ _](lines?|signs?)\b", "", c)
         hits = [a for a, pat in _PHRASES if pat.search(c)]
-        # "change lanes to the left" also matches nothing else; "stop" inside "stop line" is
-        # a noun, not an action
-        hits = [a for a in hits if not (a == MetaAction.STOP and re.search(r"stop[ _]line", c))]
         if len(hits) > 1:
             return None
         if len(hits) == 1:
