@@ -653,11 +653,14 @@ class TrackingController:
     """Tracks a planned :class:`Trajectory` on highway-env's CG kinematic bicycle.
 
     Longitudinal: the planned acceleration (feed-forward) plus a P term on the speed error
-    predicted ``preview_s`` ahead. Lateral: pure pursuit of the planned path from the centre of
-    gravity, whose velocity points along ``yaw + beta``, ``beta = atan(tan(delta) / 2)``, and
-    whose path curvature is ``sin(beta) / (L / 2)``. Steering is limited to ``steer_limit`` and
-    to a lateral acceleration of ``max_lat_accel`` at the current speed; acceleration to
-    ``+-accel_limit`` and so that the speed never drops below 0 within one ``hold_dt``.
+    predicted ``preview_s`` ahead. Lateral: pure pursuit of the planned path from the rear axle
+    (``L / 2`` behind the centre in highway-env's model, ``beta = atan(tan(delta) / 2)``,
+    yaw rate ``v sin(beta) / (L / 2)``), whose velocity points along the heading and whose path
+    curvature is ``tan(delta) / L``; the look-ahead is ``max(lookahead_min, lookahead_time * v)``
+    and is shifted inside curves by the centre's off-tracking. Steering is limited to
+    ``steer_limit`` and to a lateral acceleration of ``max_lat_accel`` at the current speed;
+    acceleration to ``+-accel_limit`` and so that the speed never drops below 0 within one
+    ``hold_dt``.
 
     Attributes:
         hold_dt: [s] how long a command is held (the env's policy period).
@@ -678,8 +681,8 @@ class TrackingController:
     max_lat_accel: float = 9.0
     kp_speed: float = 1.5
     preview_s: float = 0.2
-    lookahead_min: float = 6.0
-    lookahead_time: float = 0.5
+    lookahead_min: float = 4.0
+    lookahead_time: float = 0.4
     _steer: float = 0.0
 
     def reset(self) -> None:
@@ -739,8 +742,13 @@ class TrackingController:
         if float(seg_len.sum()) < 0.5:
             # Standing plan: no path to pursue; align the wheels with the planned heading.
             return 0.0
+        yaw0 = float(state[StateIdx.YAW])
+        rear = np.asarray(state[:2], dtype=np.float64) - 0.5 * self.wheelbase * np.array(
+            [math.cos(yaw0), math.sin(yaw0)]
+        )
+        # Project the centre onto the planned (centre) path; the look-ahead point is taken from
+        # there, and pursued from the rear axle, whose velocity is along the heading.
         pos = np.asarray(state[:2], dtype=np.float64)
-        # projection of the ego onto the path
         rel = pos - path[:-1]
         with np.errstate(invalid="ignore", divide="ignore"):
             u = np.clip(np.sum(rel * seg, axis=1) / np.maximum(seg_len**2, 1e-12), 0.0, 1.0)
@@ -757,19 +765,26 @@ class TrackingController:
             j = min(j, seg.shape[0] - 1)
             frac = (s_target - cum[j]) / max(seg_len[j], 1e-12)
             target = path[j] + frac * seg[j]
+            # Off-tracking: on a curve of curvature kappa the centre runs outside the rear axle's
+            # circle by ~kappa lr^2 / 2; aim the rear axle that much inside the path.
+            lo, hi = max(j - 2, 0), min(j + 3, seg.shape[0])
+            length = float(seg_len[lo:hi].sum())
+            if length > 0.5:
+                dyaw = float(wrap_angle(float(states[hi, StateIdx.YAW] - states[lo, StateIdx.YAW])))
+                kappa = dyaw / length
+                tangent = seg[j] / max(seg_len[j], 1e-12)
+                normal = np.array([-tangent[1], tangent[0]])
+                target = target + 0.5 * kappa * (0.5 * self.wheelbase) ** 2 * normal
         else:  # extend the path straight along its final heading
             yaw_end = float(states[-1, StateIdx.YAW])
             target = path[-1] + (s_target - cum[-1]) * np.array(
                 [math.cos(yaw_end), math.sin(yaw_end)]
             )
 
-        beta = math.atan(0.5 * math.tan(self._steer))
-        course = float(state[StateIdx.YAW]) + beta
-        d = target - pos
+        d = target - rear
         dist = float(np.hypot(d[0], d[1]))
         if dist < 1e-6:
             return self._steer
-        alpha = float(wrap_angle(math.atan2(d[1], d[0]) - course))
-        kappa = 2.0 * math.sin(alpha) / dist
-        sin_beta = float(np.clip(kappa * 0.5 * self.wheelbase, -0.999, 0.999))
-        return math.atan(2.0 * math.tan(math.asin(sin_beta)))
+        alpha = float(wrap_angle(math.atan2(d[1], d[0]) - yaw0))
+        # The rear axle moves along the heading with curvature tan(delta) / L.
+        return math.atan(2.0 * self.wheelbase * math.sin(alpha) / dist)
