@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import shapely
 from commonroad.common.solution import (
     CommonRoadSolutionReader,
     CommonRoadSolutionWriter,
@@ -327,6 +328,13 @@ class ScenarioCollisionChecker:
         boundary = construction.construct(scenario, ["section_triangles", "triangulation"])
         self._boundary = _dc("commonroad_dc.pycrcc").CollisionChecker()
         self._boundary.add_collision_object(boundary["triangulation"])
+        # the triangulated boundary only covers a band around the road, so a box entirely
+        # beyond that band would not touch it: there, "no lanelet under the centre" decides
+        road = shapely.union_all(
+            [ll.polygon.shapely_object for ll in scenario.lanelet_network.lanelets]
+        )
+        shapely.prepare(road)
+        self._road = road
         self._slices: dict[int, Any] = {}
         self._ids = [o.obstacle_id for o in scenario.obstacles]
         self._scenario = scenario
@@ -351,8 +359,14 @@ class ScenarioCollisionChecker:
         return bool(self._slice(time_step).collide(self._box(x, y, yaw)))
 
     def offroad(self, x: float, y: float, yaw: float) -> bool:
-        """Ego box overlaps the road boundary (the checker's triangulated outside of the road)."""
-        return bool(self._boundary.collide(self._box(x, y, yaw)))
+        """Ego box overlaps the road boundary, or its centre is on no lanelet at all.
+
+        The first is commonroad_dc's ``boundary_collision`` verdict (triangulated band outside
+        the road); the second catches a box beyond that band, which the band cannot see.
+        """
+        if self._boundary.collide(self._box(x, y, yaw)):
+            return True
+        return not bool(shapely.contains_xy(self._road, float(x), float(y)))
 
     def colliding_ids(self, time_step: int, x: float, y: float, yaw: float) -> tuple[int, ...]:
         """Ids of the obstacles the ego box overlaps at this step (slow; for reporting)."""
