@@ -61,8 +61,9 @@ class ScoringConfig:
     w_comfort: float = 0.5  # [s^4/m^2] cost per squared jerk and lateral acceleration
     w_speed_limit: float = 5.0  # [s/m] cost per m/s above the speed limit
     w_stop_line: float = 500.0  # [-] cost of crossing an active stop line
-    w_route: float = 30.0  # [-] cost of a candidate whose lanes leave the route
+    w_route: float = 200.0  # [-] cost of a candidate whose lanes leave the route
     w_lane_offset: float = 2.0  # [1/m] cost per metre of mean offset from the lane centre
+    w_goal: float = 2.0  # [1/m] cost per metre the candidate stays away from the goal region
     safety_margin: float = 0.3  # [m] boxes are inflated by this for the collision test
     ttc_margin: float = 1.0  # [s] below this time to collision costs grow
 
@@ -114,9 +115,7 @@ def _from_dict(cls: type[T], data: Any, prefix: str) -> T:
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(
-            f"{prefix}{unknown[0]}: unknown key (known: {', '.join(sorted(fields))})"
-        )
+        raise ConfigError(f"{prefix}{unknown[0]}: unknown key (known: {', '.join(sorted(fields))})")
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
         kwargs[name] = _coerce(hints[name], value, f"{prefix}{name}")

@@ -21,6 +21,7 @@ class LanePath:
         left: ``(P,)`` [m] lateral offset of the road's left edge (>= 0) at each point.
         right: ``(P,)`` [m] lateral offset of the road's right edge (<= 0) at each point.
         speed_limit: ``(P,)`` [m/s] limit at each point (inf where none).
+        lane_start: ``(len(lane_ids),)`` [m] arc length at which each lane begins.
     """
 
     lane_ids: tuple[int, ...]
@@ -28,6 +29,15 @@ class LanePath:
     left: FloatArray
     right: FloatArray
     speed_limit: FloatArray
+    lane_start: FloatArray
+
+    def lanes_until(self, s: float) -> tuple[int, ...]:
+        """The lanes the path runs through up to arc length ``s`` [m]."""
+        n = int(np.searchsorted(self.lane_start, s, side="right"))
+        return self.lane_ids[: max(n, 1)]
+
+
+MAP_END_EXTENSION = 150.0  # [m] straight continuation of a path whose last lane has no successor
 
 
 class LaneGraph:
@@ -53,12 +63,17 @@ class LaneGraph:
         return self._lines[lane_id]
 
     def nearest_lane(
-        self, xy: FloatArray, yaw: float | None = None, max_dist: float = 10.0
+        self,
+        xy: FloatArray,
+        yaw: float | None = None,
+        max_dist: float = 10.0,
+        prefer: frozenset[int] | set[int] = frozenset(),
     ) -> int | None:
         """Id of the lane whose centreline is nearest to ``xy`` and points along ``yaw``.
 
-        Lanes whose heading differs from ``yaw`` by more than 60 degrees are skipped. Returns
-        None when no lane is within ``max_dist`` [m].
+        Lanes whose heading differs from ``yaw`` by more than 60 degrees are skipped; lanes in
+        ``prefer`` (the route) win ties within 1 m. Returns None when no lane is within
+        ``max_dist`` [m].
         """
         if self._tree is None:
             return None
@@ -84,6 +99,8 @@ class LaneGraph:
                 cost += 2.0 * dyaw
             # being beyond a lane's ends counts as distance too
             cost += max(0.0, -float(s[0])) + max(0.0, float(s[0]) - line.length)
+            if lid not in prefer:
+                cost += 1.0
             if best is None or cost < best[0]:
                 best = (cost, lid)
         return None if best is None else best[1]
@@ -112,26 +129,53 @@ class LaneGraph:
         cached = self._path_cache.get(lane_ids)
         if cached is not None:
             return cached
-        pts, limits = [], []
+        pts, limits, starts = [], [], []
+        total = 0.0
         for n, lid in enumerate(lane_ids):
             c = self.lanes[lid].centerline
             c = c if n == 0 else c[1:]
             pts.append(c)
             limits.append(np.full(c.shape[0], self.lanes[lid].speed_limit))
-        raw = Polyline.from_points(np.concatenate(pts))
+            starts.append(total)
+            total += self._lines[lid].length
+        raw_pts = np.concatenate(pts)
+        # where the map ends (a scenario's edge, not a wall) the path continues straight so that
+        # candidates and their scoring do not treat the map's end as an obstacle
+        extend = not any(s in self.lanes for s in self.lanes[lane_ids[-1]].successors)
+        if extend:
+            raw_pts = _extend(raw_pts)
+            limits.append(limits[-1][-1:])
+        raw = Polyline.from_points(raw_pts)
         line = raw.resample(self.ds)
         # speed limit: nearest raw vertex
         lim_raw = np.concatenate(limits)
-        raw_s = np.concatenate(
-            ([0.0], np.cumsum(np.linalg.norm(np.diff(np.concatenate(pts), axis=0), axis=1)))
-        )
+        raw_s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(raw_pts, axis=0), axis=1))))
         j = np.clip(np.searchsorted(raw_s, line.s), 0, len(lim_raw) - 1)
-        left, right = self._edges(lane_ids, line)
-        lp = LanePath(lane_ids, line, left, right, lim_raw[j])
+        left, right = self._edges(lane_ids, line, extend)
+        lp = LanePath(lane_ids, line, left, right, lim_raw[j], np.array(starts))
         self._path_cache[lane_ids] = lp
         return lp
 
-    def _edges(self, lane_ids: tuple[int, ...], line: Polyline) -> tuple[FloatArray, FloatArray]:
+    def route_corridor(self, route: tuple[int, ...]) -> frozenset[int]:
+        """Route lanes and every same-direction lane beside them (reachable by lane changes)."""
+        out: set[int] = set()
+        for lid in route:
+            if lid not in self.lanes:
+                continue
+            out.add(lid)
+            for attr in ("left_neighbor", "right_neighbor"):
+                cur = self.lanes[lid]
+                for _ in range(8):
+                    nb = getattr(cur, attr)
+                    if nb is None or nb not in self.lanes or nb in out and nb != lid:
+                        break
+                    out.add(nb)
+                    cur = self.lanes[nb]
+        return frozenset(out)
+
+    def _edges(
+        self, lane_ids: tuple[int, ...], line: Polyline, extend: bool
+    ) -> tuple[FloatArray, FloatArray]:
         """Lateral offsets of the outermost same-direction boundaries along ``line``."""
         left_pts, right_pts = [], []
         for lid in lane_ids:
@@ -142,14 +186,22 @@ class LaneGraph:
                 lft = self.lanes[lft.left_neighbor]
                 guard += 1
             guard = 0
-            while (
-                rgt.right_neighbor is not None and rgt.right_neighbor in self.lanes and guard < 8
-            ):
+            while rgt.right_neighbor is not None and rgt.right_neighbor in self.lanes and guard < 8:
                 rgt = self.lanes[rgt.right_neighbor]
                 guard += 1
             left_pts.append(lft.left)
             right_pts.append(rgt.right)
+        left_b, right_b = np.concatenate(left_pts), np.concatenate(right_pts)
+        if extend:
+            left_b, right_b = _extend(left_b), _extend(right_b)
         # exact distance to the boundary polylines; a small floor keeps the corridor non-empty
-        _, dl = Polyline.from_points(np.concatenate(left_pts)).project(line.xy)
-        _, dr = Polyline.from_points(np.concatenate(right_pts)).project(line.xy)
+        _, dl = Polyline.from_points(left_b).project(line.xy)
+        _, dr = Polyline.from_points(right_b).project(line.xy)
         return np.maximum(np.abs(dl), 0.5), -np.maximum(np.abs(dr), 0.5)
+
+
+def _extend(points: FloatArray) -> FloatArray:
+    """Append one point ``MAP_END_EXTENSION`` [m] straight on along the last segment."""
+    d = points[-1] - points[-2]
+    d = d / max(float(np.linalg.norm(d)), 1e-9)
+    return np.concatenate((points, points[-1:] + MAP_END_EXTENSION * d[None]))

@@ -3,18 +3,20 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 import numpy as np
 
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.fast.pdm import PDMProposer, Proposal
-from hybrid_planner.fast.scoring import ScoreTerm, Scores, score_candidates
+from hybrid_planner.fast.scoring import Scores, ScoreTerm, score_candidates
 from hybrid_planner.lane_graph import LaneGraph
 from hybrid_planner.prediction import Prediction, Predictor
 from hybrid_planner.types import (
-    CandidateStatus,
     Candidates,
+    CandidateStatus,
     Feedback,
     Pathway,
     PlanResult,
@@ -22,6 +24,8 @@ from hybrid_planner.types import (
     Trajectory,
     ValidationError,
 )
+
+R = TypeVar("R")
 
 
 @dataclass
@@ -90,20 +94,34 @@ class HybridPlanner:
         lanes = self._lanes(scene)
         feedback = self._active_feedback(scene)
         # 1. predict
-        pred = _timed(timings, "predict", self.predictor.predict, scene, self.horizon,
-                      self.config.fast.dt, lanes)
+        pred = _timed(
+            timings,
+            "predict",
+            self.predictor.predict,
+            scene,
+            self.horizon,
+            self.config.fast.dt,
+            lanes,
+        )
         # 2. propose
         proposal = _timed(timings, "propose", self.proposer.propose, scene, pred, lanes, feedback)
         # 3. score
-        scores = _timed(timings, "score", self._score, scene, proposal, proposal.candidates, pred)
+        scores = _timed(
+            timings, "score", self._score, scene, proposal, proposal.candidates, pred, lanes
+        )
         # 4. choose
         return self._result(scene, proposal.candidates, scores, feedback, timings)
 
     def _score(
-        self, scene: Scene, proposal: Proposal, candidates: Candidates, pred: Prediction
+        self,
+        scene: Scene,
+        proposal: Proposal,
+        candidates: Candidates,
+        pred: Prediction,
+        lanes: LaneGraph,
     ) -> Scores:
         return score_candidates(
-            scene, proposal, candidates, pred, self.config.scoring, self.config.vehicle
+            scene, proposal, candidates, pred, self.config.scoring, self.config.vehicle, lanes
         )
 
     def _result(
@@ -147,7 +165,8 @@ class HybridPlanner:
         return fb
 
 
-def _timed(timings: dict[str, float], name: str, fn, *args):  # type: ignore[no-untyped-def]
+def _timed(timings: dict[str, float], name: str, fn: Callable[..., R], *args: Any) -> R:
+    """Call ``fn(*args)`` and record its wall time [s] under ``name``."""
     t0 = time.perf_counter()
     out = fn(*args)
     timings[name] = time.perf_counter() - t0

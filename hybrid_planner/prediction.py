@@ -17,9 +17,11 @@ Three methods, chosen by ``PredictionConfig.method``:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
+from numpy.typing import NDArray
 
 from hybrid_planner.config import PredictionConfig
 from hybrid_planner.geometry import FloatArray
@@ -58,7 +60,6 @@ class Prediction:
     valid: BoolArray
     cov: FloatArray
     method: str
-
 
 
 class _Track:
@@ -296,7 +297,7 @@ class Predictor:
         )
 
 
-def _constant_cov(horizon: int, m: int, t: FloatArray, cfg: PredictionConfig) -> FloatArray:
+def _constant_cov(horizon: int, m: int, t: NDArray[Any], cfg: PredictionConfig) -> FloatArray:
     """Isotropic covariance growing like the CV model's white-acceleration term."""
     var = cfg.measurement_noise_pos**2 + cfg.process_noise_accel**2 * t**3 / 3.0
     cov = np.zeros((horizon + 1, m, 2, 2))

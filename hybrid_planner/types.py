@@ -9,7 +9,7 @@ counter-clockwise from +x in rad, speeds in m/s, times in s; all arrays are in t
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum, IntEnum
+from enum import IntEnum, StrEnum
 from typing import Any
 
 import numpy as np
@@ -68,7 +68,7 @@ class AgentKind(IntEnum):
         return self in (AgentKind.PEDESTRIAN, AgentKind.BICYCLE, AgentKind.MOTORCYCLE)
 
 
-class TrafficLightState(str, Enum):
+class TrafficLightState(StrEnum):
     """State of the light that governs a stop line at the scene's time."""
 
     RED = "red"
@@ -80,10 +80,14 @@ class TrafficLightState(str, Enum):
     @property
     def must_stop(self) -> bool:
         """Red, red-yellow and yellow mean: stop at the line if you can."""
-        return self in (TrafficLightState.RED, TrafficLightState.RED_YELLOW, TrafficLightState.YELLOW)
+        return self in (
+            TrafficLightState.RED,
+            TrafficLightState.RED_YELLOW,
+            TrafficLightState.YELLOW,
+        )
 
 
-class MetaAction(str, Enum):
+class MetaAction(StrEnum):
     """Closed vocabulary of the slow pathway's high-level plan."""
 
     KEEP_LANE = "KEEP_LANE"
@@ -99,7 +103,7 @@ class MetaAction(str, Enum):
     WAIT = "WAIT"
 
 
-class Pathway(str, Enum):
+class Pathway(StrEnum):
     """Which pathway produced the plan of a cycle."""
 
     FAST = "fast"
@@ -121,7 +125,7 @@ def _array(
 ) -> NDArray[Any]:
     """Copy ``value`` to a read-only array of ``dtype`` and check its shape (None = any size)."""
     try:
-        arr = np.array(value, dtype=dtype, copy=True)
+        arr: NDArray[Any] = np.array(value, dtype=dtype, copy=True)
     except (TypeError, ValueError) as exc:
         raise ValidationError(f"{name}: cannot convert to {np.dtype(dtype).name} array ({exc})")
     if arr.ndim != len(shape) or any(
@@ -242,9 +246,7 @@ class Agents:
         _set(
             self,
             "history_valid",
-            _array(
-                "agents.history_valid", self.history_valid, (n, hist.shape[1]), dtype=np.bool_
-            ),
+            _array("agents.history_valid", self.history_valid, (n, hist.shape[1]), dtype=np.bool_),
         )
         if (self.future is None) != (self.future_valid is None):
             raise ValidationError("agents.future: future and future_valid go together")
@@ -254,9 +256,7 @@ class Agents:
             _set(
                 self,
                 "future_valid",
-                _array(
-                    "agents.future_valid", self.future_valid, (n, fut.shape[1]), dtype=np.bool_
-                ),
+                _array("agents.future_valid", self.future_valid, (n, fut.shape[1]), dtype=np.bool_),
             )
 
     @property
@@ -479,9 +479,7 @@ class Candidates:
     def __post_init__(self) -> None:
         s = _array("candidates.states", self.states, (None, None, 4))
         if s.shape[0] < 1 or s.shape[1] < 2:
-            raise ValidationError(
-                f"candidates.states: need K >= 1 and T >= 1, got shape {s.shape}"
-            )
+            raise ValidationError(f"candidates.states: need K >= 1 and T >= 1, got shape {s.shape}")
         _set(self, "states", s)
         _set(
             self,
@@ -491,7 +489,9 @@ class Candidates:
         _set(self, "dt", _positive("candidates.dt", self.dt))
         src = tuple(str(x) for x in self.source)
         if len(src) != s.shape[0]:
-            raise ValidationError(f"candidates.source: expected {s.shape[0]} labels, got {len(src)}")
+            raise ValidationError(
+                f"candidates.source: expected {s.shape[0]} labels, got {len(src)}"
+            )
         _set(self, "source", src)
 
     @property

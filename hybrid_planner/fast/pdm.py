@@ -73,8 +73,16 @@ class PDMProposer:
         self.horizon = int(round(config.horizon_s / config.dt))
 
     def desired_speed(self, scene: Scene, feedback: Feedback | None) -> float:
-        """Cruise speed [m/s]: the limit (or the configured speed), or the slow pathway's."""
+        """Cruise speed [m/s]: the limit (or the configured speed), or the slow pathway's.
+
+        Where the goal region has a velocity interval the cruise speed is kept inside it (with
+        10 % of its width as margin), since arriving outside it does not reach the goal.
+        """
         v = min(self.config.desired_speed, scene.speed_limit)
+        if scene.goal is not None and scene.goal.velocity is not None:
+            lo, hi = scene.goal.velocity
+            margin = 0.1 * (hi - lo)
+            v = float(np.clip(v, max(lo + margin, 0.0), max(hi - margin, 0.0)))
         if feedback is not None and feedback.v_target is not None:
             v = min(feedback.v_target, scene.speed_limit)
         return float(max(v, 0.0))
@@ -86,7 +94,7 @@ class PDMProposer:
         ego = scene.ego.state
         v = float(ego[StateIdx.V])
         length = max(v, self.config.desired_speed) * self.config.horizon_s + 40.0
-        lane = lanes.nearest_lane(ego[:2], float(ego[StateIdx.YAW]))
+        lane = lanes.nearest_lane(ego[:2], float(ego[StateIdx.YAW]), prefer=set(scene.route))
         if lane is None:
             return [_straight_path(ego, length)], 0
         starts = [lane]
@@ -264,7 +272,9 @@ class PDMProposer:
             delta_des = np.clip(delta_des, -lat_cap, lat_cap)
             delta_des = np.clip(delta_des, p.steer_min, p.steer_max)
             rate = np.clip(
-                (delta_des - ks[:, KSIdx.STEER]) / dt, 0.98 * p.steer_rate_min, 0.98 * p.steer_rate_max
+                (delta_des - ks[:, KSIdx.STEER]) / dt,
+                0.98 * p.steer_rate_min,
+                0.98 * p.steer_rate_max,
             )
             # longitudinal: IDM towards the target speed behind the nearest obstacle
             o_s = obs_s[path_index, i]  # (K, M)
@@ -325,4 +335,4 @@ def _straight_path(ego: FloatArray, length: float) -> LanePath:
     xy = ego[:2] + s[:, None] * np.array([np.cos(yaw), np.sin(yaw)])
     line = Polyline.from_points(xy)
     n = line.xy.shape[0]
-    return LanePath((), line, np.full(n, 1.75), np.full(n, -1.75), np.full(n, np.inf))
+    return LanePath((), line, np.full(n, 1.75), np.full(n, -1.75), np.full(n, np.inf), np.zeros(0))

@@ -10,15 +10,17 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
+import shapely
 
 from hybrid_planner.config import ScoringConfig
 from hybrid_planner.fast.pdm import Proposal
 from hybrid_planner.geometry import FloatArray
+from hybrid_planner.lane_graph import LaneGraph
 from hybrid_planner.prediction import Prediction
 from hybrid_planner.types import (
     BoolArray,
-    CandidateStatus,
     Candidates,
+    CandidateStatus,
     CtrlIdx,
     IntArray,
     Scene,
@@ -39,6 +41,7 @@ class ScoreTerm(IntEnum):
     COMFORT = 5  # [m^2/s^6 + m^2/s^4] mean squared jerk + lateral acceleration
     ROUTE = 6  # [-] the candidate's lanes leave the route
     LANE_OFFSET = 7  # [m] mean distance from the reference path's centreline
+    GOAL = 8  # [m] closest approach of the candidate to the goal region (0 = enters it)
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,6 +93,13 @@ def at_fault_collisions(
     return np.any(hit & (ahead > 0.0), axis=2)
 
 
+def goal_distance(states: FloatArray, polygons: tuple[FloatArray, ...]) -> FloatArray:
+    """``(K,)`` [m] closest approach of each candidate's centre to any goal polygon."""
+    pts = shapely.points(states[..., 0].ravel(), states[..., 1].ravel())
+    d = np.min([shapely.distance(shapely.Polygon(p), pts) for p in polygons], axis=0)
+    return np.asarray(d, dtype=np.float64).reshape(states.shape[:2]).min(axis=1)
+
+
 def score_candidates(
     scene: Scene,
     proposal: Proposal,
@@ -97,6 +107,7 @@ def score_candidates(
     pred: Prediction,
     cfg: ScoringConfig,
     vehicle: VehicleParams,
+    lanes: LaneGraph,
 ) -> Scores:
     """Score ``candidates`` (the proposal's, possibly smoothed) against the prediction."""
     st = candidates.states
@@ -111,7 +122,7 @@ def score_candidates(
     offroad = np.zeros(k)
     progress = np.zeros(k)
     stop_cost = np.zeros(k)
-    route = set(scene.route)
+    corridor = lanes.route_corridor(scene.route) if scene.route else frozenset()
     for j, path in enumerate(proposal.paths):
         sel = np.flatnonzero(proposal.path_index == j)
         if sel.size == 0:
@@ -131,8 +142,14 @@ def score_candidates(
                 front = s + ego.length / 2.0
                 crossed = (front[:, 0] < s_stop[0]) & (front[:, -1] > s_stop[0] + 0.1)
                 stop_cost[sel] += crossed
-        if route and path.lane_ids and not set(path.lane_ids[:2]) & route:
-            terms[sel, ScoreTerm.ROUTE] = 1.0
+        if corridor and path.lane_ids:
+            # off-route: a lane the candidate reaches within its horizon is not on the route
+            # or beside it
+            for row, reach in zip(sel, s[:, -1] + ego.length, strict=True):
+                if not set(path.lanes_until(float(reach))) <= corridor:
+                    terms[row, ScoreTerm.ROUTE] = 1.0
+    if scene.goal is not None and scene.goal.polygons:
+        terms[:, ScoreTerm.GOAL] = goal_distance(st, scene.goal.polygons)
     terms[:, ScoreTerm.OFFROAD] = offroad
     terms[:, ScoreTerm.PROGRESS] = progress
     terms[:, ScoreTerm.STOP_LINE] = stop_cost
@@ -151,6 +168,7 @@ def score_candidates(
         - cfg.w_comfort * terms[:, ScoreTerm.COMFORT]
         - cfg.w_route * terms[:, ScoreTerm.ROUTE]
         - cfg.w_lane_offset * terms[:, ScoreTerm.LANE_OFFSET]
+        - cfg.w_goal * terms[:, ScoreTerm.GOAL]
     )
     status = np.full(k, CandidateStatus.OK, dtype=np.int64)
     status[offroad > 0.3] = CandidateStatus.OFFROAD

@@ -1,0 +1,322 @@
+"""Command line: ``hybrid-planner {demo,commonroad,highway,benchmark} ...`` (``--help`` on each)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import warnings
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from hybrid_planner.config import ConfigError, PlannerConfig
+from hybrid_planner.prediction import METHODS
+from hybrid_planner.types import ValidationError
+
+HIGHWAY_ENVS = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
+
+
+class CliError(Exception):
+    """A user error reported as one line with a non-zero exit."""
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-49"``, ``"3"`` or ``"0,2,5-7"`` -> a list of seeds."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = part.split("-", 1)
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                seeds.extend(range(lo, hi + 1))
+            else:
+                seeds.append(int(part))
+    except ValueError:
+        raise CliError(f"--seeds: cannot parse {text!r} (use e.g. 0-49 or 0,3,5-7)")
+    return seeds
+
+
+def _config(args: argparse.Namespace) -> PlannerConfig:
+    cfg = PlannerConfig.from_yaml(args.config) if args.config else PlannerConfig()
+    if getattr(args, "prediction", None):
+        cfg = replace(cfg, prediction=replace(cfg.prediction, method=args.prediction))
+    return cfg
+
+
+def _write_json(path: str | None, data: Any) -> None:
+    if not path:
+        return
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(obj: Any) -> Any:
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return str(obj)
+
+
+def _table(rows: list[tuple[str, Any]]) -> str:
+    width = max(len(k) for k, _ in rows)
+    lines = []
+    for k, v in rows:
+        if isinstance(v, float):
+            v = f"{v:.3f}"
+        lines.append(f"  {k:<{width}}  {v}")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------
+# commands
+
+
+def cmd_commonroad(args: argparse.Namespace) -> int:
+    from hybrid_planner.runners.commonroad import run_scenario
+
+    if not Path(args.scenario).is_file():
+        raise CliError(f"{args.scenario}: no such file")
+    cfg = _config(args)
+    run = run_scenario(
+        args.scenario,
+        cfg,
+        solution_path=args.out,
+        vehicle_type=args.vehicle_type,
+        cost_function=args.cost_function,
+        log_path=args.log,
+        check=not args.no_check,
+        keep_results=bool(args.plot or args.video),
+    )
+    m = run.metrics
+    _write_json(args.json, m)
+    keys = [
+        "scenario",
+        "prediction",
+        "success",
+        "goal_reached",
+        "termination",
+        "collision",
+        "offroad",
+        "feasible",
+        "steps",
+        "distance_m",
+        "mean_speed",
+        "cycle_ms_p50",
+        "cycle_ms_p95",
+        "cycle_cpu_ms_p50",
+        "cycle_cpu_ms_p95",
+    ]
+    print(_table([(k, m.get(k)) for k in keys]))
+    if args.plot or args.video:
+        from hybrid_planner.viz import commonroad_plot, commonroad_video
+
+        if args.plot:
+            commonroad_plot(run, args.plot)
+            print(f"plot: {args.plot}")
+        if args.video:
+            commonroad_video(run, args.video)
+            print(f"video: {args.video}")
+    return 0
+
+
+def cmd_highway(args: argparse.Namespace) -> int:
+    from hybrid_planner.planner import HybridPlanner
+    from hybrid_planner.runners.highway import run_many
+
+    if args.env not in HIGHWAY_ENVS:
+        raise CliError(f"--env: {args.env!r} is not one of {', '.join(HIGHWAY_ENVS)}")
+    cfg = _config(args)
+    seeds = parse_seeds(args.seeds)
+    summary = run_many(
+        lambda: HybridPlanner(cfg),
+        args.env,
+        seeds,
+        baseline=args.baseline,
+        policy_frequency=args.policy_frequency,
+        max_steps=args.max_steps,
+    )
+    _write_json(args.json, summary)
+    print(json.dumps(_summary_view(summary), indent=2, default=_json_default))
+    return 0
+
+
+def _summary_view(summary: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in summary.items() if k not in ("episodes",)}
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from hybrid_planner.planner import HybridPlanner
+    from hybrid_planner.runners.highway import run_episode, run_idm_baseline
+    from hybrid_planner.viz import highway_plot, save_video
+
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = _config(args)
+    print(f"closed loop: {args.env}, seed {args.seed}, our planner vs highway-env's IDM/MOBIL ego")
+    ours = run_episode(
+        HybridPlanner(cfg),
+        args.env,
+        args.seed,
+        max_steps=args.steps,
+        record_frames=not args.no_video,
+        log_path=out / "cycles.jsonl",
+    )
+    base = run_idm_baseline(args.env, args.seed, max_steps=args.steps)
+    mo, mb = ours.metrics(), base.metrics()
+    keys = [
+        "crashed",
+        "arrived",
+        "completed",
+        "steps",
+        "distance_m",
+        "mean_speed",
+        "cycle_ms_p50",
+        "cycle_ms_p95",
+        "cycle_cpu_ms_p50",
+    ]
+    width = max(len(k) for k in keys)
+    print(f"  {'metric':<{width}}  {'hybrid-planner':>14}  {'IDM/MOBIL':>10}")
+    for k in keys:
+        a, b = mo.get(k), mb.get(k)
+        fa = f"{a:.2f}" if isinstance(a, float) else str(a)
+        fb = f"{b:.2f}" if isinstance(b, float) else str(b)
+        print(f"  {k:<{width}}  {fa:>14}  {fb:>10}")
+    _write_json(str(out / "metrics.json"), {"hybrid_planner": mo, "idm_mobil": mb})
+    highway_plot(ours, out / "demo.png", log_path=out / "cycles.jsonl", baseline=base)
+    print(f"plot: {out / 'demo.png'}")
+    if ours.frames:
+        video = save_video(ours.frames, out / "demo.mp4", fps=10)
+        print(f"video: {video}")
+    print(f"metrics: {out / 'metrics.json'}; per-cycle log: {out / 'cycles.jsonl'}")
+    return 0
+
+
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    from hybrid_planner.runners.benchmark import run_benchmark
+
+    root = Path(args.dir)
+    if not root.is_dir():
+        raise CliError(f"{args.dir}: no such directory")
+    files = sorted(root.rglob("*.cr.xml"))
+    if not files:
+        raise CliError(f"{args.dir}: no *.cr.xml scenario files found")
+    cfg = _config(args)
+    table = run_benchmark(files, cfg, workers=args.workers, out_dir=args.out_dir)
+    _write_json(args.json, table)
+    print(table["summary_text"])
+    return 0
+
+
+# ------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (every option has help)."""
+    p = argparse.ArgumentParser(
+        prog="hybrid-planner",
+        description="Fast/slow hybrid trajectory planner (FASIONAD-style): closed-loop runs "
+        "in highway-env and on CommonRoad scenarios.",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--config", help="planner configuration YAML (unknown keys are errors)")
+
+    d = sub.add_parser("demo", help="highway-env closed loop: metrics table, plot and video")
+    common(d)
+    d.add_argument("--env", default="highway-fast-v0", choices=HIGHWAY_ENVS, help="environment")
+    d.add_argument("--seed", type=int, default=0, help="episode seed")
+    d.add_argument("--steps", type=int, default=None, help="cap on policy steps (10 Hz)")
+    d.add_argument("--out-dir", default="out/demo", help="where plot, video and JSON go")
+    d.add_argument("--no-video", action="store_true", help="do not record a video")
+    d.set_defaults(func=cmd_demo)
+
+    c = sub.add_parser("commonroad", help="closed loop on one CommonRoad scenario")
+    common(c)
+    c.add_argument("scenario", help="CommonRoad scenario XML")
+    c.add_argument("--out", help="solution XML to write")
+    c.add_argument("--json", help="metrics JSON to write")
+    c.add_argument(
+        "--prediction",
+        choices=METHODS,
+        default=None,
+        help="agent prediction; 'recorded' uses the log's future (privileged)",
+    )
+    c.add_argument("--plot", help="PNG plot of the run")
+    c.add_argument("--video", help="MP4 (or .gif) animation of the run")
+    c.add_argument("--log", help="JSON lines, one record per planning cycle")
+    c.add_argument(
+        "--vehicle-type",
+        default="BMW_320i",
+        choices=("BMW_320i", "FORD_ESCORT", "VW_VANAGON"),
+        help="CommonRoad vehicle",
+    )
+    c.add_argument("--cost-function", default="SM1", help="CommonRoad cost function id")
+    c.add_argument("--no-check", action="store_true", help="skip commonroad_dc's solution checks")
+    c.set_defaults(func=cmd_commonroad)
+
+    h = sub.add_parser("highway", help="closed loop in highway-env over many seeds")
+    common(h)
+    h.add_argument("--env", required=True, help=f"one of {', '.join(HIGHWAY_ENVS)}")
+    h.add_argument("--seeds", default="0-49", help="seeds, e.g. 0-49 or 0,3,5-7")
+    h.add_argument("--json", help="metrics JSON to write")
+    h.add_argument(
+        "--baseline",
+        action="store_true",
+        help="also run highway-env's IDM/MOBIL ego on the same seeds",
+    )
+    h.add_argument("--policy-frequency", type=int, default=10, help="[Hz] planning frequency")
+    h.add_argument("--max-steps", type=int, default=None, help="cap on policy steps")
+    h.add_argument(
+        "--prediction", choices=("kalman", "lane_cv"), default=None, help="agent prediction"
+    )
+    h.set_defaults(func=cmd_highway)
+
+    b = sub.add_parser("benchmark", help="closed loop on every *.cr.xml under DIR, in parallel")
+    common(b)
+    b.add_argument("dir", help="folder searched recursively for *.cr.xml")
+    b.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel processes")
+    b.add_argument("--prediction", choices=METHODS, default=None, help="agent prediction")
+    b.add_argument("--json", help="table JSON to write")
+    b.add_argument("--out-dir", default=None, help="write each solution XML here")
+    b.set_defaults(func=cmd_benchmark)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``hybrid-planner`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    try:
+        return int(args.func(args))
+    except (CliError, ConfigError, ValidationError) as exc:
+        print(f"hybrid-planner: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        if _is_scenario_error(exc):  # missing or malformed scenario file: one line
+            print(f"hybrid-planner: error: {exc}", file=sys.stderr)
+            return 2
+        raise
+
+
+def _is_scenario_error(exc: BaseException) -> bool:
+    try:
+        from hybrid_planner.adapters.commonroad import ScenarioFileError
+    except ImportError:  # CommonRoad extras not installed: it cannot be one
+        return False
+    return isinstance(exc, ScenarioFileError)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,62 @@
+"""Metrics shared by the closed-loop runners (keys documented in docs/metrics.md)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from hybrid_planner.geometry import FloatArray
+
+
+def cycle_stats(wall_s: Sequence[float], cpu_s: Sequence[float]) -> dict[str, float]:
+    """p50/p95/max of cycle wall time and p50/p95 of process CPU time, in ms."""
+    if not wall_s:
+        nan = float("nan")
+        return {k: nan for k in _CYCLE_KEYS}
+    w = np.asarray(wall_s) * 1e3
+    c = np.asarray(cpu_s) * 1e3
+    return {
+        "cycle_ms_p50": float(np.percentile(w, 50)),
+        "cycle_ms_p95": float(np.percentile(w, 95)),
+        "cycle_ms_max": float(np.max(w)),
+        "cycle_cpu_ms_p50": float(np.percentile(c, 50)),
+        "cycle_cpu_ms_p95": float(np.percentile(c, 95)),
+    }
+
+
+_CYCLE_KEYS = (
+    "cycle_ms_p50",
+    "cycle_ms_p95",
+    "cycle_ms_max",
+    "cycle_cpu_ms_p50",
+    "cycle_cpu_ms_p95",
+)
+
+
+def comfort_stats(
+    states: FloatArray, accel: FloatArray, dt: float, wheelbase: float, steer: FloatArray
+) -> dict[str, float]:
+    """Jerk and lateral acceleration of an executed trajectory.
+
+    Args:
+        states: ``(N, 4)`` x, y, yaw, v.
+        accel: ``(N-1,)`` [m/s^2] longitudinal acceleration held over each step.
+        dt: [s] step.
+        wheelbase: [m] for the kinematic lateral acceleration ``v^2 tan(delta) / l_wb``.
+        steer: ``(N,)`` [rad] steering angles.
+    """
+    jerk = np.diff(accel) / dt if accel.shape[0] > 1 else np.zeros(1)
+    a_lat = states[:, 3] ** 2 * np.tan(steer) / wheelbase
+    return {
+        "jerk_rms": float(np.sqrt(np.mean(jerk**2))),
+        "jerk_max": float(np.max(np.abs(jerk))),
+        "lat_accel_rms": float(np.sqrt(np.mean(a_lat**2))),
+        "lat_accel_max": float(np.max(np.abs(a_lat))),
+        "accel_max": float(np.max(np.abs(accel))) if accel.size else 0.0,
+    }
+
+
+def travelled(states: FloatArray) -> float:
+    """Path length [m] of ``(N, >=2)`` positions."""
+    return float(np.sum(np.linalg.norm(np.diff(states[:, :2], axis=0), axis=1)))

@@ -1,0 +1,240 @@
+"""Closed loop against a CommonRoad scenario's recorded traffic (non-reactive log replay).
+
+Each scenario step the planner sees the scene observable at that step, plans, and the ego
+executes the plan for one step on the KS model (``runners/executor.py``). Recorded obstacles
+follow their log and vanish when their recording ends. The run ends when the goal is reached,
+the goal's time window has closed, the ego has driven past the goal region and moved away from
+it (it cannot reverse), or the ego collides with a recorded obstacle (the outcome is decided).
+The executed trajectory is written as a CommonRoad solution and checked with commonroad_dc's
+solution checker.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import shapely
+
+from hybrid_planner.adapters.commonroad import (
+    CommonRoadWorld,
+    ScenarioCollisionChecker,
+    check_solution,
+    load_scenario,
+    make_solution,
+    vehicle_params,
+    write_solution,
+)
+from hybrid_planner.adapters.commonroad_goal import goal_reached, goal_time_window
+from hybrid_planner.config import PlannerConfig
+from hybrid_planner.metrics import comfort_stats, cycle_stats, travelled
+from hybrid_planner.planner import HybridPlanner
+from hybrid_planner.runners.executor import plan_inputs
+from hybrid_planner.types import CandidateStatus, EgoState, PlanResult
+from solvers.dynamics import centre_state_to_ks, ks_step, ks_to_centre_state
+
+PASSED_MARGIN = 15.0  # [m] this much farther from the goal than the closest approach = passed
+HISTORY_LEN = 10  # ego history rows in the scene
+
+
+@dataclass
+class ScenarioRun:
+    """Outcome of one closed-loop run.
+
+    Attributes:
+        metrics: JSON-ready metrics (keys in docs/metrics.md).
+        ks_centre: ``(N, 5)`` executed states x, y (centre), yaw, v, steering angle.
+        inputs: ``(N-1, 2)`` accel [m/s^2], steering rate [rad/s] held over each step.
+        results: the planner's result of every cycle (only when ``keep_results``).
+        world: the scenario world (lanes, goal) for plotting.
+    """
+
+    metrics: dict[str, Any]
+    ks_centre: np.ndarray
+    inputs: np.ndarray
+    results: list[PlanResult] = field(default_factory=list)
+    world: CommonRoadWorld | None = None
+
+
+def run_scenario(
+    scenario_path: str | Path,
+    config: PlannerConfig | None = None,
+    *,
+    solution_path: str | Path | None = None,
+    vehicle_type: str = "BMW_320i",
+    cost_function: str = "SM1",
+    log_path: str | Path | None = None,
+    check: bool = True,
+    keep_results: bool = False,
+    max_steps: int | None = None,
+) -> ScenarioRun:
+    """Run the planner in closed loop on one scenario file.
+
+    Args:
+        scenario_path: CommonRoad scenario XML.
+        config: planner configuration (its ``vehicle`` is replaced by ``vehicle_type``'s).
+        solution_path: where to write the solution XML (None: not written, still checked).
+        vehicle_type: CommonRoad vehicle (BMW_320i, FORD_ESCORT, VW_VANAGON).
+        cost_function: CommonRoad cost function id written into the solution.
+        log_path: JSON lines, one record per cycle.
+        check: run commonroad_dc's solution checks (feasibility costs ~10 ms per step).
+        keep_results: keep every PlanResult (memory!).
+        max_steps: stop after this many steps (None: until the goal's time window closes).
+
+    Raises:
+        ScenarioFileError: missing or malformed scenario file.
+    """
+    scenario, pps = load_scenario(scenario_path)
+    params = vehicle_params(vehicle_type)
+    cfg = replace(config or PlannerConfig(), vehicle=params)
+    planner = HybridPlanner(cfg)
+    recorded = cfg.prediction.method == "recorded"
+    future_len = int(math.ceil(cfg.fast.horizon_s / scenario.dt)) + 1
+    world = CommonRoadWorld(
+        scenario,
+        pps,
+        history_len=HISTORY_LEN,
+        include_recorded_future=recorded,
+        future_len=future_len,
+    )
+    problem = world.planning_problem
+    k0 = world.initial_time_step
+    window = goal_time_window(problem)
+    last_step = window[1] if window is not None else world.final_time_step
+    if max_steps is not None:
+        last_step = min(last_step, k0 + max_steps)
+    goal_polys = [shapely.Polygon(p) for p in world.goal.polygons]
+    checker = ScenarioCollisionChecker(scenario, params)
+
+    ego0 = world.initial_ego(params)
+    ks = centre_state_to_ks(ego0.state, 0.0, params)
+    centre = [np.append(ego0.state, 0.0)]
+    inputs: list[np.ndarray] = []
+    wall: list[float] = []
+    cpu: list[float] = []
+    results: list[PlanResult] = []
+    fallback_cycles = 0
+    status_counts: dict[str, int] = {}
+    initial_in_goal = goal_reached(problem, k0, centre[0])
+    reason = "time_window_closed"
+    best_dist = math.inf
+    log = open(log_path, "w") if log_path is not None else None  # noqa: SIM115
+    try:
+        k = k0
+        while k < last_step:
+            hist = np.array([c[:4] for c in centre[-HISTORY_LEN - 1 : -1]]).reshape(-1, 4)
+            ego = EgoState(
+                state=centre[-1][:4],
+                length=params.length,
+                width=params.width,
+                accel=float(inputs[-1][0]) if inputs else ego0.accel,
+                steer=float(ks[4]),
+                history=hist,
+                history_valid=np.ones(hist.shape[0], dtype=bool),
+            )
+            scene = world.scene(k, ego)
+            w0, c0 = time.perf_counter(), time.process_time()
+            result = planner.plan(scene)
+            wall.append(time.perf_counter() - w0)
+            cpu.append(time.process_time() - c0)
+            if result.chosen < 0:
+                fallback_cycles += 1
+            for s in result.status:
+                name = CandidateStatus(int(s)).name.lower()
+                status_counts[name] = status_counts.get(name, 0) + 1
+            if keep_results:
+                results.append(result)
+            u = plan_inputs(ks, result.trajectory, scenario.dt, params)
+            ks = ks_step(ks, u, scenario.dt, params, substeps=8)
+            inputs.append(u)
+            k += 1
+            c = np.concatenate((ks_to_centre_state(ks, params), ks[4:5]))
+            centre.append(c)
+            if log is not None:
+                log.write(json.dumps(_cycle_record(k - 1, result, wall[-1], cpu[-1])) + "\n")
+            if goal_reached(problem, k, c):
+                reason = "goal_reached"
+                break
+            if checker.collides(k, float(c[0]), float(c[1]), float(c[2])):
+                reason = "collision"  # the outcome is decided; replay stops here
+                break
+            if goal_polys:
+                dist = min(p.distance(shapely.Point(c[0], c[1])) for p in goal_polys)
+                best_dist = min(best_dist, dist)
+                if dist > best_dist + PASSED_MARGIN:
+                    reason = "passed_goal"
+                    break
+    finally:
+        if log is not None:
+            log.close()
+
+    ks_centre = np.array(centre)
+    inputs_arr = np.array(inputs).reshape(-1, 2)
+    coll = checker.check(ks_centre, k0)
+    metrics: dict[str, Any] = {
+        "scenario": str(scenario.scenario_id),
+        "file": str(scenario_path),
+        "dt": float(scenario.dt),
+        "prediction": cfg.prediction.method,
+        "privileged_prediction": recorded,
+        "goal_reached": reason == "goal_reached",
+        "termination": reason,
+        "initial_in_goal": bool(initial_in_goal),
+        "collision": bool(coll.collision),
+        "first_collision_step": coll.first_collision_step,
+        "collision_obstacle_ids": list(coll.collision_obstacle_ids),
+        "offroad": bool(coll.offroad),
+        "first_offroad_step": coll.first_offroad_step,
+        "steps": int(ks_centre.shape[0] - 1),
+        "distance_m": travelled(ks_centre),
+        "mean_speed": float(np.mean(ks_centre[:, 3])),
+        "fallback_cycles": fallback_cycles,
+        "candidate_status_counts": status_counts,
+        **cycle_stats(wall, cpu),
+        **comfort_stats(
+            ks_centre[:, :4], inputs_arr[:, 0], scenario.dt, params.wheelbase, ks_centre[:, 4]
+        ),
+    }
+    metrics["success"] = bool(
+        metrics["goal_reached"] and not metrics["collision"] and not metrics["offroad"]
+    )
+    if ks_centre.shape[0] >= 2:
+        pp_id = world.planning_problem_id
+        if solution_path is not None:
+            solution = write_solution(
+                solution_path, scenario, pps, pp_id, ks_centre, k0, vehicle_type, cost_function
+            )
+        else:
+            solution = make_solution(
+                scenario, pps, pp_id, ks_centre, k0, vehicle_type, cost_function
+            )
+        if check:
+            res = check_solution(scenario, pps, solution)
+            metrics["solution_check"] = {k: v for k, v in res.items() if k != "messages"} | {
+                "messages": res.get("messages", {})
+            }
+            metrics["feasible"] = bool(res.get("solution_feasible", False))
+            metrics["starts_at_correct_state"] = bool(res.get("starts_at_correct_state", False))
+    return ScenarioRun(metrics, ks_centre, inputs_arr, results, world)
+
+
+def _cycle_record(step: int, r: PlanResult, wall: float, cpu: float) -> dict[str, Any]:
+    return {
+        "step": step,
+        "chosen": r.chosen,
+        "source": r.candidates.source[r.chosen] if r.chosen >= 0 else "fallback",
+        "pathway": r.pathway.value,
+        "switch_reason": r.switch_reason,
+        "ask_slow": r.ask_slow,
+        "best_score": float(np.max(r.scores)),
+        "uncertainty": float(r.uncertainty[r.chosen]) if r.chosen >= 0 else None,
+        "n_ok": int(np.sum(r.status == CandidateStatus.OK)),
+        "wall_ms": wall * 1e3,
+        "cpu_ms": cpu * 1e3,
+        "timings_ms": {k: v * 1e3 for k, v in r.timings_s.items()},
+    }
