@@ -135,6 +135,7 @@ def make_env(
     render: bool = False,
     config_overrides: dict[str, Any] | None = None,
     max_duration: float | None = None,
+    keep_observation: bool = False,
 ) -> HighwayEnvWrapper:
     """Create a highway-env env with ``ContinuousAction`` (acceleration and steering).
 
@@ -151,6 +152,9 @@ def make_env(
         config_overrides: extra highway-env config keys, applied last.
         max_duration: [s] truncate episodes at this time; default 60 s for merge-v0 (which has
             no limit), else only the env's ``duration``.
+        keep_observation: keep the env's own observation. By default it is replaced by an empty
+            ``AttributesObservation``: the scene is read from ``road`` directly, and the default
+            Kinematics observation (pandas) costs ~80 % of an ``env.step``.
 
     Returns:
         The wrapped env, already reset with ``seed``.
@@ -171,6 +175,8 @@ def make_env(
         "policy_frequency": policy_frequency,
         "simulation_frequency": sim_hz,
     }
+    if not keep_observation:
+        config["observation"] = {"type": "AttributesObservation", "attributes": []}
     if config_overrides:
         config.update(config_overrides)
     unwrapped.configure(config)
