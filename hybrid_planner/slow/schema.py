@@ -194,8 +194,9 @@ def _v_target(value: Any) -> float | None:
 def validate_answer(obj: Any, backend: str = "") -> SlowAnswer:
     """Check a decoded JSON answer against the schema.
 
-    Extra top-level keys are ignored; planning-state flags left out are False. An optional
-    ``"backend"`` key in ``obj`` wins over the ``backend`` argument.
+    Extra top-level keys are ignored; planning-state flags left out are False. The ``backend``
+    argument names the producer; an optional ``"backend"`` key in ``obj`` is used only when the
+    argument is empty (a model cannot claim to be another back end).
 
     Args:
         obj: the decoded JSON object (a dict).
@@ -226,7 +227,7 @@ def validate_answer(obj: Any, backend: str = "") -> SlowAnswer:
         plan=_plan(_require_list(obj, "plan")),
         v_target=_v_target(obj["v_target"]),
         justification=_require_str(obj, "justification"),
-        backend=src if isinstance(src, str) else backend,
+        backend=backend or (src if isinstance(src, str) else ""),
     )
 
 
