@@ -230,7 +230,8 @@ def run_episode(
         seed: reset seed (same seed -> same traffic).
         policy_frequency: [Hz] planning and action frequency.
         max_steps: cap on policy steps (default: the env's time limit).
-        record_frames: keep an rgb frame per step in ``EpisodeResult.frames``.
+        record_frames: keep rgb frames in ``EpisodeResult.frames`` (the initial one, then one
+            per step).
         log_path: write one JSON line per step (time, ego state, action, cycle times, pathway)
             and a final line with the episode metrics.
         stop_on_arrival: end the episode as soon as the ego has arrived.
