@@ -1,0 +1,168 @@
+"""The planning cycle on synthetic scenes: stop lines, red lights, lead vehicles, prediction."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hybrid_planner.config import PlannerConfig, PredictionConfig
+from hybrid_planner.lane_graph import LaneGraph
+from hybrid_planner.planner import HybridPlanner
+from hybrid_planner.prediction import Predictor
+from hybrid_planner.runners.executor import execute
+from hybrid_planner.types import (
+    CandidateStatus,
+    EgoState,
+    PlanResult,
+    Scene,
+    TrafficLightState,
+    ValidationError,
+)
+from solvers.dynamics import centre_state_to_ks, ks_to_centre_state
+from tests.scenes import make_agents, straight_road_scene
+
+DT_WORLD = 0.2  # [s]
+
+
+def closed_loop(
+    scene0: Scene, steps: int, planner: HybridPlanner | None = None, move_agents: bool = False
+) -> tuple[np.ndarray, list[PlanResult]]:
+    """Replan every 0.2 s and execute on the KS model; agents move at constant velocity."""
+    planner = planner or HybridPlanner()
+    p = planner.config.vehicle
+    ks = centre_state_to_ks(scene0.ego.state, 0.0, p)
+    states, results = [scene0.ego.state.copy()], []
+    agents = scene0.agents
+    for i in range(steps):
+        ego = ks_to_centre_state(ks, p)
+        if move_agents and agents.n:
+            rows = agents.boxes.copy()
+            t = i * DT_WORLD
+            rows[:, 0] = scene0.agents.boxes[:, 0] + scene0.agents.velocity * t
+            agents = make_agents(np.column_stack((rows[:, :3], scene0.agents.velocity)))
+        scene = dataclasses.replace(
+            scene0,
+            t=i * DT_WORLD,
+            dt=DT_WORLD,
+            agents=agents,
+            ego=EgoState(ego, scene0.ego.length, scene0.ego.width, steer=float(ks[4])),
+        )
+        results.append(planner.plan(scene))
+        ks = execute(ks, results[-1].trajectory, DT_WORLD, p)
+        states.append(ks_to_centre_state(ks, p))
+    return np.array(states), results
+
+
+@pytest.mark.parametrize("light", [TrafficLightState.RED, None])
+def test_stops_before_red_light_or_stop_line(light: TrafficLightState | None) -> None:
+    stop_x = 50.0
+    scene = straight_road_scene(v=12.0, light=light, stop_x=stop_x)
+    states, _ = closed_loop(scene, 60)
+    front = states[:, 0] + scene.ego.length / 2
+    assert front.max() < stop_x, "the ego's front crossed the active stop line"
+    assert states[-1, 3] < 0.05, "the ego did not come to a stop"
+    assert front[-1] > stop_x - 12.0, "stopped far too early"
+
+
+def test_green_light_is_passed() -> None:
+    scene = straight_road_scene(v=12.0, light=TrafficLightState.GREEN, stop_x=50.0)
+    states, _ = closed_loop(scene, 40)
+    assert states[-1, 0] > 60.0 and states[-1, 3] > 8.0
+
+
+def test_follows_stopped_lead_without_collision() -> None:
+    # a stopped car in the ego's lane, both neighbour lanes blocked too
+    scene = straight_road_scene(v=15.0, agents=[[60, 0, 0, 0], [60, 3.5, 0, 0], [60, 7, 0, 0]])
+    states, results = closed_loop(scene, 60)
+    gap = 60.0 - 4.5 / 2 - (states[:, 0] + scene.ego.length / 2)
+    assert gap.min() > 0.5
+    assert states[-1, 3] < 0.1
+    assert all(r.status[r.chosen] != CandidateStatus.COLLISION for r in results)
+
+
+def test_overtakes_slow_lead_by_changing_lane() -> None:
+    scene = straight_road_scene(v=20.0, agents=[[40, 0, 0, 5]])
+    states, _ = closed_loop(scene, 40, move_agents=True)
+    assert states[-1, 1] > 2.0, "expected a lane change to the left lane"
+    assert states[:, 3].min() > 10.0
+
+
+def test_plan_result_contract() -> None:
+    planner = HybridPlanner()
+    r = planner.plan(straight_road_scene(v=10.0, agents=[[30, 0, 0, 8]]))
+    k, t = r.candidates.k, planner.horizon
+    assert 15 <= k <= 30
+    assert r.candidates.states.shape == (k, t + 1, 4)
+    assert r.trajectory.states.shape == (t + 1, 4) and r.trajectory.controls.shape == (t, 2)
+    np.testing.assert_allclose(r.trajectory.states[0], [0.0, 0.0, 0.0, 10.0])
+    assert r.scores.shape == (k,) and r.score_terms.shape == (k, len(r.term_names))
+    assert {"predict", "propose", "score", "total"} <= set(r.timings_s)
+    with pytest.raises(ValidationError, match="expected a Scene"):
+        planner.plan("not a scene")  # type: ignore[arg-type]
+
+
+def test_candidates_respect_vehicle_limits() -> None:
+    planner = HybridPlanner()
+    p = planner.config.vehicle
+    r = planner.plan(straight_road_scene(v=25.0, agents=[[25, 0, 0, 3]]))
+    steer = r.candidates.controls[..., 1]
+    rate = np.diff(steer, axis=1) / r.candidates.dt
+    assert np.all(np.abs(rate) <= p.steer_rate_max + 1e-9)
+    assert np.all(r.candidates.states[..., 3] >= 0.0)
+    v = r.candidates.states[:, :-1, 3]
+    yaw_rate = v * np.tan(steer) / p.wheelbase
+    acc = r.candidates.controls[..., 0]
+    assert np.all(acc**2 + (v * yaw_rate) ** 2 <= p.a_max**2 + 1e-6)
+
+
+def test_kalman_prediction_constant_velocity() -> None:
+    scene = straight_road_scene(agents=[[10, 0, 0, 8]])
+    lanes = LaneGraph(scene.lanes)
+    pred = Predictor(PredictionConfig()).predict(scene, 30, 0.1, lanes)
+    assert pred.boxes.shape == (31, 1, 5) and pred.cov.shape == (31, 1, 2, 2)
+    np.testing.assert_allclose(pred.boxes[-1, 0, :2], [10 + 8 * 3.0, 0.0], atol=0.3)
+    # uncertainty grows with the horizon
+    assert pred.cov[-1, 0, 0, 0] > pred.cov[1, 0, 0, 0] > 0
+
+
+def test_lane_cv_follows_curved_lane() -> None:
+    from hybrid_planner.types import Lane
+
+    th = np.linspace(-np.pi / 2, 0.0, 60)
+    r = 50.0
+    centre = np.column_stack((r * np.cos(th), r * np.sin(th) + r))
+    normal = np.column_stack((np.cos(th), np.sin(th)))
+    lane = Lane(0, centre, centre - 1.75 * normal, centre + 1.75 * normal)
+    base = straight_road_scene()
+    scene = dataclasses.replace(
+        base, lanes=(lane,), route=(), agents=make_agents([[0.0, 0.0, 0.0, 10.0]])
+    )
+    pred = Predictor(PredictionConfig(method="lane_cv")).predict(scene, 30, 0.1, LaneGraph((lane,)))
+    end = pred.boxes[-1, 0, :2]
+    assert abs(np.hypot(end[0], end[1] - r) - r) < 0.3  # still on the circle
+
+
+def test_recorded_prediction_needs_future() -> None:
+    scene = straight_road_scene(agents=[[10, 0, 0, 8]])
+    with pytest.raises(ValueError, match="needs the scene's recorded future"):
+        Predictor(PredictionConfig(method="recorded")).predict(
+            scene, 10, 0.1, LaneGraph(scene.lanes)
+        )
+    with pytest.raises(ValueError, match="prediction.method"):
+        Predictor(PredictionConfig(method="psychic"))
+
+
+def test_scene_without_lanes_still_plans() -> None:
+    base = straight_road_scene(v=5.0)
+    scene = dataclasses.replace(base, lanes=(), route=(), stop_lines=())
+    r = HybridPlanner().plan(scene)
+    assert r.trajectory.states[-1, 0] > 5.0  # drives on along its heading
+
+
+def test_planner_config_speed_target_from_config() -> None:
+    cfg = PlannerConfig()
+    cfg = dataclasses.replace(cfg, fast=dataclasses.replace(cfg.fast, desired_speed=10.0))
+    states, _ = closed_loop(straight_road_scene(v=10.0), 30, HybridPlanner(cfg))
+    assert abs(states[-1, 3] - 10.0) < 1.0
