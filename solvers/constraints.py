@@ -7,8 +7,8 @@ violation array ``>= 0`` (0 = satisfied) of shape ``(K, T+1)`` for state constra
 ``(K, T)`` for control constraints, in the constraint's own unit.
 
 The smoother (:mod:`solvers.qp_smoother`) and the refiner (:mod:`solvers.nlp_refiner`) read the
-same objects: bounds on states/controls are hard; :class:`Corridor` and :class:`KeepOut` are soft
-(slack-penalised); :class:`StopLine`, :class:`Terminal`, :class:`LateralAccelBound` and
+same objects: bounds on states/controls are hard; :class:`SpeedLimit`, :class:`Corridor` and
+:class:`KeepOut` are soft (slack-penalised); :class:`StopLine`, :class:`Terminal`, :class:`LateralAccelBound` and
 :class:`FrictionCircle` are hard but linearised around the current iterate.
 """
 
@@ -224,7 +224,8 @@ class Corridor:
 
 @dataclass(frozen=True, slots=True)
 class SpeedLimit:
-    """``v <= v_max`` [m/s] (hard), a scalar or one value per state ``(T+1,)``."""
+    """``v <= v_max`` [m/s], a scalar or one value per state ``(T+1,)``. Soft in the smoother
+    (heavily penalised slack), since the ego may start above a new limit."""
 
     v_max: float | FloatArray
 

@@ -293,7 +293,12 @@ def ks_step_linearised(
 
 
 def ks_rollout_fast(
-    ks0: FloatArray, u: FloatArray, dt: float, p: VehicleParams, substeps: int = 4
+    ks0: FloatArray,
+    u: FloatArray,
+    dt: float,
+    p: VehicleParams,
+    substeps: int = 4,
+    v_floor: float | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """:func:`ks_rollout` vectorised over time, and the inputs after clipping.
 
@@ -309,6 +314,9 @@ def ks_rollout_fast(
         dt: step [s].
         p: vehicle parameters.
         substeps: RK4 sub-steps per step (as ks_step).
+        v_floor: optional [m/s] speed the rollout never brakes below (e.g. 0 for "never
+            reverse"): where ``v >= v_floor``, accel is raised to at least ``(v_floor - v)/dt``.
+            Solver tolerances otherwise leave speeds like -1e-4 m/s.
 
     Returns:
         ``states (K, T+1, 5)`` and ``u_clipped (K, T, 2)``, the inputs the rollout applied.
@@ -327,6 +335,10 @@ def ks_rollout_fast(
         full[..., KSIdx.V] = ks_pre[..., 0]
         full[..., KSIdx.STEER] = ks_pre[..., 1]
         new = clip_inputs(full, u, p)
+        if v_floor is not None:
+            v_pre = ks_pre[..., 0]
+            floor_acc = np.where(v_pre >= v_floor, (v_floor - v_pre) / dt, -np.inf)
+            new[..., 0] = np.maximum(new[..., 0], floor_acc)
         if np.array_equal(new, uc):
             break
         uc = new

@@ -12,7 +12,8 @@ Jacobians) around the current nominal (s_bar, u_bar) = (rollout of u_bar, u_bar)
                steering angle, speed (bounds, speed limit, terminal), jerk, lateral
                acceleration and the friction diamond |a| + |v psi'| <= a_max (linearised),
                stop line and terminal position (linearised);
-         soft: corridor (lateral offset of the centre, one slack per step) and keep-out (ego as
+         soft: speed limit (one slack per step: the ego may start above it), corridor
+               (lateral offset of the centre, one slack per step) and keep-out (ego as
                three covering discs vs agent boxes, half-planes through the nearest box point,
                ``keepout_slots`` rows per step, one slack per step), slack >= 0.
 
@@ -171,6 +172,7 @@ class _Layout:
     has_stop: bool
     has_keep: bool
     has_term_xy: bool
+    has_vlim: bool
     slots: int
 
     @property
@@ -186,8 +188,12 @@ class _Layout:
         return self.t if self.has_keep else 0
 
     @property
+    def n_vlim(self) -> int:
+        return self.t if self.has_vlim else 0
+
+    @property
     def n(self) -> int:
-        return self.ns + NU * self.t + self.n_corr + self.n_keep
+        return self.ns + NU * self.t + self.n_corr + self.n_keep + self.n_vlim
 
     def s(self, i: Any, j: Any) -> Any:
         return NX * np.asarray(i) + np.asarray(j)
@@ -200,6 +206,9 @@ class _Layout:
 
     def sk(self, i: Any) -> Any:  # keep-out slack of state i (1..T)
         return self.ns + NU * self.t + self.n_corr + np.asarray(i) - 1
+
+    def sv(self, i: Any) -> Any:  # speed-limit slack of state i (1..T)
+        return self.ns + NU * self.t + self.n_corr + self.n_keep + np.asarray(i) - 1
 
 
 class _Blocks:
@@ -352,7 +361,10 @@ class QPSmoother:
         angles[:, 0] = steer0f
         u_bar = np.stack((base[..., 0], steer_rates(angles, dt)), axis=-1)
         u_bar[:, -1, 1] = 0.0
-        s_bar, u_bar = ks_rollout_fast(ks0, u_bar, dt, p)
+        v_floor = None
+        if constraints.speed is not None and constraints.speed.v_min >= 0.0:
+            v_floor = constraints.speed.v_min
+        s_bar, u_bar = ks_rollout_fast(ks0, u_bar, dt, p, v_floor=v_floor)
 
         layout = self._layout(t_n, constraints)
         struct = self._structure(layout, dt, k_n)
@@ -409,7 +421,7 @@ class QPSmoother:
             if np.any(upd):
                 u_cand = u_new[upd]
                 u_cand[:, -1, 1] = 0.0
-                s_roll, u_roll = ks_rollout_fast(ks0[upd], u_cand, dt, p)
+                s_roll, u_roll = ks_rollout_fast(ks0[upd], u_cand, dt, p, v_floor=v_floor)
                 s_lin = self._linear_prediction(ks0[upd], a_mat[upd], b_mat[upd], aff[upd], u_cand)
                 res = np.abs(s_lin - s_roll).max(axis=(1, 2))
                 s_bar[upd] = s_roll
@@ -479,6 +491,7 @@ class QPSmoother:
             has_stop=cs.stop_line is not None and cs.stop_line.active,
             has_keep=cs.keep_out is not None and cs.keep_out.agent_boxes.shape[1] > 0,
             has_term_xy=cs.terminal is not None and cs.terminal.xy is not None,
+            has_vlim=cs.speed_limit is not None,
             slots=self.config.keepout_slots,
         )
 
@@ -727,8 +740,6 @@ class QPSmoother:
             if cs.speed is not None:
                 v_lo = np.maximum(v_lo, cs.speed.v_min)
                 v_hi = np.minimum(v_hi, cs.speed.v_max)
-            if cs.speed_limit is not None:
-                v_hi = np.minimum(v_hi, cs.speed_limit.values(t_n + 1)[None, 1:])
             if cs.terminal is not None:
                 v_lo[:, -1] = np.maximum(v_lo[:, -1], cs.terminal.v_min)
                 v_hi[:, -1] = np.minimum(v_hi[:, -1], cs.terminal.v_max)
@@ -743,6 +754,22 @@ class QPSmoother:
             np.stack((v_hi, d_hi), axis=-1).reshape(k_n, -1),
             2 * t_n,
         )
+
+        # 4b. speed limit (soft: the ego may start above it): v_i - sv_i <= limit_i
+        if lay.has_vlim:
+            if cs is not None and cs.speed_limit is not None:
+                lim = np.broadcast_to(cs.speed_limit.values(t_n + 1)[None, 1:], (k_n, t_n))
+            else:
+                lim = np.zeros((k_n, t_n))
+            cols = np.stack((lay.s(i_st, KSIdx.V), lay.sv(i_st)), axis=1)
+            blk.add(
+                np.repeat(np.arange(t_n), 2),
+                cols,
+                np.tile(np.array([1.0, -1.0]), t_n),
+                -_INF,
+                lim,
+                t_n,
+            )
 
         # 5. jerk
         if lay.has_jerk and t_n > 1:

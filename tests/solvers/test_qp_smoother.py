@@ -1,0 +1,295 @@
+"""QP smoother: analytic, behaviour, infeasible and property cases, for every QP back end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from solvers.constraints import (
+    ConstraintSet,
+    Corridor,
+    JerkBounds,
+    KeepOut,
+    LateralAccelBound,
+    SpeedLimit,
+    StopLine,
+    Terminal,
+)
+from solvers.dynamics import (
+    VehicleParams,
+    centre_state_to_ks,
+    ks_rollout,
+    ks_to_centre_state,
+    steer_rates,
+)
+from solvers.geometry import project_to_polyline, wrap_angle
+from solvers.qp_smoother import QPSmoother, SmootherConfig, shift_controls
+from solvers.status import SolveStatus
+from tests.solvers.cases import QP_BACKENDS, feasible_reference
+
+P = VehicleParams()
+DT = 0.1
+HARD = ("speed", "accel", "steer", "steer_rate", "friction", "jerk", "lateral_accel")
+
+
+def smoother(backend: str, **kw: object) -> QPSmoother:
+    return QPSmoother(P, SmootherConfig(backend=backend, **kw))  # type: ignore[arg-type]
+
+
+def rollout_of(x0: np.ndarray, steer0: float, controls: np.ndarray) -> np.ndarray:
+    ks0 = np.tile(centre_state_to_ks(x0, np.asarray(steer0), P), (controls.shape[0], 1))
+    u = np.stack((controls[..., 0], steer_rates(controls[..., 1], DT)), axis=-1)
+    s = ks_to_centre_state(ks_rollout(ks0, u, DT, P), P)
+    s[..., 2] = wrap_angle(s[..., 2])
+    return s
+
+
+def assert_hard_bounds(cs: ConstraintSet, states: np.ndarray, controls: np.ndarray) -> None:
+    viol = cs.evaluate(states, controls, DT)
+    for name in HARD:
+        if name in viol:
+            assert viol[name].max() < 1e-4, (name, viol[name].max())
+
+
+def straight(v: float, t: int = 30, k: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    x0 = np.array([3.0, -1.0, 0.4, v])
+    s = np.arange(t + 1) * v * DT
+    states = np.zeros((k, t + 1, 4))
+    states[..., 0] = x0[0] + s * np.cos(x0[2])
+    states[..., 1] = x0[1] + s * np.sin(x0[2])
+    states[..., 2] = x0[2]
+    states[..., 3] = v
+    return x0, states, np.zeros((k, t, 2))
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_straight_reference_needs_no_correction(backend: str) -> None:
+    x0, ref_s, ref_c = straight(15.0)
+    cs = ConstraintSet.from_vehicle(P)
+    res = smoother(backend).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert np.all(res.status == SolveStatus.SOLVED)
+    np.testing.assert_allclose(res.states, ref_s, atol=1e-5)
+    np.testing.assert_allclose(res.controls, ref_c, atol=1e-5)
+    assert res.dynamics_residual.max() < 1e-8
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_circle_at_curvature_limit_stays_feasible(backend: str) -> None:
+    # full steering lock at 3 m/s: curvature tan(1.066)/l_wb, lateral accel ~6.3 m/s^2 < a_max
+    v, t = 3.0, 30
+    ks0 = centre_state_to_ks(np.array([0.0, 0.0, 0.0, v]), np.asarray(P.steer_max), P)
+    u = np.zeros((1, t, 2))
+    ref_s = ks_to_centre_state(ks_rollout(ks0[None], u, DT, P), P)
+    ref_s[..., 2] = wrap_angle(ref_s[..., 2])
+    ref_c = np.stack((np.zeros((1, t)), np.full((1, t), P.steer_max)), axis=-1)
+    radius = P.wheelbase / np.tan(P.steer_max)
+    cs = ConstraintSet.from_vehicle(P)
+    res = smoother(backend).smooth(ref_s[0, 0], P.steer_max, ref_s, ref_c, DT, cs)
+    assert res.status[0] == SolveStatus.SOLVED
+    assert_hard_bounds(cs, res.states, res.controls)
+    np.testing.assert_allclose(res.states, ref_s, atol=1e-4 if backend == "osqp" else 1e-3)
+    # the rear axle stays on the limit circle
+    rear = res.states[0, :, :2] - P.b * np.stack(
+        (np.cos(res.states[0, :, 2]), np.sin(res.states[0, :, 2])), axis=-1
+    )
+    centre = rear[0] + radius * np.array([0.0, 1.0])
+    np.testing.assert_allclose(np.linalg.norm(rear - centre, axis=1), radius, atol=1e-3)
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_random_feasible_references_meet_bounds(backend: str) -> None:
+    x0, steer0, ref_s, ref_c = feasible_reference(3, k=3, v0=14.0, steer0=0.05)
+    cs = ConstraintSet.from_vehicle(P).with_(
+        jerk=JerkBounds(-10.0, 10.0), lateral_accel=LateralAccelBound(6.0, P.wheelbase)
+    )
+    res = smoother(backend, n_sqp_iter=3).smooth(x0, steer0, ref_s, ref_c, DT, cs)
+    assert np.all(res.status == SolveStatus.SOLVED), res.status
+    assert res.dynamics_residual.max() < 1e-6
+    assert_hard_bounds(cs, res.states, res.controls)
+    np.testing.assert_allclose(res.states, rollout_of(x0, steer0, res.controls), atol=1e-9)
+
+
+@settings(
+    max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    seed=st.integers(0, 10_000),
+    v0=st.floats(2.0, 30.0),
+    steer0=st.floats(-0.05, 0.05),
+)
+def test_property_feasible_references(seed: int, v0: float, steer0: float) -> None:
+    x0, s0, ref_s, ref_c = feasible_reference(seed, k=3, v0=v0, steer0=steer0)
+    cs = ConstraintSet.from_vehicle(P)
+    res = QPSmoother(P, SmootherConfig(n_sqp_iter=3)).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    assert np.all(res.status == SolveStatus.SOLVED), res.status
+    assert res.dynamics_residual.max() < 1e-6
+    assert_hard_bounds(cs, res.states, res.controls)
+    # starts exactly at x0 / steer0 and is the KS rollout of the returned controls
+    np.testing.assert_allclose(res.states[:, 0], np.tile(x0, (3, 1)), atol=1e-12)
+    assert np.all(res.controls[:, 0, 1] == s0)
+    np.testing.assert_allclose(res.states, rollout_of(x0, s0, res.controls), atol=1e-9)
+
+
+def test_default_two_iterations_small_residual() -> None:
+    x0, s0, ref_s, ref_c = feasible_reference(11, k=6, v0=10.0)
+    cs = ConstraintSet.from_vehicle(P)
+    res = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    assert np.all(res.iterations <= 2)
+    assert np.all(res.status <= SolveStatus.INACCURATE)
+    assert np.median(res.dynamics_residual) < 1e-3
+    assert_hard_bounds(cs, res.states, res.controls)
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_stops_before_stop_line(backend: str) -> None:
+    x0, ref_s, ref_c = straight(10.0, t=50, k=1)
+    lane = np.stack(
+        (
+            x0[0] + np.array([-10.0, 80.0]) * np.cos(x0[2]),
+            x0[1] + np.array([-10.0, 80.0]) * np.sin(x0[2]),
+        ),
+        axis=-1,
+    )
+    s_stop = 10.0 + 20.0  # 20 m ahead of the ego centre (lane starts 10 m behind)
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, s_stop))
+    res = smoother(backend, n_sqp_iter=3).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert res.status[0] in (SolveStatus.SOLVED, SolveStatus.INACCURATE)
+    s = project_to_polyline(lane, res.states[0, :, :2]).s
+    assert s.max() <= s_stop + 1e-3
+    assert res.states[0, -1, 3] < 0.5
+    assert res.states[0, :, 3].min() >= -1e-6  # never reverses
+    assert_hard_bounds(cs, res.states, res.controls)
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_infeasible_problem_returns_status(backend: str) -> None:
+    # at 25 m/s a stop line 5 m ahead cannot be respected: a status, never an exception
+    x0, ref_s, ref_c = straight(25.0, k=2)
+    lane = np.stack(
+        (
+            x0[0] + np.array([0.0, 100.0]) * np.cos(x0[2]),
+            x0[1] + np.array([0.0, 100.0]) * np.sin(x0[2]),
+        ),
+        axis=-1,
+    )
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, 5.0))
+    res = smoother(backend).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert np.all(res.status == SolveStatus.INFEASIBLE)
+    assert np.all(np.isfinite(res.states))
+    np.testing.assert_allclose(res.states, rollout_of(x0, 0.0, res.controls), atol=1e-9)
+
+
+def test_terminal_speed_and_speed_limit() -> None:
+    x0, ref_s, ref_c = straight(20.0, k=1)
+    cs = ConstraintSet.from_vehicle(P).with_(
+        speed_limit=SpeedLimit(18.0 + 0.0 * np.arange(31)), terminal=Terminal(v_max=10.0)
+    )
+    res = QPSmoother(P, SmootherConfig(n_sqp_iter=3)).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert res.status[0] == SolveStatus.SOLVED
+    # soft speed limit: brakes hard at first (20 -> 18 m/s needs -20 m/s^2 for one step)
+    assert res.states[0, 1, 3] < 20.0 - 1.0
+    assert res.states[0, 12:, 3].max() <= 18.0 + 1e-3
+    assert res.states[0, -1, 3] <= 10.0 + 1e-4
+    assert_hard_bounds(cs, res.states, res.controls)
+
+
+def test_non_finite_reference_is_a_status() -> None:
+    x0, ref_s, ref_c = straight(10.0, k=3)
+    ref_s[1, 5, 0] = np.nan
+    res = QPSmoother(P).smooth(x0, 0.0, ref_s, ref_c, DT, ConstraintSet.from_vehicle(P))
+    assert res.status.tolist() == [SolveStatus.SOLVED, SolveStatus.NON_FINITE, SolveStatus.SOLVED]
+    assert np.all(np.isfinite(res.states))
+
+
+def test_corridor_pulls_inside() -> None:
+    # the reference runs 1.5 m left of a lane whose corridor allows +-0.5 m
+    x0, ref_s, ref_c = straight(12.0, k=1)
+    d = np.array([-np.sin(x0[2]), np.cos(x0[2])])
+    fwd = np.array([np.cos(x0[2]), np.sin(x0[2])])
+    lane = x0[:2] + np.outer(np.linspace(-10, 60, 8), fwd)
+    ref_s[..., :2] += 1.5 * d * np.linspace(0, 1, 31)[None, :, None]
+    corr = Corridor(lane, np.full(8, 0.5), np.full(8, -0.5))
+    cs = ConstraintSet.from_vehicle(P).with_(corridor=corr)
+    res = QPSmoother(P, SmootherConfig(n_sqp_iter=3)).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert res.status[0] == SolveStatus.SOLVED
+    assert corr.evaluate(res.states, res.controls, DT).max() < 0.02
+    assert corr.evaluate(ref_s, ref_c, DT).max() > 0.9
+
+
+def test_keep_out_avoids_static_agent() -> None:
+    x0, ref_s, ref_c = straight(8.0, k=1)
+    fwd = np.array([np.cos(x0[2]), np.sin(x0[2])])
+    left = np.array([-np.sin(x0[2]), np.cos(x0[2])])
+    # a parked car 20 m ahead, offset 1.2 m to the right: the reference clips it
+    centre = x0[:2] + 20.0 * fwd - 1.2 * left
+    boxes = np.tile(np.array([*centre, x0[2], 4.5, 1.8]), (31, 1, 1))
+    ko = KeepOut(boxes, np.ones((31, 1), dtype=bool), margin=0.3)
+    cs = ConstraintSet.from_vehicle(P).with_(keep_out=ko)
+    assert ko.evaluate(ref_s, ref_c, DT).max() > 0.5
+    res = QPSmoother(P, SmootherConfig(n_sqp_iter=3)).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert res.status[0] in (SolveStatus.SOLVED, SolveStatus.INACCURATE)
+    assert ko.evaluate(res.states, res.controls, DT).max() < 0.05
+    assert_hard_bounds(cs, res.states, res.controls)
+
+
+def test_sparsity_cached_and_results_repeatable() -> None:
+    x0, s0, ref_s, ref_c = feasible_reference(5, k=4)
+    cs = ConstraintSet.from_vehicle(P)
+    sm = QPSmoother(P)
+    r1 = sm.smooth(x0, s0, ref_s, ref_c, DT, cs)
+    solvers_before = [id(s) for st_ in sm._cache.values() for s in st_.solvers]
+    r2 = sm.smooth(x0, s0, ref_s, ref_c, DT, cs)
+    assert len(sm._cache) == 1
+    assert [id(s) for st_ in sm._cache.values() for s in st_.solvers] == solvers_before
+    # OSQP keeps its adapted step size between calls: equal to the solver tolerance
+    np.testing.assert_allclose(r1.states, r2.states, atol=1e-4)
+    # a previous-cycle warm start converges to the same solution
+    r3 = sm.smooth(x0, s0, ref_s, ref_c, DT, cs, warm_controls=r1.controls)
+    np.testing.assert_allclose(r3.states, r1.states, atol=1e-3)
+    assert shift_controls(r1.controls).shape == r1.controls.shape
+
+
+@pytest.mark.parametrize("backend", [b for b in QP_BACKENDS if b != "osqp"])
+def test_qpsolvers_backends_agree_with_osqp(backend: str) -> None:
+    x0, s0, ref_s, ref_c = feasible_reference(8, k=2, v0=9.0)
+    cs = ConstraintSet.from_vehicle(P).with_(jerk=JerkBounds(-4.0, 4.0))
+    cfg = {"n_sqp_iter": 3, "eps_abs": 1e-8, "eps_rel": 1e-8}
+    ref = smoother("osqp", **cfg).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    other = smoother(backend, n_sqp_iter=3).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    assert np.all(other.status == SolveStatus.SOLVED)
+    np.testing.assert_allclose(other.states, ref.states, atol=1e-4)
+    np.testing.assert_allclose(other.controls, ref.controls, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("field", "kwargs"),
+    [
+        ("x0", {"x0": np.zeros(3)}),
+        ("states", {"ref_states": np.zeros((2, 31, 3))}),
+        ("controls", {"ref_controls": np.zeros((2, 29, 2))}),
+        ("dt", {"dt": 0.0}),
+        ("constraints", {"constraints": "vehicle"}),
+    ],
+)
+def test_misuse_raises_value_error(field: str, kwargs: dict[str, object]) -> None:
+    x0, ref_s, ref_c = straight(10.0)
+    args: dict[str, object] = {
+        "x0": x0,
+        "steer0": 0.0,
+        "ref_states": ref_s,
+        "ref_controls": ref_c,
+        "dt": DT,
+        "constraints": ConstraintSet.from_vehicle(P),
+    }
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=field):
+        QPSmoother(P).smooth(**args)  # type: ignore[arg-type]
+
+
+def test_bad_config_raises() -> None:
+    with pytest.raises(ValueError, match="n_sqp_iter"):
+        SmootherConfig(n_sqp_iter=0)
+    with pytest.raises(ValueError, match="backend"):
+        SmootherConfig(backend="gurobi")
