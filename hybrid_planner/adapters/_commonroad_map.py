@@ -28,6 +28,8 @@ from hybrid_planner.types import FloatArray, GoalRegion, Lane, TrafficLightState
 LANE_CHANGE_COST = 30.0
 #: Lanelets whose heading differs from the ego's by more than this [rad] are not start lanelets.
 START_HEADING_TOL = math.pi / 3.0
+#: Share of a goal polygon's area a lanelet must cover to be a goal lanelet (not just touch it).
+GOAL_MIN_OVERLAP = 0.05
 #: Tolerance [rad] when matching a lanelet's heading to the goal's orientation interval.
 GOAL_HEADING_TOL = 0.35
 
@@ -320,10 +322,12 @@ def goal_lanelets(
 ) -> tuple[int, ...]:
     """Lanelets that lie in the goal: the goal's own lanelet ids, else those its shapes touch.
 
-    Where the goal has an orientation interval, lanelets whose heading inside the goal does not
-    fit it (within ``GOAL_HEADING_TOL``) are dropped, so the oncoming lane under a goal
-    rectangle at an intersection is not a goal lanelet; if that leaves none, all touched
-    lanelets are kept.
+    A lanelet must cover more than ``GOAL_MIN_OVERLAP`` of a goal polygon's area (neighbours
+    that share only an edge with the goal do not count). Where the goal has an orientation
+    interval, lanelets whose heading inside the goal does not fit it (within
+    ``GOAL_HEADING_TOL``) are dropped too, so the oncoming lane under a goal rectangle at an
+    intersection is not a goal lanelet. If the filters leave none, every lanelet the goal
+    touches is kept.
     """
     lanes = lanes if lanes is not None else convert_lanes(network)
     out: list[int] = []
@@ -336,6 +340,7 @@ def goal_lanelets(
             continue
         orient = _goal_interval(getattr(st, "orientation", None))
         touched: list[int] = []
+        overlapping: list[int] = []
         fitting: list[int] = []
         for gp in shape_polygons(st.position):
             g = shapely.Polygon(gp)
@@ -344,6 +349,10 @@ def goal_lanelets(
                 if not lp.intersects(g):
                     continue
                 touched.append(lid)
+                # a lanelet that only touches the goal's edge is not a goal lanelet
+                if lp.intersection(g).area <= GOAL_MIN_OVERLAP * max(g.area, 1e-9):
+                    continue
+                overlapping.append(lid)
                 if orient is None:
                     fitting.append(lid)
                     continue
@@ -352,7 +361,7 @@ def goal_lanelets(
                 half = 0.5 * (orient[1] - orient[0]) + GOAL_HEADING_TOL
                 if _angle_diff(heading, mid) <= half:
                     fitting.append(lid)
-        out.extend(fitting if fitting else touched)
+        out.extend(fitting or overlapping or touched)
     return tuple(dict.fromkeys(out))
 
 

@@ -535,7 +535,9 @@ class CommonRoadWorld:
         lanes = tuple(self.lanes[i] for i in self._lane_ids if int(i) in near)
         ego_lanes = self.lanes_at(xy)
         route = self._route_from(ego_lanes)
-        limits = [self.lanes[i].speed_limit for i in ego_lanes]
+        # at intersections lanelets overlap: the limit of the lane being driven (on the route)
+        on_route = [i for i in ego_lanes if i in self._route_set]
+        limits = [self.lanes[i].speed_limit for i in (on_route or ego_lanes)]
         return Scene(
             t=self.time_of(time_step),
             dt=self.dt,

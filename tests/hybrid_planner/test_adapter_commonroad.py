@@ -349,6 +349,10 @@ def test_route_found(path: Path | None) -> None:
         shapely.Point(pp.initial_state.position)
     )
     assert route[-1] in _world(p).goal_lane_ids
+    # the route ends in a lanelet that covers part of the goal, not one that touches its edge
+    last = net.find_lanelet_by_id(route[-1]).polygon.shapely_object
+    goal = shapely.union_all([shapely.Polygon(g) for g in _world(p).goal.polygons])
+    assert last.intersection(goal).area > 0.05 * goal.area
     for a, b in zip(route, route[1:], strict=False):
         ll = net.find_lanelet_by_id(a)
         lane_change = (b == ll.adj_left and ll.adj_left_same_direction) or (
