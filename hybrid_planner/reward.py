@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from hybrid_planner.types import BoxIdx, StateIdx, ValidationError, _array, wrap_angle
 from solvers.collision import signed_distance
@@ -193,6 +193,8 @@ class RewardInputs:
     ref_s: FloatArray = field(init=False, repr=False)  # (P,) [m] arc length at each point
     seg_vec: FloatArray = field(init=False, repr=False)  # (P-1, 2) [m] segment vectors
     seg_len: FloatArray = field(init=False, repr=False)  # (P-1,) [m] segment lengths
+    ref_local: FloatArray = field(init=False, repr=False)  # (P, 2) [m] ref_xy - ref_xy[0]
+    ref_sq: FloatArray = field(init=False, repr=False)  # (P,) [m^2] |ref_local|^2
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -246,7 +248,15 @@ class RewardInputs:
             raise ValidationError("reward_inputs.speed_limit: must be > 0 or inf, no NaN")
         set_(self, "speed_limit", lim)
         s = np.concatenate([[0.0], np.cumsum(seg_len)])
-        for name, arr in (("ref_s", s), ("seg_vec", seg), ("seg_len", seg_len)):
+        local = ref - ref[0]
+        derived = (
+            ("ref_s", s),
+            ("seg_vec", seg),
+            ("seg_len", seg_len),
+            ("ref_local", local),
+            ("ref_sq", np.sum(local * local, axis=1)),
+        )
+        for name, arr in derived:
             arr.setflags(write=False)
             set_(self, name, arr)
 
@@ -315,12 +325,11 @@ def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
     point the end segments are extended, so progress keeps counting past the reference's end.
     """
     shape = xy.shape[:-1]
-    ref = inputs.ref_xy
-    origin = ref[0]
-    q = xy.reshape(-1, 2) - origin  # local origin: no cancellation with large map coordinates
-    r = ref - origin
-    # nearest vertex through one small matrix product
-    d2 = np.sum(q * q, axis=1)[:, None] - 2.0 * (q @ r.T) + np.sum(r * r, axis=1)[None, :]
+    r = inputs.ref_local
+    q = xy.reshape(-1, 2) - inputs.ref_xy[0]  # local origin: large map coordinates lose no bits
+    # nearest vertex: argmin over |r|^2 - 2 q.r (|q|^2 is the same for every vertex)
+    d2 = q @ (-2.0 * r.T)
+    d2 += inputs.ref_sq
     v = np.argmin(d2, axis=1)
     last = inputs.seg_len.shape[0] - 1
     cand = np.stack((np.clip(v - 1, 0, last), np.clip(v, 0, last)), axis=1)  # (N, 2) segments
@@ -404,18 +413,19 @@ def _agent_terms(
 def _agent_distances(
     ego_boxes: FloatArray, agent_boxes: FloatArray, agent_valid: BoolArray, cutoff: float
 ) -> FloatArray:
-    """``(K, T, M)`` signed distances [m] from the ego boxes to the agent boxes.
+    """``(K, T, M)`` signed distances [m] from the ego boxes to the agent boxes, inf far away.
 
-    Exact (:func:`solvers.collision.signed_distance`) for every pair whose bounding circles
-    come closer than ``cutoff``; for the others the circle lower bound (>= ``cutoff``) stands
-    in, where the collision and clearance terms are negligible (see ``RewardConfig``). Invalid
-    agents: +inf.
+    Exact (:func:`solvers.collision.signed_distance`, negative = penetration) for every valid
+    pair whose bounding circles come closer than ``cutoff``; ``+inf`` for the others and for
+    invalid agents. Beyond the cutoff the clearance terms are zero anyway and the collision
+    term is below ``exp(-cutoff / sigma_coll)`` (see ``RewardConfig.distance_cutoff``), so
+    only the few near pairs pay for the exact box distance.
 
     Args:
         ego_boxes: ``(K, T, 5)`` ego boxes.
         agent_boxes: ``(T, M, 5)`` agent boxes at the same steps.
         agent_valid: ``(T, M)`` which agent boxes exist.
-        cutoff: [m] circle-bound distance below which the exact distance is computed.
+        cutoff: [m] bounding-circle gap below which the exact distance is computed.
     """
     k, t = ego_boxes.shape[:2]
     m = agent_boxes.shape[1]
@@ -423,9 +433,9 @@ def _agent_distances(
     dy = agent_boxes[None, :, :, BoxIdx.Y] - ego_boxes[:, :, None, BoxIdx.Y]
     r_ego = 0.5 * np.hypot(ego_boxes[..., BoxIdx.LENGTH], ego_boxes[..., BoxIdx.WIDTH])
     r_ag = 0.5 * np.hypot(agent_boxes[..., BoxIdx.LENGTH], agent_boxes[..., BoxIdx.WIDTH])
-    d = np.hypot(dx, dy) - r_ego[:, :, None] - r_ag[None]
-    d = np.where(agent_valid[None], d, np.inf)
-    ki, ti, mi = np.nonzero(d < cutoff)
+    reach = r_ego[:, :, None] + np.where(agent_valid, r_ag + cutoff, -np.inf)[None]
+    ki, ti, mi = np.nonzero(dx * dx + dy * dy < reach * np.abs(reach))
+    d = np.full((k, t, m), np.inf)
     n = ki.shape[0]
     if n:
         # each near pair is one "step" of a K=1, M=1 query, so only those pairs are computed
@@ -433,7 +443,6 @@ def _agent_distances(
             ego_boxes[ki, ti][None], agent_boxes[ti, mi][:, None], np.ones((n, 1), dtype=bool)
         )
         d[ki, ti, mi] = np.asarray(exact, dtype=np.float64)[0, :, 0]
-    assert d.shape == (k, t, m)
     return d
 
 
@@ -690,7 +699,7 @@ def distribution_stats(
 # Laplace uncertainty
 
 
-def laplace_scale(samples: FloatArray, axis: int = -1) -> FloatArray:
+def laplace_scale(samples: ArrayLike, axis: int = -1) -> FloatArray:
     """Maximum-likelihood Laplace scale: mean absolute deviation from the median.
 
     Args:
@@ -705,7 +714,7 @@ def laplace_scale(samples: FloatArray, axis: int = -1) -> FloatArray:
     return np.asarray(np.mean(np.abs(x - med), axis=axis))
 
 
-def laplace_nll(residual: FloatArray, b: FloatArray, eps: float = 1e-6) -> FloatArray:
+def laplace_nll(residual: ArrayLike, b: ArrayLike, eps: float = 1e-6) -> FloatArray:
     """Negative log-likelihood of a Laplace(0, b): ``log(2 b) + |residual| / b``, elementwise.
 
     The loss of a learned reward head that predicts a reward and its scale; ``b`` is floored at
@@ -724,12 +733,31 @@ def laplace_nll(residual: FloatArray, b: FloatArray, eps: float = 1e-6) -> Float
 
 
 def _cov_sqrt(cov: FloatArray) -> FloatArray:
-    """Symmetric square roots of ``(..., 2, 2)`` PSD matrices (zero matrices allowed)."""
-    sym = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    w, vec = np.linalg.eigh(sym)
-    if np.any(w < -1e-9 * np.maximum(1.0, np.abs(w).max(initial=0.0))):
+    """Symmetric square roots of ``(..., 2, 2)`` PSD matrices (zero matrices allowed).
+
+    Closed form for 2 x 2: ``sqrt(A) = (A + s I) / t`` with ``s = sqrt(det A)``,
+    ``t = sqrt(tr A + 2 s)``.
+    """
+    a, b, d = cov[..., 0, 0], 0.5 * (cov[..., 0, 1] + cov[..., 1, 0]), cov[..., 1, 1]
+    det = a * d - b * b
+    tol = 1e-12 * np.maximum(1.0, np.abs(a) + np.abs(d))
+    if np.any(a < -tol) or np.any(d < -tol) or np.any(det < -tol * np.maximum(1.0, a + d)):
         raise ValidationError("cov: position covariances must be positive semi-definite")
-    return np.asarray((vec * np.sqrt(np.maximum(w, 0.0))[..., None, :]) @ np.swapaxes(vec, -1, -2))
+    sq = np.sqrt(np.maximum(det, 0.0))
+    tr = np.sqrt(np.maximum(a + d + 2.0 * sq, 0.0))
+    inv = np.where(tr > 0.0, 1.0 / np.where(tr > 0.0, tr, 1.0), 0.0)
+    out = np.empty(cov.shape)
+    out[..., 0, 0] = (a + sq) * inv
+    out[..., 1, 1] = (d + sq) * inv
+    out[..., 0, 1] = out[..., 1, 0] = b * inv
+    return out
+
+
+def _cov_max_std(cov: FloatArray) -> FloatArray:
+    """Square root of the largest eigenvalue of ``(..., 2, 2)`` symmetric matrices [m]."""
+    a, b, d = cov[..., 0, 0], 0.5 * (cov[..., 0, 1] + cov[..., 1, 0]), cov[..., 1, 1]
+    lam = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)
+    return np.asarray(np.sqrt(np.maximum(lam, 0.0)))
 
 
 def _check_cov(cov: FloatArray, inputs: RewardInputs) -> FloatArray:
@@ -779,6 +807,7 @@ def reward_uncertainty(
     """
     states = _check_states(states, inputs)
     c = _check_cov(cov, inputs)
+    root = _cov_sqrt(c)[1:]  # (T, M, 2, 2); also the PSD check for both methods
     k = states.shape[0]
     m = inputs.n_agents
     if m == 0:
@@ -790,7 +819,6 @@ def reward_uncertainty(
         return _uncertainty_analytic(ego, inputs, c, config, w_coll, w_clear)
 
     n_s = config.uncertainty_samples
-    root = _cov_sqrt(c[1:])  # (T, M, 2, 2)
     eps = rng.standard_normal((n_s, m, 2))
     shift = np.einsum("tmij,smj->tsmi", root, eps)  # (T, S, M, 2)
     boxes = np.broadcast_to(inputs.agent_boxes[1:, None], (inputs.horizon, n_s, m, 5)).copy()
@@ -823,7 +851,7 @@ def _uncertainty_analytic(
     )
     _, _, d_eff = _agent_terms(d, inputs, config)
     # per (t, m): largest std of the position along any direction, bounds the distance's std
-    sig = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[1:])[..., -1], 0.0))  # (T, M)
+    sig = _cov_max_std(cov[1:])  # (T, M)
     sig = np.where(inputs.agent_valid[1:], sig, 0.0)
     # the nearest agent per step, and the closest approach over the horizon
     m_t = np.argmin(d_eff, axis=-1)  # (K, T)

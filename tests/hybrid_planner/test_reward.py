@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -32,6 +33,7 @@ from hybrid_planner.reward import (
     weighted_costs,
 )
 from hybrid_planner.types import ValidationError
+from solvers.collision import signed_distance
 
 T = 30
 DT = 0.1
@@ -108,9 +110,9 @@ def lane_change(v: float, dy: float, horizon: int = T) -> np.ndarray:
 def box_track(x: np.ndarray, y: np.ndarray, yaw: float = 0.0, length: float = 4.5) -> np.ndarray:
     """(T+1, 5) boxes of one agent along given positions."""
     n = x.shape[0]
-    return np.stack(
-        [x, y, np.full(n, yaw), np.full(n, length), np.full(n, 1.8)], axis=-1
-    ).astype(float)
+    return np.stack([x, y, np.full(n, yaw), np.full(n, length), np.full(n, 1.8)], axis=-1).astype(
+        float
+    )
 
 
 def highway_scene(seed: int = 0, m: int = 30) -> tuple[np.ndarray, RewardInputs]:
@@ -200,9 +202,7 @@ def test_curve_at_constant_offset_is_centrifugal_not_lateral() -> None:
     ref = (ref_xy, phi.copy())
     t = np.arange(T + 1) * DT
     ang = v * t / radius
-    s = np.stack(
-        [radius * np.sin(ang), radius * (1 - np.cos(ang)), ang, np.full_like(t, v)], -1
-    )
+    s = np.stack([radius * np.sin(ang), radius * (1 - np.cos(ang)), ang, np.full_like(t, v)], -1)
     terms = reward_terms(s[None], make_inputs(ref=ref, v_target=v), CFG)[0]
     expect = (v * v / radius / CFG.cent_accel_limit) ** 2
     assert terms[RewardTerm.CENTRIFUGAL] == pytest.approx(expect, rel=1e-3)
@@ -425,7 +425,9 @@ def test_distribution_entropy_flat_vs_peaked_and_degenerate() -> None:
     assert peaked.entropy < 1e-6
     # a higher temperature flattens the same scores
     s = np.linspace(-5.0, 0.0, k)
-    assert distribution_stats(s, yes, no, 10.0).entropy > distribution_stats(s, yes, no, 0.5).entropy
+    assert (
+        distribution_stats(s, yes, no, 10.0).entropy > distribution_stats(s, yes, no, 0.5).entropy
+    )
     none = distribution_stats(np.full(k, -1.0), no, no, 1.0)
     assert none.best == -math.inf and none.share_infeasible == 1.0
     one = distribution_stats(np.r_[-1.0, np.full(k - 1, -np.inf)], yes, no, 1.0)
@@ -479,6 +481,17 @@ def test_uncertainty_is_reproducible_with_the_cycle_seed() -> None:
     assert np.array_equal(a, b)
 
 
+def test_uncertainty_of_a_candidate_does_not_depend_on_the_batch() -> None:
+    # so the planner may sample only its top few candidates
+    states, inputs = highway_scene()
+    cov = np.broadcast_to(0.5 * np.eye(2), (T + 1, inputs.n_agents, 2, 2))
+    full = reward_uncertainty(states, inputs, cov, CFG, np.random.default_rng(3))
+    pick = np.array([4, 9, 16])
+    sub = reward_uncertainty(states[pick], inputs, cov, CFG, np.random.default_rng(3))
+    assert np.allclose(sub, full[pick], rtol=1e-12, atol=1e-12)
+    assert np.all(full > 0.0)
+
+
 def test_uncertainty_without_agents_is_zero() -> None:
     inputs = make_inputs()
     b = reward_uncertainty(
@@ -505,30 +518,43 @@ def test_laplace_scale_and_nll_match_scipy() -> None:
 # timing (measured and printed, not asserted: shared CI machines vary)
 
 
+def _median_ms(fn: Callable[[], object], n: int) -> tuple[float, float]:
+    """Median wall time and median CPU time of this thread [ms] over n calls (after one)."""
+    fn()
+    wall, cpu = [], []
+    for _ in range(n):
+        w0, c0 = time.perf_counter(), time.thread_time()
+        fn()
+        cpu.append(time.thread_time() - c0)
+        wall.append(time.perf_counter() - w0)
+    return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
+
+
 def test_reward_timing_k18_t30_m30(capsys: pytest.CaptureFixture[str]) -> None:
     states, inputs = highway_scene()
     assert states.shape == (18, T + 1, 4) and inputs.n_agents == 30
     cov = np.broadcast_to(0.5 * np.eye(2), (T + 1, 30, 2, 2))
     analytic = dataclasses.replace(CFG, uncertainty_method="analytic")
-
-    def best_of(fn: object, n: int = 50) -> float:
-        times = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            fn()  # type: ignore[operator]
-            times.append(time.perf_counter() - t0)
-        return 1e3 * float(np.median(times))
-
-    ms_score = best_of(lambda: score(states, inputs, CFG))
-    ms_sampled = best_of(
-        lambda: reward_uncertainty(states, inputs, cov, CFG, np.random.default_rng(0)), 20
+    top3 = states[top_k(score(states, inputs, CFG)[1], 3)]
+    ego = np.concatenate(
+        [states[:, 1:, :3], np.full((18, T, 1), EGO_L), np.full((18, T, 1), EGO_W)], axis=-1
     )
-    ms_analytic = best_of(
-        lambda: reward_uncertainty(states, inputs, cov, analytic, np.random.default_rng(0)), 20
-    )
+    rows = {
+        "score (terms + combine)": _median_ms(lambda: score(states, inputs, CFG), 100),
+        "uncertainty analytic, K=18": _median_ms(
+            lambda: reward_uncertainty(states, inputs, cov, analytic, np.random.default_rng(0)), 50
+        ),
+        f"uncertainty sampled S={CFG.uncertainty_samples}, K=18": _median_ms(
+            lambda: reward_uncertainty(states, inputs, cov, CFG, np.random.default_rng(0)), 20
+        ),
+        f"uncertainty sampled S={CFG.uncertainty_samples}, top 3": _median_ms(
+            lambda: reward_uncertainty(top3, inputs, cov, CFG, np.random.default_rng(0)), 50
+        ),
+        "(ref) signed_distance on all K*T*M pairs": _median_ms(
+            lambda: signed_distance(ego, inputs.agent_boxes[1:], inputs.agent_valid[1:]), 10
+        ),
+    }
     with capsys.disabled():
-        print(
-            f"\nreward K=18 T=30 M=30: score {ms_score:.2f} ms, uncertainty sampled "
-            f"(S={CFG.uncertainty_samples}) {ms_sampled:.2f} ms, analytic {ms_analytic:.2f} ms "
-            "(median of repeated runs)"
-        )
+        print("\nreward timing, K=18 T=30 M=30 (median wall ms / median CPU ms):")
+        for name, (wall, cpu) in rows.items():
+            print(f"  {name:45s} {wall:7.2f} / {cpu:7.2f}")
