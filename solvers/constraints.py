@@ -8,8 +8,9 @@ violation array ``>= 0`` (0 = satisfied) of shape ``(K, T+1)`` for state constra
 
 The smoother (:mod:`solvers.qp_smoother`) and the refiner (:mod:`solvers.nlp_refiner`) read the
 same objects: bounds on states/controls are hard; :class:`SpeedLimit`, :class:`Corridor` and
-:class:`KeepOut` are soft (slack-penalised); :class:`StopLine`, :class:`Terminal`, :class:`LateralAccelBound` and
-:class:`FrictionCircle` are hard but linearised around the current iterate.
+:class:`KeepOut` are soft (slack-penalised); :class:`StopLine`, :class:`Terminal`,
+:class:`LateralAccelBound` and :class:`FrictionCircle` are hard but linearised around the current
+iterate.
 """
 
 from __future__ import annotations

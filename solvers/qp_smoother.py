@@ -790,13 +790,13 @@ class QPSmoother:
 
         # 6. lateral acceleration bound
         if lay.has_lat:
-            lim = cs.lateral_accel.a_lat_max if cs is not None and cs.lateral_accel else 1.0
+            a_lat = cs.lateral_accel.a_lat_max if cs is not None and cs.lateral_accel else 1.0
             blk.add(
                 np.repeat(np.arange(t_n), 2),
                 cols_vd,
                 np.stack((cv, cd), -1).reshape(k_n, -1),
-                -lim - ay_const,
-                lim - ay_const,
+                -a_lat - ay_const,
+                a_lat - ay_const,
                 t_n,
             )
 

@@ -1,4 +1,4 @@
-"""Shared builders (imported by the test modules, not a conftest) for the solver tests: feasible synthetic references from a fixed seed."""
+"""Shared builders for the solver tests: feasible synthetic references from a fixed seed."""
 
 from __future__ import annotations
 
