@@ -188,6 +188,9 @@ class AsyncSlowRunner:
         self._applied_seq = -1
         self._closed = False
         self._thread: threading.Thread | None = None
+        if not self.synchronous:
+            # started here, not in submit(): starting a thread can take milliseconds
+            self._ensure_thread()
 
     # ------------------------------------------------------------------ public
 
