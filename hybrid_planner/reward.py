@@ -320,9 +320,10 @@ class _Frenet:
 def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
     """Project ``xy (..., 2)`` onto the reference polyline.
 
-    The segment is the better of the two next to the nearest vertex (exact unless the
-    polyline comes back close to itself within a segment length). Beyond the first and last
-    point the end segments are extended, so progress keeps counting past the reference's end.
+    The segment is the one after the nearest vertex if the point lies ahead of that vertex,
+    else the one before it (the nearest segment for a polyline that does not come back close
+    to itself within a segment length). Beyond the first and last point the end segments are
+    extended, so progress keeps counting past the reference's end.
     """
     shape = xy.shape[:-1]
     r = inputs.ref_local
@@ -332,21 +333,16 @@ def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
     d2 += inputs.ref_sq
     v = np.argmin(d2, axis=1)
     last = inputs.seg_len.shape[0] - 1
-    cand = np.stack((np.clip(v - 1, 0, last), np.clip(v, 0, last)), axis=1)  # (N, 2) segments
-    seg, seg_len = inputs.seg_vec[cand], inputs.seg_len[cand]
-    rel = q[:, None, :] - r[cand]  # (N, 2, 2)
-    u = np.sum(rel * seg, axis=-1) / (seg_len * seg_len)
-    uc = np.clip(u, 0.0, 1.0)
-    foot = rel - uc[..., None] * seg
-    pick = np.argmin(np.sum(foot * foot, axis=-1), axis=1)
-    n = np.arange(q.shape[0])
-    idx = cand[n, pick]
-    u_i = u[n, pick]
-    u_i = np.where(
-        (idx == 0) & (u_i < 0.0), u_i, np.where((idx == last) & (u_i > 1.0), u_i, uc[n, pick])
-    )
-    rel_i = rel[n, pick]
-    seg_i, len_i = seg[n, pick], seg_len[n, pick]
+    ahead = np.minimum(v, last)
+    rel_v = q - r[v]
+    seg_a = inputs.seg_vec[ahead]
+    fwd = rel_v[:, 0] * seg_a[:, 0] + rel_v[:, 1] * seg_a[:, 1] >= 0.0
+    idx = np.where(fwd & (v <= last), ahead, np.maximum(v - 1, 0))
+    seg_i, len_i = inputs.seg_vec[idx], inputs.seg_len[idx]
+    rel_i = q - r[idx]
+    u_i = (rel_i[:, 0] * seg_i[:, 0] + rel_i[:, 1] * seg_i[:, 1]) / (len_i * len_i)
+    extrapolate = ((idx == 0) & (u_i < 0.0)) | ((idx == last) & (u_i > 1.0))
+    u_i = np.where(extrapolate, u_i, np.clip(u_i, 0.0, 1.0))
     lat = (seg_i[:, 0] * rel_i[:, 1] - seg_i[:, 1] * rel_i[:, 0]) / len_i
     s = inputs.ref_s[idx] + u_i * len_i
     w = np.clip(u_i, 0.0, 1.0)
@@ -355,6 +351,8 @@ def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
 
     def interp(a: FloatArray) -> FloatArray:
         a0, a1 = a[idx], a[idx + 1]
+        if np.all(np.isfinite(a)):
+            return np.asarray(a0 + w * (a1 - a0))
         # an infinite offset (no edge) is taken from the nearer point, never inf - inf = nan
         both = np.isfinite(a0) & np.isfinite(a1)
         nearer = np.where(w < 0.5, a0, a1)
@@ -401,7 +399,8 @@ def _agent_terms(
         ``(collision, clearance, d_eff)``: the two raw terms with shape ``(K, ...)`` and the
         effective distances (vulnerable agents' extra margin subtracted), shape of ``d``.
     """
-    d_eff = d - config.margin_vulnerable * inputs.vulnerable
+    vul = inputs.vulnerable
+    d_eff = d - config.margin_vulnerable * vul if np.any(vul) else d
     d_t = np.min(d_eff, axis=-1, initial=np.inf)  # (K, T, ...) nearest agent per step
     d_coll = np.min(d_t, axis=1)  # (K, ...) closest approach over the horizon
     # exp(-inf) = 0 without agents; the clip only guards against overflow for deep overlaps

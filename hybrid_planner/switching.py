@@ -57,10 +57,15 @@ TRIGGERS: tuple[SwitchReason, ...] = (
 
 @dataclass(frozen=True, slots=True)
 class SwitchConfig:
-    """Thresholds of the switch. Reward values are in the units of ``reward.combine``."""
+    """Thresholds of the switch. Reward values are in the units of ``reward.combine``.
+
+    The reward thresholds are first settings from synthetic highway scenes (docs/reward.md),
+    not yet tuned in closed loop; the budget bounds the ask rate whatever they are.
+    """
 
     tau_reward: float = -20.0  # [reward] best reward below this triggers low_reward
-    tau_uncertainty: float = 2.0  # [reward] Laplace scale b of the best above this triggers
+    tau_uncertainty: float = 10.0  # [reward] Laplace scale b of the best above this triggers
+    temperature: float = 0.5  # [reward] softmax temperature of reward.distribution_stats
     flat_entropy: float = 0.95  # [-] normalised softmax entropy above this triggers (in [0, 1])
     n_enter: int = 3  # [cycles] consecutive triggered cycles to enter the unsure state
     n_exit: int = 5  # [cycles] consecutive untriggered cycles to leave the unsure state
@@ -75,6 +80,8 @@ class SwitchConfig:
             raise ValueError(
                 f"SwitchConfig.tau_uncertainty: must be finite and >= 0, got {self.tau_uncertainty}"
             )
+        if not (math.isfinite(self.temperature) and self.temperature > 0.0):
+            raise ValueError(f"SwitchConfig.temperature: must be > 0, not {self.temperature}")
         if not 0.0 <= self.flat_entropy <= 1.0:
             raise ValueError(
                 f"SwitchConfig.flat_entropy: must be in [0, 1], got {self.flat_entropy}"

@@ -28,11 +28,12 @@ YES = np.ones(K, dtype=bool)
 NO = np.zeros(K, dtype=bool)
 
 # a confident cycle: good best reward, clear winner, small uncertainty
-GOOD = distribution_stats(np.r_[-1.0, np.linspace(-8.0, -15.0, K - 1)], YES, NO, 1.0)
-LOW = distribution_stats(np.r_[-50.0, np.linspace(-60.0, -90.0, K - 1)], YES, NO, 1.0)
-FLAT = distribution_stats(np.full(K, -2.0) + np.linspace(0.0, 0.01, K), YES, NO, 1.0)
-INFEASIBLE = distribution_stats(np.full(K, -3.0), NO, NO, 1.0)
-B_LOW, B_HIGH = 0.1, 10.0
+TEMP = CFG.temperature
+GOOD = distribution_stats(np.r_[-1.0, np.linspace(-8.0, -15.0, K - 1)], YES, NO, TEMP)
+LOW = distribution_stats(np.r_[-50.0, np.linspace(-60.0, -90.0, K - 1)], YES, NO, TEMP)
+FLAT = distribution_stats(np.full(K, -2.0) + np.linspace(0.0, 0.01, K), YES, NO, TEMP)
+INFEASIBLE = distribution_stats(np.full(K, -3.0), NO, NO, TEMP)
+B_LOW, B_HIGH = 0.1, 50.0
 
 
 def run(
@@ -81,7 +82,7 @@ def test_each_trigger_asks_after_n_enter_cycles(
 def test_trigger_priority() -> None:
     # infeasible beats low reward beats uncertainty beats flatness
     assert trigger(INFEASIBLE, B_HIGH, CFG) is SwitchReason.ALL_INFEASIBLE
-    low_flat = distribution_stats(np.full(K, -50.0), YES, NO, 1.0)
+    low_flat = distribution_stats(np.full(K, -50.0), YES, NO, TEMP)
     assert trigger(low_flat, B_HIGH, CFG) is SwitchReason.LOW_REWARD
     assert trigger(FLAT, B_HIGH, CFG) is SwitchReason.HIGH_UNCERTAINTY
     assert TRIGGERS[0] is SwitchReason.ALL_INFEASIBLE
