@@ -397,77 +397,93 @@ def ks_linearise(
     uc = clip_inputs(ks, u, p)
     h = dt / substeps
     l_wb = p.wheelbase
-    # (..., 1) operands against the sub-step axis (n,)
-    psi = ks[..., KSIdx.YAW, None]
+    # (..., 1) operands against the sub-step axis (n,); partials w.r.t. q = (v, delta, a, r)
+    # are kept as separate arrays (cheaper than a trailing gradient axis)
     v = ks[..., KSIdx.V, None]
     d = ks[..., KSIdx.STEER, None]
     a = uc[..., KSInputIdx.ACCEL, None]
     r = uc[..., KSInputIdx.STEER_RATE, None]
-    tau: FloatArray = h * np.arange(substeps, dtype=np.float64)
+    tau = h * np.arange(substeps, dtype=np.float64)
 
-    def g_and_grad(t: Any) -> tuple[FloatArray, FloatArray]:
+    def g_and_grad(t: Any) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
         vt = v + t * a
-        dt_ = d + t * r
-        tn = np.tan(dt_)
-        gv = tn / l_wb
-        gd = vt / (l_wb * np.cos(dt_) ** 2)
-        zero = np.zeros_like(vt)
-        # gradient basis: (yaw, v, delta, accel, rate), stacked on the last axis
-        return vt * gv, np.stack((zero, gv, gd, t * gv, t * gd), axis=-1)
+        dlt = d + t * r
+        gv = np.tan(dlt) / l_wb
+        gd = vt / (l_wb * np.cos(dlt) ** 2)
+        return vt * gv, gv, gd, t * gv, t * gd
 
-    g1, dg1 = g_and_grad(tau)
-    g2, dg2 = g_and_grad(tau + 0.5 * h)
-    g4, dg4 = g_and_grad(tau + h)
-    dpsi = (h / 6.0) * (g1 + 4.0 * g2 + g4)
-    ddpsi = (h / 6.0) * (dg1 + 4.0 * dg2 + dg4)
-    e_psi = np.zeros(5)
-    e_psi[0] = 1.0
-    psi_j = psi + np.cumsum(dpsi, axis=-1) - dpsi
-    dpsi_j = e_psi + np.cumsum(ddpsi, axis=-2) - ddpsi
+    g1, *dg1 = g_and_grad(tau)
+    g2, *dg2 = g_and_grad(tau + 0.5 * h)
+    g4, *dg4 = g_and_grad(tau + h)
+    k6 = h / 6.0
+    dpsi = k6 * (g1 + 4.0 * g2 + g4)
+    psi_j = ks[..., KSIdx.YAW, None] + np.cumsum(dpsi, axis=-1) - dpsi
+    ddpsi = [k6 * (x1 + 4.0 * x2 + x4) for x1, x2, x4 in zip(dg1, dg2, dg4, strict=True)]
+    dpsi_j = [np.cumsum(x, axis=-1) - x for x in ddpsi]  # d psi_j / d q (d/d psi = 1)
+    half = 0.5 * h
     stages = (
         (psi_j, dpsi_j, tau, 1.0),
-        (psi_j + 0.5 * h * g1, dpsi_j + 0.5 * h * dg1, tau + 0.5 * h, 2.0),
-        (psi_j + 0.5 * h * g2, dpsi_j + 0.5 * h * dg2, tau + 0.5 * h, 2.0),
-        (psi_j + h * g2, dpsi_j + h * dg2, tau + h, 1.0),
+        (
+            psi_j + half * g1,
+            [x + half * y for x, y in zip(dpsi_j, dg1, strict=True)],
+            tau + half,
+            2.0,
+        ),
+        (
+            psi_j + half * g2,
+            [x + half * y for x, y in zip(dpsi_j, dg2, strict=True)],
+            tau + half,
+            2.0,
+        ),
+        (psi_j + h * g2, [x + h * y for x, y in zip(dpsi_j, dg2, strict=True)], tau + h, 1.0),
     )
-    dx = np.zeros_like(dpsi)
-    dy = np.zeros_like(dpsi)
-    ddx = np.zeros_like(ddpsi)
-    ddy = np.zeros_like(ddpsi)
+    zero = np.zeros_like(dpsi)
+    dx: FloatArray = zero
+    dy: FloatArray = zero
+    gx: list[FloatArray] = [zero] * 5  # d x_next / d (psi, v, delta, a, r)
+    gy: list[FloatArray] = [zero] * 5
     for ps, dps, ts, w in stages:
         vs = v + ts * a
-        c, s = np.cos(ps), np.sin(ps)
-        dvs = np.zeros((*vs.shape, 5))
-        dvs[..., 1] = 1.0
-        dvs[..., 3] = ts
-        dx += w * vs * c
-        dy += w * vs * s
-        ddx += w * (c[..., None] * dvs - (vs * s)[..., None] * dps)
-        ddy += w * (s[..., None] * dvs + (vs * c)[..., None] * dps)
-    k6 = h / 6.0
+        c, s_ = np.cos(ps), np.sin(ps)
+        vc, vsn = w * vs * c, w * vs * s_
+        dx = dx + vc
+        dy = dy + vsn
+        # X = v_s cos(psi_s): dX/dq = cos * dv_s/dq - v_s sin * dpsi_s/dq, dv_s/dq = (1, 0, t, 0)
+        gx[0] = gx[0] - vsn
+        gy[0] = gy[0] + vc
+        wc, ws = w * c, w * s_
+        gx[1] = gx[1] + wc - vsn * dps[0]
+        gy[1] = gy[1] + ws + vc * dps[0]
+        gx[2] = gx[2] - vsn * dps[1]
+        gy[2] = gy[2] + vc * dps[1]
+        gx[3] = gx[3] + wc * ts - vsn * dps[2]
+        gy[3] = gy[3] + ws * ts + vc * dps[2]
+        gx[4] = gx[4] - vsn * dps[3]
+        gy[4] = gy[4] + vc * dps[3]
     lead = ks.shape[:-1]
     nxt = np.empty((*lead, 5))
-    nxt[..., KSIdx.X] = ks[..., KSIdx.X] + k6 * dx.sum(axis=-1)
-    nxt[..., KSIdx.Y] = ks[..., KSIdx.Y] + k6 * dy.sum(axis=-1)
+    nxt[..., KSIdx.X] = ks[..., KSIdx.X] + k6 * np.sum(dx, axis=-1)
+    nxt[..., KSIdx.Y] = ks[..., KSIdx.Y] + k6 * np.sum(dy, axis=-1)
     nxt[..., KSIdx.YAW] = ks[..., KSIdx.YAW] + dpsi.sum(axis=-1)
     nxt[..., KSIdx.V] = ks[..., KSIdx.V] + dt * uc[..., KSInputIdx.ACCEL]
     nxt[..., KSIdx.STEER] = ks[..., KSIdx.STEER] + dt * uc[..., KSInputIdx.STEER_RATE]
-    grad_x = k6 * ddx.sum(axis=-2)  # (..., 5) over (yaw, v, delta, accel, rate)
-    grad_y = k6 * ddy.sum(axis=-2)
-    grad_psi = ddpsi.sum(axis=-2)
     a_mat = np.zeros((*lead, 5, 5))
     b_mat = np.zeros((*lead, 5, 2))
     a_mat[..., 0, 0] = 1.0
     a_mat[..., 1, 1] = 1.0
-    a_mat[..., 0, 2:] = grad_x[..., :3]
-    a_mat[..., 1, 2:] = grad_y[..., :3]
     a_mat[..., 2, 2] = 1.0
-    a_mat[..., 2, 3:] = grad_psi[..., 1:3]
     a_mat[..., 3, 3] = 1.0
     a_mat[..., 4, 4] = 1.0
-    b_mat[..., 0, :] = grad_x[..., 3:]
-    b_mat[..., 1, :] = grad_y[..., 3:]
-    b_mat[..., 2, :] = grad_psi[..., 3:]
+    for j, col in ((0, 2), (1, 3), (2, 4)):
+        a_mat[..., 0, col] = k6 * np.sum(gx[j], axis=-1)
+        a_mat[..., 1, col] = k6 * np.sum(gy[j], axis=-1)
+    a_mat[..., 2, 3] = ddpsi[0].sum(axis=-1)
+    a_mat[..., 2, 4] = ddpsi[1].sum(axis=-1)
+    for j, col in ((3, 0), (4, 1)):
+        b_mat[..., 0, col] = k6 * np.sum(gx[j], axis=-1)
+        b_mat[..., 1, col] = k6 * np.sum(gy[j], axis=-1)
+    b_mat[..., 2, 0] = ddpsi[2].sum(axis=-1)
+    b_mat[..., 2, 1] = ddpsi[3].sum(axis=-1)
     b_mat[..., 3, 0] = dt
     b_mat[..., 4, 1] = dt
     return nxt, a_mat, b_mat

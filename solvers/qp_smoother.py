@@ -83,9 +83,13 @@ class SmootherConfig:
     w_slack_l1: float = 1.0e3  # [1/m] linear (exact-penalty) slack weight
     keepout_slots: int = 3  # [-] keep-out rows per step (nearest disc/agent pairs)
     keepout_activation: float = 6.0  # [m] only pairs closer than this (plus radius) get rows
+    keepout_max_push: float = 1.0  # [m] largest distance gain demanded per SQP iteration
     n_sqp_iter: int = 2  # [-] SQP iterations (1-3)
     converged_tol: float = 1e-9  # [-] stop iterating a candidate below this dynamics residual
-    residual_tol: float = 1e-4  # [-] above this final residual the status is INACCURATE
+    residual_tol: float = 1e-3  # [-] above this final residual the status is INACCURATE
+    trust_v: float = np.inf  # [m/s] per-iteration trust region on the speed (off: it would
+    # make stop lines / terminal speeds infeasible in the first iteration)
+    trust_steer: float = 0.15  # [rad] per-iteration trust region on the steering angle
     eps_abs: float = 1e-5  # OSQP absolute tolerance
     eps_rel: float = 1e-5  # OSQP relative tolerance
     check_termination: int = 10  # OSQP: check convergence every this many iterations
@@ -746,6 +750,13 @@ class QPSmoother:
             if cs.steer is not None:
                 d_lo = np.maximum(d_lo, cs.steer.steer_min)
                 d_hi = np.minimum(d_hi, cs.steer.steer_max)
+        if cs is not None:
+            # trust region around the nominal: keeps the linearisation valid for big corrections
+            tv, td = self.config.trust_v, self.config.trust_steer
+            v_lo = np.maximum(v_lo, np.minimum(v_bar[:, 1:] - tv, v_hi))
+            v_hi = np.minimum(v_hi, np.maximum(v_bar[:, 1:] + tv, v_lo))
+            d_lo = np.maximum(d_lo, np.minimum(d_bar[:, 1:] - td, d_hi))
+            d_hi = np.minimum(d_hi, np.maximum(d_bar[:, 1:] + td, d_lo))
         blk.add(
             np.arange(2 * t_n),
             lay.s(i_st[:, None], np.array([KSIdx.V, KSIdx.STEER])[None]),
@@ -977,7 +988,10 @@ class QPSmoother:
             - np.sum(nrm_pick * rear_s[:, :, None, :], axis=-1)
             - g * psi_s[..., None]
         )
-        lo = need - lin_const
+        # demand at most keepout_max_push more distance than the nominal has: a candidate that
+        # drives into an agent is the collision check's and the reward's business, and a
+        # bigger step would leave the region where the linearisation holds
+        lo = np.minimum(need, d_pick + self.config.keepout_max_push) - lin_const
         act = d_pick < need + self.config.keepout_activation
         coef = np.where(act[..., None], coef, 0.0)
         lo = np.where(act, lo, -_INF)
