@@ -356,7 +356,8 @@ def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
         # an infinite offset (no edge) is taken from the nearer point, never inf - inf = nan
         both = np.isfinite(a0) & np.isfinite(a1)
         nearer = np.where(w < 0.5, a0, a1)
-        return np.where(both, a0 + w * np.where(both, a1 - a0, 0.0), nearer)
+        step = np.where(both, a1, 0.0) - np.where(both, a0, 0.0)
+        return np.where(both, a0 + w * step, nearer)
 
     return _Frenet(
         s=s.reshape(shape),
@@ -414,6 +415,8 @@ def _agent_distances(
 ) -> FloatArray:
     """``(K, T, M)`` signed distances [m] from the ego boxes to the agent boxes, inf far away.
 
+    All ego boxes must have the same length and width (one ego).
+
     Exact (:func:`solvers.collision.signed_distance`, negative = penetration) for every valid
     pair whose bounding circles come closer than ``cutoff``; ``+inf`` for the others and for
     invalid agents. Beyond the cutoff the clearance terms are zero anyway and the collision
@@ -430,10 +433,14 @@ def _agent_distances(
     m = agent_boxes.shape[1]
     dx = agent_boxes[None, :, :, BoxIdx.X] - ego_boxes[:, :, None, BoxIdx.X]
     dy = agent_boxes[None, :, :, BoxIdx.Y] - ego_boxes[:, :, None, BoxIdx.Y]
-    r_ego = 0.5 * np.hypot(ego_boxes[..., BoxIdx.LENGTH], ego_boxes[..., BoxIdx.WIDTH])
+    # the ego's size is the same at every step: the threshold is per (t, m) only
+    r_ego = 0.5 * float(np.hypot(ego_boxes[0, 0, BoxIdx.LENGTH], ego_boxes[0, 0, BoxIdx.WIDTH]))
     r_ag = 0.5 * np.hypot(agent_boxes[..., BoxIdx.LENGTH], agent_boxes[..., BoxIdx.WIDTH])
-    reach = r_ego[:, :, None] + np.where(agent_valid, r_ag + cutoff, -np.inf)[None]
-    ki, ti, mi = np.nonzero(dx * dx + dy * dy < reach * np.abs(reach))
+    reach_sq = np.where(agent_valid, (r_ego + r_ag + cutoff) ** 2, -1.0)  # (T, M) [m^2]
+    dx *= dx
+    dy *= dy
+    dx += dy
+    ki, ti, mi = np.nonzero(dx < reach_sq)
     d = np.full((k, t, m), np.inf)
     n = ki.shape[0]
     if n:

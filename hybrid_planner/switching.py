@@ -8,7 +8,7 @@ next memory. It never mutates anything, so a decision can be replayed from a log
 
 Triggers, checked in this priority order (the first that fires names the cycle):
 
-- ``all_infeasible``: every candidate is infeasible (no usable plan at all);
+- ``all_infeasible``: no candidate is feasible with a finite score (no usable plan at all);
 - ``low_reward``: the best reward is below ``tau_reward``;
 - ``high_uncertainty``: the best candidate's Laplace scale ``b`` exceeds ``tau_uncertainty``;
 - ``flat_distribution``: the softmax entropy of the rewards is above ``flat_entropy`` (the
@@ -38,7 +38,7 @@ class SwitchReason(StrEnum):
     LOW_REWARD = "low_reward"  # best reward below tau_reward
     HIGH_UNCERTAINTY = "high_uncertainty"  # Laplace scale of the best above tau_uncertainty
     FLAT_DISTRIBUTION = "flat_distribution"  # softmax entropy above flat_entropy
-    ALL_INFEASIBLE = "all_infeasible"  # no feasible candidate
+    ALL_INFEASIBLE = "all_infeasible"  # no candidate is feasible with a finite score
     FEEDBACK_EXPIRED = "feedback_expired"  # the active answer ran out while still unsure
     CONFIDENT = "confident"  # no trigger and not unsure: no ask
     BUDGET_EXHAUSTED = "budget_exhausted"  # wanted to ask, the rolling-window budget is used

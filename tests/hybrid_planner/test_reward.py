@@ -229,6 +229,16 @@ def test_edge_clearance_grows_towards_and_past_the_road_edge() -> None:
     got = terms[:, RewardTerm.EDGE_CLEARANCE]
     m = CFG.margin_edge
     assert got == pytest.approx([0.0, 0.0, m + 0.4, m + 1.9])
+    # no edges (infinite offsets): no cost anywhere
+    no_edges = make_inputs(half_road=math.inf)
+    assert np.all(reward_terms(states, no_edges, CFG)[:, RewardTerm.EDGE_CLEARANCE] == 0.0)
+    # a heading error widens the footprint across the road: 0.5 (L sin e + W cos e)
+    e = 0.3
+    tilted = const_speed(10.0, y=1.8, yaw=e)[None]
+    half = 0.5 * (EGO_L * math.sin(e) + EGO_W * math.cos(e))
+    want = max(m - (half_road - 1.8 - half), 0.0)
+    got_t = reward_terms(tilted, make_inputs(half_road=half_road), CFG)[0]
+    assert got_t[RewardTerm.EDGE_CLEARANCE] == pytest.approx(want)
 
 
 def test_collision_gives_the_largest_safety_cost() -> None:
@@ -335,6 +345,39 @@ def test_cut_in_scene_ranking_prefers_the_safe_candidate() -> None:
     coll = terms[:, RewardTerm.COLLISION] >= 1.0
     assert set(np.array(names)[coll]) >= {"keep_speed", "accelerate"}
     assert np.all(reward[coll][:, None] < reward[~coll][None, :])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_agent_terms_match_brute_force_signed_distance(seed: int) -> None:
+    # random rotated boxes around random candidates, some vulnerable, some invalid
+    rng = np.random.default_rng(seed)
+    k, m = 7, 12
+    states = np.zeros((k, T + 1, 4))
+    states[..., 0] = np.linspace(0.0, 30.0, T + 1) + rng.uniform(-2.0, 2.0, (k, 1))
+    states[..., 1] = rng.uniform(-3.0, 3.0, (k, 1)) + rng.normal(0.0, 0.2, (k, T + 1))
+    states[..., 2] = rng.uniform(-0.5, 0.5, (k, T + 1))
+    states[..., 3] = 10.0
+    boxes = np.zeros((T + 1, m, 5))
+    boxes[..., 0] = rng.uniform(-5.0, 40.0, m) + np.linspace(0.0, 10.0, T + 1)[:, None]
+    boxes[..., 1] = rng.uniform(-8.0, 8.0, m)
+    boxes[..., 2] = rng.uniform(-math.pi, math.pi, m)
+    boxes[..., 3] = rng.uniform(0.5, 6.0, m)
+    boxes[..., 4] = rng.uniform(0.5, 2.5, m)
+    valid = rng.random((T + 1, m)) < 0.9
+    vul = rng.random(m) < 0.3
+    inputs = make_inputs(boxes, valid=valid, vulnerable=vul, half_road=20.0)
+    got = reward_terms(states, inputs, CFG)
+    ego = np.concatenate(
+        [states[:, 1:, :3], np.full((k, T, 1), EGO_L), np.full((k, T, 1), EGO_W)], axis=-1
+    )
+    d = signed_distance(ego, boxes[1:], valid[1:]) - CFG.margin_vulnerable * vul
+    d_t = d.min(axis=-1)
+    coll = np.exp(-d_t.min(axis=1) / CFG.sigma_coll)
+    clear = np.maximum(CFG.margin_agent - d_t, 0.0).mean(axis=1)
+    # only pairs beyond the 5 m cutoff are left out: exp(-5 / 0.5) at most
+    assert got[:, RewardTerm.COLLISION] == pytest.approx(coll, rel=1e-9, abs=5e-5)
+    assert got[:, RewardTerm.AGENT_CLEARANCE] == pytest.approx(clear, rel=1e-9, abs=1e-12)
+    assert np.any(coll > 0.05)  # the scenes do have near pairs
 
 
 # --------------------------------------------------------------------------------------------
