@@ -122,7 +122,8 @@ def max_brake_trajectory(
             a = 0.0
         accel[i] = a
         ks = ks_step(ks, np.array([a, rate]), dt, p)
-        if (v >= 0.0 and ks[KSIdx.V] < 0.0) or (v <= 0.0 and ks[KSIdx.V] > 0.0):
+        crossed = (v >= 0.0 and ks[KSIdx.V] < 0.0) or (v <= 0.0 and ks[KSIdx.V] > 0.0)
+        if crossed or abs(ks[KSIdx.V]) < _V_STOP:
             ks[KSIdx.V] = 0.0  # exact standstill (rounding only)
         ks_all[i + 1] = ks
     states = ks_to_centre_state(ks_all, p)

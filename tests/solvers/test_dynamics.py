@@ -1,0 +1,92 @@
+"""KS model: closed-form rollout and Jacobians against the reference RK4 implementation."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from solvers.dynamics import (
+    VehicleParams,
+    ks_linearise,
+    ks_rollout,
+    ks_rollout_fast,
+    ks_step,
+    ks_step_linearised,
+)
+
+P = VehicleParams()
+
+
+def random_case(seed: int, k: int = 5, t: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    ks0 = np.column_stack(
+        (
+            rng.normal(0, 10, k),
+            rng.normal(0, 10, k),
+            rng.uniform(-np.pi, np.pi, k),
+            rng.uniform(0.0, 35.0, k),
+            rng.uniform(-1.0, 1.0, k),
+        )
+    )
+    u = np.stack((rng.uniform(-12, 12, (k, t)), rng.uniform(-0.6, 0.6, (k, t))), axis=-1)
+    return ks0, u
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), dt=st.sampled_from([0.05, 0.1, 0.2]))
+def test_fast_rollout_matches_sequential(seed: int, dt: float) -> None:
+    # inputs beyond every limit exercise the clipping fixed point
+    ks0, u = random_case(seed)
+    ref = ks_rollout(ks0, u, dt, P)
+    fast, uc = ks_rollout_fast(ks0, u, dt, P)
+    np.testing.assert_allclose(fast, ref, atol=1e-9)
+    # the applied inputs reproduce the rollout
+    np.testing.assert_allclose(ks_rollout(ks0, uc, dt, P), ref, atol=1e-9)
+
+
+def test_v_floor_prevents_reversing() -> None:
+    ks0 = np.array([[0.0, 0.0, 0.0, 1.0, 0.0]])
+    u = np.tile([-5.0, 0.0], (1, 10, 1))
+    s, uc = ks_rollout_fast(ks0, u, 0.1, P, v_floor=0.0)
+    assert s[0, :, 3].min() >= 0.0
+    assert s[0, -1, 3] == 0.0
+    np.testing.assert_allclose(ks_rollout(ks0, uc, 0.1, P), s, atol=1e-12)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_jacobians_match_finite_differences(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    ks = np.column_stack(
+        (
+            rng.normal(size=(8, 2)),
+            rng.uniform(-3, 3, 8),
+            rng.uniform(0.5, 30, 8),
+            rng.uniform(-0.9, 0.9, 8),
+        )
+    )
+    # inside the clip limits (the Jacobians treat clipping as the identity)
+    u = np.column_stack((rng.uniform(-5, 2.5, 8), rng.uniform(-0.35, 0.35, 8)))
+    nxt, a, b = ks_linearise(ks, u, 0.1, P)
+    nxt2, a2, b2 = ks_step_linearised(ks, u, 0.1, P)
+    np.testing.assert_allclose(nxt, ks_step(ks, u, 0.1, P), atol=1e-12)
+    np.testing.assert_allclose(a, a2, atol=1e-12)
+    np.testing.assert_allclose(b, b2, atol=1e-12)
+    eps = 1e-6
+    a_fd = np.stack(
+        [
+            (ks_step(ks + eps * e, u, 0.1, P) - ks_step(ks - eps * e, u, 0.1, P)) / (2 * eps)
+            for e in np.eye(5)
+        ],
+        axis=-1,
+    )
+    b_fd = np.stack(
+        [
+            (ks_step(ks, u + eps * e, 0.1, P) - ks_step(ks, u - eps * e, 0.1, P)) / (2 * eps)
+            for e in np.eye(2)
+        ],
+        axis=-1,
+    )
+    np.testing.assert_allclose(a, a_fd, atol=1e-7)
+    np.testing.assert_allclose(b, b_fd, atol=1e-7)

@@ -1,0 +1,59 @@
+"""NLP refiner: agrees with the smoother on easy cases, statuses, built once."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from solvers.constraints import ConstraintSet, StopLine
+from solvers.dynamics import VehicleParams
+from solvers.nlp_refiner import NLPRefiner, RefinerConfig
+from solvers.qp_smoother import QPSmoother, SmootherConfig
+from solvers.status import SolveStatus
+from tests.solvers.cases import feasible_reference
+
+P = VehicleParams()
+DT = 0.1
+
+
+@pytest.mark.parametrize("solver", ["sqpmethod", "ipopt"])
+def test_refines_to_the_qp_optimum(solver: str) -> None:
+    x0, s0, ref_s, ref_c = feasible_reference(2, k=1, t=20, v0=10.0)
+    cs = ConstraintSet.from_vehicle(P)
+    qp = QPSmoother(P, SmootherConfig(n_sqp_iter=4, eps_abs=1e-7, eps_rel=1e-7)).smooth(
+        x0, s0, ref_s, ref_c, DT, cs
+    )
+    ref = NLPRefiner(P, RefinerConfig(solver=solver, time_budget_s=5.0, tol=1e-8))
+    out = ref.refine(x0, s0, ref_s, ref_c, DT, cs, warm=(qp.states, qp.controls))
+    assert out.status[0] == SolveStatus.SOLVED
+    assert out.dynamics_residual[0] < 1e-6
+    # without friction-diamond or keep-out linearisation the two solve the same problem
+    np.testing.assert_allclose(out.states, qp.states, atol=1e-3)
+    assert len(ref._cache) == 1
+    out2 = ref.refine(x0, s0, ref_s, ref_c, DT, cs, warm=(qp.states, qp.controls))
+    assert len(ref._cache) == 1 and out2.status[0] == SolveStatus.SOLVED
+
+
+def test_infeasible_and_budget_statuses() -> None:
+    x0 = np.array([0.0, 0.0, 0.0, 25.0])
+    t = 20
+    ref_s = np.zeros((1, t + 1, 4))
+    ref_s[0, :, 0] = np.arange(t + 1) * 2.5
+    ref_s[0, :, 3] = 25.0
+    ref_c = np.zeros((1, t, 2))
+    lane = np.array([[0.0, 0.0], [100.0, 0.0]])
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, 5.0))
+    out = NLPRefiner(P, RefinerConfig(time_budget_s=5.0)).refine(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert out.status[0] in (SolveStatus.INFEASIBLE, SolveStatus.MAX_ITER)
+    assert np.all(np.isfinite(out.states))
+    tiny = NLPRefiner(P, RefinerConfig(time_budget_s=1e-6, max_iter=50))
+    out = tiny.refine(x0, 0.0, ref_s, ref_c, DT, ConstraintSet.from_vehicle(P))
+    assert out.status[0] in (SolveStatus.MAX_ITER, SolveStatus.SOLVED)
+
+
+def test_misuse() -> None:
+    x0, s0, ref_s, ref_c = feasible_reference(2, k=2, t=10)
+    with pytest.raises(ValueError, match="one candidate"):
+        NLPRefiner(P).refine(x0, s0, ref_s, ref_c, DT, ConstraintSet.from_vehicle(P))
+    with pytest.raises(ValueError, match="solver"):
+        RefinerConfig(solver="snopt")
