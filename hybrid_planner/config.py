@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from solvers.dynamics import VehicleParams
+from solvers.qp_smoother import SmootherConfig
 
 
 class ConfigError(ValueError):
@@ -63,9 +64,17 @@ class ScoringConfig:
     w_stop_line: float = 500.0  # [-] cost of crossing an active stop line
     w_route: float = 200.0  # [-] cost of a candidate whose lanes leave the route
     w_lane_offset: float = 2.0  # [1/m] cost per metre of mean offset from the lane centre
-    w_goal: float = 2.0  # [1/m] cost per metre the candidate stays away from the goal region
+    w_goal: float = 3.0  # [1/m] cost per metre the candidate stays away from the goal region
+    w_route_lane: float = 40.0  # [-] cost of ending on a lane that still needs a lane change
     safety_margin: float = 0.3  # [m] boxes are inflated by this for the collision test
     ttc_margin: float = 1.0  # [s] below this time to collision costs grow
+
+
+@dataclass(frozen=True, slots=True)
+class SmoothingConfig:
+    """Whether and how the solver stage runs (the smoother's own settings: ``smoother``)."""
+
+    enabled: bool = False  # smooth every candidate with the OSQP LTV-QP (False: raw proposals)
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +85,8 @@ class PlannerConfig:
     fast: FastConfig = field(default_factory=FastConfig)
     prediction: PredictionConfig = field(default_factory=PredictionConfig)
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
+    smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PlannerConfig:
@@ -145,8 +156,14 @@ def _coerce(tp: Any, value: Any, path: str) -> Any:
     if origin is tuple:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{path}: expected a list, got {type(value).__name__}")
-        (elem, *_rest) = typing.get_args(tp)
-        return tuple(_coerce(elem, v, f"{path}[{i}]") for i, v in enumerate(value))
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{path}: expected {len(args)} entries, got {len(value)}")
+        return tuple(
+            _coerce(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True))
+        )
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{path}: expected float, got {type(value).__name__}")

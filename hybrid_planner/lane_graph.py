@@ -173,6 +173,21 @@ class LaneGraph:
                     cur = self.lanes[nb]
         return frozenset(out)
 
+    def leaves_corridor(
+        self, lane_id: int, corridor: frozenset[int], route_end: frozenset[int]
+    ) -> bool:
+        """True when following ``lane_id``'s successors leaves ``corridor`` before reaching
+        ``route_end`` (a lane change towards the route is still needed from it)."""
+        cur: int | None = lane_id
+        for _ in range(32):
+            if cur is None or cur in route_end:
+                return False
+            if cur not in corridor:
+                return True
+            succ = [s for s in self.lanes[cur].successors if s in self.lanes]
+            cur = next((s for s in succ if s in corridor), succ[0] if succ else None)
+        return False
+
     def _edges(
         self, lane_ids: tuple[int, ...], line: Polyline, extend: bool
     ) -> tuple[FloatArray, FloatArray]:
@@ -191,13 +206,29 @@ class LaneGraph:
                 guard += 1
             left_pts.append(lft.left)
             right_pts.append(rgt.right)
-        left_b, right_b = np.concatenate(left_pts), np.concatenate(right_pts)
-        if extend:
-            left_b, right_b = _extend(left_b), _extend(right_b)
-        # exact distance to the boundary polylines; a small floor keeps the corridor non-empty
-        _, dl = Polyline.from_points(left_b).project(line.xy)
-        _, dr = Polyline.from_points(right_b).project(line.xy)
-        return np.maximum(np.abs(dl), 0.5), -np.maximum(np.abs(dr), 0.5)
+        return _offsets(line, np.concatenate(left_pts), np.concatenate(right_pts), extend)
+
+    def lane_offsets(
+        self, line: Polyline, left_lanes: tuple[int, ...], right_lanes: tuple[int, ...]
+    ) -> tuple[FloatArray, FloatArray]:
+        """Offsets ``(P,)`` [m] along ``line`` of the left boundary of ``left_lanes`` (>= 0.5)
+        and the right boundary of ``right_lanes`` (<= -0.5): a corridor over chosen lanes."""
+        extend = not any(s in self.lanes for s in self.lanes[left_lanes[-1]].successors)
+        left = np.concatenate([self.lanes[i].left for i in left_lanes])
+        right = np.concatenate([self.lanes[i].right for i in right_lanes])
+        return _offsets(line, left, right, extend)
+
+
+def _offsets(
+    line: Polyline, left_b: FloatArray, right_b: FloatArray, extend: bool
+) -> tuple[FloatArray, FloatArray]:
+    """Distances from ``line``'s points to two boundary polylines, as signed offsets."""
+    if extend:
+        left_b, right_b = _extend(left_b), _extend(right_b)
+    # exact distance to the boundary polylines; a small floor keeps the corridor non-empty
+    _, dl = Polyline.from_points(left_b).project(line.xy)
+    _, dr = Polyline.from_points(right_b).project(line.xy)
+    return np.maximum(np.abs(dl), 0.5), -np.maximum(np.abs(dr), 0.5)
 
 
 def _extend(points: FloatArray) -> FloatArray:

@@ -15,9 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from hybrid_planner.config import FastConfig
+from hybrid_planner.feedback import speed_target, wants_stop
 from hybrid_planner.geometry import FloatArray, Polyline
 from hybrid_planner.lane_graph import LaneGraph, LanePath
 from hybrid_planner.prediction import Prediction
+from hybrid_planner.traffic_rules import GOAL_SPEED_MARGIN, speed_cap
 from hybrid_planner.types import (
     BoxIdx,
     Candidates,
@@ -73,18 +75,22 @@ class PDMProposer:
         self.horizon = int(round(config.horizon_s / config.dt))
 
     def desired_speed(self, scene: Scene, feedback: Feedback | None) -> float:
-        """Cruise speed [m/s]: the limit (or the configured speed), or the slow pathway's.
+        """Cruise speed [m/s]: the limit (or the configured speed), or the slow pathway's
+        (:func:`hybrid_planner.feedback.speed_target`).
 
         Where the goal region has a velocity interval the cruise speed is kept inside it (with
-        10 % of its width as margin), since arriving outside it does not reach the goal.
+        10 % of its width as margin), since arriving outside it does not reach the goal; see
+        :func:`hybrid_planner.traffic_rules.speed_cap` for a goal above the signed limit.
         """
-        v = min(self.config.desired_speed, scene.speed_limit)
+        cap = speed_cap(scene)
+        v = min(self.config.desired_speed, cap)
         if scene.goal is not None and scene.goal.velocity is not None:
             lo, hi = scene.goal.velocity
-            margin = 0.1 * (hi - lo)
+            margin = GOAL_SPEED_MARGIN * (hi - lo)
             v = float(np.clip(v, max(lo + margin, 0.0), max(hi - margin, 0.0)))
-        if feedback is not None and feedback.v_target is not None:
-            v = min(feedback.v_target, scene.speed_limit)
+        asked = speed_target(feedback, float(scene.ego.state[StateIdx.V]), cap)
+        if asked is not None:
+            v = asked
         return float(max(v, 0.0))
 
     def reference_paths(
@@ -127,10 +133,7 @@ class PDMProposer:
         cfg = self.config
         paths, ego_path = self.reference_paths(scene, lanes, feedback)
         v_des = self.desired_speed(scene, feedback)
-        stop_now = feedback is not None and bool(
-            {MetaAction.STOP, MetaAction.WAIT} & set(feedback.meta_actions)
-        )
-        factors = (0.0,) if stop_now else cfg.target_speed_factors
+        factors = (0.0,) if wants_stop(feedback) else cfg.target_speed_factors
         pi, off, vt = [], [], []
         for p in range(len(paths)):
             offsets = cfg.lateral_offsets if p == ego_path else (0.0,)

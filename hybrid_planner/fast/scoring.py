@@ -17,17 +17,22 @@ from hybrid_planner.fast.pdm import Proposal
 from hybrid_planner.geometry import FloatArray
 from hybrid_planner.lane_graph import LaneGraph
 from hybrid_planner.prediction import Prediction
+from hybrid_planner.traffic_rules import speed_cap
 from hybrid_planner.types import (
     BoolArray,
     Candidates,
     CandidateStatus,
     CtrlIdx,
+    GoalRegion,
     IntArray,
     Scene,
     StateIdx,
+    wrap_angle,
 )
 from solvers.collision import boxes_collide
 from solvers.dynamics import VehicleParams
+
+REAR_END_LATERAL = 1.0  # [m] an agent behind and this close to the ego's axis rear-ends it
 
 
 class ScoreTerm(IntEnum):
@@ -41,7 +46,8 @@ class ScoreTerm(IntEnum):
     COMFORT = 5  # [m^2/s^6 + m^2/s^4] mean squared jerk + lateral acceleration
     ROUTE = 6  # [-] the candidate's lanes leave the route
     LANE_OFFSET = 7  # [m] mean distance from the reference path's centreline
-    GOAL = 8  # [m] closest approach of the candidate to the goal region (0 = enters it)
+    GOAL = 8  # [m] closest approach to the goal region incl. its speed and heading (0 = in)
+    ROUTE_LANE = 9  # [-] the candidate ends on a lane that leaves the route further on
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,29 +81,71 @@ def ego_boxes(states: FloatArray, length: float, width: float, margin: float = 0
 
 
 def at_fault_collisions(
-    states: FloatArray, ego_len: float, ego_w: float, pred: Prediction, margin: float
+    states: FloatArray,
+    ego_len: float,
+    ego_w: float,
+    pred: Prediction,
+    margin: float,
+    keeps_lane: BoolArray | None = None,
 ) -> BoolArray:
     """``(K, T+1)`` collisions the ego causes: agents hitting the ego's rear half are ignored.
 
     In log replay recorded traffic does not react, so a follower driving into a braking ego is
-    not the ego's fault (nuPlan's at-fault rule, simplified).
+    not the ego's fault (nuPlan's at-fault rule, simplified): collisions with agents whose
+    centre is behind the ego's and within ``REAR_END_LATERAL`` of its axis are ignored, for
+    candidates that keep their lane (``keeps_lane (K,)``, default all): a lane change that
+    cuts in front of a faster follower is the ego's fault.
     """
     if pred.ids.shape[0] == 0:
         return np.zeros(states.shape[:2], dtype=bool)
     boxes = ego_boxes(states, ego_len, ego_w, margin)
     hit = boxes_collide(boxes, pred.boxes, pred.valid)  # (K, T+1, M)
-    # agent centre in the ego frame: behind the ego's centre -> rear-end by the agent
+    # agent centre in the ego frame: directly behind (same lane) -> rear-ended by the agent;
+    # an agent beside the ego, even slightly behind, is the ego's to avoid (lane changes)
     rel = pred.boxes[None, :, :, :2] - states[:, :, None, :2]
     yaw = states[:, :, None, StateIdx.YAW]
     ahead = rel[..., 0] * np.cos(yaw) + rel[..., 1] * np.sin(yaw)
-    return np.any(hit & (ahead > 0.0), axis=2)
+    lateral = -rel[..., 0] * np.sin(yaw) + rel[..., 1] * np.cos(yaw)
+    rear_ended = (ahead < 0.0) & (np.abs(lateral) < REAR_END_LATERAL)
+    if keeps_lane is not None:
+        rear_ended &= keeps_lane[:, None, None]
+    return np.any(hit & ~rear_ended, axis=2)
 
 
-def goal_distance(states: FloatArray, polygons: tuple[FloatArray, ...]) -> FloatArray:
-    """``(K,)`` [m] closest approach of each candidate's centre to any goal polygon."""
-    pts = shapely.points(states[..., 0].ravel(), states[..., 1].ravel())
-    d = np.min([shapely.distance(shapely.Polygon(p), pts) for p in polygons], axis=0)
-    return np.asarray(d, dtype=np.float64).reshape(states.shape[:2]).min(axis=1)
+def off_route(
+    lane_ids: tuple[int, ...], corridor: frozenset[int], route_end: frozenset[int]
+) -> bool:
+    """True when a lane of ``lane_ids`` before the route's end lies outside ``corridor``."""
+    for lid in lane_ids:
+        if lid in route_end:
+            return False
+        if lid not in corridor:
+            return True
+    return False
+
+
+def goal_distance(states: FloatArray, goal: GoalRegion) -> FloatArray:
+    """``(K,)`` closest approach of each candidate to the goal region, in [m]-equivalents.
+
+    Per state: distance of the centre to the nearest goal polygon, plus 2 m per m/s outside
+    the goal's velocity interval and 10 m per rad outside its heading interval (a state must
+    match all three to reach a CommonRoad goal); the minimum over the horizon.
+    """
+    cost = np.zeros(states.shape[:2])
+    if goal.polygons:
+        pts = shapely.points(states[..., 0].ravel(), states[..., 1].ravel())
+        d = np.min([shapely.distance(shapely.Polygon(p), pts) for p in goal.polygons], axis=0)
+        cost += np.asarray(d, dtype=np.float64).reshape(states.shape[:2])
+    if goal.velocity is not None:
+        v = states[..., StateIdx.V]
+        lo, hi = goal.velocity
+        cost += 2.0 * (np.maximum(lo - v, 0.0) + np.maximum(v - hi, 0.0))
+    if goal.yaw is not None:
+        lo, hi = goal.yaw
+        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        off = np.abs(wrap_angle(states[..., StateIdx.YAW] - mid))
+        cost += 10.0 * np.maximum(off - half, 0.0)
+    return cost.min(axis=1)
 
 
 def score_candidates(
@@ -115,7 +163,8 @@ def score_candidates(
     terms = np.zeros((k, len(ScoreTerm)))
     ego = scene.ego
     # collision
-    coll = at_fault_collisions(st, ego.length, ego.width, pred, cfg.safety_margin)
+    keeps_lane = proposal.path_index == proposal.ego_path
+    coll = at_fault_collisions(st, ego.length, ego.width, pred, cfg.safety_margin, keeps_lane)
     first = np.where(coll.any(axis=1), np.argmax(coll, axis=1), -1)
     terms[:, ScoreTerm.COLLISION] = np.where(first >= 0, 1.0 - 0.5 * first / t1, 0.0)
     # drivable area and progress along each candidate's path
@@ -123,6 +172,7 @@ def score_candidates(
     progress = np.zeros(k)
     stop_cost = np.zeros(k)
     corridor = lanes.route_corridor(scene.route) if scene.route else frozenset()
+    route_end = lanes.route_corridor(scene.route[-1:]) if scene.route else frozenset()
     for j, path in enumerate(proposal.paths):
         sel = np.flatnonzero(proposal.path_index == j)
         if sel.size == 0:
@@ -144,16 +194,22 @@ def score_candidates(
                 stop_cost[sel] += crossed
         if corridor and path.lane_ids:
             # off-route: a lane the candidate reaches within its horizon is not on the route
-            # or beside it
-            for row, reach in zip(sel, s[:, -1] + ego.length, strict=True):
-                if not set(path.lanes_until(float(reach))) <= corridor:
+            # or beside it; lanes past the route's last lane (the goal's) do not count
+            for row, reach, end in zip(sel, s[:, -1] + ego.length, s[:, -1], strict=True):
+                if off_route(path.lanes_until(float(reach)), corridor, route_end):
                     terms[row, ScoreTerm.ROUTE] = 1.0
-    if scene.goal is not None and scene.goal.polygons:
-        terms[:, ScoreTerm.GOAL] = goal_distance(st, scene.goal.polygons)
+                passed = path.lanes_until(float(end))
+                if not set(passed) & route_end and lanes.leaves_corridor(
+                    passed[-1], corridor, route_end
+                ):
+                    terms[row, ScoreTerm.ROUTE_LANE] = 1.0
+    if scene.goal is not None and (scene.goal.polygons or scene.goal.velocity is not None):
+        terms[:, ScoreTerm.GOAL] = goal_distance(st, scene.goal)
     terms[:, ScoreTerm.OFFROAD] = offroad
     terms[:, ScoreTerm.PROGRESS] = progress
     terms[:, ScoreTerm.STOP_LINE] = stop_cost
-    terms[:, ScoreTerm.SPEED] = np.mean(np.maximum(st[:, :, StateIdx.V] - scene.speed_limit, 0), 1)
+    excess = np.maximum(st[:, :, StateIdx.V] - speed_cap(scene), 0.0)
+    terms[:, ScoreTerm.SPEED] = np.mean(excess, axis=1)
     acc = candidates.controls[:, :, CtrlIdx.ACCEL]
     jerk = np.diff(acc, axis=1) / candidates.dt if acc.shape[1] > 1 else np.zeros((k, 1))
     a_lat = st[:, :-1, StateIdx.V] ** 2 * np.tan(candidates.controls[:, :, CtrlIdx.STEER])
@@ -169,6 +225,7 @@ def score_candidates(
         - cfg.w_route * terms[:, ScoreTerm.ROUTE]
         - cfg.w_lane_offset * terms[:, ScoreTerm.LANE_OFFSET]
         - cfg.w_goal * terms[:, ScoreTerm.GOAL]
+        - cfg.w_route_lane * terms[:, ScoreTerm.ROUTE_LANE]
     )
     status = np.full(k, CandidateStatus.OK, dtype=np.int64)
     status[offroad > 0.3] = CandidateStatus.OFFROAD

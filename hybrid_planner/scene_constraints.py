@@ -1,0 +1,60 @@
+"""Constraints of one cycle from the scene (stage 3 of the cycle), as ``solvers`` types.
+
+The vehicle's own bounds, the road corridor along the ego's reference path, the speed limit,
+the nearest active stop line on that path and keep-out distances from predicted agents. Active
+slow-pathway feedback adds its constraints on top through ``hybrid_planner.feedback``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hybrid_planner.fast.pdm import Proposal
+from hybrid_planner.prediction import Prediction
+from hybrid_planner.traffic_rules import speed_cap
+from hybrid_planner.types import Scene, StateIdx
+from solvers.constraints import ConstraintSet, Corridor, KeepOut, SpeedLimit, StopLine
+from solvers.dynamics import VehicleParams
+
+KEEP_OUT_MARGIN = 0.3  # [m] box-to-box clearance the smoother keeps from predicted agents
+SPEED_LIMIT_TOLERANCE = 0.5  # [m/s] the smoother's speed limit sits this far above the sign
+
+
+def scene_constraints(
+    scene: Scene, proposal: Proposal, pred: Prediction, vehicle: VehicleParams
+) -> ConstraintSet:
+    """Constraints for smoothing the proposal's candidates in ``scene``.
+
+    Keep-out applies to agents ahead of the ego now (a follower closing in from behind is not
+    the ego's to avoid in a non-reactive replay, and pushing away from it would speed the ego
+    up); the stop line is the nearest active one ahead of the ego's front on its path.
+    """
+    path = proposal.paths[proposal.ego_path]
+    line = path.line
+    cs = ConstraintSet.from_vehicle(vehicle).with_(
+        corridor=Corridor(line.xy, path.left, path.right)
+    )
+    limit = speed_cap(scene)
+    if np.isfinite(limit):
+        v0 = float(scene.ego.state[StateIdx.V])
+        cs = cs.with_(speed_limit=SpeedLimit(max(limit + SPEED_LIMIT_TOLERANCE, v0)))
+    s_ego, _ = line.project(scene.ego.state[None, :2])
+    front = float(s_ego[0]) + scene.ego.length / 2.0
+    stops = []
+    for sl in scene.stop_lines:
+        if sl.active and sl.lane_id in path.lane_ids:
+            s_stop, _ = line.project(sl.points.mean(axis=0)[None])
+            if s_stop[0] > front:
+                stops.append(float(s_stop[0]))
+    if stops:
+        # the constraint is on the centre's arc length
+        cs = cs.with_(stop_line=StopLine(line.xy, min(stops) - scene.ego.length / 2.0))
+    if pred.ids.shape[0]:
+        ego = scene.ego.state
+        rel = pred.boxes[0, :, :2] - ego[None, :2]
+        ahead = rel[:, 0] * np.cos(ego[StateIdx.YAW]) + rel[:, 1] * np.sin(ego[StateIdx.YAW]) > 0
+        valid = pred.valid & ahead[None, :]
+        cs = cs.with_(
+            keep_out=KeepOut(pred.boxes, valid, KEEP_OUT_MARGIN, scene.ego.length, scene.ego.width)
+        )
+    return cs
