@@ -117,9 +117,11 @@ def test_random_feasible_references_meet_bounds(backend: str) -> None:
 @given(
     seed=st.integers(0, 10_000),
     v0=st.floats(2.0, 30.0),
-    steer0=st.floats(-0.05, 0.05),
+    share=st.floats(-1.0, 1.0),
 )
-def test_property_feasible_references(seed: int, v0: float, steer0: float) -> None:
+def test_property_feasible_references(seed: int, v0: float, share: float) -> None:
+    # an initial steering angle with a feasible lateral acceleration (<= 4 m/s^2)
+    steer0 = share * min(0.05, float(np.arctan(4.0 * P.wheelbase / v0**2)))
     x0, s0, ref_s, ref_c = feasible_reference(seed, k=3, v0=v0, steer0=steer0)
     cs = ConstraintSet.from_vehicle(P)
     res = QPSmoother(P, SmootherConfig(n_sqp_iter=3)).smooth(x0, s0, ref_s, ref_c, DT, cs)
