@@ -299,6 +299,7 @@ def ks_rollout_fast(
     p: VehicleParams,
     substeps: int = 4,
     v_floor: float | None = None,
+    steer_box: bool = False,
 ) -> tuple[FloatArray, FloatArray]:
     """:func:`ks_rollout` vectorised over time, and the inputs after clipping.
 
@@ -317,6 +318,10 @@ def ks_rollout_fast(
         v_floor: optional [m/s] speed the rollout never brakes below (e.g. 0 for "never
             reverse"): where ``v >= v_floor``, accel is raised to at least ``(v_floor - v)/dt``.
             Solver tolerances otherwise leave speeds like -1e-4 m/s.
+        steer_box: if True, the steering rate is limited so that an angle inside
+            ``[steer_min, steer_max]`` stays inside at the end of the step (CommonRoad only
+            zeroes the rate once the limit is reached, which lets an angle overshoot by
+            up to one step).
 
     Returns:
         ``states (K, T+1, 5)`` and ``u_clipped (K, T, 2)``, the inputs the rollout applied.
@@ -335,6 +340,12 @@ def ks_rollout_fast(
         full[..., KSIdx.V] = ks_pre[..., 0]
         full[..., KSIdx.STEER] = ks_pre[..., 1]
         new = clip_inputs(full, u, p)
+        if steer_box:
+            d_pre = ks_pre[..., 1]
+            inside = (d_pre >= p.steer_min) & (d_pre <= p.steer_max)
+            r_hi = np.where(inside, (p.steer_max - d_pre) / dt, np.inf)
+            r_lo = np.where(inside, (p.steer_min - d_pre) / dt, -np.inf)
+            new[..., 1] = np.clip(new[..., 1], r_lo, r_hi)
         if v_floor is not None:
             v_pre = ks_pre[..., 0]
             floor_acc = np.where(v_pre >= v_floor, (v_floor - v_pre) / dt, -np.inf)

@@ -230,7 +230,7 @@ class NLPRefiner:
             if constraints.speed is not None and constraints.speed.v_min >= 0.0
             else None
         )
-        s_roll, u_roll = ks_rollout_fast(ks0[None], u, dt, p, v_floor=v_floor)
+        s_roll, u_roll = ks_rollout_fast(ks0[None], u, dt, p, v_floor=v_floor, steer_box=True)
         resid = float(np.abs(x_nlp - s_roll).max()) if status != SolveStatus.NON_FINITE else 0.0
         centre = ks_to_centre_state(s_roll, p)
         centre[..., 2] = wrap_angle(centre[..., 2])

@@ -85,18 +85,20 @@ class SmootherConfig:
     keepout_activation: float = 6.0  # [m] only pairs closer than this (plus radius) get rows
     keepout_max_push: float = 1.0  # [m] largest distance gain demanded per SQP iteration
     n_sqp_iter: int = 2  # [-] SQP iterations (1-3)
-    converged_tol: float = 1e-9  # [-] stop iterating a candidate below this dynamics residual
+    converged_tol: float = 1e-6  # [-] stop iterating a candidate below this dynamics residual
     residual_tol: float = 1e-3  # [-] above this final residual the status is INACCURATE
     trust_v: float = np.inf  # [m/s] per-iteration trust region on the speed (off: it would
     # make stop lines / terminal speeds infeasible in the first iteration)
     trust_steer: float = 0.15  # [rad] per-iteration trust region on the steering angle
-    eps_abs: float = 1e-5  # OSQP absolute tolerance
-    eps_rel: float = 1e-5  # OSQP relative tolerance
+    eps_abs: float = 1e-4  # OSQP absolute tolerance
+    eps_rel: float = 1e-4  # OSQP relative tolerance
     check_termination: int = 10  # OSQP: check convergence every this many iterations
-    max_iter: int = 4000  # OSQP iterations per QP
+    max_iter: int = 200  # OSQP iterations per QP (real-time cap; beyond it: MAX_ITER status)
     rho: float = 0.1  # OSQP initial step size
     polish: bool = False  # OSQP solution polishing
     time_limit: float = 0.0  # [s] OSQP time limit per QP (0 = none)
+    hard_margin: float = 0.01  # [m] stop line tightened by this (covers solver tolerance)
+    reuse_duals: bool = True  # warm-start each slot's duals from its previous solve
     backend: str = "osqp"  # "osqp" or "qpsolvers:<name>" (e.g. "qpsolvers:proxqp")
     osqp_extra: tuple[tuple[str, Any], ...] = field(default=())  # more OSQP settings
 
@@ -296,8 +298,10 @@ class QPSmoother:
                 **dict(self.config.osqp_extra),
             }
         )
-        #: last call's prepared QP data per candidate (for benchmarks: bare-solve baselines).
-        self.last_qp: list[dict[str, FloatArray]] = []
+        #: when True, ``last_qp`` records every QP of the last call (for bare-solve benchmarks)
+        self.record_qps = False
+        #: the last call's QPs as dicts (candidate index, q, l, u, Ax, x0, y0), in solve order
+        self.last_qp: list[dict[str, Any]] = []
 
     # ------------------------------------------------------------------ public API
 
@@ -368,7 +372,7 @@ class QPSmoother:
         v_floor = None
         if constraints.speed is not None and constraints.speed.v_min >= 0.0:
             v_floor = constraints.speed.v_min
-        s_bar, u_bar = ks_rollout_fast(ks0, u_bar, dt, p, v_floor=v_floor)
+        s_bar, u_bar = ks_rollout_fast(ks0, u_bar, dt, p, v_floor=v_floor, steer_box=True)
 
         layout = self._layout(t_n, constraints)
         struct = self._structure(layout, dt, k_n)
@@ -392,8 +396,6 @@ class QPSmoother:
             )
             ax = vals[:, struct.perm]
             u_new = u_bar.copy()
-            if sqp == 0:
-                self.last_qp = [{} for _ in range(k_n)]
             for k in np.flatnonzero(active):
                 z_init = np.concatenate(
                     (s_bar[k].ravel(), u_bar[k].ravel(), np.zeros(layout.n - layout.ns - NU * t_n))
@@ -401,22 +403,35 @@ class QPSmoother:
                 prev = primals[k]
                 if prev is not None:
                     z_init[layout.ns + NU * t_n :] = prev[layout.ns + NU * t_n :]
+                if self.record_qps:
+                    self.last_qp.append(
+                        {
+                            "k": int(k),
+                            "q": q_vec[k],
+                            "l": lo[k],
+                            "u": hi[k],
+                            "Ax": ax[k],
+                            "x0": z_init.copy(),
+                            "y0": duals[k],
+                        }
+                    )
                 st, z, y, n_it = self._solve_one(
                     struct, int(k), q_vec[k], lo[k], hi[k], ax[k], z_init, duals[k]
                 )
-                self.last_qp[k] = {"q": q_vec[k], "l": lo[k], "u": hi[k], "Ax": ax[k], "x0": z_init}
                 qp_iters[k] += n_it
                 iters[k] += 1
-                if st in (SolveStatus.SOLVED, SolveStatus.INACCURATE) and z is not None:
+                usable = (SolveStatus.SOLVED, SolveStatus.INACCURATE, SolveStatus.MAX_ITER)
+                if st in usable and z is not None:
                     if not np.all(np.isfinite(z)):
                         status[k] = SolveStatus.NON_FINITE
                         active[k] = False
                         continue
+                    # an iterate at max_iter is still used (the rollout keeps it dynamically
+                    # feasible); the status of the last QP is what is reported
                     u_new[k] = z[layout.ns : layout.ns + NU * t_n].reshape(t_n, NU)
                     duals[k] = y
                     primals[k] = z
-                    if st == SolveStatus.INACCURATE:
-                        status[k] = SolveStatus.INACCURATE
+                    status[k] = st
                 else:
                     status[k] = st
                     active[k] = False
@@ -425,7 +440,9 @@ class QPSmoother:
             if np.any(upd):
                 u_cand = u_new[upd]
                 u_cand[:, -1, 1] = 0.0
-                s_roll, u_roll = ks_rollout_fast(ks0[upd], u_cand, dt, p, v_floor=v_floor)
+                s_roll, u_roll = ks_rollout_fast(
+                    ks0[upd], u_cand, dt, p, v_floor=v_floor, steer_box=True
+                )
                 s_lin = self._linear_prediction(ks0[upd], a_mat[upd], b_mat[upd], aff[upd], u_cand)
                 res = np.abs(s_lin - s_roll).max(axis=(1, 2))
                 s_bar[upd] = s_roll
@@ -498,6 +515,11 @@ class QPSmoother:
             has_vlim=cs.speed_limit is not None,
             slots=self.config.keepout_slots,
         )
+
+    def solvers_for(self, t_n: int, dt: float, constraints: ConstraintSet) -> list[Any]:
+        """The cached per-candidate OSQP objects of a structure (for bare-solve benchmarks)."""
+        key = (self._layout(t_n, constraints), float(dt))
+        return list(self._cache[key].solvers) if key in self._cache else []
 
     def _structure(self, layout: _Layout, dt: float, k_n: int) -> _Structure:
         key = (layout, float(dt))
@@ -897,7 +919,7 @@ class QPSmoother:
                 cols_xyp,
                 coef.reshape(k_n, -1),
                 -_INF,
-                s_stop - const,
+                s_stop - self.config.hard_margin - const,
                 t_n,
             )
 
@@ -962,14 +984,23 @@ class QPSmoother:
         offsets, radius = _disc_geometry(ko.ego_length, ko.ego_width)
         heading = np.stack((np.cos(psi_s), np.sin(psi_s)), axis=-1)  # (K, T, 2)
         discs = cen_s[:, :, None, :] + offsets[None, None, :, None] * heading[:, :, None, :]
-        boxes = ko.agent_boxes[1:]  # (T, M, 5) at states 1..T
-        valid = ko.valid[1:]
-        m_n = boxes.shape[1]
+        boxes_all = ko.agent_boxes[1:]  # (T, M, 5) at states 1..T
+        valid_all = ko.valid[1:]
+        # pre-filter: the few agents whose centres are nearest (exact distances only for them)
+        n_near = min(boxes_all.shape[1], n_slots + 1)
+        gap = np.linalg.norm(cen_s[:, :, None, :] - boxes_all[None, :, :, :2], axis=-1)
+        gap = gap - 0.5 * np.hypot(boxes_all[None, :, :, 3], boxes_all[None, :, :, 4])
+        gap = np.where(valid_all[None], gap, _INF)
+        near = np.argpartition(gap, n_near - 1, axis=-1)[..., :n_near]  # (K, T, n_near)
+        t_idx = np.arange(t_n)[None, :, None]
+        boxes = boxes_all[t_idx, near]  # (K, T, n_near, 5)
+        valid = valid_all[t_idx, near]
+        m_n = n_near
         dist, nrm, foot = box_closest_point(
-            discs[:, :, :, None, :], boxes[None, :, None, :, :]
-        )  # (K, T, 3, M)
+            discs[:, :, :, None, :], boxes[:, :, None, :, :]
+        )  # (K, T, 3, n_near)
         need = radius + ko.margin
-        dist = np.where(valid[None, :, None, :], dist, _INF)
+        dist = np.where(valid[:, :, None, :], dist, _INF)
         flat = dist.reshape(k_n, t_n, 3 * m_n)
         n_take = min(n_slots, 3 * m_n)
         pick = np.argsort(flat, axis=-1)[..., :n_take]  # (K, T, n_take)
@@ -1030,6 +1061,7 @@ class QPSmoother:
         y_init: FloatArray | None,
     ) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
         solver = struct.solvers[k]
+        fresh = solver is None
         if solver is None:
             a = sp.csc_matrix(
                 (ax, struct.a_indices, struct.a_indptr), shape=(struct.m, struct.layout.n)
@@ -1039,8 +1071,13 @@ class QPSmoother:
             struct.solvers[k] = solver
         else:
             solver.update(q=q, l=lo, u=hi, Ax=ax)
-        y0 = y_init if y_init is not None else np.zeros(struct.m)
-        solver.warm_start(x=z_init, y=y0)
+        if y_init is not None:
+            solver.warm_start(x=z_init, y=y_init)
+        elif self.config.reuse_duals and fresh is False:
+            # the slot's duals from its previous solve (last cycle's candidate in that slot)
+            solver.warm_start(x=z_init)
+        else:
+            solver.warm_start(x=z_init, y=np.zeros(struct.m))
         res = solver.solve()
         st = osqp_status(res.info)
         return st, res.x, res.y, int(res.info.iter)

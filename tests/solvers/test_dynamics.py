@@ -90,3 +90,13 @@ def test_jacobians_match_finite_differences(seed: int) -> None:
     )
     np.testing.assert_allclose(a, a_fd, atol=1e-7)
     np.testing.assert_allclose(b, b_fd, atol=1e-7)
+
+
+def test_steer_box_keeps_the_angle_inside() -> None:
+    ks0 = np.array([[0.0, 0.0, 0.0, 5.0, P.steer_max - 0.01]])
+    u = np.tile([0.0, 0.4], (1, 5, 1))
+    plain, _ = ks_rollout_fast(ks0, u, 0.1, P)
+    boxed, uc = ks_rollout_fast(ks0, u, 0.1, P, steer_box=True)
+    assert plain[0, :, 4].max() > P.steer_max  # CommonRoad's clip lets it overshoot once
+    assert boxed[0, :, 4].max() <= P.steer_max + 1e-15
+    np.testing.assert_allclose(ks_rollout(ks0, uc, 0.1, P), boxed, atol=1e-12)

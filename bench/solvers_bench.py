@@ -1,0 +1,359 @@
+"""Solver benchmarks: ``python -m bench.solvers_bench [--json out/bench/solvers.json]``.
+
+Prints, from one run, for K=18/T=30 and K=60/T=50 at dt = 0.1 s:
+
+* the whole smoothing + collision stage (``QPSmoother.smooth`` + ``boxes_collide``) against the
+  same K x n_sqp bare OSQP ``solve()`` calls on those QPs (data already loaded, setup and
+  ``update`` excluded), as a ratio, median and p95;
+* the smoother's per-candidate time against the CasADi refiner (sqpmethod+qrqp and IPOPT) and
+  the qpsolvers back ends on the same candidates;
+* numpy separating-axis collision against python-fcl on the same K x T x M boxes.
+
+Ratios are against baselines measured in the same run; no wall-clock time is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from collections.abc import Callable
+from importlib.util import find_spec
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from solvers.collision import boxes_collide, signed_distance
+from solvers.constraints import ConstraintSet, Corridor, JerkBounds, KeepOut, SpeedLimit
+from solvers.dynamics import VehicleParams
+from solvers.qp_smoother import QPSmoother, SmootherConfig
+
+DT = 0.1
+
+
+def lane_arc(radius: float, length: float, n: int = 60) -> np.ndarray:
+    """Centreline ``(n, 2)`` of a left-curving arc of ``radius`` [m] starting at the origin."""
+    s = np.linspace(-20.0, length, n)
+    th = s / radius
+    return np.stack((radius * np.sin(th), radius * (1.0 - np.cos(th))), axis=-1)
+
+
+def _along(lane: np.ndarray, s: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """Points ``(..., 4)`` x, y, yaw, 0 at arc length ``s`` and lateral ``offset`` on ``lane``."""
+    seg = np.diff(lane, axis=0)
+    cum = np.concatenate(([0.0], np.cumsum(np.linalg.norm(seg, axis=1))))
+    s0 = 20.0  # the lane starts 20 m behind the origin
+    x = np.interp(s + s0, cum, lane[:, 0])
+    y = np.interp(s + s0, cum, lane[:, 1])
+    hd = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+    mid = 0.5 * (cum[1:] + cum[:-1])
+    yaw = np.interp(s + s0, mid, hd)
+    return np.stack(
+        (x - offset * np.sin(yaw), y + offset * np.cos(yaw), yaw, np.zeros_like(x)), axis=-1
+    )
+
+
+def make_scene(k: int, t: int, m: int, seed: int = 0) -> dict[str, Any]:
+    """A 3-lane curved road, an ego at 15 m/s and K lane-following candidates (speeds x lateral
+    targets, not dynamically consistent, as a sampling fast pathway produces them), M agents
+    driving along the lanes at constant speed."""
+    rng = np.random.default_rng(seed)
+    p = VehicleParams()
+    lane = lane_arc(250.0, 250.0)
+    v0 = 15.0
+    x0 = _along(lane, np.array(0.0), np.array(0.0))
+    x0[3] = v0
+    offsets = np.array([-3.5, 0.0, 3.5])
+    n_speed = int(np.ceil(k / len(offsets)))
+    speeds = np.linspace(0.5, 1.3, n_speed) * v0
+    time_ = np.arange(t + 1) * DT
+    states, controls = [], []
+    for i in range(k):
+        vt = speeds[i % n_speed]
+        off_t = offsets[(i // n_speed) % len(offsets)]
+        tau = np.clip(time_ / 3.0, 0.0, 1.0)
+        blend = 3 * tau**2 - 2 * tau**3  # smooth lane change / speed change over 3 s
+        v = v0 + (vt - v0) * np.clip(time_ / 2.5, 0.0, 1.0)
+        s = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * DT)))
+        st = _along(lane, s, off_t * blend)
+        st[:, 3] = v
+        states.append(st)
+        acc = np.diff(v) / DT
+        controls.append(np.stack((acc, np.zeros(t)), axis=-1))
+    ref_s = np.stack(states)
+    ref_c = np.stack(controls)
+    ref_c[..., 1] = np.arctan(p.wheelbase / 250.0)  # the curve's steady-state steering
+    # agents on the three lanes, 30-45 m apart, at 12-18 m/s; the ego lane's leader 35 m ahead
+    lanes_m = np.arange(m) % 3
+    gaps = rng.uniform(30.0, 45.0, m)
+    s_m = np.zeros(m)
+    for ln in range(3):
+        idx = np.flatnonzero(lanes_m == ln)
+        start = 35.0 if ln == 1 else rng.uniform(-60.0, 20.0)
+        s_m[idx] = start + np.cumsum(gaps[idx]) - gaps[idx[0]]
+    v_m = rng.uniform(12.0, 18.0, m)
+    boxes = np.zeros((t + 1, m, 5))
+    for j in range(m):
+        st = _along(lane, s_m[j] + v_m[j] * time_, np.full(t + 1, offsets[lanes_m[j]]))
+        boxes[:, j, :3] = st[:, :3]
+        boxes[:, j, 3] = 4.5
+        boxes[:, j, 4] = 1.9
+    valid = np.ones((t + 1, m), dtype=bool)
+    cs = ConstraintSet.from_vehicle(p).with_(
+        jerk=JerkBounds(-10.0, 10.0),
+        corridor=Corridor(lane, np.full(len(lane), 5.0), np.full(len(lane), -5.0)),
+        speed_limit=SpeedLimit(25.0),
+        keep_out=KeepOut(boxes, valid, margin=0.3),
+    )
+    return {
+        "params": p,
+        "x0": x0,
+        "steer0": float(np.arctan(p.wheelbase / 250.0)),
+        "ref_states": ref_s,
+        "ref_controls": ref_c,
+        "constraints": cs,
+        "agents": boxes,
+        "valid": valid,
+    }
+
+
+# --------------------------------------------------------------------------- timing helpers
+
+
+def _stats(samples: list[float]) -> dict[str, float]:
+    a = np.asarray(samples) * 1e3
+    return {
+        "median_ms": float(np.median(a)),
+        "p95_ms": float(np.percentile(a, 95)),
+        "min_ms": float(a.min()),
+        "n": len(samples),
+    }
+
+
+def _time(fn: Callable[[], Any], repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def ego_boxes(states: np.ndarray, p: VehicleParams) -> np.ndarray:
+    """Ego boxes ``(K, T+1, 5)`` of centre states ``(K, T+1, 4)``."""
+    k, n = states.shape[:2]
+    dims = np.broadcast_to(np.array([p.length, p.width]), (k, n, 2))
+    return np.concatenate((states[..., :3], dims), axis=-1)
+
+
+def bench_stage(k: int, t: int, m: int, repeats: int) -> dict[str, Any]:
+    """Smoothing + collision stage vs the bare OSQP calls of the same QPs."""
+    sc = make_scene(k, t, m)
+    p = sc["params"]
+    cs = sc["constraints"]
+    sm = QPSmoother(p)
+    args = (sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], DT, cs)
+    sm.smooth(*args)  # set-up (excluded everywhere)
+    agents, valid = sc["agents"], sc["valid"]
+
+    def stage() -> None:
+        res = sm.smooth(*args)
+        boxes_collide(ego_boxes(res.states, p), agents, valid)
+
+    stage_t = _time(stage, repeats)
+    smooth_t = _time(lambda: sm.smooth(*args), repeats)
+    res = sm.smooth(*args)
+    # the QPs of one call, replayed on the same (already set up) OSQP objects
+    sm.record_qps = True
+    sm.smooth(*args)
+    sm.record_qps = False
+    qps = list(sm.last_qp)
+    solvers = sm.solvers_for(t, DT, cs)
+    n_con = qps[0]["l"].shape[0]
+
+    def bare(update_timed: bool) -> float:
+        total = 0.0
+        for qp in qps:
+            s = solvers[qp["k"]]
+            y0 = qp["y0"] if qp["y0"] is not None else np.zeros(n_con)
+            t0 = time.perf_counter()
+            s.update(q=qp["q"], l=qp["l"], u=qp["u"], Ax=qp["Ax"])
+            s.warm_start(x=qp["x0"], y=y0)
+            t1 = time.perf_counter()
+            s.solve()
+            t2 = time.perf_counter()
+            total += (t2 - t0) if update_timed else (t2 - t1)
+        return total
+
+    bare_us = [bare(True) for _ in range(repeats)]
+    bare_s = [bare(False) for _ in range(repeats)]
+    col_t = _time(lambda: boxes_collide(ego_boxes(res.states, p), agents, valid), repeats)
+    st = _stats(stage_t)
+    bu = _stats(bare_us)
+    bs = _stats(bare_s)
+    return {
+        "K": k,
+        "T": t,
+        "M": m,
+        "n_qps": len(qps),
+        "status_counts": np.bincount(res.status, minlength=5).tolist(),
+        "sqp_iterations_mean": float(res.iterations.mean()),
+        "osqp_iterations_mean": float(res.qp_iterations.mean()),
+        "stage": st,
+        "smooth_only": _stats(smooth_t),
+        "collision_only": _stats(col_t),
+        "bare_update_solve": bu,
+        "bare_solve_only": bs,
+        "ratio_stage_vs_bare_update_solve": st["median_ms"] / bu["median_ms"],
+        "ratio_stage_vs_bare_solve_only": st["median_ms"] / bs["median_ms"],
+    }
+
+
+def bench_backends(repeats: int) -> dict[str, Any]:
+    """Smoother (OSQP) vs qpsolvers back ends and the CasADi refiner, per candidate."""
+    from solvers.nlp_refiner import NLPRefiner, RefinerConfig
+
+    sc = make_scene(18, 30, 50)
+    p = sc["params"]
+    cs = sc["constraints"]
+    x0, s0 = sc["x0"], sc["steer0"]
+    picks = [1, 7, 13]  # one candidate per lane-offset group
+    out: dict[str, Any] = {"candidates": picks}
+    sm = QPSmoother(p)
+    one = [(sc["ref_states"][i : i + 1], sc["ref_controls"][i : i + 1]) for i in picks]
+    for rs, rc in one:
+        sm.smooth(x0, s0, rs, rc, DT, cs)
+    osqp_t = _time(lambda: [sm.smooth(x0, s0, rs, rc, DT, cs) for rs, rc in one], repeats)
+    base = _stats([x / len(one) for x in osqp_t])
+    out["osqp_per_candidate"] = base
+    warm = [sm.smooth(x0, s0, rs, rc, DT, cs) for rs, rc in one]
+    for name in ("proxqp", "piqp", "clarabel", "daqp"):
+        module = {"proxqp": "proxsuite"}.get(name, name)
+        if find_spec(module) is None:
+            continue
+        other = QPSmoother(p, SmootherConfig(backend=f"qpsolvers:{name}"))
+        runs = _time(
+            lambda other=other: [other.smooth(x0, s0, rs, rc, DT, cs) for rs, rc in one],
+            max(2, repeats // 3),
+        )
+        st = _stats([x / len(one) for x in runs])
+        res = [other.smooth(x0, s0, rs, rc, DT, cs) for rs, rc in one]
+        gap = max(float(np.abs(a.states - b.states).max()) for a, b in zip(res, warm, strict=True))
+        out[f"qpsolvers:{name}"] = {
+            **st,
+            "ratio_vs_osqp": st["median_ms"] / base["median_ms"],
+            "max_state_gap_to_osqp": gap,
+        }
+    for solver, use_warm in (("sqpmethod", True), ("ipopt", True), ("ipopt", False)):
+        ref = NLPRefiner(p, RefinerConfig(solver=solver, time_budget_s=1.0))
+
+        def run(ref: NLPRefiner = ref, use_warm: bool = use_warm) -> list[Any]:
+            return [
+                ref.refine(
+                    x0, s0, rs, rc, DT, cs, warm=(w.states, w.controls) if use_warm else None
+                )
+                for (rs, rc), w in zip(one, warm, strict=True)
+            ]
+
+        res = run()
+        runs = _time(run, max(2, repeats // 3))
+        st = _stats([x / len(one) for x in runs])
+        gap = max(float(np.abs(a.states - b.states).max()) for a, b in zip(res, warm, strict=True))
+        name = f"refiner:{solver}:{'warm' if use_warm else 'cold'}"
+        out[name] = {
+            **st,
+            "ratio_vs_osqp": st["median_ms"] / base["median_ms"],
+            "statuses": [int(r.status[0]) for r in res],
+            "max_state_gap_to_osqp": gap,
+        }
+    return out
+
+
+def bench_collision(repeats: int) -> dict[str, Any]:
+    """numpy SAT vs python-fcl on the same K x T x M box pairs."""
+    out: dict[str, Any] = {}
+    for k, t in ((18, 30), (60, 50)):
+        sc = make_scene(k, t, 50)
+        boxes = ego_boxes(sc["ref_states"], sc["params"])
+        agents, valid = sc["agents"], sc["valid"]
+        np_t = _stats(_time(lambda: boxes_collide(boxes, agents, valid), repeats))
+        fcl_t = _stats(
+            _time(lambda: boxes_collide(boxes, agents, valid, "fcl"), max(2, repeats // 5))
+        )
+        sd_t = _stats(_time(lambda: signed_distance(boxes, agents, valid), max(2, repeats // 3)))
+        agree = bool(
+            np.array_equal(
+                boxes_collide(boxes, agents, valid), boxes_collide(boxes, agents, valid, "fcl")
+            )
+        )
+        out[f"K{k}_T{t}"] = {
+            "pairs": int(k * (t + 1) * agents.shape[1]),
+            "numpy_collide": np_t,
+            "fcl_collide": fcl_t,
+            "numpy_signed_distance": sd_t,
+            "fcl_over_numpy": fcl_t["median_ms"] / np_t["median_ms"],
+            "collide_agree": agree,
+        }
+    return out
+
+
+def _print(results: dict[str, Any]) -> None:
+    for key in ("stage_K18_T30", "stage_K60_T50"):
+        r = results[key]
+        print(
+            f"{key}: stage median {r['stage']['median_ms']:.2f} ms, p95 {r['stage']['p95_ms']:.2f}"
+            f" ms | bare update+solve {r['bare_update_solve']['median_ms']:.2f} ms"
+            f" (ratio {r['ratio_stage_vs_bare_update_solve']:.2f}x) | bare solve() only"
+            f" {r['bare_solve_only']['median_ms']:.2f} ms (ratio"
+            f" {r['ratio_stage_vs_bare_solve_only']:.2f}x) | collision"
+            f" {r['collision_only']['median_ms']:.2f} ms | statuses {r['status_counts']}"
+            f" | {r['n_qps']} QPs, mean OSQP iters {r['osqp_iterations_mean']:.0f}"
+        )
+    b = results["backends"]
+    print(f"per candidate (T=30): osqp smoother {b['osqp_per_candidate']['median_ms']:.2f} ms")
+    for name, r in b.items():
+        if isinstance(r, dict) and "ratio_vs_osqp" in r:
+            print(
+                f"  {name}: {r['median_ms']:.2f} ms ({r['ratio_vs_osqp']:.1f}x osqp),"
+                f" max state gap to osqp {r['max_state_gap_to_osqp']:.2e}"
+            )
+    for name, r in results["collision"].items():
+        print(
+            f"collision {name} ({r['pairs']} pairs): numpy {r['numpy_collide']['median_ms']:.2f}"
+            f" ms, fcl {r['fcl_collide']['median_ms']:.1f} ms ({r['fcl_over_numpy']:.0f}x),"
+            f" numpy signed distance {r['numpy_signed_distance']['median_ms']:.2f} ms,"
+            f" agree={r['collide_agree']}"
+        )
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run every benchmark once, print the table and write the JSON."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", default="out/bench/solvers.json", help="where to write results")
+    ap.add_argument("--repeats", type=int, default=30, help="timed repetitions per case")
+    ns = ap.parse_args(argv)
+    rep = max(3, ns.repeats)
+    results: dict[str, Any] = {
+        "machine": {
+            "python": platform.python_version(),
+            "processor": platform.processor(),
+            "cpus": __import__("os").cpu_count(),
+        },
+        "dt": DT,
+        "stage_K18_T30": bench_stage(18, 30, 50, rep),
+        "stage_K60_T50": bench_stage(60, 50, 50, max(3, rep // 3)),
+        "backends": bench_backends(max(3, rep // 3)),
+        "collision": bench_collision(rep),
+    }
+    _print(results)
+    path = Path(ns.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(results, indent=2))
+    print(f"wrote {path}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
