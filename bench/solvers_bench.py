@@ -271,32 +271,31 @@ def bench_backends(repeats: int) -> dict[str, Any]:
     return out
 
 
+def _collision_case(k: int, t: int, repeats: int) -> dict[str, Any]:
+    sc = make_scene(k, t, 50)
+    boxes = ego_boxes(sc["ref_states"], sc["params"])
+    agents, valid = sc["agents"], sc["valid"]
+    np_t = _stats(_time(lambda: boxes_collide(boxes, agents, valid), repeats))
+    fcl_t = _stats(_time(lambda: boxes_collide(boxes, agents, valid, "fcl"), max(2, repeats // 5)))
+    sd_t = _stats(_time(lambda: signed_distance(boxes, agents, valid), max(2, repeats // 3)))
+    agree = bool(
+        np.array_equal(
+            boxes_collide(boxes, agents, valid), boxes_collide(boxes, agents, valid, "fcl")
+        )
+    )
+    return {
+        "pairs": int(k * (t + 1) * agents.shape[1]),
+        "numpy_collide": np_t,
+        "fcl_collide": fcl_t,
+        "numpy_signed_distance": sd_t,
+        "fcl_over_numpy": fcl_t["median_ms"] / np_t["median_ms"],
+        "collide_agree": agree,
+    }
+
+
 def bench_collision(repeats: int) -> dict[str, Any]:
-    """numpy SAT vs python-fcl on the same K x T x M box pairs."""
-    out: dict[str, Any] = {}
-    for k, t in ((18, 30), (60, 50)):
-        sc = make_scene(k, t, 50)
-        boxes = ego_boxes(sc["ref_states"], sc["params"])
-        agents, valid = sc["agents"], sc["valid"]
-        np_t = _stats(_time(lambda: boxes_collide(boxes, agents, valid), repeats))
-        fcl_t = _stats(
-            _time(lambda: boxes_collide(boxes, agents, valid, "fcl"), max(2, repeats // 5))
-        )
-        sd_t = _stats(_time(lambda: signed_distance(boxes, agents, valid), max(2, repeats // 3)))
-        agree = bool(
-            np.array_equal(
-                boxes_collide(boxes, agents, valid), boxes_collide(boxes, agents, valid, "fcl")
-            )
-        )
-        out[f"K{k}_T{t}"] = {
-            "pairs": int(k * (t + 1) * agents.shape[1]),
-            "numpy_collide": np_t,
-            "fcl_collide": fcl_t,
-            "numpy_signed_distance": sd_t,
-            "fcl_over_numpy": fcl_t["median_ms"] / np_t["median_ms"],
-            "collide_agree": agree,
-        }
-    return out
+    """numpy SAT vs python-fcl on the same K x (T+1) x M box pairs."""
+    return {f"K{k}_T{t}": _collision_case(k, t, repeats) for k, t in ((18, 30), (60, 50))}
 
 
 def _print(results: dict[str, Any]) -> None:

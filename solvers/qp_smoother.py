@@ -385,7 +385,7 @@ class QPSmoother:
         q_vec = self._q(layout, targets, struct)
         self.last_qp = []
 
-        for sqp in range(cfg.n_sqp_iter):
+        for _ in range(cfg.n_sqp_iter):
             if not np.any(active):
                 break
             nxt, a_mat, b_mat = ks_linearise(s_bar[:, :-1], u_bar, dt, p)
