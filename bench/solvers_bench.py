@@ -234,10 +234,11 @@ def bench_backends(repeats: int) -> dict[str, Any]:
         if find_spec(module) is None:
             continue
         other = QPSmoother(p, SmootherConfig(backend=f"qpsolvers:{name}"))
-        runs = _time(
-            lambda other=other: [other.smooth(x0, s0, rs, rc, DT, cs) for rs, rc in one],
-            max(2, repeats // 3),
-        )
+
+        def run_qp(other: QPSmoother = other) -> list[Any]:
+            return [other.smooth(x0, s0, rs, rc, DT, cs) for rs, rc in one]
+
+        runs = _time(run_qp, max(2, repeats // 3))
         st = _stats([x / len(one) for x in runs])
         res = [other.smooth(x0, s0, rs, rc, DT, cs) for rs, rc in one]
         gap = max(float(np.abs(a.states - b.states).max()) for a, b in zip(res, warm, strict=True))

@@ -186,7 +186,7 @@ def test_infeasible_problem_returns_status(backend: str) -> None:
 def test_terminal_speed_and_speed_limit() -> None:
     x0, ref_s, ref_c = straight(20.0, k=1)
     cs = ConstraintSet.from_vehicle(P).with_(
-        speed_limit=SpeedLimit(18.0 + 0.0 * np.arange(31)), terminal=Terminal(v_max=10.0)
+        speed_limit=SpeedLimit(np.full(31, 18.0)), terminal=Terminal(v_max=10.0)
     )
     res = QPSmoother(P, SmootherConfig(n_sqp_iter=3)).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
     assert res.status[0] == SolveStatus.SOLVED
