@@ -6,6 +6,12 @@ What differs (and is handled here):
 * numeric status codes (``info.status_val``) were renumbered in 1.x (e.g. max-iterations is -2
   in 0.6 and 7 in 1.x), so statuses are mapped from the status *string* (``info.status``), which
   is the same text in both;
+* ``time_limit = 0`` means "no limit" in 0.6 but is rejected in 1.x (must be > 0): it is
+  dropped from the settings there (1.x's default is already unlimited);
+* 1.x's ``update`` reads the raw buffer of the arrays it is given: a non-contiguous view (a
+  row of a fancy-indexed array, for instance) is silently read as if it were contiguous, and a
+  feasible QP comes back "primal infeasible" (0.6 copied). :func:`osqp_update` always passes
+  C-contiguous float64 copies;
 * ``P`` must be upper-triangular CSC in 1.x (0.6 took the triangle itself): we always pass
   ``triu`` with sorted indices.
 
@@ -17,6 +23,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import osqp
 
 from solvers.status import SolveStatus
@@ -30,7 +37,10 @@ def osqp_settings(settings: dict[str, Any]) -> dict[str, Any]:
     """Settings dict in 0.6 spelling -> the spelling of the installed osqp."""
     if OSQP_MAJOR < 1:
         return dict(settings)
-    return {_RENAMED_1X.get(k, k): v for k, v in settings.items()}
+    out = {_RENAMED_1X.get(k, k): v for k, v in settings.items()}
+    if out.get("time_limit", 1.0) <= 0.0:
+        del out["time_limit"]
+    return out
 
 
 def osqp_status(info: Any) -> SolveStatus:
@@ -47,6 +57,15 @@ def osqp_status(info: Any) -> SolveStatus:
     if "non convex" in text or "nonconvex" in text:
         return SolveStatus.NON_FINITE
     return SolveStatus.NON_FINITE  # "unsolved", "interrupted", NaN in data
+
+
+def osqp_update(solver: Any, q: Any, lo: Any, hi: Any, ax: Any) -> None:
+    """``solver.update(q=q, l=lo, u=hi, Ax=ax)`` with contiguous float64 arrays (see above)."""
+
+    def c(x: Any) -> Any:
+        return np.ascontiguousarray(x, dtype=np.float64)
+
+    solver.update(q=c(q), l=c(lo), u=c(hi), Ax=c(ax))
 
 
 def new_solver() -> Any:

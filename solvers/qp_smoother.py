@@ -37,7 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from solvers._osqp_compat import new_solver, osqp_settings, osqp_status
+from solvers._osqp_compat import new_solver, osqp_settings, osqp_status, osqp_update
 from solvers.constraints import ConstraintSet, check_trajectories
 from solvers.dynamics import (
     KSIdx,
@@ -394,7 +394,7 @@ class QPSmoother:
             vals, lo, hi = self._constraint_values(
                 layout, constraints, ks0, s_bar, u_bar, a_mat, b_mat, aff, dt
             )
-            ax = vals[:, struct.perm]
+            ax = np.ascontiguousarray(vals[:, struct.perm])
             u_new = u_bar.copy()
             for k in np.flatnonzero(active):
                 z_init = np.concatenate(
@@ -1067,12 +1067,21 @@ class QPSmoother:
                 (ax, struct.a_indices, struct.a_indptr), shape=(struct.m, struct.layout.n)
             )
             solver = new_solver()
-            solver.setup(P=struct.p_triu, q=q, A=a, l=lo, u=hi, **self._settings)
+            # private copies: osqp 1.x may keep (and scale) the caller's buffers
+            solver.setup(
+                P=struct.p_triu.copy(),
+                q=q.copy(),
+                A=a.copy(),
+                l=lo.copy(),
+                u=hi.copy(),
+                **self._settings,
+            )
             struct.solvers[k] = solver
         else:
-            solver.update(q=q, l=lo, u=hi, Ax=ax)
+            osqp_update(solver, q, lo, hi, ax)
+        z_init = np.ascontiguousarray(z_init)
         if y_init is not None:
-            solver.warm_start(x=z_init, y=y_init)
+            solver.warm_start(x=z_init, y=np.ascontiguousarray(y_init))
         elif self.config.reuse_duals and fresh is False:
             # the slot's duals from its previous solve (last cycle's candidate in that slot)
             solver.warm_start(x=z_init)
@@ -1080,7 +1089,8 @@ class QPSmoother:
             solver.warm_start(x=z_init, y=np.zeros(struct.m))
         res = solver.solve()
         st = osqp_status(res.info)
-        return st, res.x, res.y, int(res.info.iter)
+        # copies: osqp 1.x returns views into solver-owned memory
+        return st, np.array(res.x), np.array(res.y), int(res.info.iter)
 
     def _solve_qpsolvers(
         self,
