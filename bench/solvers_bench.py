@@ -3,8 +3,10 @@
 Prints, from one run, for K=18/T=30 and K=60/T=50 at dt = 0.1 s:
 
 * the whole smoothing + collision stage (``QPSmoother.smooth`` + ``boxes_collide``) against the
-  same K x n_sqp bare OSQP ``solve()`` calls on those QPs (data already loaded, setup and
-  ``update`` excluded), as a ratio, median and p95;
+  bare OSQP calls on the same QPs (recorded from the stage, replayed on the already set-up
+  solvers: ``update`` + ``warm_start`` + ``solve``, and ``solve`` alone; ``setup`` excluded),
+  interleaved with the stage runs, as ratios, median and p95; for a cold first cycle and for
+  the next cycle warm-started from the previous solution;
 * the smoother's per-candidate time against the CasADi refiner (sqpmethod+qrqp and IPOPT) and
   the qpsolvers back ends on the same candidates;
 * numpy separating-axis collision against python-fcl on the same K x T x M boxes.
@@ -25,10 +27,11 @@ from typing import Any
 
 import numpy as np
 
+from solvers._osqp_compat import osqp_update
 from solvers.collision import boxes_collide, signed_distance
 from solvers.constraints import ConstraintSet, Corridor, JerkBounds, KeepOut, SpeedLimit
 from solvers.dynamics import VehicleParams
-from solvers.qp_smoother import QPSmoother, SmootherConfig
+from solvers.qp_smoother import QPSmoother, SmootherConfig, shift_controls
 
 DT = 0.1
 
@@ -148,47 +151,85 @@ def ego_boxes(states: np.ndarray, p: VehicleParams) -> np.ndarray:
     return np.concatenate((states[..., :3], dims), axis=-1)
 
 
-def bench_stage(k: int, t: int, m: int, repeats: int) -> dict[str, Any]:
-    """Smoothing + collision stage vs the bare OSQP calls of the same QPs."""
+def _shift(a: np.ndarray) -> np.ndarray:
+    """Drop the first step of ``(K, N, d)`` and extrapolate the last one linearly."""
+    return np.concatenate((a[:, 1:], 2.0 * a[:, -1:] - a[:, -2:-1]), axis=1)
+
+
+def next_cycle(sc: dict[str, Any], res: Any, follow: int) -> dict[str, Any]:
+    """The next planning cycle: the ego has moved one step along candidate ``follow``, the
+    references and agents are shifted by one step, and last cycle's controls (shifted) are the
+    warm start."""
+    cs = sc["constraints"]
+    ko = cs.keep_out
+    boxes = _shift(np.swapaxes(ko.agent_boxes, 0, 1)).swapaxes(0, 1)
+    return {
+        **sc,
+        "x0": res.states[follow, 1].copy(),
+        "steer0": float(res.controls[follow, 1, 1]),
+        "ref_states": _shift(sc["ref_states"]),
+        "ref_controls": _shift(sc["ref_controls"]),
+        "constraints": cs.with_(keep_out=KeepOut(boxes, ko.valid, ko.margin)),
+        "agents": boxes,
+        "warm_controls": shift_controls(res.controls),
+    }
+
+
+def bench_stage(k: int, t: int, m: int, repeats: int, warm: bool = False) -> dict[str, Any]:
+    """Smoothing + collision stage vs the bare OSQP calls of the same QPs.
+
+    ``warm``: the second cycle of a closed loop (previous solution shifted as warm start, so
+    ``n_sqp_iter_warm`` = 1 SQP iteration) instead of a cold first cycle.
+    """
     sc = make_scene(k, t, m)
     p = sc["params"]
-    cs = sc["constraints"]
     sm = QPSmoother(p)
+    if warm:
+        first = sm.smooth(
+            sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], DT, sc["constraints"]
+        )
+        sc = next_cycle(sc, first, follow=k // 2)
+    cs = sc["constraints"]
     args = (sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], DT, cs)
-    sm.smooth(*args)  # set-up (excluded everywhere)
+    kwargs = {"warm_controls": sc["warm_controls"]} if warm else {}
+    sm.smooth(*args, **kwargs)  # set-up (excluded everywhere)
     agents, valid = sc["agents"], sc["valid"]
 
     def stage() -> None:
-        res = sm.smooth(*args)
+        res = sm.smooth(*args, **kwargs)
         boxes_collide(ego_boxes(res.states, p), agents, valid)
 
-    stage_t = _time(stage, repeats)
-    smooth_t = _time(lambda: sm.smooth(*args), repeats)
-    res = sm.smooth(*args)
     # the QPs of one call, replayed on the same (already set up) OSQP objects
     sm.record_qps = True
-    sm.smooth(*args)
+    res = sm.smooth(*args, **kwargs)
     sm.record_qps = False
     qps = list(sm.last_qp)
     solvers = sm.solvers_for(t, DT, cs)
     n_con = qps[0]["l"].shape[0]
 
-    def bare(update_timed: bool) -> float:
-        total = 0.0
+    def bare() -> tuple[float, float]:
+        with_update = solve_only = 0.0
         for qp in qps:
             s = solvers[qp["k"]]
             y0 = qp["y0"] if qp["y0"] is not None else np.zeros(n_con)
             t0 = time.perf_counter()
-            s.update(q=qp["q"], l=qp["l"], u=qp["u"], Ax=qp["Ax"])
+            osqp_update(s, qp["q"], qp["l"], qp["u"], qp["Ax"])
             s.warm_start(x=qp["x0"], y=y0)
             t1 = time.perf_counter()
             s.solve()
             t2 = time.perf_counter()
-            total += (t2 - t0) if update_timed else (t2 - t1)
-        return total
+            with_update += t2 - t0
+            solve_only += t2 - t1
+        return with_update, solve_only
 
-    bare_us = [bare(True) for _ in range(repeats)]
-    bare_s = [bare(False) for _ in range(repeats)]
+    # interleaved, so that load changes on the machine hit both alike
+    stage_t, smooth_t, bare_us, bare_s = [], [], [], []
+    for _ in range(repeats):
+        stage_t += _time(stage, 1)
+        smooth_t += _time(lambda: sm.smooth(*args, **kwargs), 1)
+        b_us, b_s = bare()
+        bare_us.append(b_us)
+        bare_s.append(b_s)
     col_t = _time(lambda: boxes_collide(ego_boxes(res.states, p), agents, valid), repeats)
     st = _stats(stage_t)
     bu = _stats(bare_us)
@@ -197,6 +238,8 @@ def bench_stage(k: int, t: int, m: int, repeats: int) -> dict[str, Any]:
         "K": k,
         "T": t,
         "M": m,
+        "warm_cycle": warm,
+        "max_dynamics_residual": float(res.dynamics_residual.max()),
         "n_qps": len(qps),
         "status_counts": np.bincount(res.status, minlength=5).tolist(),
         "sqp_iterations_mean": float(res.iterations.mean()),
@@ -300,7 +343,7 @@ def bench_collision(repeats: int) -> dict[str, Any]:
 
 
 def _print(results: dict[str, Any]) -> None:
-    for key in ("stage_K18_T30", "stage_K60_T50"):
+    for key in ("stage_K18_T30", "stage_K18_T30_warm", "stage_K60_T50", "stage_K60_T50_warm"):
         r = results[key]
         print(
             f"{key}: stage median {r['stage']['median_ms']:.2f} ms, p95 {r['stage']['p95_ms']:.2f}"
@@ -343,7 +386,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         },
         "dt": DT,
         "stage_K18_T30": bench_stage(18, 30, 50, rep),
+        "stage_K18_T30_warm": bench_stage(18, 30, 50, rep, warm=True),
         "stage_K60_T50": bench_stage(60, 50, 50, max(3, rep // 3)),
+        "stage_K60_T50_warm": bench_stage(60, 50, 50, max(3, rep // 3), warm=True),
         "backends": bench_backends(max(3, rep // 3)),
         "collision": bench_collision(rep),
     }

@@ -85,6 +85,8 @@ class SmootherConfig:
     keepout_activation: float = 6.0  # [m] only pairs closer than this (plus radius) get rows
     keepout_max_push: float = 1.0  # [m] largest distance gain demanded per SQP iteration
     n_sqp_iter: int = 2  # [-] SQP iterations (1-3)
+    n_sqp_iter_warm: int = 2  # [-] SQP iterations when warm_controls are given (1 is faster
+    # but leaves ~1e-3 residuals when the warm start is far from the new initial state)
     converged_tol: float = 1e-6  # [-] stop iterating a candidate below this dynamics residual
     residual_tol: float = 1e-3  # [-] above this final residual the status is INACCURATE
     trust_v: float = np.inf  # [m/s] per-iteration trust region on the speed (off: it would
@@ -122,6 +124,8 @@ class SmootherConfig:
             raise ValueError("SmootherConfig.w_slack_l2 must be > 0 (keeps the QP strictly convex)")
         if not 1 <= self.n_sqp_iter <= 10:
             raise ValueError("SmootherConfig.n_sqp_iter must be in 1..10")
+        if not 1 <= self.n_sqp_iter_warm <= 10:
+            raise ValueError("SmootherConfig.n_sqp_iter_warm must be in 1..10")
         if self.keepout_slots < 1:
             raise ValueError("SmootherConfig.keepout_slots must be >= 1")
         if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0 and self.max_iter > 0):
@@ -385,7 +389,8 @@ class QPSmoother:
         q_vec = self._q(layout, targets, struct)
         self.last_qp = []
 
-        for _ in range(cfg.n_sqp_iter):
+        n_iter = cfg.n_sqp_iter if warm is None else cfg.n_sqp_iter_warm
+        for _ in range(n_iter):
             if not np.any(active):
                 break
             nxt, a_mat, b_mat = ks_linearise(s_bar[:, :-1], u_bar, dt, p)
