@@ -175,13 +175,19 @@ def next_cycle(sc: dict[str, Any], res: Any, follow: int) -> dict[str, Any]:
     }
 
 
-def bench_stage(k: int, t: int, m: int, repeats: int, warm: bool = False) -> dict[str, Any]:
+def bench_stage(
+    k: int, t: int, m: int, repeats: int, warm: bool = False, vehicle_only: bool = False
+) -> dict[str, Any]:
     """Smoothing + collision stage vs the bare OSQP calls of the same QPs.
 
     ``warm``: the second cycle of a closed loop (previous solution shifted as warm start, so
-    ``n_sqp_iter_warm`` = 1 SQP iteration) instead of a cold first cycle.
+    ``n_sqp_iter_warm`` SQP iterations) instead of a cold first cycle.
+    ``vehicle_only``: only the vehicle's own bounds (no jerk, corridor, speed limit, keep-out),
+    which shows what the scene constraints cost.
     """
     sc = make_scene(k, t, m)
+    if vehicle_only:
+        sc["constraints"] = ConstraintSet.from_vehicle(sc["params"])
     p = sc["params"]
     sm = QPSmoother(p)
     if warm:
@@ -239,6 +245,7 @@ def bench_stage(k: int, t: int, m: int, repeats: int, warm: bool = False) -> dic
         "T": t,
         "M": m,
         "warm_cycle": warm,
+        "vehicle_only": vehicle_only,
         "max_dynamics_residual": float(res.dynamics_residual.max()),
         "n_qps": len(qps),
         "status_counts": np.bincount(res.status, minlength=5).tolist(),
@@ -343,7 +350,14 @@ def bench_collision(repeats: int) -> dict[str, Any]:
 
 
 def _print(results: dict[str, Any]) -> None:
-    for key in ("stage_K18_T30", "stage_K18_T30_warm", "stage_K60_T50", "stage_K60_T50_warm"):
+    keys = (
+        "stage_K18_T30",
+        "stage_K18_T30_warm",
+        "stage_K18_T30_vehicle_only",
+        "stage_K60_T50",
+        "stage_K60_T50_warm",
+    )
+    for key in keys:
         r = results[key]
         print(
             f"{key}: stage median {r['stage']['median_ms']:.2f} ms, p95 {r['stage']['p95_ms']:.2f}"
@@ -387,6 +401,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "dt": DT,
         "stage_K18_T30": bench_stage(18, 30, 50, rep),
         "stage_K18_T30_warm": bench_stage(18, 30, 50, rep, warm=True),
+        "stage_K18_T30_vehicle_only": bench_stage(18, 30, 50, rep, vehicle_only=True),
         "stage_K60_T50": bench_stage(60, 50, 50, max(3, rep // 3)),
         "stage_K60_T50_warm": bench_stage(60, 50, 50, max(3, rep // 3), warm=True),
         "backends": bench_backends(max(3, rep // 3)),

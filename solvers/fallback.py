@@ -64,7 +64,7 @@ def max_brake_trajectory(
     steer0: float,
     ref_xy: FloatArray,
     dt: float,
-    horizon: int,
+    T: int,  # noqa: N803 - the name the planner uses
     params: VehicleParams,
 ) -> tuple[FloatArray, FloatArray]:
     """Maximum braking to standstill along a lane, kinematically feasible.
@@ -74,7 +74,7 @@ def max_brake_trajectory(
         steer0: [rad] current steering angle.
         ref_xy: ``(P, 2)`` [m] centreline of the current lane (direction of travel).
         dt: [s] step.
-        horizon: T, number of steps.
+        T: number of steps.
         params: vehicle parameters (limits of the feasibility checker).
 
     Returns:
@@ -92,8 +92,9 @@ def max_brake_trajectory(
     ref = check_polyline(ref_xy, "ref_xy")
     if not dt > 0.0:
         raise ValueError(f"dt must be > 0, got {dt}")
-    if int(horizon) != horizon or horizon < 1:
-        raise ValueError(f"horizon must be a positive int, got {horizon}")
+    if int(T) != T or T < 1:
+        raise ValueError(f"T must be a positive int, got {T}")
+    horizon = int(T)
     p = params
     steer_init = float(np.clip(steer0, p.steer_min, p.steer_max))
     ks = centre_state_to_ks(x0a, np.asarray(steer_init), p)

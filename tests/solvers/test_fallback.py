@@ -59,5 +59,5 @@ def test_bad_arguments() -> None:
         max_brake_trajectory(np.zeros(3), 0.0, arc(50.0), 0.1, 10, P)
     with pytest.raises(ValueError, match="ref_xy"):
         max_brake_trajectory(np.zeros(4), 0.0, np.zeros((1, 2)), 0.1, 10, P)
-    with pytest.raises(ValueError, match="horizon"):
+    with pytest.raises(ValueError, match="T must"):
         max_brake_trajectory(np.zeros(4), 0.0, arc(50.0), 0.1, 0, P)
