@@ -209,7 +209,8 @@ class NLPRefiner:
         lbx, ubx = self._var_bounds(lay, constraints, ks0, s_w[0], dt)
         x_init = np.clip(x_init, lbx, ubx)
 
-        built.callback.deadline = t_start + self.config.time_budget_s
+        # the budget covers the solve; building the NLP (first call per structure) is excluded
+        built.callback.deadline = time.perf_counter() + self.config.time_budget_s
         built.callback.stopped = False
         try:
             sol = built.solver(x0=x_init, p=par, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
