@@ -39,6 +39,8 @@ class FastConfig:
     lookahead_gain: float = 0.6  # [s] pure-pursuit look-ahead per m/s
     lookahead_min: float = 4.0  # [m] minimum look-ahead distance
     stop_margin: float = 1.0  # [m] ego front stays this far before a stop line
+    curve_lat_accel: float = 3.0  # [m/s^2] proposals slow down for curves to keep below this
+    curve_decel: float = 2.0  # [m/s^2] braking allowed when slowing down for a curve ahead
 
 
 @dataclass(frozen=True, slots=True)

@@ -31,6 +31,25 @@ class LanePath:
     speed_limit: FloatArray
     lane_start: FloatArray
 
+    def crop(self, s_from: float, s_to: float) -> LanePath:
+        """The part between arc lengths ``s_from`` and ``s_to`` [m] (arc length restarts at 0;
+        ``lane_start`` shifts with it)."""
+        s = self.line.s
+        i0 = max(0, int(np.searchsorted(s, s_from)) - 1)
+        i1 = min(len(s), int(np.searchsorted(s, s_to)) + 2)
+        if i0 == 0 and i1 == len(s):
+            return self
+        i1 = max(i1, i0 + 2)
+        line = Polyline.from_points(self.line.xy[i0:i1])
+        return LanePath(
+            self.lane_ids,
+            line,
+            self.left[i0:i1],
+            self.right[i0:i1],
+            self.speed_limit[i0:i1],
+            self.lane_start - s[i0],
+        )
+
     def lanes_until(self, s: float) -> tuple[int, ...]:
         """The lanes the path runs through up to arc length ``s`` [m]."""
         n = int(np.searchsorted(self.lane_start, s, side="right"))
@@ -174,13 +193,23 @@ class LaneGraph:
         return frozenset(out)
 
     def leaves_corridor(
-        self, lane_id: int, corridor: frozenset[int], route_end: frozenset[int]
+        self,
+        lane_id: int,
+        corridor: frozenset[int],
+        route_end: frozenset[int],
+        dead_end_leaves: bool = False,
     ) -> bool:
         """True when following ``lane_id``'s successors leaves ``corridor`` before reaching
-        ``route_end`` (a lane change towards the route is still needed from it)."""
+        ``route_end`` (a lane change towards the route is still needed from it).
+
+        With ``dead_end_leaves`` a lane sequence that ends (map edge) before reaching
+        ``route_end`` counts as leaving too: the goal lies on specific lanes.
+        """
         cur: int | None = lane_id
         for _ in range(32):
-            if cur is None or cur in route_end:
+            if cur is None:
+                return dead_end_leaves
+            if cur in route_end:
                 return False
             if cur not in corridor:
                 return True

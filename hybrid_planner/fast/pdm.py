@@ -39,6 +39,7 @@ from solvers.dynamics import (
 
 LAT_ACCEL_MAX = 4.0  # [m/s^2] proposals keep lateral acceleration below this
 IN_PATH_HALF_WIDTH = 1.1  # [m] an agent centre this close (+ its half width) blocks a path
+PATH_BEHIND = 20.0  # [m] reference paths start this far behind the ego
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,10 +117,12 @@ class PDMProposer:
                     starts.append(nb)
         if wanted and len(starts) > 1:
             starts = starts[1:]  # the slow pathway asked to leave the current lane
-        paths = [
-            lanes.path(lanes.lane_sequence(s, length + _behind(lanes, s, ego), scene.route))
-            for s in starts
-        ]
+        paths = []
+        for s in starts:
+            behind = _behind(lanes, s, ego)
+            full = lanes.path(lanes.lane_sequence(s, length + behind, scene.route))
+            # only the part around the ego matters (lanes may be kilometres long)
+            paths.append(full.crop(behind - PATH_BEHIND, behind + length))
         return paths, 0
 
     def propose(
@@ -232,6 +235,13 @@ class PDMProposer:
                 pxy[j, n:] = pp.line.xy[-1] + extra[:, None] * d
                 ps[j, n:] = pp.line.s[-1] + extra
         obst = [self._obstacles(scene, prediction, pp) for pp in paths]
+        # speed allowed by the curvature ahead, per path point (padded with the last value)
+        v_allow = np.empty((len(paths), n_pts))
+        for j, pp in enumerate(paths):
+            va = curve_speed_profile(pp.line, cfg.curve_lat_accel, cfg.curve_decel)
+            v_allow[j, : va.shape[0]] = va
+            v_allow[j, va.shape[0] :] = va[-1]
+        c_allow = v_allow[path_index]  # (K, P)
         m_max = max(o[0].shape[1] for o in obst)
         obs_s = np.full((len(paths), t_steps + 1, m_max), np.inf)
         obs_v = np.zeros((len(paths), t_steps + 1, m_max))
@@ -291,8 +301,9 @@ class PDMProposer:
             s_star = cfg.idm_min_gap + np.maximum(
                 0.0, v * cfg.idm_time_headway + v * (v - v_lead) / (2.0 * sqrt_ab)
             )
-            free = 1.0 - (v / np.maximum(v_target, 0.1)) ** 4
-            free = np.where(v_target < 0.1, -np.maximum(v, 1.0), free)
+            v0 = np.minimum(v_target, c_allow[rows, idx])
+            free = 1.0 - (v / np.maximum(v0, 0.1)) ** 4
+            free = np.where(v0 < 0.1, -np.maximum(v, 1.0), free)
             interaction = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
             acc = cfg.idm_accel * (free - interaction)
             acc = np.clip(acc, -cfg.max_decel, cfg.idm_accel)
@@ -308,6 +319,28 @@ class PDMProposer:
             ks[:, KSIdx.V] = np.maximum(ks[:, KSIdx.V], 0.0)
             states[:, i + 1] = ks_to_centre_state(ks, p)
         return states, controls
+
+
+def curve_speed_profile(line: Polyline, a_lat: float, decel: float) -> FloatArray:
+    """``(P,)`` [m/s] highest speed at each point of ``line`` from which every curve ahead can
+    be taken at lateral acceleration ``a_lat`` [m/s^2], braking at most ``decel`` [m/s^2].
+
+    Curvature is the heading change per metre, smoothed over 5 m (lane joins have kinks).
+    """
+    s, xy = line.s, line.xy
+    if xy.shape[0] < 3:
+        return np.full(xy.shape[0], np.inf)
+    heading = np.unwrap(np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0])))
+    ds = np.maximum(np.diff(s), 1e-6)
+    kappa = np.abs(np.diff(heading)) / (0.5 * (ds[1:] + ds[:-1]))
+    kappa = np.concatenate(([kappa[0]], kappa, [kappa[-1]]))
+    width = max(1, int(round(5.0 / float(np.mean(ds)))))
+    kappa = np.convolve(kappa, np.ones(width) / width, mode="same")
+    v_curve = np.sqrt(a_lat / np.maximum(kappa, 1e-6))
+    # v(s_i) = min_{j >= i} sqrt(v_curve_j^2 + 2 decel (s_j - s_i)): a suffix minimum
+    key = v_curve**2 + 2.0 * decel * s
+    suffix = np.minimum.accumulate(key[::-1])[::-1]
+    return np.sqrt(np.maximum(suffix - 2.0 * decel * s, 0.0))
 
 
 def _nearest_index(path_xy: FloatArray, xy: FloatArray) -> IntArray:

@@ -112,6 +112,13 @@ def at_fault_collisions(
     return np.any(hit & ~rear_ended, axis=2)
 
 
+def route_end_lanes(scene: Scene) -> frozenset[int]:
+    """Lanes where the route ends: the goal's lanes, else the route's last lane."""
+    if scene.goal is not None and scene.goal.lane_ids:
+        return frozenset(scene.goal.lane_ids)
+    return frozenset(scene.route[-1:])
+
+
 def off_route(
     lane_ids: tuple[int, ...], corridor: frozenset[int], route_end: frozenset[int]
 ) -> bool:
@@ -172,7 +179,8 @@ def score_candidates(
     progress = np.zeros(k)
     stop_cost = np.zeros(k)
     corridor = lanes.route_corridor(scene.route) if scene.route else frozenset()
-    route_end = lanes.route_corridor(scene.route[-1:]) if scene.route else frozenset()
+    route_end = route_end_lanes(scene)
+    goal_on_lanes = scene.goal is not None and bool(scene.goal.lane_ids)
     for j, path in enumerate(proposal.paths):
         sel = np.flatnonzero(proposal.path_index == j)
         if sel.size == 0:
@@ -200,7 +208,7 @@ def score_candidates(
                     terms[row, ScoreTerm.ROUTE] = 1.0
                 passed = path.lanes_until(float(end))
                 if not set(passed) & route_end and lanes.leaves_corridor(
-                    passed[-1], corridor, route_end
+                    passed[-1], corridor, route_end, dead_end_leaves=goal_on_lanes
                 ):
                     terms[row, ScoreTerm.ROUTE_LANE] = 1.0
     if scene.goal is not None and (scene.goal.polygons or scene.goal.velocity is not None):
