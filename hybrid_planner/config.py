@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from hybrid_planner.reward import RewardConfig
+from hybrid_planner.switching import SwitchConfig
 from solvers.dynamics import VehicleParams
 from solvers.qp_smoother import SmootherConfig
 
@@ -80,6 +82,34 @@ class SmoothingConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class SlowConfig:
+    """The slow pathway: back end, timing and how its answers act on the plan."""
+
+    enabled: bool = True  # ask the slow pathway when the switch says so
+    backend: str = "rule_based"  # registry name: rule_based (default, not a VLM), openai, ...
+    options: tuple[tuple[str, Any], ...] = ()  # keyword options of the back end
+    mode: str = "async"  # "async": never blocks a cycle; "sync": answer within the cycle
+    ttl_s: float = 3.0  # [s] an answer applies this long after its request
+    timeout_s: float = 5.0  # [s] a back-end call may take this long
+    max_scene_change: float = 15.0  # [m] answers are dropped once the ego moved this far
+    feedback: str = "constraints"  # "constraints" (+ conditioning) or "conditioning" only
+    cache_mode: str = "off"  # "off", "record" or "replay" (prompt-hash keyed answers)
+    cache_path: str = ""  # JSON-lines file of the record/replay cache
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("async", "sync"):
+            raise ValueError(f"slow.mode: 'async' or 'sync', got {self.mode!r}")
+        if self.feedback not in ("constraints", "conditioning"):
+            raise ValueError(
+                f"slow.feedback: 'constraints' or 'conditioning', got {self.feedback!r}"
+            )
+        if self.cache_mode not in ("off", "record", "replay"):
+            raise ValueError(f"slow.cache_mode: off, record or replay, got {self.cache_mode!r}")
+        if self.cache_mode != "off" and not self.cache_path:
+            raise ValueError("slow.cache_path: needed when cache_mode is record or replay")
+
+
+@dataclass(frozen=True, slots=True)
 class PlannerConfig:
     """Top-level configuration of :class:`hybrid_planner.planner.HybridPlanner`."""
 
@@ -89,6 +119,10 @@ class PlannerConfig:
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    switch: SwitchConfig = field(default_factory=SwitchConfig)
+    slow: SlowConfig = field(default_factory=SlowConfig)
+    ranking: str = "reward"  # "reward" (paper F + mission terms), "safety_only", "first"
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PlannerConfig:

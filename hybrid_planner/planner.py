@@ -4,22 +4,35 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
 
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.fast.pdm import PDMProposer, Proposal
-from hybrid_planner.fast.scoring import Scores, ScoreTerm, score_candidates
+from hybrid_planner.fast.scoring import Scores, ScoreTerm, mission_cost, score_candidates
 from hybrid_planner.feedback import feedback_constraints
-from hybrid_planner.lane_graph import LaneGraph
+from hybrid_planner.lane_graph import LaneGraph, LanePath
 from hybrid_planner.prediction import Prediction, Predictor
-from hybrid_planner.scene_constraints import scene_constraints
+from hybrid_planner.reward import (
+    TERM_NAMES,
+    RewardComponent,
+    RewardInputs,
+    component_costs,
+    distribution_stats,
+    reward_terms,
+    reward_uncertainty,
+)
+from hybrid_planner.scene_constraints import scene_constraints, stop_line_gap
+from hybrid_planner.switching import SwitchDecision, SwitchMemory, SwitchReason, decide
+from hybrid_planner.traffic_rules import speed_cap
 from hybrid_planner.types import (
+    AgentKind,
     Candidates,
     CandidateStatus,
     Feedback,
+    FloatArray,
     IntArray,
     Pathway,
     PlanResult,
@@ -34,6 +47,9 @@ from solvers.qp_smoother import QPSmoother
 R = TypeVar("R")
 # candidates whose smoothing gave one of these may be chosen
 USABLE = (CandidateStatus.OK, CandidateStatus.INACCURATE, CandidateStatus.NOT_SMOOTHED)
+RANKINGS = ("reward", "safety_only", "first")
+UNCERTAIN_TOP = 3  # candidates whose Laplace scale is sampled (the rest: analytic bound)
+STOP_DEADBAND = 1.5  # [m] V_target is 0 this far before where the proposals stop
 
 
 @dataclass
@@ -44,28 +60,48 @@ class PlannerMemory:
         lane_key: identity of the lane set the lane graph was built for.
         lanes: lane look-ups for the current map.
         feedback: the active slow-pathway feedback, if any.
-        previous: the previous cycle's chosen trajectory (warm starts).
+        switch: the switch's hysteresis and budget state.
+        previous: the previous cycle's chosen trajectory.
         cycle: number of cycles planned since :meth:`HybridPlanner.reset`.
     """
 
     lane_key: tuple[int, ...] | None = None
     lanes: LaneGraph | None = None
     feedback: Feedback | None = None
+    switch: SwitchMemory = SwitchMemory()
     previous: Trajectory | None = None
     cycle: int = 0
-    extra: dict[str, object] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class Ranking:
+    """Stage 5's output: what the candidates are ranked by, and the paper reward."""
+
+    total: FloatArray  # (K,) ranking score, higher is better, -inf for unusable candidates
+    reward: FloatArray  # (K,) the paper's F (minus its weighted costs), higher is better
+    terms: FloatArray  # (K, n_first + n_reward) first-reward/mission terms, then reward terms
+    status: IntArray  # (K,) CandidateStatus
+    usable: np.ndarray  # (K,) bool
 
 
 class HybridPlanner:
     """FASIONAD-style planner: ``HybridPlanner(config).plan(scene) -> PlanResult``.
 
-    Call :meth:`reset` once per scenario; :meth:`plan` once per cycle. ``plan`` validates its
-    input, times each stage and never raises for solver trouble: failing candidates get a
-    status, and when none is usable a braking fallback is returned with ``pathway=FALLBACK``.
+    Call :meth:`reset` once per scenario; :meth:`plan` once per cycle; :meth:`close` (or use it
+    as a context manager) to stop the slow pathway's worker. ``plan`` validates its input,
+    times each stage and never raises for solver trouble: failing candidates get a status, and
+    when none is usable a braking fallback is returned with ``pathway=FALLBACK``.
+
+    Ranking (``config.ranking``): ``"reward"`` (default) ranks by the paper's reward F
+    (``hybrid_planner.reward``) minus the mission terms of the first reward (at-fault
+    collision, off-road, active stop line, route, goal); ``"safety_only"`` keeps only F's safety
+    component; ``"first"`` is the foundation's first reward. The switch always looks at F.
     """
 
     def __init__(self, config: PlannerConfig | None = None) -> None:
         self.config = config or PlannerConfig()
+        if self.config.ranking not in RANKINGS:
+            raise ValueError(f"ranking: {self.config.ranking!r} not in {RANKINGS}")
         self.proposer = PDMProposer(self.config.fast, self.config.vehicle)
         self.predictor = Predictor(self.config.prediction)
         self.smoother = (
@@ -73,7 +109,9 @@ class HybridPlanner:
             if self.config.smoothing.enabled
             else None
         )
+        self.slow = _make_slow_runner(self.config) if self.config.slow.enabled else None
         self.memory = PlannerMemory()
+        self._rng_seed = 0
 
     @property
     def horizon(self) -> int:
@@ -81,9 +119,24 @@ class HybridPlanner:
         return self.proposer.horizon
 
     def reset(self) -> None:
-        """Forget everything remembered from a previous scenario."""
+        """Forget everything remembered from a previous scenario (and pending slow answers)."""
         self.predictor.reset()
         self.memory = PlannerMemory()
+        if self.slow is not None:
+            self.slow.close()
+            self.slow = _make_slow_runner(self.config)
+
+    def close(self) -> None:
+        """Stop the slow pathway's worker thread (the planner can still plan without it)."""
+        if self.slow is not None:
+            self.slow.close()
+            self.slow = None
+
+    def __enter__(self) -> HybridPlanner:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def set_feedback(self, feedback: Feedback | None) -> None:
         """Apply a slow-pathway answer from the next cycle on (None clears it)."""
@@ -112,22 +165,36 @@ class HybridPlanner:
         # 2. propose
         proposal = _timed(timings, "propose", self.proposer.propose, scene, pred, lanes, feedback)
         # 3. constraints
-        constraints = _timed(
-            timings, "constraints", self._constraints, scene, proposal, pred, feedback
-        )
+        cs = _timed(timings, "constraints", self._constraints, scene, proposal, pred, feedback)
         # 4. smooth
-        candidates, solve_status = _timed(
-            timings, "smooth", self._smooth, scene, proposal, constraints
-        )
+        candidates, solve_status = _timed(timings, "smooth", self._smooth, scene, proposal, cs)
         # 5. score
-        scores = _timed(timings, "score", self._score, scene, proposal, candidates, pred, lanes)
-        # 6. choose (or fall back)
-        return self._result(scene, proposal, candidates, scores, solve_status, feedback, timings)
+        ranking, uncertainty = _timed(
+            timings,
+            "score",
+            self._rank,
+            scene,
+            proposal,
+            candidates,
+            pred,
+            lanes,
+            feedback,
+            solve_status,
+        )
+        # 6. switch
+        decision = _timed(
+            timings, "switch", self._switch, scene, candidates, ranking, uncertainty, feedback
+        )
+        return self._result(
+            scene, proposal, candidates, ranking, uncertainty, decision, feedback, timings
+        )
 
     def _constraints(
         self, scene: Scene, proposal: Proposal, pred: Prediction, feedback: Feedback | None
     ) -> ConstraintSet:
         cs = scene_constraints(scene, proposal, pred, self.config.vehicle)
+        if self.config.slow.feedback != "constraints":
+            return cs  # feedback as conditioning of the proposals only
         return feedback_constraints(
             cs, scene, proposal, pred, self._lanes(scene), feedback, self.config.vehicle
         )
@@ -147,53 +214,150 @@ class HybridPlanner:
         controls = np.where(np.isfinite(res.controls), res.controls, raw.controls)
         return Candidates(states, controls, raw.dt, raw.source), status
 
-    def _score(
+    def _reward_inputs(
+        self, scene: Scene, proposal: Proposal, pred: Prediction, feedback: Feedback | None
+    ) -> RewardInputs:
+        path = proposal.paths[proposal.ego_path]
+        line = path.line
+        vulnerable = np.isin(
+            pred.kinds, [AgentKind.PEDESTRIAN, AgentKind.BICYCLE, AgentKind.MOTORCYCLE]
+        )
+        return RewardInputs(
+            ego_length=scene.ego.length,
+            ego_width=scene.ego.width,
+            agent_boxes=pred.boxes,
+            agent_valid=pred.valid,
+            ref_xy=line.xy,
+            ref_yaw=line.heading(line.s),
+            left_offset=path.left,
+            right_offset=path.right,
+            speed_limit=np.full(self.horizon + 1, speed_cap(scene)),
+            v_target=self._reward_v_target(scene, path, feedback),
+            dt=self.config.fast.dt,
+            agent_vulnerable=vulnerable,
+        )
+
+    def _reward_v_target(self, scene: Scene, path: LanePath, feedback: Feedback | None) -> float:
+        """The efficiency term's V_target [m/s]: the cruise speed, lowered to what still stops
+        comfortably before an active stop line on the ego's path (0 at the line)."""
+        v = self.proposer.desired_speed(scene, feedback)
+        gap = stop_line_gap(scene, path)
+        if gap is not None:
+            # where the proposals' IDM settles, plus a dead band against creeping
+            margin = self.config.fast.stop_margin + self.config.fast.idm_min_gap + STOP_DEADBAND
+            v_stop = float(np.sqrt(2.0 * self.config.fast.idm_decel * max(gap - margin, 0.0)))
+            v = min(v, v_stop)
+        return v
+
+    def _rank(
         self,
         scene: Scene,
         proposal: Proposal,
         candidates: Candidates,
         pred: Prediction,
         lanes: LaneGraph,
-    ) -> Scores:
-        return score_candidates(
-            scene, proposal, candidates, pred, self.config.scoring, self.config.vehicle, lanes
+        feedback: Feedback | None,
+        solve_status: IntArray,
+    ) -> tuple[Ranking, FloatArray]:
+        cfg = self.config
+        first: Scores = score_candidates(
+            scene, proposal, candidates, pred, cfg.scoring, cfg.vehicle, lanes
         )
+        inputs = self._reward_inputs(scene, proposal, pred, feedback)
+        rterms = reward_terms(candidates.states, inputs, cfg.reward)
+        comps = component_costs(rterms, cfg.reward)  # (K, 4), alphas applied
+        reward = -comps.sum(axis=1)
+        if cfg.ranking == "first":
+            total = first.total
+        elif cfg.ranking == "safety_only":
+            total = -comps[:, RewardComponent.SAFETY] - mission_cost(first.terms, cfg.scoring)
+        else:
+            total = reward - mission_cost(first.terms, cfg.scoring)
+        usable = np.isin(solve_status, USABLE)
+        status = np.where(usable & (first.status != CandidateStatus.OK), first.status, solve_status)
+        total = np.where(usable, total, -np.inf)
+        # Laplace scale of F: analytic bound for all, sampled for the best few
+        unc = reward_uncertainty(
+            candidates.states,
+            inputs,
+            pred.cov,
+            _with_method(cfg.reward, "analytic"),
+            np.random.default_rng(0),
+        )
+        if cfg.reward.uncertainty_method == "sampled" and usable.any():
+            top = np.argsort(-total)[: min(UNCERTAIN_TOP, int(usable.sum()))]
+            rng = np.random.default_rng(self._rng_seed + self.memory.cycle)
+            unc[top] = reward_uncertainty(candidates.states[top], inputs, pred.cov, cfg.reward, rng)
+        terms = np.concatenate((first.terms, rterms), axis=1)
+        return Ranking(total, reward, terms, status.astype(np.int64), usable), unc
+
+    def _switch(
+        self,
+        scene: Scene,
+        candidates: Candidates,
+        ranking: Ranking,
+        uncertainty: FloatArray,
+        feedback: Feedback | None,
+    ) -> SwitchDecision:
+        cfg = self.config
+        if not ranking.usable.any():
+            decision = SwitchDecision(True, SwitchReason.ALL_INFEASIBLE)
+            mem = self.memory.switch
+        else:
+            stats = distribution_stats(
+                np.where(ranking.usable, ranking.reward, -np.inf),
+                ranking.usable,
+                ranking.status == CandidateStatus.COLLISION,
+                cfg.switch.temperature,
+            )
+            best = int(np.argmax(ranking.total))
+            decision, mem = decide(
+                stats,
+                float(uncertainty[best]),
+                self.memory.switch,
+                scene.t,
+                feedback is not None,
+                cfg.switch,
+            )
+        self.memory.switch = mem
+        if decision.ask_slow and self.slow is not None:
+            self.slow.submit(scene, candidates, scene.t)
+        return decision
 
     def _result(
         self,
         scene: Scene,
         proposal: Proposal,
         candidates: Candidates,
-        scores: Scores,
-        solve_status: IntArray,
+        ranking: Ranking,
+        uncertainty: FloatArray,
+        decision: SwitchDecision,
         feedback: Feedback | None,
         timings: dict[str, float],
     ) -> PlanResult:
-        usable = np.isin(solve_status, USABLE)
-        status = np.where(
-            usable & (scores.status != CandidateStatus.OK), scores.status, solve_status
-        )
-        total = np.where(usable, scores.total, -np.inf)
         pathway = Pathway.FAST if feedback is None else Pathway.FAST_WITH_FEEDBACK
-        if usable.any():
-            best = int(np.argmax(total))
+        if ranking.usable.any():
+            best = int(np.argmax(ranking.total))
             trajectory = candidates[best]
         else:
             best = -1
             pathway = Pathway.FALLBACK
             trajectory = self._fallback(scene, proposal)
+        names = tuple(f"first.{t.name.lower()}" for t in ScoreTerm) + tuple(
+            f"reward.{n}" for n in TERM_NAMES
+        )
         return PlanResult(
             trajectory=trajectory,
             candidates=candidates,
-            scores=total,
-            score_terms=scores.terms,
-            term_names=tuple(t.name.lower() for t in ScoreTerm),
-            uncertainty=np.zeros(candidates.k),
-            status=status,
+            scores=ranking.total,
+            score_terms=ranking.terms,
+            term_names=names,
+            uncertainty=uncertainty,
+            status=ranking.status,
             chosen=best,
             pathway=pathway,
-            switch_reason="not_evaluated" if best >= 0 else "all_infeasible",
-            ask_slow=False,
+            switch_reason=str(decision.reason),
+            ask_slow=decision.ask_slow,
             timings_s=timings,
         )
 
@@ -219,11 +383,39 @@ class HybridPlanner:
         return mem.lanes
 
     def _active_feedback(self, scene: Scene) -> Feedback | None:
+        if self.slow is not None:
+            answer = self.slow.poll(scene.t, scene)
+            if answer is not None:
+                self.memory.feedback = answer
         fb = self.memory.feedback
         if fb is not None and not fb.active(scene.t):
             self.memory.feedback = None
             return None
         return fb
+
+
+def _make_slow_runner(config: PlannerConfig) -> Any:
+    """The slow pathway's runner from ``config.slow`` (imported on demand)."""
+    from hybrid_planner.slow.backends import make_backend
+    from hybrid_planner.slow.runner import AsyncSlowRunner, ReplayCache
+
+    sc = config.slow
+    cache = ReplayCache(sc.cache_path, sc.cache_mode) if sc.cache_mode != "off" else None  # type: ignore[arg-type]
+    backend = None if sc.cache_mode == "replay" else make_backend(sc.backend, **dict(sc.options))
+    return AsyncSlowRunner(
+        backend,
+        ttl_s=sc.ttl_s,
+        max_scene_change=sc.max_scene_change,
+        timeout_s=sc.timeout_s,
+        cache=cache,
+        synchronous=sc.mode == "sync",
+    )
+
+
+def _with_method(cfg: Any, method: str) -> Any:
+    from dataclasses import replace
+
+    return replace(cfg, uncertainty_method=method)
 
 
 def _timed(timings: dict[str, float], name: str, fn: Callable[..., R], *args: Any) -> R:
@@ -234,4 +426,4 @@ def _timed(timings: dict[str, float], name: str, fn: Callable[..., R], *args: An
     return out
 
 
-__all__ = ["CandidateStatus", "HybridPlanner", "PlannerMemory"]
+__all__ = ["HybridPlanner", "PlannerMemory", "Ranking"]

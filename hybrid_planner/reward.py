@@ -95,7 +95,7 @@ class RewardConfig:
     alpha_economic: float = 1.0  # [-] weight of C_economic (paper)
     # safety
     w_coll: float = 100.0  # [-] W_coll, weight of exp(-d_coll / sigma_coll)
-    sigma_coll: float = 0.5  # [m] decay length of the collision risk
+    sigma_coll: float = 0.3  # [m] decay length of the collision risk
     w_dist: float = 10.0  # [1/m] W_dist, weight of both clearance terms
     margin_agent: float = 1.0  # [m] clearance to agents below which C_dist grows
     margin_vulnerable: float = 1.0  # [m] extra clearance to pedestrians, cyclists, motorcycles
@@ -112,7 +112,7 @@ class RewardConfig:
     lon_decel_limit: float = 4.05  # [m/s^2] comfortable deceleration (nuPlan -min_lon_accel)
     cent_accel_limit: float = 4.89  # [m/s^2] comfortable v^2 kappa (nuPlan max_lat_accel)
     # efficiency
-    w_speed_error: float = 0.2  # [s/m] W_speed of efficiency, per m/s from V_target
+    w_speed_error: float = 0.5  # [s/m] W_speed of efficiency, per m/s from V_target
     w_time: float = 1.0  # [-] W_time, weight of the relative progress shortfall
     # economy: per-step energy model k * x + c
     k_v: float = 0.01  # [s/m] energy per m/s of speed

@@ -7,17 +7,36 @@ slow-pathway feedback adds its constraints on top through ``hybrid_planner.feedb
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from hybrid_planner.fast.pdm import Proposal
+from hybrid_planner.lane_graph import LanePath
 from hybrid_planner.prediction import Prediction
 from hybrid_planner.traffic_rules import speed_cap
 from hybrid_planner.types import Scene, StateIdx
 from solvers.constraints import ConstraintSet, Corridor, KeepOut, SpeedLimit, StopLine
 from solvers.dynamics import VehicleParams
 
+if TYPE_CHECKING:
+    from hybrid_planner.fast.pdm import Proposal
+
 KEEP_OUT_MARGIN = 0.3  # [m] box-to-box clearance the smoother keeps from predicted agents
 SPEED_LIMIT_TOLERANCE = 0.5  # [m/s] the smoother's speed limit sits this far above the sign
+
+
+def stop_line_gap(scene: Scene, path: LanePath) -> float | None:
+    """Distance [m] from the ego's front to the nearest active stop line ahead on ``path``,
+    or None when there is none."""
+    line = path.line
+    front = float(line.project(scene.ego.state[None, :2])[0][0]) + scene.ego.length / 2.0
+    gaps = []
+    for sl in scene.stop_lines:
+        if sl.active and sl.lane_id in path.lane_ids:
+            s_stop = float(line.project(sl.points.mean(axis=0)[None])[0][0])
+            if s_stop > front:
+                gaps.append(s_stop - front)
+    return min(gaps) if gaps else None
 
 
 def scene_constraints(
@@ -38,17 +57,11 @@ def scene_constraints(
     if np.isfinite(limit):
         v0 = float(scene.ego.state[StateIdx.V])
         cs = cs.with_(speed_limit=SpeedLimit(max(limit + SPEED_LIMIT_TOLERANCE, v0)))
-    s_ego, _ = line.project(scene.ego.state[None, :2])
-    front = float(s_ego[0]) + scene.ego.length / 2.0
-    stops = []
-    for sl in scene.stop_lines:
-        if sl.active and sl.lane_id in path.lane_ids:
-            s_stop, _ = line.project(sl.points.mean(axis=0)[None])
-            if s_stop[0] > front:
-                stops.append(float(s_stop[0]))
-    if stops:
+    gap = stop_line_gap(scene, path)
+    if gap is not None:
         # the constraint is on the centre's arc length
-        cs = cs.with_(stop_line=StopLine(line.xy, min(stops) - scene.ego.length / 2.0))
+        s_ego = float(line.project(scene.ego.state[None, :2])[0][0])
+        cs = cs.with_(stop_line=StopLine(line.xy, s_ego + gap))
     if pred.ids.shape[0]:
         ego = scene.ego.state
         rel = pred.boxes[0, :, :2] - ego[None, :2]

@@ -112,6 +112,19 @@ def at_fault_collisions(
     return np.any(hit & ~rear_ended, axis=2)
 
 
+def mission_cost(terms: FloatArray, cfg: ScoringConfig) -> FloatArray:
+    """``(K,)`` weighted mission terms: at-fault collision, off-road, active stop line, route,
+    route lane and goal. Added to any ranking: they decide whether the task is done at all."""
+    return (
+        cfg.w_collision * terms[:, ScoreTerm.COLLISION]
+        + cfg.w_offroad * terms[:, ScoreTerm.OFFROAD]
+        + cfg.w_stop_line * terms[:, ScoreTerm.STOP_LINE]
+        + cfg.w_route * terms[:, ScoreTerm.ROUTE]
+        + cfg.w_route_lane * terms[:, ScoreTerm.ROUTE_LANE]
+        + cfg.w_goal * terms[:, ScoreTerm.GOAL]
+    )
+
+
 def route_end_lanes(scene: Scene) -> frozenset[int]:
     """Lanes where the route ends: the goal's lanes, else the route's last lane."""
     if scene.goal is not None and scene.goal.lane_ids:
@@ -225,15 +238,10 @@ def score_candidates(
     terms[:, ScoreTerm.COMFORT] = np.mean(jerk**2, axis=1) + np.mean(a_lat**2, axis=1)
     total = (
         cfg.w_progress * progress
-        - cfg.w_collision * terms[:, ScoreTerm.COLLISION]
-        - cfg.w_offroad * offroad
-        - cfg.w_stop_line * stop_cost
+        - mission_cost(terms, cfg)
         - cfg.w_speed_limit * terms[:, ScoreTerm.SPEED]
         - cfg.w_comfort * terms[:, ScoreTerm.COMFORT]
-        - cfg.w_route * terms[:, ScoreTerm.ROUTE]
         - cfg.w_lane_offset * terms[:, ScoreTerm.LANE_OFFSET]
-        - cfg.w_goal * terms[:, ScoreTerm.GOAL]
-        - cfg.w_route_lane * terms[:, ScoreTerm.ROUTE_LANE]
     )
     status = np.full(k, CandidateStatus.OK, dtype=np.int64)
     status[offroad > 0.3] = CandidateStatus.OFFROAD

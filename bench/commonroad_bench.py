@@ -1,0 +1,86 @@
+"""Closed loop on the 21 CommonRoad dev scenarios: one table per configuration.
+
+Usage::
+
+    python -m bench.commonroad_bench [--data DIR] [--workers N] [--out out/bench]
+        [--variants kalman,recorded,kalman_smoothed,...]
+
+Each variant runs every scenario (goal reached, collision, off-road, commonroad_dc feasibility,
+cycle CPU time, comfort) and writes ``<out>/commonroad_<variant>.json``; a markdown summary of
+all variants goes to ``<out>/commonroad.md``. The reactive planner's figures quoted in issue 2
+come from the issue, not from this run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hybrid_planner.config import PlannerConfig
+from hybrid_planner.runners.benchmark import run_benchmark
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonroad"
+
+
+def variant_config(name: str) -> PlannerConfig:
+    """``kalman`` | ``lane_cv`` | ``recorded``, optionally suffixed ``_smoothed``/``_raw``."""
+    base = PlannerConfig()
+    pred, _, smooth = name.partition("_")
+    cfg = dataclasses.replace(base, prediction=dataclasses.replace(base.prediction, method=pred))
+    if smooth:
+        enabled = smooth == "smoothed"
+        cfg = dataclasses.replace(
+            cfg, smoothing=dataclasses.replace(cfg.smoothing, enabled=enabled)
+        )
+    return cfg
+
+
+def comfort(rows: list[dict[str, Any]]) -> dict[str, float]:
+    ok = [r for r in rows if "error" not in r and r.get("steps", 0) > 2]
+    return {
+        k: float(np.median([r[k] for r in ok])) if ok else float("nan")
+        for k in ("jerk_rms", "jerk_max", "lat_accel_rms", "lat_accel_max")
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default=str(DATA), help="folder with the *.cr.xml scenarios")
+    ap.add_argument("--workers", type=int, default=2, help="parallel processes")
+    ap.add_argument("--out", default="out/bench", help="output folder")
+    ap.add_argument("--variants", default="kalman,recorded", help="comma-separated variants")
+    args = ap.parse_args()
+    files = sorted(Path(args.data).rglob("*.cr.xml"))
+    if not files:
+        raise SystemExit(f"no scenarios under {args.data}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    md = [
+        "| variant | success+feasible (regular) | starting in goal | collision | off-road "
+        "| feasible | cycle CPU p50 (median) [ms] | jerk rms | lat. accel rms |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for v in args.variants.split(","):
+        table = run_benchmark(files, variant_config(v), workers=args.workers)
+        (out / f"commonroad_{v}.json").write_text(json.dumps(table, indent=1, default=str))
+        s = table["summary"]
+        c = comfort(table["scenarios"])
+        print(f"\n== {v}\n{table['summary_text']}")
+        md.append(
+            f"| {v} | {s['regular_success_and_feasible']}/{s['regular']} "
+            f"| {s['initial_in_goal_success_and_feasible']}/{s['initial_in_goal']} "
+            f"| {s['collision']} | {s['offroad']} | {s['feasible']}/{s['scenarios']} "
+            f"| {s['cycle_cpu_ms_p50_median'] or float('nan'):.1f} | {c['jerk_rms']:.2f} "
+            f"| {c['lat_accel_rms']:.2f} |"
+        )
+    (out / "commonroad.md").write_text("\n".join(md) + "\n")
+    print("\n" + "\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
