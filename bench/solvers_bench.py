@@ -30,7 +30,8 @@ import numpy as np
 from solvers._osqp_compat import osqp_update
 from solvers.collision import boxes_collide, signed_distance
 from solvers.constraints import ConstraintSet, Corridor, JerkBounds, KeepOut, SpeedLimit
-from solvers.dynamics import VehicleParams
+from solvers.dynamics import KSIdx, VehicleParams, centre_state_to_ks, ks_step, ks_to_centre_state
+from solvers.geometry import project_to_polyline, wrap_angle
 from solvers.qp_smoother import QPSmoother, SmootherConfig, shift_controls
 
 DT = 0.1
@@ -122,6 +123,69 @@ def make_scene(k: int, t: int, m: int, seed: int = 0) -> dict[str, Any]:
     }
 
 
+def make_rollout_scene(k: int, t: int, m: int, seed: int = 0) -> dict[str, Any]:
+    """The road and agents of :func:`make_scene`, but the candidates are what the planner's fast
+    pathway hands the smoother: exact KS rollouts (``ks_step``, RK4 with one sub-step, as the
+    PDM simulation does) of a pure-pursuit + IDM controller following the three lane offsets
+    at target speeds 0.6-1.2 x the ego speed (so they are kinematically feasible, and the
+    first linearisation around them is exact up to the sub-step count)."""
+    sc = make_scene(k, t, m, seed)
+    p = sc["params"]
+    lane = lane_arc(250.0, 250.0)
+    x0, steer0 = sc["x0"], sc["steer0"]
+    v0 = float(x0[3])
+    offsets = np.array([-3.5, 0.0, 3.5])
+    n_speed = int(np.ceil(k / len(offsets)))
+    speeds = np.linspace(0.6, 1.2, n_speed) * v0
+    off = np.array([offsets[(i // n_speed) % len(offsets)] for i in range(k)])
+    v_tgt = np.array([speeds[i % n_speed] for i in range(k)])
+    # agents' arc length / lateral offset on the lane (for the IDM leader)
+    boxes = sc["agents"]
+    proj = project_to_polyline(lane, boxes[..., :2])  # (T+1, M)
+    ks = np.tile(centre_state_to_ks(x0, np.asarray(steer0), p), (k, 1))
+    states = np.empty((k, t + 1, 4))
+    controls = np.empty((k, t, 2))
+    states[:, 0] = x0
+    for i in range(t):
+        cen = ks_to_centre_state(ks, p)
+        me = project_to_polyline(lane, cen[:, :2])
+        v = ks[:, KSIdx.V]
+        look = np.maximum(6.0, 0.9 * v)
+        s_t = me.s - 20.0 + look  # the lane polyline starts 20 m behind the origin
+        pt = _along(lane, s_t, off)[:, :2]
+        alpha = np.arctan2(pt[:, 1] - ks[:, 1], pt[:, 0] - ks[:, 0]) - ks[:, KSIdx.YAW]
+        ld = np.maximum(np.hypot(pt[:, 1] - ks[:, 1], pt[:, 0] - ks[:, 0]), 1.0)
+        delta = np.arctan(2.0 * p.wheelbase * np.sin(alpha) / ld)
+        rate = np.clip((delta - ks[:, KSIdx.STEER]) / DT, -0.35, 0.35)
+        if i == t - 1:
+            rate[:] = 0.0
+        # IDM behind the nearest agent ahead in the candidate's target lane
+        same = np.abs(proj.d[i][None, :] - off[:, None]) < 1.75
+        gap = np.where(same, proj.s[i][None, :] - me.s[:, None] - 4.5, np.inf)
+        gap = np.where(gap > -1.0, gap, np.inf).min(axis=1)
+        s_star = 2.0 + v * 1.5
+        inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.5)) ** 2, 0.0)
+        acc = np.clip(1.5 * (1.0 - (v / v_tgt) ** 4 - inter), -4.0, 1.5)
+        u = np.stack((acc, rate), axis=-1)
+        controls[:, i] = np.stack((acc, ks[:, KSIdx.STEER]), axis=-1)
+        ks = ks_step(ks, u, DT, p, substeps=1)
+        states[:, i + 1] = ks_to_centre_state(ks, p)
+    states[..., 2] = wrap_angle(states[..., 2])
+    # the planner's constraint set (hybrid_planner.scene_constraints): vehicle bounds, corridor,
+    # speed limit, keep-out from the agents ahead of the ego now (no jerk bound)
+    fwd = np.array([np.cos(x0[2]), np.sin(x0[2])])
+    ahead = (boxes[0, :, :2] - x0[None, :2]) @ fwd > 0.0
+    valid = sc["valid"] & ahead[None, :]
+    cs = sc["constraints"].with_(jerk=None, keep_out=KeepOut(boxes, valid, margin=0.3))
+    return {
+        **sc,
+        "ref_states": states,
+        "ref_controls": controls,
+        "constraints": cs,
+        "valid": valid,
+    }
+
+
 # --------------------------------------------------------------------------- timing helpers
 
 
@@ -176,7 +240,14 @@ def next_cycle(sc: dict[str, Any], res: Any, follow: int) -> dict[str, Any]:
 
 
 def bench_stage(
-    k: int, t: int, m: int, repeats: int, warm: bool = False, vehicle_only: bool = False
+    k: int,
+    t: int,
+    m: int,
+    repeats: int,
+    warm: bool = False,
+    vehicle_only: bool = False,
+    rollout_refs: bool = False,
+    config: SmootherConfig | None = None,
 ) -> dict[str, Any]:
     """Smoothing + collision stage vs the bare OSQP calls of the same QPs.
 
@@ -184,12 +255,14 @@ def bench_stage(
     ``n_sqp_iter_warm`` SQP iterations) instead of a cold first cycle.
     ``vehicle_only``: only the vehicle's own bounds (no jerk, corridor, speed limit, keep-out),
     which shows what the scene constraints cost.
+    ``rollout_refs``: the planner's case (:func:`make_rollout_scene`: references that are exact
+    KS rollouts, the planner's constraint set).
     """
-    sc = make_scene(k, t, m)
+    sc = make_rollout_scene(k, t, m) if rollout_refs else make_scene(k, t, m)
     if vehicle_only:
         sc["constraints"] = ConstraintSet.from_vehicle(sc["params"])
     p = sc["params"]
-    sm = QPSmoother(p)
+    sm = QPSmoother(p, config)
     if warm:
         first = sm.smooth(
             sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], DT, sc["constraints"]
@@ -211,16 +284,17 @@ def bench_stage(
     sm.record_qps = False
     qps = list(sm.last_qp)
     solvers = sm.solvers_for(t, DT, cs)
-    n_con = qps[0]["l"].shape[0]
 
     def bare() -> tuple[float, float]:
         with_update = solve_only = 0.0
         for qp in qps:
             s = solvers[qp["k"]]
-            y0 = qp["y0"] if qp["y0"] is not None else np.zeros(n_con)
             t0 = time.perf_counter()
             osqp_update(s, qp["q"], qp["l"], qp["u"], qp["Ax"])
-            s.warm_start(x=qp["x0"], y=y0)
+            if qp["y0"] is not None:
+                s.warm_start(x=qp["x0"], y=qp["y0"])
+            else:  # as the stage does: the slot keeps its duals from its previous solve
+                s.warm_start(x=qp["x0"])
             t1 = time.perf_counter()
             s.solve()
             t2 = time.perf_counter()
@@ -256,9 +330,16 @@ def bench_stage(
         "collision_only": _stats(col_t),
         "bare_update_solve": bu,
         "bare_solve_only": bs,
-        "ratio_stage_vs_bare_update_solve": st["median_ms"] / bu["median_ms"],
-        "ratio_stage_vs_bare_solve_only": st["median_ms"] / bs["median_ms"],
+        "rollout_refs": rollout_refs,
+        "n_skipped": int(np.sum(res.iterations == 0)),
+        "ratio_stage_vs_bare_update_solve": _ratio(st["median_ms"], bu["median_ms"]),
+        "ratio_stage_vs_bare_solve_only": _ratio(st["median_ms"], bs["median_ms"]),
     }
+
+
+def _ratio(a: float, b: float) -> float | None:
+    """``a / b``, None when there was nothing to compare against (no QP solved at all)."""
+    return a / b if b > 0.0 else None
 
 
 def bench_backends(repeats: int) -> dict[str, Any]:

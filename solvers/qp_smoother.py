@@ -101,6 +101,11 @@ class SmootherConfig:
     time_limit: float = 0.0  # [s] OSQP time limit per QP (0 = none)
     hard_margin: float = 0.01  # [m] stop line tightened by this (covers solver tolerance)
     reuse_duals: bool = True  # warm-start each slot's duals from its previous solve
+    skip_feasible: bool = True  # a reference that is already a KS rollout meeting every QP
+    # constraint with ``skip_margin`` is returned unchanged (no QP; status SOLVED, iterations 0,
+    # ``SmoothResult.unchanged``): it is not smoothed further for comfort
+    skip_ref_tol: float = 1e-4  # [m, rad, m/s, m/s^2] rollout of the reference vs the reference
+    skip_margin: float = 1e-3  # [row units] every inequality row of the QP met by this much
     backend: str = "osqp"  # "osqp" or "qpsolvers:<name>" (e.g. "qpsolvers:proxqp")
     osqp_extra: tuple[tuple[str, Any], ...] = field(default=())  # more OSQP settings
 
@@ -130,6 +135,8 @@ class SmootherConfig:
             raise ValueError("SmootherConfig.keepout_slots must be >= 1")
         if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0 and self.max_iter > 0):
             raise ValueError("SmootherConfig: bad OSQP tolerances / max_iter")
+        if not (self.skip_ref_tol >= 0.0 and self.skip_margin >= 0.0):
+            raise ValueError("SmootherConfig.skip_ref_tol / skip_margin must be >= 0")
         if not (self.backend == "osqp" or self.backend.startswith("qpsolvers:")):
             raise ValueError(
                 f"SmootherConfig.backend must be 'osqp' or 'qpsolvers:<name>', got {self.backend!r}"
@@ -151,6 +158,10 @@ class SmoothResult:
         iterations: ``(K,)`` SQP iterations done.
         solve_time_s: [s] wall time of the whole call.
         qp_iterations: ``(K,)`` solver iterations summed over the SQP iterations.
+        unchanged: ``(K,)`` bool: the reference was already a KS rollout meeting every
+            constraint of the QP with ``SmootherConfig.skip_margin`` (``skip_feasible``), so it
+            was returned as it is (its rollout, status SOLVED, 0 iterations, residual 0)
+            without solving a QP.
     """
 
     states: FloatArray
@@ -160,6 +171,7 @@ class SmoothResult:
     iterations: IntArray
     solve_time_s: float
     qp_iterations: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    unchanged: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
 
 def shift_controls(controls: FloatArray) -> FloatArray:
@@ -265,6 +277,9 @@ class _Structure:
     m: int
     p_triu: sp.csc_matrix
     p_full: sp.csc_matrix
+    coo_cols: IntArray  # column of each COO value
+    row_sum: sp.csr_matrix  # (m, nnz): sums COO values into their rows (A z for the checks)
+    n_slack_rows: int  # the last rows: slack >= 0
     solvers: list[Any] = field(default_factory=list)
 
 
@@ -368,15 +383,10 @@ class QPSmoother:
         targets = self._targets(x0f, ref_s, ref_c)
         # initial nominal: the given angles, starting from steer0, as rates
         base = warm if warm is not None else ref_c
-        base = np.where(np.isfinite(base), base, 0.0)
-        angles = base[..., 1].copy()
-        angles[:, 0] = steer0f
-        u_bar = np.stack((base[..., 0], steer_rates(angles, dt)), axis=-1)
-        u_bar[:, -1, 1] = 0.0
         v_floor = None
         if constraints.speed is not None and constraints.speed.v_min >= 0.0:
             v_floor = constraints.speed.v_min
-        s_bar, u_bar = ks_rollout_fast(ks0, u_bar, dt, p, v_floor=v_floor, steer_box=True)
+        s_bar, u_bar = self._nominal(ks0, base, steer0f, dt, v_floor)
 
         layout = self._layout(t_n, constraints)
         struct = self._structure(layout, dt, k_n)
@@ -384,48 +394,78 @@ class QPSmoother:
         residual = np.zeros(k_n)
         iters = np.zeros(k_n, dtype=np.int64)
         qp_iters = np.zeros(k_n, dtype=np.int64)
+        unchanged = np.zeros(k_n, dtype=bool)
+        if warm is not None and cfg.skip_feasible and np.any(active):
+            # the same shortcut as without a warm start (the result must not depend on it):
+            # check the reference's own rollout, then start the others from the warm start
+            idx = np.flatnonzero(active)
+            r_bar, ur_bar = self._nominal(ks0[idx], ref_c[idx], steer0f, dt, v_floor)
+            nxt, a_mat, b_mat = ks_linearise(r_bar[:, :-1], ur_bar, dt, p)
+            aff = nxt - np.einsum("ktij,ktj->kti", a_mat, r_bar[:, :-1])
+            aff -= np.einsum("ktij,ktj->kti", b_mat, ur_bar)
+            vals, lo, hi = self._constraint_values(
+                layout, constraints, ks0[idx], r_bar, ur_bar, a_mat, b_mat, aff, dt
+            )
+            keep = self._reference_kept(struct, vals, lo, hi, r_bar, ur_bar, ref_s[idx], ref_c[idx])
+            kept = idx[keep]
+            s_bar[kept], u_bar[kept] = r_bar[keep], ur_bar[keep]
+            unchanged[kept] = True
+            active[kept] = False
         duals: list[FloatArray | None] = [None] * k_n
         primals: list[FloatArray | None] = [None] * k_n
         q_vec = self._q(layout, targets, struct)
         self.last_qp = []
+        n_fixed = layout.ns + NU * t_n
+        usable = (SolveStatus.SOLVED, SolveStatus.INACCURATE, SolveStatus.MAX_ITER)
 
         n_iter = cfg.n_sqp_iter if warm is None else cfg.n_sqp_iter_warm
-        for _ in range(n_iter):
-            if not np.any(active):
+        for it in range(n_iter):
+            idx = np.flatnonzero(active)
+            if idx.size == 0:
                 break
-            nxt, a_mat, b_mat = ks_linearise(s_bar[:, :-1], u_bar, dt, p)
-            aff = nxt - np.einsum("ktij,ktj->kti", a_mat, s_bar[:, :-1])
-            aff -= np.einsum("ktij,ktj->kti", b_mat, u_bar)
+            # linearise and assemble only the candidates still iterating
+            nxt, a_mat, b_mat = ks_linearise(s_bar[idx, :-1], u_bar[idx], dt, p)
+            aff = nxt - np.einsum("ktij,ktj->kti", a_mat, s_bar[idx, :-1])
+            aff -= np.einsum("ktij,ktj->kti", b_mat, u_bar[idx])
             vals, lo, hi = self._constraint_values(
-                layout, constraints, ks0, s_bar, u_bar, a_mat, b_mat, aff, dt
+                layout, constraints, ks0[idx], s_bar[idx], u_bar[idx], a_mat, b_mat, aff, dt
             )
+            solve = np.ones(idx.size, dtype=bool)
+            if it == 0 and warm is None and cfg.skip_feasible:
+                # the nominal is the reference's rollout: its rows decide the shortcut
+                keep = self._reference_kept(
+                    struct, vals, lo, hi, s_bar[idx], u_bar[idx], ref_s[idx], ref_c[idx]
+                )
+                unchanged[idx[keep]] = True
+                active[idx[keep]] = False
+                solve = ~keep
             ax = np.ascontiguousarray(vals[:, struct.perm])
             u_new = u_bar.copy()
-            for k in np.flatnonzero(active):
-                z_init = np.concatenate(
-                    (s_bar[k].ravel(), u_bar[k].ravel(), np.zeros(layout.n - layout.ns - NU * t_n))
-                )
+            for j in np.flatnonzero(solve):
+                k = int(idx[j])
+                z_init = np.zeros(layout.n)
+                z_init[: layout.ns] = s_bar[k].ravel()
+                z_init[layout.ns : n_fixed] = u_bar[k].ravel()
                 prev = primals[k]
                 if prev is not None:
-                    z_init[layout.ns + NU * t_n :] = prev[layout.ns + NU * t_n :]
+                    z_init[n_fixed:] = prev[n_fixed:]
                 if self.record_qps:
                     self.last_qp.append(
                         {
-                            "k": int(k),
+                            "k": k,
                             "q": q_vec[k],
-                            "l": lo[k],
-                            "u": hi[k],
-                            "Ax": ax[k],
+                            "l": lo[j],
+                            "u": hi[j],
+                            "Ax": ax[j],
                             "x0": z_init.copy(),
                             "y0": duals[k],
                         }
                     )
                 st, z, y, n_it = self._solve_one(
-                    struct, int(k), q_vec[k], lo[k], hi[k], ax[k], z_init, duals[k]
+                    struct, k, q_vec[k], lo[j], hi[j], ax[j], z_init, duals[k]
                 )
                 qp_iters[k] += n_it
                 iters[k] += 1
-                usable = (SolveStatus.SOLVED, SolveStatus.INACCURATE, SolveStatus.MAX_ITER)
                 if st in usable and z is not None:
                     if not np.all(np.isfinite(z)):
                         status[k] = SolveStatus.NON_FINITE
@@ -433,7 +473,7 @@ class QPSmoother:
                         continue
                     # an iterate at max_iter is still used (the rollout keeps it dynamically
                     # feasible); the status of the last QP is what is reported
-                    u_new[k] = z[layout.ns : layout.ns + NU * t_n].reshape(t_n, NU)
+                    u_new[k] = z[layout.ns : n_fixed].reshape(t_n, NU)
                     duals[k] = y
                     primals[k] = z
                     status[k] = st
@@ -441,21 +481,20 @@ class QPSmoother:
                     status[k] = st
                     active[k] = False
             # nonlinear rollout of the new inputs, and the linear model's prediction for them
-            upd = active.copy()
-            if np.any(upd):
+            sel = active[idx]
+            upd = idx[sel]
+            if upd.size:
                 u_cand = u_new[upd]
                 u_cand[:, -1, 1] = 0.0
                 s_roll, u_roll = ks_rollout_fast(
                     ks0[upd], u_cand, dt, p, v_floor=v_floor, steer_box=True
                 )
-                s_lin = self._linear_prediction(ks0[upd], a_mat[upd], b_mat[upd], aff[upd], u_cand)
+                s_lin = self._linear_prediction(ks0[upd], a_mat[sel], b_mat[sel], aff[sel], u_cand)
                 res = np.abs(s_lin - s_roll).max(axis=(1, 2))
                 s_bar[upd] = s_roll
                 u_bar[upd] = u_roll
                 residual[upd] = res
-                conv = np.zeros(k_n, dtype=bool)
-                conv[upd] = res < cfg.converged_tol
-                active &= ~conv
+                active[upd[res < cfg.converged_tol]] = False
 
         solved_like = (status == SolveStatus.SOLVED) & (residual > cfg.residual_tol)
         status[solved_like] = SolveStatus.INACCURATE
@@ -470,7 +509,67 @@ class QPSmoother:
             iterations=iters,
             solve_time_s=time.perf_counter() - t_start,
             qp_iterations=qp_iters,
+            unchanged=unchanged,
         )
+
+    def _nominal(
+        self,
+        ks0: FloatArray,
+        controls: FloatArray,
+        steer0: float,
+        dt: float,
+        v_floor: float | None,
+    ) -> tuple[FloatArray, FloatArray]:
+        """KS rollout of ``controls`` (accel, angle) with the angles, starting from steer0, as
+        rates (the last one 0): states ``(K, T+1, 5)`` and the applied inputs ``(K, T, 2)``."""
+        base = np.where(np.isfinite(controls), controls, 0.0)
+        angles = base[..., 1].copy()
+        angles[:, 0] = steer0
+        u = np.stack((base[..., 0], steer_rates(angles, dt)), axis=-1)
+        u[:, -1, 1] = 0.0
+        return ks_rollout_fast(ks0, u, dt, self.params, v_floor=v_floor, steer_box=True)
+
+    def _reference_kept(
+        self,
+        struct: _Structure,
+        vals: FloatArray,
+        lo: FloatArray,
+        hi: FloatArray,
+        s_bar: FloatArray,
+        u_bar: FloatArray,
+        ref_s: FloatArray,
+        ref_c: FloatArray,
+    ) -> NDArray[np.bool_]:
+        """Which candidates need no correction: ``(K,)`` bool.
+
+        True when the rollout of the reference inputs (the first linearisation point, where the
+        linearised rows equal the constraint functions) reproduces the reference states and
+        controls within ``skip_ref_tol`` and, with zero slack, meets every equality row to 1e-9
+        and every inequality row with ``skip_margin`` (so the hard bounds hold and the soft
+        corridor / speed-limit / keep-out rows need no slack).
+        """
+        cfg = self.config
+        p = self.params
+        cen = ks_to_centre_state(s_bar, p)
+        err = np.abs(cen - ref_s)
+        err[..., 2] = np.abs(wrap_angle(cen[..., 2] - ref_s[..., 2]))
+        ok = err.max(axis=(1, 2)) <= cfg.skip_ref_tol
+        ok &= np.abs(u_bar[..., 0] - ref_c[..., 0]).max(axis=1) <= cfg.skip_ref_tol
+        ok &= np.abs(s_bar[:, :-1, KSIdx.STEER] - ref_c[..., 1]).max(axis=1) <= cfg.skip_ref_tol
+        if not np.any(ok):
+            return ok
+        k_n = s_bar.shape[0]
+        z = np.zeros((k_n, struct.layout.n))
+        z[:, : struct.layout.ns] = s_bar.reshape(k_n, -1)
+        z[:, struct.layout.ns : struct.layout.ns + u_bar[0].size] = u_bar.reshape(k_n, -1)
+        az = (struct.row_sum @ (vals * z[:, struct.coo_cols]).T).T  # (K, m)
+        n_chk = struct.m - struct.n_slack_rows  # slack >= 0 rows hold with zero slack
+        az, lo, hi = az[:, :n_chk], lo[:, :n_chk], hi[:, :n_chk]
+        eq = lo == hi
+        with np.errstate(invalid="ignore"):
+            eq_ok = np.where(eq, np.abs(az - lo) <= 1e-9 * (1.0 + np.abs(lo)), True)
+            in_ok = (az >= lo + cfg.skip_margin) & (az <= hi - cfg.skip_margin)
+        return ok & np.all(np.where(eq, eq_ok, in_ok), axis=1)
 
     # ------------------------------------------------------------------ validation
 
@@ -550,6 +649,9 @@ class QPSmoother:
         p_full = self._p_matrix(layout, dt)
         p_triu = sp.triu(p_full, format="csc")
         p_triu.sort_indices()
+        row_sum = sp.csr_matrix(
+            (np.ones(rows.size), (rows, np.arange(rows.size))), shape=(m, rows.size)
+        )
         return _Structure(
             layout=layout,
             perm=perm,
@@ -558,6 +660,9 @@ class QPSmoother:
             m=m,
             p_triu=p_triu,
             p_full=p_full,
+            coo_cols=cols.astype(np.int64),
+            row_sum=row_sum,
+            n_slack_rows=layout.n - layout.ns - NU * layout.t,
         )
 
     def _pattern(self, layout: _Layout) -> tuple[IntArray, IntArray]:
@@ -991,20 +1096,41 @@ class QPSmoother:
         discs = cen_s[:, :, None, :] + offsets[None, None, :, None] * heading[:, :, None, :]
         boxes_all = ko.agent_boxes[1:]  # (T, M, 5) at states 1..T
         valid_all = ko.valid[1:]
+        need = radius + ko.margin
+        # agent pre-filter: an agent whose box stays farther than need + activation from every
+        # disc at every step can only ever give inactive rows; it ranks behind every agent that
+        # can give an active one, so dropping it changes no row. Lower bound per step: distance
+        # from the box centre to the bounding box of all candidates' centres, minus the box's
+        # half diagonal and the disc offset.
+        half_diag = 0.5 * np.hypot(boxes_all[..., 3], boxes_all[..., 4])  # (T, M)
+        c_lo = cen_s.min(axis=0)[:, None, :]  # (T, 1, 2)
+        c_hi = cen_s.max(axis=0)[:, None, :]
+        out = np.maximum(np.maximum(c_lo - boxes_all[..., :2], boxes_all[..., :2] - c_hi), 0.0)
+        lower = np.hypot(out[..., 0], out[..., 1]) - half_diag - np.abs(offsets).max()
+        reach = valid_all & (lower < need + self.config.keepout_activation)
+        keep_m = np.flatnonzero(np.any(reach, axis=0))
+        if keep_m.size == 0:
+            return np.zeros((k_n, t_n, n_slots, 3)), np.full((k_n, t_n, n_slots), -_INF)
+        boxes_all = boxes_all[:, keep_m]
+        valid_all = valid_all[:, keep_m]
+        half_diag = half_diag[:, keep_m]
         # pre-filter: the few agents whose centres are nearest (exact distances only for them)
         n_near = min(boxes_all.shape[1], n_slots + 1)
-        gap = np.linalg.norm(cen_s[:, :, None, :] - boxes_all[None, :, :, :2], axis=-1)
-        gap = gap - 0.5 * np.hypot(boxes_all[None, :, :, 3], boxes_all[None, :, :, 4])
-        gap = np.where(valid_all[None], gap, _INF)
-        near = np.argpartition(gap, n_near - 1, axis=-1)[..., :n_near]  # (K, T, n_near)
-        t_idx = np.arange(t_n)[None, :, None]
-        boxes = boxes_all[t_idx, near]  # (K, T, n_near, 5)
-        valid = valid_all[t_idx, near]
+        if boxes_all.shape[1] > n_near:
+            dxy = cen_s[:, :, None, :] - boxes_all[None, :, :, :2]
+            gap = np.hypot(dxy[..., 0], dxy[..., 1]) - half_diag[None]
+            gap = np.where(valid_all[None], gap, _INF)
+            near = np.argpartition(gap, n_near - 1, axis=-1)[..., :n_near]  # (K, T, n_near)
+            t_idx = np.arange(t_n)[None, :, None]
+            boxes = boxes_all[t_idx, near]  # (K, T, n_near, 5)
+            valid = valid_all[t_idx, near]
+        else:
+            boxes = np.broadcast_to(boxes_all[None], (k_n, *boxes_all.shape))
+            valid = np.broadcast_to(valid_all[None], (k_n, *valid_all.shape))
         m_n = n_near
         dist, nrm, foot = box_closest_point(
             discs[:, :, :, None, :], boxes[:, :, None, :, :]
         )  # (K, T, 3, n_near)
-        need = radius + ko.margin
         dist = np.where(valid[:, :, None, :], dist, _INF)
         flat = dist.reshape(k_n, t_n, 3 * m_n)
         n_take = min(n_slots, 3 * m_n)

@@ -20,9 +20,9 @@ DT = 0.1
 def test_refines_to_the_qp_optimum(solver: str) -> None:
     x0, s0, ref_s, ref_c = feasible_reference(2, k=1, t=20, v0=10.0)
     cs = ConstraintSet.from_vehicle(P)
-    qp = QPSmoother(P, SmootherConfig(n_sqp_iter=4, eps_abs=1e-7, eps_rel=1e-7)).smooth(
-        x0, s0, ref_s, ref_c, DT, cs
-    )
+    # the QP optimum itself (not the shortcut that returns an already feasible reference)
+    cfg = SmootherConfig(n_sqp_iter=4, eps_abs=1e-7, eps_rel=1e-7, skip_feasible=False)
+    qp = QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs)
     ref = NLPRefiner(P, RefinerConfig(solver=solver, time_budget_s=5.0, tol=1e-8))
     out = ref.refine(x0, s0, ref_s, ref_c, DT, cs, warm=(qp.states, qp.controls))
     assert out.status[0] == SolveStatus.SOLVED

@@ -98,13 +98,17 @@ def test_circle_at_curvature_limit_stays_feasible(backend: str) -> None:
     np.testing.assert_allclose(np.linalg.norm(rear - centre, axis=1), radius, atol=1e-3)
 
 
+@pytest.mark.parametrize("skip", [False, True])
 @pytest.mark.parametrize("backend", QP_BACKENDS)
-def test_random_feasible_references_meet_bounds(backend: str) -> None:
+def test_random_feasible_references_meet_bounds(backend: str, skip: bool) -> None:
     x0, steer0, ref_s, ref_c = feasible_reference(3, k=3, v0=14.0, steer0=0.05)
     cs = ConstraintSet.from_vehicle(P).with_(
         jerk=JerkBounds(-10.0, 10.0), lateral_accel=LateralAccelBound(6.0, P.wheelbase)
     )
-    res = smoother(backend, n_sqp_iter=3).smooth(x0, steer0, ref_s, ref_c, DT, cs)
+    sm = smoother(backend, n_sqp_iter=3, skip_feasible=skip)
+    res = sm.smooth(x0, steer0, ref_s, ref_c, DT, cs)
+    if not skip:
+        assert np.all(res.iterations >= 1) and not np.any(res.unchanged)
     assert np.all(res.status == SolveStatus.SOLVED), res.status
     assert res.dynamics_residual.max() < 1e-6
     assert_hard_bounds(cs, res.states, res.controls)
@@ -112,19 +116,21 @@ def test_random_feasible_references_meet_bounds(backend: str) -> None:
 
 
 @settings(
-    max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=16, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(
     seed=st.integers(0, 10_000),
     v0=st.floats(2.0, 30.0),
     share=st.floats(-1.0, 1.0),
+    skip=st.booleans(),
 )
-def test_property_feasible_references(seed: int, v0: float, share: float) -> None:
+def test_property_feasible_references(seed: int, v0: float, share: float, skip: bool) -> None:
     # an initial steering angle with a feasible lateral acceleration (<= 4 m/s^2)
     steer0 = share * min(0.05, float(np.arctan(4.0 * P.wheelbase / v0**2)))
     x0, s0, ref_s, ref_c = feasible_reference(seed, k=3, v0=v0, steer0=steer0)
     cs = ConstraintSet.from_vehicle(P)
-    res = QPSmoother(P, SmootherConfig(n_sqp_iter=3)).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    cfg = SmootherConfig(n_sqp_iter=3, skip_feasible=skip)
+    res = QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs)
     assert np.all(res.status == SolveStatus.SOLVED), res.status
     assert res.dynamics_residual.max() < 1e-6
     assert_hard_bounds(cs, res.states, res.controls)
@@ -134,10 +140,11 @@ def test_property_feasible_references(seed: int, v0: float, share: float) -> Non
     np.testing.assert_allclose(res.states, rollout_of(x0, s0, res.controls), atol=1e-9)
 
 
-def test_default_two_iterations_small_residual() -> None:
+@pytest.mark.parametrize("skip", [False, True])
+def test_default_two_iterations_small_residual(skip: bool) -> None:
     x0, s0, ref_s, ref_c = feasible_reference(11, k=6, v0=10.0)
     cs = ConstraintSet.from_vehicle(P)
-    res = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    res = QPSmoother(P, SmootherConfig(skip_feasible=skip)).smooth(x0, s0, ref_s, ref_c, DT, cs)
     assert np.all(res.iterations <= 2)
     assert np.all(res.status <= SolveStatus.INACCURATE)
     assert np.median(res.dynamics_residual) < 1e-3
@@ -239,7 +246,7 @@ def test_keep_out_avoids_static_agent() -> None:
 def test_sparsity_cached_and_results_repeatable() -> None:
     x0, s0, ref_s, ref_c = feasible_reference(5, k=4)
     cs = ConstraintSet.from_vehicle(P)
-    sm = QPSmoother(P)
+    sm = QPSmoother(P, SmootherConfig(skip_feasible=False))  # solve the QPs (solver reuse)
     r1 = sm.smooth(x0, s0, ref_s, ref_c, DT, cs)
     solvers_before = [id(s) for st_ in sm._cache.values() for s in st_.solvers]
     r2 = sm.smooth(x0, s0, ref_s, ref_c, DT, cs)
