@@ -57,11 +57,18 @@ def project_to_polyline(ref_xy: FloatArray, pts: FloatArray) -> Projection:
     tang = seg / seg_len[:, None]
     cum = np.concatenate(([0.0], np.cumsum(seg_len)))
     flat = pts.reshape(-1, 2)
-    rel = flat[:, None, :] - ref_xy[None, :-1, :]  # (N, P-1, 2)
-    t = np.einsum("nsk,sk->ns", rel, tang)
+    # (N, P-1) components kept apart: cheaper than (N, P-1, 2) arrays and einsum
+    rx = flat[:, 0, None] - ref_xy[None, :-1, 0]
+    ry = flat[:, 1, None] - ref_xy[None, :-1, 1]
+    t = rx * tang[None, :, 0]
+    t += ry * tang[None, :, 1]
     t_cl = np.clip(t, 0.0, seg_len[None, :])
-    dist2 = np.sum((rel - t_cl[..., None] * tang[None]) ** 2, axis=-1)
-    j = np.argmin(dist2, axis=1)
+    rx -= t_cl * tang[None, :, 0]
+    ry -= t_cl * tang[None, :, 1]
+    rx *= rx
+    ry *= ry
+    rx += ry
+    j = np.argmin(rx, axis=1)
     n_idx = np.arange(flat.shape[0])
     tj = t[n_idx, j]
     last = seg.shape[0] - 1
