@@ -60,3 +60,29 @@ def comfort_stats(
 def travelled(states: FloatArray) -> float:
     """Path length [m] of ``(N, >=2)`` positions."""
     return float(np.sum(np.linalg.norm(np.diff(states[:, :2], axis=0), axis=1)))
+
+
+class SwitchLog:
+    """Counts, over the cycles of a run, of pathways, switch reasons and slow-pathway asks."""
+
+    def __init__(self) -> None:
+        self.cycles = 0
+        self.asks = 0
+        self.reasons: dict[str, int] = {}
+        self.pathways: dict[str, int] = {}
+
+    def add(self, pathway: str, reason: str, ask_slow: bool) -> None:
+        """Record one cycle."""
+        self.cycles += 1
+        self.asks += int(ask_slow)
+        self.reasons[reason] = self.reasons.get(reason, 0) + 1
+        self.pathways[pathway] = self.pathways.get(pathway, 0) + 1
+
+    def summary(self) -> dict[str, object]:
+        """``slow_call_rate`` (asks per cycle), ``slow_calls``, ``switch_reasons``, ``pathways``."""
+        return {
+            "slow_call_rate": self.asks / self.cycles if self.cycles else 0.0,
+            "slow_calls": self.asks,
+            "switch_reasons": dict(sorted(self.reasons.items())),
+            "pathways": dict(sorted(self.pathways.items())),
+        }

@@ -32,7 +32,7 @@ from hybrid_planner.adapters.commonroad import (
 )
 from hybrid_planner.adapters.commonroad_goal import goal_reached, goal_time_window
 from hybrid_planner.config import PlannerConfig
-from hybrid_planner.metrics import comfort_stats, cycle_stats, travelled
+from hybrid_planner.metrics import SwitchLog, comfort_stats, cycle_stats, travelled
 from hybrid_planner.planner import HybridPlanner
 from hybrid_planner.runners.executor import plan_inputs
 from hybrid_planner.types import CandidateStatus, EgoState, PlanResult
@@ -119,6 +119,8 @@ def run_scenario(
     cpu: list[float] = []
     results: list[PlanResult] = []
     fallback_cycles = 0
+    switch_log = SwitchLog()
+    over_limit = 0.0  # [m/s] largest excess of the ego's speed over the signed limit
     status_counts: dict[str, int] = {}
     initial_in_goal = goal_reached(problem, k0, centre[0])
     reason = "time_window_closed"
@@ -138,12 +140,14 @@ def run_scenario(
                 history_valid=np.ones(hist.shape[0], dtype=bool),
             )
             scene = world.scene(k, ego)
+            over_limit = max(over_limit, float(ego.state[3]) - scene.speed_limit)
             w0, c0 = time.perf_counter(), time.process_time()
             result = planner.plan(scene)
             wall.append(time.perf_counter() - w0)
             cpu.append(time.process_time() - c0)
             if result.chosen < 0:
                 fallback_cycles += 1
+            switch_log.add(result.pathway.value, result.switch_reason, result.ask_slow)
             for s in result.status:
                 name = CandidateStatus(int(s)).name.lower()
                 status_counts[name] = status_counts.get(name, 0) + 1
@@ -194,12 +198,16 @@ def run_scenario(
         "distance_m": travelled(ks_centre),
         "mean_speed": float(np.mean(ks_centre[:, 3])),
         "fallback_cycles": fallback_cycles,
+        **switch_log.summary(),
+        "slow_discards": planner.slow.discards.as_dict() if planner.slow is not None else {},
         "candidate_status_counts": status_counts,
         **cycle_stats(wall, cpu),
         **comfort_stats(
             ks_centre[:, :4], inputs_arr[:, 0], scenario.dt, params.wheelbase, ks_centre[:, 4]
         ),
     }
+    planner.close()
+    metrics["speed_over_limit_max"] = over_limit
     metrics["success"] = bool(
         metrics["goal_reached"] and not metrics["collision"] and not metrics["offroad"]
     )

@@ -36,6 +36,7 @@ from hybrid_planner.adapters.highway_env import (
     scene_from_env,
     to_action,
 )
+from hybrid_planner.metrics import SwitchLog
 from hybrid_planner.types import PlanResult, Scene
 
 
@@ -68,6 +69,8 @@ class EpisodeResult:
         scene_ms: [ms] wall time of each :func:`scene_from_env` call.
         env_step_ms: [ms] wall time of each ``env.step`` call.
         pathways: number of cycles per ``PlanResult.pathway`` value.
+        switch_reasons: number of cycles per ``PlanResult.switch_reason``.
+        slow_calls: cycles that asked the slow pathway.
         frames: rgb frames ``(H, W, 3)`` uint8 when recorded, else empty.
     """
 
@@ -87,6 +90,8 @@ class EpisodeResult:
     scene_ms: list[float] = field(default_factory=list)
     env_step_ms: list[float] = field(default_factory=list)
     pathways: dict[str, int] = field(default_factory=dict)
+    switch_reasons: dict[str, int] = field(default_factory=dict)
+    slow_calls: int = 0
     frames: list[np.ndarray] = field(default_factory=list, repr=False)
 
     @staticmethod
@@ -261,7 +266,7 @@ def run_episode(
         cycle_cpu_ms: list[float] = []
         scene_ms: list[float] = []
         stage_sum: dict[str, float] = {}
-        pathways: dict[str, int] = {}
+        switch_log = SwitchLog()
         log = open(log_path, "w") if log_path is not None else None
         steps = 0
         try:
@@ -276,7 +281,7 @@ def run_episode(
                 for stage, sec in result.timings_s.items():
                     stage_sum[stage] = stage_sum.get(stage, 0.0) + 1e3 * float(sec)
                 pw = getattr(result.pathway, "value", str(result.pathway))
-                pathways[pw] = pathways.get(pw, 0) + 1
+                switch_log.add(pw, result.switch_reason, result.ask_slow)
                 accel, steer = ctrl.control(result.trajectory, scene.ego.state)
                 done = rec.step(to_action(accel, steer))
                 steps += 1
@@ -302,7 +307,9 @@ def run_episode(
             out.cycle_cpu_ms = cycle_cpu_ms
             out.scene_ms = scene_ms
             out.stage_ms = {k: v / max(steps, 1) for k, v in stage_sum.items()}
-            out.pathways = pathways
+            out.pathways = dict(switch_log.pathways)
+            out.switch_reasons = dict(switch_log.reasons)
+            out.slow_calls = switch_log.asks
             if log is not None:
                 log.write(json.dumps({"episode": out.metrics()}) + "\n")
         finally:
@@ -414,7 +421,19 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
         "cycle_cpu_ms_p95": pct(cpu, 95),
         "scene_ms_p50": pct(scene, 50),
         "env_step_ms_p50": pct(steps, 50),
+        "slow_call_rate": (
+            sum(r.slow_calls for r in results) / max(1, sum(r.steps for r in results))
+        ),
+        "switch_reasons": _merge([r.switch_reasons for r in results]),
     }
+
+
+def _merge(counts: Sequence[dict[str, int]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for c in counts:
+        for k, v in c.items():
+            out[k] = out.get(k, 0) + v
+    return dict(sorted(out.items()))
 
 
 def run_many(
