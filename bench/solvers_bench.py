@@ -1,6 +1,7 @@
 """Solver benchmarks: ``python -m bench.solvers_bench [--json out/bench/solvers.json]``.
 
-Prints, from one run, for K=18/T=30 and K=60/T=50 at dt = 0.1 s:
+Prints, from one run, for K=18/T=30 and K=60/T=50 at dt = 0.1 s, and for the planner's case
+K=20/T=40 (references that are exact KS rollouts, :func:`make_rollout_scene`):
 
 * the whole smoothing + collision stage (``QPSmoother.smooth`` + ``boxes_collide``) against the
   bare OSQP calls on the same QPs (recorded from the stage, replayed on the already set-up
@@ -435,19 +436,25 @@ def _print(results: dict[str, Any]) -> None:
         "stage_K18_T30",
         "stage_K18_T30_warm",
         "stage_K18_T30_vehicle_only",
+        "stage_K20_T40_planner",
+        "stage_K20_T40_planner_no_shortcut",
         "stage_K60_T50",
         "stage_K60_T50_warm",
     )
+    def x(v: float | None) -> str:
+        return "n/a" if v is None else f"{v:.2f}x"
+
     for key in keys:
         r = results[key]
         print(
             f"{key}: stage median {r['stage']['median_ms']:.2f} ms, p95 {r['stage']['p95_ms']:.2f}"
             f" ms | bare update+solve {r['bare_update_solve']['median_ms']:.2f} ms"
-            f" (ratio {r['ratio_stage_vs_bare_update_solve']:.2f}x) | bare solve() only"
+            f" (ratio {x(r['ratio_stage_vs_bare_update_solve'])}) | bare solve() only"
             f" {r['bare_solve_only']['median_ms']:.2f} ms (ratio"
-            f" {r['ratio_stage_vs_bare_solve_only']:.2f}x) | collision"
+            f" {x(r['ratio_stage_vs_bare_solve_only'])}) | collision"
             f" {r['collision_only']['median_ms']:.2f} ms | statuses {r['status_counts']}"
-            f" | {r['n_qps']} QPs, mean OSQP iters {r['osqp_iterations_mean']:.0f}"
+            f" | {r['n_qps']} QPs, {r['n_skipped']} unchanged, mean OSQP iters"
+            f" {r['osqp_iterations_mean']:.0f}"
         )
     b = results["backends"]
     print(f"per candidate (T=30): osqp smoother {b['osqp_per_candidate']['median_ms']:.2f} ms")
@@ -483,6 +490,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "stage_K18_T30": bench_stage(18, 30, 50, rep),
         "stage_K18_T30_warm": bench_stage(18, 30, 50, rep, warm=True),
         "stage_K18_T30_vehicle_only": bench_stage(18, 30, 50, rep, vehicle_only=True),
+        "stage_K20_T40_planner": bench_stage(20, 40, 50, rep, rollout_refs=True),
+        "stage_K20_T40_planner_no_shortcut": bench_stage(
+            20, 40, 50, rep, rollout_refs=True, config=SmootherConfig(skip_feasible=False)
+        ),
         "stage_K60_T50": bench_stage(60, 50, 50, max(3, rep // 3)),
         "stage_K60_T50_warm": bench_stage(60, 50, 50, max(3, rep // 3), warm=True),
         "backends": bench_backends(max(3, rep // 3)),

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from solvers.constraints import (
@@ -115,21 +115,11 @@ def test_random_feasible_references_meet_bounds(backend: str, skip: bool) -> Non
     np.testing.assert_allclose(res.states, rollout_of(x0, steer0, res.controls), atol=1e-9)
 
 
-@settings(
-    max_examples=16, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
-)
-@given(
-    seed=st.integers(0, 10_000),
-    v0=st.floats(2.0, 30.0),
-    share=st.floats(-1.0, 1.0),
-    skip=st.booleans(),
-)
-def test_property_feasible_references(seed: int, v0: float, share: float, skip: bool) -> None:
+def _check_feasible_reference_case(seed: int, v0: float, share: float, cfg: SmootherConfig) -> None:
     # an initial steering angle with a feasible lateral acceleration (<= 4 m/s^2)
     steer0 = share * min(0.05, float(np.arctan(4.0 * P.wheelbase / v0**2)))
     x0, s0, ref_s, ref_c = feasible_reference(seed, k=3, v0=v0, steer0=steer0)
     cs = ConstraintSet.from_vehicle(P)
-    cfg = SmootherConfig(n_sqp_iter=3, skip_feasible=skip)
     res = QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs)
     assert np.all(res.status == SolveStatus.SOLVED), res.status
     assert res.dynamics_residual.max() < 1e-6
@@ -138,6 +128,39 @@ def test_property_feasible_references(seed: int, v0: float, share: float, skip: 
     np.testing.assert_allclose(res.states[:, 0], np.tile(x0, (3, 1)), atol=1e-12)
     assert np.all(res.controls[:, 0, 1] == s0)
     np.testing.assert_allclose(res.states, rollout_of(x0, s0, res.controls), atol=1e-9)
+    if not cfg.skip_feasible:
+        assert not np.any(res.unchanged)
+
+
+@settings(
+    max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    seed=st.integers(0, 10_000),
+    v0=st.floats(2.0, 30.0),
+    share=st.floats(-1.0, 1.0),
+)
+def test_property_feasible_references(seed: int, v0: float, share: float) -> None:
+    # default config: a feasible KS-rollout reference is returned unchanged (the shortcut)
+    _check_feasible_reference_case(seed, v0, share, SmootherConfig(n_sqp_iter=3))
+
+
+@settings(
+    max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    seed=st.integers(0, 10_000),
+    v0=st.floats(2.0, 30.0),
+    share=st.floats(-1.0, 1.0),
+)
+# with the QP path forced, 3 SQP iterations are not always enough: this reference (0.5 m/s,
+# steering 0.67 rad) leaves residuals 3e-3 / 1e-3 / 7e-6 / 1e-9 after 1 / 2 / 3 / 4 iterations
+# (the steering trust region limits the first steps; the same with the code before the
+# shortcut existed), so the QP-path property is checked with 4
+@example(seed=2125, v0=3.0, share=0.0)
+def test_property_feasible_references_qp_path(seed: int, v0: float, share: float) -> None:
+    cfg = SmootherConfig(n_sqp_iter=4, skip_feasible=False)
+    _check_feasible_reference_case(seed, v0, share, cfg)
 
 
 @pytest.mark.parametrize("skip", [False, True])
@@ -303,3 +326,95 @@ def test_bad_config_raises() -> None:
         SmootherConfig(n_sqp_iter=0)
     with pytest.raises(ValueError, match="backend"):
         SmootherConfig(backend="gurobi")
+
+
+# ------------------------------------------------------------------ no-correction shortcut
+
+
+def test_feasible_rollout_reference_returned_unchanged() -> None:
+    # exact KS rollouts inside every bound: returned as they are, SOLVED, without a QP
+    x0, s0, ref_s, ref_c = feasible_reference(4, k=5, v0=12.0)
+    cs = ConstraintSet.from_vehicle(P)
+    res = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    assert np.all(res.status == SolveStatus.SOLVED)
+    assert np.all(res.unchanged)
+    assert np.all(res.iterations == 0) and np.all(res.qp_iterations == 0)
+    assert np.all(res.dynamics_residual == 0.0)
+    np.testing.assert_allclose(res.states, ref_s, atol=1e-9)
+    np.testing.assert_allclose(res.controls, ref_c, atol=1e-12)
+    # still exactly the KS rollout of the returned controls from x0 / steer0
+    np.testing.assert_allclose(res.states, rollout_of(x0, s0, res.controls), atol=1e-9)
+    assert_hard_bounds(cs, res.states, res.controls)
+    # the same with a previous-cycle warm start (the shortcut does not depend on it)
+    warm = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs, warm_controls=ref_c[::-1].copy())
+    assert np.all(warm.unchanged) and np.all(warm.status == SolveStatus.SOLVED)
+    np.testing.assert_allclose(warm.states, res.states, atol=1e-12)
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_straight_reference_unchanged_without_qp(backend: str) -> None:
+    x0, ref_s, ref_c = straight(15.0)
+    res = smoother(backend).smooth(x0, 0.0, ref_s, ref_c, DT, ConstraintSet.from_vehicle(P))
+    assert np.all(res.status == SolveStatus.SOLVED) and np.all(res.unchanged)
+    assert np.all(res.iterations == 0)
+    np.testing.assert_allclose(res.states, ref_s, atol=1e-9)
+
+
+def test_shortcut_only_for_consistent_references_meeting_every_row() -> None:
+    x0, s0, ref_s, ref_c = feasible_reference(6, k=4, v0=12.0)
+    ref_s[1, 10:, 1] += 0.05  # candidate 1: the states are not the rollout of its controls
+    # a corridor along candidate 0's path, wide enough for every candidate
+    path = ref_s[0, ::5]
+    nrm = np.stack((-np.sin(path[:, 2]), np.cos(path[:, 2])), axis=-1)
+    lane = (
+        path[:, :2]
+        - 20.0
+        * np.stack((np.cos(path[0, 2]), np.sin(path[0, 2])))[None]
+        * (np.arange(len(path)) == 0)[:, None]
+    )
+    wide = Corridor(lane, np.full(len(lane), 50.0), np.full(len(lane), -50.0))
+    cs = ConstraintSet.from_vehicle(P).with_(corridor=wide)
+    sm = QPSmoother(P)
+    res = sm.smooth(x0, s0, ref_s, ref_c, DT, cs)
+    assert res.unchanged.tolist() == [True, False, True, True]
+    assert res.iterations[1] >= 1 and np.all(res.iterations[[0, 2, 3]] == 0)
+    # the same corridor moved 3 m to the left with +-1 m: candidate 0 runs outside it
+    moved = Corridor(lane + 3.0 * nrm, np.full(len(lane), 1.0), np.full(len(lane), -1.0))
+    res = sm.smooth(x0, s0, ref_s, ref_c, DT, cs.with_(corridor=moved))
+    assert moved.evaluate(ref_s, ref_c, DT)[0].max() > 0.5
+    assert not res.unchanged[0] and res.iterations[0] >= 1
+    # an agent sitting on candidate 3's path half way
+    t = ref_s.shape[1]
+    mid = ref_s[3, t // 2]
+    boxes = np.tile(np.array([mid[0], mid[1], mid[2], 4.5, 1.8]), (t, 1, 1))
+    cs_ko = cs.with_(keep_out=KeepOut(boxes, np.ones((t, 1), dtype=bool), margin=0.3))
+    res = sm.smooth(x0, s0, ref_s, ref_c, DT, cs_ko)
+    assert not res.unchanged[3] and res.iterations[3] >= 1
+    # switched off: every candidate goes through the QP
+    off = QPSmoother(P, SmootherConfig(skip_feasible=False)).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    assert not np.any(off.unchanged) and np.all(off.iterations >= 1)
+
+
+def test_keepout_agent_prefilter_changes_no_row() -> None:
+    # far-away agents (dropped by the pre-filter) must not change the keep-out rows
+    x0, s0, ref_s, ref_c = feasible_reference(7, k=3, v0=10.0)
+    t = ref_s.shape[1]
+    rng = np.random.default_rng(0)
+    near = np.zeros((t, 4, 5))
+    near[..., :2] = ref_s[0, :, None, :2] + rng.uniform(-4.0, 4.0, (1, 4, 2))
+    near[..., 2] = rng.uniform(-np.pi, np.pi, 4)
+    near[..., 3:] = (4.5, 1.9)
+    far = near.copy()
+    far[..., :2] += 300.0
+    valid = np.ones((t, 8), dtype=bool)
+    both = KeepOut(np.concatenate((near, far), axis=1), valid, margin=0.3)
+    only = KeepOut(near, valid[:, :4], margin=0.3)
+    sm = QPSmoother(P)
+    psi = ref_s[:, 1:, 2]
+    cen = ref_s[:, 1:, :2]
+    rear = cen - P.b * np.stack((np.cos(psi), np.sin(psi)), axis=-1)
+    c1, l1 = sm._keepout_rows(ConstraintSet(keep_out=both), rear, psi, cen, 3)
+    c2, l2 = sm._keepout_rows(ConstraintSet(keep_out=only), rear, psi, cen, 3)
+    assert np.isfinite(l2).sum() > 0
+    np.testing.assert_array_equal(c1, c2)
+    np.testing.assert_array_equal(l1, l2)
