@@ -441,6 +441,7 @@ def _print(results: dict[str, Any]) -> None:
         "stage_K60_T50",
         "stage_K60_T50_warm",
     )
+
     def x(v: float | None) -> str:
         return "n/a" if v is None else f"{v:.2f}x"
 
