@@ -61,8 +61,10 @@ class Polyline:
         d = self.xy[idx + 1] - self.xy[idx]
         return np.arctan2(d[..., 1], d[..., 0])
 
-    def _segment_index(self) -> tuple[Any, NDArray[np.int64]]:
-        """KD-tree over points sampled every <= 1 m, and the segment each sample lies on."""
+    def _segment_index(self) -> tuple[Any, NDArray[np.int64], FloatArray]:
+        """KD-tree over points sampled every <= 1 m, the segment each sample lies on, and the
+        segments as rows ``(6, P-1)``: start x, start y, dx, dy, squared length (>= 1e-12),
+        length."""
         if not self._index:
             seg_len = np.diff(self.s)
             n_sub = np.maximum(1, np.ceil(seg_len / 1.0).astype(np.int64))
@@ -72,8 +74,12 @@ class Polyline:
             pts = self.xy[seg] + (self.xy[seg + 1] - self.xy[seg]) * frac[:, None]
             pts = np.concatenate((pts, self.xy[-1:]))
             seg = np.concatenate((seg, [len(seg_len) - 1]))
-            self._index.extend((cKDTree(pts), seg))
-        return self._index[0], self._index[1]
+            x, y = self.xy[:-1, 0], self.xy[:-1, 1]
+            dx, dy = self.xy[1:, 0] - x, self.xy[1:, 1] - y
+            len2 = np.maximum(dx * dx + dy * dy, 1e-12)
+            segments = np.stack((x, y, dx, dy, len2, np.sqrt(len2)))
+            self._index.extend((cKDTree(pts), seg, segments))
+        return self._index[0], self._index[1], self._index[2]
 
     def project(self, pts: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Arc length and signed lateral offset (left positive) [m] of points ``(..., 2)``.
@@ -83,23 +89,22 @@ class Polyline:
         """
         pts = np.asarray(pts, dtype=np.float64)
         flat = pts.reshape(-1, 2)
-        tree, seg_of = self._segment_index()
+        tree, seg_of, segments = self._segment_index()
         _, nearest = tree.query(flat)
         n_seg = self.xy.shape[0] - 1
-        cand = np.clip(seg_of[nearest][:, None] + np.array([-1, 0, 1]), 0, n_seg - 1)  # (N, 3)
-        a = self.xy[cand]
-        d = self.xy[cand + 1] - a
-        seg_len2 = np.maximum(np.sum(d * d, axis=-1), 1e-12)
-        rel = flat[:, None, :] - a
-        u = np.clip(np.sum(rel * d, axis=-1) / seg_len2, 0.0, 1.0)
-        foot = a + u[..., None] * d
-        dist2 = np.sum((flat[:, None, :] - foot) ** 2, axis=-1)
-        j = np.argmin(dist2, axis=1)
-        n = np.arange(flat.shape[0])
-        seg = cand[n, j]
-        s = self.s[seg] + u[n, j] * np.sqrt(seg_len2[n, j])
-        cross = d[n, j, 0] * rel[n, j, 1] - d[n, j, 1] * rel[n, j, 0]
-        lat = np.where(cross < 0.0, -1.0, 1.0) * np.sqrt(dist2[n, j])
+        # (N, 3) candidate segments; x and y kept apart (cheaper than a trailing axis of 2)
+        cand = seg_of[nearest][:, None] + np.array([-1, 0, 1])
+        cand = np.minimum(np.maximum(cand, 0), n_seg - 1)
+        ax, ay, dx, dy, len2 = (row.take(cand) for row in segments[:5])
+        px, py = flat[:, 0, None], flat[:, 1, None]
+        rx, ry = px - ax, py - ay
+        u = np.minimum(np.maximum((rx * dx + ry * dy) / len2, 0.0), 1.0)
+        dist2 = (px - (ax + u * dx)) ** 2 + (py - (ay + u * dy)) ** 2
+        pick = dist2.argmin(1) + 3 * np.arange(flat.shape[0])
+        seg = cand.take(pick)
+        s = self.s[seg] + u.take(pick) * segments[5].take(seg)
+        cross = dx.take(pick) * ry.take(pick) - dy.take(pick) * rx.take(pick)
+        lat = np.where(cross < 0.0, -1.0, 1.0) * np.sqrt(dist2.take(pick))
         return s.reshape(pts.shape[:-1]), lat.reshape(pts.shape[:-1])
 
 

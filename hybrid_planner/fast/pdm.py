@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hybrid_planner.config import FastConfig
+from hybrid_planner.fast._ks_fast import FusedKSStep
 from hybrid_planner.feedback import speed_target, wants_stop
 from hybrid_planner.geometry import FloatArray, Polyline
 from hybrid_planner.lane_graph import LaneGraph, LanePath
@@ -29,17 +30,12 @@ from hybrid_planner.types import (
     Scene,
     StateIdx,
 )
-from solvers.dynamics import (
-    KSIdx,
-    VehicleParams,
-    centre_state_to_ks,
-    ks_step,
-    ks_to_centre_state,
-)
+from solvers.dynamics import VehicleParams, centre_state_to_ks
 
 LAT_ACCEL_MAX = 4.0  # [m/s^2] proposals keep lateral acceleration below this
 IN_PATH_HALF_WIDTH = 1.1  # [m] an agent centre this close (+ its half width) blocks a path
 PATH_BEHIND = 20.0  # [m] reference paths start this far behind the ego
+LOCAL_WINDOW = 12  # [points] the nearest path point is searched this far ahead of the last one
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,25 +169,47 @@ class PDMProposer:
         cols_s: list[FloatArray] = []
         cols_v: list[FloatArray] = []
         if prediction.ids.shape[0]:
+            # Only points that can block are projected (projection is point-wise, so this
+            # changes no value): a point farther than the lateral limit from the path's bounding
+            # box is farther than that from the path. Agents that block at no step are dropped
+            # (an all-inf column is never the nearest obstacle).
             boxes = prediction.boxes
-            s, lat = line.project(boxes[..., :2])  # (T+1, M)
             half = boxes[..., BoxIdx.WIDTH] / 2.0
-            rel_yaw = boxes[..., BoxIdx.YAW] - line.heading(s)
-            along = np.cos(rel_yaw)
-            # the agent's extent along the path: a crossing agent blocks by its width
-            extent = 0.5 * (
-                np.abs(along) * boxes[..., BoxIdx.LENGTH]
-                + np.abs(np.sin(rel_yaw)) * boxes[..., BoxIdx.WIDTH]
-            )
-            blocks = (
+            lat_max = IN_PATH_HALF_WIDTH + half + ego.width / 2.0 - 0.8  # (T+1, M)
+            reach = lat_max + 1.0  # margin against rounding
+            lo, hi = line.xy.min(axis=0), line.xy.max(axis=0)
+            x, y = boxes[..., 0], boxes[..., 1]
+            near = (
                 prediction.valid
-                & (np.abs(lat) < IN_PATH_HALF_WIDTH + half + ego.width / 2.0 - 0.8)
-                & (s - extent > s_ego[0] + ego.length / 2.0 - 1.0)
-                & (s > line.s[0] + 0.5)
-                & (s < line.length - 0.5)
+                & (x > lo[0] - reach)
+                & (x < hi[0] + reach)
+                & (y > lo[1] - reach)
+                & (y < hi[1] + reach)
             )
-            cols_s.append(np.where(blocks, s - extent, np.inf))
-            cols_v.append(np.where(blocks, prediction.speed * np.maximum(along, 0.0), 0.0))
+            s_col = np.full(near.shape, np.inf)
+            v_col = np.zeros(near.shape)
+            if near.any():
+                b = boxes[near]  # (N, 5)
+                s, lat = line.project(b[:, :2])
+                rel_yaw = b[:, BoxIdx.YAW] - line.heading(s)
+                along = np.cos(rel_yaw)
+                # the agent's extent along the path: a crossing agent blocks by its width
+                extent = 0.5 * (
+                    np.abs(along) * b[:, BoxIdx.LENGTH]
+                    + np.abs(np.sin(rel_yaw)) * b[:, BoxIdx.WIDTH]
+                )
+                blocks = (
+                    (np.abs(lat) < lat_max[near])
+                    & (s - extent > s_ego[0] + ego.length / 2.0 - 1.0)
+                    & (s > line.s[0] + 0.5)
+                    & (s < line.length - 0.5)
+                )
+                s_col[near] = np.where(blocks, s - extent, np.inf)
+                v_col[near] = np.where(blocks, prediction.speed[near] * np.maximum(along, 0.0), 0.0)
+            keep = np.isfinite(s_col).any(axis=0)
+            if keep.any():
+                cols_s.append(s_col[:, keep])
+                cols_v.append(v_col[:, keep])
         for sl in scene.stop_lines:
             if not sl.active or sl.lane_id not in path.lane_ids:
                 continue
@@ -241,84 +259,129 @@ class PDMProposer:
             va = curve_speed_profile(pp.line, cfg.curve_lat_accel, cfg.curve_decel)
             v_allow[j, : va.shape[0]] = va
             v_allow[j, va.shape[0] :] = va[-1]
-        c_allow = v_allow[path_index]  # (K, P)
         m_max = max(o[0].shape[1] for o in obst)
         obs_s = np.full((len(paths), t_steps + 1, m_max), np.inf)
         obs_v = np.zeros((len(paths), t_steps + 1, m_max))
         for j, (os_, ov) in enumerate(obst):
             obs_s[j, :, : os_.shape[1]] = os_
             obs_v[j, :, : ov.shape[1]] = ov
-        cxy = pxy[path_index]  # (K, P, 2)
-        cs = ps[path_index]
-        seg = np.diff(cxy, axis=1)
+        # per candidate, time-major: (T+1, K, M)
+        obs_s_k = np.ascontiguousarray(obs_s[path_index].transpose(1, 0, 2))
+        obs_v_k = np.ascontiguousarray(obs_v[path_index].transpose(1, 0, 2))
+        seg = np.diff(pxy, axis=1)
         hd = np.arctan2(seg[..., 1], seg[..., 0])
-        hd = np.concatenate((hd, hd[:, -1:]), axis=1)  # (K, P)
-        normal = np.stack((-np.sin(hd), np.cos(hd)), axis=-1)
-        cxy = cxy + offsets[:, None, None] * normal  # offset centrelines
+        hd = np.concatenate((hd, hd[:, -1:]), axis=1)[path_index]  # (K, P)
+        off = offsets[:, None]
+        # offset centrelines (2, K, P)
+        path_xy = np.stack(
+            (pxy[path_index, :, 0] + off * -np.sin(hd), pxy[path_index, :, 1] + off * np.cos(hd))
+        )
+        # The loop runs ~100 numpy calls per step on (K,) arrays: its cost is the number of
+        # calls, so per-candidate look-up tables are built here, flattened for ``take``, scalar
+        # constants are 0-d arrays (cheaper to broadcast than Python floats) and states are
+        # component-major. Each value is computed by the same floating-point operations as the
+        # straightforward per-step version (tests/hybrid_planner/test_pdm_speed.py).
+        # Window search: the path padded with copies of its end points (2 before, LOCAL_WINDOW
+        # after) gives the same distances as clipping the window's indices to the path.
+        pad = np.concatenate(
+            (
+                path_xy[:, :, :1].repeat(2, axis=2),
+                path_xy,
+                path_xy[:, :, -1:].repeat(LOCAL_WINDOW, axis=2),
+            ),
+            axis=2,
+        )
+        n_pad = pad.shape[2]
+        pad_flat = pad.reshape(2, k * n_pad)
+        cs = ps[path_index]
+        front_tab = (cs + p.length / 2.0).ravel()  # ego front's arc length at each path point
+        v0_tab = np.minimum(np.maximum(target, 0.0)[:, None], v_allow[path_index])  # IDM v0
+        v0_floor = np.maximum(v0_tab, 0.1).ravel()
+        v0_stop = (v0_tab < 0.1).ravel()
 
         ego = scene.ego
         x0 = np.broadcast_to(ego.state, (k, 4))
-        ks = centre_state_to_ks(x0, np.full(k, ego.steer), p)
-        states = np.empty((k, t_steps + 1, 4))
-        controls = np.empty((k, t_steps, 2))
-        states[:, 0] = x0
-        idx = _nearest_index(cxy, x0[:, :2])
+        s = np.ascontiguousarray(centre_state_to_ks(x0, np.full(k, ego.steer), p).T)  # (5, K)
+        s_xy, yaw, v, steer = s[:2], s[2], s[3], s[4]  # views: the step updates s in place
+        states = np.empty((t_steps + 1, 4, k))
+        controls = np.empty((t_steps, 2, k))
+        states[0] = x0.T
+        # the nearest path point of each candidate
+        d2 = (path_xy - x0[:, :2].T[:, :, None]) ** 2
+        idx = (d2[0] + d2[1]).argmin(1)
         rows = np.arange(k)
+        row_p = rows * n_pts
+        row_pad = rows * n_pad
+        row_m = rows * m_max
+        window = np.arange(2 + LOCAL_WINDOW)
         ds = np.maximum(np.diff(cs, axis=1).mean(axis=1), 1e-3)  # (K,)
-        v_target = np.maximum(target, 0.0)
-        sqrt_ab = np.sqrt(cfg.idm_accel * cfg.idm_decel)
+        step = FusedKSStep(k, dt, p)
+
+        def c(x: float) -> FloatArray:
+            return np.array(x)
+
+        zero, one, two, inf = c(0.0), c(1.0), c(2.0), c(np.inf)
+        last, b, wb, c_dt, tenth, half = c(n_pts - 1), c(p.b), c(p.wheelbase), c(dt), c(0.1), c(0.5)
+        steer_lo, steer_hi = c(p.steer_min), c(p.steer_max)
+        rate_lo, rate_hi = c(0.98 * p.steer_rate_min), c(0.98 * p.steer_rate_max)
+        two_wb = c(2.0 * p.wheelbase)
+        lat_wb = c(LAT_ACCEL_MAX * p.wheelbase)
+        a_fric2 = c((0.95 * p.a_max) ** 2)
+        look_min, look_gain = c(cfg.lookahead_min), c(cfg.lookahead_gain)
+        s0, headway, a_idm = c(cfg.idm_min_gap), c(cfg.idm_time_headway), c(cfg.idm_accel)
+        two_sqrt_ab = c(2.0 * np.sqrt(cfg.idm_accel * cfg.idm_decel))
+        dec = c(-cfg.max_decel)
+        four = c(4.0)
+        cos_sin = np.empty((2, k))
+        np.cos(yaw, cos_sin[0])
+        np.sin(yaw, cos_sin[1])
+        centre = (s_xy + b * cos_sin)[:, :, None]  # (2, K, 1)
         for i in range(t_steps):
-            centre = ks_to_centre_state(ks, p)
-            idx = _local_index(cxy, centre[:, :2], idx)
-            s_now = cs[rows, idx]
-            v = ks[:, KSIdx.V]
+            # nearest path point in a window from 2 behind the previous one
+            d2 = (pad_flat.take(np.add.outer(idx + row_pad, window), axis=1) - centre) ** 2
+            idx = np.minimum(np.maximum(idx + (d2[0] + d2[1]).argmin(1) - 2, 0), last)
+            at = idx + row_p
             # lateral: pure pursuit from the rear axle
-            look = np.maximum(cfg.lookahead_min, cfg.lookahead_gain * v)
-            j = np.minimum(idx + np.ceil(look / ds).astype(int), n_pts - 1)
-            tgt = cxy[rows, j]
-            dx = tgt[:, 0] - ks[:, KSIdx.X]
-            dy = tgt[:, 1] - ks[:, KSIdx.Y]
-            alpha = np.arctan2(dy, dx) - ks[:, KSIdx.YAW]
-            ld = np.maximum(np.hypot(dx, dy), 1.0)
-            delta_des = np.arctan(2.0 * p.wheelbase * np.sin(alpha) / ld)
-            lat_cap = np.arctan(LAT_ACCEL_MAX * p.wheelbase / np.maximum(v, 1.0) ** 2)
-            delta_des = np.clip(delta_des, -lat_cap, lat_cap)
-            delta_des = np.clip(delta_des, p.steer_min, p.steer_max)
-            rate = np.clip(
-                (delta_des - ks[:, KSIdx.STEER]) / dt,
-                0.98 * p.steer_rate_min,
-                0.98 * p.steer_rate_max,
-            )
+            look = np.maximum(look_min, look_gain * v)
+            j = np.minimum(idx + np.ceil(look / ds).astype(np.int64), last) + row_pad
+            dx, dy = pad_flat.take(j + 2, axis=1) - s_xy
+            ld = np.maximum(np.hypot(dx, dy), one)
+            delta_des = np.arctan(two_wb * np.sin(np.arctan2(dy, dx) - yaw) / ld)
+            v1 = np.maximum(v, one)
+            lat_cap = np.arctan(lat_wb / v1**2)
+            delta_des = np.minimum(np.maximum(delta_des, -lat_cap), lat_cap)
+            delta_des = np.minimum(np.maximum(delta_des, steer_lo), steer_hi)
+            rate = np.minimum(np.maximum((delta_des - steer) / c_dt, rate_lo), rate_hi)
             # longitudinal: IDM towards the target speed behind the nearest obstacle
-            o_s = obs_s[path_index, i]  # (K, M)
-            o_v = obs_v[path_index, i]
-            front = s_now + p.length / 2.0
-            ahead = o_s > front[:, None] - 0.5
-            gap_all = np.where(ahead, o_s - front[:, None], np.inf)
-            lead = np.argmin(gap_all, axis=1)
-            gap = gap_all[rows, lead]
-            v_lead = o_v[rows, lead]
-            s_star = cfg.idm_min_gap + np.maximum(
-                0.0, v * cfg.idm_time_headway + v * (v - v_lead) / (2.0 * sqrt_ab)
-            )
-            v0 = np.minimum(v_target, c_allow[rows, idx])
-            free = 1.0 - (v / np.maximum(v0, 0.1)) ** 4
-            free = np.where(v0 < 0.1, -np.maximum(v, 1.0), free)
-            interaction = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
-            acc = cfg.idm_accel * (free - interaction)
-            acc = np.clip(acc, -cfg.max_decel, cfg.idm_accel)
+            o_s = obs_s_k[i]  # (K, M)
+            front = front_tab.take(at)[:, None]
+            gap_all = o_s - front
+            np.putmask(gap_all, o_s <= front - half, inf)  # behind the front
+            lead = gap_all.argmin(1) + row_m
+            gap = gap_all.take(lead)
+            v_lead = obs_v_k[i].take(lead)
+            s_star = s0 + np.maximum(zero, v * headway + v * (v - v_lead) / two_sqrt_ab)
+            free = one - (v / v0_floor.take(at)) ** four
+            np.putmask(free, v0_stop.take(at), -v1)
+            # no obstacle ahead: gap = inf and this term is exactly 0
+            interaction = (s_star / np.maximum(gap, tenth)) ** two
+            acc = np.minimum(np.maximum(a_idm * (free - interaction), dec), a_idm)
             # friction circle and never reverse
-            yaw_rate = v * np.tan(ks[:, KSIdx.STEER]) / p.wheelbase
-            a_lim = np.sqrt(np.maximum(0.0, (0.95 * p.a_max) ** 2 - (v * yaw_rate) ** 2))
-            acc = np.clip(acc, -a_lim, a_lim)
-            acc = np.maximum(acc, -v / dt)
-            u = np.stack((acc, rate), axis=-1)
-            controls[:, i, 0] = acc
-            controls[:, i, 1] = ks[:, KSIdx.STEER]
-            ks = ks_step(ks, u, dt, p, substeps=1)
-            ks[:, KSIdx.V] = np.maximum(ks[:, KSIdx.V], 0.0)
-            states[:, i + 1] = ks_to_centre_state(ks, p)
-        return states, controls
+            yaw_rate = v * np.tan(steer) / wb
+            a_lim = np.sqrt(np.maximum(zero, a_fric2 - (v * yaw_rate) ** two))
+            acc = np.maximum(np.minimum(np.maximum(acc, -a_lim), a_lim), -v / c_dt)
+            out = controls[i]
+            out[0] = acc
+            out[1] = steer
+            step(s, acc, rate)
+            np.maximum(v, zero, out=v)
+            np.cos(yaw, cos_sin[0])
+            np.sin(yaw, cos_sin[1])
+            out = states[i + 1]
+            np.add(s_xy, b * cos_sin, out[:2])
+            out[2:] = s[2:4]
+            centre = out[:2, :, None]
+        return states.transpose(2, 0, 1).copy(), controls.transpose(2, 0, 1).copy()
 
 
 def curve_speed_profile(line: Polyline, a_lat: float, decel: float) -> FloatArray:
@@ -341,21 +404,6 @@ def curve_speed_profile(line: Polyline, a_lat: float, decel: float) -> FloatArra
     key = v_curve**2 + 2.0 * decel * s
     suffix = np.minimum.accumulate(key[::-1])[::-1]
     return np.sqrt(np.maximum(suffix - 2.0 * decel * s, 0.0))
-
-
-def _nearest_index(path_xy: FloatArray, xy: FloatArray) -> IntArray:
-    """Index ``(K,)`` of the nearest path point of each candidate."""
-    d = np.sum((path_xy - xy[:, None, :]) ** 2, axis=-1)
-    return np.argmin(d, axis=1).astype(np.int64)
-
-
-def _local_index(path_xy: FloatArray, xy: FloatArray, prev: IntArray, window: int = 12) -> IntArray:
-    """Nearest path index searched in a window ahead of the previous one."""
-    k, n = path_xy.shape[0], path_xy.shape[1]
-    cand = np.clip(prev[:, None] + np.arange(-2, window)[None, :], 0, n - 1)
-    pts = path_xy[np.arange(k)[:, None], cand]
-    d = np.sum((pts - xy[:, None, :]) ** 2, axis=-1)
-    return cand[np.arange(k), np.argmin(d, axis=1)]
 
 
 def _behind(lanes: LaneGraph, lane_id: int, ego: FloatArray) -> float:
