@@ -28,16 +28,32 @@ DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonr
 
 
 def variant_config(name: str) -> PlannerConfig:
-    """``kalman`` | ``lane_cv`` | ``recorded``, optionally suffixed ``_smoothed``/``_raw``."""
+    """``<prediction>[_<option>...]``: prediction ``kalman`` | ``lane_cv`` | ``recorded``;
+    options ``smoothed`` / ``raw`` (solver stage on / off), ``safety`` (safety-only ranking),
+    ``first`` (the foundation's first reward), ``fastonly`` (no slow pathway)."""
     base = PlannerConfig()
-    pred, _, smooth = name.partition("_")
+    pred, *opts = name.split("_")
     cfg = dataclasses.replace(base, prediction=dataclasses.replace(base.prediction, method=pred))
-    if smooth:
-        enabled = smooth == "smoothed"
-        cfg = dataclasses.replace(
-            cfg, smoothing=dataclasses.replace(cfg.smoothing, enabled=enabled)
-        )
+    for opt in opts:
+        if opt in ("smoothed", "raw"):
+            smoothing = dataclasses.replace(cfg.smoothing, enabled=opt == "smoothed")
+            cfg = dataclasses.replace(cfg, smoothing=smoothing)
+        elif opt == "safety":
+            cfg = dataclasses.replace(cfg, ranking="safety_only")
+        elif opt == "first":
+            cfg = dataclasses.replace(cfg, ranking="first")
+        elif opt == "fastonly":
+            cfg = dataclasses.replace(cfg, slow=dataclasses.replace(cfg.slow, enabled=False))
+        else:
+            raise SystemExit(f"unknown variant option {opt!r} in {name!r}")
     return cfg
+
+
+def slow_rate(rows: list[dict[str, Any]]) -> float:
+    """Slow-pathway asks per planning cycle over all scenarios."""
+    ok = [r for r in rows if "error" not in r]
+    cycles = sum(r.get("steps", 0) for r in ok)
+    return sum(r.get("slow_calls", 0) for r in ok) / max(cycles, 1)
 
 
 def comfort(rows: list[dict[str, Any]]) -> dict[str, float]:
@@ -62,8 +78,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     md = [
         "| variant | success+feasible (regular) | starting in goal | collision | off-road "
-        "| feasible | cycle CPU p50 (median) [ms] | jerk rms | lat. accel rms |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| feasible | cycle CPU p50 (median) [ms] | jerk rms | lat. accel rms | slow-call rate |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for v in args.variants.split(","):
         table = run_benchmark(files, variant_config(v), workers=args.workers)
@@ -76,7 +92,7 @@ def main() -> None:
             f"| {s['initial_in_goal_success_and_feasible']}/{s['initial_in_goal']} "
             f"| {s['collision']} | {s['offroad']} | {s['feasible']}/{s['scenarios']} "
             f"| {s['cycle_cpu_ms_p50_median'] or float('nan'):.1f} | {c['jerk_rms']:.2f} "
-            f"| {c['lat_accel_rms']:.2f} |"
+            f"| {c['lat_accel_rms']:.2f} | {slow_rate(table['scenarios']):.3f} |"
         )
     (out / "commonroad.md").write_text("\n".join(md) + "\n")
     print("\n" + "\n".join(md))

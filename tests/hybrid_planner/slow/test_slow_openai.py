@@ -11,12 +11,12 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
-from chat_server import ChatServer, Reply
 from slow_scenes import make_scene, straight_candidates
 
 from hybrid_planner.slow.backends import BackendError, make_backend
 from hybrid_planner.slow.backends.openai import OpenAIBackend
 from hybrid_planner.slow.backends.rule_based import RuleBasedBackend
+from hybrid_planner.slow.loopback import ChatServer, Reply
 from hybrid_planner.slow.prompts import build_prompt
 from hybrid_planner.slow.runner import AsyncSlowRunner, ReplayCache
 from hybrid_planner.slow.schema import ANSWER_JSON_SCHEMA

@@ -1,4 +1,4 @@
-"""A loopback HTTP server that speaks the OpenAI chat-completions protocol, for tests.
+"""A loopback HTTP server that speaks the OpenAI chat-completions protocol (tests, benchmarks).
 
 It binds 127.0.0.1 on a free port, answers from a script of replies, records every request and
 stops when the ``with`` block ends (every wait inside it is bounded).

@@ -1,0 +1,53 @@
+"""``make bench``: every benchmark, one after the other; tables land in ``out/bench/``.
+
+Solvers (``bench.solvers_bench``), the 21 CommonRoad dev scenarios for several planner variants
+(``bench.commonroad_bench``), highway-env 4 envs x 50 seeds next to IDM/MOBIL
+(``bench.highway_bench``) and the slow-pathway figures (``bench.slow_bench``). Benchmarks print
+ratios against baselines measured in the same run and never assert times.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+STEPS = [
+    ["bench.solvers_bench", "--json", "out/bench/solvers.json"],
+    [
+        "bench.commonroad_bench",
+        "--variants",
+        "kalman,recorded,kalman_raw,kalman_smoothed,kalman_safety,kalman_first",
+        "--out",
+        "out/bench",
+    ],
+    ["bench.highway_bench", "--seeds", "0-49", "--out", "out/bench"],
+    [
+        "bench.highway_bench",
+        "--seeds",
+        "0-49",
+        "--variant",
+        "safety_only",
+        "--no-baseline",
+        "--out",
+        "out/bench",
+    ],
+    ["bench.slow_bench", "latency", "--out", "out/bench"],
+    ["bench.slow_bench", "ablation", "--seeds", "0-9", "--out", "out/bench"],
+    ["bench.slow_bench", "pictures", "--out", "out/bench/img"],
+]
+
+
+def main() -> int:
+    failed = []
+    for step in STEPS:
+        print(f"\n>>> python -m {' '.join(step)}", flush=True)
+        if subprocess.call([sys.executable, "-m", *step]) != 0:
+            failed.append(step[0])
+    if failed:
+        print(f"failed: {', '.join(failed)}")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
