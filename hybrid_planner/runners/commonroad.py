@@ -36,6 +36,7 @@ from hybrid_planner.metrics import SwitchLog, comfort_stats, cycle_stats, travel
 from hybrid_planner.planner import HybridPlanner
 from hybrid_planner.runners.executor import plan_inputs
 from hybrid_planner.types import CandidateStatus, EgoState, PlanResult
+from solvers.constraints import ConstraintSet
 from solvers.dynamics import centre_state_to_ks, ks_step, ks_to_centre_state
 
 PASSED_MARGIN = 15.0  # [m] this much farther from the goal than the closest approach = passed
@@ -121,6 +122,8 @@ def run_scenario(
     fallback_cycles = 0
     switch_log = SwitchLog()
     over_limit = 0.0  # [m/s] largest excess of the ego's speed over the signed limit
+    bounds = ConstraintSet.from_vehicle(params)
+    plan_violation = 0.0  # largest vehicle-bound violation of a chosen plan (mixed units)
     status_counts: dict[str, int] = {}
     initial_in_goal = goal_reached(problem, k0, centre[0])
     reason = "time_window_closed"
@@ -148,6 +151,9 @@ def run_scenario(
             if result.chosen < 0:
                 fallback_cycles += 1
             switch_log.add(result.pathway.value, result.switch_reason, result.ask_slow)
+            tr = result.trajectory
+            viol = bounds.max_violation(tr.states[None], tr.controls[None], tr.dt)
+            plan_violation = max(plan_violation, float(viol[0]))
             for s in result.status:
                 name = CandidateStatus(int(s)).name.lower()
                 status_counts[name] = status_counts.get(name, 0) + 1
@@ -208,6 +214,7 @@ def run_scenario(
     }
     planner.close()
     metrics["speed_over_limit_max"] = over_limit
+    metrics["plan_bound_violation_max"] = plan_violation
     metrics["success"] = bool(
         metrics["goal_reached"] and not metrics["collision"] and not metrics["offroad"]
     )
