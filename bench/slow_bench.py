@@ -9,7 +9,8 @@ Usage::
 ``latency``: highway-fast-v0 seed 0, the same episode twice: fast pathway only, and with the
 ``openai`` back end pointed at a loopback chat-completions server that answers after ``--delay``
 seconds; the switch is forced to ask whenever no request is in flight. Prints p50/p95 cycle
-wall and CPU time of both and their ratio.
+wall and CPU time of both and their ratio. Process CPU time counts the slow worker thread's
+prompt rendering too, so the wall-time p95 is the figure that says whether a cycle waited.
 
 ``pictures``: the BEV and visual prompts of a SinD intersection scene with a red light
 (``../shared/data/commonroad/SinD``) and the planner's candidates.
@@ -79,6 +80,8 @@ def latency(steps: int, delay: float) -> dict[str, Any]:
             options=(("base_url", server.base_url), ("model", "test"), ("timeout_s", 10.0)),
             timeout_s=10.0,
             ttl_s=3.0,
+            # at 25 m/s the ego moves 50 m while the server thinks: keep answers applicable
+            max_scene_change=100.0,
         )
         cfg = dataclasses.replace(base, slow=slow, switch=always_unsure)
         planner = HybridPlanner(cfg)
