@@ -15,6 +15,8 @@ from hybrid_planner.geometry import FloatArray
 from hybrid_planner.types import CtrlIdx, StateIdx, Trajectory
 from solvers.dynamics import KSIdx, VehicleParams, clip_inputs, ks_step
 
+FRICTION_MARGIN = 0.9  # [-] executed inputs stay within this share of the friction circle
+
 
 def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehicleParams) -> FloatArray:
     """Inputs ``(2,)`` [accel, steering rate] that follow ``plan`` over one world step.
@@ -33,9 +35,11 @@ def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehiclePar
     accel = (v_next - v) / dt_world
     accel = max(accel, -v / dt_world)  # never reverse
     rate = (steer_next - float(ks[KSIdx.STEER])) / dt_world
-    # friction circle with the yaw rate at the start of the step (the checker's test)
+    # friction circle with the yaw rate at the start of the step (the checker's test), with a
+    # margin: commonroad_dc reconstructs the input by SLSQP from zero input and fails to find
+    # inputs within ~5 % of the circle (seen: braking at 10.97 of 11.5 m/s^2 while steering)
     yaw_rate = v * np.tan(float(ks[KSIdx.STEER])) / p.wheelbase
-    a_lim = float(np.sqrt(max(0.0, (0.99 * p.a_max) ** 2 - (v * yaw_rate) ** 2)))
+    a_lim = float(np.sqrt(max(0.0, (FRICTION_MARGIN * p.a_max) ** 2 - (v * yaw_rate) ** 2)))
     accel = float(np.clip(accel, -a_lim, a_lim))
     u = np.array([accel, float(np.clip(rate, 0.999 * p.steer_rate_min, 0.999 * p.steer_rate_max))])
     return clip_inputs(ks, u, p)
