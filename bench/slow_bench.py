@@ -16,7 +16,8 @@ prompt rendering too, so the wall-time p95 is the figure that says whether a cyc
 (``../shared/data/commonroad/SinD``) and the planner's candidates.
 
 ``ablation``: fast only; fast + slow (rule-based back end) with feedback as conditioning only;
-with feedback as constraints (conditioning + constraints, the default) — on the 21 CommonRoad
+with feedback as constraints (conditioning + constraints, which only act where the OSQP stage
+runs, so that row has smoothing on, next to fast only with smoothing on) — on the 21 CommonRoad
 dev scenarios and on highway-env (4 envs, ``--seeds``). Slow answers are computed synchronously
 (``slow.mode = "sync"``) so that the tables are reproducible.
 """
@@ -38,11 +39,20 @@ from hybrid_planner.config import PlannerConfig, SlowConfig
 from hybrid_planner.switching import SwitchConfig
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonroad"
+# variant -> (slow pathway, solver stage on); constraints act only where the smoother runs
 ABLATION = {
-    "fast_only": SlowConfig(enabled=False),
-    "slow_conditioning": SlowConfig(mode="sync", feedback="conditioning"),
-    "slow_constraints": SlowConfig(mode="sync", feedback="constraints"),
+    "fast_only": (SlowConfig(enabled=False), False),
+    "slow_conditioning": (SlowConfig(mode="sync", feedback="conditioning"), False),
+    "slow_constraints_smoothed": (SlowConfig(mode="sync", feedback="constraints"), True),
+    "fast_only_smoothed": (SlowConfig(enabled=False), True),
 }
+
+
+def _ablation_config(variant: str) -> PlannerConfig:
+    slow, smooth = ABLATION[variant]
+    cfg = PlannerConfig()
+    smoothing = dataclasses.replace(cfg.smoothing, enabled=smooth)
+    return dataclasses.replace(cfg, slow=slow, smoothing=smoothing)
 
 
 # ---------------------------------------------------------------- latency
@@ -150,7 +160,7 @@ def _cr_job(job: tuple[str, str]) -> dict[str, Any]:
 
     warnings.filterwarnings("ignore")
     path, variant = job
-    cfg = dataclasses.replace(PlannerConfig(), slow=ABLATION[variant])
+    cfg = _ablation_config(variant)
     try:
         m = run_scenario(path, cfg, check=False).metrics
     except Exception as exc:  # one failing scenario is a row, not the end of the table
@@ -165,7 +175,7 @@ def _hw_job(job: tuple[str, list[int], str]) -> dict[str, Any]:
 
     warnings.filterwarnings("ignore")
     env_id, seeds, variant = job
-    cfg = dataclasses.replace(PlannerConfig(), slow=ABLATION[variant])
+    cfg = _ablation_config(variant)
     res = run_many(lambda: HybridPlanner(cfg), env_id, seeds, baseline=False, progress=False)
     eps = res["episodes"]["planner"]
     s = res["planner"]
@@ -173,13 +183,11 @@ def _hw_job(job: tuple[str, list[int], str]) -> dict[str, Any]:
     return {"env_id": env_id, "variant": variant, "summary": s, "episodes": eps}
 
 
-def ablation(seeds: list[int], workers: int) -> dict[str, Any]:
+def ablation(seeds: list[int], workers: int, envs: list[str]) -> dict[str, Any]:
     """The ablation rows (see the module docstring)."""
     files = sorted(DATA.rglob("*.cr.xml"))
     jobs_cr = [(str(f), v) for v in ABLATION for f in files]
-    from hybrid_planner.cli import HIGHWAY_ENVS
-
-    jobs_hw = [(e, seeds, v) for v in ABLATION for e in HIGHWAY_ENVS]
+    jobs_hw = [(e, seeds, v) for v in ABLATION for e in envs]
     with mp.get_context("spawn").Pool(workers) as pool:
         cr = pool.map(_cr_job, jobs_cr, chunksize=1)
         hw = pool.map(_hw_job, jobs_hw, chunksize=1)
@@ -215,7 +223,7 @@ def ablation(seeds: list[int], workers: int) -> dict[str, Any]:
 
 def ablation_table(res: dict[str, Any]) -> str:
     """Markdown table of :func:`ablation`."""
-    envs = sorted(next(iter(res["rows"].values()))["highway"])
+    envs = sorted(next(iter(res["rows"].values()))["highway"])  # may be empty
     head = (
         "| variant | CommonRoad success | collisions | jerk rms | lat. acc. rms | slow-call rate "
         "| discarded | " + " | ".join(f"{e} crash / arrival" for e in envs) + " |"
@@ -250,6 +258,11 @@ def main() -> None:
     ap.add_argument("--delay", type=float, default=2.0, help="latency: server delay [s]")
     ap.add_argument("--seeds", default="0-9", help="ablation: highway-env seeds")
     ap.add_argument("--workers", type=int, default=2, help="ablation: processes")
+    ap.add_argument(
+        "--envs",
+        default="highway-fast-v0,merge-v0,roundabout-v0,intersection-v0",
+        help="ablation: highway-env ids (empty: CommonRoad only)",
+    )
     args = ap.parse_args()
     warnings.filterwarnings("ignore")
     if args.what == "pictures":
@@ -263,7 +276,8 @@ def main() -> None:
         (out / "slow_latency.json").write_text(json.dumps(res, indent=1, default=str))
         print(json.dumps(res, indent=1, default=str))
         return
-    res = ablation(parse_seeds(args.seeds), args.workers)
+    envs = [e for e in args.envs.split(",") if e]
+    res = ablation(parse_seeds(args.seeds), args.workers, envs)
     (out / "slow_ablation.json").write_text(json.dumps(res, indent=1, default=str))
     md = ablation_table(res)
     (out / "slow_ablation.md").write_text(md + "\n")

@@ -91,7 +91,7 @@ class SlowConfig:
     mode: str = "async"  # "async": never blocks a cycle; "sync": answer within the cycle
     ttl_s: float = 3.0  # [s] an answer applies this long after its request
     timeout_s: float = 5.0  # [s] a back-end call may take this long
-    max_scene_change: float = 15.0  # [m] answers are dropped once the ego moved this far
+    max_scene_change: float = 50.0  # [m] answers are dropped once the ego moved this far
     feedback: str = "constraints"  # "constraints" (+ conditioning) or "conditioning" only
     cache_mode: str = "off"  # "off", "record" or "replay" (prompt-hash keyed answers)
     cache_path: str = ""  # JSON-lines file of the record/replay cache

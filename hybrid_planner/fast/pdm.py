@@ -81,13 +81,18 @@ class PDMProposer:
         """
         cap = speed_cap(scene)
         v = min(self.config.desired_speed, cap)
-        if scene.goal is not None and scene.goal.velocity is not None:
+        asked = speed_target(feedback, float(scene.ego.state[StateIdx.V]), cap)
+        slowing = feedback is not None and (
+            wants_stop(feedback) or MetaAction.DECELERATE in feedback.meta_actions
+        )
+        if asked is not None:
+            v = asked
+        if scene.goal is not None and scene.goal.velocity is not None and not slowing:
+            # a cruise speed (ours or the slow pathway's) stays inside the goal's interval; an
+            # explicit STOP / YIELD / WAIT / DECELERATE is obeyed even if it misses the goal
             lo, hi = scene.goal.velocity
             margin = GOAL_SPEED_MARGIN * (hi - lo)
             v = float(np.clip(v, max(lo + margin, 0.0), max(hi - margin, 0.0)))
-        asked = speed_target(feedback, float(scene.ego.state[StateIdx.V]), cap)
-        if asked is not None:
-            v = asked
         return float(max(v, 0.0))
 
     def reference_paths(

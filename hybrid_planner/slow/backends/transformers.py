@@ -60,7 +60,7 @@ class TransformersBackend:
             if model is None:
                 auto = getattr(transformers, "AutoModelForImageTextToText", None)
                 if auto is None:  # transformers < 4.46
-                    auto = transformers.AutoModelForVision2Seq
+                    auto = getattr(transformers, "AutoModelForVision2Seq")  # noqa: B009
                 model = auto.from_pretrained(path, local_files_only=True)
         self.model = model.to(device).eval()
         self.processor = processor
