@@ -130,12 +130,13 @@ def cmd_commonroad(args: argparse.Namespace) -> int:
 
 
 def cmd_highway(args: argparse.Namespace) -> int:
+    from hybrid_planner.configs import highway_env_config
     from hybrid_planner.planner import HybridPlanner
     from hybrid_planner.runners.highway import run_many
 
     if args.env not in HIGHWAY_ENVS:
         raise CliError(f"--env: {args.env!r} is not one of {', '.join(HIGHWAY_ENVS)}")
-    cfg = _config(args)
+    cfg = highway_env_config(_config(args))
     seeds = parse_seeds(args.seeds)
     summary = run_many(
         lambda: HybridPlanner(cfg),
@@ -155,13 +156,14 @@ def _summary_view(summary: dict[str, Any]) -> dict[str, Any]:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from hybrid_planner.configs import highway_env_config
     from hybrid_planner.planner import HybridPlanner
     from hybrid_planner.runners.highway import run_episode, run_idm_baseline
     from hybrid_planner.viz import highway_plot, save_video
 
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = _config(args)
+    cfg = highway_env_config(_config(args))
     print(f"closed loop: {args.env}, seed {args.seed}, our planner vs highway-env's IDM/MOBIL ego")
     ours = run_episode(
         HybridPlanner(cfg),

@@ -57,6 +57,10 @@ class LanePath:
 
 
 MAP_END_EXTENSION = 150.0  # [m] straight continuation of a path whose last lane has no successor
+JOIN_GAP = 1.0  # [m] consecutive lanes whose end and start are farther apart get a smooth join
+JOIN_TRIM = 1.2  # [-] at such a join both lanes are cut back by this x the gap ...
+JOIN_TRIM_MAX_FRACTION = 0.4  # [-] ... but by at most this fraction of their length
+JOIN_SPACING = 0.5  # [m] point spacing of a join's connecting curve
 
 
 class LaneGraph:
@@ -73,6 +77,20 @@ class LaneGraph:
             dense = line.resample(min(ds, max(line.length / 2.0, 0.1)))
             pts.append(dense.xy)
             owner.append(np.full(dense.xy.shape[0], lane.id))
+        # smooth joins to successors that start off this lane's end (see path()): an ego driving
+        # along one is still on this lane for nearest_lane, not on whatever lane is closest
+        self._connectors: dict[int, list[Polyline]] = {}
+        for lane in lanes:
+            for succ in lane.successors:
+                if succ not in self._lines:
+                    continue
+                gap = float(np.linalg.norm(self._lines[succ].xy[0] - self._lines[lane.id].xy[-1]))
+                if gap > JOIN_GAP:
+                    conn = Polyline.from_points(self._join(lane.id, succ, gap)[2])
+                    self._connectors.setdefault(lane.id, []).append(conn)
+                    dense = conn.resample(min(ds, max(conn.length / 2.0, 0.1)))
+                    pts.append(dense.xy)
+                    owner.append(np.full(dense.xy.shape[0], lane.id))
         self._owner = np.concatenate(owner) if owner else np.zeros(0, dtype=np.int64)
         self._tree = cKDTree(np.concatenate(pts)) if pts else None
         self._path_cache: dict[tuple[int, ...], LanePath] = {}
@@ -90,8 +108,9 @@ class LaneGraph:
     ) -> int | None:
         """Id of the lane whose centreline is nearest to ``xy`` and points along ``yaw``.
 
-        Lanes whose heading differs from ``yaw`` by more than 60 degrees are skipped; lanes in
-        ``prefer`` (the route) win ties within 1 m. Returns None when no lane is within
+        A lane's smooth joins to successors that start off its end (:meth:`path`) count as part
+        of it. Lanes whose heading differs from ``yaw`` by more than 60 degrees are skipped;
+        lanes in ``prefer`` (the route) win ties within 1 m. Returns None when no lane is within
         ``max_dist`` [m].
         """
         if self._tree is None:
@@ -108,20 +127,24 @@ class LaneGraph:
             if lid in seen:
                 continue
             seen.add(lid)
-            line = self._lines[lid]
-            s, lat = line.project(np.asarray(xy, dtype=np.float64)[None])
-            cost = abs(float(lat[0]))
-            if yaw is not None:
-                dyaw = abs(wrap_angle(float(line.heading(s)[0]) - yaw))
-                if dyaw > np.pi / 3:
-                    continue
-                cost += 2.0 * dyaw
-            # being beyond a lane's ends counts as distance too
-            cost += max(0.0, -float(s[0])) + max(0.0, float(s[0]) - line.length)
+            lane_cost: float | None = None
+            for line in (self._lines[lid], *self._connectors.get(lid, ())):
+                s, lat = line.project(np.asarray(xy, dtype=np.float64)[None])
+                cost = abs(float(lat[0]))
+                if yaw is not None:
+                    dyaw = abs(wrap_angle(float(line.heading(s)[0]) - yaw))
+                    if dyaw > np.pi / 3:
+                        continue
+                    cost += 2.0 * dyaw
+                # being beyond a lane's ends counts as distance too
+                cost += max(0.0, -float(s[0])) + max(0.0, float(s[0]) - line.length)
+                lane_cost = cost if lane_cost is None else min(lane_cost, cost)
+            if lane_cost is None:
+                continue
             if lid not in prefer:
-                cost += 1.0
-            if best is None or cost < best[0]:
-                best = (cost, lid)
+                lane_cost += 1.0
+            if best is None or lane_cost < best[0]:
+                best = (lane_cost, lid)
         return None if best is None else best[1]
 
     def lane_sequence(
@@ -144,20 +167,34 @@ class LaneGraph:
         return tuple(seq)
 
     def path(self, lane_ids: tuple[int, ...]) -> LanePath:
-        """The reference path along ``lane_ids`` (cached), with road edges and speed limits."""
+        """The reference path along ``lane_ids`` (cached), with road edges and speed limits.
+
+        Consecutive lanes whose end and start are more than ``JOIN_GAP`` apart (highway-env's
+        roundabout entries and exits start 5-8 m off the ring's lane ends) are joined by a
+        smooth curve instead of a straight jump, see :meth:`_joined_points`.
+        """
         cached = self._path_cache.get(lane_ids)
         if cached is not None:
             return cached
-        pts, limits, starts = [], [], []
-        total = 0.0
-        for n, lid in enumerate(lane_ids):
-            c = self.lanes[lid].centerline
-            c = c if n == 0 else c[1:]
-            pts.append(c)
-            limits.append(np.full(c.shape[0], self.lanes[lid].speed_limit))
-            starts.append(total)
-            total += self._lines[lid].length
-        raw_pts = np.concatenate(pts)
+        gaps = [
+            float(np.linalg.norm(self._lines[b].xy[0] - self._lines[a].xy[-1]))
+            for a, b in zip(lane_ids[:-1], lane_ids[1:], strict=True)
+        ]
+        if any(g > JOIN_GAP for g in gaps):
+            raw_pts, lim_parts, start_idx = self._joined_points(lane_ids, gaps)
+            limits = list(lim_parts)
+        else:
+            pts, limits, starts_l = [], [], []
+            total = 0.0
+            for n, lid in enumerate(lane_ids):
+                c = self.lanes[lid].centerline
+                c = c if n == 0 else c[1:]
+                pts.append(c)
+                limits.append(np.full(c.shape[0], self.lanes[lid].speed_limit))
+                starts_l.append(total)
+                total += self._lines[lid].length
+            raw_pts = np.concatenate(pts)
+            start_idx = None
         # where the map ends (a scenario's edge, not a wall) the path continues straight so that
         # candidates and their scoring do not treat the map's end as an obstacle
         extend = not any(s in self.lanes for s in self.lanes[lane_ids[-1]].successors)
@@ -171,9 +208,73 @@ class LaneGraph:
         raw_s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(raw_pts, axis=0), axis=1))))
         j = np.clip(np.searchsorted(raw_s, line.s), 0, len(lim_raw) - 1)
         left, right = self._edges(lane_ids, line, extend)
-        lp = LanePath(lane_ids, line, left, right, lim_raw[j], np.array(starts))
+        starts = np.array(starts_l) if start_idx is None else raw_s[start_idx]
+        lp = LanePath(lane_ids, line, left, right, lim_raw[j], starts)
         self._path_cache[lane_ids] = lp
         return lp
+
+    def _joined_points(
+        self, lane_ids: tuple[int, ...], gaps: list[float]
+    ) -> tuple[FloatArray, list[FloatArray], np.ndarray]:
+        """Centreline points of ``lane_ids`` with every join wider than ``JOIN_GAP`` smoothed.
+
+        At such a join both lanes are cut back by ``JOIN_TRIM`` x the gap (at most
+        ``JOIN_TRIM_MAX_FRACTION`` of each lane's length) and the cut ends are connected by a
+        cubic Hermite curve that matches both headings, so the path has no kink (a straight
+        jump turns by up to ~50 degrees within a few metres and the curve speed profile would
+        brake for it). A lane after such a join begins at the connector's middle.
+
+        Returns:
+            Points ``(P, 2)`` [m], speed limits per piece (concatenating to ``(P,)`` [m/s]) and
+            ``(len(lane_ids),)`` index of the point where each lane begins.
+        """
+        n = len(lane_ids)
+        cut_start = [0.0] * n
+        cut_end = [0.0] * n
+        joins: dict[int, FloatArray] = {}
+        for i, g in enumerate(gaps):
+            if g > JOIN_GAP:
+                cut_end[i], cut_start[i + 1], joins[i + 1] = self._join(
+                    lane_ids[i], lane_ids[i + 1], g
+                )
+        pts: list[FloatArray] = []
+        limits: list[FloatArray] = []
+        start_idx = np.zeros(n, dtype=np.int64)
+        count = 0
+        for i, lid in enumerate(lane_ids):
+            line = self._lines[lid]
+            limit = self.lanes[lid].speed_limit
+            s0, s1 = cut_start[i], line.length - cut_end[i]
+            inner = line.s[(line.s > s0 + 1e-6) & (line.s < s1 - 1e-6)]
+            c = line.interpolate(np.concatenate(([s0], inner, [s1])))
+            if i in joins:
+                conn = joins[i][1:-1]
+                pts.append(conn)
+                lim = min(limit, self.lanes[lane_ids[i - 1]].speed_limit)
+                limits.append(np.full(conn.shape[0], lim))
+                start_idx[i] = count + conn.shape[0] // 2
+                count += conn.shape[0]
+            elif i > 0:
+                c = c[1:]  # starts where the previous lane ended
+                start_idx[i] = count - 1
+            pts.append(c)
+            limits.append(np.full(c.shape[0], limit))
+            count += c.shape[0]
+        return np.concatenate(pts), limits, start_idx
+
+    def _join(self, a: int, b: int, gap: float) -> tuple[float, float, FloatArray]:
+        """How lane ``a`` joins its successor ``b`` whose start is ``gap`` [m] off ``a``'s end:
+        ``a``'s cut at its end [m], ``b``'s cut at its start [m] and the connecting curve's
+        points ``(N, 2)`` [m] (both cut points included)."""
+        la, lb = self._lines[a], self._lines[b]
+        cut_a = min(JOIN_TRIM * gap, JOIN_TRIM_MAX_FRACTION * la.length)
+        cut_b = min(JOIN_TRIM * gap, JOIN_TRIM_MAX_FRACTION * lb.length)
+        p0 = la.interpolate(np.array(la.length - cut_a))
+        p1 = lb.interpolate(np.array(cut_b))
+        h0 = float(la.heading(np.array(la.length - cut_a)))
+        h1 = float(lb.heading(np.array(cut_b)))
+        conn = np.concatenate((p0[None], _hermite(p0, h0, p1, h1), p1[None]))
+        return cut_a, cut_b, conn
 
     def route_corridor(self, route: tuple[int, ...]) -> frozenset[int]:
         """Route lanes and every same-direction lane beside them (reachable by lane changes)."""
@@ -258,6 +359,23 @@ def _offsets(
     _, dl = Polyline.from_points(left_b).project(line.xy)
     _, dr = Polyline.from_points(right_b).project(line.xy)
     return np.maximum(np.abs(dl), 0.5), -np.maximum(np.abs(dr), 0.5)
+
+
+def _hermite(p0: FloatArray, h0: float, p1: FloatArray, h1: float) -> FloatArray:
+    """Interior points ``(N, 2)`` [m] of a cubic Hermite curve from ``p0`` at heading ``h0`` to
+    ``p1`` at heading ``h1`` [rad] (tangent length = chord length); the ends are excluded."""
+    chord = float(np.linalg.norm(p1 - p0))
+    m0 = chord * np.array([np.cos(h0), np.sin(h0)])
+    m1 = chord * np.array([np.cos(h1), np.sin(h1)])
+    n = max(3, int(np.ceil(chord / JOIN_SPACING)) + 1)
+    t = np.linspace(0.0, 1.0, n)[1:-1, None]
+    t2, t3 = t * t, t * t * t
+    return (
+        (2 * t3 - 3 * t2 + 1) * p0
+        + (t3 - 2 * t2 + t) * m0
+        + (-2 * t3 + 3 * t2) * p1
+        + (t3 - t2) * m1
+    )
 
 
 def _extend(points: FloatArray) -> FloatArray:

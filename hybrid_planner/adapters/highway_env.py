@@ -238,7 +238,10 @@ _LANE_CACHE: weakref.WeakKeyDictionary[Any, LaneMap] = weakref.WeakKeyDictionary
 MAX_LANE_POINTS = 400
 LANE_SPACING = 2.0  # [m] sampling step of short lanes
 _CONNECT_TOL = 1.0  # [m] end-to-start distance under which two lanes are connected
-_NEAR_TOL = 8.5  # [m] otherwise the nearest lane of a next road, if within this distance
+# [m] otherwise the nearest lane of a next road, if within this distance: highway-env's roundabout
+# entries and exits start 5.6 m off the outer ring lane's ends and 7.7 m off the inner one's
+# (LaneGraph.path joins such gaps with a smooth curve).
+_NEAR_TOL = 8.5
 
 
 def _sample_lane(lane: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -366,6 +369,41 @@ def _next_index(net: Any, lanes: LaneMap, current: LaneIndex, next_to: str) -> L
     return (current[1], next_to, min(current[2], n - 1))
 
 
+ROUTE_SWITCH_S = 15.0  # [m] the ego counts as still leaving a fork this far into its lane ...
+ROUTE_SWITCH_DIST = 6.0  # [m] ... when the route's road out of that fork is this close
+
+
+def _route_start(net: Any, current: LaneIndex, dest: str, xy: FloatArray) -> LaneIndex:
+    """The lane the route starts from: ``current``, or the route's own road out of the same fork.
+
+    highway-env's ``lane_index`` is the closest lane, which just after a fork can be the wrong
+    branch while the ego is still turning into the right one (leaving a roundabout from the
+    ring's end towards an exit that starts metres away). A route from that branch would send the
+    ego round the ring again; instead, when ``current`` is off the shortest path from its fork,
+    the ego is within ``ROUTE_SWITCH_S`` of the branch's start and a lane of the path's road is
+    within ``ROUTE_SWITCH_DIST``, the route starts on that lane.
+    """
+    if current[0] == dest or current[1] == dest:
+        return current
+    try:
+        path = net.shortest_path(current[0], dest)
+    except (KeyError, ValueError):
+        return current
+    if len(path) < 2 or path[1] == current[1]:
+        return current
+    s, _ = net.get_lane(current).local_coordinates(xy)
+    if float(s) > ROUTE_SWITCH_S:
+        return current
+    road = (current[0], path[1])
+    lanes = net.graph.get(road[0], {}).get(road[1], [])
+    best: tuple[float, LaneIndex] | None = None
+    for i, lane in enumerate(lanes):
+        d = float(lane.distance(xy))
+        if d < ROUTE_SWITCH_DIST and (best is None or d < best[0]):
+            best = (d, (road[0], road[1], i))
+    return current if best is None else best[1]
+
+
 def route_lane_ids(
     env: gym.Env[Any, Any],
     lane_index: LaneIndex | None = None,
@@ -390,8 +428,10 @@ def route_lane_ids(
     net = u.road.network
     lanes = lane_map(env)
     current: LaneIndex = tuple(lane_index or u.vehicle.lane_index)
-    route = [current]
     dest = route_destination(env)
+    if dest is not None and lane_index is None:
+        current = _route_start(net, current, dest, np.asarray(u.vehicle.position, dtype=float))
+    route = [current]
     if dest is not None and current[1] != dest:
         path = net.shortest_path(current[1], dest)
         for nxt in path[1:]:

@@ -36,8 +36,17 @@ from hybrid_planner.adapters.highway_env import (
     scene_from_env,
     to_action,
 )
+from hybrid_planner.config import PlannerConfig
+from hybrid_planner.configs import highway_env_config
 from hybrid_planner.metrics import SwitchLog
+from hybrid_planner.planner import HybridPlanner
 from hybrid_planner.types import PlanResult, Scene
+
+
+def default_planner(config: PlannerConfig | None = None) -> HybridPlanner:
+    """A :class:`HybridPlanner` with highway-env's preset applied to ``config`` (default: the
+    package defaults), see :func:`hybrid_planner.configs.highway_env_config`."""
+    return HybridPlanner(highway_env_config(config))
 
 
 class Planner(Protocol):
@@ -449,8 +458,8 @@ def run_many(
     """Run the planner (and optionally the IDM baseline) on every seed of ``env_id``.
 
     Args:
-        planner_factory: builds a fresh planner (called once; ``reset`` per episode); None runs
-            the baseline only.
+        planner_factory: builds a fresh planner (called once; ``reset`` per episode), e.g.
+            ``default_planner`` (highway-env's preset); None runs the baseline only.
         env_id: highway-env id.
         seeds: reset seeds.
         baseline: also run :func:`run_idm_baseline` on the same seeds.

@@ -377,3 +377,69 @@ def test_idm_baseline_one_seed() -> None:
     assert not res.crashed and res.arrived is True and res.completed
     assert res.cycle_ms == [] and res.steps > 50
     assert 15.0 < res.mean_speed < 30.0
+
+
+# --------------------------------------------------------------------------------------------
+# roundabout joins and route, highway-env preset
+
+
+def test_roundabout_route_path_is_smooth() -> None:
+    """The route's reference path joins entry, ring and exit without jumps or kinks."""
+    from hybrid_planner.lane_graph import LaneGraph
+
+    env = make_env("roundabout-v0", seed=0)
+    try:
+        scene = scene_from_env(env, SceneHistory())
+        g = LaneGraph(scene.lanes)
+        p = g.path(scene.route)
+        xy = p.line.xy
+        steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        assert steps.max() < 1.5
+        d = np.diff(xy, axis=0)
+        h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        rate = np.abs(np.diff(h)) / steps[1:]
+        assert rate.max() < 0.2  # [rad/m]; a straight jump across the 5.6 m gaps gives ~0.8
+    finally:
+        env.close()
+
+
+def test_roundabout_route_leaving_the_ring() -> None:
+    """Just past the ring's lane end highway-env may call the ego's lane the next ring lane;
+    the route then still takes the exit instead of going round again."""
+    env = make_env("roundabout-v0", seed=0)
+    try:
+        u: Any = env.unwrapped
+        lm = lane_map(env)
+        from hybrid_planner.adapters.highway_env import route_lane_ids
+
+        ego = u.vehicle
+        ego.position = np.array([8.4, -21.7])
+        ego.heading = -2.22
+        ego.lane_index = ("nx", "ne", 1)
+        route = [lm.indices[r] for r in route_lane_ids(env)]
+        assert route == [("nx", "nxs", 0)]
+        # far along the ring lane it is the ring lane
+        lane = u.road.network.get_lane(("nx", "ne", 1))
+        ego.position = np.asarray(lane.position(18.0, 0.0))
+        route = [lm.indices[r] for r in route_lane_ids(env)]
+        assert route[0] == ("nx", "ne", 1)
+    finally:
+        env.close()
+
+
+def test_highway_env_preset() -> None:
+    from hybrid_planner.config import PlannerConfig
+    from hybrid_planner.configs import highway_env_config
+    from hybrid_planner.runners.highway import default_planner
+
+    base = PlannerConfig()
+    cfg = highway_env_config(base)
+    assert cfg.vehicle.length == 5.0 and cfg.vehicle.width == 2.0
+    assert cfg.vehicle.wheelbase == pytest.approx(5.0) and cfg.vehicle.b == pytest.approx(2.5)
+    assert cfg.vehicle.steer_max == pytest.approx(STEER_LIMIT)
+    assert cfg.fast.max_decel == pytest.approx(ACCEL_LIMIT)
+    assert cfg.fast.curve_lat_accel > base.fast.curve_lat_accel
+    # everything else is the base's
+    assert cfg.scoring == base.scoring and cfg.reward == base.reward and cfg.slow == base.slow
+    assert highway_env_config() == cfg
+    assert default_planner().config == cfg

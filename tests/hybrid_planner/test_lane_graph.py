@@ -1,0 +1,79 @@
+"""LaneGraph: paths across lane joins, nearest lane on a join, touching lanes unchanged."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hybrid_planner.fast.pdm import curve_speed_profile
+from hybrid_planner.lane_graph import JOIN_GAP, LaneGraph
+from hybrid_planner.types import Lane
+
+
+def _lane(lid: int, xy: np.ndarray, succ: tuple[int, ...] = (), pred: tuple[int, ...] = ()) -> Lane:
+    d = np.gradient(xy, axis=0)
+    n = np.stack((-d[:, 1], d[:, 0]), axis=1) / np.linalg.norm(d, axis=1)[:, None]
+    return Lane(lid, xy, xy + 2.0 * n, xy - 2.0 * n, 15.0, succ, pred)
+
+
+def _straight(x0: float, x1: float, y: float, n: int = 21) -> np.ndarray:
+    return np.stack((np.linspace(x0, x1, n), np.full(n, y)), axis=1)
+
+
+def _gap_graph() -> LaneGraph:
+    """Lane 0 along y = 0 up to x = 30; lane 1 starts 6 m on, 3 m to the left, heading +x
+    turned by 30 degrees (like a roundabout exit starting off the ring lane's end)."""
+    a = _straight(0.0, 30.0, 0.0)
+    h = np.deg2rad(30.0)
+    s = np.linspace(0.0, 30.0, 16)[:, None]
+    b = np.array([35.0, 3.0]) + s * np.array([np.cos(h), np.sin(h)])
+    return LaneGraph((_lane(0, a, succ=(1,)), _lane(1, b, pred=(0,))))
+
+
+def _heading_rate(xy: np.ndarray) -> np.ndarray:
+    d = np.diff(xy, axis=0)
+    h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    return np.abs(np.diff(h)) / np.linalg.norm(d[1:], axis=1)
+
+
+def test_gap_is_joined_smoothly() -> None:
+    g = _gap_graph()
+    p = g.path((0, 1))
+    steps = np.linalg.norm(np.diff(p.line.xy, axis=0), axis=1)
+    assert steps.max() < 1.5 * g.ds  # no straight jump
+    # a straight jump across the gap turns by ~50 then ~30 degrees within a metre each;
+    # the join keeps the heading change per metre well below that
+    assert _heading_rate(p.line.xy).max() < 0.15
+    assert p.lane_start[0] == 0.0 and 25.0 < p.lane_start[1] < p.line.length - 25.0
+    assert p.lanes_until(1.0) == (0,) and p.lanes_until(p.line.length) == (0, 1)
+    # the curve speed profile no longer brakes hard for the join
+    v = curve_speed_profile(p.line, 4.0, 2.0)
+    assert v.min() > 7.0
+    # it still starts on lane 0 and ends on lane 1 (ends untouched)
+    assert np.allclose(p.line.xy[0], [0.0, 0.0])
+    far = g.centreline(1).xy[-1]
+    assert np.linalg.norm(p.line.xy - far, axis=1).min() < 1.0
+
+
+def test_nearest_lane_on_the_join_is_the_lane_before_it() -> None:
+    g = _gap_graph()
+    p = g.path((0, 1))
+    s_mid = 0.5 * (30.0 - 7.2 + p.lane_start[1])  # inside the connecting curve
+    xy = p.line.interpolate(np.array(s_mid))
+    yaw = float(p.line.heading(np.array(s_mid)))
+    assert g.nearest_lane(xy, yaw) == 0
+    # on the lanes themselves nothing changes
+    assert g.nearest_lane(np.array([10.0, 0.3]), 0.0) == 0
+    end = g.centreline(1).xy[-3]
+    assert g.nearest_lane(end, float(np.deg2rad(30.0))) == 1
+
+
+def test_touching_lanes_are_concatenated_as_before() -> None:
+    a = _straight(0.0, 20.0, 0.0)
+    b = _straight(20.0 + 0.5 * JOIN_GAP, 40.0, 0.0)  # within the join tolerance
+    g = LaneGraph((_lane(0, a, succ=(1,)), _lane(1, b, pred=(0,))))
+    p = g.path((0, 1))
+    assert p.lane_start == pytest.approx([0.0, 20.0])
+    assert np.allclose(p.line.xy[:, 1], 0.0)
+    # the first point of lane 1 is dropped (old behaviour); + the map-end extension
+    assert p.line.length == pytest.approx(40.0 + 150.0, abs=1e-6)
