@@ -137,6 +137,8 @@ def cmd_highway(args: argparse.Namespace) -> int:
     if args.env not in HIGHWAY_ENVS:
         raise CliError(f"--env: {args.env!r} is not one of {', '.join(HIGHWAY_ENVS)}")
     cfg = highway_env_config(_config(args))
+    if getattr(args, "prediction", None):  # an explicit --prediction wins over the preset's
+        cfg = replace(cfg, prediction=replace(cfg.prediction, method=args.prediction))
     seeds = parse_seeds(args.seeds)
     summary = run_many(
         lambda: HybridPlanner(cfg),
@@ -164,6 +166,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = highway_env_config(_config(args))
+    if getattr(args, "prediction", None):  # an explicit --prediction wins over the preset's
+        cfg = replace(cfg, prediction=replace(cfg.prediction, method=args.prediction))
     print(f"closed loop: {args.env}, seed {args.seed}, our planner vs highway-env's IDM/MOBIL ego")
     ours = run_episode(
         HybridPlanner(cfg),
