@@ -22,13 +22,14 @@ from typing import Any
 
 from hybrid_planner.cli import HIGHWAY_ENVS, parse_seeds
 from hybrid_planner.config import PlannerConfig
+from hybrid_planner.configs import highway_env_config
 
 VARIANTS = ("default", "fast_only", "first_reward", "safety_only", "smoothed")
 
 
 def variant_config(name: str) -> PlannerConfig:
-    """The planner configuration of a named variant."""
-    cfg = PlannerConfig()
+    """The planner configuration of a named variant (on the highway-env preset)."""
+    cfg = highway_env_config(PlannerConfig())
     if name == "fast_only":
         return dataclasses.replace(cfg, slow=dataclasses.replace(cfg.slow, enabled=False))
     if name == "first_reward":

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from hybrid_planner.config import PlannerConfig, SlowConfig
+from hybrid_planner.configs import highway_env_config
 from hybrid_planner.switching import SwitchConfig
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonroad"
@@ -82,7 +83,7 @@ def latency(steps: int, delay: float) -> dict[str, Any]:
         tau_reward=1e9, n_enter=1, min_interval_s=0.0, max_calls_per_window=100000
     )
     out: dict[str, Any] = {"steps": steps, "server_delay_s": delay}
-    base = PlannerConfig(slow=SlowConfig(enabled=False))
+    base = highway_env_config(PlannerConfig(slow=SlowConfig(enabled=False)))
     r_fast = run_episode(HybridPlanner(base), "highway-fast-v0", 0, max_steps=steps)
     with ChatServer(replies=[Reply(content=_keep_lane_answer(), delay_s=delay)]) as server:
         slow = SlowConfig(
@@ -175,7 +176,7 @@ def _hw_job(job: tuple[str, list[int], str]) -> dict[str, Any]:
 
     warnings.filterwarnings("ignore")
     env_id, seeds, variant = job
-    cfg = _ablation_config(variant)
+    cfg = highway_env_config(_ablation_config(variant))
     res = run_many(lambda: HybridPlanner(cfg), env_id, seeds, baseline=False, progress=False)
     eps = res["episodes"]["planner"]
     s = res["planner"]
