@@ -227,24 +227,25 @@ def ablation_table(res: dict[str, Any]) -> str:
     envs = sorted(next(iter(res["rows"].values()))["highway"])  # may be empty
     head = (
         "| variant | CommonRoad success | collisions | jerk rms | lat. acc. rms | slow-call rate "
-        "| discarded | " + " | ".join(f"{e} crash / arrival" for e in envs) + " |"
+        "| discarded |" + "".join(f" {e} crash / arrival |" for e in envs)
     )
     lines = [head, "|" + "---|" * (7 + len(envs))]
     for v, r in res["rows"].items():
-        hw = " | ".join(
-            f"{r['highway'][e]['crash_rate']:.2f} / "
+        hw = "".join(
+            f" {r['highway'][e]['crash_rate']:.2f} / "
             + (
                 "-"
                 if r["highway"][e]["arrival_rate"] is None
                 else f"{r['highway'][e]['arrival_rate']:.2f}"
             )
+            + " |"
             for e in envs
         )
         lines.append(
             f"| {v} | {r['commonroad_success']}/{r['commonroad_scenarios']} "
             f"| {r['commonroad_collision']} | {r['commonroad_jerk_rms_median']:.2f} "
             f"| {r['commonroad_lat_accel_rms_median']:.2f} "
-            f"| {r['commonroad_slow_call_rate']:.3f} | {r['commonroad_discards']} | {hw} |"
+            f"| {r['commonroad_slow_call_rate']:.3f} | {r['commonroad_discards']} |{hw}"
         )
     return "\n".join(lines)
 
