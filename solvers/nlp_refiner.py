@@ -148,6 +148,7 @@ class NLPRefiner:
         dt: float,
         constraints: ConstraintSet,
         warm: tuple[FloatArray, FloatArray] | None = None,
+        accel0: float | None = None,
     ) -> SmoothResult:
         """Refine ONE candidate (K = 1 arrays), warm-started from ``warm``.
 
@@ -159,6 +160,10 @@ class NLPRefiner:
             warm: ``(states (1, T+1, 4), controls (1, T, 2))``, e.g. the smoother's result for
                 this candidate; defaults to the reference. Linearised geometry (corridor normals,
                 keep-out half-planes, stop-line direction) is taken at the warm trajectory.
+            accel0: [m/s^2] the acceleration applied just before this plan, or None. When
+                given, the jerk cost also covers the first step, ``w_jerk ((a_0 - accel0) /
+                dt)^2``, and a jerk constraint bounds ``(a_0 - accel0) / dt`` as well (the same
+                meaning as ``QPSmoother.smooth``'s ``accel0``).
 
         Returns:
             :class:`SmoothResult` with K = 1: states are the KS rollout of the returned controls;
@@ -176,6 +181,8 @@ class NLPRefiner:
             raise ValueError(f"dt must be > 0, got {dt}")
         if not isinstance(constraints, ConstraintSet):
             raise ValueError("constraints must be a ConstraintSet")
+        if accel0 is not None and not np.isfinite(accel0):
+            return self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, time.perf_counter())
         if warm is None:
             warm_s, warm_c = ref_s, ref_c
         else:
@@ -204,7 +211,7 @@ class NLPRefiner:
         u_w = np.stack((warm_c[0, :, 0], steer_rates(ang, dt)), axis=-1)[None]
         u_w[:, -1, 1] = 0.0
         s_w, u_w = ks_rollout_fast(ks0[None], u_w, dt, p)
-        par = self._parameters(lay, constraints, ks0, x0a, ref_s[0], ref_c[0], s_w[0], dt)
+        par = self._parameters(lay, constraints, ks0, x0a, ref_s[0], ref_c[0], s_w[0], dt, accel0)
         x_init = np.concatenate((s_w[0].ravel(), u_w[0].ravel(), np.zeros(lay["n_slack"])))
         lbx, ubx = self._var_bounds(lay, constraints, ks0, s_w[0], dt)
         x_init = np.clip(x_init, lbx, ubx)
@@ -353,6 +360,8 @@ class NLPRefiner:
         pars: dict[str, Any] = {
             "ref": ca.SX.sym("ref", 5, t_n + 1),
             "aref": ca.SX.sym("aref", t_n),
+            # [accel0, on (1/0), jerk0_min, jerk0_max]: continuity with the previous input
+            "a0": ca.SX.sym("a0", 4),
         }
         if has_vlim:
             pars["vlim"] = ca.SX.sym("vlim", t_n)
@@ -392,6 +401,8 @@ class NLPRefiner:
         cost += w.w_accel * ca.sumsqr(U[0, :].T - pars["aref"]) + w.w_rate * ca.sumsqr(U[1, :])
         if t_n > 1:
             cost += w.w_jerk / dt**2 * ca.sumsqr(ca.diff(U[0, :].T))
+        a0 = pars["a0"]
+        cost += a0[1] * w.w_jerk / dt**2 * (U[0, 0] - a0[0]) ** 2
         if t_n > 2:
             cost += w.w_steer_acc / dt**2 * ca.sumsqr(ca.diff(U[1, : t_n - 1].T))
         if n_slack:
@@ -420,6 +431,10 @@ class NLPRefiner:
             jd = ca.diff(U[0, :].T) / dt
             add(jd - pars["jerk"][0], 0.0, np.inf)
             add(jd - pars["jerk"][1], -np.inf, 0.0)
+        if has_jerk:
+            j0 = (U[0, 0] - a0[0]) / dt
+            add(j0 - a0[2], 0.0, np.inf)
+            add(j0 - a0[3], -np.inf, 0.0)
         cen = X[0:2, 1:] + p.b * ca.vertcat(ca.cos(X[2, 1:]), ca.sin(X[2, 1:]))
         if has_vlim:
             add(X[3, 1:].T - sv - pars["vlim"], -np.inf, 0.0)
@@ -511,6 +526,7 @@ class NLPRefiner:
         ref_c: FloatArray,
         s_w: FloatArray,
         dt: float,
+        accel0: float | None = None,
     ) -> FloatArray:
         p = self.params
         t_n = lay["t"]
@@ -520,6 +536,11 @@ class NLPRefiner:
         steer = np.concatenate((ref_c[:, 1], ref_c[-1:, 1]))
         ref = np.stack((rear[:, 0], rear[:, 1], yaw, ref_s[:, 3], steer))  # (5, T+1)
         vals: dict[str, FloatArray] = {"ref": ref, "aref": ref_c[:, 0]}
+        if accel0 is None or cs.jerk is None:
+            j0 = (-_BIG, _BIG)
+        else:
+            j0 = (cs.jerk.j_min, cs.jerk.j_max)
+        vals["a0"] = np.array([accel0 or 0.0, float(accel0 is not None), *j0])
         sizes = lay["sizes"]
         psi = s_w[1:, 2]
         cen_w = s_w[1:, :2] + p.b * np.stack((np.cos(psi), np.sin(psi)), axis=-1)

@@ -57,3 +57,30 @@ def test_misuse() -> None:
         NLPRefiner(P).refine(x0, s0, ref_s, ref_c, DT, ConstraintSet.from_vehicle(P))
     with pytest.raises(ValueError, match="solver"):
         RefinerConfig(solver="snopt")
+
+
+def test_accel0_continuity_and_first_step_jerk_bound() -> None:
+    from solvers.constraints import JerkBounds
+
+    x0, s0, ref_s, ref_c = feasible_reference(3, k=1, t=20, v0=10.0)
+    cs = ConstraintSet.from_vehicle(P)
+    cfg = RefinerConfig(
+        weights=SmootherConfig(w_jerk=1.0), solver="ipopt", time_budget_s=5.0, tol=1e-8
+    )
+    ref = NLPRefiner(P, cfg)
+    a_ref0 = float(ref_c[0, 0, 0])
+    free = ref.refine(x0, s0, ref_s, ref_c, DT, cs)
+    # accel0=None is the same problem as before: the first input stays near the reference
+    assert free.status[0] == SolveStatus.SOLVED
+    pulled = ref.refine(x0, s0, ref_s, ref_c, DT, cs, accel0=a_ref0 - 4.0)
+    assert pulled.status[0] == SolveStatus.SOLVED
+    # the continuity term pulls a_0 towards accel0
+    assert pulled.controls[0, 0, 0] < free.controls[0, 0, 0] - 0.1
+    # with a jerk bound, (a_0 - accel0) / dt stays within it
+    bounded = cs.with_(jerk=JerkBounds(-5.0, 5.0))
+    out = ref.refine(x0, s0, ref_s, ref_c, DT, bounded, accel0=a_ref0 - 4.0)
+    assert out.status[0] == SolveStatus.SOLVED
+    assert (out.controls[0, 0, 0] - (a_ref0 - 4.0)) / DT <= 5.0 + 1e-4
+    assert ref.refine(x0, s0, ref_s, ref_c, DT, cs, accel0=float("nan")).status[0] == (
+        SolveStatus.NON_FINITE
+    )
