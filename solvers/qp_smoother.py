@@ -196,6 +196,7 @@ class _Layout:
     has_term_xy: bool
     has_vlim: bool
     slots: int
+    has_a0: bool = False  # accel0 given: w_jerk ((a_0 - accel0)/dt)^2 in P
 
     @property
     def ns(self) -> int:
@@ -333,6 +334,7 @@ class QPSmoother:
         dt: float,
         constraints: ConstraintSet,
         warm_controls: FloatArray | None = None,
+        accel0: float | None = None,
     ) -> SmoothResult:
         """Smooth K candidates from the same initial state.
 
@@ -345,6 +347,12 @@ class QPSmoother:
             constraints: hard/soft constraints (vehicle limits from ``params`` always apply).
             warm_controls: optional ``(K, T, 2)`` controls (accel, steering angle) to linearise
                 around first, e.g. :func:`shift_controls` of the previous cycle's result.
+            accel0: optional [m/s^2] longitudinal acceleration applied just before this plan
+                (e.g. the previous plan's first one). When given, the jerk cost gets the term
+                ``w_jerk ((a_0 - accel0)/dt)^2`` and, with a jerk bound in ``constraints``,
+                the bound also holds for ``(a_0 - accel0)/dt`` (a hard bound: a window that
+                the acceleration limits at x0 cannot meet makes the QP INFEASIBLE); the
+                no-correction shortcut checks that first-step row too. None: neither.
 
         Returns:
             :class:`SmoothResult`; infeasible / max-iterations / non-finite candidates come back
@@ -355,6 +363,8 @@ class QPSmoother:
         """
         t_start = time.perf_counter()
         x0a, ref_s, ref_c = self._validate(x0, steer0, ref_states, ref_controls, dt, constraints)
+        if accel0 is not None and np.ndim(accel0) != 0:
+            raise ValueError("accel0 must be a scalar [m/s^2] or None")
         if warm_controls is not None:
             warm = np.asarray(warm_controls, dtype=np.float64)
             if warm.shape != ref_c.shape:
@@ -373,6 +383,9 @@ class QPSmoother:
         )
         if not (np.all(np.isfinite(x0a)) and np.isfinite(steer0)):
             finite[:] = False
+        if accel0 is not None and not np.isfinite(accel0):
+            finite[:] = False
+        a0f = None if accel0 is None else (float(accel0) if np.isfinite(accel0) else 0.0)
         status[~finite] = SolveStatus.NON_FINITE
         ref_s = np.where(np.isfinite(ref_s), ref_s, 0.0)
         ref_c = np.where(np.isfinite(ref_c), ref_c, 0.0)
@@ -388,7 +401,7 @@ class QPSmoother:
             v_floor = constraints.speed.v_min
         s_bar, u_bar = self._nominal(ks0, base, steer0f, dt, v_floor)
 
-        layout = self._layout(t_n, constraints)
+        layout = self._layout(t_n, constraints, a0f is not None)
         struct = self._structure(layout, dt, k_n)
         active = status == SolveStatus.SOLVED
         residual = np.zeros(k_n)
@@ -404,7 +417,7 @@ class QPSmoother:
             aff = nxt - np.einsum("ktij,ktj->kti", a_mat, r_bar[:, :-1])
             aff -= np.einsum("ktij,ktj->kti", b_mat, ur_bar)
             vals, lo, hi = self._constraint_values(
-                layout, constraints, ks0[idx], r_bar, ur_bar, a_mat, b_mat, aff, dt
+                layout, constraints, ks0[idx], r_bar, ur_bar, a_mat, b_mat, aff, dt, a0f
             )
             keep = self._reference_kept(struct, vals, lo, hi, r_bar, ur_bar, ref_s[idx], ref_c[idx])
             kept = idx[keep]
@@ -413,7 +426,7 @@ class QPSmoother:
             active[kept] = False
         duals: list[FloatArray | None] = [None] * k_n
         primals: list[FloatArray | None] = [None] * k_n
-        q_vec = self._q(layout, targets, struct)
+        q_vec = self._q(layout, targets, struct, dt, a0f)
         self.last_qp = []
         n_fixed = layout.ns + NU * t_n
         usable = (SolveStatus.SOLVED, SolveStatus.INACCURATE, SolveStatus.MAX_ITER)
@@ -428,7 +441,7 @@ class QPSmoother:
             aff = nxt - np.einsum("ktij,ktj->kti", a_mat, s_bar[idx, :-1])
             aff -= np.einsum("ktij,ktj->kti", b_mat, u_bar[idx])
             vals, lo, hi = self._constraint_values(
-                layout, constraints, ks0[idx], s_bar[idx], u_bar[idx], a_mat, b_mat, aff, dt
+                layout, constraints, ks0[idx], s_bar[idx], u_bar[idx], a_mat, b_mat, aff, dt, a0f
             )
             solve = np.ones(idx.size, dtype=bool)
             if it == 0 and warm is None and cfg.skip_feasible:
@@ -441,8 +454,16 @@ class QPSmoother:
                 solve = ~keep
             ax = np.ascontiguousarray(vals[:, struct.perm])
             u_new = u_bar.copy()
+            # crossed bounds (e.g. a first-step jerk window from accel0 outside the
+            # acceleration limits): infeasible without calling the solver (OSQP rejects l > u)
+            crossed = np.any(lo > hi, axis=1)
             for j in np.flatnonzero(solve):
                 k = int(idx[j])
+                if crossed[j]:
+                    status[k] = SolveStatus.INFEASIBLE
+                    active[k] = False
+                    iters[k] += 1
+                    continue
                 z_init = np.zeros(layout.n)
                 z_init[: layout.ns] = s_bar[k].ravel()
                 z_init[layout.ns : n_fixed] = u_bar[k].ravel()
@@ -606,7 +627,7 @@ class QPSmoother:
 
     # ------------------------------------------------------------------ structure
 
-    def _layout(self, t_n: int, cs: ConstraintSet) -> _Layout:
+    def _layout(self, t_n: int, cs: ConstraintSet, has_a0: bool = False) -> _Layout:
         return _Layout(
             t=t_n,
             has_jerk=cs.jerk is not None,
@@ -618,11 +639,14 @@ class QPSmoother:
             has_term_xy=cs.terminal is not None and cs.terminal.xy is not None,
             has_vlim=cs.speed_limit is not None,
             slots=self.config.keepout_slots,
+            has_a0=has_a0,
         )
 
-    def solvers_for(self, t_n: int, dt: float, constraints: ConstraintSet) -> list[Any]:
+    def solvers_for(
+        self, t_n: int, dt: float, constraints: ConstraintSet, with_accel0: bool = False
+    ) -> list[Any]:
         """The cached per-candidate OSQP objects of a structure (for bare-solve benchmarks)."""
-        key = (self._layout(t_n, constraints), float(dt))
+        key = (self._layout(t_n, constraints, with_accel0), float(dt))
         return list(self._cache[key].solvers) if key in self._cache else []
 
     def _structure(self, layout: _Layout, dt: float, k_n: int) -> _Structure:
@@ -675,7 +699,7 @@ class QPSmoother:
         a_mat = np.zeros((1, t_n, NX, NX))
         b_mat = np.zeros((1, t_n, NX, NU))
         aff = np.zeros((1, t_n, NX))
-        blocks = self._assemble(layout, None, ks0, s_bar, u_bar, a_mat, b_mat, aff, 0.1)
+        blocks = self._assemble(layout, None, ks0, s_bar, u_bar, a_mat, b_mat, aff, 0.1, None)
         rows, cols, _, _, _ = blocks.finish()
         return rows, cols
 
@@ -711,6 +735,11 @@ class QPSmoother:
                 shape=(n_pairs, layout.n),
             ).tocsc()
             p = p + (2.0 * w / dt**2) * (d.T @ d)
+        if layout.has_a0 and cfg.w_jerk > 0.0:
+            # first-step jerk against the acceleration applied before the plan
+            e0 = np.zeros(layout.n)
+            e0[layout.u(0, 0)] = 2.0 * cfg.w_jerk / dt**2
+            p = p + sp.diags(e0, format="csc")
         p = sp.csc_matrix(p)
         p.sort_indices()
         return p
@@ -732,7 +761,14 @@ class QPSmoother:
             "accel": ref_c[..., 0],
         }
 
-    def _q(self, layout: _Layout, tg: dict[str, Any], struct: _Structure) -> FloatArray:
+    def _q(
+        self,
+        layout: _Layout,
+        tg: dict[str, Any],
+        struct: _Structure,
+        dt: float,
+        accel0: float | None,
+    ) -> FloatArray:
         cfg = self.config
         k_n = tg["v"].shape[0]
         t_n = layout.t
@@ -751,6 +787,8 @@ class QPSmoother:
         # their contribution by using only the diagonal accel weight for the accel target
         acc_idx = layout.u(np.arange(t_n), 0)
         q[:, acc_idx] = -2.0 * cfg.w_accel * tg["accel"]
+        if accel0 is not None and layout.has_a0:
+            q[:, layout.u(0, 0)] -= 2.0 * cfg.w_jerk / dt**2 * accel0
         n_sl = layout.n - layout.ns - NU * t_n
         if n_sl:
             q[:, layout.n - n_sl :] = cfg.w_slack_l1
@@ -783,8 +821,9 @@ class QPSmoother:
         b_mat: FloatArray,
         aff: FloatArray,
         dt: float,
+        accel0: float | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        blocks = self._assemble(layout, cs, ks0, s_bar, u_bar, a_mat, b_mat, aff, dt)
+        blocks = self._assemble(layout, cs, ks0, s_bar, u_bar, a_mat, b_mat, aff, dt, accel0)
         _, _, vals, lo, hi = blocks.finish()
         return vals, np.ascontiguousarray(lo), np.ascontiguousarray(hi)
 
@@ -799,6 +838,7 @@ class QPSmoother:
         b_mat: FloatArray,
         aff: FloatArray,
         dt: float,
+        accel0: float | None,
     ) -> _Blocks:
         """All constraint rows. With ``cs=None`` only the pattern matters (dummy values)."""
         p = self.params
@@ -855,6 +895,10 @@ class QPSmoother:
             if cs.steer_rate is not None:
                 r_lo = np.maximum(r_lo, cs.steer_rate.rate_min)
                 r_hi = np.minimum(r_hi, cs.steer_rate.rate_max)
+            if cs.jerk is not None and accel0 is not None:
+                # first-step jerk (a_0 - accel0)/dt in [j_min, j_max], merged into a_0's row
+                a_lo[:, 0] = np.maximum(a_lo[:, 0], accel0 + cs.jerk.j_min * dt)
+                a_hi[:, 0] = np.minimum(a_hi[:, 0], accel0 + cs.jerk.j_max * dt)
         r_lo[:, -1] = 0.0
         r_hi[:, -1] = 0.0
         n_u = NU * t_n

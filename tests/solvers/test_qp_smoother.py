@@ -418,3 +418,66 @@ def test_keepout_agent_prefilter_changes_no_row() -> None:
     assert np.isfinite(l2).sum() > 0
     np.testing.assert_array_equal(c1, c2)
     np.testing.assert_array_equal(l1, l2)
+
+
+# ------------------------------------------------------------------ accel0 (jerk continuity)
+
+
+def test_accel0_pulls_first_acceleration_toward_it() -> None:
+    # reference a_0 = 0 (steady 12 m/s); the acceleration applied before the plan was -3 m/s^2
+    x0, ref_s, ref_c = straight(12.0)
+    cs = ConstraintSet.from_vehicle(P)
+    sm = QPSmoother(P, SmootherConfig(w_jerk=1.0, skip_feasible=False))
+    base = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    res = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs, accel0=-3.0)
+    assert np.all(res.status == SolveStatus.SOLVED), res.status
+    assert np.all(np.abs(base.controls[:, 0, 0]) < 1e-3)
+    assert np.all(res.controls[:, 0, 0] < -1.0), res.controls[:, 0, 0]
+    # the jerk from accel0 is the smaller term than the reference's a_0 = 0 would give
+    assert np.all(np.abs(res.controls[:, 0, 0] + 3.0) < 1.0)
+    np.testing.assert_allclose(res.states, rollout_of(x0, 0.0, res.controls), atol=1e-9)
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_accel0_first_step_jerk_within_bound(backend: str) -> None:
+    # the reference starts at a_0 = 0 but -4 m/s^2 was applied: a 40 m/s^3 jump against a
+    # 10 m/s^3 bound. The shortcut must not return it; the result meets the bound from accel0.
+    x0, ref_s, ref_c = straight(12.0)
+    cs = ConstraintSet.from_vehicle(P).with_(jerk=JerkBounds(-10.0, 10.0))
+    sm = smoother(backend)
+    plain = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert np.all(plain.unchanged)
+    res = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs, accel0=-4.0)
+    assert not np.any(res.unchanged) and np.all(res.iterations >= 1)
+    assert np.all(res.status == SolveStatus.SOLVED), res.status
+    jerk0 = (res.controls[:, 0, 0] + 4.0) / DT
+    assert np.all(np.abs(jerk0) <= 10.0 + 1e-3), jerk0
+    assert_hard_bounds(cs, res.states, res.controls)
+    np.testing.assert_allclose(res.states, rollout_of(x0, 0.0, res.controls), atol=1e-9)
+    # an accel0 within the bound of the reference's a_0 keeps the shortcut
+    near = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs, accel0=-0.5)
+    assert np.all(near.unchanged)
+
+
+def test_accel0_none_changes_nothing() -> None:
+    x0, s0, ref_s, ref_c = feasible_reference(9, k=3, v0=12.0)
+    ref_s = ref_s.copy()
+    ref_s[:, 5:, 1] += 0.3  # not a rollout of its controls: goes through the QP
+    cs = ConstraintSet.from_vehicle(P).with_(jerk=JerkBounds(-10.0, 10.0))
+    a = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    b = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs, accel0=None)
+    for name in ("states", "controls", "status", "dynamics_residual", "iterations"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    with pytest.raises(ValueError, match="accel0"):
+        QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs, accel0=np.zeros(2))  # type: ignore[arg-type]
+    nan = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs, accel0=float("nan"))
+    assert np.all(nan.status == SolveStatus.NON_FINITE)
+
+
+def test_accel0_out_of_reach_is_infeasible_status() -> None:
+    # a first-step jerk window that the acceleration limits cannot meet: a status, no exception
+    x0, ref_s, ref_c = straight(12.0)
+    cs = ConstraintSet.from_vehicle(P).with_(jerk=JerkBounds(-1.0, 1.0))
+    res = QPSmoother(P).smooth(x0, 0.0, ref_s, ref_c, DT, cs, accel0=-20.0)
+    assert np.all(res.status == SolveStatus.INFEASIBLE)
+    assert np.all(np.isfinite(res.states))
