@@ -296,9 +296,13 @@ def bench_stage(
                 s.warm_start(x=qp["x0"], y=qp["y0"])
             else:  # as the stage does: the slot keeps its duals from its previous solve
                 s.warm_start(x=qp["x0"])
+            if qp["eps"] is not None:  # as the stage: a looser first SQP iteration
+                s.update_settings(eps_abs=qp["eps"], eps_rel=qp["eps"])
             t1 = time.perf_counter()
             s.solve()
             t2 = time.perf_counter()
+            if qp["eps"] is not None:
+                s.update_settings(eps_abs=sm.config.eps_abs, eps_rel=sm.config.eps_rel)
             with_update += t2 - t0
             solve_only += t2 - t1
         return with_update, solve_only

@@ -94,6 +94,8 @@ class SmootherConfig:
     trust_steer: float = 0.15  # [rad] per-iteration trust region on the steering angle
     eps_abs: float = 1e-4  # OSQP absolute tolerance
     eps_rel: float = 1e-4  # OSQP relative tolerance
+    eps_first: float | None = 1e-3  # OSQP eps_abs/eps_rel of the first SQP iteration when
+    # another one follows (its QP only gives the next linearisation point); None: eps_*
     check_termination: int = 10  # OSQP: check convergence every this many iterations
     max_iter: int = 200  # OSQP iterations per QP (real-time cap; beyond it: MAX_ITER status)
     rho: float = 0.1  # OSQP initial step size
@@ -235,27 +237,54 @@ class _Layout:
 
 
 class _Blocks:
-    """Accumulates constraint rows as COO pattern + per-candidate values and bounds."""
+    """Accumulates constraint rows.
 
-    def __init__(self, k: int) -> None:
+    Pattern mode (``struct=None``): COO pattern + per-candidate values and bounds, and which
+    blocks have constant values (``vals`` given as a scalar or 1-D array). Value mode (the
+    cached ``struct`` of the pattern): the values are written straight into ``ax`` (K, nnz) in
+    the solver's CSC order, starting from the structure's template (so constant blocks cost
+    nothing), and the bounds into ``lo``/``hi`` (K, m).
+    """
+
+    def __init__(self, k: int, struct: _Structure | None = None) -> None:
         self.k = k
         self.m = 0
+        self.struct = struct
+        self.n_blocks = 0
         self.rows: list[IntArray] = []
         self.cols: list[IntArray] = []
         self.vals: list[FloatArray] = []
         self.lo: list[FloatArray] = []
         self.hi: list[FloatArray] = []
+        self.const: list[bool] = []
+        if struct is not None:
+            self.ax = np.empty((k, struct.template.size))
+            self.ax[:] = struct.template
+            self.lo_out = np.empty((k, struct.m))
+            self.hi_out = np.empty((k, struct.m))
 
     def add(self, rows: Any, cols: Any, vals: Any, lo: Any, hi: Any, n_rows: int) -> None:
-        """``rows``/``cols`` (nnz,) local row / column indices; ``vals`` (K, nnz);
-        ``lo``/``hi`` (K, n_rows)."""
+        """``rows``/``cols`` (nnz,) local row / column indices; ``vals`` (K, nnz), or a scalar
+        / (nnz,) for values that never change; ``lo``/``hi`` (K, n_rows) or broadcastable."""
+        st = self.struct
+        if st is not None:
+            b = self.n_blocks
+            if not st.block_const[b]:
+                self.ax[:, st.block_dest[b]] = vals
+            self.lo_out[:, self.m : self.m + n_rows] = lo
+            self.hi_out[:, self.m : self.m + n_rows] = hi
+            self.m += n_rows
+            self.n_blocks += 1
+            return
         r = np.asarray(rows, dtype=np.int64).ravel()
         self.rows.append(r + self.m)
         self.cols.append(np.asarray(cols, dtype=np.int64).ravel())
         self.vals.append(np.broadcast_to(vals, (self.k, r.size)).reshape(self.k, r.size))
         self.lo.append(np.broadcast_to(lo, (self.k, n_rows)).reshape(self.k, n_rows))
         self.hi.append(np.broadcast_to(hi, (self.k, n_rows)).reshape(self.k, n_rows))
+        self.const.append(np.ndim(vals) <= 1)
         self.m += n_rows
+        self.n_blocks += 1
 
     def finish(self) -> tuple[IntArray, IntArray, FloatArray, FloatArray, FloatArray]:
         return (
@@ -273,13 +302,16 @@ class _Structure:
 
     layout: _Layout
     perm: IntArray  # COO value order -> CSC data order
+    template: FloatArray  # (nnz,) CSC values of the constant blocks
+    block_const: list[bool]  # per assembly block: values never change
+    block_dest: list[IntArray]  # per assembly block: CSC positions of its values
+    csc_cols: IntArray  # column of each CSC value
     a_indices: IntArray
     a_indptr: IntArray
     m: int
     p_triu: sp.csc_matrix
     p_full: sp.csc_matrix
-    coo_cols: IntArray  # column of each COO value
-    row_sum: sp.csr_matrix  # (m, nnz): sums COO values into their rows (A z for the checks)
+    row_sum: sp.csr_matrix  # (m, nnz): sums CSC values into their rows (A z for the checks)
     n_slack_rows: int  # the last rows: slack >= 0
     solvers: list[Any] = field(default_factory=list)
 
@@ -320,7 +352,8 @@ class QPSmoother:
         )
         #: when True, ``last_qp`` records every QP of the last call (for bare-solve benchmarks)
         self.record_qps = False
-        #: the last call's QPs as dicts (candidate index, q, l, u, Ax, x0, y0), in solve order
+        #: the last call's QPs as dicts (candidate index, q, l, u, Ax, x0, y0, eps: the OSQP
+        #: eps_abs = eps_rel it was solved with, None for the configured ones), in solve order
         self.last_qp: list[dict[str, Any]] = []
 
     # ------------------------------------------------------------------ public API
@@ -417,7 +450,7 @@ class QPSmoother:
             aff = nxt - np.einsum("ktij,ktj->kti", a_mat, r_bar[:, :-1])
             aff -= np.einsum("ktij,ktj->kti", b_mat, ur_bar)
             vals, lo, hi = self._constraint_values(
-                layout, constraints, ks0[idx], r_bar, ur_bar, a_mat, b_mat, aff, dt, a0f
+                struct, constraints, ks0[idx], r_bar, ur_bar, a_mat, b_mat, aff, dt, a0f
             )
             keep = self._reference_kept(struct, vals, lo, hi, r_bar, ur_bar, ref_s[idx], ref_c[idx])
             kept = idx[keep]
@@ -441,7 +474,7 @@ class QPSmoother:
             aff = nxt - np.einsum("ktij,ktj->kti", a_mat, s_bar[idx, :-1])
             aff -= np.einsum("ktij,ktj->kti", b_mat, u_bar[idx])
             vals, lo, hi = self._constraint_values(
-                layout, constraints, ks0[idx], s_bar[idx], u_bar[idx], a_mat, b_mat, aff, dt, a0f
+                struct, constraints, ks0[idx], s_bar[idx], u_bar[idx], a_mat, b_mat, aff, dt, a0f
             )
             solve = np.ones(idx.size, dtype=bool)
             if it == 0 and warm is None and cfg.skip_feasible:
@@ -452,7 +485,7 @@ class QPSmoother:
                 unchanged[idx[keep]] = True
                 active[idx[keep]] = False
                 solve = ~keep
-            ax = np.ascontiguousarray(vals[:, struct.perm])
+            ax = vals  # already in the solvers' CSC order
             u_new = u_bar.copy()
             # crossed bounds (e.g. a first-step jerk window from accel0 outside the
             # acceleration limits): infeasible without calling the solver (OSQP rejects l > u)
@@ -470,6 +503,9 @@ class QPSmoother:
                 prev = primals[k]
                 if prev is not None:
                     z_init[n_fixed:] = prev[n_fixed:]
+                eps = None
+                if cfg.eps_first is not None and it == 0 and n_iter > 1:
+                    eps = cfg.eps_first
                 if self.record_qps:
                     self.last_qp.append(
                         {
@@ -480,10 +516,11 @@ class QPSmoother:
                             "Ax": ax[j],
                             "x0": z_init.copy(),
                             "y0": duals[k],
+                            "eps": eps,
                         }
                     )
                 st, z, y, n_it = self._solve_one(
-                    struct, k, q_vec[k], lo[j], hi[j], ax[j], z_init, duals[k]
+                    struct, k, q_vec[k], lo[j], hi[j], ax[j], z_init, duals[k], eps
                 )
                 qp_iters[k] += n_it
                 iters[k] += 1
@@ -515,7 +552,9 @@ class QPSmoother:
                 s_bar[upd] = s_roll
                 u_bar[upd] = u_roll
                 residual[upd] = res
-                active[upd[res < cfg.converged_tol]] = False
+                if not (cfg.eps_first is not None and it == 0 and n_iter > 1):
+                    # (after a loose first QP the next, tight one always follows)
+                    active[upd[res < cfg.converged_tol]] = False
 
         solved_like = (status == SolveStatus.SOLVED) & (residual > cfg.residual_tol)
         status[solved_like] = SolveStatus.INACCURATE
@@ -583,7 +622,7 @@ class QPSmoother:
         z = np.zeros((k_n, struct.layout.n))
         z[:, : struct.layout.ns] = s_bar.reshape(k_n, -1)
         z[:, struct.layout.ns : struct.layout.ns + u_bar[0].size] = u_bar.reshape(k_n, -1)
-        az = (struct.row_sum @ (vals * z[:, struct.coo_cols]).T).T  # (K, m)
+        az = (struct.row_sum @ (vals * z[:, struct.csc_cols]).T).T  # (K, m)
         n_chk = struct.m - struct.n_slack_rows  # slack >= 0 rows hold with zero slack
         az, lo, hi = az[:, :n_chk], lo[:, :n_chk], hi[:, :n_chk]
         eq = lo == hi
@@ -631,7 +670,10 @@ class QPSmoother:
         return _Layout(
             t=t_n,
             has_jerk=cs.jerk is not None,
-            has_lat=cs.lateral_accel is not None,
+            # the friction diamond rows (a +- ay within +-a_max, same ay linearisation) imply
+            # |ay| <= a_max: a lateral bound at or above a_max would only add redundant rows
+            has_lat=cs.lateral_accel is not None
+            and not (cs.friction is not None and cs.lateral_accel.a_lat_max >= cs.friction.a_max),
             has_fric=cs.friction is not None,
             has_corr=cs.corridor is not None,
             has_stop=cs.stop_line is not None and cs.stop_line.active,
@@ -660,7 +702,8 @@ class QPSmoother:
         return st
 
     def _build_structure(self, layout: _Layout, dt: float) -> _Structure:
-        rows, cols = self._pattern(layout)
+        blocks = self._pattern(layout)
+        rows, cols, vals, _, _ = blocks.finish()
         m = int(rows.max()) + 1
         coo = sp.coo_matrix(
             (np.arange(rows.size, dtype=np.float64) + 1.0, (rows, cols)), shape=(m, layout.n)
@@ -670,27 +713,40 @@ class QPSmoother:
         if csc.nnz != rows.size:
             raise RuntimeError("internal: duplicate entries in the QP pattern")
         perm = (csc.data - 1.0).astype(np.int64)
+        inv = np.empty_like(perm)
+        inv[perm] = np.arange(perm.size)
+        starts = np.cumsum([0] + [r.size for r in blocks.rows])
+        block_dest = [inv[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
+        template = np.zeros(perm.size)
+        for const, dest, a in zip(blocks.const, block_dest, starts[:-1], strict=False):
+            if const:
+                template[dest] = vals[0, a : a + dest.size]
+        a_indices = csc.indices.astype(np.int64)
         p_full = self._p_matrix(layout, dt)
         p_triu = sp.triu(p_full, format="csc")
         p_triu.sort_indices()
         row_sum = sp.csr_matrix(
-            (np.ones(rows.size), (rows, np.arange(rows.size))), shape=(m, rows.size)
+            (np.ones(rows.size), (a_indices, np.arange(rows.size))), shape=(m, rows.size)
         )
         return _Structure(
             layout=layout,
             perm=perm,
-            a_indices=csc.indices.astype(np.int64),
+            template=template,
+            block_const=list(blocks.const),
+            block_dest=block_dest,
+            csc_cols=cols[perm].astype(np.int64),
+            a_indices=a_indices,
             a_indptr=csc.indptr.astype(np.int64),
             m=m,
             p_triu=p_triu,
             p_full=p_full,
-            coo_cols=cols.astype(np.int64),
             row_sum=row_sum,
             n_slack_rows=layout.n - layout.ns - NU * layout.t,
         )
 
-    def _pattern(self, layout: _Layout) -> tuple[IntArray, IntArray]:
-        """The (row, col) pattern, built by the same code path as the values."""
+    def _pattern(self, layout: _Layout) -> _Blocks:
+        """The pattern-mode blocks (row, col pattern, constant values), built by the same code
+        path as the values."""
         t_n = layout.t
         ks0 = np.zeros((1, NX))
         s_bar = np.zeros((1, t_n + 1, NX))
@@ -699,9 +755,7 @@ class QPSmoother:
         a_mat = np.zeros((1, t_n, NX, NX))
         b_mat = np.zeros((1, t_n, NX, NU))
         aff = np.zeros((1, t_n, NX))
-        blocks = self._assemble(layout, None, ks0, s_bar, u_bar, a_mat, b_mat, aff, 0.1, None)
-        rows, cols, _, _, _ = blocks.finish()
-        return rows, cols
+        return self._assemble(layout, None, ks0, s_bar, u_bar, a_mat, b_mat, aff, 0.1, None)
 
     def _p_matrix(self, layout: _Layout, dt: float) -> sp.csc_matrix:
         cfg = self.config
@@ -812,7 +866,7 @@ class QPSmoother:
 
     def _constraint_values(
         self,
-        layout: _Layout,
+        struct: _Structure,
         cs: ConstraintSet,
         ks0: FloatArray,
         s_bar: FloatArray,
@@ -823,9 +877,11 @@ class QPSmoother:
         dt: float,
         accel0: float | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        blocks = self._assemble(layout, cs, ks0, s_bar, u_bar, a_mat, b_mat, aff, dt, accel0)
-        _, _, vals, lo, hi = blocks.finish()
-        return vals, np.ascontiguousarray(lo), np.ascontiguousarray(hi)
+        """Constraint values ``(K, nnz)`` in the solvers' CSC order and bounds ``(K, m)``."""
+        blk = self._assemble(
+            struct.layout, cs, ks0, s_bar, u_bar, a_mat, b_mat, aff, dt, accel0, struct
+        )
+        return blk.ax, blk.lo_out, blk.hi_out
 
     def _assemble(
         self,
@@ -839,12 +895,14 @@ class QPSmoother:
         aff: FloatArray,
         dt: float,
         accel0: float | None,
+        struct: _Structure | None = None,
     ) -> _Blocks:
-        """All constraint rows. With ``cs=None`` only the pattern matters (dummy values)."""
+        """All constraint rows. With ``cs=None`` only the pattern matters (dummy values);
+        with ``struct`` the values go straight into its CSC order."""
         p = self.params
         k_n = s_bar.shape[0]
         t_n = lay.t
-        blk = _Blocks(k_n)
+        blk = _Blocks(k_n, struct)
         i_all = np.arange(t_n)
         i_st = np.arange(1, t_n + 1)
         v_bar = s_bar[..., KSIdx.V]
@@ -1219,9 +1277,10 @@ class QPSmoother:
         ax: FloatArray,
         z_init: FloatArray,
         y_init: FloatArray | None,
+        eps: float | None = None,
     ) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
         if self.config.backend == "osqp":
-            return self._solve_osqp(struct, k, q, lo, hi, ax, z_init, y_init)
+            return self._solve_osqp(struct, k, q, lo, hi, ax, z_init, y_init, eps)
         return self._solve_qpsolvers(struct, q, lo, hi, ax, z_init)
 
     def _solve_osqp(
@@ -1234,6 +1293,7 @@ class QPSmoother:
         ax: FloatArray,
         z_init: FloatArray,
         y_init: FloatArray | None,
+        eps: float | None = None,
     ) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
         solver = struct.solvers[k]
         fresh = solver is None
@@ -1262,7 +1322,11 @@ class QPSmoother:
             solver.warm_start(x=z_init)
         else:
             solver.warm_start(x=z_init, y=np.zeros(struct.m))
+        if eps is not None:
+            solver.update_settings(eps_abs=eps, eps_rel=eps)
         res = solver.solve()
+        if eps is not None:
+            solver.update_settings(eps_abs=self.config.eps_abs, eps_rel=self.config.eps_rel)
         st = osqp_status(res.info)
         # copies: osqp 1.x returns views into solver-owned memory
         return st, np.array(res.x), np.array(res.y), int(res.info.iter)

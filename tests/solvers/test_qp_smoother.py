@@ -481,3 +481,24 @@ def test_accel0_out_of_reach_is_infeasible_status() -> None:
     res = QPSmoother(P).smooth(x0, 0.0, ref_s, ref_c, DT, cs, accel0=-20.0)
     assert np.all(res.status == SolveStatus.INFEASIBLE)
     assert np.all(np.isfinite(res.states))
+
+
+def test_lateral_rows_implied_by_friction_are_dropped() -> None:
+    # a lateral bound at or above the friction limit is implied by the friction diamond rows:
+    # the same QP as without it (no extra rows), so the same result
+    x0, ref_s, ref_c = straight(12.0)
+    ref_s = ref_s.copy()
+    ref_s[:, 10:, 1] += 0.5  # needs a correction
+    cs = ConstraintSet.from_vehicle(P)
+    loose = cs.with_(lateral_accel=LateralAccelBound(P.a_max + 1.0, P.wheelbase))
+    tight = cs.with_(lateral_accel=LateralAccelBound(4.0, P.wheelbase))
+    a = QPSmoother(P).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    sm = QPSmoother(P)
+    b = sm.smooth(x0, 0.0, ref_s, ref_c, DT, loose)
+    assert not np.any(b.unchanged)
+    np.testing.assert_array_equal(b.states, a.states)
+    np.testing.assert_array_equal(b.controls, a.controls)
+    sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert len(sm._cache) == 1  # the loose bound shares the structure without a lateral bound
+    sm.smooth(x0, 0.0, ref_s, ref_c, DT, tight)
+    assert len(sm._cache) == 2
