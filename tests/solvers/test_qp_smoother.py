@@ -502,3 +502,15 @@ def test_lateral_rows_implied_by_friction_are_dropped() -> None:
     assert len(sm._cache) == 1  # the loose bound shares the structure without a lateral bound
     sm.smooth(x0, 0.0, ref_s, ref_c, DT, tight)
     assert len(sm._cache) == 2
+
+
+def test_eps_first_loose_first_iteration_keeps_bounds() -> None:
+    # a loose first QP is always followed by a tight one: the hard bounds hold as tightly
+    x0, ref_s, ref_c = straight(12.0)
+    cs = ConstraintSet.from_vehicle(P).with_(jerk=JerkBounds(-10.0, 10.0))
+    res = QPSmoother(P, SmootherConfig(eps_first=1e-3)).smooth(
+        x0, 0.0, ref_s, ref_c, DT, cs, accel0=-4.0
+    )
+    assert np.all(res.status == SolveStatus.SOLVED) and np.all(res.iterations == 2)
+    assert np.all(np.abs((res.controls[:, 0, 0] + 4.0) / DT) <= 10.0 + 1e-3)
+    assert_hard_bounds(cs, res.states, res.controls)
