@@ -30,7 +30,9 @@ DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonr
 def variant_config(name: str) -> PlannerConfig:
     """``<prediction>[_<option>...]``: prediction ``kalman`` | ``lane_cv`` | ``recorded``;
     options ``smoothed`` / ``raw`` (solver stage on / off), ``safety`` (safety-only ranking),
-    ``first`` (the foundation's first reward), ``fastonly`` (no slow pathway)."""
+    ``first`` (the foundation's first reward), ``fastonly`` (no slow pathway),
+    ``refined[N][nlp]`` (stage 5b on: refine the best N candidates, default 1, with the QP or,
+    with ``nlp``, the CasADi refiner), ``nocont`` (no jerk continuity from ego.accel)."""
     base = PlannerConfig()
     pred, *opts = name.split("_")
     cfg = dataclasses.replace(base, prediction=dataclasses.replace(base.prediction, method=pred))
@@ -42,6 +44,17 @@ def variant_config(name: str) -> PlannerConfig:
             cfg = dataclasses.replace(cfg, ranking="safety_only")
         elif opt == "first":
             cfg = dataclasses.replace(cfg, ranking="first")
+        elif opt.startswith("refined"):
+            rest = opt[len("refined") :]
+            backend = "nlp" if rest.endswith("nlp") else "qp"
+            rest = rest.removesuffix("nlp")
+            smoothing = dataclasses.replace(
+                cfg.smoothing, refine_top=int(rest or 1), refine_backend=backend
+            )
+            cfg = dataclasses.replace(cfg, smoothing=smoothing)
+        elif opt == "nocont":
+            smoothing = dataclasses.replace(cfg.smoothing, continuity=False)
+            cfg = dataclasses.replace(cfg, smoothing=smoothing)
         elif opt == "fastonly":
             cfg = dataclasses.replace(cfg, slow=dataclasses.replace(cfg.slow, enabled=False))
         else:

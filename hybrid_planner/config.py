@@ -79,6 +79,34 @@ class SmoothingConfig:
     """Whether and how the solver stage runs (the smoother's own settings: ``smoother``)."""
 
     enabled: bool = False  # smooth every candidate with the OSQP LTV-QP (False: raw proposals)
+    # refinement after ranking (docs/solvers.md, "Refinement in the planner"): the best
+    # ``refine_top`` usable candidates are re-solved without the no-correction shortcut, with a
+    # higher jerk weight and jerk continuity from the ego's current acceleration; a refined
+    # candidate replaces its original when it is still usable and collision/off-road free
+    refine_top: int = 0  # [-] candidates refined per cycle (0: off)
+    refine_backend: str = "qp"  # "qp": QPSmoother (OSQP); "nlp": NLPRefiner (CasADi)
+    refine_nlp_solver: str = "ipopt"  # the NLP's solver: "ipopt" or "sqpmethod" (with qrqp)
+    refine_budget_s: float = 0.03  # [s] wall time the refinement may take per cycle
+    refine_w_jerk: float = 0.5  # [s^6/m^2] jerk weight of the refinement (smoother: w_jerk)
+    refine_w_accel: float = 0.01  # [s^4/m^2] acceleration tracking weight of the refinement
+    continuity: bool = True  # jerk cost from the ego's current acceleration into the first step
+
+    def __post_init__(self) -> None:
+        if self.refine_top < 0:
+            raise ValueError(f"smoothing.refine_top: must be >= 0, got {self.refine_top}")
+        if self.refine_backend not in ("qp", "nlp"):
+            raise ValueError(
+                f"smoothing.refine_backend: 'qp' or 'nlp', got {self.refine_backend!r}"
+            )
+        if self.refine_nlp_solver not in ("ipopt", "sqpmethod"):
+            raise ValueError(
+                f"smoothing.refine_nlp_solver: 'ipopt' or 'sqpmethod', got "
+                f"{self.refine_nlp_solver!r}"
+            )
+        if not self.refine_budget_s > 0.0:
+            raise ValueError("smoothing.refine_budget_s: must be > 0")
+        if not (self.refine_w_jerk >= 0.0 and self.refine_w_accel >= 0.0):
+            raise ValueError("smoothing.refine_w_jerk / refine_w_accel: must be >= 0")
 
 
 @dataclass(frozen=True, slots=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, TypeVar
 
 import numpy as np
@@ -42,6 +42,7 @@ from hybrid_planner.types import (
 )
 from solvers.constraints import ConstraintSet
 from solvers.fallback import max_brake_trajectory
+from solvers.nlp_refiner import NLPRefiner, RefinerConfig
 from solvers.qp_smoother import QPSmoother
 
 R = TypeVar("R")
@@ -50,6 +51,8 @@ USABLE = (CandidateStatus.OK, CandidateStatus.INACCURATE, CandidateStatus.NOT_SM
 RANKINGS = ("reward", "safety_only", "first")
 UNCERTAIN_TOP = 3  # candidates whose Laplace scale is sampled (the rest: analytic bound)
 STOP_DEADBAND = 1.5  # [m] V_target is 0 this far before where the proposals stop
+# first-reward terms a refined candidate may not make worse than its original's
+SAFETY_TERMS = (ScoreTerm.COLLISION, ScoreTerm.OFFROAD, ScoreTerm.STOP_LINE, ScoreTerm.ROUTE)
 
 
 @dataclass
@@ -82,6 +85,7 @@ class Ranking:
     terms: FloatArray  # (K, n_first + n_reward) first-reward/mission terms, then reward terms
     status: IntArray  # (K,) CandidateStatus
     usable: np.ndarray  # (K,) bool
+    chosen: int  # index of the chosen candidate (argmax of total; -1: none usable)
 
 
 class HybridPlanner:
@@ -109,6 +113,7 @@ class HybridPlanner:
             if self.config.smoothing.enabled
             else None
         )
+        self.refiner = _make_refiner(self.config)
         self.slow = _make_slow_runner(self.config) if self.config.slow.enabled else None
         self.memory = PlannerMemory()
         self._rng_seed = 0
@@ -181,6 +186,22 @@ class HybridPlanner:
             feedback,
             solve_status,
         )
+        # 5b. refine the best few (optional)
+        if self.refiner is not None:
+            candidates, ranking, uncertainty = _timed(
+                timings,
+                "refine",
+                self._refine,
+                scene,
+                proposal,
+                candidates,
+                cs,
+                pred,
+                lanes,
+                feedback,
+                ranking,
+                uncertainty,
+            )
         # 6. switch
         decision = _timed(
             timings, "switch", self._switch, scene, candidates, ranking, uncertainty, feedback
@@ -206,13 +227,146 @@ class HybridPlanner:
         if self.smoother is None:
             return raw, np.full(raw.k, CandidateStatus.NOT_SMOOTHED, dtype=np.int64)
         res = self.smoother.smooth(
-            scene.ego.state, scene.ego.steer, raw.states, raw.controls, raw.dt, constraints
+            scene.ego.state,
+            scene.ego.steer,
+            raw.states,
+            raw.controls,
+            raw.dt,
+            constraints,
+            accel0=self._accel0(scene),
         )
         # SolveStatus and CandidateStatus share their codes 0-4
         status = res.status.astype(np.int64)
         states = np.where(np.isfinite(res.states), res.states, raw.states)
         controls = np.where(np.isfinite(res.controls), res.controls, raw.controls)
         return Candidates(states, controls, raw.dt, raw.source), status
+
+    def _accel0(self, scene: Scene) -> float | None:
+        """The acceleration the plan continues from (jerk continuity), or None when off."""
+        return scene.ego.accel if self.config.smoothing.continuity else None
+
+    def _refine(
+        self,
+        scene: Scene,
+        proposal: Proposal,
+        candidates: Candidates,
+        constraints: ConstraintSet,
+        pred: Prediction,
+        lanes: LaneGraph,
+        feedback: Feedback | None,
+        ranking: Ranking,
+        uncertainty: FloatArray,
+    ) -> tuple[Candidates, Ranking, FloatArray]:
+        """Stage 5b: polish the chosen candidate for comfort (select, then refine).
+
+        The best usable candidates, in ranking order, are re-solved without the no-correction
+        shortcut, with the refinement's jerk weight and jerk continuity from ``ego.accel``
+        (``config.smoothing``), and scored like every candidate. The first refined one whose
+        solve is usable and that is no worse than its original in the first reward's
+        collision, off-road, stop-line and route terms (``SAFETY_TERMS``) replaces its
+        original and is chosen, with its own scores; its source label
+        gets ``+refined``. At most ``refine_top`` candidates are tried, within
+        ``refine_budget_s``; when none passes, the ranking's choice stays as it was. The
+        refinement never changes *which* manoeuvre is chosen among the ranked ones except when
+        the best one's refinement fails the check (choosing by the refined scores instead made
+        the choice flip between neighbouring candidates from cycle to cycle).
+        """
+        sc = self.config.smoothing
+        if ranking.chosen < 0:
+            return candidates, ranking, uncertainty
+        order = np.argsort(-ranking.total, kind="stable")
+        order = order[ranking.usable[order]][: sc.refine_top]
+        deadline = time.perf_counter() + sc.refine_budget_s
+        for i in order:
+            if time.perf_counter() >= deadline:
+                break
+            idx = np.array([i])
+            states, controls, solve_status = self._refine_solve(
+                scene, candidates, idx, constraints, deadline
+            )
+            if states.shape[0] == 0:
+                break
+            sub = Candidates(states, controls, candidates.dt, (candidates.source[i],))
+            sub_prop = replace(
+                proposal,
+                candidates=sub,
+                path_index=proposal.path_index[idx],
+                offsets=proposal.offsets[idx],
+                target_speed=proposal.target_speed[idx],
+            )
+            sub_rank, sub_unc = self._rank(
+                scene, sub_prop, sub, pred, lanes, feedback, solve_status.astype(np.int64)
+            )
+            safety = [int(t) for t in SAFETY_TERMS]
+            worse = sub_rank.terms[0, safety] > ranking.terms[i, safety] + 1e-9
+            if not sub_rank.usable[0] or worse.any():
+                continue
+            new_states = np.array(candidates.states)
+            new_controls = np.array(candidates.controls)
+            new_states[i] = states[0]
+            new_controls[i] = controls[0]
+            source = list(candidates.source)
+            source[i] = f"{source[i]}+refined"
+            arrays: dict[str, Any] = {}
+            for name in ("total", "reward", "terms", "status", "usable"):
+                a = np.array(getattr(ranking, name))
+                a[i] = getattr(sub_rank, name)[0]
+                arrays[name] = a
+            unc = np.array(uncertainty)
+            unc[i] = sub_unc[0]
+            return (
+                Candidates(new_states, new_controls, candidates.dt, tuple(source)),
+                Ranking(chosen=int(i), **arrays),
+                unc,
+            )
+        return candidates, ranking, uncertainty
+
+    def _refine_solve(
+        self,
+        scene: Scene,
+        candidates: Candidates,
+        idx: IntArray,
+        constraints: ConstraintSet,
+        deadline: float,
+    ) -> tuple[FloatArray, FloatArray, IntArray]:
+        """Refined ``(n, T+1, 4)`` states, ``(n, T, 2)`` controls and solve statuses of the
+        candidates ``idx`` (n <= len(idx): the NLP stops refining at ``deadline``)."""
+        ego = scene.ego
+        accel0 = self._accel0(scene)
+        if isinstance(self.refiner, QPSmoother):
+            res = self.refiner.smooth(
+                ego.state,
+                ego.steer,
+                candidates.states[idx],
+                candidates.controls[idx],
+                candidates.dt,
+                constraints,
+                accel0=accel0,
+            )
+            return res.states, res.controls, res.status
+        assert isinstance(self.refiner, NLPRefiner)
+        out_s, out_c, out_st = [], [], []
+        for i in idx:
+            left = deadline - time.perf_counter()
+            if left <= 0.0:
+                break
+            r = self.refiner.refine(
+                ego.state,
+                ego.steer,
+                candidates.states[i : i + 1],
+                candidates.controls[i : i + 1],
+                candidates.dt,
+                constraints,
+                accel0=accel0,
+                time_budget_s=left,
+            )
+            out_s.append(r.states[0])
+            out_c.append(r.controls[0])
+            out_st.append(int(r.status[0]))
+        if not out_s:
+            t_n = candidates.states.shape[1]
+            return np.zeros((0, t_n, 4)), np.zeros((0, t_n - 1, 2)), np.zeros(0, np.int64)
+        return np.stack(out_s), np.stack(out_c), np.array(out_st, dtype=np.int64)
 
     def _reward_inputs(
         self, scene: Scene, proposal: Proposal, pred: Prediction, feedback: Feedback | None
@@ -289,7 +443,8 @@ class HybridPlanner:
             rng = np.random.default_rng(self._rng_seed + self.memory.cycle)
             unc[top] = reward_uncertainty(candidates.states[top], inputs, pred.cov, cfg.reward, rng)
         terms = np.concatenate((first.terms, rterms), axis=1)
-        return Ranking(total, reward, terms, status.astype(np.int64), usable), unc
+        chosen = int(np.argmax(total)) if usable.any() else -1
+        return Ranking(total, reward, terms, status.astype(np.int64), usable, chosen), unc
 
     def _switch(
         self,
@@ -310,7 +465,7 @@ class HybridPlanner:
                 ranking.status == CandidateStatus.COLLISION,
                 cfg.switch.temperature,
             )
-            best = int(np.argmax(ranking.total))
+            best = ranking.chosen
             decision, mem = decide(
                 stats,
                 float(uncertainty[best]),
@@ -336,8 +491,8 @@ class HybridPlanner:
         timings: dict[str, float],
     ) -> PlanResult:
         pathway = Pathway.FAST if feedback is None else Pathway.FAST_WITH_FEEDBACK
-        if ranking.usable.any():
-            best = int(np.argmax(ranking.total))
+        if ranking.chosen >= 0:
+            best = ranking.chosen
             trajectory = candidates[best]
         else:
             best = -1
@@ -392,6 +547,27 @@ class HybridPlanner:
             self.memory.feedback = None
             return None
         return fb
+
+
+def _make_refiner(config: PlannerConfig) -> QPSmoother | NLPRefiner | None:
+    """The stage-5b refiner from ``config.smoothing`` (None when ``refine_top`` is 0)."""
+    sc = config.smoothing
+    if sc.refine_top == 0:
+        return None
+    weights = replace(
+        config.smoother,
+        skip_feasible=False,
+        w_jerk=sc.refine_w_jerk,
+        w_accel=sc.refine_w_accel,
+    )
+    if sc.refine_backend == "qp":
+        return QPSmoother(config.vehicle, weights)
+    return NLPRefiner(
+        config.vehicle,
+        RefinerConfig(
+            weights=weights, solver=sc.refine_nlp_solver, time_budget_s=sc.refine_budget_s
+        ),
+    )
 
 
 def _make_slow_runner(config: PlannerConfig) -> Any:

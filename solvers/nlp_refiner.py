@@ -149,6 +149,7 @@ class NLPRefiner:
         constraints: ConstraintSet,
         warm: tuple[FloatArray, FloatArray] | None = None,
         accel0: float | None = None,
+        time_budget_s: float | None = None,
     ) -> SmoothResult:
         """Refine ONE candidate (K = 1 arrays), warm-started from ``warm``.
 
@@ -164,6 +165,8 @@ class NLPRefiner:
                 given, the jerk cost also covers the first step, ``w_jerk ((a_0 - accel0) /
                 dt)^2``, and a jerk constraint bounds ``(a_0 - accel0) / dt`` as well (the same
                 meaning as ``QPSmoother.smooth``'s ``accel0``).
+            time_budget_s: [s] wall-time budget of this call, at most the configured one
+                (``RefinerConfig.time_budget_s``; None: that one).
 
         Returns:
             :class:`SmoothResult` with K = 1: states are the KS rollout of the returned controls;
@@ -217,7 +220,10 @@ class NLPRefiner:
         x_init = np.clip(x_init, lbx, ubx)
 
         # the budget covers the solve; building the NLP (first call per structure) is excluded
-        built.callback.deadline = time.perf_counter() + self.config.time_budget_s
+        budget = self.config.time_budget_s
+        if time_budget_s is not None:
+            budget = min(budget, max(float(time_budget_s), 0.0))
+        built.callback.deadline = time.perf_counter() + budget
         built.callback.stopped = False
         try:
             sol = built.solver(x0=x_init, p=par, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)

@@ -1,0 +1,147 @@
+"""Stage 5b: the chosen candidate is refined for comfort (QP or NLP), checked, and kept safe."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hybrid_planner.config import ConfigError, PlannerConfig, SlowConfig, SmoothingConfig
+from hybrid_planner.planner import HybridPlanner
+from hybrid_planner.runners.executor import plan_inputs
+from hybrid_planner.types import CandidateStatus, EgoState, Scene
+from solvers.dynamics import centre_state_to_ks, ks_step, ks_to_centre_state
+from tests.scenes import straight_road_scene
+
+DT_WORLD = 0.2  # [s]
+
+
+def config(**smoothing: object) -> PlannerConfig:
+    return PlannerConfig(
+        smoothing=SmoothingConfig(**smoothing),  # type: ignore[arg-type]
+        slow=SlowConfig(enabled=False),
+    )
+
+
+def with_accel(scene: Scene, accel: float) -> Scene:
+    ego = scene.ego
+    return dataclasses.replace(
+        scene, ego=EgoState(ego.state, ego.length, ego.width, accel=accel, steer=ego.steer)
+    )
+
+
+def test_chosen_candidate_is_refined_and_within_limits() -> None:
+    planner = HybridPlanner(config(refine_top=1))
+    r = planner.plan(straight_road_scene(v=15.0, agents=[[45, 0, 0, 8]]))
+    assert r.chosen >= 0 and r.status[r.chosen] == CandidateStatus.OK
+    assert r.candidates.source[r.chosen].endswith("+refined")
+    assert "refine" in r.timings_s
+    p = planner.config.vehicle
+    steer = r.trajectory.controls[:, 1]
+    assert np.all(np.abs(np.diff(steer)) / r.trajectory.dt <= p.steer_rate_max + 1e-6)
+    assert np.all(r.trajectory.states[:, 3] >= -1e-9)
+    np.testing.assert_allclose(r.trajectory.states[0], [0.0, 0.0, 0.0, 15.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("backend", ["qp", "nlp"])
+def test_refined_first_input_continues_from_the_current_acceleration(backend: str) -> None:
+    # the ego was braking hard; the proposals accelerate back to the cruise speed at once
+    scene = with_accel(straight_road_scene(v=15.0), -3.0)
+    raw = HybridPlanner(config()).plan(scene)
+    ref = HybridPlanner(config(refine_top=1, refine_backend=backend, refine_budget_s=5.0)).plan(
+        scene
+    )
+    assert ref.candidates.source[ref.chosen].endswith("+refined")
+    a_raw, a_ref = raw.trajectory.controls[0, 0], ref.trajectory.controls[0, 0]
+    assert abs(a_ref - -3.0) < abs(a_raw - -3.0) - 0.5
+    # ... and the continuity can be switched off
+    off = HybridPlanner(config(refine_top=1, continuity=False)).plan(scene)
+    assert abs(off.trajectory.controls[0, 0] - a_raw) < abs(a_ref - a_raw)
+
+
+def closed_loop_jerk(cfg: PlannerConfig, scene0: Scene, steps: int) -> tuple[float, float]:
+    """Executed jerk rms [m/s^3] while faster than 2 m/s (the last metres to standstill end
+    with the step that brakes exactly to 0 m/s, in both variants) and the smallest gap to the
+    stopped lead [m]."""
+    planner = HybridPlanner(cfg)
+    p = planner.config.vehicle
+    ks = centre_state_to_ks(scene0.ego.state, 0.0, p)
+    accel, accels, gaps, speeds = 0.0, [], [], []
+    for i in range(steps):
+        ego = EgoState(
+            ks_to_centre_state(ks, p),
+            scene0.ego.length,
+            scene0.ego.width,
+            accel=accel,
+            steer=float(ks[4]),
+        )
+        r = planner.plan(dataclasses.replace(scene0, t=i * DT_WORLD, dt=DT_WORLD, ego=ego))
+        u = plan_inputs(ks, r.trajectory, DT_WORLD, p)
+        ks = ks_step(ks, u, DT_WORLD, p, substeps=8)
+        accel = float(u[0])
+        accels.append(accel)
+        speeds.append(float(ks[3]))
+        gaps.append(60.0 - 4.5 / 2 - (ks_to_centre_state(ks, p)[0] + scene0.ego.length / 2))
+    moving = int(np.argmax(np.array(speeds) < 2.0))
+    jerk = np.diff(accels[:moving]) / DT_WORLD
+    return float(np.sqrt(np.mean(jerk**2))), float(min(gaps))
+
+
+def test_refinement_lowers_closed_loop_jerk_and_stays_safe() -> None:
+    # a stopped car ahead in every lane: brake to a stop behind it
+    scene = straight_road_scene(v=15.0, agents=[[60, 0, 0, 0], [60, 3.5, 0, 0], [60, 7, 0, 0]])
+    jerk_raw, gap_raw = closed_loop_jerk(config(), scene, 40)
+    jerk_ref, gap_ref = closed_loop_jerk(config(refine_top=1), scene, 40)
+    assert gap_raw > 0.5 and gap_ref > 0.5
+    assert jerk_ref < 0.8 * jerk_raw
+
+
+def test_refinement_that_fails_the_check_is_not_taken(monkeypatch: pytest.MonkeyPatch) -> None:
+    planner = HybridPlanner(config(refine_top=2))
+    scene = straight_road_scene(v=15.0, agents=[[50, 0, 0, 0], [50, 3.5, 0, 0], [50, 7, 0, 0]])
+
+    def drive_through(scene, candidates, idx, constraints, deadline):  # type: ignore[no-untyped-def]
+        # a "refinement" that keeps the speed: it runs into the stopped cars
+        states = np.array(candidates.states[idx])
+        t = np.arange(states.shape[1]) * candidates.dt
+        states[:, :, 0] = 15.0 * t
+        states[:, :, 3] = 15.0
+        controls = np.array(candidates.controls[idx])
+        controls[:, :, 0] = 0.0
+        return states, controls, np.zeros(len(idx), dtype=np.int64)
+
+    monkeypatch.setattr(planner, "_refine_solve", drive_through)
+    r = planner.plan(scene)
+    assert not any(s.endswith("+refined") for s in r.candidates.source)
+    # the choice is the unrefined planner's
+    plain = HybridPlanner(config()).plan(scene)
+    assert r.chosen == plain.chosen and r.status[r.chosen] == CandidateStatus.NOT_SMOOTHED
+    np.testing.assert_array_equal(r.trajectory.states, plain.trajectory.states)
+
+
+def test_no_budget_no_refinement() -> None:
+    r = HybridPlanner(config(refine_top=1, refine_budget_s=1e-12)).plan(straight_road_scene(v=15.0))
+    assert not any(s.endswith("+refined") for s in r.candidates.source)
+    assert r.chosen >= 0
+
+
+def test_refinement_after_full_smoothing() -> None:
+    r = HybridPlanner(config(enabled=True, refine_top=1)).plan(
+        straight_road_scene(v=15.0, agents=[[45, 0, 0, 8]])
+    )
+    assert r.candidates.source[r.chosen].endswith("+refined")
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ({"refine_top": -1}, "refine_top"),
+        ({"refine_backend": "ipopt"}, "refine_backend"),
+        ({"refine_budget_s": 0.0}, "refine_budget_s"),
+        ({"refine_w_jerk": -1.0}, "refine_w_jerk"),
+    ],
+)
+def test_bad_refinement_config(data: dict[str, object], match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        PlannerConfig.from_dict({"smoothing": data})
