@@ -29,16 +29,28 @@ DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonr
 
 def variant_config(name: str) -> PlannerConfig:
     """``<prediction>[_<option>...]``: prediction ``kalman`` | ``lane_cv`` | ``recorded``;
-    options ``smoothed`` / ``raw`` (solver stage on / off), ``safety`` (safety-only ranking),
+    options ``raw`` (solver stage off: no smoothing, no refinement), ``nosmooth`` (refinement
+    of the chosen candidate only), ``norefine`` (smoothing only), ``smoothed`` (smoothing on;
+    the default), ``safety`` (safety-only ranking),
     ``first`` (the foundation's first reward), ``fastonly`` (no slow pathway),
     ``refined[N][nlp]`` (stage 5b on: refine the best N candidates, default 1, with the QP or,
-    with ``nlp``, the CasADi refiner), ``nocont`` (no jerk continuity from ego.accel)."""
+    with ``nlp``, the CasADi refiner), ``wj<w>`` (the refinement's jerk weight), ``nocont`` (no
+    jerk continuity from ego.accel)."""
     base = PlannerConfig()
     pred, *opts = name.split("_")
     cfg = dataclasses.replace(base, prediction=dataclasses.replace(base.prediction, method=pred))
     for opt in opts:
-        if opt in ("smoothed", "raw"):
-            smoothing = dataclasses.replace(cfg.smoothing, enabled=opt == "smoothed")
+        if opt == "smoothed":
+            smoothing = dataclasses.replace(cfg.smoothing, enabled=True)
+            cfg = dataclasses.replace(cfg, smoothing=smoothing)
+        elif opt == "raw":  # the proposals as they are: no smoothing, no refinement
+            smoothing = dataclasses.replace(cfg.smoothing, enabled=False, refine_top=0)
+            cfg = dataclasses.replace(cfg, smoothing=smoothing)
+        elif opt == "nosmooth":  # refinement of the chosen candidate only
+            smoothing = dataclasses.replace(cfg.smoothing, enabled=False)
+            cfg = dataclasses.replace(cfg, smoothing=smoothing)
+        elif opt == "norefine":
+            smoothing = dataclasses.replace(cfg.smoothing, refine_top=0)
             cfg = dataclasses.replace(cfg, smoothing=smoothing)
         elif opt == "safety":
             cfg = dataclasses.replace(cfg, ranking="safety_only")
@@ -51,6 +63,9 @@ def variant_config(name: str) -> PlannerConfig:
             smoothing = dataclasses.replace(
                 cfg.smoothing, refine_top=int(rest or 1), refine_backend=backend
             )
+            cfg = dataclasses.replace(cfg, smoothing=smoothing)
+        elif opt.startswith("wj"):  # refinement jerk weight, e.g. wj2 or wj0.2
+            smoothing = dataclasses.replace(cfg.smoothing, refine_w_jerk=float(opt[2:]))
             cfg = dataclasses.replace(cfg, smoothing=smoothing)
         elif opt == "nocont":
             smoothing = dataclasses.replace(cfg.smoothing, continuity=False)

@@ -24,7 +24,7 @@ from hybrid_planner.cli import HIGHWAY_ENVS, parse_seeds
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.configs import highway_env_config
 
-VARIANTS = ("default", "fast_only", "first_reward", "safety_only", "smoothed")
+VARIANTS = ("default", "fast_only", "first_reward", "safety_only", "raw")
 
 
 def variant_config(name: str) -> PlannerConfig:
@@ -36,8 +36,9 @@ def variant_config(name: str) -> PlannerConfig:
         return dataclasses.replace(cfg, ranking="first")
     if name == "safety_only":
         return dataclasses.replace(cfg, ranking="safety_only")
-    if name == "smoothed":
-        return dataclasses.replace(cfg, smoothing=dataclasses.replace(cfg.smoothing, enabled=True))
+    if name == "raw":  # the solver stage off: no smoothing, no refinement
+        raw = dataclasses.replace(cfg.smoothing, enabled=False, refine_top=0)
+        return dataclasses.replace(cfg, smoothing=raw)
     if name != "default":
         raise ValueError(f"unknown variant {name!r} (known: {', '.join(VARIANTS)})")
     return cfg

@@ -52,7 +52,8 @@ ABLATION = {
 def _ablation_config(variant: str) -> PlannerConfig:
     slow, smooth = ABLATION[variant]
     cfg = PlannerConfig()
-    smoothing = dataclasses.replace(cfg.smoothing, enabled=smooth)
+    # the solver stage: smoothing of every candidate and refinement of the chosen one
+    smoothing = dataclasses.replace(cfg.smoothing, enabled=smooth, refine_top=int(smooth))
     return dataclasses.replace(cfg, slow=slow, smoothing=smoothing)
 
 

@@ -78,12 +78,12 @@ class ScoringConfig:
 class SmoothingConfig:
     """Whether and how the solver stage runs (the smoother's own settings: ``smoother``)."""
 
-    enabled: bool = False  # smooth every candidate with the OSQP LTV-QP (False: raw proposals)
+    enabled: bool = True  # smooth every candidate with the OSQP LTV-QP (False: raw proposals)
     # refinement after ranking (docs/solvers.md, "Refinement in the planner"): the best
     # ``refine_top`` usable candidates are re-solved without the no-correction shortcut, with a
     # higher jerk weight and jerk continuity from the ego's current acceleration; a refined
     # candidate replaces its original when it is still usable and collision/off-road free
-    refine_top: int = 0  # [-] candidates refined per cycle (0: off)
+    refine_top: int = 1  # [-] candidates tried for the refinement per cycle (0: off)
     refine_backend: str = "qp"  # "qp": QPSmoother (OSQP); "nlp": NLPRefiner (CasADi)
     refine_nlp_solver: str = "ipopt"  # the NLP's solver: "ipopt" or "sqpmethod" (with qrqp)
     refine_budget_s: float = 0.03  # [s] wall time the refinement may take per cycle

@@ -51,6 +51,7 @@ USABLE = (CandidateStatus.OK, CandidateStatus.INACCURATE, CandidateStatus.NOT_SM
 RANKINGS = ("reward", "safety_only", "first")
 UNCERTAIN_TOP = 3  # candidates whose Laplace scale is sampled (the rest: analytic bound)
 STOP_DEADBAND = 1.5  # [m] V_target is 0 this far before where the proposals stop
+BOUND_TOL = 1e-4  # [m/s^2, rad, rad/s, m/s] solver output beyond a vehicle bound by more: unusable
 # first-reward terms a refined candidate may not make worse than its original's
 SAFETY_TERMS = (ScoreTerm.COLLISION, ScoreTerm.OFFROAD, ScoreTerm.STOP_LINE, ScoreTerm.ROUTE)
 
@@ -114,6 +115,7 @@ class HybridPlanner:
             else None
         )
         self.refiner = _make_refiner(self.config)
+        self.vehicle_bounds = ConstraintSet.from_vehicle(self.config.vehicle)
         self.slow = _make_slow_runner(self.config) if self.config.slow.enabled else None
         self.memory = PlannerMemory()
         self._rng_seed = 0
@@ -235,11 +237,25 @@ class HybridPlanner:
             constraints,
             accel0=self._accel0(scene),
         )
-        # SolveStatus and CandidateStatus share their codes 0-4
-        status = res.status.astype(np.int64)
         states = np.where(np.isfinite(res.states), res.states, raw.states)
         controls = np.where(np.isfinite(res.controls), res.controls, raw.controls)
+        status = self._checked_status(states, controls, raw.dt, res.status)
         return Candidates(states, controls, raw.dt, raw.source), status
+
+    def _checked_status(
+        self, states: FloatArray, controls: FloatArray, dt: float, solve_status: IntArray
+    ) -> IntArray:
+        """CandidateStatus of solver output: the solve status (SolveStatus and CandidateStatus
+        share their codes 0-4), BOUND_VIOLATION where a solved (OK / INACCURATE) trajectory
+        breaks a vehicle bound by more than ``BOUND_TOL`` (the QP's friction diamond and
+        lateral rows are linearised; a large correction can leave the rollout beyond them)."""
+        status = np.asarray(solve_status).astype(np.int64)
+        solved = np.isin(status, (CandidateStatus.OK, CandidateStatus.INACCURATE))
+        if solved.any():
+            viol = self.vehicle_bounds.max_violation(states[solved], controls[solved], dt)
+            bad = np.flatnonzero(solved)[viol > BOUND_TOL]
+            status[bad] = CandidateStatus.BOUND_VIOLATION
+        return status
 
     def _accel0(self, scene: Scene) -> float | None:
         """The acceleration the plan continues from (jerk continuity), or None when off."""
@@ -343,7 +359,8 @@ class HybridPlanner:
                 constraints,
                 accel0=accel0,
             )
-            return res.states, res.controls, res.status
+            status = self._checked_status(res.states, res.controls, candidates.dt, res.status)
+            return res.states, res.controls, status
         assert isinstance(self.refiner, NLPRefiner)
         out_s, out_c, out_st = [], [], []
         for i in idx:
@@ -366,7 +383,9 @@ class HybridPlanner:
         if not out_s:
             t_n = candidates.states.shape[1]
             return np.zeros((0, t_n, 4)), np.zeros((0, t_n - 1, 2)), np.zeros(0, np.int64)
-        return np.stack(out_s), np.stack(out_c), np.array(out_st, dtype=np.int64)
+        states, controls = np.stack(out_s), np.stack(out_c)
+        status = self._checked_status(states, controls, candidates.dt, np.array(out_st))
+        return states, controls, status
 
     def _reward_inputs(
         self, scene: Scene, proposal: Proposal, pred: Prediction, feedback: Feedback | None

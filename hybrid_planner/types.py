@@ -169,7 +169,9 @@ class EgoState:
         state: ``(4,)`` x [m], y [m], yaw [rad], v [m/s] of the geometric centre.
         length: [m] bounding-box length.
         width: [m] bounding-box width.
-        accel: [m/s^2] current longitudinal acceleration (0 if unknown).
+        accel: [m/s^2] current longitudinal acceleration, None if unknown (the planner's jerk
+            continuity then starts from the plan alone: a guessed 0 would pull every first step
+            towards coasting and weaken braking from cycle to cycle).
         steer: [rad] current steering angle (0 if unknown).
         history: ``(H, 4)`` past states, oldest first, the last row is one step before now.
         history_valid: ``(H,)`` which history rows were observed.
@@ -178,7 +180,7 @@ class EgoState:
     state: FloatArray
     length: float
     width: float
-    accel: float = 0.0
+    accel: float | None = None
     steer: float = 0.0
     history: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))
     history_valid: BoolArray = field(default_factory=lambda: np.zeros((0,), dtype=bool))
@@ -188,6 +190,8 @@ class EgoState:
         _set(self, "length", _positive("ego.length", self.length))
         _set(self, "width", _positive("ego.width", self.width))
         for name in ("accel", "steer"):
+            if name == "accel" and self.accel is None:
+                continue
             v = float(getattr(self, name))
             if not np.isfinite(v):
                 raise ValidationError(f"ego.{name}: non-finite value {v}")
@@ -606,6 +610,7 @@ class CandidateStatus(IntEnum):
     COLLISION = 5
     OFFROAD = 6
     NOT_SMOOTHED = 7
+    BOUND_VIOLATION = 8  # the solver's trajectory breaks a vehicle bound (never chosen)
 
 
 @dataclass(frozen=True, slots=True)

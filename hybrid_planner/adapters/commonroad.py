@@ -418,7 +418,7 @@ class CommonRoadWorld:
             state=np.array([x, y, float(wrap_angle(st.orientation)), float(st.velocity)]),
             length=p.length,
             width=p.width,
-            accel=float(getattr(st, "acceleration", 0.0) or 0.0),
+            accel=_optional_float(getattr(st, "acceleration", None)),
         )
 
     def time_of(self, time_step: int) -> float:
@@ -551,3 +551,8 @@ class CommonRoadWorld:
             goal=self.goal,
             speed_limit=min(limits) if limits else float("inf"),
         )
+
+
+def _optional_float(value: object) -> float | None:
+    """``float(value)``, or None for a missing value (e.g. a state without acceleration)."""
+    return None if value is None else float(value)  # type: ignore[arg-type]

@@ -642,7 +642,7 @@ def scene_from_env(env: gym.Env, history: SceneHistory) -> Scene:
         state=_vehicle_state(ego),
         length=float(ego.LENGTH),
         width=float(ego.WIDTH),
-        accel=float(action.get("acceleration", 0.0)),
+        accel=float(action["acceleration"]) if "acceleration" in action else None,
         steer=float(action.get("steering", 0.0)),
         history=ego_hist,
         history_valid=ego_valid,

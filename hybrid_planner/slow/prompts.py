@@ -300,7 +300,7 @@ def build_text(scene: Scene, candidates: Candidates | None, max_agents: int = 32
         "Frame: ego-relative, x forward [m], y left [m], yaw counter-clockwise from the ego "
         "heading [rad], speeds in m/s.",
         f"Time: {scene.t:.2f} s.",
-        f"Ego: speed {ego.state[StateIdx.V]:.2f} m/s, acceleration {ego.accel:.2f} m/s^2, "
+        f"Ego: speed {ego.state[StateIdx.V]:.2f} m/s, acceleration {_accel_text(ego.accel)}, "
         f"length {ego.length:.2f} m, width {ego.width:.2f} m.",
     ]
     if lane is None:
@@ -660,6 +660,10 @@ def save_prompt_images(
     front_path.write_bytes(encode_png(prompt.front_image))
     (d / f"{stem}.txt").write_text(prompt.text + "\n", encoding="utf-8")
     return bev_path, front_path
+
+
+def _accel_text(accel: float | None) -> str:
+    return "unknown" if accel is None else f"{accel:.2f} m/s^2"
 
 
 __all__ = [

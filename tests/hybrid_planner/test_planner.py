@@ -107,13 +107,18 @@ def test_candidates_respect_vehicle_limits() -> None:
     planner = HybridPlanner()
     p = planner.config.vehicle
     r = planner.plan(straight_road_scene(v=25.0, agents=[[25, 0, 0, 3]]))
-    steer = r.candidates.controls[..., 1]
+    # every candidate the planner may choose; the others carry a status saying why not
+    usable = np.isin(
+        r.status, [CandidateStatus.OK, CandidateStatus.INACCURATE, CandidateStatus.NOT_SMOOTHED]
+    )
+    assert usable[r.chosen]
+    steer = r.candidates.controls[usable, :, 1]
     rate = np.diff(steer, axis=1) / r.candidates.dt
     assert np.all(np.abs(rate) <= p.steer_rate_max + 1e-9)
-    assert np.all(r.candidates.states[..., 3] >= 0.0)
-    v = r.candidates.states[:, :-1, 3]
+    assert np.all(r.candidates.states[usable, :, 3] >= 0.0)
+    v = r.candidates.states[usable, :-1, 3]
     yaw_rate = v * np.tan(steer) / p.wheelbase
-    acc = r.candidates.controls[..., 0]
+    acc = r.candidates.controls[usable, :, 0]
     assert np.all(acc**2 + (v * yaw_rate) ** 2 <= p.a_max**2 + 1e-6)
 
 

@@ -18,13 +18,15 @@ DT_WORLD = 0.2  # [s]
 
 
 def config(**smoothing: object) -> PlannerConfig:
+    """The raw proposals (no smoothing, no refinement) with ``smoothing`` changes."""
+    base: dict[str, object] = {"enabled": False, "refine_top": 0}
     return PlannerConfig(
-        smoothing=SmoothingConfig(**smoothing),  # type: ignore[arg-type]
+        smoothing=SmoothingConfig(**{**base, **smoothing}),  # type: ignore[arg-type]
         slow=SlowConfig(enabled=False),
     )
 
 
-def with_accel(scene: Scene, accel: float) -> Scene:
+def with_accel(scene: Scene, accel: float | None) -> Scene:
     ego = scene.ego
     return dataclasses.replace(
         scene, ego=EgoState(ego.state, ego.length, ego.width, accel=accel, steer=ego.steer)
@@ -55,9 +57,11 @@ def test_refined_first_input_continues_from_the_current_acceleration(backend: st
     assert ref.candidates.source[ref.chosen].endswith("+refined")
     a_raw, a_ref = raw.trajectory.controls[0, 0], ref.trajectory.controls[0, 0]
     assert abs(a_ref - -3.0) < abs(a_raw - -3.0) - 0.5
-    # ... and the continuity can be switched off
+    # ... and the continuity can be switched off, and is off when ego.accel is unknown
     off = HybridPlanner(config(refine_top=1, continuity=False)).plan(scene)
     assert abs(off.trajectory.controls[0, 0] - a_raw) < abs(a_ref - a_raw)
+    unknown = HybridPlanner(config(refine_top=1)).plan(with_accel(scene, None))
+    np.testing.assert_allclose(unknown.trajectory.controls, off.trajectory.controls, atol=1e-6)
 
 
 def closed_loop_jerk(cfg: PlannerConfig, scene0: Scene, steps: int) -> tuple[float, float]:
@@ -145,3 +149,19 @@ def test_refinement_after_full_smoothing() -> None:
 def test_bad_refinement_config(data: dict[str, object], match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         PlannerConfig.from_dict({"smoothing": data})
+
+
+def test_solved_trajectory_beyond_a_vehicle_bound_is_not_usable() -> None:
+    planner = HybridPlanner(config())
+    p = planner.config.vehicle
+    t = 10
+    states = np.zeros((2, t + 1, 4))
+    states[:, :, 3] = 20.0
+    controls = np.zeros((2, t, 2))
+    controls[1, :, 0] = -p.a_max  # full braking ...
+    controls[1, :, 1] = 0.05  # ... while turning: beyond the friction circle
+    status = planner._checked_status(states, controls, 0.1, np.array([0, 1]))
+    assert list(status) == [CandidateStatus.OK, CandidateStatus.BOUND_VIOLATION]
+    # statuses that are unusable anyway are kept
+    status = planner._checked_status(states, controls, 0.1, np.array([2, 3]))
+    assert list(status) == [CandidateStatus.INFEASIBLE, CandidateStatus.MAX_ITER]
