@@ -22,15 +22,17 @@ first-order analytic bound; see ``docs/reward.md``.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hybrid_planner.types import BoxIdx, StateIdx, ValidationError, _array, wrap_angle
-from solvers.collision import signed_distance
+from solvers.collision import box_signed_distance
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -81,6 +83,14 @@ TERM_COMPONENT: dict[RewardTerm, RewardComponent] = {
     RewardTerm.ENERGY_ACCEL: RewardComponent.ECONOMY,
 }
 """Which component each raw term belongs to."""
+
+_COMPONENT_START = np.array(
+    [min(t for t in RewardTerm if TERM_COMPONENT[t] == c) for c in RewardComponent]
+)
+"""First column of each component's terms; :func:`component_costs` relies on the terms of a
+component being adjacent and the components coming in :class:`RewardComponent` order."""
+if [TERM_COMPONENT[t] for t in RewardTerm] != sorted(TERM_COMPONENT[t] for t in RewardTerm):
+    raise AssertionError("RewardTerm: the terms of each component must be adjacent, in order")
 
 UNCERTAINTY_METHODS = ("sampled", "analytic")
 
@@ -195,6 +205,11 @@ class RewardInputs:
     seg_len: FloatArray = field(init=False, repr=False)  # (P-1,) [m] segment lengths
     ref_local: FloatArray = field(init=False, repr=False)  # (P, 2) [m] ref_xy - ref_xy[0]
     ref_sq: FloatArray = field(init=False, repr=False)  # (P,) [m^2] |ref_local|^2
+    # lookup tables of the projection (one gather per point instead of one per quantity)
+    ref_m2t: FloatArray = field(init=False, repr=False)  # (2, P) [m] -2 ref_local.T
+    vertex_table: FloatArray = field(init=False, repr=False)  # (P, 4), see _VTX
+    segment_table: FloatArray = field(init=False, repr=False)  # (n_SEG, P-1), see _SEG
+    edges_finite: bool = field(init=False, repr=False)  # both edge offsets finite everywhere
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -249,16 +264,45 @@ class RewardInputs:
         set_(self, "speed_limit", lim)
         s = np.concatenate([[0.0], np.cumsum(seg_len)])
         local = ref - ref[0]
+        # the segment after each vertex (the last vertex: the last segment)
+        ahead = np.minimum(np.arange(p), p - 2)
+        vertex = np.stack((local[:, 0], local[:, 1], seg[ahead, 0], seg[ahead, 1]), axis=1)
+        yaw = self.ref_yaw
+        edges_finite = bool(np.all(np.isfinite(left)) and np.all(np.isfinite(right)))
+        # per segment; the edge differences only where they are finite (see _project)
+        dleft = np.diff(left) if edges_finite else np.zeros(p - 1)
+        dright = np.diff(right) if edges_finite else np.zeros(p - 1)
+        segment = np.stack(
+            (
+                local[:-1, 0],
+                local[:-1, 1],
+                seg[:, 0],
+                seg[:, 1],
+                seg_len,
+                seg_len * seg_len,
+                s[:-1],
+                yaw[:-1],
+                wrap_angle(yaw[1:] - yaw[:-1]),
+                left[:-1],
+                dleft,
+                right[:-1],
+                dright,
+            )
+        )
         derived = (
             ("ref_s", s),
             ("seg_vec", seg),
             ("seg_len", seg_len),
             ("ref_local", local),
             ("ref_sq", np.sum(local * local, axis=1)),
+            ("ref_m2t", np.ascontiguousarray(-2.0 * local.T)),
+            ("vertex_table", vertex),
+            ("segment_table", segment),
         )
         for name, arr in derived:
             arr.setflags(write=False)
             set_(self, name, arr)
+        set_(self, "edges_finite", edges_finite)
 
     @property
     def horizon(self) -> int:
@@ -317,6 +361,33 @@ class _Frenet:
     right: FloatArray  # [m] right edge offset at the projection
 
 
+class _VTX(IntEnum):
+    """Columns of ``RewardInputs.vertex_table``."""
+
+    X = 0  # [m] vertex, relative to the first one
+    Y = 1
+    AHEAD_X = 2  # [m] the segment after the vertex (the last segment at the last vertex)
+    AHEAD_Y = 3
+
+
+class _SEG(IntEnum):
+    """Rows of ``RewardInputs.segment_table`` (per segment, from its first vertex)."""
+
+    X = 0  # [m] first vertex, relative to the reference's first point
+    Y = 1
+    VX = 2  # [m] segment vector
+    VY = 3
+    LEN = 4  # [m]
+    LEN_SQ = 5  # [m^2]
+    S = 6  # [m] arc length at the first vertex
+    YAW = 7  # [rad] reference heading at the first vertex
+    DYAW = 8  # [rad] wrapped heading change along the segment
+    LEFT = 9  # [m] left edge offset at the first vertex
+    DLEFT = 10  # [m] its change along the segment (finite edges only)
+    RIGHT = 11
+    DRIGHT = 12
+
+
 def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
     """Project ``xy (..., 2)`` onto the reference polyline.
 
@@ -326,46 +397,55 @@ def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
     extended, so progress keeps counting past the reference's end.
     """
     shape = xy.shape[:-1]
-    r = inputs.ref_local
     q = xy.reshape(-1, 2) - inputs.ref_xy[0]  # local origin: large map coordinates lose no bits
+    qx, qy = q[:, 0], q[:, 1]
     # nearest vertex: argmin over |r|^2 - 2 q.r (|q|^2 is the same for every vertex)
-    d2 = q @ (-2.0 * r.T)
+    d2 = q @ inputs.ref_m2t
     d2 += inputs.ref_sq
     v = np.argmin(d2, axis=1)
     last = inputs.seg_len.shape[0] - 1
-    ahead = np.minimum(v, last)
-    rel_v = q - r[v]
-    seg_a = inputs.seg_vec[ahead]
-    fwd = rel_v[:, 0] * seg_a[:, 0] + rel_v[:, 1] * seg_a[:, 1] >= 0.0
-    idx = np.where(fwd & (v <= last), ahead, np.maximum(v - 1, 0))
-    seg_i, len_i = inputs.seg_vec[idx], inputs.seg_len[idx]
-    rel_i = q - r[idx]
-    u_i = (rel_i[:, 0] * seg_i[:, 0] + rel_i[:, 1] * seg_i[:, 1]) / (len_i * len_i)
+    vt = inputs.vertex_table[v]  # (N, 4)
+    rel_vx, rel_vy = qx - vt[:, _VTX.X], qy - vt[:, _VTX.Y]
+    fwd = rel_vx * vt[:, _VTX.AHEAD_X] + rel_vy * vt[:, _VTX.AHEAD_Y] >= 0.0
+    fwd &= v <= last
+    idx = np.where(fwd, v, np.maximum(v - 1, 0))
+    seg = np.take(inputs.segment_table, idx, axis=1)  # (n_SEG, N)
+    rel_x = qx - seg[_SEG.X]
+    rel_y = qy - seg[_SEG.Y]
+    sx, sy, len_i = seg[_SEG.VX], seg[_SEG.VY], seg[_SEG.LEN]
+    u_i = (rel_x * sx + rel_y * sy) / seg[_SEG.LEN_SQ]
+    w = np.minimum(np.maximum(u_i, 0.0), 1.0)
     extrapolate = ((idx == 0) & (u_i < 0.0)) | ((idx == last) & (u_i > 1.0))
-    u_i = np.where(extrapolate, u_i, np.clip(u_i, 0.0, 1.0))
-    lat = (seg_i[:, 0] * rel_i[:, 1] - seg_i[:, 1] * rel_i[:, 0]) / len_i
-    s = inputs.ref_s[idx] + u_i * len_i
-    w = np.clip(u_i, 0.0, 1.0)
-    y0, y1 = inputs.ref_yaw[idx], inputs.ref_yaw[idx + 1]
-    ref_yaw = y0 + w * wrap_angle(y1 - y0)
+    u_i = np.where(extrapolate, u_i, w)
+    lat = (sx * rel_y - sy * rel_x) / len_i
+    s = seg[_SEG.S] + u_i * len_i
+    ref_yaw = seg[_SEG.YAW] + w * seg[_SEG.DYAW]
 
-    def interp(a: FloatArray) -> FloatArray:
-        a0, a1 = a[idx], a[idx + 1]
-        if np.all(np.isfinite(a)):
-            return np.asarray(a0 + w * (a1 - a0))
-        # an infinite offset (no edge) is taken from the nearer point, never inf - inf = nan
-        both = np.isfinite(a0) & np.isfinite(a1)
-        nearer = np.where(w < 0.5, a0, a1)
-        step = np.where(both, a1, 0.0) - np.where(both, a0, 0.0)
-        return np.where(both, a0 + w * step, nearer)
-
+    if inputs.edges_finite:
+        left = seg[_SEG.LEFT] + w * seg[_SEG.DLEFT]
+        right = seg[_SEG.RIGHT] + w * seg[_SEG.DRIGHT]
+    else:
+        left, right = (
+            _interp_edge(inputs.left_offset, idx, w),
+            _interp_edge(inputs.right_offset, idx, w),
+        )
     return _Frenet(
         s=s.reshape(shape),
         lat=lat.reshape(shape),
-        ref_yaw=np.asarray(ref_yaw).reshape(shape),
-        left=interp(inputs.left_offset).reshape(shape),
-        right=interp(inputs.right_offset).reshape(shape),
+        ref_yaw=ref_yaw.reshape(shape),
+        left=left.reshape(shape),
+        right=right.reshape(shape),
     )
+
+
+def _interp_edge(a: FloatArray, idx: IntArray, w: FloatArray) -> FloatArray:
+    """Edge offsets ``a (P,)`` interpolated on segments ``idx`` at fractions ``w`` [m]; an
+    infinite offset (no edge) is taken from the nearer point, never inf - inf = nan."""
+    a0, a1 = a[idx], a[idx + 1]
+    both = np.isfinite(a0) & np.isfinite(a1)
+    nearer = np.where(w < 0.5, a0, a1)
+    step = np.where(both, a1, 0.0) - np.where(both, a0, 0.0)
+    return np.asarray(np.where(both, a0 + w * step, nearer))
 
 
 def _ego_boxes(states: FloatArray, inputs: RewardInputs) -> FloatArray:
@@ -391,65 +471,252 @@ def _check_states(states: FloatArray, inputs: RewardInputs) -> FloatArray:
     return s
 
 
-def _agent_terms(
-    d: FloatArray, inputs: RewardInputs, config: RewardConfig
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Collision and agent-clearance terms from signed distances ``(K, T, ..., M)``.
-
-    Returns:
-        ``(collision, clearance, d_eff)``: the two raw terms with shape ``(K, ...)`` and the
-        effective distances (vulnerable agents' extra margin subtracted), shape of ``d``.
-    """
-    vul = inputs.vulnerable
-    d_eff = d - config.margin_vulnerable * vul if np.any(vul) else d
-    d_t = np.min(d_eff, axis=-1, initial=np.inf)  # (K, T, ...) nearest agent per step
+def _agent_terms(d_t: FloatArray, config: RewardConfig) -> tuple[FloatArray, FloatArray]:
+    """Collision and agent-clearance terms ``(K, ...)`` from the effective distance to the
+    nearest agent per step ``d_t (K, T, ...)`` [m] (vulnerable agents' extra margin already
+    subtracted, +inf where no agent is near)."""
     d_coll = np.min(d_t, axis=1)  # (K, ...) closest approach over the horizon
     # exp(-inf) = 0 without agents; the clip only guards against overflow for deep overlaps
     coll = np.exp(np.minimum(-d_coll / config.sigma_coll, 50.0))
     clear = np.mean(np.maximum(config.margin_agent - d_t, 0.0), axis=1)
-    return coll, clear, d_eff
+    return coll, clear
 
 
-def _agent_distances(
-    ego_boxes: FloatArray, agent_boxes: FloatArray, agent_valid: BoolArray, cutoff: float
-) -> FloatArray:
-    """``(K, T, M)`` signed distances [m] from the ego boxes to the agent boxes, inf far away.
+def _vulnerable_offset(inputs: RewardInputs, config: RewardConfig) -> FloatArray:
+    """``(M,)`` [m] subtracted from the distance to each agent (the vulnerable margin)."""
+    return np.asarray(config.margin_vulnerable * inputs.vulnerable, dtype=np.float64)
+
+
+def _reach_sq(r_pair: FloatArray, agent_valid: BoolArray, cutoff: FloatArray) -> FloatArray:
+    """``(T, M)`` [m^2] squared centre distance below which a pair's bounding circles, of
+    summed radii ``r_pair (T, M)``, come closer than ``cutoff`` (broadcast against it); -1 for
+    invalid agents (no pair)."""
+    return np.where(agent_valid, (r_pair + cutoff) ** 2, -1.0)
+
+
+def _pair_radius(ego_boxes: FloatArray, agent_boxes: FloatArray) -> FloatArray:
+    """``(T, M)`` [m] ego plus agent bounding-circle radius (one ego size for all steps)."""
+    r_ego = 0.5 * float(np.hypot(ego_boxes[0, 0, BoxIdx.LENGTH], ego_boxes[0, 0, BoxIdx.WIDTH]))
+    r_ag = 0.5 * np.hypot(agent_boxes[..., BoxIdx.LENGTH], agent_boxes[..., BoxIdx.WIDTH])
+    return np.asarray(r_ego + r_ag)
+
+
+def _near_columns(
+    ex: FloatArray, ey: FloatArray, ax: FloatArray, ay: FloatArray, reach_sq: FloatArray
+) -> IntArray:
+    """Broad phase: the flat ``(t, m)`` indices, ascending, whose agent centre ``ax, ay (T, M)``
+    comes within ``sqrt(reach_sq)`` of the bounding box of the K ego centres ``ex, ey (K, T)``.
+
+    The gap to the bounding box is never larger than the gap to any one centre, also after
+    rounding (rounding is monotone and the box corners are ego coordinates), so every pair
+    that passes the exact test of :func:`_near_pairs` with the same ``reach_sq`` is kept.
+    """
+    gx = np.maximum(ex.min(axis=0)[:, None] - ax, ax - ex.max(axis=0)[:, None])
+    gy = np.maximum(ey.min(axis=0)[:, None] - ay, ay - ey.max(axis=0)[:, None])
+    np.maximum(gx, 0.0, out=gx)
+    np.maximum(gy, 0.0, out=gy)
+    gx *= gx
+    gy *= gy
+    gx += gy
+    return np.flatnonzero(gx < reach_sq)
+
+
+def _near_pairs(
+    ex: FloatArray,
+    ey: FloatArray,
+    step: IntArray,
+    x: FloatArray,
+    y: FloatArray,
+    reach_sq: FloatArray,
+) -> tuple[IntArray, IntArray]:
+    """The exact bounding-circle test: ``(k, c)`` indices, ordered by k then c, of the pairs of
+    ego centres ``ex, ey (K, T)`` and agent centres ``x, y (C,)`` at steps ``step (C,)`` that
+    are closer than ``sqrt(reach_sq) (C,)``."""
+    dx = x - ex[:, step]  # (K, C)
+    dy = y - ey[:, step]
+    dx *= dx
+    dy *= dy
+    dx += dy
+    ki, ci = np.nonzero(dx < reach_sq)
+    return ki, ci
+
+
+def _groups(key: IntArray) -> IntArray:
+    """Start of each run of equal values in the sorted ``key (N,)``, N >= 1."""
+    new = np.empty(key.shape[0], dtype=bool)
+    new[0] = True
+    np.not_equal(key[1:], key[:-1], out=new[1:])
+    return np.flatnonzero(new)
+
+
+def _nearest_agent_boxes(
+    ego_boxes: FloatArray,
+    agent_boxes: FloatArray,
+    agent_valid: BoolArray,
+    cutoff: float,
+    offset: FloatArray,
+) -> tuple[FloatArray, IntArray]:
+    """Distance [m] to the nearest agent per candidate and step, ``(K, T)``, and which agent it
+    is (the lowest index among equals; 0 where none is near), ``(K, T)``.
+
+    The distance of a pair is its signed box distance minus the agent's ``offset`` (the
+    vulnerable margin): exact (:func:`solvers.collision.box_signed_distance`, negative =
+    penetration) for every valid pair whose bounding circles come closer than ``cutoff``,
+    ``+inf`` for the others and for invalid agents. Beyond the cutoff the clearance terms are
+    zero anyway and the collision term is below ``exp(-cutoff / sigma_coll)`` (see
+    ``RewardConfig.distance_cutoff``), so only the few near pairs pay for the exact box
+    distance. A broad phase against the bounding box of all K ego centres per step
+    (:func:`_near_columns`) first drops the agents that are far from every candidate, without
+    changing which pairs are computed. The minimum is taken over the pairs of each (k, t)
+    directly, never over a dense ``(K, T, M)`` array.
 
     All ego boxes must have the same length and width (one ego).
-
-    Exact (:func:`solvers.collision.signed_distance`, negative = penetration) for every valid
-    pair whose bounding circles come closer than ``cutoff``; ``+inf`` for the others and for
-    invalid agents. Beyond the cutoff the clearance terms are zero anyway and the collision
-    term is below ``exp(-cutoff / sigma_coll)`` (see ``RewardConfig.distance_cutoff``), so
-    only the few near pairs pay for the exact box distance.
 
     Args:
         ego_boxes: ``(K, T, 5)`` ego boxes.
         agent_boxes: ``(T, M, 5)`` agent boxes at the same steps.
         agent_valid: ``(T, M)`` which agent boxes exist.
         cutoff: [m] bounding-circle gap below which the exact distance is computed.
+        offset: ``(M,)`` [m] subtracted from each agent's distances (the vulnerable margin).
     """
     k, t = ego_boxes.shape[:2]
     m = agent_boxes.shape[1]
-    dx = agent_boxes[None, :, :, BoxIdx.X] - ego_boxes[:, :, None, BoxIdx.X]
-    dy = agent_boxes[None, :, :, BoxIdx.Y] - ego_boxes[:, :, None, BoxIdx.Y]
-    # the ego's size is the same at every step: the threshold is per (t, m) only
-    r_ego = 0.5 * float(np.hypot(ego_boxes[0, 0, BoxIdx.LENGTH], ego_boxes[0, 0, BoxIdx.WIDTH]))
-    r_ag = 0.5 * np.hypot(agent_boxes[..., BoxIdx.LENGTH], agent_boxes[..., BoxIdx.WIDTH])
-    reach_sq = np.where(agent_valid, (r_ego + r_ag + cutoff) ** 2, -1.0)  # (T, M) [m^2]
-    dx *= dx
-    dy *= dy
-    dx += dy
-    ki, ti, mi = np.nonzero(dx < reach_sq)
-    d = np.full((k, t, m), np.inf)
-    n = ki.shape[0]
-    if n:
-        # each near pair is one "step" of a K=1, M=1 query, so only those pairs are computed
-        exact = signed_distance(
-            ego_boxes[ki, ti][None], agent_boxes[ti, mi][:, None], np.ones((n, 1), dtype=bool)
+    d_t = np.full(k * t, np.inf)
+    m_t = np.zeros(k * t, dtype=np.int64)
+    if m == 0:
+        return d_t.reshape(k, t), m_t.reshape(k, t)
+    ex, ey = ego_boxes[..., BoxIdx.X], ego_boxes[..., BoxIdx.Y]
+    reach_sq = _reach_sq(_pair_radius(ego_boxes, agent_boxes), agent_valid, np.asarray(cutoff))
+    cols = _near_columns(ex, ey, agent_boxes[..., BoxIdx.X], agent_boxes[..., BoxIdx.Y], reach_sq)
+    near = agent_boxes.reshape(t * m, 5)[cols]
+    tc = cols // m
+    ki, ci = _near_pairs(ex, ey, tc, near[:, BoxIdx.X], near[:, BoxIdx.Y], reach_sq.ravel()[cols])
+    if ki.size:
+        ti, mi = tc[ci], cols[ci] % m
+        e, a = ego_boxes[ki, ti], near[ci]  # (N, 5) each
+        dist = box_signed_distance(
+            (e[:, 0], e[:, 1], e[:, 2], e[:, 3], e[:, 4]),
+            (a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4]),
         )
-        d[ki, ti, mi] = np.asarray(exact, dtype=np.float64)[0, :, 0]
-    return d
+        dist -= offset[mi]
+        # pairs come ordered by (k, t, m): each (k, t) is one run, its agents ascending
+        key = ki * t + ti
+        starts = _groups(key)
+        best = np.minimum.reduceat(dist, starts)
+        at_best = dist == np.repeat(best, np.diff(starts, append=dist.shape[0]))
+        d_t[key[starts]] = best
+        m_t[key[starts]] = np.minimum.reduceat(np.where(at_best, mi, m), starts)
+    return d_t.reshape(k, t), m_t.reshape(k, t)
+
+
+def _sampled_nearest(
+    ego_boxes: FloatArray,
+    agent_boxes: FloatArray,
+    agent_valid: BoolArray,
+    root: tuple[FloatArray, FloatArray, FloatArray],
+    eps: FloatArray,
+    cutoff: float,
+    offset: FloatArray,
+) -> FloatArray:
+    """``(K, T, S)`` distance [m] to the nearest agent per step and sample, as
+    :func:`_nearest_agent_boxes` gives it for the agents shifted per sample.
+
+    Sample s moves the centre of agent m at step t by ``root[t, m] @ eps[s, m]``. The broad
+    phase runs on the unshifted centres with the reach widened by a bound on every sample's
+    shift (|root|_F max_s |eps[s, m]|, plus a margin far above rounding): first against the
+    candidates' bounding box per step, then per (candidate, step, agent). Only the U pairs left
+    are shifted, each in all S samples at once (their rotation and extents are computed once),
+    and a sample counts where it passes the exact bounding-circle test of
+    :func:`_nearest_agent_boxes`, so the result is the one of shifting every agent everywhere.
+
+    Args:
+        ego_boxes: ``(K, T, 5)``; agent_boxes: ``(T, M, 5)``; agent_valid: ``(T, M)``.
+        root: ``(xx, xy, yy)`` entries ``(T, M)`` [m] of the symmetric square roots of the
+            position covariances.
+        eps: ``(S, M, 2)`` standard-normal draws.
+        cutoff, offset: as in :func:`_nearest_agent_boxes`.
+    """
+    k, t = ego_boxes.shape[:2]
+    n_s, m = eps.shape[:2]
+    d_t = np.full((k * t, n_s), np.inf)
+    ex, ey = ego_boxes[..., BoxIdx.X], ego_boxes[..., BoxIdx.Y]
+    r_xx, r_xy, r_yy = root
+    r_norm = np.sqrt(r_xx * r_xx + 2.0 * (r_xy * r_xy) + r_yy * r_yy)  # Frobenius >= spectral
+    shift_max = r_norm * np.max(np.sqrt(np.sum(eps * eps, axis=-1)), axis=0)  # (T, M) [m]
+    r_pair = _pair_radius(ego_boxes, agent_boxes)
+    reach_sq = _reach_sq(r_pair, agent_valid, np.asarray(cutoff)).ravel()
+    wide_sq = _reach_sq(r_pair, agent_valid, cutoff + shift_max * (1.0 + 1e-6) + 1e-6)
+    cols = _near_columns(ex, ey, agent_boxes[..., BoxIdx.X], agent_boxes[..., BoxIdx.Y], wide_sq)
+    near = agent_boxes.reshape(t * m, 5)[cols]  # (C, 5)
+    tc = cols // m
+    ku, cu = _near_pairs(
+        ex, ey, tc, near[:, BoxIdx.X], near[:, BoxIdx.Y], wide_sq.ravel()[cols]
+    )  # U pairs, ordered by (k, t, m)
+    if ku.size:
+        flat = cols[cu]
+        tu, mu = tc[cu], flat % m
+        a = near[cu][..., None]  # (U, 5, 1)
+        e0, e1 = eps[:, mu, 0].T, eps[:, mu, 1].T  # (U, S)
+        rxx, rxy, ryy = (r.ravel()[flat, None] for r in root)  # (U, 1)
+        # the shifted centres (U, S): centre + root @ eps
+        x = a[:, BoxIdx.X] + (rxx * e0 + rxy * e1)
+        y = a[:, BoxIdx.Y] + (rxy * e0 + ryy * e1)
+        e = ego_boxes[ku, tu][..., None]  # (U, 5, 1)
+        ex_u, ey_u = e[:, BoxIdx.X], e[:, BoxIdx.Y]
+        dx = x - ex_u
+        dy = y - ey_u
+        far = dx * dx + dy * dy >= reach_sq[flat, None]  # the exact test, failed
+        dist = box_signed_distance(
+            (ex_u, ey_u, e[:, BoxIdx.YAW], e[:, BoxIdx.LENGTH], e[:, BoxIdx.WIDTH]),
+            (x, y, a[:, BoxIdx.YAW], a[:, BoxIdx.LENGTH], a[:, BoxIdx.WIDTH]),
+        )
+        dist -= offset[mu, None]
+        dist[far] = np.inf
+        key = ku * t + tu
+        starts = _groups(key)
+        d_t[key[starts]] = np.minimum.reduceat(dist, starts, axis=0)
+    return d_t.reshape(k, t, n_s)
+
+
+# the last nominal query: (inputs, (cutoff, margin_vulnerable), ego poses, (d_t, m_t))
+_last_nearest: tuple[RewardInputs, tuple[float, float], FloatArray, tuple[Any, Any]] | None = None
+
+
+def _nearest_agent(
+    states: FloatArray, inputs: RewardInputs, config: RewardConfig
+) -> tuple[FloatArray, IntArray]:
+    """Effective distance ``d_t (K, T)`` [m] to the nearest predicted agent at steps 1..T and
+    which agent it is, ``m_t (K, T)`` (0 where none is near), both read-only.
+
+    From :func:`_nearest_agent_boxes`. A planner cycle asks
+    for them twice (:func:`reward_terms`, then the analytic :func:`reward_uncertainty`), so the
+    last answer is kept. It is reused only for the very same ``inputs`` object (frozen, with
+    read-only arrays of its own), the same cutoff and margin and ego poses equal to the last
+    ones, so it is always what a fresh computation gives.
+    """
+    global _last_nearest
+    pose = states[:, 1:, : StateIdx.YAW + 1]
+    key = (config.distance_cutoff, config.margin_vulnerable)
+    last = _last_nearest
+    if (
+        last is not None
+        and last[0] is inputs
+        and last[1] == key
+        and last[2].shape == pose.shape
+        and np.array_equal(last[2], pose)
+    ):
+        return last[3]
+    d_t, m_t = _nearest_agent_boxes(
+        _ego_boxes(states, inputs),
+        inputs.agent_boxes[1:],
+        inputs.agent_valid[1:],
+        config.distance_cutoff,
+        _vulnerable_offset(inputs, config),
+    )
+    d_t.setflags(write=False)
+    m_t.setflags(write=False)
+    _last_nearest = (inputs, key, pose.copy(), (d_t, m_t))
+    return d_t, m_t
 
 
 # --------------------------------------------------------------------------------------------
@@ -477,46 +744,44 @@ def reward_terms(states: FloatArray, inputs: RewardInputs, config: RewardConfig)
     fr = _project(states[..., : StateIdx.Y + 1], inputs)
 
     # safety
-    d = _agent_distances(
-        _ego_boxes(states, inputs),
-        inputs.agent_boxes[1:],
-        inputs.agent_valid[1:],
-        config.distance_cutoff,
-    )
-    out[:, RewardTerm.COLLISION], out[:, RewardTerm.AGENT_CLEARANCE], _ = _agent_terms(
-        d, inputs, config
-    )
+    d_t, _ = _nearest_agent(states, inputs, config)
+    out[:, RewardTerm.COLLISION], out[:, RewardTerm.AGENT_CLEARANCE] = _agent_terms(d_t, config)
+    # np.add.reduce(x, axis=1) / t is what np.mean does, without its Python-level overhead
+    mean = functools.partial(_mean_over_steps, n=t)
     head_err = yaw[:, 1:] - fr.ref_yaw[:, 1:]
+    cos_err = np.cos(head_err)
     half_lat = 0.5 * (
-        inputs.ego_length * np.abs(np.sin(head_err)) + inputs.ego_width * np.abs(np.cos(head_err))
+        inputs.ego_length * np.abs(np.sin(head_err)) + inputs.ego_width * np.abs(cos_err)
     )
     lat = fr.lat[:, 1:]
     clear_left = fr.left[:, 1:] - (lat + half_lat)
     clear_right = (lat - half_lat) - fr.right[:, 1:]
-    out[:, RewardTerm.EDGE_CLEARANCE] = np.mean(
-        np.maximum(config.margin_edge - clear_left, 0.0)
-        + np.maximum(config.margin_edge - clear_right, 0.0),
-        axis=1,
-    )
-    out[:, RewardTerm.HEADING] = np.sum(1.0 - np.cos(head_err), axis=1)
-    out[:, RewardTerm.OVERSPEED] = np.mean(np.maximum(v[:, 1:] - inputs.speed_limit[1:], 0.0), 1)
+    edge = np.maximum(config.margin_edge - clear_left, 0.0)
+    edge += np.maximum(config.margin_edge - clear_right, 0.0)
+    out[:, RewardTerm.EDGE_CLEARANCE] = mean(edge)
+    out[:, RewardTerm.HEADING] = np.add.reduce(1.0 - cos_err, axis=1)
+    v1 = v[:, 1:]
+    out[:, RewardTerm.OVERSPEED] = mean(np.maximum(v1 - inputs.speed_limit[1:], 0.0))
 
     # comfort
     accel = np.diff(v, axis=1) / dt  # (K, T) over each step
     lon_lim = np.where(accel >= 0.0, config.lon_accel_limit, config.lon_decel_limit)
-    out[:, RewardTerm.LON_ACCEL] = np.mean((accel / lon_lim) ** 2, axis=1)
+    out[:, RewardTerm.LON_ACCEL] = mean(np.square(accel / lon_lim))
     if t >= 2:
         lat_acc = np.diff(fr.lat, n=2, axis=1) / (dt * dt)  # (K, T-1) across the route
-        out[:, RewardTerm.LAT_ACCEL] = np.mean((lat_acc / config.lat_accel_limit) ** 2, axis=1)
+        lat_acc /= config.lat_accel_limit
+        out[:, RewardTerm.LAT_ACCEL] = np.add.reduce(np.square(lat_acc), axis=1) / (t - 1)
     else:
         out[:, RewardTerm.LAT_ACCEL] = 0.0
     # v^2 kappa = v * yaw rate (kappa = dyaw/ds, ds = v dt), well defined also near standstill
-    v_mid = 0.5 * (np.abs(v[:, 1:]) + np.abs(v[:, :-1]))
+    abs_v = np.abs(v)
+    abs_v1 = abs_v[:, 1:]
+    v_mid = 0.5 * (abs_v1 + abs_v[:, :-1])
     cent = v_mid * wrap_angle(np.diff(yaw, axis=1)) / dt
-    out[:, RewardTerm.CENTRIFUGAL] = np.mean((cent / config.cent_accel_limit) ** 2, axis=1)
+    out[:, RewardTerm.CENTRIFUGAL] = mean(np.square(cent / config.cent_accel_limit))
 
     # efficiency
-    out[:, RewardTerm.SPEED_ERROR] = np.mean(np.abs(v[:, 1:] - inputs.v_target), axis=1)
+    out[:, RewardTerm.SPEED_ERROR] = mean(np.abs(v1 - inputs.v_target))
     wanted = inputs.v_target * t * dt
     if wanted > 0.0:
         progress = fr.s[:, -1] - fr.s[:, 0]
@@ -525,13 +790,20 @@ def reward_terms(states: FloatArray, inputs: RewardInputs, config: RewardConfig)
         out[:, RewardTerm.PROGRESS] = 0.0
 
     # economy
-    out[:, RewardTerm.ENERGY_SPEED] = np.mean(np.abs(v[:, 1:]), axis=1)
-    out[:, RewardTerm.ENERGY_ACCEL] = np.mean(np.abs(accel), axis=1)
+    out[:, RewardTerm.ENERGY_SPEED] = mean(abs_v1)
+    out[:, RewardTerm.ENERGY_ACCEL] = mean(np.abs(accel))
     return out
 
 
+def _mean_over_steps(x: FloatArray, n: int) -> FloatArray:
+    """``np.mean(x, axis=1)`` for ``x (K, n)``: the same sum and division."""
+    return np.asarray(np.add.reduce(x, axis=1) / n)
+
+
+@functools.lru_cache(maxsize=16)
 def _weights(config: RewardConfig) -> tuple[FloatArray, FloatArray]:
-    """Per-term weight ``W * alpha`` and offset ``c * alpha`` (the only place weights live)."""
+    """Per-term weight ``W * alpha`` and offset ``c * alpha`` (the only place weights live);
+    read-only, cached per (frozen, hashable) config."""
     alpha = {
         RewardComponent.SAFETY: config.alpha_safety,
         RewardComponent.COMFORT: config.alpha_comfort,
@@ -555,6 +827,8 @@ def _weights(config: RewardConfig) -> tuple[FloatArray, FloatArray]:
     c = {RewardTerm.ENERGY_SPEED: config.c_v, RewardTerm.ENERGY_ACCEL: config.c_a}
     scale = np.array([w[term] * alpha[TERM_COMPONENT[term]] for term in RewardTerm])
     offset = np.array([c.get(term, 0.0) * alpha[TERM_COMPONENT[term]] for term in RewardTerm])
+    scale.setflags(write=False)
+    offset.setflags(write=False)
     return scale, offset
 
 
@@ -595,17 +869,23 @@ def component_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
     Returns:
         ``(K, 4)`` component costs, columns indexed by :class:`RewardComponent`.
     """
-    alpha = np.array(
-        [config.alpha_safety, config.alpha_comfort, config.alpha_efficiency, config.alpha_economic]
-    )
     wc = weighted_costs(terms, config)
-    out = np.zeros((*wc.shape[:-1], len(RewardComponent)))
-    for term in RewardTerm:
-        comp = TERM_COMPONENT[term]
-        a = alpha[comp]
-        # divide the alpha back out; a zero alpha leaves a zero component either way
-        out[..., comp] += wc[..., term] / a if a > 0.0 else 0.0
-    return out
+    alpha = _term_alpha(config)  # (n_terms,)
+    # divide the alpha back out; a zero alpha leaves a zero component either way
+    per_term = np.divide(wc, alpha, out=np.zeros(wc.shape), where=alpha > 0.0)
+    # the terms of a component are adjacent columns (checked at import), summed in order
+    return np.add.reduceat(per_term, _COMPONENT_START, axis=-1)
+
+
+def _term_alpha(config: RewardConfig) -> FloatArray:
+    """``(n_terms,)`` alpha of each term's component."""
+    alpha = (
+        config.alpha_safety,
+        config.alpha_comfort,
+        config.alpha_efficiency,
+        config.alpha_economic,
+    )
+    return np.array([alpha[TERM_COMPONENT[term]] for term in RewardTerm])
 
 
 def score(
@@ -716,7 +996,15 @@ def laplace_scale(samples: ArrayLike, axis: int = -1) -> FloatArray:
         ``b`` [units of the samples] with ``axis`` removed, >= 0.
     """
     x = np.asarray(samples, dtype=np.float64)
-    med = np.median(x, axis=axis, keepdims=True)
+    n = x.shape[axis]
+    if n == 0 or np.isnan(x).any():
+        med = np.median(x, axis=axis, keepdims=True)  # NaN (or empty) slices as numpy has them
+    else:
+        # the median from a sort: for a few samples much cheaper than np.median, same value
+        xs = np.sort(x, axis=axis)
+        med = np.take(xs, [n // 2], axis=axis)
+        if n % 2 == 0:
+            med = (np.take(xs, [n // 2 - 1], axis=axis) + med) / 2.0
     return np.asarray(np.mean(np.abs(x - med), axis=axis))
 
 
@@ -738,42 +1026,54 @@ def laplace_nll(residual: ArrayLike, b: ArrayLike, eps: float = 1e-6) -> FloatAr
     return np.asarray(np.log(2.0 * bb) + np.abs(np.asarray(residual, dtype=np.float64)) / bb)
 
 
-def _cov_sqrt(cov: FloatArray) -> FloatArray:
-    """Symmetric square roots of ``(..., 2, 2)`` PSD matrices (zero matrices allowed).
+def _cov_entries(cov: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Entries ``a = cov_xx``, ``b`` (symmetrised ``cov_xy``), ``d = cov_yy`` and the
+    determinant of ``(..., 2, 2)`` covariances, after checking they are positive
+    semi-definite (zero matrices allowed)."""
+    a, b, d = cov[..., 0, 0], 0.5 * (cov[..., 0, 1] + cov[..., 1, 0]), cov[..., 1, 1]
+    det = a * d - b * b
+    tol = 1e-12 * np.maximum(1.0, np.abs(a) + np.abs(d))
+    bad = (a < -tol) | (d < -tol) | (det < -tol * np.maximum(1.0, a + d))
+    if bad.any():
+        raise ValidationError("cov: position covariances must be positive semi-definite")
+    return a, b, d, det
+
+
+def _cov_sqrt(
+    a: FloatArray, b: FloatArray, d: FloatArray, det: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Entries ``(xx, xy = yx, yy)`` of the symmetric square roots of the PSD matrices
+    ``[[a, b], [b, d]]`` with determinant ``det`` (see :func:`_cov_entries`).
 
     Closed form for 2 x 2: ``sqrt(A) = (A + s I) / t`` with ``s = sqrt(det A)``,
     ``t = sqrt(tr A + 2 s)``.
     """
-    a, b, d = cov[..., 0, 0], 0.5 * (cov[..., 0, 1] + cov[..., 1, 0]), cov[..., 1, 1]
-    det = a * d - b * b
-    tol = 1e-12 * np.maximum(1.0, np.abs(a) + np.abs(d))
-    if np.any(a < -tol) or np.any(d < -tol) or np.any(det < -tol * np.maximum(1.0, a + d)):
-        raise ValidationError("cov: position covariances must be positive semi-definite")
     sq = np.sqrt(np.maximum(det, 0.0))
     tr = np.sqrt(np.maximum(a + d + 2.0 * sq, 0.0))
     inv = np.where(tr > 0.0, 1.0 / np.where(tr > 0.0, tr, 1.0), 0.0)
-    out = np.empty(cov.shape)
-    out[..., 0, 0] = (a + sq) * inv
-    out[..., 1, 1] = (d + sq) * inv
-    out[..., 0, 1] = out[..., 1, 0] = b * inv
-    return out
+    return (a + sq) * inv, b * inv, (d + sq) * inv
 
 
-def _cov_max_std(cov: FloatArray) -> FloatArray:
-    """Square root of the largest eigenvalue of ``(..., 2, 2)`` symmetric matrices [m]."""
-    a, b, d = cov[..., 0, 0], 0.5 * (cov[..., 0, 1] + cov[..., 1, 0]), cov[..., 1, 1]
+def _cov_max_std(a: FloatArray, b: FloatArray, d: FloatArray) -> FloatArray:
+    """Square root of the largest eigenvalue of the symmetric ``[[a, b], [b, d]]`` [m]."""
     lam = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)
     return np.asarray(np.sqrt(np.maximum(lam, 0.0)))
 
 
 def _check_cov(cov: FloatArray, inputs: RewardInputs) -> FloatArray:
+    """``cov`` as float64 of the right shape, zero where the agent is invalid."""
     want = (inputs.horizon + 1, inputs.n_agents, 2, 2)
     c = np.asarray(cov, dtype=np.float64)
     if c.shape != want:
         raise ValidationError(f"cov: expected shape {want}, got {c.shape}")
-    if not np.all(np.isfinite(c[inputs.agent_valid])):
+    valid = inputs.agent_valid
+    if valid.all():
+        if not np.isfinite(c).all():
+            raise ValidationError("cov: non-finite covariance of a valid agent")
+        return c
+    if not np.all(np.isfinite(c[valid])):
         raise ValidationError("cov: non-finite covariance of a valid agent")
-    return np.where(inputs.agent_valid[..., None, None], c, 0.0)
+    return np.where(valid[..., None, None], c, 0.0)
 
 
 def reward_uncertainty(
@@ -813,55 +1113,50 @@ def reward_uncertainty(
     """
     states = _check_states(states, inputs)
     c = _check_cov(cov, inputs)
-    root = _cov_sqrt(c)[1:]  # (T, M, 2, 2); also the PSD check for both methods
+    a, b, d, det = _cov_entries(c)  # (T+1, M) each; also the PSD check for both methods
     k = states.shape[0]
     m = inputs.n_agents
     if m == 0:
         return np.zeros(k)
-    ego = _ego_boxes(states, inputs)
     scale, _ = _weights(config)
     w_coll, w_clear = scale[RewardTerm.COLLISION], scale[RewardTerm.AGENT_CLEARANCE]
     if config.uncertainty_method == "analytic":
-        return _uncertainty_analytic(ego, inputs, c, config, w_coll, w_clear)
+        sig = _cov_max_std(a[1:], b[1:], d[1:])  # (T, M)
+        return _uncertainty_analytic(states, inputs, sig, config, w_coll, w_clear)
+    ego = _ego_boxes(states, inputs)
+    root = _cov_sqrt(a[1:], b[1:], d[1:], det[1:])  # (T, M) each
 
-    n_s = config.uncertainty_samples
-    eps = rng.standard_normal((n_s, m, 2))
-    shift = np.einsum("tmij,smj->tsmi", root, eps)  # (T, S, M, 2)
-    boxes = np.broadcast_to(inputs.agent_boxes[1:, None], (inputs.horizon, n_s, m, 5)).copy()
-    boxes[..., : BoxIdx.Y + 1] += shift
-    valid = np.broadcast_to(inputs.agent_valid[1:, None], (inputs.horizon, n_s, m))
-    d = _agent_distances(
+    eps = rng.standard_normal((config.uncertainty_samples, m, 2))
+    d_t = _sampled_nearest(
         ego,
-        boxes.reshape(inputs.horizon, n_s * m, 5),
-        valid.reshape(inputs.horizon, n_s * m),
+        inputs.agent_boxes[1:],
+        inputs.agent_valid[1:],
+        root,
+        eps,
         config.distance_cutoff,
-    ).reshape(k, inputs.horizon, n_s, m)
-    coll, clear, _ = _agent_terms(d, inputs, config)  # (K, S) each
+        _vulnerable_offset(inputs, config),
+    )  # (K, T, S)
+    coll, clear = _agent_terms(d_t, config)  # (K, S) each
     # The other terms are the same in every sample and cancel in the deviation from the median.
     samples = -(w_coll * coll + w_clear * clear)
     return laplace_scale(samples, axis=-1)
 
 
 def _uncertainty_analytic(
-    ego: FloatArray,
+    states: FloatArray,
     inputs: RewardInputs,
-    cov: FloatArray,
+    sig: FloatArray,
     config: RewardConfig,
     w_coll: float,
     w_clear: float,
 ) -> FloatArray:
-    """First-order bound of :func:`reward_uncertainty` (see there)."""
-    k, t = ego.shape[:2]
-    d = _agent_distances(
-        ego, inputs.agent_boxes[1:], inputs.agent_valid[1:], config.distance_cutoff
-    )
-    _, _, d_eff = _agent_terms(d, inputs, config)
-    # per (t, m): largest std of the position along any direction, bounds the distance's std
-    sig = _cov_max_std(cov[1:])  # (T, M)
+    """First-order bound of :func:`reward_uncertainty` (see there); ``sig (T, M)`` [m] is
+    the largest std of each agent's position along any direction at steps 1..T."""
+    k, t = states.shape[0], inputs.horizon
+    d_t, m_t = _nearest_agent(states, inputs, config)  # (K, T) each
+    # per (t, m): the largest std of the position along any direction bounds the distance's std
     sig = np.where(inputs.agent_valid[1:], sig, 0.0)
     # the nearest agent per step, and the closest approach over the horizon
-    m_t = np.argmin(d_eff, axis=-1)  # (K, T)
-    d_t = np.take_along_axis(d_eff, m_t[..., None], axis=-1)[..., 0]
     sig_t = sig[np.arange(t)[None, :], m_t]  # (K, T)
     t_star = np.argmin(d_t, axis=1)  # (K,)
     d_star = d_t[np.arange(k), t_star]

@@ -15,6 +15,8 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+BoxParts = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
+"""x [m], y [m], yaw [rad], length [m], width [m] of boxes as separate arrays that broadcast."""
 
 _FCL_HEIGHT = 100.0  # [m] tall prisms so fcl never separates boxes along z
 _FCL_TAG_DZ = 0.01  # [m] z offset per object tag (identifies pairs in the callback)
@@ -51,53 +53,90 @@ def _check(ego: FloatArray, agents: FloatArray, valid: BoolArray) -> tuple[Any, 
     return ego, agents, valid
 
 
-def _sat_overlap(ego: FloatArray, agents: FloatArray) -> FloatArray:
-    """Minimum SAT overlap ``(K, T, M)`` [m] over the 4 box axes (> 0 iff the boxes intersect).
+def _parts(boxes: FloatArray) -> BoxParts:
+    """The five columns of boxes ``(..., 5)`` (views)."""
+    return (boxes[..., 0], boxes[..., 1], boxes[..., 2], boxes[..., 3], boxes[..., 4])
 
-    For two rectangles the minimum overlap over the four edge normals is the exact penetration
-    depth (the minimum translation distance).
+
+def _frames(box: BoxParts) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """cos and sin of the heading, half length and half width of boxes."""
+    yaw = box[2]
+    return np.cos(yaw), np.sin(yaw), 0.5 * box[3], 0.5 * box[4]
+
+
+def _box_pair_distance(ego: BoxParts, agents: BoxParts, separation: bool) -> FloatArray:
+    """SAT overlap or signed distance [m] of ego and agent boxes, given by parts that broadcast.
+
+    Everything is computed at the shape of the parts it depends on: the trigonometry once per
+    box, not per pair (with ``ego`` parts ``(K, T, 1)`` and ``agents`` parts ``(1, T, M)``
+    that is K*T + T*M cos/sin instead of 2 K*T*M), the relative rotation and the extents once
+    per pair of headings and sizes (``(U, 1)`` headings with ``(U, S)`` centres: once per U).
+
+    Overlap (``separation=False``): the minimum over the 4 box axes of the SAT overlap (> 0 iff
+    the boxes intersect); for two rectangles it is the exact penetration depth (the minimum
+    translation distance). Signed distance (``separation=True``): minus the overlap where it is
+    > 0, else the gap. For two disjoint convex polygons the closest pair always involves a
+    vertex of one of them, so the minimum over the 8 vertex-to-box distances is exact.
     """
-    e = ego[:, :, None, :]  # (K, T, 1, 5)
-    a = agents[None]  # (1, T, M, 5)
-    dx = a[..., 0] - e[..., 0]
-    dy = a[..., 1] - e[..., 1]
-    ce, se = np.cos(e[..., 2]), np.sin(e[..., 2])
-    ca, sa = np.cos(a[..., 2]), np.sin(a[..., 2])
-    hle, hwe = 0.5 * e[..., 3], 0.5 * e[..., 4]
-    hla, hwa = 0.5 * a[..., 3], 0.5 * a[..., 4]
-    # cos/sin of the relative heading give every |axis_i . axis_j| term
-    cr = np.abs(ce * ca + se * sa)
-    sr = np.abs(se * ca - ce * sa)
+    ce, se, hle, hwe = _frames(ego)
+    ca, sa, hla, hwa = _frames(agents)
+    dx = agents[0] - ego[0]
+    dy = agents[1] - ego[1]
+    crs = ce * ca + se * sa  # cos(yaw_agent - yaw_ego)
+    srs = ce * sa - se * ca  # sin(yaw_agent - yaw_ego)
+    # the agent's centre in the ego frame, and minus the ego's centre in the agent frame
+    px = ce * dx + se * dy
+    py = ce * dy - se * dx
+    qx = ca * dx + sa * dy
+    qy = ca * dy - sa * dx
+    # |cos| and |sin| of the relative heading give every |axis_i . axis_j| term
+    cr = np.abs(crs)
+    sr = np.abs(srs)
     # ego axes
-    o1 = hle + hla * cr + hwa * sr - np.abs(ce * dx + se * dy)
-    o2 = hwe + hla * sr + hwa * cr - np.abs(-se * dx + ce * dy)
+    o1 = hle + hla * cr + hwa * sr - np.abs(px)
+    o2 = hwe + hla * sr + hwa * cr - np.abs(py)
     # agent axes
-    o3 = hla + hle * cr + hwe * sr - np.abs(ca * dx + sa * dy)
-    o4 = hwa + hle * sr + hwe * cr - np.abs(-sa * dx + ca * dy)
-    return np.minimum(np.minimum(o1, o2), np.minimum(o3, o4))
-
-
-def _point_box_dist(pts: FloatArray, boxes: FloatArray) -> FloatArray:
-    """Distance ``(..., 4)`` from points ``(..., 4, 2)`` to the boxes ``(..., 5)`` (0 inside)."""
-    c, s = np.cos(boxes[..., 2, None]), np.sin(boxes[..., 2, None])
-    dx = pts[..., 0] - boxes[..., 0, None]
-    dy = pts[..., 1] - boxes[..., 1, None]
-    ex = np.maximum(np.abs(c * dx + s * dy) - 0.5 * boxes[..., 3, None], 0.0)
-    ey = np.maximum(np.abs(-s * dx + c * dy) - 0.5 * boxes[..., 4, None], 0.0)
-    return np.hypot(ex, ey)
-
-
-def _separation(ego: FloatArray, agents: FloatArray) -> FloatArray:
-    """Euclidean distance ``(K, T, M)`` between separated boxes.
-
-    For two disjoint convex polygons the closest pair always involves a vertex of one of them,
-    so the minimum over the 8 vertex-to-box distances is exact.
-    """
-    e = np.broadcast_to(ego[:, :, None, :], (*ego.shape[:2], agents.shape[1], 5))
-    a = np.broadcast_to(agents[None], e.shape)
-    d1 = _point_box_dist(box_corners(e), a).min(axis=-1)
-    d2 = _point_box_dist(box_corners(a), e).min(axis=-1)
-    return np.minimum(d1, d2)
+    o3 = hla + hle * cr + hwe * sr - np.abs(qx)
+    o4 = hwa + hle * sr + hwe * cr - np.abs(qy)
+    np.minimum(o1, o2, out=o1)
+    np.minimum(o3, o4, out=o3)
+    overlap = np.minimum(o1, o3, out=o1)
+    if not separation:
+        return overlap
+    # Corners, as (8, ...) rows: the agent's in the ego frame, p +- (u + w) and p +- (u - w)
+    # with its half axes u = hla (cos, sin), w = hwa (-sin, cos) of the relative heading; then
+    # the ego's in the agent frame, reflected through its centre (a box is symmetric), with
+    # u' = hle (cos, -sin), w' = hwe (sin, cos).
+    hla_c, hla_s, hwa_c, hwa_s = hla * crs, hla * srs, hwa * crs, hwa * srs
+    hle_c, hle_s, hwe_c, hwe_s = hle * crs, hle * srs, hwe * crs, hwe * srs
+    cx = np.empty((8, *overlap.shape))
+    cy = np.empty((8, *overlap.shape))
+    for i, (p_x, p_y, o_x, o_y) in enumerate(
+        (
+            (px, py, hla_c - hwa_s, hla_s + hwa_c),
+            (px, py, hla_c + hwa_s, hla_s - hwa_c),
+            (qx, qy, hle_c + hwe_s, hwe_c - hle_s),
+            (qx, qy, hle_c - hwe_s, -hle_s - hwe_c),
+        )
+    ):
+        np.add(p_x, o_x, out=cx[2 * i])
+        np.subtract(p_x, o_x, out=cx[2 * i + 1])
+        np.add(p_y, o_y, out=cy[2 * i])
+        np.subtract(p_y, o_y, out=cy[2 * i + 1])
+    # squared distance of each corner to the other box: max(|c| - half extent, 0) per axis
+    np.abs(cx, out=cx)
+    np.abs(cy, out=cy)
+    cx[:4] -= hle
+    cx[4:] -= hla
+    cy[:4] -= hwe
+    cy[4:] -= hwa
+    np.maximum(cx, 0.0, out=cx)
+    np.maximum(cy, 0.0, out=cy)
+    cx *= cx
+    cy *= cy
+    cx += cy
+    gap = np.sqrt(cx.min(axis=0))
+    return np.where(overlap > 0.0, -overlap, gap)
 
 
 def boxes_collide(
@@ -116,7 +155,8 @@ def boxes_collide(
     """
     ego, agents, valid = _check(ego, agents, valid)
     if backend == "numpy":
-        return (_sat_overlap(ego, agents) > 0.0) & valid[None]
+        overlap = _box_pair_distance(_parts(ego[:, :, None]), _parts(agents[None]), False)
+        return (overlap > 0.0) & valid[None]
     if backend == "fcl":
         return _fcl_collide(ego, agents, valid)
     raise ValueError(f"backend must be 'numpy' or 'fcl', got {backend!r}")
@@ -136,12 +176,34 @@ def signed_distance(
     """
     ego, agents, valid = _check(ego, agents, valid)
     if backend == "numpy":
-        overlap = _sat_overlap(ego, agents)
-        out = np.where(overlap > 0.0, -overlap, _separation(ego, agents))
+        out = _box_pair_distance(_parts(ego[:, :, None]), _parts(agents[None]), True)
         return np.where(valid[None], out, np.inf)
     if backend == "fcl":
         return _fcl_distance(ego, agents, valid)
     raise ValueError(f"backend must be 'numpy' or 'fcl', got {backend!r}")
+
+
+def box_signed_distance(ego: BoxParts, agents: BoxParts) -> FloatArray:
+    """Signed distance [m] of boxes given by parts, for callers with a broad phase of their own.
+
+    The same value as :func:`signed_distance` (numpy back end) for each pair, at the broadcast
+    shape of all ten parts; validity is the caller's business. Each per-box or per-pair
+    quantity is computed at the shape of the parts it depends on, so give parts that do not
+    vary along an axis a length-1 axis there: e.g. one heading and size per pair ``(U, 1)``
+    with ``(U, S)`` sampled centres.
+
+    Args:
+        ego: ``(x, y, yaw, length, width)`` of the ego boxes [m, m, rad, m, m].
+        agents: the same for the agent boxes; all parts broadcast together.
+    """
+    if len(ego) != 5 or len(agents) != 5:
+        raise ValueError("ego and agents must each be 5 parts: x, y, yaw, length, width")
+    return _box_pair_distance(_as_float(ego), _as_float(agents), True)
+
+
+def _as_float(parts: BoxParts) -> BoxParts:
+    x, y, yaw, length, width = (np.asarray(p, dtype=np.float64) for p in parts)
+    return x, y, yaw, length, width
 
 
 # --------------------------------------------------------------------------- fcl back end
