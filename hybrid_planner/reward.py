@@ -207,7 +207,6 @@ class RewardInputs:
     ref_sq: FloatArray = field(init=False, repr=False)  # (P,) [m^2] |ref_local|^2
     # lookup tables of the projection (one gather per point instead of one per quantity)
     ref_m2t: FloatArray = field(init=False, repr=False)  # (2, P) [m] -2 ref_local.T
-    vertex_table: FloatArray = field(init=False, repr=False)  # (P, 4), see _VTX
     segment_table: FloatArray = field(init=False, repr=False)  # (n_SEG, P-1), see _SEG
     edges_finite: bool = field(init=False, repr=False)  # both edge offsets finite everywhere
 
@@ -264,31 +263,21 @@ class RewardInputs:
         set_(self, "speed_limit", lim)
         s = np.concatenate([[0.0], np.cumsum(seg_len)])
         local = ref - ref[0]
-        # the segment after each vertex (the last vertex: the last segment)
-        ahead = np.minimum(np.arange(p), p - 2)
-        vertex = np.stack((local[:, 0], local[:, 1], seg[ahead, 0], seg[ahead, 1]), axis=1)
-        yaw = self.ref_yaw
+        # per segment, from its first vertex (rows: _SEG); edge changes only where finite
         edges_finite = bool(np.all(np.isfinite(left)) and np.all(np.isfinite(right)))
-        # per segment; the edge differences only where they are finite (see _project)
-        dleft = np.diff(left) if edges_finite else np.zeros(p - 1)
-        dright = np.diff(right) if edges_finite else np.zeros(p - 1)
-        segment = np.stack(
-            (
-                local[:-1, 0],
-                local[:-1, 1],
-                seg[:, 0],
-                seg[:, 1],
-                seg_len,
-                seg_len * seg_len,
-                s[:-1],
-                yaw[:-1],
-                wrap_angle(yaw[1:] - yaw[:-1]),
-                left[:-1],
-                dleft,
-                right[:-1],
-                dright,
-            )
-        )
+        segment = np.zeros((len(_SEG), p - 1))
+        segment[_SEG.X : _SEG.Y + 1] = local[:-1].T
+        segment[_SEG.VX : _SEG.VY + 1] = seg.T
+        segment[_SEG.LEN] = seg_len
+        np.multiply(seg_len, seg_len, out=segment[_SEG.LEN_SQ])
+        segment[_SEG.S] = s[:-1]
+        segment[_SEG.YAW] = self.ref_yaw[:-1]
+        segment[_SEG.DYAW] = wrap_angle(self.ref_yaw[1:] - self.ref_yaw[:-1])
+        segment[_SEG.LEFT] = left[:-1]
+        segment[_SEG.RIGHT] = right[:-1]
+        if edges_finite:
+            np.subtract(left[1:], left[:-1], out=segment[_SEG.DLEFT])
+            np.subtract(right[1:], right[:-1], out=segment[_SEG.DRIGHT])
         derived = (
             ("ref_s", s),
             ("seg_vec", seg),
@@ -296,7 +285,6 @@ class RewardInputs:
             ("ref_local", local),
             ("ref_sq", np.sum(local * local, axis=1)),
             ("ref_m2t", np.ascontiguousarray(-2.0 * local.T)),
-            ("vertex_table", vertex),
             ("segment_table", segment),
         )
         for name, arr in derived:
@@ -361,15 +349,6 @@ class _Frenet:
     right: FloatArray  # [m] right edge offset at the projection
 
 
-class _VTX(IntEnum):
-    """Columns of ``RewardInputs.vertex_table``."""
-
-    X = 0  # [m] vertex, relative to the first one
-    Y = 1
-    AHEAD_X = 2  # [m] the segment after the vertex (the last segment at the last vertex)
-    AHEAD_Y = 3
-
-
 class _SEG(IntEnum):
     """Rows of ``RewardInputs.segment_table`` (per segment, from its first vertex)."""
 
@@ -404,9 +383,9 @@ def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
     d2 += inputs.ref_sq
     v = np.argmin(d2, axis=1)
     last = inputs.seg_len.shape[0] - 1
-    vt = inputs.vertex_table[v]  # (N, 4)
-    rel_vx, rel_vy = qx - vt[:, _VTX.X], qy - vt[:, _VTX.Y]
-    fwd = rel_vx * vt[:, _VTX.AHEAD_X] + rel_vy * vt[:, _VTX.AHEAD_Y] >= 0.0
+    rel_v = q - inputs.ref_local[v]
+    seg_a = inputs.seg_vec[np.minimum(v, last)]  # the segment after the vertex
+    fwd = rel_v[:, 0] * seg_a[:, 0] + rel_v[:, 1] * seg_a[:, 1] >= 0.0
     fwd &= v <= last
     idx = np.where(fwd, v, np.maximum(v - 1, 0))
     seg = np.take(inputs.segment_table, idx, axis=1)  # (n_SEG, N)

@@ -32,8 +32,9 @@ from hybrid_planner.reward import (
     top_k,
     weighted_costs,
 )
-from hybrid_planner.types import ValidationError
+from hybrid_planner.types import ValidationError, wrap_angle
 from solvers.collision import signed_distance
+from tests.solvers.test_collision import reference_signed_distance
 
 T = 30
 DT = 0.1
@@ -558,6 +559,333 @@ def test_laplace_scale_and_nll_match_scipy() -> None:
 
 
 # --------------------------------------------------------------------------------------------
+# a straightforward reference: the reward as it was before the per-cycle time was cut (dense
+# all-pairs bounding-circle test, per-pair box distances from the reference collision code,
+# per-quantity lookups in the projection, einsum sampling); the fast code must give the same
+
+
+def reference_project(xy: np.ndarray, inputs: RewardInputs) -> dict[str, np.ndarray]:
+    shape = xy.shape[:-1]
+    r = inputs.ref_local
+    q = xy.reshape(-1, 2) - inputs.ref_xy[0]
+    v = np.argmin(q @ (-2.0 * r.T) + inputs.ref_sq, axis=1)
+    last = inputs.seg_len.shape[0] - 1
+    ahead = np.minimum(v, last)
+    rel_v = q - r[v]
+    seg_a = inputs.seg_vec[ahead]
+    fwd = rel_v[:, 0] * seg_a[:, 0] + rel_v[:, 1] * seg_a[:, 1] >= 0.0
+    idx = np.where(fwd & (v <= last), ahead, np.maximum(v - 1, 0))
+    seg_i, len_i = inputs.seg_vec[idx], inputs.seg_len[idx]
+    rel_i = q - r[idx]
+    u_i = (rel_i[:, 0] * seg_i[:, 0] + rel_i[:, 1] * seg_i[:, 1]) / (len_i * len_i)
+    extrapolate = ((idx == 0) & (u_i < 0.0)) | ((idx == last) & (u_i > 1.0))
+    u_i = np.where(extrapolate, u_i, np.clip(u_i, 0.0, 1.0))
+    w = np.clip(u_i, 0.0, 1.0)
+    y0, y1 = inputs.ref_yaw[idx], inputs.ref_yaw[idx + 1]
+
+    def interp(a: np.ndarray) -> np.ndarray:
+        a0, a1 = a[idx], a[idx + 1]
+        if np.all(np.isfinite(a)):
+            return a0 + w * (a1 - a0)
+        both = np.isfinite(a0) & np.isfinite(a1)
+        step = np.where(both, a1, 0.0) - np.where(both, a0, 0.0)
+        return np.where(both, a0 + w * step, np.where(w < 0.5, a0, a1))
+
+    out = {
+        "s": inputs.ref_s[idx] + u_i * len_i,
+        "lat": (seg_i[:, 0] * rel_i[:, 1] - seg_i[:, 1] * rel_i[:, 0]) / len_i,
+        "ref_yaw": y0 + w * wrap_angle(y1 - y0),
+        "left": interp(inputs.left_offset),
+        "right": interp(inputs.right_offset),
+    }
+    return {k: a.reshape(shape) for k, a in out.items()}
+
+
+def reference_ego_boxes(states: np.ndarray) -> np.ndarray:
+    k, t1 = states.shape[:2]
+    size = np.broadcast_to([EGO_L, EGO_W], (k, t1 - 1, 2))
+    return np.concatenate([states[:, 1:, :3], size], axis=-1)
+
+
+def reference_agent_distances(
+    ego: np.ndarray, agents: np.ndarray, valid: np.ndarray, cutoff: float
+) -> np.ndarray:
+    """``(K, T, M)``: exact where the bounding circles come within ``cutoff``, else inf."""
+    dx = agents[None, :, :, 0] - ego[:, :, None, 0]
+    dy = agents[None, :, :, 1] - ego[:, :, None, 1]
+    r_ego = 0.5 * float(np.hypot(ego[0, 0, 3], ego[0, 0, 4]))
+    r_ag = 0.5 * np.hypot(agents[..., 3], agents[..., 4])
+    reach_sq = np.where(valid, (r_ego + r_ag + cutoff) ** 2, -1.0)
+    ki, ti, mi = np.nonzero(dx * dx + dy * dy < reach_sq)
+    d = np.full(dx.shape, np.inf)
+    if ki.size:
+        one = np.ones((ki.size, 1), dtype=bool)
+        d[ki, ti, mi] = reference_signed_distance(ego[ki, ti][None], agents[ti, mi][:, None], one)[
+            0, :, 0
+        ]
+    return d
+
+
+def reference_agent_terms(
+    d: np.ndarray, inputs: RewardInputs, cfg: RewardConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    d_eff = d - cfg.margin_vulnerable * inputs.vulnerable
+    d_t = np.min(d_eff, axis=-1, initial=np.inf)
+    coll = np.exp(np.minimum(-np.min(d_t, axis=1) / cfg.sigma_coll, 50.0))
+    clear = np.mean(np.maximum(cfg.margin_agent - d_t, 0.0), axis=1)
+    return coll, clear, d_eff
+
+
+def reference_reward_terms(
+    states: np.ndarray, inputs: RewardInputs, cfg: RewardConfig
+) -> np.ndarray:
+    k, t1 = states.shape[:2]
+    t, dt = t1 - 1, inputs.dt
+    out = np.empty((k, len(RewardTerm)))
+    yaw, v = states[..., 2], states[..., 3]
+    fr = reference_project(states[..., :2], inputs)
+    d = reference_agent_distances(
+        reference_ego_boxes(states),
+        inputs.agent_boxes[1:],
+        inputs.agent_valid[1:],
+        cfg.distance_cutoff,
+    )
+    out[:, RewardTerm.COLLISION], out[:, RewardTerm.AGENT_CLEARANCE], _ = reference_agent_terms(
+        d, inputs, cfg
+    )
+    head_err = yaw[:, 1:] - fr["ref_yaw"][:, 1:]
+    half_lat = 0.5 * (EGO_L * np.abs(np.sin(head_err)) + EGO_W * np.abs(np.cos(head_err)))
+    lat = fr["lat"][:, 1:]
+    clear_left = fr["left"][:, 1:] - (lat + half_lat)
+    clear_right = (lat - half_lat) - fr["right"][:, 1:]
+    out[:, RewardTerm.EDGE_CLEARANCE] = np.mean(
+        np.maximum(cfg.margin_edge - clear_left, 0.0)
+        + np.maximum(cfg.margin_edge - clear_right, 0.0),
+        axis=1,
+    )
+    out[:, RewardTerm.HEADING] = np.sum(1.0 - np.cos(head_err), axis=1)
+    out[:, RewardTerm.OVERSPEED] = np.mean(np.maximum(v[:, 1:] - inputs.speed_limit[1:], 0.0), 1)
+    accel = np.diff(v, axis=1) / dt
+    lon_lim = np.where(accel >= 0.0, cfg.lon_accel_limit, cfg.lon_decel_limit)
+    out[:, RewardTerm.LON_ACCEL] = np.mean((accel / lon_lim) ** 2, axis=1)
+    lat_acc = np.diff(fr["lat"], n=2, axis=1) / (dt * dt)
+    out[:, RewardTerm.LAT_ACCEL] = np.mean((lat_acc / cfg.lat_accel_limit) ** 2, axis=1)
+    v_mid = 0.5 * (np.abs(v[:, 1:]) + np.abs(v[:, :-1]))
+    cent = v_mid * wrap_angle(np.diff(yaw, axis=1)) / dt
+    out[:, RewardTerm.CENTRIFUGAL] = np.mean((cent / cfg.cent_accel_limit) ** 2, axis=1)
+    out[:, RewardTerm.SPEED_ERROR] = np.mean(np.abs(v[:, 1:] - inputs.v_target), axis=1)
+    wanted = inputs.v_target * t * dt
+    progress = fr["s"][:, -1] - fr["s"][:, 0]
+    out[:, RewardTerm.PROGRESS] = np.maximum(1.0 - progress / wanted, 0.0) if wanted > 0 else 0.0
+    out[:, RewardTerm.ENERGY_SPEED] = np.mean(np.abs(v[:, 1:]), axis=1)
+    out[:, RewardTerm.ENERGY_ACCEL] = np.mean(np.abs(accel), axis=1)
+    return out
+
+
+def reference_component_costs(terms: np.ndarray, cfg: RewardConfig) -> np.ndarray:
+    alpha = [cfg.alpha_safety, cfg.alpha_comfort, cfg.alpha_efficiency, cfg.alpha_economic]
+    wc = weighted_costs(terms, cfg)
+    out = np.zeros((*wc.shape[:-1], len(RewardComponent)))
+    for term in RewardTerm:
+        a = alpha[TERM_COMPONENT[term]]
+        out[..., TERM_COMPONENT[term]] += wc[..., term] / a if a > 0.0 else 0.0
+    return out
+
+
+def reference_uncertainty(
+    states: np.ndarray,
+    inputs: RewardInputs,
+    cov: np.ndarray,
+    cfg: RewardConfig,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    k, m, t = states.shape[0], inputs.n_agents, inputs.horizon
+    c = np.where(inputs.agent_valid[..., None, None], cov, 0.0)
+    a, b, d = c[..., 0, 0], 0.5 * (c[..., 0, 1] + c[..., 1, 0]), c[..., 1, 1]
+    if m == 0:
+        return np.zeros(k)
+    ego = reference_ego_boxes(states)
+    w_coll = cfg.w_coll * cfg.alpha_safety
+    w_clear = cfg.w_dist * cfg.alpha_safety
+    if cfg.uncertainty_method == "analytic":
+        dist = reference_agent_distances(
+            ego, inputs.agent_boxes[1:], inputs.agent_valid[1:], cfg.distance_cutoff
+        )
+        _, _, d_eff = reference_agent_terms(dist, inputs, cfg)
+        lam = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)
+        sig = np.where(inputs.agent_valid, np.sqrt(np.maximum(lam, 0.0)), 0.0)[1:]
+        m_t = np.argmin(d_eff, axis=-1)
+        d_t = np.take_along_axis(d_eff, m_t[..., None], axis=-1)[..., 0]
+        sig_t = sig[np.arange(t)[None, :], m_t]
+        t_star = np.argmin(d_t, axis=1)
+        d_star, sig_star = d_t[np.arange(k), t_star], sig_t[np.arange(k), t_star]
+        finite = np.isfinite(d_star)
+        slope = np.where(
+            finite,
+            w_coll
+            * np.exp(np.minimum(-np.where(finite, d_star, 0.0) / cfg.sigma_coll, 50.0))
+            / cfg.sigma_coll,
+            0.0,
+        )
+        active = np.isfinite(d_t) & (d_t < cfg.margin_agent)
+        sigma_r = slope * sig_star + w_clear / t * np.sum(np.where(active, sig_t, 0.0), axis=1)
+        return math.sqrt(2.0 / math.pi) * sigma_r
+    # sampled: the symmetric square root, every agent shifted in every sample
+    sq = np.sqrt(np.maximum(a * d - b * b, 0.0))
+    tr = np.sqrt(np.maximum(a + d + 2.0 * sq, 0.0))
+    inv = np.where(tr > 0.0, 1.0 / np.where(tr > 0.0, tr, 1.0), 0.0)
+    root = np.empty(c.shape)
+    root[..., 0, 0], root[..., 1, 1] = (a + sq) * inv, (d + sq) * inv
+    root[..., 0, 1] = root[..., 1, 0] = b * inv
+    n_s = cfg.uncertainty_samples
+    eps = rng.standard_normal((n_s, m, 2))
+    boxes = np.broadcast_to(inputs.agent_boxes[1:, None], (t, n_s, m, 5)).copy()
+    boxes[..., :2] += np.einsum("tmij,smj->tsmi", root[1:], eps)
+    valid = np.broadcast_to(inputs.agent_valid[1:, None], (t, n_s, m))
+    dist = reference_agent_distances(
+        ego, boxes.reshape(t, n_s * m, 5), valid.reshape(t, n_s * m), cfg.distance_cutoff
+    ).reshape(k, t, n_s, m)
+    coll, clear, _ = reference_agent_terms(dist, inputs, cfg)
+    return laplace_scale(-(w_coll * coll + w_clear * clear), axis=-1)
+
+
+def _random_scene(
+    seed: int, k: int = 7, m: int = 12, spread: float = 8.0
+) -> tuple[np.ndarray, RewardInputs, np.ndarray]:
+    """Random rotated boxes around random candidates; some vulnerable, some invalid; random
+    non-isotropic covariances (NaN where an agent is invalid, which must be ignored)."""
+    rng = np.random.default_rng(seed)
+    states = np.zeros((k, T + 1, 4))
+    states[..., 0] = np.linspace(0.0, 30.0, T + 1) + rng.uniform(-2.0, 2.0, (k, 1))
+    states[..., 1] = rng.uniform(-3.0, 3.0, (k, 1)) + rng.normal(0.0, 0.2, (k, T + 1))
+    states[..., 2] = rng.uniform(-0.5, 0.5, (k, T + 1))
+    states[..., 3] = 10.0
+    boxes = np.zeros((T + 1, m, 5))
+    boxes[..., 0] = rng.uniform(-5.0, 40.0, m) + np.linspace(0.0, 10.0, T + 1)[:, None]
+    boxes[..., 1] = rng.uniform(-spread, spread, m)
+    boxes[..., 2] = rng.uniform(-math.pi, math.pi, m)
+    boxes[..., 3] = rng.uniform(0.5, 6.0, m)
+    boxes[..., 4] = rng.uniform(0.5, 2.5, m)
+    valid = rng.random((T + 1, m)) < 0.9
+    vul = rng.random(m) < 0.3
+    inputs = make_inputs(boxes, valid=valid, vulnerable=vul, half_road=20.0)
+    f = rng.normal(0.0, 0.6, (T + 1, m, 2, 2))
+    cov = f @ np.swapaxes(f, -1, -2)
+    cov[~valid] = np.nan
+    return states, inputs, cov
+
+
+def _overlap_scene() -> tuple[np.ndarray, RewardInputs, np.ndarray]:
+    """Agents driving through the candidates (penetration) and others near them."""
+    states, inputs = highway_scene(seed=3)
+    boxes = inputs.agent_boxes.copy()
+    boxes[:, 0] = np.concatenate([states[2, :, :3], np.tile([4.0, 1.8], (T + 1, 1))], axis=1)
+    boxes[:, 1, :2] = states[8, :, :2] + [1.0, 0.5]  # deep overlap with candidate 8
+    boxes[:, 2, :2] = states[14, :, :2] + [0.0, 2.0]  # touching-close beside candidate 14
+    moved = dataclasses.replace(inputs, agent_boxes=boxes)
+    return states, moved, np.broadcast_to(0.3 * np.eye(2), (T + 1, inputs.n_agents, 2, 2))
+
+
+def _no_edges_scene() -> tuple[np.ndarray, RewardInputs, np.ndarray]:
+    """Highway traffic on a reference without a left edge (inf offsets) part of the way."""
+    states, inputs = highway_scene(seed=1)
+    left = np.array(inputs.left_offset)
+    left[20:60] = np.inf
+    moved = dataclasses.replace(inputs, left_offset=left)
+    return states, moved, np.broadcast_to(0.5 * np.eye(2), (T + 1, inputs.n_agents, 2, 2))
+
+
+def _near_cutoff_scene() -> tuple[np.ndarray, RewardInputs, np.ndarray]:
+    """Agents at the edge of the distance cutoff, each alone near its candidates: one just
+    inside it ahead of the candidates at y = 0 and 0.5 (a small but nonzero collision term),
+    one 0.5 m beyond it ahead of the candidate at y = 40, which only some samples of its 1 m
+    position std bring inside."""
+    t = np.arange(T + 1) * DT
+    states = np.stack([const_speed(10.0, y=y) for y in (0.0, 0.5, 40.0)])
+    r = 0.5 * math.hypot(EGO_L, EGO_W)  # ego and agents have the same size
+    reach = 2 * r + CFG.distance_cutoff  # centre distance below which a pair is computed
+    inside = box_track(10.0 * t + reach - 0.1, np.zeros(T + 1))
+    outside = box_track(10.0 * t + reach + 0.5, np.full(T + 1, 40.0))
+    inputs = make_inputs(np.stack([inside, outside], axis=1), half_road=50.0, v_target=10.0)
+    return states, inputs, np.broadcast_to(np.eye(2), (T + 1, 2, 2, 2))
+
+
+def _reference_scenes() -> list[tuple[str, np.ndarray, RewardInputs, np.ndarray]]:
+    scenes = []
+    for seed in range(3):
+        states, inputs = highway_scene(seed)
+        cov = np.broadcast_to(0.5 * np.eye(2), (T + 1, inputs.n_agents, 2, 2))
+        scenes.append((f"highway_{seed}", states, inputs, cov))
+    for seed in range(4):
+        scenes.append((f"random_{seed}", *_random_scene(seed, spread=(8.0, 3.0)[seed % 2])))
+    scenes.append(("overlapping", *_overlap_scene()))
+    scenes.append(("near_cutoff", *_near_cutoff_scene()))
+    scenes.append(("no_left_edge", *_no_edges_scene()))
+    states, _ = highway_scene(0)
+    scenes.append(("no_agents", states, make_inputs(), np.zeros((T + 1, 0, 2, 2))))
+    states, inputs, cov = _random_scene(5)
+    none_valid = dataclasses.replace(inputs, agent_valid=np.zeros_like(inputs.agent_valid))
+    scenes.append(("all_invalid", states, none_valid, np.zeros_like(cov)))
+    return scenes
+
+
+REFERENCE_SCENES = _reference_scenes()
+
+
+def assert_same(got: np.ndarray, want: np.ndarray) -> None:
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "name, states, inputs, cov", REFERENCE_SCENES, ids=[s[0] for s in REFERENCE_SCENES]
+)
+def test_reward_matches_the_reference_implementation(
+    name: str, states: np.ndarray, inputs: RewardInputs, cov: np.ndarray
+) -> None:
+    terms = reward_terms(states, inputs, CFG)
+    assert_same(terms, reference_reward_terms(states, inputs, CFG))
+    assert_same(component_costs(terms, CFG), reference_component_costs(terms, CFG))
+    analytic = dataclasses.replace(CFG, uncertainty_method="analytic")
+    for cfg in (analytic, CFG):
+        k = states.shape[0]
+        for pick in (np.arange(k), np.array([i for i in (2, 0, 5) if i < k])):
+            got = reward_uncertainty(states[pick], inputs, cov, cfg, np.random.default_rng(4))
+            want = reference_uncertainty(states[pick], inputs, cov, cfg, np.random.default_rng(4))
+            assert_same(got, want)
+    if name in ("highway_0", "highway_2", "overlapping"):
+        assert np.any(terms[:, RewardTerm.AGENT_CLEARANCE] > 0.0)  # near pairs do matter
+    if name == "overlapping":
+        assert np.any(terms[:, RewardTerm.COLLISION] >= 1.0)
+    if name == "near_cutoff":  # pairs at the cutoff count, however little
+        coll = terms[:, RewardTerm.COLLISION]
+        assert np.all((coll[:2] > 1e-9) & (coll[:2] < 1e-6)) and coll[2] == 0.0
+        b = reward_uncertainty(states, inputs, cov, CFG, np.random.default_rng(4))
+        assert b[2] > 1e-9  # some samples bring the agent beyond the cutoff inside it
+
+
+def test_reused_distances_follow_the_states_and_the_inputs() -> None:
+    # the analytic b reuses the distances of the last reward_terms call; changed candidates
+    # (also in place) or other inputs must never get the old ones
+    states, inputs = highway_scene(0)
+    cov = np.broadcast_to(0.5 * np.eye(2), (T + 1, inputs.n_agents, 2, 2))
+    analytic = dataclasses.replace(CFG, uncertainty_method="analytic")
+    reward_terms(states, inputs, CFG)
+    states[:, :, 1] += 1.7  # in place: same array object, other poses
+    want = reference_uncertainty(states, inputs, cov, analytic, np.random.default_rng(0))
+    assert_same(reward_uncertainty(states, inputs, cov, analytic, np.random.default_rng(0)), want)
+    assert_same(reward_terms(states, inputs, CFG), reference_reward_terms(states, inputs, CFG))
+    other = dataclasses.replace(inputs, agent_boxes=inputs.agent_boxes + [0.0, 1.0, 0.0, 0.0, 0.0])
+    want = reference_uncertainty(states, other, cov, analytic, np.random.default_rng(0))
+    assert_same(reward_uncertainty(states, other, cov, analytic, np.random.default_rng(0)), want)
+    wider = dataclasses.replace(analytic, margin_vulnerable=2.0)
+    with_vul = dataclasses.replace(other, agent_vulnerable=np.arange(other.n_agents) % 2 == 0)
+    reward_terms(states, with_vul, CFG)
+    want = reference_uncertainty(states, with_vul, cov, wider, np.random.default_rng(0))
+    assert_same(reward_uncertainty(states, with_vul, cov, wider, np.random.default_rng(0)), want)
+
+
+# --------------------------------------------------------------------------------------------
 # timing (measured and printed, not asserted: shared CI machines vary)
 
 
@@ -582,10 +910,27 @@ def test_reward_timing_k18_t30_m30(capsys: pytest.CaptureFixture[str]) -> None:
     ego = np.concatenate(
         [states[:, 1:, :3], np.full((18, T, 1), EGO_L), np.full((18, T, 1), EGO_W)], axis=-1
     )
+    # a new RewardInputs object every call, as every planner cycle has one: the analytic b
+    # reuses the distances of reward_terms only for the same object
+    pool = [inputs, dataclasses.replace(inputs)]
+    count = iter(range(10**9))
+
+    def fresh() -> RewardInputs:
+        return pool[next(count) % 2]
+
+    def cycle() -> None:  # what HybridPlanner._rank calls from reward.py
+        inp = fresh()
+        component_costs(reward_terms(states, inp, CFG), CFG)
+        reward_uncertainty(states, inp, cov, analytic, np.random.default_rng(0))
+        reward_uncertainty(top3, inp, cov, CFG, np.random.default_rng(1))
+
     rows = {
-        "score (terms + combine)": _median_ms(lambda: score(states, inputs, CFG), 100),
-        "uncertainty analytic, K=18": _median_ms(
+        "score (terms + combine), new inputs": _median_ms(lambda: score(states, fresh(), CFG), 100),
+        "uncertainty analytic, K=18, after score": _median_ms(
             lambda: reward_uncertainty(states, inputs, cov, analytic, np.random.default_rng(0)), 50
+        ),
+        "uncertainty analytic, K=18, new inputs": _median_ms(
+            lambda: reward_uncertainty(states, fresh(), cov, analytic, np.random.default_rng(0)), 50
         ),
         f"uncertainty sampled S={CFG.uncertainty_samples}, K=18": _median_ms(
             lambda: reward_uncertainty(states, inputs, cov, CFG, np.random.default_rng(0)), 20
@@ -593,6 +938,7 @@ def test_reward_timing_k18_t30_m30(capsys: pytest.CaptureFixture[str]) -> None:
         f"uncertainty sampled S={CFG.uncertainty_samples}, top 3": _median_ms(
             lambda: reward_uncertainty(top3, inputs, cov, CFG, np.random.default_rng(0)), 50
         ),
+        "per cycle (terms, components, analytic, top 3)": _median_ms(cycle, 100),
         "(ref) signed_distance on all K*T*M pairs": _median_ms(
             lambda: signed_distance(ego, inputs.agent_boxes[1:], inputs.agent_valid[1:]), 10
         ),
@@ -600,4 +946,4 @@ def test_reward_timing_k18_t30_m30(capsys: pytest.CaptureFixture[str]) -> None:
     with capsys.disabled():
         print("\nreward timing, K=18 T=30 M=30 (median wall ms / median CPU ms):")
         for name, (wall, cpu) in rows.items():
-            print(f"  {name:45s} {wall:7.2f} / {cpu:7.2f}")
+            print(f"  {name:48s} {wall:7.2f} / {cpu:7.2f}")

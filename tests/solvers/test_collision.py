@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from solvers.collision import box_corners, boxes_collide, signed_distance
+from solvers.collision import box_corners, box_signed_distance, boxes_collide, signed_distance
 
 BACKENDS = ["numpy", "fcl"]
 
@@ -103,3 +103,117 @@ def test_shape_errors() -> None:
         boxes_collide(np.zeros((1, 3, 5)), np.zeros((3, 1, 5)), np.ones((3, 2), bool))
     with pytest.raises(ValueError, match="backend"):
         boxes_collide(np.zeros((1, 3, 5)), np.zeros((3, 1, 5)), np.ones((3, 1), bool), "gjk")
+
+
+# --------------------------------------------------------------------------------------------
+# the numpy back end against a straightforward reference (the pre-optimisation code: per-pair
+# trigonometry, world-frame corners from box_corners)
+
+
+def reference_overlap(ego: np.ndarray, agents: np.ndarray) -> np.ndarray:
+    """Minimum SAT overlap ``(K, T, M)`` [m] of ``ego (K, T, 5)`` and ``agents (T, M, 5)``."""
+    e = ego[:, :, None, :]
+    a = agents[None]
+    dx = a[..., 0] - e[..., 0]
+    dy = a[..., 1] - e[..., 1]
+    ce, se = np.cos(e[..., 2]), np.sin(e[..., 2])
+    ca, sa = np.cos(a[..., 2]), np.sin(a[..., 2])
+    hle, hwe = 0.5 * e[..., 3], 0.5 * e[..., 4]
+    hla, hwa = 0.5 * a[..., 3], 0.5 * a[..., 4]
+    cr = np.abs(ce * ca + se * sa)
+    sr = np.abs(se * ca - ce * sa)
+    o1 = hle + hla * cr + hwa * sr - np.abs(ce * dx + se * dy)
+    o2 = hwe + hla * sr + hwa * cr - np.abs(-se * dx + ce * dy)
+    o3 = hla + hle * cr + hwe * sr - np.abs(ca * dx + sa * dy)
+    o4 = hwa + hle * sr + hwe * cr - np.abs(-sa * dx + ca * dy)
+    return np.minimum(np.minimum(o1, o2), np.minimum(o3, o4))
+
+
+def _reference_point_box(pts: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    c, s = np.cos(boxes[..., 2, None]), np.sin(boxes[..., 2, None])
+    dx = pts[..., 0] - boxes[..., 0, None]
+    dy = pts[..., 1] - boxes[..., 1, None]
+    ex = np.maximum(np.abs(c * dx + s * dy) - 0.5 * boxes[..., 3, None], 0.0)
+    ey = np.maximum(np.abs(-s * dx + c * dy) - 0.5 * boxes[..., 4, None], 0.0)
+    return np.hypot(ex, ey)
+
+
+def reference_signed_distance(ego: np.ndarray, agents: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """:func:`signed_distance` the straightforward way, ``(K, T, M)`` [m]."""
+    e = np.broadcast_to(ego[:, :, None, :], (*ego.shape[:2], agents.shape[1], 5))
+    a = np.broadcast_to(agents[None], e.shape)
+    sep = np.minimum(
+        _reference_point_box(box_corners(e), a).min(axis=-1),
+        _reference_point_box(box_corners(a), e).min(axis=-1),
+    )
+    overlap = reference_overlap(ego, agents)
+    return np.where(valid[None], np.where(overlap > 0.0, -overlap, sep), np.inf)
+
+
+def reference_cases() -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """(name, ego (K, T, 5), agents (T, M, 5), valid (T, M)): separated, overlapping, equal,
+    axis-aligned and rotated boxes, invalid agents, no agents."""
+    cases = []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        spread = (1.5, 4.0, 10.0, 30.0)[seed % 4]  # from mostly overlapping to mostly apart
+        ego = random_boxes(rng, (5, 6), spread)
+        agents = random_boxes(rng, (6, 9), spread)
+        valid = rng.random((6, 9)) < 0.8
+        cases.append((f"random_{seed}", ego, agents, valid))
+    rng = np.random.default_rng(100)
+    ego = random_boxes(rng, (3, 4), 5.0)
+    agents = np.concatenate([ego[0][:, None], random_boxes(rng, (4, 3), 5.0)], axis=1)
+    agents[:, 1, :2] = ego[1, :, :2] + 0.1  # near-equal centres, other headings and sizes
+    cases.append(("equal_and_near_equal", ego, agents, np.ones((4, 4), dtype=bool)))
+    aligned_e = random_boxes(rng, (2, 5), 6.0)
+    aligned_a = random_boxes(rng, (5, 7), 6.0)
+    aligned_e[..., 2] = np.round(aligned_e[..., 2] / (np.pi / 2)) * (np.pi / 2)
+    aligned_a[..., 2] = 0.0
+    cases.append(("axis_aligned", aligned_e, aligned_a, rng.random((5, 7)) < 0.7))
+    cases.append(("no_agents", ego, np.zeros((4, 0, 5)), np.zeros((4, 0), dtype=bool)))
+    cases.append(("all_invalid", ego, agents, np.zeros((4, 4), dtype=bool)))
+    return cases
+
+
+@pytest.mark.parametrize("name, ego, agents, valid", reference_cases())
+def test_numpy_back_end_matches_the_reference(
+    name: str, ego: np.ndarray, agents: np.ndarray, valid: np.ndarray
+) -> None:
+    want = reference_signed_distance(ego, agents, valid)
+    got = signed_distance(ego, agents, valid)
+    assert got.shape == want.shape
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
+    fin = np.isfinite(want)
+    np.testing.assert_allclose(got[fin], want[fin], rtol=0.0, atol=1e-12)
+    # the overlap is computed with the same operations: the collision flags are identical
+    want_hit = (reference_overlap(ego, agents) > 0.0) & valid[None]
+    np.testing.assert_array_equal(boxes_collide(ego, agents, valid), want_hit)
+    if name.startswith("random") and name.endswith(("_0", "_4")):
+        assert np.any(want_hit) and np.any(want[fin] > 0.0)  # both branches are exercised
+
+
+@pytest.mark.parametrize("name, ego, agents, valid", reference_cases())
+def test_box_signed_distance_of_picked_pairs_and_broadcast_parts(
+    name: str, ego: np.ndarray, agents: np.ndarray, valid: np.ndarray
+) -> None:
+    full = signed_distance(ego, agents, np.ones(agents.shape[:2], dtype=bool))
+    ki, ti, mi = np.nonzero(np.ones(full.shape, dtype=bool))
+    e, a = ego[ki, ti], agents[ti, mi]  # (N, 5)
+    np.testing.assert_array_equal(box_signed_distance(parts(e), parts(a)), full[ki, ti, mi])
+    if ki.size == 0:
+        return
+    # one heading and size per pair (U, 1) with several centres (U, S): the same as per pair
+    shift = np.random.default_rng(1).normal(0.0, 0.5, (ki.size, 3, 2))
+    moved = np.repeat(a[:, None], 3, axis=1)  # (U, S, 5)
+    moved[..., :2] += shift
+    e1, a1 = e[:, None], a[:, None]  # (U, 1, 5)
+    got = box_signed_distance(parts(e1), (moved[..., 0], moved[..., 1], *parts(a1)[2:]))
+    assert got.shape == (ki.size, 3)
+    for s in range(3):
+        want = box_signed_distance(parts(e), parts(moved[:, s]))
+        np.testing.assert_allclose(got[:, s], want, rtol=0.0, atol=1e-12)
+
+
+def parts(boxes: np.ndarray) -> tuple[np.ndarray, ...]:
+    return tuple(boxes[..., i] for i in range(5))
