@@ -40,7 +40,7 @@ from hybrid_planner.types import (
     Trajectory,
     ValidationError,
 )
-from solvers.constraints import ConstraintSet
+from solvers.constraints import ConstraintSet, Corridor
 from solvers.fallback import max_brake_trajectory
 from solvers.nlp_refiner import NLPRefiner, RefinerConfig
 from solvers.qp_smoother import QPSmoother
@@ -51,6 +51,9 @@ USABLE = (CandidateStatus.OK, CandidateStatus.INACCURATE, CandidateStatus.NOT_SM
 RANKINGS = ("reward", "safety_only", "first")
 UNCERTAIN_TOP = 3  # candidates whose Laplace scale is sampled (the rest: analytic bound)
 STOP_DEADBAND = 1.5  # [m] V_target is 0 this far before where the proposals stop
+REFINE_MIN_SPEED = 1.0  # [m/s] below it the chosen candidate is not refined (see _refine)
+PATH_TUBE = 0.15  # [m] the refinement keeps the centre this close to its candidate's path
+PATH_TUBE_STEP = 0.05  # [m] path points closer than this to the previous one are dropped
 BOUND_TOL = 1e-4  # [m/s^2, rad, rad/s, m/s] solver output beyond a vehicle bound by more: unusable
 # first-reward terms a refined candidate may not make worse than its original's
 SAFETY_TERMS = (ScoreTerm.COLLISION, ScoreTerm.OFFROAD, ScoreTerm.STOP_LINE, ScoreTerm.ROUTE)
@@ -282,13 +285,17 @@ class HybridPlanner:
         collision, off-road, stop-line and route terms (``SAFETY_TERMS``) replaces its
         original and is chosen, with its own scores; its source label
         gets ``+refined``. At most ``refine_top`` candidates are tried, within
-        ``refine_budget_s``; when none passes, the ranking's choice stays as it was. The
+        ``refine_budget_s``; when none passes, the ranking's choice stays as it was. Below
+        ``REFINE_MIN_SPEED`` nothing is refined. The refinement keeps to a tube around the
+        candidate's path (:func:`_path_tube`). The
         refinement never changes *which* manoeuvre is chosen among the ranked ones except when
         the best one's refinement fails the check (choosing by the refined scores instead made
         the choice flip between neighbouring candidates from cycle to cycle).
         """
         sc = self.config.smoothing
-        if ranking.chosen < 0:
+        if ranking.chosen < 0 or scene.ego.state[3] < REFINE_MIN_SPEED:
+            # near standstill the jerk weight turned a stop into an exponential approach and
+            # the proposals' IDM then crept forward again, cycle after cycle
             return candidates, ranking, uncertainty
         order = np.argsort(-ranking.total, kind="stable")
         order = order[ranking.usable[order]][: sc.refine_top]
@@ -350,13 +357,14 @@ class HybridPlanner:
         ego = scene.ego
         accel0 = self._accel0(scene)
         if isinstance(self.refiner, QPSmoother):
+            assert idx.size == 1, "the QP refinement takes one candidate per call"
             res = self.refiner.smooth(
                 ego.state,
                 ego.steer,
                 candidates.states[idx],
                 candidates.controls[idx],
                 candidates.dt,
-                constraints,
+                _path_tube(constraints, candidates.states[idx[0]]),
                 accel0=accel0,
             )
             status = self._checked_status(res.states, res.controls, candidates.dt, res.status)
@@ -373,7 +381,7 @@ class HybridPlanner:
                 candidates.states[i : i + 1],
                 candidates.controls[i : i + 1],
                 candidates.dt,
-                constraints,
+                _path_tube(constraints, candidates.states[i]),
                 accel0=accel0,
                 time_budget_s=left,
             )
@@ -566,6 +574,28 @@ class HybridPlanner:
             self.memory.feedback = None
             return None
         return fb
+
+
+def _path_tube(constraints: ConstraintSet, states: FloatArray) -> ConstraintSet:
+    """``constraints`` with the corridor replaced by a tube of +-``PATH_TUBE`` around the
+    candidate's own path (``states (T+1, 4)``), for its refinement.
+
+    The refinement tracks the candidate's positions step by step while its speed profile
+    changes (jerk weight, continuity); without the tube the lag behind a braking reference
+    pulls the car sideways: a lane change at 38 m/s overshot the target lane by 0.5 m and left
+    the road (highD LocationAUpper26 263008). The candidate's path was already checked against
+    the road edges. A candidate that (nearly) stands still keeps the road corridor.
+    """
+    xy = np.asarray(states[:, :2])
+    keep = [0]
+    for i in range(1, xy.shape[0]):
+        if np.linalg.norm(xy[i] - xy[keep[-1]]) > PATH_TUBE_STEP:
+            keep.append(i)
+    if len(keep) < 2:
+        return constraints
+    n = len(keep)
+    tube = Corridor(xy[keep], np.full(n, PATH_TUBE), np.full(n, -PATH_TUBE))
+    return constraints.with_(corridor=tube)
 
 
 def _make_refiner(config: PlannerConfig) -> QPSmoother | NLPRefiner | None:
