@@ -13,6 +13,7 @@ import sys
 
 STEPS = [
     ["bench.solvers_bench", "--json", "out/bench/solvers.json"],
+    ["bench.reward_bench", "--json", "out/bench/reward.json"],
     [
         "bench.commonroad_bench",
         "--variants",

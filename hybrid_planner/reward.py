@@ -717,6 +717,11 @@ def reward_terms(states: FloatArray, inputs: RewardInputs, config: RewardConfig)
     k, t1 = states.shape[:2]
     t = t1 - 1
     dt = inputs.dt
+
+    def mean(x: FloatArray) -> FloatArray:
+        """np.mean(x, axis=1): the same sum and division, without np.mean's overhead."""
+        return np.asarray(np.add.reduce(x, axis=1) / t)
+
     out = np.empty((k, len(RewardTerm)))
     yaw = states[..., StateIdx.YAW]
     v = states[..., StateIdx.V]
@@ -725,8 +730,7 @@ def reward_terms(states: FloatArray, inputs: RewardInputs, config: RewardConfig)
     # safety
     d_t, _ = _nearest_agent(states, inputs, config)
     out[:, RewardTerm.COLLISION], out[:, RewardTerm.AGENT_CLEARANCE] = _agent_terms(d_t, config)
-    # np.add.reduce(x, axis=1) / t is what np.mean does, without its Python-level overhead
-    mean = functools.partial(_mean_over_steps, n=t)
+
     head_err = yaw[:, 1:] - fr.ref_yaw[:, 1:]
     cos_err = np.cos(head_err)
     half_lat = 0.5 * (
@@ -743,11 +747,12 @@ def reward_terms(states: FloatArray, inputs: RewardInputs, config: RewardConfig)
     out[:, RewardTerm.OVERSPEED] = mean(np.maximum(v1 - inputs.speed_limit[1:], 0.0))
 
     # comfort
-    accel = np.diff(v, axis=1) / dt  # (K, T) over each step
+    accel = (v1 - v[:, :-1]) / dt  # (K, T) over each step
     lon_lim = np.where(accel >= 0.0, config.lon_accel_limit, config.lon_decel_limit)
     out[:, RewardTerm.LON_ACCEL] = mean(np.square(accel / lon_lim))
     if t >= 2:
-        lat_acc = np.diff(fr.lat, n=2, axis=1) / (dt * dt)  # (K, T-1) across the route
+        d_lat = fr.lat[:, 1:] - fr.lat[:, :-1]
+        lat_acc = (d_lat[:, 1:] - d_lat[:, :-1]) / (dt * dt)  # (K, T-1) across the route
         lat_acc /= config.lat_accel_limit
         out[:, RewardTerm.LAT_ACCEL] = np.add.reduce(np.square(lat_acc), axis=1) / (t - 1)
     else:
@@ -756,7 +761,7 @@ def reward_terms(states: FloatArray, inputs: RewardInputs, config: RewardConfig)
     abs_v = np.abs(v)
     abs_v1 = abs_v[:, 1:]
     v_mid = 0.5 * (abs_v1 + abs_v[:, :-1])
-    cent = v_mid * wrap_angle(np.diff(yaw, axis=1)) / dt
+    cent = v_mid * wrap_angle(yaw[:, 1:] - yaw[:, :-1]) / dt
     out[:, RewardTerm.CENTRIFUGAL] = mean(np.square(cent / config.cent_accel_limit))
 
     # efficiency
@@ -772,11 +777,6 @@ def reward_terms(states: FloatArray, inputs: RewardInputs, config: RewardConfig)
     out[:, RewardTerm.ENERGY_SPEED] = mean(abs_v1)
     out[:, RewardTerm.ENERGY_ACCEL] = mean(np.abs(accel))
     return out
-
-
-def _mean_over_steps(x: FloatArray, n: int) -> FloatArray:
-    """``np.mean(x, axis=1)`` for ``x (K, n)``: the same sum and division."""
-    return np.asarray(np.add.reduce(x, axis=1) / n)
 
 
 @functools.lru_cache(maxsize=16)
