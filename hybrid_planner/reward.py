@@ -26,7 +26,6 @@ import functools
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -658,7 +657,9 @@ def _sampled_nearest(
 
 
 # the last nominal query: (inputs, (cutoff, margin_vulnerable), ego poses, (d_t, m_t))
-_last_nearest: tuple[RewardInputs, tuple[float, float], FloatArray, tuple[Any, Any]] | None = None
+_last_nearest: (
+    tuple[RewardInputs, tuple[float, float], FloatArray, tuple[FloatArray, IntArray]] | None
+) = None
 
 
 def _nearest_agent(
@@ -667,9 +668,9 @@ def _nearest_agent(
     """Effective distance ``d_t (K, T)`` [m] to the nearest predicted agent at steps 1..T and
     which agent it is, ``m_t (K, T)`` (0 where none is near), both read-only.
 
-    From :func:`_nearest_agent_boxes`. A planner cycle asks
-    for them twice (:func:`reward_terms`, then the analytic :func:`reward_uncertainty`), so the
-    last answer is kept. It is reused only for the very same ``inputs`` object (frozen, with
+    From :func:`_nearest_agent_boxes`. A planner cycle asks for them twice
+    (:func:`reward_terms`, then the analytic :func:`reward_uncertainty`), so the last answer
+    is kept. It is reused only for the very same ``inputs`` object (frozen, with
     read-only arrays of its own), the same cutoff and margin and ego poses equal to the last
     ones, so it is always what a fresh computation gives.
     """
