@@ -165,3 +165,20 @@ def test_solved_trajectory_beyond_a_vehicle_bound_is_not_usable() -> None:
     # statuses that are unusable anyway are kept
     status = planner._checked_status(states, controls, 0.1, np.array([2, 3]))
     assert list(status) == [CandidateStatus.INFEASIBLE, CandidateStatus.MAX_ITER]
+
+
+def test_path_tube_replaces_the_corridor_for_moving_candidates() -> None:
+    from hybrid_planner.planner import PATH_TUBE, _path_tube
+    from solvers.constraints import ConstraintSet, Corridor
+
+    road = Corridor(np.array([[0.0, 0.0], [100.0, 0.0]]), np.full(2, 5.0), np.full(2, -5.0))
+    cs = ConstraintSet(corridor=road)
+    moving = np.zeros((11, 4))
+    moving[:, 0] = np.linspace(0.0, 10.0, 11)
+    moving[:, 1] = 0.1 * moving[:, 0]
+    tube = _path_tube(cs, moving).corridor
+    assert tube is not None and tube is not road
+    np.testing.assert_allclose(tube.ref_xy, moving[:, :2])
+    assert np.all(tube.left_offset == PATH_TUBE) and np.all(tube.right_offset == -PATH_TUBE)
+    standing = np.zeros((11, 4))
+    assert _path_tube(cs, standing).corridor is road
