@@ -287,10 +287,9 @@ class HybridPlanner:
         gets ``+refined``. At most ``refine_top`` candidates are tried, within
         ``refine_budget_s``; when none passes, the ranking's choice stays as it was. Below
         ``REFINE_MIN_SPEED`` nothing is refined. The refinement keeps to a tube around the
-        candidate's path (:func:`_path_tube`). The
-        refinement never changes *which* manoeuvre is chosen among the ranked ones except when
-        the best one's refinement fails the check (choosing by the refined scores instead made
-        the choice flip between neighbouring candidates from cycle to cycle).
+        candidate's path (:func:`_path_tube`). It never changes *which* manoeuvre is chosen,
+        except when the best one's refinement fails the check (choosing by the refined scores
+        instead made the choice flip between neighbouring candidates from cycle to cycle).
         """
         sc = self.config.smoothing
         if ranking.chosen < 0 or scene.ego.state[3] < REFINE_MIN_SPEED:
@@ -301,14 +300,13 @@ class HybridPlanner:
         order = order[ranking.usable[order]][: sc.refine_top]
         deadline = time.perf_counter() + sc.refine_budget_s
         for i in order:
-            if time.perf_counter() >= deadline:
+            left = deadline - time.perf_counter()
+            if left <= 0.0:
                 break
             idx = np.array([i])
             states, controls, solve_status = self._refine_solve(
-                scene, candidates, idx, constraints, deadline
+                scene, candidates, int(i), constraints, left
             )
-            if states.shape[0] == 0:
-                break
             sub = Candidates(states, controls, candidates.dt, (candidates.source[i],))
             sub_prop = replace(
                 proposal,
@@ -345,55 +343,26 @@ class HybridPlanner:
         return candidates, ranking, uncertainty
 
     def _refine_solve(
-        self,
-        scene: Scene,
-        candidates: Candidates,
-        idx: IntArray,
-        constraints: ConstraintSet,
-        deadline: float,
+        self, scene: Scene, candidates: Candidates, i: int, constraints: ConstraintSet, left: float
     ) -> tuple[FloatArray, FloatArray, IntArray]:
-        """Refined ``(n, T+1, 4)`` states, ``(n, T, 2)`` controls and solve statuses of the
-        candidates ``idx`` (n <= len(idx): the NLP stops refining at ``deadline``)."""
+        """Candidate ``i`` refined: ``(1, T+1, 4)`` states, ``(1, T, 2)`` controls and its
+        CandidateStatus ``(1,)``, within ``left`` [s] (the NLP's budget; the QP has none)."""
         ego = scene.ego
-        accel0 = self._accel0(scene)
+        args = (
+            ego.state,
+            ego.steer,
+            candidates.states[i : i + 1],
+            candidates.controls[i : i + 1],
+            candidates.dt,
+            _path_tube(constraints, candidates.states[i]),
+        )
         if isinstance(self.refiner, QPSmoother):
-            assert idx.size == 1, "the QP refinement takes one candidate per call"
-            res = self.refiner.smooth(
-                ego.state,
-                ego.steer,
-                candidates.states[idx],
-                candidates.controls[idx],
-                candidates.dt,
-                _path_tube(constraints, candidates.states[idx[0]]),
-                accel0=accel0,
-            )
-            status = self._checked_status(res.states, res.controls, candidates.dt, res.status)
-            return res.states, res.controls, status
-        assert isinstance(self.refiner, NLPRefiner)
-        out_s, out_c, out_st = [], [], []
-        for i in idx:
-            left = deadline - time.perf_counter()
-            if left <= 0.0:
-                break
-            r = self.refiner.refine(
-                ego.state,
-                ego.steer,
-                candidates.states[i : i + 1],
-                candidates.controls[i : i + 1],
-                candidates.dt,
-                _path_tube(constraints, candidates.states[i]),
-                accel0=accel0,
-                time_budget_s=left,
-            )
-            out_s.append(r.states[0])
-            out_c.append(r.controls[0])
-            out_st.append(int(r.status[0]))
-        if not out_s:
-            t_n = candidates.states.shape[1]
-            return np.zeros((0, t_n, 4)), np.zeros((0, t_n - 1, 2)), np.zeros(0, np.int64)
-        states, controls = np.stack(out_s), np.stack(out_c)
-        status = self._checked_status(states, controls, candidates.dt, np.array(out_st))
-        return states, controls, status
+            res = self.refiner.smooth(*args, accel0=self._accel0(scene))
+        else:
+            assert isinstance(self.refiner, NLPRefiner)
+            res = self.refiner.refine(*args, accel0=self._accel0(scene), time_budget_s=left)
+        status = self._checked_status(res.states, res.controls, candidates.dt, res.status)
+        return res.states, res.controls, status
 
     def _reward_inputs(
         self, scene: Scene, proposal: Proposal, pred: Prediction, feedback: Feedback | None

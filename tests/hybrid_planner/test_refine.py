@@ -105,15 +105,15 @@ def test_refinement_that_fails_the_check_is_not_taken(monkeypatch: pytest.Monkey
     planner = HybridPlanner(config(refine_top=2))
     scene = straight_road_scene(v=15.0, agents=[[50, 0, 0, 0], [50, 3.5, 0, 0], [50, 7, 0, 0]])
 
-    def drive_through(scene, candidates, idx, constraints, deadline):  # type: ignore[no-untyped-def]
+    def drive_through(scene, candidates, i, constraints, left):  # type: ignore[no-untyped-def]
         # a "refinement" that keeps the speed: it runs into the stopped cars
-        states = np.array(candidates.states[idx])
+        states = np.array(candidates.states[i : i + 1])
         t = np.arange(states.shape[1]) * candidates.dt
         states[:, :, 0] = 15.0 * t
         states[:, :, 3] = 15.0
-        controls = np.array(candidates.controls[idx])
+        controls = np.array(candidates.controls[i : i + 1])
         controls[:, :, 0] = 0.0
-        return states, controls, np.zeros(len(idx), dtype=np.int64)
+        return states, controls, np.zeros(1, dtype=np.int64)
 
     monkeypatch.setattr(planner, "_refine_solve", drive_through)
     r = planner.plan(scene)
