@@ -17,7 +17,8 @@ STEPS = [
     [
         "bench.commonroad_bench",
         "--variants",
-        "kalman,recorded,kalman_raw,kalman_smoothed,kalman_safety,kalman_first",
+        "kalman,recorded,kalman_safety,kalman_fastonly,kalman_first,kalman_raw,kalman_smoothed,"
+        "kalman_fastonly_raw,kalman_fastonly_smoothed,recorded_smoothed,kalman_fastonly_refinednlp",
         "--out",
         "out/bench",
     ],
