@@ -351,22 +351,9 @@ def test_cut_in_scene_ranking_prefers_the_safe_candidate() -> None:
 @pytest.mark.parametrize("seed", range(6))
 def test_agent_terms_match_brute_force_signed_distance(seed: int) -> None:
     # random rotated boxes around random candidates, some vulnerable, some invalid
-    rng = np.random.default_rng(seed)
-    k, m = 7, 12
-    states = np.zeros((k, T + 1, 4))
-    states[..., 0] = np.linspace(0.0, 30.0, T + 1) + rng.uniform(-2.0, 2.0, (k, 1))
-    states[..., 1] = rng.uniform(-3.0, 3.0, (k, 1)) + rng.normal(0.0, 0.2, (k, T + 1))
-    states[..., 2] = rng.uniform(-0.5, 0.5, (k, T + 1))
-    states[..., 3] = 10.0
-    boxes = np.zeros((T + 1, m, 5))
-    boxes[..., 0] = rng.uniform(-5.0, 40.0, m) + np.linspace(0.0, 10.0, T + 1)[:, None]
-    boxes[..., 1] = rng.uniform(-8.0, 8.0, m)
-    boxes[..., 2] = rng.uniform(-math.pi, math.pi, m)
-    boxes[..., 3] = rng.uniform(0.5, 6.0, m)
-    boxes[..., 4] = rng.uniform(0.5, 2.5, m)
-    valid = rng.random((T + 1, m)) < 0.9
-    vul = rng.random(m) < 0.3
-    inputs = make_inputs(boxes, valid=valid, vulnerable=vul, half_road=20.0)
+    states, inputs, _ = _random_scene(seed)
+    k = states.shape[0]
+    boxes, valid, vul = inputs.agent_boxes, inputs.agent_valid, inputs.agent_vulnerable
     got = reward_terms(states, inputs, CFG)
     ego = np.concatenate(
         [states[:, 1:, :3], np.full((k, T, 1), EGO_L), np.full((k, T, 1), EGO_W)], axis=-1
