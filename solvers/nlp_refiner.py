@@ -246,18 +246,7 @@ class NLPRefiner:
         )
         s_roll, u_roll = ks_rollout_fast(ks0[None], u, dt, p, v_floor=v_floor, steer_box=True)
         resid = float(np.abs(x_nlp - s_roll).max()) if status != SolveStatus.NON_FINITE else 0.0
-        centre = ks_to_centre_state(s_roll, p)
-        centre[..., 2] = wrap_angle(centre[..., 2])
-        controls = np.stack((u_roll[..., 0], s_roll[:, :-1, KSIdx.STEER]), axis=-1)
-        return SmoothResult(
-            states=centre,
-            controls=controls,
-            status=np.array([int(status)], dtype=np.int64),
-            dynamics_residual=np.array([resid]),
-            iterations=np.array([int(stats.get("iter_count", 0))], dtype=np.int64),
-            solve_time_s=time.perf_counter() - t_start,
-            qp_iterations=np.array([int(stats.get("iter_count", 0))], dtype=np.int64),
-        )
+        return self._result(s_roll, u_roll, status, resid, int(stats.get("iter_count", 0)), t_start)
 
     # ------------------------------------------------------------------ helpers
 
@@ -276,17 +265,29 @@ class NLPRefiner:
         ks0 = centre_state_to_ks(x0f, np.asarray(s0), p)
         t_n = ref_c.shape[1]
         s_roll, u_roll = ks_rollout_fast(ks0[None], np.zeros((1, t_n, 2)), dt, p)
-        centre = ks_to_centre_state(s_roll, p)
+        return self._result(s_roll, u_roll, st, 0.0, 0, t_start)
+
+    def _result(
+        self,
+        s_roll: FloatArray,
+        u_roll: FloatArray,
+        st: SolveStatus,
+        residual: float,
+        iterations: int,
+        t_start: float,
+    ) -> SmoothResult:
+        """The K = 1 result of a KS rollout ``s_roll (1, T+1, 5)`` of inputs ``u_roll``."""
+        centre = ks_to_centre_state(s_roll, self.params)
         centre[..., 2] = wrap_angle(centre[..., 2])
         controls = np.stack((u_roll[..., 0], s_roll[:, :-1, KSIdx.STEER]), axis=-1)
         return SmoothResult(
             states=centre,
             controls=controls,
             status=np.array([int(st)], dtype=np.int64),
-            dynamics_residual=np.zeros(1),
-            iterations=np.zeros(1, dtype=np.int64),
+            dynamics_residual=np.array([residual]),
+            iterations=np.array([iterations], dtype=np.int64),
             solve_time_s=time.perf_counter() - t_start,
-            qp_iterations=np.zeros(1, dtype=np.int64),
+            qp_iterations=np.array([iterations], dtype=np.int64),
         )
 
     @staticmethod
