@@ -27,6 +27,8 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
+V_FLOOR_TOL = 1e-9  # [m/s] a speed this far below ``v_floor`` is taken as at the floor
+
 
 class KSIdx(IntEnum):
     """Last axis of a KS state ``(..., 5)`` (rear-axle reference)."""
@@ -316,7 +318,8 @@ def ks_rollout_fast(
         p: vehicle parameters.
         substeps: RK4 sub-steps per step (as ks_step).
         v_floor: optional [m/s] speed the rollout never brakes below (e.g. 0 for "never
-            reverse"): where ``v >= v_floor``, accel is raised to at least ``(v_floor - v)/dt``.
+            reverse"): where ``v >= v_floor - V_FLOOR_TOL``, accel is raised to at least
+            ``(v_floor - v)/dt``.
             Solver tolerances otherwise leave speeds like -1e-4 m/s.
         steer_box: if True, the steering rate is limited so that an angle inside
             ``[steer_min, steer_max]`` stays inside at the end of the step (CommonRoad only
@@ -348,7 +351,9 @@ def ks_rollout_fast(
             new[..., 1] = np.clip(new[..., 1], r_lo, r_hi)
         if v_floor is not None:
             v_pre = ks_pre[..., 0]
-            floor_acc = np.where(v_pre >= v_floor, (v_floor - v_pre) / dt, -np.inf)
+            # a step that ended exactly at the floor can leave v_pre a rounding error below it
+            # (cumulative sums): it still counts as at the floor, else the car reverses
+            floor_acc = np.where(v_pre >= v_floor - V_FLOOR_TOL, (v_floor - v_pre) / dt, -np.inf)
             new[..., 0] = np.maximum(new[..., 0], floor_acc)
         if np.array_equal(new, uc):
             break

@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from solvers.dynamics import (
+    KSIdx,
     VehicleParams,
     ks_linearise,
     ks_rollout,
@@ -100,3 +101,16 @@ def test_steer_box_keeps_the_angle_inside() -> None:
     assert plain[0, :, 4].max() > P.steer_max  # CommonRoad's clip lets it overshoot once
     assert boxed[0, :, 4].max() <= P.steer_max + 1e-15
     np.testing.assert_allclose(ks_rollout(ks0, uc, 0.1, P), boxed, atol=1e-12)
+
+
+def test_v_floor_holds_after_the_speed_reached_it() -> None:
+    # brake to exactly 0 m/s, then keep asking for tiny decelerations: the cumulative sums
+    # leave v a rounding error below 0 after the stop, which must still count as at the floor
+    p = VehicleParams()
+    v0 = 0.2375
+    acc = np.concatenate((np.full(5, -v0 / 0.5), -np.abs(np.sin(np.arange(25))) * 0.01))
+    u = np.stack((acc, np.zeros(30)), axis=-1)[None]
+    ks0 = np.array([[0.0, 0.0, 0.3, v0, 0.0]])
+    s, _ = ks_rollout_fast(ks0, u, 0.1, p, v_floor=0.0)
+    assert s[0, :, KSIdx.V].min() >= -1e-12
+    assert abs(s[0, 5, KSIdx.V]) < 1e-12
