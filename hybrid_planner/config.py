@@ -79,8 +79,8 @@ class SmoothingConfig:
     """Whether and how the solver stage runs (the smoother's own settings: ``smoother``)."""
 
     enabled: bool = False  # smooth every candidate with the OSQP LTV-QP (docs/results.md:
-    # on the 21 CommonRoad scenarios it gave the same success and comfort as refining only the
-    # chosen candidate, at 2.6x the CPU per cycle)
+    # on the 21 CommonRoad scenarios it gave the same success and similar comfort as refining
+    # only the chosen candidate, at 2.4x the CPU per cycle)
     # refinement after ranking (docs/solvers.md, "Refinement in the planner"): the best
     # ``refine_top`` usable candidates are re-solved without the no-correction shortcut, with a
     # higher jerk weight and jerk continuity from the ego's current acceleration; a refined
