@@ -84,11 +84,13 @@ class SmoothingConfig:
     # refinement after ranking (docs/solvers.md, "Refinement in the planner"): the best
     # ``refine_top`` usable candidates are re-solved without the no-correction shortcut, with a
     # higher jerk weight and jerk continuity from the ego's current acceleration; a refined
-    # candidate replaces its original when it is still usable and collision/off-road free
+    # candidate replaces its original when it is usable and no worse in the first reward's
+    # collision, off-road, stop-line and route terms
     refine_top: int = 1  # [-] candidates tried for the refinement per cycle (0: off)
     refine_backend: str = "qp"  # "qp": QPSmoother (OSQP); "nlp": NLPRefiner (CasADi)
     refine_nlp_solver: str = "ipopt"  # the NLP's solver: "ipopt" or "sqpmethod" (with qrqp)
-    refine_budget_s: float = 0.03  # [s] wall time the refinement may take per cycle
+    refine_budget_s: float = 0.03  # [s] per cycle: no refinement starts after it, the NLP
+    # stops at it (the QP has OSQP's own iteration cap)
     refine_w_jerk: float = 0.5  # [s^6/m^2] jerk weight of the refinement (smoother: w_jerk)
     refine_w_accel: float = 0.01  # [s^4/m^2] acceleration tracking weight of the refinement
     continuity: bool = True  # jerk cost from the ego's current acceleration into the first step
