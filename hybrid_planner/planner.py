@@ -318,7 +318,7 @@ class HybridPlanner:
             sub_rank, sub_unc = self._rank(
                 scene, sub_prop, sub, pred, lanes, feedback, solve_status.astype(np.int64)
             )
-            safety = [int(t) for t in SAFETY_TERMS]
+            safety = list(SAFETY_TERMS)
             worse = sub_rank.terms[0, safety] > ranking.terms[i, safety] + 1e-9
             if not sub_rank.usable[0] or worse.any():
                 continue
@@ -431,7 +431,7 @@ class HybridPlanner:
             candidates.states,
             inputs,
             pred.cov,
-            _with_method(cfg.reward, "analytic"),
+            replace(cfg.reward, uncertainty_method="analytic"),
             np.random.default_rng(0),
         )
         if cfg.reward.uncertainty_method == "sampled" and usable.any():
@@ -604,12 +604,6 @@ def _make_slow_runner(config: PlannerConfig) -> Any:
         cache=cache,
         synchronous=sc.mode == "sync",
     )
-
-
-def _with_method(cfg: Any, method: str) -> Any:
-    from dataclasses import replace
-
-    return replace(cfg, uncertainty_method=method)
 
 
 def _timed(timings: dict[str, float], name: str, fn: Callable[..., R], *args: Any) -> R:
