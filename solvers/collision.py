@@ -155,8 +155,23 @@ def boxes_collide(
     """
     ego, agents, valid = _check(ego, agents, valid)
     if backend == "numpy":
-        overlap = _box_pair_distance(_parts(ego[:, :, None]), _parts(agents[None]), False)
-        return (overlap > 0.0) & valid[None]
+        # broad phase (exact): boxes whose circumscribed circles do not overlap cannot overlap,
+        # so the separating-axis test runs only on the pairs whose circles do
+        r_e = 0.5 * np.hypot(ego[..., 3], ego[..., 4])  # (K, T)
+        r_a = 0.5 * np.hypot(agents[..., 3], agents[..., 4])  # (T, M)
+        dx = agents[None, :, :, 0] - ego[:, :, None, 0]
+        dy = agents[None, :, :, 1] - ego[:, :, None, 1]
+        reach = r_e[:, :, None] + r_a[None]
+        dx *= dx
+        dy *= dy
+        dx += dy
+        reach *= reach
+        k_i, t_i, m_i = np.nonzero((dx < reach) & valid[None])
+        out = np.zeros(dx.shape, dtype=bool)
+        if k_i.size:
+            overlap = _box_pair_distance(_parts(ego[k_i, t_i]), _parts(agents[t_i, m_i]), False)
+            out[k_i, t_i, m_i] = overlap > 0.0
+        return out
     if backend == "fcl":
         return _fcl_collide(ego, agents, valid)
     raise ValueError(f"backend must be 'numpy' or 'fcl', got {backend!r}")

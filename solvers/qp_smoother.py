@@ -29,6 +29,7 @@ prediction for those inputs and that rollout.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -325,6 +326,101 @@ def _disc_geometry(length: float, width: float) -> tuple[FloatArray, float]:
     return offsets, float(np.hypot(length / 6.0, width / 2.0))
 
 
+@functools.lru_cache(maxsize=64)
+def _indices(lay: _Layout) -> tuple[dict[str, tuple[IntArray, IntArray]], dict[str, FloatArray]]:
+    """Local (row, column) index arrays of every constraint block of ``lay`` (and the values
+    of the constant difference rows), in :meth:`QPSmoother._assemble`'s block order. They
+    depend only on the layout, so they are built once; the value mode never reads them."""
+    t_n = lay.t
+    i_all = np.arange(t_n)
+    i_st = np.arange(1, t_n + 1)
+    ar, ac = _A_PATTERN
+    br, bc = _B_PATTERN
+    per = np.concatenate((np.arange(NX), ar, br))  # row within the step's 5 rows
+    cols_vd = lay.s(i_all[:, None], np.array([KSIdx.V, KSIdx.STEER])[None])  # (T, 2)
+    cols_xyp = lay.s(i_st[:, None], np.array([KSIdx.X, KSIdx.Y, KSIdx.YAW])[None])  # (T, 3)
+    n_sl = lay.slots
+    n_slack = lay.n - lay.ns - NU * t_n
+    ix: dict[str, tuple[IntArray, IntArray]] = {
+        "init": (np.arange(NX), lay.s(0, np.arange(NX))),
+        "dyn": (
+            NX * i_all[:, None] + per[None, :],
+            np.concatenate(
+                (
+                    lay.s(i_all[:, None] + 1, np.arange(NX)[None, :]),
+                    lay.s(i_all[:, None], ac[None, :]),
+                    lay.u(i_all[:, None], bc[None, :]),
+                ),
+                axis=1,
+            ),
+        ),
+        "inputs": (np.arange(NU * t_n), lay.u(i_all[:, None], np.arange(NU)[None])),
+        "states": (
+            np.arange(2 * t_n),
+            lay.s(i_st[:, None], np.array([KSIdx.V, KSIdx.STEER])[None]),
+        ),
+        "vlim": (
+            np.repeat(np.arange(t_n), 2),
+            np.stack((lay.s(i_st, KSIdx.V), lay.sv(i_st)), axis=1),
+        ),
+        "jerk": (
+            np.repeat(np.arange(t_n - 1), 2),
+            np.stack((lay.u(np.arange(t_n - 1), 0), lay.u(np.arange(1, t_n), 0)), axis=1),
+        ),
+        "lat": (np.repeat(np.arange(t_n), 2), cols_vd),
+        "fric": (
+            np.repeat(np.arange(2 * t_n), 3),
+            np.concatenate(
+                (
+                    lay.u(i_all, 0)[:, None, None].repeat(2, axis=1),
+                    np.broadcast_to(cols_vd[:, None, :], (t_n, 2, 2)),
+                ),
+                axis=2,
+            ),
+        ),
+        "corr": (
+            np.repeat(np.arange(2 * t_n), 4),
+            np.concatenate(
+                (
+                    np.broadcast_to(cols_xyp[:, None, :], (t_n, 2, 3)),
+                    lay.sc(i_st)[:, None, None].repeat(2, axis=1),
+                ),
+                axis=2,
+            ),
+        ),
+        "stop": (np.repeat(np.arange(t_n), 3), cols_xyp),
+        "keep": (
+            np.repeat(np.arange(t_n * n_sl), 4),
+            np.concatenate(
+                (
+                    np.broadcast_to(cols_xyp[:, None, :], (t_n, n_sl, 3)),
+                    lay.sk(i_st)[:, None, None].repeat(n_sl, axis=1),
+                ),
+                axis=2,
+            ),
+        ),
+        "term": (
+            np.repeat(np.arange(2), 2),
+            np.array(
+                [
+                    lay.s(t_n, KSIdx.X),
+                    lay.s(t_n, KSIdx.YAW),
+                    lay.s(t_n, KSIdx.Y),
+                    lay.s(t_n, KSIdx.YAW),
+                ]
+            ),
+        ),
+        "slack": (np.arange(n_slack), lay.ns + NU * t_n + np.arange(n_slack)),
+    }
+    vals = {
+        "vlim": np.tile(np.array([1.0, -1.0]), t_n),
+        "jerk": np.tile(np.array([-1.0, 1.0]), t_n - 1),
+    }
+    for a in [*vals.values(), *(x for pair in ix.values() for x in pair)]:
+        a.flags.writeable = False  # shared by every call
+    return ix, vals
+
+
 class QPSmoother:
     """Batched OSQP LTV-QP smoother; see the module docstring for the problem.
 
@@ -449,17 +545,22 @@ class QPSmoother:
             # check the reference's own rollout, then start the others from the warm start
             idx = np.flatnonzero(active)
             r_bar, ur_bar = self._nominal(ks0[idx], ref_c[idx], steer0f, dt, v_floor)
-            nxt, a_mat, b_mat = ks_linearise(r_bar[:, :-1], ur_bar, dt, p)
-            aff = nxt - np.einsum("ktij,ktj->kti", a_mat, r_bar[:, :-1])
-            aff -= np.einsum("ktij,ktj->kti", b_mat, ur_bar)
-            vals, lo, hi = self._constraint_values(
-                struct, constraints, ks0[idx], r_bar, ur_bar, a_mat, b_mat, aff, dt, a0f
-            )
-            keep = self._reference_kept(struct, vals, lo, hi, r_bar, ur_bar, ref_s[idx], ref_c[idx])
-            kept = idx[keep]
-            s_bar[kept], u_bar[kept] = r_bar[keep], ur_bar[keep]
-            unchanged[kept] = True
-            active[kept] = False
+            close = self._tracks_reference(r_bar, ur_bar, ref_s[idx], ref_c[idx])
+            # only references whose rollout reproduces them can be kept: linearise just those
+            sel = np.flatnonzero(close)
+            if sel.size:
+                r_bar, ur_bar, idx = r_bar[sel], ur_bar[sel], idx[sel]
+                nxt, a_mat, b_mat = ks_linearise(r_bar[:, :-1], ur_bar, dt, p)
+                aff = nxt - np.einsum("ktij,ktj->kti", a_mat, r_bar[:, :-1])
+                aff -= np.einsum("ktij,ktj->kti", b_mat, ur_bar)
+                vals, lo, hi = self._constraint_values(
+                    struct, constraints, ks0[idx], r_bar, ur_bar, a_mat, b_mat, aff, dt, a0f
+                )
+                keep = self._rows_met(struct, vals, lo, hi, r_bar, ur_bar)
+                kept = idx[keep]
+                s_bar[kept], u_bar[kept] = r_bar[keep], ur_bar[keep]
+                unchanged[kept] = True
+                active[kept] = False
         duals: list[FloatArray | None] = [None] * k_n
         primals: list[FloatArray | None] = [None] * k_n
         q_vec = self._q(layout, targets, struct, dt, a0f)
@@ -482,9 +583,9 @@ class QPSmoother:
             solve = np.ones(idx.size, dtype=bool)
             if it == 0 and warm is None and cfg.skip_feasible:
                 # the nominal is the reference's rollout: its rows decide the shortcut
-                keep = self._reference_kept(
-                    struct, vals, lo, hi, s_bar[idx], u_bar[idx], ref_s[idx], ref_c[idx]
-                )
+                keep = self._tracks_reference(s_bar[idx], u_bar[idx], ref_s[idx], ref_c[idx])
+                if np.any(keep):
+                    keep &= self._rows_met(struct, vals, lo, hi, s_bar[idx], u_bar[idx])
                 unchanged[idx[keep]] = True
                 active[idx[keep]] = False
                 solve = ~keep
@@ -592,7 +693,22 @@ class QPSmoother:
         u[:, -1, 1] = 0.0
         return ks_rollout_fast(ks0, u, dt, self.params, v_floor=v_floor, steer_box=True)
 
-    def _reference_kept(
+    def _tracks_reference(
+        self, s_bar: FloatArray, u_bar: FloatArray, ref_s: FloatArray, ref_c: FloatArray
+    ) -> NDArray[np.bool_]:
+        """``(K,)`` bool: the rollout ``s_bar``/``u_bar`` of the reference inputs reproduces the
+        reference states and controls within ``skip_ref_tol`` (first half of the no-correction
+        shortcut; :meth:`_rows_met` is the second)."""
+        tol = self.config.skip_ref_tol
+        cen = ks_to_centre_state(s_bar, self.params)
+        err = np.abs(cen - ref_s)
+        err[..., 2] = np.abs(wrap_angle(cen[..., 2] - ref_s[..., 2]))
+        ok: NDArray[np.bool_] = err.max(axis=(1, 2)) <= tol
+        ok &= np.abs(u_bar[..., 0] - ref_c[..., 0]).max(axis=1) <= tol
+        ok &= np.abs(s_bar[:, :-1, KSIdx.STEER] - ref_c[..., 1]).max(axis=1) <= tol
+        return ok
+
+    def _rows_met(
         self,
         struct: _Structure,
         vals: FloatArray,
@@ -600,27 +716,13 @@ class QPSmoother:
         hi: FloatArray,
         s_bar: FloatArray,
         u_bar: FloatArray,
-        ref_s: FloatArray,
-        ref_c: FloatArray,
     ) -> NDArray[np.bool_]:
-        """Which candidates need no correction: ``(K,)`` bool.
-
-        True when the rollout of the reference inputs (the first linearisation point, where the
-        linearised rows equal the constraint functions) reproduces the reference states and
-        controls within ``skip_ref_tol`` and, with zero slack, meets every equality row to 1e-9
-        and every inequality row with ``skip_margin`` (so the hard bounds hold and the soft
-        corridor / speed-limit / keep-out rows need no slack).
-        """
-        cfg = self.config
-        p = self.params
-        cen = ks_to_centre_state(s_bar, p)
-        err = np.abs(cen - ref_s)
-        err[..., 2] = np.abs(wrap_angle(cen[..., 2] - ref_s[..., 2]))
-        ok = err.max(axis=(1, 2)) <= cfg.skip_ref_tol
-        ok &= np.abs(u_bar[..., 0] - ref_c[..., 0]).max(axis=1) <= cfg.skip_ref_tol
-        ok &= np.abs(s_bar[:, :-1, KSIdx.STEER] - ref_c[..., 1]).max(axis=1) <= cfg.skip_ref_tol
-        if not np.any(ok):
-            return ok
+        """``(K,)`` bool: the nominal (s_bar, u_bar, zero slack), where the linearised rows equal
+        the constraint functions, meets every equality row to 1e-9 and every inequality row
+        with ``skip_margin`` (so the hard bounds hold and the soft corridor / speed-limit /
+        keep-out rows need no slack). With :meth:`_tracks_reference` this is the no-correction
+        shortcut: such a candidate is returned unchanged."""
+        margin = self.config.skip_margin
         k_n = s_bar.shape[0]
         z = np.zeros((k_n, struct.layout.n))
         z[:, : struct.layout.ns] = s_bar.reshape(k_n, -1)
@@ -631,8 +733,9 @@ class QPSmoother:
         eq = lo == hi
         with np.errstate(invalid="ignore"):
             eq_ok = np.where(eq, np.abs(az - lo) <= 1e-9 * (1.0 + np.abs(lo)), True)
-            in_ok = (az >= lo + cfg.skip_margin) & (az <= hi - cfg.skip_margin)
-        return ok & np.all(np.where(eq, eq_ok, in_ok), axis=1)
+            in_ok = (az >= lo + margin) & (az <= hi - margin)
+        met: NDArray[np.bool_] = np.all(np.where(eq, eq_ok, in_ok), axis=1)
+        return met
 
     # ------------------------------------------------------------------ validation
 
@@ -906,34 +1009,22 @@ class QPSmoother:
         k_n = s_bar.shape[0]
         t_n = lay.t
         blk = _Blocks(k_n, struct)
-        i_all = np.arange(t_n)
-        i_st = np.arange(1, t_n + 1)
         v_bar = s_bar[..., KSIdx.V]
         d_bar = s_bar[..., KSIdx.STEER]
         psi_bar = s_bar[..., KSIdx.YAW]
 
         # 1. initial state
-        blk.add(np.arange(NX), lay.s(0, np.arange(NX)), 1.0, ks0, ks0, NX)
+        ix, ix_vals = _indices(lay)  # row / column patterns (constant per layout)
+        blk.add(*ix["init"], 1.0, ks0, ks0, NX)
 
         # 2. dynamics: s_i+1 - A s_i - B u_i = c_i (only the structural non-zeros of A, B)
         ar, ac = _A_PATTERN
         br, bc = _B_PATTERN
-        per = np.concatenate((np.arange(NX), ar, br))  # row within the step's 5 rows
-        r_dyn = NX * i_all[:, None] + per[None, :]
-        c_dyn = np.concatenate(
-            (
-                lay.s(i_all[:, None] + 1, np.arange(NX)[None, :]),
-                lay.s(i_all[:, None], ac[None, :]),
-                lay.u(i_all[:, None], bc[None, :]),
-            ),
-            axis=1,
-        )
         v_dyn = np.concatenate(
             (np.ones((k_n, t_n, NX)), -a_mat[:, :, ar, ac], -b_mat[:, :, br, bc]), axis=2
         )
         blk.add(
-            r_dyn,
-            c_dyn,
+            *ix["dyn"],
             v_dyn.reshape(k_n, -1),
             aff.reshape(k_n, -1),
             aff.reshape(k_n, -1),
@@ -964,8 +1055,7 @@ class QPSmoother:
         r_hi[:, -1] = 0.0
         n_u = NU * t_n
         blk.add(
-            np.arange(n_u),
-            lay.u(i_all[:, None], np.arange(NU)[None]),
+            *ix["inputs"],
             1.0,
             np.stack((a_lo, r_lo), axis=-1).reshape(k_n, -1),
             np.stack((a_hi, r_hi), axis=-1).reshape(k_n, -1),
@@ -995,8 +1085,7 @@ class QPSmoother:
             d_lo = np.maximum(d_lo, np.minimum(d_bar[:, 1:] - td, d_hi))
             d_hi = np.minimum(d_hi, np.maximum(d_bar[:, 1:] + td, d_lo))
         blk.add(
-            np.arange(2 * t_n),
-            lay.s(i_st[:, None], np.array([KSIdx.V, KSIdx.STEER])[None]),
+            *ix["states"],
             1.0,
             np.stack((v_lo, d_lo), axis=-1).reshape(k_n, -1),
             np.stack((v_hi, d_hi), axis=-1).reshape(k_n, -1),
@@ -1009,11 +1098,9 @@ class QPSmoother:
                 lim = np.broadcast_to(cs.speed_limit.values(t_n + 1)[None, 1:], (k_n, t_n))
             else:
                 lim = np.zeros((k_n, t_n))
-            cols = np.stack((lay.s(i_st, KSIdx.V), lay.sv(i_st)), axis=1)
             blk.add(
-                np.repeat(np.arange(t_n), 2),
-                cols,
-                np.tile(np.array([1.0, -1.0]), t_n),
+                *ix["vlim"],
+                ix_vals["vlim"],
                 -_INF,
                 lim,
                 t_n,
@@ -1022,11 +1109,7 @@ class QPSmoother:
         # 5. jerk
         if lay.has_jerk and t_n > 1:
             jl, jh = (cs.jerk.j_min, cs.jerk.j_max) if cs is not None and cs.jerk else (-1, 1)
-            n_j = t_n - 1
-            rj = np.repeat(np.arange(n_j), 2)
-            cj = np.stack((lay.u(np.arange(n_j), 0), lay.u(np.arange(1, t_n), 0)), axis=1)
-            vj = np.tile(np.array([-1.0, 1.0]), n_j)
-            blk.add(rj, cj, vj, jl * dt, jh * dt, n_j)
+            blk.add(*ix["jerk"], ix_vals["jerk"], jl * dt, jh * dt, t_n - 1)
 
         # lateral acceleration linearisation ay = v^2 tan(delta) / l at states 0..T-1
         vb, db = v_bar[:, :-1], d_bar[:, :-1]
@@ -1034,14 +1117,12 @@ class QPSmoother:
         cv = 2.0 * vb * np.tan(db) / p.wheelbase
         cd = vb**2 / (p.wheelbase * np.cos(db) ** 2)
         ay_const = ay_bar - cv * vb - cd * db  # ay ~ ay_const + cv v + cd delta
-        cols_vd = lay.s(i_all[:, None], np.array([KSIdx.V, KSIdx.STEER])[None])  # (T, 2)
 
         # 6. lateral acceleration bound
         if lay.has_lat:
             a_lat = cs.lateral_accel.a_lat_max if cs is not None and cs.lateral_accel else 1.0
             blk.add(
-                np.repeat(np.arange(t_n), 2),
-                cols_vd,
+                *ix["lat"],
                 np.stack((cv, cd), -1).reshape(k_n, -1),
                 -a_lat - ay_const,
                 a_lat - ay_const,
@@ -1051,22 +1132,13 @@ class QPSmoother:
         # 7. friction diamond |a| + |ay| <= a_max  as  a +- ay in [-a_max, a_max]
         if lay.has_fric:
             am = cs.friction.a_max if cs is not None and cs.friction else 1.0
-            rows = np.repeat(np.arange(2 * t_n), 3)
-            cols = np.concatenate(
-                (
-                    lay.u(i_all, 0)[:, None, None].repeat(2, axis=1),
-                    np.broadcast_to(cols_vd[:, None, :], (t_n, 2, 2)),
-                ),
-                axis=2,
-            )
             sgn = np.array([1.0, -1.0])
             vals = np.stack(
                 (np.ones((k_n, t_n, 2)), sgn * cv[..., None], sgn * cd[..., None]), axis=-1
             )
             const = sgn * ay_const[..., None]
             blk.add(
-                rows,
-                cols,
+                *ix["fric"],
                 vals.reshape(k_n, -1),
                 (-am - const).reshape(k_n, -1),
                 (am - const).reshape(k_n, -1),
@@ -1078,7 +1150,6 @@ class QPSmoother:
         rear_s = s_bar[:, 1:, :2]
         cen_s = rear_s + p.b * np.stack((np.cos(psi_s), np.sin(psi_s)), axis=-1)
         dcen = p.b * np.stack((-np.sin(psi_s), np.cos(psi_s)), axis=-1)  # d c / d psi
-        cols_xyp = lay.s(i_st[:, None], np.array([KSIdx.X, KSIdx.Y, KSIdx.YAW])[None])
 
         def line_row(nrm: FloatArray, grad_psi: FloatArray) -> tuple[FloatArray, FloatArray]:
             """Coefficients (K, T, 3) of nrm . c(s) on (x, y, psi), and the constant term
@@ -1098,14 +1169,6 @@ class QPSmoother:
             else:
                 coef, const = np.zeros((k_n, t_n, 3)), np.zeros((k_n, t_n))
                 c_lo, c_hi = np.zeros((k_n, t_n)), np.zeros((k_n, t_n))
-            rows = np.repeat(np.arange(2 * t_n), 4)
-            cols = np.concatenate(
-                (
-                    np.broadcast_to(cols_xyp[:, None, :], (t_n, 2, 3)),
-                    lay.sc(i_st)[:, None, None].repeat(2, axis=1),
-                ),
-                axis=2,
-            )
             sgn = np.array([1.0, -1.0])
             vals = np.concatenate(
                 (
@@ -1116,9 +1179,8 @@ class QPSmoother:
             )
             lo = np.stack((c_lo - const, np.full((k_n, t_n), -_INF)), axis=-1)
             hi = np.stack((np.full((k_n, t_n), _INF), c_hi - const), axis=-1)
-            blk.add(
-                rows, cols, vals.reshape(k_n, -1), lo.reshape(k_n, -1), hi.reshape(k_n, -1), 2 * t_n
-            )
+            lo, hi = lo.reshape(k_n, -1), hi.reshape(k_n, -1)
+            blk.add(*ix["corr"], vals.reshape(k_n, -1), lo, hi, 2 * t_n)
 
         # 9. stop line (hard, linearised arc length): s_bar + t . (c - c_bar) <= s_stop
         if lay.has_stop:
@@ -1130,8 +1192,7 @@ class QPSmoother:
             else:
                 coef, const, s_stop = np.zeros((k_n, t_n, 3)), np.zeros((k_n, t_n)), 0.0
             blk.add(
-                np.repeat(np.arange(t_n), 3),
-                cols_xyp,
+                *ix["stop"],
                 coef.reshape(k_n, -1),
                 -_INF,
                 s_stop - self.config.hard_margin - const,
@@ -1141,20 +1202,12 @@ class QPSmoother:
         # 10. keep-out (soft): disc-to-box distance (linearised) + sk >= radius + margin
         if lay.has_keep:
             n_sl = lay.slots
-            rows = np.repeat(np.arange(t_n * n_sl), 4)
-            cols = np.concatenate(
-                (
-                    np.broadcast_to(cols_xyp[:, None, :], (t_n, n_sl, 3)),
-                    lay.sk(i_st)[:, None, None].repeat(n_sl, axis=1),
-                ),
-                axis=2,
-            )
             if cs is not None and cs.keep_out is not None:
                 coef, lo = self._keepout_rows(cs, rear_s, psi_s, cen_s, n_sl)
             else:
                 coef, lo = np.zeros((k_n, t_n, n_sl, 3)), np.full((k_n, t_n, n_sl), -_INF)
             vals = np.concatenate((coef, np.ones((k_n, t_n, n_sl, 1))), axis=3)
-            blk.add(rows, cols, vals.reshape(k_n, -1), lo.reshape(k_n, -1), _INF, t_n * n_sl)
+            blk.add(*ix["keep"], vals.reshape(k_n, -1), lo.reshape(k_n, -1), _INF, t_n * n_sl)
 
         # 11. terminal centre position box
         if lay.has_term_xy:
@@ -1163,25 +1216,15 @@ class QPSmoother:
                 xy = np.asarray(cs.terminal.xy, dtype=np.float64)
             else:
                 tol, xy = 1.0, np.zeros(2)
-            rows = np.repeat(np.arange(2), 2)
-            cols = np.array(
-                [
-                    lay.s(t_n, KSIdx.X),
-                    lay.s(t_n, KSIdx.YAW),
-                    lay.s(t_n, KSIdx.Y),
-                    lay.s(t_n, KSIdx.YAW),
-                ]
-            )
             g = dcen[:, -1]  # (K, 2)
             vals = np.stack((np.ones(k_n), g[:, 0], np.ones(k_n), g[:, 1]), axis=-1)
             const = cen_s[:, -1] - rear_s[:, -1] - g * psi_s[:, -1, None]
-            blk.add(rows, cols, vals, xy - tol - const, xy + tol - const, 2)
+            blk.add(*ix["term"], vals, xy - tol - const, xy + tol - const, 2)
 
         # 12. slack >= 0
         n_slack = lay.n - lay.ns - NU * t_n
         if n_slack:
-            first = lay.ns + NU * t_n
-            blk.add(np.arange(n_slack), first + np.arange(n_slack), 1.0, 0.0, _INF, n_slack)
+            blk.add(*ix["slack"], 1.0, 0.0, _INF, n_slack)
         return blk
 
     def _keepout_rows(

@@ -217,3 +217,28 @@ def test_box_signed_distance_of_picked_pairs_and_broadcast_parts(
 
 def parts(boxes: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(boxes[..., i] for i in range(5))
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), spread=st.sampled_from([2.0, 8.0, 40.0]))
+def test_broad_phase_prunes_only_pairs_that_cannot_overlap(seed: int, spread: float) -> None:
+    # boxes_collide tests only the pairs whose circumscribed circles overlap; the answer must be
+    # that of the separating-axis test on every pair, near and far
+    rng = np.random.default_rng(seed)
+    ego = random_boxes(rng, (3, 5), spread)
+    agents = random_boxes(rng, (5, 7), spread)
+    valid = rng.random((5, 7)) < 0.8
+    want = (reference_overlap(ego, agents) > 0.0) & valid[None]
+    np.testing.assert_array_equal(boxes_collide(ego, agents, valid), want)
+
+
+def test_broad_phase_circles_just_touching() -> None:
+    # two 4 x 2 boxes end to end at the distance of their circumscribed circles: no overlap,
+    # and a hair closer along the diagonal they still do not overlap (corners apart)
+    r = 0.5 * np.hypot(4.0, 2.0)
+    ego = one([0.0, 0.0, 0.0, 4.0, 2.0])[None, None]
+    for d in (2.0 * r, 2.0 * r - 1e-9):
+        agent = one([d, 0.0, 0.0, 4.0, 2.0])[None, None]
+        assert not boxes_collide(ego, agent, np.ones((1, 1), dtype=bool))[0, 0, 0]
+    agent = one([3.999, 0.0, 0.0, 4.0, 2.0])[None, None]
+    assert boxes_collide(ego, agent, np.ones((1, 1), dtype=bool))[0, 0, 0]
