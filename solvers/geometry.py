@@ -51,26 +51,20 @@ def project_to_polyline(ref_xy: FloatArray, pts: FloatArray) -> Projection:
 
     The nearest segment (clamped distance) is chosen; on the first and last segment the foot
     point may lie on the extension, so arc length and offset stay continuous beyond the ends.
+    Only the segments that can be nearest to some point are tested (:func:`_segment_window`:
+    an exact prune, the result is that of testing every segment).
     """
     seg = np.diff(ref_xy, axis=0)  # (P-1, 2)
     seg_len = np.linalg.norm(seg, axis=1)
     tang = seg / seg_len[:, None]
     cum = np.concatenate(([0.0], np.cumsum(seg_len)))
     flat = pts.reshape(-1, 2)
-    # (N, P-1) components kept apart: cheaper than (N, P-1, 2) arrays and einsum
-    rx = flat[:, 0, None] - ref_xy[None, :-1, 0]
-    ry = flat[:, 1, None] - ref_xy[None, :-1, 1]
-    t = rx * tang[None, :, 0]
-    t += ry * tang[None, :, 1]
-    t_cl = np.clip(t, 0.0, seg_len[None, :])
-    rx -= t_cl * tang[None, :, 0]
-    ry -= t_cl * tang[None, :, 1]
-    rx *= rx
-    ry *= ry
-    rx += ry
-    j = np.argmin(rx, axis=1)
+    win = _segment_window(ref_xy, seg_len, tang, flat)
+    t, d2 = _segment_distances(ref_xy[win], seg_len[win], tang[win], flat)
+    j_win = np.argmin(d2, axis=1)
     n_idx = np.arange(flat.shape[0])
-    tj = t[n_idx, j]
+    tj = t[n_idx, j_win]
+    j = win[j_win]
     last = seg.shape[0] - 1
     lo = np.where(j == 0, -np.inf, 0.0)
     hi = np.where(j == last, np.inf, seg_len[j])
@@ -87,6 +81,60 @@ def project_to_polyline(ref_xy: FloatArray, pts: FloatArray) -> Projection:
         normal=nm.reshape(*shape, 2),
         foot=foot.reshape(*shape, 2),
     )
+
+
+def _segment_distances(
+    start: FloatArray, seg_len: FloatArray, tang: FloatArray, flat: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Along-segment coordinate ``t (N, S)`` [m] (unclamped) and squared distance ``(N, S)``
+    [m^2] to the clamped foot point of points ``flat (N, 2)`` against segments given by their
+    start points ``(S, 2)``, lengths ``(S,)`` and unit tangents ``(S, 2)``."""
+    # (N, S) components kept apart: cheaper than (N, S, 2) arrays and einsum
+    rx = flat[:, 0, None] - start[None, :, 0]
+    ry = flat[:, 1, None] - start[None, :, 1]
+    t = rx * tang[None, :, 0]
+    t += ry * tang[None, :, 1]
+    t_cl = np.clip(t, 0.0, seg_len[None, :])
+    rx -= t_cl * tang[None, :, 0]
+    ry -= t_cl * tang[None, :, 1]
+    rx *= rx
+    ry *= ry
+    rx += ry
+    return t, rx
+
+
+_WINDOW_MIN_SEGMENTS = 24  # below this many segments every one is tested
+_WINDOW_SLACK = 1e-6  # [m] rounding allowance of the prune's bound comparison
+
+
+def _segment_window(
+    ref_xy: FloatArray, seg_len: FloatArray, tang: FloatArray, flat: FloatArray
+) -> NDArray[np.int64]:
+    """Indices (sorted) of the segments that can be the nearest one of some point of ``flat``.
+
+    Exact prune: with B the bounding box of the points, the distance from any point to segment
+    j is at least LB_j, the distance between B and the segment's bounding box; and every point
+    is at most UB from the polyline, UB being the largest distance of a point to the segments
+    that overlap B (or, when none does, to the one nearest B). A segment with LB_j > UB can
+    never be a point's nearest, nor tie with it. Short polylines, or points that are not
+    finite, test every segment.
+    """
+    n_seg = seg_len.shape[0]
+    every = np.arange(n_seg)
+    if n_seg < _WINDOW_MIN_SEGMENTS or flat.shape[0] == 0 or not np.all(np.isfinite(flat)):
+        return every
+    q_lo, q_hi = flat.min(axis=0), flat.max(axis=0)
+    s_lo = np.minimum(ref_xy[:-1], ref_xy[1:])
+    s_hi = np.maximum(ref_xy[:-1], ref_xy[1:])
+    gap = np.maximum(np.maximum(s_lo - q_hi, q_lo - s_hi), 0.0)  # (P-1, 2)
+    lower = np.hypot(gap[:, 0], gap[:, 1])
+    near = np.flatnonzero(lower == 0.0)
+    if near.size == 0:
+        near = np.array([int(np.argmin(lower))])
+    _, d2 = _segment_distances(ref_xy[near], seg_len[near], tang[near], flat)
+    upper = float(np.sqrt(d2.min(axis=1).max()))
+    win = np.flatnonzero(lower <= upper + _WINDOW_SLACK)
+    return win if win.size < n_seg else every
 
 
 def interp_along(ref_xy: FloatArray, values: FloatArray, s: FloatArray) -> FloatArray:

@@ -1,0 +1,76 @@
+"""Polyline projection: the pruned search against testing every segment."""
+
+from __future__ import annotations
+
+from unittest import mock
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from solvers import geometry
+from solvers.geometry import project_to_polyline
+
+
+def brute_force_s(ref: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Arc length of each point's projection, testing every segment."""
+    seg = np.diff(ref, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    tang = seg / seg_len[:, None]
+    cum = np.concatenate(([0.0], np.cumsum(seg_len)))
+    flat = pts.reshape(-1, 2)
+    r = flat[:, None, :] - ref[None, :-1, :]
+    t = np.sum(r * tang[None], axis=-1)
+    foot = ref[None, :-1] + np.clip(t, 0.0, seg_len)[..., None] * tang[None]
+    j = np.argmin(np.sum((flat[:, None] - foot) ** 2, axis=-1), axis=1)
+    tj = t[np.arange(flat.shape[0]), j]
+    # the first and last segments extend beyond the polyline's ends
+    lo = np.where(j == 0, -np.inf, 0.0)
+    hi = np.where(j == len(seg_len) - 1, np.inf, seg_len[j])
+    return cum[j] + np.clip(tj, lo, hi)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    kind=st.sampled_from(["walk", "arc", "straight"]),
+    n_vertices=st.integers(2, 150),
+    spread=st.sampled_from([0.5, 5.0, 60.0]),
+)
+def test_pruned_projection_equals_testing_every_segment(
+    seed: int, kind: str, n_vertices: int, spread: float
+) -> None:
+    rng = np.random.default_rng(seed)
+    if kind == "walk":  # self-crossing, kinked
+        ref = np.cumsum(rng.normal(0.0, 3.0, (n_vertices, 2)), axis=0)
+    elif kind == "arc":
+        th = np.linspace(0.0, rng.uniform(0.5, 7.0), n_vertices)
+        ref = rng.uniform(5.0, 80.0) * np.stack((np.cos(th), np.sin(th)), axis=-1)
+    else:
+        ref = np.stack((np.linspace(0.0, 300.0, n_vertices), rng.normal(0.0, 0.5, n_vertices)), -1)
+    keep = np.r_[True, np.linalg.norm(np.diff(ref, axis=0), axis=1) > 1e-6]
+    ref = ref[keep]
+    if ref.shape[0] < 2:
+        return
+    pts = ref[rng.integers(ref.shape[0])] + rng.normal(0.0, spread, (4, 9, 2))
+    proj = project_to_polyline(ref, pts)
+    with mock.patch.object(geometry, "_WINDOW_MIN_SEGMENTS", 10**9):  # test every segment
+        every = project_to_polyline(ref, pts)
+    for name in ("s", "d", "tangent", "normal", "foot"):  # the same segment for every point
+        np.testing.assert_array_equal(getattr(proj, name), getattr(every, name))
+    # and the arc length is that of a straightforward implementation (it is continuous where
+    # two segments are equally near, so rounding in the choice does not matter)
+    np.testing.assert_allclose(proj.s.ravel(), brute_force_s(ref, pts), atol=1e-6)
+
+
+def test_long_polyline_far_points_and_nan() -> None:
+    ref = np.stack((np.linspace(-100.0, 400.0, 401), np.zeros(401)), axis=-1)
+    pts = np.array([[[10.0, 2.0], [-150.0, -1.0], [450.0, 3.0], [200.0, -50.0]]])
+    proj = project_to_polyline(ref, pts)
+    np.testing.assert_allclose(proj.s, [[110.0, -50.0, 550.0, 300.0]])
+    np.testing.assert_allclose(proj.d, [[2.0, -1.0, 3.0, -50.0]])
+    with_nan = pts.copy()
+    with_nan[0, 1] = np.nan
+    proj = project_to_polyline(ref, with_nan)  # no prune (the box of the points is NaN)
+    assert np.isnan(proj.s[0, 1])
+    np.testing.assert_allclose(proj.s[0, [0, 2, 3]], [110.0, 550.0, 300.0])
