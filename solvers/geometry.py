@@ -163,24 +163,28 @@ def box_closest_point(
     lx = c * dx + s * dy
     ly = -s * dx + c * dy
     hl, hw = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
-    qx = np.clip(lx, -hl, hl)
-    qy = np.clip(ly, -hw, hw)
+    qx = np.minimum(np.maximum(lx, -hl), hl)
+    qy = np.minimum(np.maximum(ly, -hw), hw)
     ex, ey = lx - qx, ly - qy
     out_d = np.hypot(ex, ey)
     inside = out_d <= 0.0
-    # inside: the nearest face
-    fx = hl - np.abs(lx)
-    fy = hw - np.abs(ly)
-    use_x = fx <= fy
-    in_d = -np.minimum(fx, fy)
-    sx = np.where(lx >= 0.0, 1.0, -1.0)
-    sy = np.where(ly >= 0.0, 1.0, -1.0)
-    safe = np.where(inside, 1.0, out_d)
-    nlx = np.where(inside, np.where(use_x, sx, 0.0), ex / safe)
-    nly = np.where(inside, np.where(use_x, 0.0, sy), ey / safe)
-    qx = np.where(inside & use_x, sx * hl, qx)
-    qy = np.where(inside & ~use_x, sy * hw, qy)
-    dist = np.where(inside, in_d, out_d)
+    if not inside.any():  # every point outside its box (the common case): no face search
+        nlx, nly = ex / out_d, ey / out_d
+        dist = out_d
+    else:
+        # inside: the nearest face
+        fx = hl - np.abs(lx)
+        fy = hw - np.abs(ly)
+        use_x = fx <= fy
+        in_d = -np.minimum(fx, fy)
+        sx = np.where(lx >= 0.0, 1.0, -1.0)
+        sy = np.where(ly >= 0.0, 1.0, -1.0)
+        safe = np.where(inside, 1.0, out_d)
+        nlx = np.where(inside, np.where(use_x, sx, 0.0), ex / safe)
+        nly = np.where(inside, np.where(use_x, 0.0, sy), ey / safe)
+        qx = np.where(inside & use_x, sx * hl, qx)
+        qy = np.where(inside & ~use_x, sy * hw, qy)
+        dist = np.where(inside, in_d, out_d)
     normal = np.stack((c * nlx - s * nly, s * nlx + c * nly), axis=-1)
     foot = np.stack((boxes[..., 0] + c * qx - s * qy, boxes[..., 1] + s * qx + c * qy), axis=-1)
     return dist, normal, foot

@@ -629,7 +629,7 @@ class QPSmoother:
                 qp_iters[k] += n_it
                 iters[k] += 1
                 if st in usable and z is not None:
-                    if not np.all(np.isfinite(z)):
+                    if not np.isfinite(z).all():
                         status[k] = SolveStatus.NON_FINITE
                         active[k] = False
                         continue
@@ -962,12 +962,28 @@ class QPSmoother:
         aff: FloatArray,
         u: FloatArray,
     ) -> FloatArray:
+        """States ``(K, T+1, 5)`` of the linearised model s_i+1 = A_i s_i + B_i u_i + c_i from
+        ``ks0``. The KS step Jacobians are lower-triangular in the order (v, delta) -> yaw ->
+        (x, y) with a unit diagonal (``_A_PATTERN``), so the recursion is one cumulative sum
+        per component instead of T matrix products."""
         k_n, t_n = u.shape[:2]
         out = np.empty((k_n, t_n + 1, NX))
         out[:, 0] = ks0
-        bu = np.einsum("ktij,ktj->kti", b_mat, u) + aff
-        for i in range(t_n):
-            out[:, i + 1] = np.einsum("kij,kj->ki", a_mat[:, i], out[:, i]) + bu[:, i]
+        bu = np.einsum("ktij,ktj->kti", b_mat, u) + aff  # (K, T, 5)
+        x, y, yaw, v, d = KSIdx.X, KSIdx.Y, KSIdx.YAW, KSIdx.V, KSIdx.STEER
+        for j in (v, d):
+            np.cumsum(bu[:, :, j], axis=1, out=out[:, 1:, j])
+            out[:, 1:, j] += ks0[:, None, j]
+        vs, ds = out[:, :-1, v], out[:, :-1, d]  # at the start of each step
+        inc = a_mat[..., yaw, v] * vs + a_mat[..., yaw, d] * ds + bu[..., yaw]
+        np.cumsum(inc, axis=1, out=out[:, 1:, yaw])
+        out[:, 1:, yaw] += ks0[:, None, yaw]
+        ys = out[:, :-1, yaw]
+        for j in (x, y):
+            inc = a_mat[..., j, yaw] * ys + a_mat[..., j, v] * vs + a_mat[..., j, d] * ds
+            inc += bu[..., j]
+            np.cumsum(inc, axis=1, out=out[:, 1:, j])
+            out[:, 1:, j] += ks0[:, None, j]
         return out
 
     def _constraint_values(
