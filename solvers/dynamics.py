@@ -18,14 +18,15 @@ delta [rad] and inputs ``(..., 2)`` = accel [m/s^2], steering rate [rad/s].
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
 
 V_FLOOR_TOL = 1e-9  # [m/s] a speed this far below ``v_floor`` is taken as at the floor
 
@@ -294,6 +295,135 @@ def ks_step_linearised(
     return x, sens[..., :, :5], sens[..., :, 5:]
 
 
+def _clip_accel_rate(
+    v: FloatArray,
+    steer: FloatArray,
+    acc: FloatArray,
+    rate: FloatArray,
+    p: VehicleParams,
+    out: FloatArray,
+) -> None:
+    """:func:`clip_inputs` on separate speed, steering, accel and rate arrays, written to
+    ``out[0]`` (accel) and ``out[1]`` (rate): the same operations, so the same result, without
+    building state and input arrays (``np.clip(x, lo, hi)`` is ``minimum(maximum(x, lo), hi)``).
+    The angle- and speed-limit rules are skipped when no angle / speed is at its limit (they
+    would change nothing)."""
+    rate_c = out[1]
+    np.maximum(rate, p.steer_rate_min, out=rate_c)
+    np.minimum(rate_c, p.steer_rate_max, out=rate_c)
+    lo, hi = steer <= p.steer_min, steer >= p.steer_max
+    if lo.any() or hi.any():
+        np.putmask(rate_c, (lo & (rate_c <= 0.0)) | (hi & (rate_c >= 0.0)), 0.0)
+    # (the divisor is >= 1e-9: no division by zero to silence)
+    pos_limit = np.where(v > p.v_switch, p.a_max * p.v_switch / np.maximum(v, 1e-9), p.a_max)
+    lo, hi = v <= p.v_min, v >= p.v_max
+    if lo.any() or hi.any():
+        # clip_inputs' two "no further acceleration at the speed limit" rules in one mask (they
+        # cannot both apply, and where one applies acc = 0 already satisfies the other)
+        acc = np.where((lo & (acc <= 0.0)) | (hi & (acc >= 0.0)), 0.0, acc)
+    np.maximum(acc, -p.a_max, out=out[0])
+    np.minimum(out[0], pos_limit, out=out[0])
+
+
+def _one_plus_cos_sin(cs: FloatArray) -> None:
+    """In place on ``cs (2, ...)`` holding half-angles ``a`` in ``cs[1]``: ``cs[0] = 1 + cos(2a)``,
+    ``cs[1] = sin(2a)``.
+
+    Evaluated through the half-angle tangent ``t = tan(a)``: ``1 + cos = 2 / (1 + t^2)``,
+    ``sin = t (1 + cos)``. numpy's float64 ``tan`` is SIMD-vectorised while ``cos`` and ``sin``
+    are not (about 3 ns against 15-25 ns per element on the x86 machines measured), and they are
+    most of the work of the KS rollout. Equal to ``np.cos`` / ``np.sin`` to ~3e-16 absolute for
+    every angle (t stays finite: no double lies on an odd multiple of pi / 2). A caller that
+    needs ``cos`` subtracts the 1, best after weighting (absolute accuracy: ``1 + cos <= 2``).
+    """
+    np.tan(cs[1], out=cs[1])
+    np.multiply(cs[1], cs[1], out=cs[0])
+    cs[0] += 1.0
+    np.divide(2.0, cs[0], out=cs[0])
+    cs[1] *= cs[0]
+
+
+# RK4 stages of one sub-step [t_j, t_j + h] for x' = v cos(psi), y' = v sin(psi), yaw' = g(t):
+# k1 at (t_j, psi_j), k2 at (t_j + h/2, psi_j + h/2 g(t_j)),
+# k3 at (t_j + h/2, psi_j + h/2 g(t_j + h/2)), k4 at (t_j + h, psi_j + h g(t_j + h/2)),
+# weights (1, 2, 2, 1) / 6; the yaw itself gets Simpson's rule
+# psi_{j+1} = psi_j + h/6 (g(t_j) + 4 g(t_j + h/2) + g(t_j + h)).
+_RK4_W = np.array([1.0, 2.0, 2.0, 1.0])
+_RK4_T = np.array([0, 1, 1, 2])  # k1..k4 are evaluated at t_j + _RK4_T h/2
+_DIAG5 = np.arange(5)
+
+
+@dataclass(frozen=True, slots=True)
+class _RK4Grid:
+    """Constants of one step of ``n`` RK4 sub-steps of length ``h`` as small matrices.
+
+    Within a step v and delta are linear in time, so everything the RK4 stages need is known on
+    the half-sub-step grid ``t_i = i h/2``, i = 0..2n (the times of all stages): with
+    ``z (2n+2, M)`` = the yaw rate g at the grid points and, last row, the yaw at the step
+    start, the yaw increment over the step is ``simpson @ z[:-1]`` and the yaws of the 4n
+    stages (row ``s n + j``: stage s = k1..k4 of sub-step j) are ``yaw_w @ z``. Applying these
+    to a whole batch of steps (the columns) replaces loops over sub-steps and stages by one
+    matrix product each.
+    """
+
+    lin: FloatArray  # (2n+1, 2) rows (1, t_i): a linear function on the grid, lin @ (x0, rate)
+    t_grid: FloatArray  # (2n+1,) [s] t_i
+    simpson: FloatArray  # (2n+1,) [s] Simpson's rule over the sub-steps, summed
+    yaw_w: FloatArray  # (4n, 2n+2) [s | 1] stage yaws from (g on the grid, initial yaw)
+    yaw_w_t: FloatArray  # (2n+2, 4n) its transpose (C order)
+    half_yaw_w: FloatArray  # (4n, 2n+2) yaw_w / 2 (exact)
+    w_sel: FloatArray  # (4n, 2n+1) RK4 weight w_s at the grid index of every stage's time
+    w_grid: FloatArray  # (2n+1,) column sums of w_sel: sum_stages w v = w_grid @ v
+    w_t: FloatArray  # (2, 4n) rows w_s, w_s t_s
+
+
+@functools.lru_cache(maxsize=32)
+def _rk4_grid(n: int, h: float) -> _RK4Grid:
+    """:class:`_RK4Grid` for ``n`` sub-steps of ``h`` [s] (cached; the arrays are read-only)."""
+    k6 = h / 6.0
+    j = np.arange(n)
+    sub = np.zeros((n, 2 * n + 1))  # yaw increment of every sub-step
+    sub[j, 2 * j] = k6
+    sub[j, 2 * j + 1] = 4.0 * k6
+    sub[j, 2 * j + 2] = k6
+    stage = np.zeros((4, n, 2 * n + 2))
+    stage[:, 1:, :-1] = np.cumsum(sub, axis=0)[:-1]  # yaw at the start of sub-step j
+    stage[1, j, 2 * j] += 0.5 * h  # k2: + h/2 g(t_j)
+    stage[2, j, 2 * j + 1] += 0.5 * h  # k3: + h/2 g(t_j + h/2)
+    stage[3, j, 2 * j + 1] += h  # k4: + h g(t_j + h/2)
+    stage[..., -1] = 1.0  # + the yaw at the step start
+    yaw_w = stage.reshape(4 * n, 2 * n + 2)
+    t_grid = np.arange(2 * n + 1, dtype=np.float64) * (0.5 * h)
+    i_stage = (_RK4_T[:, None] + 2 * j).ravel()
+    w_stage = np.repeat(_RK4_W, n)
+    w_sel = np.zeros((4 * n, 2 * n + 1))
+    w_sel[np.arange(4 * n), i_stage] = w_stage
+    grid = _RK4Grid(
+        lin=np.column_stack((np.ones(2 * n + 1), t_grid)),
+        t_grid=t_grid,
+        simpson=sub.sum(axis=0),
+        yaw_w=yaw_w,
+        yaw_w_t=np.ascontiguousarray(yaw_w.T),
+        half_yaw_w=0.5 * yaw_w,
+        w_sel=w_sel,
+        w_grid=w_sel.sum(axis=0),
+        w_t=np.stack((w_stage, w_stage * t_grid[i_stage])),
+    )
+    for arr in (
+        grid.lin,
+        grid.t_grid,
+        grid.simpson,
+        grid.yaw_w,
+        grid.yaw_w_t,
+        grid.half_yaw_w,
+        grid.w_sel,
+        grid.w_grid,
+        grid.w_t,
+    ):
+        arr.flags.writeable = False
+    return grid
+
+
 def ks_rollout_fast(
     ks0: FloatArray,
     u: FloatArray,
@@ -330,64 +460,86 @@ def ks_rollout_fast(
         ``states (K, T+1, 5)`` and ``u_clipped (K, T, 2)``, the inputs the rollout applied.
     """
     k_n, t_n = u.shape[0], u.shape[1]
-    h = dt / substeps
-    l_wb = p.wheelbase
-    uc = np.array(u, dtype=np.float64, copy=True)
-    v0 = ks0[:, KSIdx.V, None]
-    d0 = ks0[:, KSIdx.STEER, None]
+    n = substeps
+    h = dt / n
+    # channel-first (2, K, T) copies: accel and steering-rate rows are contiguous
+    u_raw = np.ascontiguousarray(u.transpose(2, 0, 1), dtype=np.float64)
+    uc = u_raw.copy()
+    vd0 = np.ascontiguousarray(ks0[:, KSIdx.V : KSIdx.STEER + 1].T)  # (2, K) speed, steering
+    # speed and steering at the start of every step under the inputs uc, (2, K, T)
+    pre = np.empty((2, k_n, t_n))
+    pre[:, :, :1] = vd0[:, :, None]  # (T = 0: nothing)
+    v_pre, d_pre = pre[0], pre[1]
+
+    def pre_step_states() -> None:
+        np.cumsum(uc[:, :, :-1], axis=2, out=pre[:, :, 1:])
+        pre[:, :, 1:] *= dt
+        pre[:, :, 1:] += vd0[:, :, None]
+
+    # clipping fixed point: clip the raw inputs at the states the current inputs reach, until
+    # the clipped inputs do not change
+    new = np.empty_like(uc)
     for _ in range(t_n + 1):
-        v_st = np.concatenate((v0, v0 + dt * np.cumsum(uc[..., 0], axis=1)), axis=1)
-        d_st = np.concatenate((d0, d0 + dt * np.cumsum(uc[..., 1], axis=1)), axis=1)
-        ks_pre = np.stack((v_st[:, :-1], d_st[:, :-1]), axis=-1)
-        full = np.zeros((k_n, t_n, 5))
-        full[..., KSIdx.V] = ks_pre[..., 0]
-        full[..., KSIdx.STEER] = ks_pre[..., 1]
-        new = clip_inputs(full, u, p)
+        pre_step_states()
+        _clip_accel_rate(v_pre, d_pre, u_raw[0], u_raw[1], p, out=new)
         if steer_box:
-            d_pre = ks_pre[..., 1]
             inside = (d_pre >= p.steer_min) & (d_pre <= p.steer_max)
             r_hi = np.where(inside, (p.steer_max - d_pre) / dt, np.inf)
             r_lo = np.where(inside, (p.steer_min - d_pre) / dt, -np.inf)
-            new[..., 1] = np.clip(new[..., 1], r_lo, r_hi)
+            np.minimum(np.maximum(new[1], r_lo), r_hi, out=new[1])
         if v_floor is not None:
-            v_pre = ks_pre[..., 0]
             # a step that ended exactly at the floor can leave v_pre a rounding error below it
             # (cumulative sums): it still counts as at the floor, else the car reverses
             floor_acc = np.where(v_pre >= v_floor - V_FLOOR_TOL, (v_floor - v_pre) / dt, -np.inf)
-            new[..., 0] = np.maximum(new[..., 0], floor_acc)
-        if np.array_equal(new, uc):
+            np.maximum(new[0], floor_acc, out=new[0])
+        if (new == uc).all():
             break
-        uc = new
-    a = np.repeat(uc[..., 0], substeps, axis=1)  # (K, N)
-    r = np.repeat(uc[..., 1], substeps, axis=1)
-    v_s = np.concatenate((v0, v0 + h * np.cumsum(a, axis=1)[:, :-1]), axis=1)
-    d_s = np.concatenate((d0, d0 + h * np.cumsum(r, axis=1)[:, :-1]), axis=1)
-    v_m, d_m = v_s + 0.5 * h * a, d_s + 0.5 * h * r
-    v_e, d_e = v_s + h * a, d_s + h * r
-    g1 = v_s * np.tan(d_s) / l_wb
-    g2 = v_m * np.tan(d_m) / l_wb
-    g4 = v_e * np.tan(d_e) / l_wb
-    dpsi = (h / 6.0) * (g1 + 4.0 * g2 + g4)
-    psi0 = ks0[:, KSIdx.YAW, None]
-    psi_s = np.concatenate((psi0, psi0 + np.cumsum(dpsi, axis=1)[:, :-1]), axis=1)
-    p2 = psi_s + 0.5 * h * g1
-    p3 = psi_s + 0.5 * h * g2
-    p4 = psi_s + h * g2
-    dx = (h / 6.0) * (
-        v_s * np.cos(psi_s) + 2.0 * v_m * np.cos(p2) + 2.0 * v_m * np.cos(p3) + v_e * np.cos(p4)
-    )
-    dy = (h / 6.0) * (
-        v_s * np.sin(psi_s) + 2.0 * v_m * np.sin(p2) + 2.0 * v_m * np.sin(p3) + v_e * np.sin(p4)
-    )
+        uc, new = new, uc
+    else:
+        pre_step_states()  # (pre was computed from the inputs before the last pass)
+
+    # With the speed and steering at every step start known, the steps are independent but for
+    # their initial yaw: as columns (M = K T) they go through the RK4 stages at once with the
+    # matrices of _RK4Grid. The yaw increments only depend on v and delta; cumulated over the
+    # steps they give the step-start yaws, and from those the stage yaws and x, y.
+    rk = _rk4_grid(n, h)
+    m = k_n * t_n
+    base = np.empty((2, 2, m))  # (v, delta) x (value at the step start, rate)
+    base[:, 0] = pre.reshape(2, m)
+    base[:, 1] = uc.reshape(2, m)
+    vd = np.matmul(rk.lin, base)  # (2, 2n+1, M) v, delta on the grid
+    z = np.empty((2 * n + 2, m))  # yaw rate on the grid; last row: yaw at the step start
+    g = z[:-1]
+    np.tan(vd[1], out=g)
+    g *= vd[0]
+    g /= p.wheelbase
+    yaw0 = ks0[:, KSIdx.YAW]
+    yaw_end = np.cumsum(np.matmul(rk.simpson, g).reshape(k_n, t_n), axis=1)  # (K, T)
+    yaw_end += yaw0[:, None]
+    yaw_start = z[-1].reshape(k_n, t_n)
+    yaw_start[:, :1] = yaw0[:, None]
+    yaw_start[:, 1:] = yaw_end[:, :-1]
+    # half the stage yaws (halving is exact), where _one_plus_cos_sin expects them: (2, 4n, M)
+    cs = np.empty((2, 4 * n, m))
+    np.matmul(rk.half_yaw_w, z, out=cs[1])
+    _one_plus_cos_sin(cs)
+    # x and y increments of every step: h/6 sum_stages w v (cos, sin)(yaw_s), (2, M)
+    dxy = np.einsum("csm,sm->cm", cs, np.matmul(rk.w_sel, vd[0]))
+    dxy[0] -= np.matmul(rk.w_grid, vd[0])  # (1 + cos) -> cos
+    dxy *= h / 6.0
+
+    # the states after every step, assembled channel-first (5, K, T), then (K, T+1, 5)
+    out_t = np.empty((5, k_n, t_n))
+    np.cumsum(dxy.reshape(2, k_n, t_n), axis=2, out=out_t[0:2])
+    out_t[0:2] += ks0.T[KSIdx.X : KSIdx.Y + 1, :, None]
+    out_t[KSIdx.YAW] = yaw_end
+    np.cumsum(uc, axis=2, out=out_t[KSIdx.V :])
+    out_t[KSIdx.V :] *= dt
+    out_t[KSIdx.V :] += vd0[:, :, None]
     out = np.empty((k_n, t_n + 1, 5))
     out[:, 0] = ks0
-    step = slice(substeps - 1, None, substeps)
-    out[:, 1:, KSIdx.X] = ks0[:, None, KSIdx.X] + np.cumsum(dx, axis=1)[:, step]
-    out[:, 1:, KSIdx.Y] = ks0[:, None, KSIdx.Y] + np.cumsum(dy, axis=1)[:, step]
-    out[:, 1:, KSIdx.YAW] = psi0 + np.cumsum(dpsi, axis=1)[:, step]
-    out[:, 1:, KSIdx.V] = v0 + dt * np.cumsum(uc[..., 0], axis=1)
-    out[:, 1:, KSIdx.STEER] = d0 + dt * np.cumsum(uc[..., 1], axis=1)
-    return out, uc
+    out[:, 1:] = out_t.transpose(1, 2, 0)
+    return out, np.ascontiguousarray(uc.transpose(1, 2, 0))
 
 
 def ks_linearise(
@@ -410,96 +562,83 @@ def ks_linearise(
     Returns:
         ``next (..., 5)``, ``A (..., 5, 5)``, ``B (..., 5, 2)`` as :func:`ks_step_linearised`.
     """
-    uc = clip_inputs(ks, u, p)
-    h = dt / substeps
-    l_wb = p.wheelbase
-    # (..., 1) operands against the sub-step axis (n,); partials w.r.t. q = (v, delta, a, r)
-    # are kept as separate arrays (cheaper than a trailing gradient axis)
-    v = ks[..., KSIdx.V, None]
-    d = ks[..., KSIdx.STEER, None]
-    a = uc[..., KSInputIdx.ACCEL, None]
-    r = uc[..., KSInputIdx.STEER_RATE, None]
-    tau = h * np.arange(substeps, dtype=np.float64)
-
-    def g_and_grad(t: Any) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-        vt = v + t * a
-        dlt = d + t * r
-        gv = np.tan(dlt) / l_wb
-        gd = vt / (l_wb * np.cos(dlt) ** 2)
-        return vt * gv, gv, gd, t * gv, t * gd
-
-    g1, *dg1 = g_and_grad(tau)
-    g2, *dg2 = g_and_grad(tau + 0.5 * h)
-    g4, *dg4 = g_and_grad(tau + h)
-    k6 = h / 6.0
-    dpsi = k6 * (g1 + 4.0 * g2 + g4)
-    psi_j = ks[..., KSIdx.YAW, None] + np.cumsum(dpsi, axis=-1) - dpsi
-    ddpsi = [k6 * (x1 + 4.0 * x2 + x4) for x1, x2, x4 in zip(dg1, dg2, dg4, strict=True)]
-    dpsi_j = [np.cumsum(x, axis=-1) - x for x in ddpsi]  # d psi_j / d q (d/d psi = 1)
-    half = 0.5 * h
-    stages = (
-        (psi_j, dpsi_j, tau, 1.0),
-        (
-            psi_j + half * g1,
-            [x + half * y for x, y in zip(dpsi_j, dg1, strict=True)],
-            tau + half,
-            2.0,
-        ),
-        (
-            psi_j + half * g2,
-            [x + half * y for x, y in zip(dpsi_j, dg2, strict=True)],
-            tau + half,
-            2.0,
-        ),
-        (psi_j + h * g2, [x + h * y for x, y in zip(dpsi_j, dg2, strict=True)], tau + h, 1.0),
-    )
-    zero = np.zeros_like(dpsi)
-    dx: FloatArray = zero
-    dy: FloatArray = zero
-    gx: list[FloatArray] = [zero] * 5  # d x_next / d (psi, v, delta, a, r)
-    gy: list[FloatArray] = [zero] * 5
-    for ps, dps, ts, w in stages:
-        vs = v + ts * a
-        c, s_ = np.cos(ps), np.sin(ps)
-        vc, vsn = w * vs * c, w * vs * s_
-        dx = dx + vc
-        dy = dy + vsn
-        # X = v_s cos(psi_s): dX/dq = cos * dv_s/dq - v_s sin * dpsi_s/dq, dv_s/dq = (1, 0, t, 0)
-        gx[0] = gx[0] - vsn
-        gy[0] = gy[0] + vc
-        wc, ws = w * c, w * s_
-        gx[1] = gx[1] + wc - vsn * dps[0]
-        gy[1] = gy[1] + ws + vc * dps[0]
-        gx[2] = gx[2] - vsn * dps[1]
-        gy[2] = gy[2] + vc * dps[1]
-        gx[3] = gx[3] + wc * ts - vsn * dps[2]
-        gy[3] = gy[3] + ws * ts + vc * dps[2]
-        gx[4] = gx[4] - vsn * dps[3]
-        gy[4] = gy[4] + vc * dps[3]
     lead = ks.shape[:-1]
-    nxt = np.empty((*lead, 5))
-    nxt[..., KSIdx.X] = ks[..., KSIdx.X] + k6 * np.sum(dx, axis=-1)
-    nxt[..., KSIdx.Y] = ks[..., KSIdx.Y] + k6 * np.sum(dy, axis=-1)
-    nxt[..., KSIdx.YAW] = ks[..., KSIdx.YAW] + dpsi.sum(axis=-1)
-    nxt[..., KSIdx.V] = ks[..., KSIdx.V] + dt * uc[..., KSInputIdx.ACCEL]
-    nxt[..., KSIdx.STEER] = ks[..., KSIdx.STEER] + dt * uc[..., KSInputIdx.STEER_RATE]
-    a_mat = np.zeros((*lead, 5, 5))
-    b_mat = np.zeros((*lead, 5, 2))
-    a_mat[..., 0, 0] = 1.0
-    a_mat[..., 1, 1] = 1.0
-    a_mat[..., 2, 2] = 1.0
-    a_mat[..., 3, 3] = 1.0
-    a_mat[..., 4, 4] = 1.0
-    for j, col in ((0, 2), (1, 3), (2, 4)):
-        a_mat[..., 0, col] = k6 * np.sum(gx[j], axis=-1)
-        a_mat[..., 1, col] = k6 * np.sum(gy[j], axis=-1)
-    a_mat[..., 2, 3] = ddpsi[0].sum(axis=-1)
-    a_mat[..., 2, 4] = ddpsi[1].sum(axis=-1)
-    for j, col in ((3, 0), (4, 1)):
-        b_mat[..., 0, col] = k6 * np.sum(gx[j], axis=-1)
-        b_mat[..., 1, col] = k6 * np.sum(gy[j], axis=-1)
-    b_mat[..., 2, 0] = ddpsi[2].sum(axis=-1)
-    b_mat[..., 2, 1] = ddpsi[3].sum(axis=-1)
-    b_mat[..., 3, 0] = dt
-    b_mat[..., 4, 1] = dt
-    return nxt, a_mat, b_mat
+    n = substeps
+    h = dt / n
+    k6 = h / 6.0
+    l_wb = p.wheelbase
+    rk = _rk4_grid(n, h)
+    # one column per (batched) step
+    x0 = np.ascontiguousarray(ks.reshape(-1, 5).T)  # (5, M)
+    u0 = np.ascontiguousarray(u.reshape(-1, 2).T)  # (2, M)
+    m = x0.shape[1]
+    base = np.empty((2, 2, m))  # (v, delta) x (value at the step start, clipped rate)
+    base[:, 0] = x0[KSIdx.V : KSIdx.STEER + 1]
+    _clip_accel_rate(x0[KSIdx.V], x0[KSIdx.STEER], u0[0], u0[1], p, out=base[:, 1])
+    ar = base[:, 1]  # (accel, steering rate)
+
+    # v and delta on the grid of _RK4Grid, (2, 2n+1, M); there the yaw rate
+    # g = v tan(delta) / l_wb and its gradient w.r.t. q = (v, delta, a, r):
+    # gq = (g, dg/dv, dg/ddelta, dg/da, dg/dr), (5, 2n+2, M), the last row being the
+    # initial yaw and its gradient w.r.t. q (0), as _RK4Grid.yaw_w expects
+    vd = np.matmul(rk.lin, base)
+    tan_d = np.tan(vd[1])
+    gq = np.empty((5, 2 * n + 2, m))
+    g = gq[:, :-1]
+    np.divide(tan_d, l_wb, out=g[1])
+    np.multiply(vd[0], g[1], out=g[0])
+    np.multiply(tan_d, tan_d, out=tan_d)
+    tan_d += 1.0
+    np.multiply(vd[0], tan_d, out=g[2])
+    g[2] /= l_wb  # v / (l_wb cos^2(delta))
+    np.multiply(g[1:3], rk.t_grid[:, None], out=g[3:5])  # dv/da = ddelta/dr = t
+    gq[0, -1] = x0[KSIdx.YAW]
+    gq[1:, -1] = 0.0
+    # yaw increment over the step and its gradient w.r.t. q, (5, M)
+    dyaw = np.matmul(rk.simpson, g)
+    # (cos, sin) of the stage yaws, from their halves, (2, 4n, M)
+    cs = np.empty((2, 4 * n, m))
+    np.matmul(rk.half_yaw_w, gq[0], out=cs[1])
+    _one_plus_cos_sin(cs)
+    cs[0] -= 1.0
+    vcs = cs * np.matmul(rk.w_sel, vd[0])  # w v (cos, sin) of every stage
+
+    # x_next = x0 + h/6 sum_stages w v cos(yaw_s) (y likewise with sin); by the chain rule
+    # d/dz of a stage term is w cos dv_s/dz - w v sin dyaw_s/dz for z = (yaw0, v, delta, a, r),
+    # with dv_s/dz = (0, 1, 0, t_s, 0) and dyaw_s/dz = yaw_w @ dgq/dz. The second part is
+    # contracted in reverse order, first yaw_w^T with the stage terms, (2, 2n+2, M), then with
+    # the gradients on the grid (the last row, the initial yaw, has d/dyaw0 = 1): no
+    # (5, 4n, M) array of stage-yaw gradients is formed.
+    back = np.matmul(rk.yaw_w_t, vcs)
+    e = np.empty((2, 5, m))  # sum_stages w v (cos, sin) dyaw_s/dz
+    e[:, 0] = back[:, -1]
+    np.einsum("cim,zim->czm", back[:, :-1], g[1:], out=e[:, 1:])
+    jac = np.empty((2, 5, m))  # d (x, y)_next / dz
+    np.negative(e[1], out=jac[0])
+    jac[1] = e[0]
+    wt = np.matmul(rk.w_t, cs)  # (2, 2, M): sum_stages w (cos, sin), w t_s (cos, sin)
+    jac[:, 1] += wt[:, 0]
+    jac[:, 3] += wt[:, 1]
+    jac *= k6
+
+    # assembled channel-first ((5, M), (5, 5, M), (5, 2, M)), transposed once at the end;
+    # e[:, 0] = sum_stages w v (cos, sin) (the yaw_w column of the initial yaw is all ones)
+    nxt = np.empty((5, m))
+    np.multiply(k6, e[:, 0], out=nxt[0:2])
+    nxt[KSIdx.YAW] = dyaw[0]
+    np.multiply(dt, ar, out=nxt[KSIdx.V :])
+    nxt += x0
+    a_t = np.zeros((5, 5, m))
+    a_t[_DIAG5, _DIAG5] = 1.0
+    a_t[0:2, KSIdx.YAW :] = jac[:, 0:3]
+    a_t[KSIdx.YAW, KSIdx.V :] = dyaw[1:3]
+    b_t = np.zeros((5, 2, m))
+    b_t[0:2] = jac[:, 3:5]
+    b_t[KSIdx.YAW] = dyaw[3:5]
+    b_t[KSIdx.V, KSInputIdx.ACCEL] = dt
+    b_t[KSIdx.STEER, KSInputIdx.STEER_RATE] = dt
+    return (
+        np.ascontiguousarray(nxt.T).reshape(*lead, 5),
+        np.ascontiguousarray(a_t.transpose(2, 0, 1)).reshape(*lead, 5, 5),
+        np.ascontiguousarray(b_t.transpose(2, 0, 1)).reshape(*lead, 5, 2),
+    )
