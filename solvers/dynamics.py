@@ -330,11 +330,12 @@ def _one_plus_cos_sin(cs: FloatArray) -> None:
     ``cs[1] = sin(2a)``.
 
     Evaluated through the half-angle tangent ``t = tan(a)``: ``1 + cos = 2 / (1 + t^2)``,
-    ``sin = t (1 + cos)``. numpy's float64 ``tan`` is SIMD-vectorised while ``cos`` and ``sin``
-    are not (about 3 ns against 15-25 ns per element on the x86 machines measured), and they are
-    most of the work of the KS rollout. Equal to ``np.cos`` / ``np.sin`` to ~3e-16 absolute for
-    every angle (t stays finite: no double lies on an odd multiple of pi / 2). A caller that
-    needs ``cos`` subtracts the 1, best after weighting (absolute accuracy: ``1 + cos <= 2``).
+    ``sin = t (1 + cos)``. In the numpy build measured (2.4, x86-64) float64 ``tan`` is
+    SIMD-vectorised while ``cos`` and ``sin`` are not (about 3 ns against 15-25 ns per element),
+    and they are most of the work of the KS rollout. Equal to ``np.cos`` / ``np.sin`` to ~3e-16
+    absolute for every angle (t stays finite: no double lies on an odd multiple of pi / 2). A
+    caller that needs ``cos`` subtracts the 1, best after weighting (absolute accuracy:
+    ``1 + cos <= 2``).
     """
     np.tan(cs[1], out=cs[1])
     np.multiply(cs[1], cs[1], out=cs[0])
