@@ -1,7 +1,7 @@
 """Solver benchmarks: ``python -m bench.solvers_bench [--json out/bench/solvers.json]``.
 
 Prints, from one run, for K=18/T=30 and K=60/T=50 at dt = 0.1 s, and for the planner's case
-K=20/T=40 (references that are exact KS rollouts, :func:`make_rollout_scene`):
+K=18/T=30 and K=20/T=40 (references that are exact KS rollouts, :func:`make_rollout_scene`):
 
 * the whole smoothing + collision stage (``QPSmoother.smooth`` + ``boxes_collide``) against the
   bare OSQP calls on the same QPs (recorded from the stage, replayed on the already set-up
@@ -440,6 +440,7 @@ def _print(results: dict[str, Any]) -> None:
         "stage_K18_T30",
         "stage_K18_T30_warm",
         "stage_K18_T30_vehicle_only",
+        "stage_K18_T30_planner",
         "stage_K20_T40_planner",
         "stage_K20_T40_planner_no_shortcut",
         "stage_K60_T50",
@@ -495,6 +496,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "stage_K18_T30": bench_stage(18, 30, 50, rep),
         "stage_K18_T30_warm": bench_stage(18, 30, 50, rep, warm=True),
         "stage_K18_T30_vehicle_only": bench_stage(18, 30, 50, rep, vehicle_only=True),
+        "stage_K18_T30_planner": bench_stage(18, 30, 50, rep, rollout_refs=True),
         "stage_K20_T40_planner": bench_stage(20, 40, 50, rep, rollout_refs=True),
         "stage_K20_T40_planner_no_shortcut": bench_stage(
             20, 40, 50, rep, rollout_refs=True, config=SmootherConfig(skip_feasible=False)

@@ -144,20 +144,24 @@ def interp_along(ref_xy: FloatArray, values: FloatArray, s: FloatArray) -> Float
 
 
 def box_closest_point(
-    pts: FloatArray, boxes: FloatArray
+    pts: FloatArray,
+    boxes: FloatArray,
+    cos_sin: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Signed distance from points to oriented boxes and the outward direction.
 
     Args:
         pts: ``(..., 2)`` [m].
         boxes: ``(..., 5)`` x, y, yaw, length, width (broadcast against ``pts``).
+        cos_sin: optional cos and sin of the boxes' yaw, shaped like ``boxes[..., 2]`` (for
+            callers that reuse them across calls or gather many pairs from few boxes).
 
     Returns:
         ``dist (...)`` [m] (negative inside), ``normal (..., 2)`` unit outward direction (from the
         box towards the point; the nearest face normal when inside) and ``foot (..., 2)`` the
         closest point on the box boundary.
     """
-    c, s = np.cos(boxes[..., 2]), np.sin(boxes[..., 2])
+    c, s = (np.cos(boxes[..., 2]), np.sin(boxes[..., 2])) if cos_sin is None else cos_sin
     dx = pts[..., 0] - boxes[..., 0]
     dy = pts[..., 1] - boxes[..., 1]
     lx = c * dx + s * dy

@@ -594,6 +594,10 @@ class QPSmoother:
             # crossed bounds (e.g. a first-step jerk window from accel0 outside the
             # acceleration limits): infeasible without calling the solver (OSQP rejects l > u)
             crossed = np.any(lo > hi, axis=1)
+            # primal warm starts: the nominal's states and inputs, the slot's last slacks
+            z_all = np.zeros((idx.size, layout.n))
+            z_all[:, : layout.ns] = s_bar[idx].reshape(idx.size, -1)
+            z_all[:, layout.ns : n_fixed] = u_bar[idx].reshape(idx.size, -1)
             for j in np.flatnonzero(solve):
                 k = int(idx[j])
                 if crossed[j]:
@@ -601,9 +605,7 @@ class QPSmoother:
                     active[k] = False
                     iters[k] += 1
                     continue
-                z_init = np.zeros(layout.n)
-                z_init[: layout.ns] = s_bar[k].ravel()
-                z_init[layout.ns : n_fixed] = u_bar[k].ravel()
+                z_init = z_all[j]
                 prev = primals[k]
                 if prev is not None:
                     z_init[n_fixed:] = prev[n_fixed:]
@@ -1036,9 +1038,10 @@ class QPSmoother:
         # 2. dynamics: s_i+1 - A s_i - B u_i = c_i (only the structural non-zeros of A, B)
         ar, ac = _A_PATTERN
         br, bc = _B_PATTERN
-        v_dyn = np.concatenate(
-            (np.ones((k_n, t_n, NX)), -a_mat[:, :, ar, ac], -b_mat[:, :, br, bc]), axis=2
-        )
+        v_dyn = np.empty((k_n, t_n, NX + ar.size + br.size))
+        v_dyn[..., :NX] = 1.0
+        np.negative(a_mat[:, :, ar, ac], out=v_dyn[..., NX : NX + ar.size])
+        np.negative(b_mat[:, :, br, bc], out=v_dyn[..., NX + ar.size :])
         blk.add(
             *ix["dyn"],
             v_dyn.reshape(k_n, -1),
@@ -1162,10 +1165,13 @@ class QPSmoother:
             )
 
         # centre position linearisation at states 1..T:  c = rear + b (cos psi, sin psi)
-        psi_s = psi_bar[:, 1:]
-        rear_s = s_bar[:, 1:, :2]
-        cen_s = rear_s + p.b * np.stack((np.cos(psi_s), np.sin(psi_s)), axis=-1)
-        dcen = p.b * np.stack((-np.sin(psi_s), np.cos(psi_s)), axis=-1)  # d c / d psi
+        # (for the position rows 8-11 only)
+        if lay.has_corr or lay.has_stop or lay.has_keep or lay.has_term_xy:
+            psi_s = psi_bar[:, 1:]
+            rear_s = s_bar[:, 1:, :2]
+            c_psi, s_psi = np.cos(psi_s), np.sin(psi_s)
+            cen_s = rear_s + p.b * np.stack((c_psi, s_psi), axis=-1)
+            dcen = p.b * np.stack((-s_psi, c_psi), axis=-1)  # d c / d psi
 
         def line_row(nrm: FloatArray, grad_psi: FloatArray) -> tuple[FloatArray, FloatArray]:
             """Coefficients (K, T, 3) of nrm . c(s) on (x, y, psi), and the constant term
@@ -1219,7 +1225,7 @@ class QPSmoother:
         if lay.has_keep:
             n_sl = lay.slots
             if cs is not None and cs.keep_out is not None:
-                coef, lo = self._keepout_rows(cs, rear_s, psi_s, cen_s, n_sl)
+                coef, lo = self._keepout_rows(cs, rear_s, psi_s, cen_s, n_sl, c_psi, s_psi)
             else:
                 coef, lo = np.zeros((k_n, t_n, n_sl, 3)), np.full((k_n, t_n, n_sl), -_INF)
             vals = np.concatenate((coef, np.ones((k_n, t_n, n_sl, 1))), axis=3)
@@ -1250,13 +1256,16 @@ class QPSmoother:
         psi_s: FloatArray,
         cen_s: FloatArray,
         n_slots: int,
+        c_psi: FloatArray,
+        s_psi: FloatArray,
     ) -> tuple[FloatArray, FloatArray]:
-        """Half-plane rows (K, T, slots, 3) on (x, y, psi) and lower bounds (K, T, slots)."""
+        """Half-plane rows (K, T, slots, 3) on (x, y, psi) and lower bounds (K, T, slots);
+        ``c_psi``/``s_psi`` are cos/sin of ``psi_s``."""
         ko = cs.keep_out
         assert ko is not None
         k_n, t_n = psi_s.shape
         offsets, radius = _disc_geometry(ko.ego_length, ko.ego_width)
-        heading = np.stack((np.cos(psi_s), np.sin(psi_s)), axis=-1)  # (K, T, 2)
+        heading = np.stack((c_psi, s_psi), axis=-1)  # (K, T, 2)
         discs = cen_s[:, :, None, :] + offsets[None, None, :, None] * heading[:, :, None, :]
         boxes_all = ko.agent_boxes[1:]  # (T, M, 5) at states 1..T
         valid_all = ko.valid[1:]
@@ -1278,6 +1287,8 @@ class QPSmoother:
         boxes_all = boxes_all[:, keep_m]
         valid_all = valid_all[:, keep_m]
         half_diag = half_diag[:, keep_m]
+        # the agents' trigonometry once per box, not per candidate
+        cb_all, sb_all = np.cos(boxes_all[..., 2]), np.sin(boxes_all[..., 2])  # (T, M')
         # pre-filter: the few agents whose centres are nearest (exact distances only for them)
         n_near = min(boxes_all.shape[1], n_slots + 1)
         if boxes_all.shape[1] > n_near:
@@ -1288,12 +1299,16 @@ class QPSmoother:
             t_idx = np.arange(t_n)[None, :, None]
             boxes = boxes_all[t_idx, near]  # (K, T, n_near, 5)
             valid = valid_all[t_idx, near]
+            cb, sb = cb_all[t_idx, near], sb_all[t_idx, near]
         else:
             boxes = np.broadcast_to(boxes_all[None], (k_n, *boxes_all.shape))
             valid = np.broadcast_to(valid_all[None], (k_n, *valid_all.shape))
+            cb, sb = cb_all[None], sb_all[None]
         m_n = n_near
         dist, nrm, foot = box_closest_point(
-            discs[:, :, :, None, :], boxes[:, :, None, :, :]
+            discs[:, :, :, None, :],
+            boxes[:, :, None, :, :],
+            cos_sin=(cb[:, :, None, :], sb[:, :, None, :]),
         )  # (K, T, 3, n_near)
         dist = np.where(valid[:, :, None, :], dist, _INF)
         flat = dist.reshape(k_n, t_n, 3 * m_n)
@@ -1304,7 +1319,7 @@ class QPSmoother:
         nrm_pick = np.take_along_axis(nrm.reshape(k_n, t_n, 3 * m_n, 2), pick[..., None], axis=2)
         foot_pick = np.take_along_axis(foot.reshape(k_n, t_n, 3 * m_n, 2), pick[..., None], axis=2)
         lever = self.params.b + offsets[disc_idx]  # rear axle to disc centre [m]
-        dpos = lever[..., None] * np.stack((-np.sin(psi_s), np.cos(psi_s)), -1)[:, :, None, :]
+        dpos = lever[..., None] * np.stack((-s_psi, c_psi), -1)[:, :, None, :]
         g = np.sum(nrm_pick * dpos, axis=-1)
         coef = np.concatenate((nrm_pick, g[..., None]), axis=-1)  # (K, T, n_take, 3)
         disc_pick = np.take_along_axis(discs, disc_idx[..., None], axis=2)
