@@ -413,8 +413,9 @@ def test_keepout_agent_prefilter_changes_no_row() -> None:
     psi = ref_s[:, 1:, 2]
     cen = ref_s[:, 1:, :2]
     rear = cen - P.b * np.stack((np.cos(psi), np.sin(psi)), axis=-1)
-    c1, l1 = sm._keepout_rows(ConstraintSet(keep_out=both), rear, psi, cen, 3)
-    c2, l2 = sm._keepout_rows(ConstraintSet(keep_out=only), rear, psi, cen, 3)
+    trig = (np.cos(psi), np.sin(psi))
+    c1, l1 = sm._keepout_rows(ConstraintSet(keep_out=both), rear, psi, cen, 3, *trig)
+    c2, l2 = sm._keepout_rows(ConstraintSet(keep_out=only), rear, psi, cen, 3, *trig)
     assert np.isfinite(l2).sum() > 0
     np.testing.assert_array_equal(c1, c2)
     np.testing.assert_array_equal(l1, l2)
