@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -425,6 +426,161 @@ def _rk4_grid(n: int, h: float) -> _RK4Grid:
     return grid
 
 
+class _RolloutStages(NamedTuple):
+    """What :func:`_rollout_states` computed on the way, for :func:`ks_rollout_linearised`; one
+    column per step (M = K T, step-major within a rollout)."""
+
+    states: FloatArray  # (K, T+1, 5)
+    vd: FloatArray  # (2, 2n+1, M) v, delta on the grid of _RK4Grid
+    tan_d: FloatArray  # (2n+1, M) tan(delta) there
+    cs: FloatArray  # (2, 4n, M) (1 + cos, sin) of the stage yaws
+    wv: FloatArray  # (4n, M) RK4 weight times speed of every stage
+    # with lin_yaws: ks_linearise's yaw increments (M,), and where (flat indices into
+    # (4n, M)) and to what its halved stage yaws differ from the rollout's
+    lin_dyaw: FloatArray | None
+    lin_flip: IntArray | None
+    lin_half: FloatArray | None
+
+
+def _rollout_clip(
+    ks0: FloatArray,
+    u: FloatArray,
+    dt: float,
+    p: VehicleParams,
+    v_floor: float | None,
+    steer_box: bool,
+) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
+    """The input clipping of :func:`ks_rollout_fast`: ``(pre, uc, vd0, converged)`` with the speed
+    and steering at every step start ``pre (2, K, T)``, the clipped inputs ``uc (2, K, T)``
+    (accel, steering rate), the initial speed and steering ``vd0 (2, K)``, and whether the
+    fixed point was reached (it always is within T passes unless an input or state is NaN)."""
+    k_n, t_n = u.shape[0], u.shape[1]
+    # channel-first (2, K, T) copies: accel and steering-rate rows are contiguous
+    u_raw = np.ascontiguousarray(u.transpose(2, 0, 1), dtype=np.float64)
+    uc = u_raw.copy()
+    vd0 = np.ascontiguousarray(ks0[:, KSIdx.V : KSIdx.STEER + 1].T)  # (2, K) speed, steering
+    # speed and steering at the start of every step under the inputs uc, (2, K, T)
+    pre = np.empty((2, k_n, t_n))
+    pre[:, :, :1] = vd0[:, :, None]  # (T = 0: nothing)
+    v_pre, d_pre = pre[0], pre[1]
+
+    def pre_step_states() -> None:
+        np.cumsum(uc[:, :, :-1], axis=2, out=pre[:, :, 1:])
+        pre[:, :, 1:] *= dt
+        pre[:, :, 1:] += vd0[:, :, None]
+
+    # clipping fixed point: clip the raw inputs at the states the current inputs reach, until
+    # the clipped inputs do not change
+    new = np.empty_like(uc)
+    converged = False
+    for _ in range(t_n + 1):
+        pre_step_states()
+        _clip_accel_rate(v_pre, d_pre, u_raw[0], u_raw[1], p, out=new)
+        if steer_box:
+            inside = (d_pre >= p.steer_min) & (d_pre <= p.steer_max)
+            r_hi = np.where(inside, (p.steer_max - d_pre) / dt, np.inf)
+            r_lo = np.where(inside, (p.steer_min - d_pre) / dt, -np.inf)
+            np.minimum(np.maximum(new[1], r_lo), r_hi, out=new[1])
+        if v_floor is not None:
+            # a step that ended exactly at the floor can leave v_pre a rounding error below it
+            # (cumulative sums): it still counts as at the floor, else the car reverses
+            floor_acc = np.where(v_pre >= v_floor - V_FLOOR_TOL, (v_floor - v_pre) / dt, -np.inf)
+            np.maximum(new[0], floor_acc, out=new[0])
+        if (new == uc).all():
+            converged = True
+            break
+        uc, new = new, uc
+    else:
+        pre_step_states()  # (pre was computed from the inputs before the last pass)
+    return pre, uc, vd0, converged
+
+
+def _rollout_states(
+    ks0: FloatArray,
+    pre: FloatArray,
+    uc: FloatArray,
+    vd0: FloatArray,
+    dt: float,
+    p: VehicleParams,
+    substeps: int,
+    tan_out: FloatArray | None = None,
+    lin_yaws: bool = False,
+    cs_out: FloatArray | None = None,
+) -> _RolloutStages:
+    """The states of :func:`ks_rollout_fast` from the output of :func:`_rollout_clip`, and the
+    stage quantities computed for them.
+
+    ``tan_d`` is written to ``tan_out`` if given (otherwise it is overwritten, and the returned
+    ``tan_d`` holds the yaw rates). With ``lin_yaws`` (and ``tan_out``), the yaw increments
+    and stage yaws :func:`ks_linearise` computes about the result are compared to the
+    rollout's: its yaw rates ``v (tan / l_wb)`` can round differently from ``(v tan) / l_wb``.
+    ``cs`` is written to ``cs_out`` (C-contiguous ``(2, 4n, M)``) if given.
+    """
+    k_n, t_n = uc.shape[1], uc.shape[2]
+    n = substeps
+    h = dt / n
+    # With the speed and steering at every step start known, the steps are independent but for
+    # their initial yaw: as columns (M = K T) they go through the RK4 stages at once with the
+    # matrices of _RK4Grid. The yaw increments only depend on v and delta; cumulated over the
+    # steps they give the step-start yaws, and from those the stage yaws and x, y.
+    rk = _rk4_grid(n, h)
+    m = k_n * t_n
+    base = np.empty((2, 2, m))  # (v, delta) x (value at the step start, rate)
+    base[:, 0] = pre.reshape(2, m)
+    base[:, 1] = uc.reshape(2, m)
+    vd = np.matmul(rk.lin, base)  # (2, 2n+1, M) v, delta on the grid
+    z = np.empty((2 * n + 2, m))  # yaw rate on the grid; last row: yaw at the step start
+    g = z[:-1]
+    tan_d = g if tan_out is None else tan_out
+    np.tan(vd[1], out=tan_d)
+    np.multiply(tan_d, vd[0], out=g)
+    g /= p.wheelbase
+    yaw0 = ks0[:, KSIdx.YAW]
+    yaw_end = np.cumsum(np.matmul(rk.simpson, g).reshape(k_n, t_n), axis=1)  # (K, T)
+    yaw_end += yaw0[:, None]
+    yaw_start = z[-1].reshape(k_n, t_n)
+    yaw_start[:, :1] = yaw0[:, None]
+    yaw_start[:, 1:] = yaw_end[:, :-1]
+    lin_dyaw = lin_flip = lin_half = None
+    half_l = None
+    if lin_yaws:
+        # (the operations of ks_linearise: g[1] = tan / l_wb, g[0] = v g[1], dyaw = simpson @ g
+        # and half_yaw_w @ (g[0], yaw0), on arrays of the same layout)
+        zl = np.empty((2 * n + 2, m))
+        np.divide(tan_d, p.wheelbase, out=zl[:-1])
+        np.multiply(vd[0], zl[:-1], out=zl[:-1])
+        zl[-1] = z[-1]
+        lin_dyaw = np.matmul(rk.simpson, zl[:-1])
+        half_l = np.matmul(rk.half_yaw_w, zl)
+        del zl
+    # half the stage yaws (halving is exact), where _one_plus_cos_sin expects them: (2, 4n, M)
+    cs = np.empty((2, 4 * n, m)) if cs_out is None else cs_out
+    np.matmul(rk.half_yaw_w, z, out=cs[1])
+    if half_l is not None:
+        lin_flip = np.flatnonzero(half_l != cs[1])
+        lin_half = half_l.ravel()[lin_flip]
+        del half_l
+    _one_plus_cos_sin(cs)
+    # x and y increments of every step: h/6 sum_stages w v (cos, sin)(yaw_s), (2, M)
+    wv = np.matmul(rk.w_sel, vd[0])
+    dxy = np.einsum("csm,sm->cm", cs, wv)
+    dxy[0] -= np.matmul(rk.w_grid, vd[0])  # (1 + cos) -> cos
+    dxy *= h / 6.0
+
+    # the states after every step, assembled channel-first (5, K, T), then (K, T+1, 5)
+    out_t = np.empty((5, k_n, t_n))
+    np.cumsum(dxy.reshape(2, k_n, t_n), axis=2, out=out_t[0:2])
+    out_t[0:2] += ks0.T[KSIdx.X : KSIdx.Y + 1, :, None]
+    out_t[KSIdx.YAW] = yaw_end
+    np.cumsum(uc, axis=2, out=out_t[KSIdx.V :])
+    out_t[KSIdx.V :] *= dt
+    out_t[KSIdx.V :] += vd0[:, :, None]
+    out = np.empty((k_n, t_n + 1, 5))
+    out[:, 0] = ks0
+    out[:, 1:] = out_t.transpose(1, 2, 0)
+    return _RolloutStages(out, vd, tan_d, cs, wv, lin_dyaw, lin_flip, lin_half)
+
+
 def ks_rollout_fast(
     ks0: FloatArray,
     u: FloatArray,
@@ -460,86 +616,8 @@ def ks_rollout_fast(
     Returns:
         ``states (K, T+1, 5)`` and ``u_clipped (K, T, 2)``, the inputs the rollout applied.
     """
-    k_n, t_n = u.shape[0], u.shape[1]
-    n = substeps
-    h = dt / n
-    # channel-first (2, K, T) copies: accel and steering-rate rows are contiguous
-    u_raw = np.ascontiguousarray(u.transpose(2, 0, 1), dtype=np.float64)
-    uc = u_raw.copy()
-    vd0 = np.ascontiguousarray(ks0[:, KSIdx.V : KSIdx.STEER + 1].T)  # (2, K) speed, steering
-    # speed and steering at the start of every step under the inputs uc, (2, K, T)
-    pre = np.empty((2, k_n, t_n))
-    pre[:, :, :1] = vd0[:, :, None]  # (T = 0: nothing)
-    v_pre, d_pre = pre[0], pre[1]
-
-    def pre_step_states() -> None:
-        np.cumsum(uc[:, :, :-1], axis=2, out=pre[:, :, 1:])
-        pre[:, :, 1:] *= dt
-        pre[:, :, 1:] += vd0[:, :, None]
-
-    # clipping fixed point: clip the raw inputs at the states the current inputs reach, until
-    # the clipped inputs do not change
-    new = np.empty_like(uc)
-    for _ in range(t_n + 1):
-        pre_step_states()
-        _clip_accel_rate(v_pre, d_pre, u_raw[0], u_raw[1], p, out=new)
-        if steer_box:
-            inside = (d_pre >= p.steer_min) & (d_pre <= p.steer_max)
-            r_hi = np.where(inside, (p.steer_max - d_pre) / dt, np.inf)
-            r_lo = np.where(inside, (p.steer_min - d_pre) / dt, -np.inf)
-            np.minimum(np.maximum(new[1], r_lo), r_hi, out=new[1])
-        if v_floor is not None:
-            # a step that ended exactly at the floor can leave v_pre a rounding error below it
-            # (cumulative sums): it still counts as at the floor, else the car reverses
-            floor_acc = np.where(v_pre >= v_floor - V_FLOOR_TOL, (v_floor - v_pre) / dt, -np.inf)
-            np.maximum(new[0], floor_acc, out=new[0])
-        if (new == uc).all():
-            break
-        uc, new = new, uc
-    else:
-        pre_step_states()  # (pre was computed from the inputs before the last pass)
-
-    # With the speed and steering at every step start known, the steps are independent but for
-    # their initial yaw: as columns (M = K T) they go through the RK4 stages at once with the
-    # matrices of _RK4Grid. The yaw increments only depend on v and delta; cumulated over the
-    # steps they give the step-start yaws, and from those the stage yaws and x, y.
-    rk = _rk4_grid(n, h)
-    m = k_n * t_n
-    base = np.empty((2, 2, m))  # (v, delta) x (value at the step start, rate)
-    base[:, 0] = pre.reshape(2, m)
-    base[:, 1] = uc.reshape(2, m)
-    vd = np.matmul(rk.lin, base)  # (2, 2n+1, M) v, delta on the grid
-    z = np.empty((2 * n + 2, m))  # yaw rate on the grid; last row: yaw at the step start
-    g = z[:-1]
-    np.tan(vd[1], out=g)
-    g *= vd[0]
-    g /= p.wheelbase
-    yaw0 = ks0[:, KSIdx.YAW]
-    yaw_end = np.cumsum(np.matmul(rk.simpson, g).reshape(k_n, t_n), axis=1)  # (K, T)
-    yaw_end += yaw0[:, None]
-    yaw_start = z[-1].reshape(k_n, t_n)
-    yaw_start[:, :1] = yaw0[:, None]
-    yaw_start[:, 1:] = yaw_end[:, :-1]
-    # half the stage yaws (halving is exact), where _one_plus_cos_sin expects them: (2, 4n, M)
-    cs = np.empty((2, 4 * n, m))
-    np.matmul(rk.half_yaw_w, z, out=cs[1])
-    _one_plus_cos_sin(cs)
-    # x and y increments of every step: h/6 sum_stages w v (cos, sin)(yaw_s), (2, M)
-    dxy = np.einsum("csm,sm->cm", cs, np.matmul(rk.w_sel, vd[0]))
-    dxy[0] -= np.matmul(rk.w_grid, vd[0])  # (1 + cos) -> cos
-    dxy *= h / 6.0
-
-    # the states after every step, assembled channel-first (5, K, T), then (K, T+1, 5)
-    out_t = np.empty((5, k_n, t_n))
-    np.cumsum(dxy.reshape(2, k_n, t_n), axis=2, out=out_t[0:2])
-    out_t[0:2] += ks0.T[KSIdx.X : KSIdx.Y + 1, :, None]
-    out_t[KSIdx.YAW] = yaw_end
-    np.cumsum(uc, axis=2, out=out_t[KSIdx.V :])
-    out_t[KSIdx.V :] *= dt
-    out_t[KSIdx.V :] += vd0[:, :, None]
-    out = np.empty((k_n, t_n + 1, 5))
-    out[:, 0] = ks0
-    out[:, 1:] = out_t.transpose(1, 2, 0)
+    pre, uc, vd0, _ = _rollout_clip(ks0, u, dt, p, v_floor, steer_box)
+    out = _rollout_states(ks0, pre, uc, vd0, dt, p, substeps).states
     return out, np.ascontiguousarray(uc.transpose(1, 2, 0))
 
 
@@ -643,3 +721,203 @@ def ks_linearise(
         np.ascontiguousarray(a_t.transpose(2, 0, 1)).reshape(*lead, 5, 5),
         np.ascontiguousarray(b_t.transpose(2, 0, 1)).reshape(*lead, 5, 2),
     )
+
+
+@dataclass(frozen=True, slots=True)
+class _LinConsts:
+    """Constant matrices of :func:`ks_rollout_linearised` for ``n`` sub-steps of a step ``dt``
+    [s] and the wheelbase ``l_wb`` [m] (read-only; the grid is that of :class:`_RK4Grid`)."""
+
+    w_t: FloatArray  # (2, 4n) k6 (w_s, w_s t_s), k6 = h / 6
+    sign_k6: FloatArray  # (2, 1) (-k6, k6)
+    grid_w: FloatArray  # (2, 1, 2, 2n+1) -+k6 (1, t_i) / l_wb for the x and y rows
+    simpson_w: FloatArray  # (2, 2n+1) (1, t_i) simpson_i / l_wb: the same for the yaw increment
+
+
+@functools.lru_cache(maxsize=32)
+def _lin_consts(n: int, dt: float, l_wb: float) -> _LinConsts:
+    """:class:`_LinConsts` (cached)."""
+    h = dt / n
+    k6 = h / 6.0
+    rk = _rk4_grid(n, h)
+    lin_t = rk.lin.T / l_wb  # rows 1 / l_wb, t_i / l_wb
+    consts = _LinConsts(
+        w_t=k6 * rk.w_t,
+        sign_k6=np.array([[-k6], [k6]]),
+        grid_w=np.stack((-k6 * lin_t, k6 * lin_t))[:, None],
+        simpson_w=lin_t * rk.simpson,
+    )
+    for arr in (consts.w_t, consts.sign_k6, consts.grid_w, consts.simpson_w):
+        arr.flags.writeable = False
+    return consts
+
+
+def _floor_keeps_clip(v_floor: float, dt: float, p: VehicleParams) -> bool:
+    """True if the ``v_floor`` rule of :func:`ks_rollout_fast` cannot move an input out of what
+    :func:`clip_inputs` leaves unchanged.
+
+    The floor only raises accel, to ``f = (v_floor - v) / dt`` where ``v_floor - V_FLOOR_TOL <=
+    v``; clip_inputs would change that only if ``f > 0`` (``v < v_floor``) and either ``f``
+    exceeds the engine-power limit at ``v`` (at least ``a_max min(1, v_switch / v_floor)`` for
+    ``v < v_floor``) or ``v >= v_max`` (only possible if ``v_floor > v_max``). Checked with a
+    factor-2 margin on the rounding of ``f``; False (the caller then re-clips) for NaN or
+    absurd parameters, e.g. dt ~ 1e-10 s.
+    """
+    f_max = 2.0 * (V_FLOOR_TOL + 1e-15 * abs(v_floor)) / dt
+    pos_min = p.a_max * min(1.0, p.v_switch / v_floor) if v_floor > 0.0 else p.a_max
+    return bool(v_floor <= p.v_max and f_max < 0.5 * pos_min)
+
+
+def ks_rollout_linearised(
+    ks0: FloatArray,
+    u: FloatArray,
+    dt: float,
+    p: VehicleParams,
+    substeps: int = 4,
+    v_floor: float | None = None,
+    steer_box: bool = False,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`ks_rollout_fast` and :func:`ks_linearise` about that rollout, in one pass.
+
+    Returns what ::
+
+        states, u_clipped = ks_rollout_fast(ks0, u, dt, p, substeps, v_floor, steer_box)
+        nxt, a_mat, b_mat = ks_linearise(states[:, :-1], u_clipped, dt, p, substeps)
+
+    returns, in less time (measured: 1.3x at K T = 540 when neither pays page faults, up to
+    1.7x when the two calls do; 1.75-1.85x at K T = 3000, where fewer large temporaries also
+    mean fewer page faults): the linearisation reuses the rollout's RK4 stages (speeds and
+    steering angles on the sub-step grid, tan of the angles, cos / sin of the stage yaws) and
+    only adds the gradients.
+
+    * ``states`` and ``u_clipped`` are bit-identical to ks_rollout_fast's (the same code
+      computes them).
+    * ``nxt`` is bit-identical to ks_linearise's: its operations are repeated on the same
+      bits. ks_linearise's yaw rates ``v (tan / l_wb)`` round differently from the rollout's
+      ``(v tan) / l_wb``, and so, now and then (~1 % of them), its stage yaws: there its
+      cos / sin are recomputed.
+    * ``A`` and ``B`` agree with ks_linearise's to rounding (the gradient sums are taken in
+      another order): ~1e-15 relative, <= 1.1e-14 absolute on the edge cases of the tests.
+
+    ks_linearise clips its inputs at the states it is given. At the rollout's own step-start
+    states the rollout's clipped inputs are a fixed point of that clip (rate bounds, angle
+    limits, steer_box, power limit), except where ``v_floor`` raised an acceleration beyond what
+    clip_inputs allows, which needs ``v_floor > v_max`` or a floor correction (at most
+    ``~1e-9 / dt``) above the power limit (see :func:`_floor_keeps_clip`); in those cases, for
+    NaN inputs (no clipping fixed point) and for empty batches this function calls ks_linearise
+    itself, so the result is the same in every case.
+
+    Args:
+        ks0: ``(K, 5)`` initial KS states.
+        u: ``(K, T, 2)`` inputs (accel [m/s^2], steering rate [rad/s]).
+        dt: step [s].
+        p: vehicle parameters.
+        substeps: RK4 sub-steps per step (as ks_step).
+        v_floor: as :func:`ks_rollout_fast`.
+        steer_box: as :func:`ks_rollout_fast`.
+
+    Returns:
+        ``states (K, T+1, 5)`` and ``u_clipped (K, T, 2)`` as ks_rollout_fast; ``next (K, T, 5)``
+        (one step from every step-start state: to rounding, but not bitwise, ``states[:, 1:]``),
+        ``A (K, T, 5, 5)`` = d next / d states[:, :-1] and ``B (K, T, 5, 2)`` =
+        d next / d u_clipped, as ks_linearise (all C-contiguous).
+    """
+    k_n, t_n = u.shape[0], u.shape[1]
+    n = substeps
+    h = dt / n
+    k6 = h / 6.0
+    m = k_n * t_n
+    l_wb = p.wheelbase
+    pre, uc, vd0, converged = _rollout_clip(ks0, u, dt, p, v_floor, steer_box)
+    if not (converged and m > 0 and (v_floor is None or _floor_keeps_clip(v_floor, dt, p))):
+        states = _rollout_states(ks0, pre, uc, vd0, dt, p, n).states
+        u_clipped = np.ascontiguousarray(uc.transpose(1, 2, 0))
+        return (states, u_clipped, *ks_linearise(states[:, :-1], u_clipped, dt, p, substeps))
+
+    # q = (tan(delta), v (1 + tan^2(delta))) on the grid: l_wb times d g / d (v, delta) of the
+    # yaw rate g = v tan(delta) / l_wb (the 1 / l_wb is in the weights of _LinConsts)
+    q = np.empty((2, 2 * n + 1, m))
+    # the rollout's (1 + cos, sin) of the stage yaws, (2, 4n, M), and later the products of
+    # the gradients, (2, 2, 2n+1, M), in one buffer
+    buf = np.empty((8 * n + 4) * m)
+    st = _rollout_states(
+        ks0,
+        pre,
+        uc,
+        vd0,
+        dt,
+        p,
+        n,
+        tan_out=q[0],
+        lin_yaws=True,
+        cs_out=buf[: 8 * n * m].reshape(2, 4 * n, m),
+    )
+    states = st.states
+    u_clipped = np.ascontiguousarray(uc.transpose(1, 2, 0))
+    rk = _rk4_grid(n, h)
+    c = _lin_consts(n, dt, l_wb)
+    # (large temporaries are released early and reused: at K T ~ 3000 their page faults cost
+    # more than the arithmetic)
+    cs, wv, dyaw0, flip, half_l = st.cs, st.wv, st.lin_dyaw, st.lin_flip, st.lin_half
+    np.multiply(q[0], q[0], out=q[1])
+    q[1] += 1.0
+    q[1] *= st.vd[0]
+    del st
+    assert dyaw0 is not None and flip is not None and half_l is not None
+    if flip.size:
+        # (1 + cos, sin) of ks_linearise's stage yaws where they differ from the rollout's,
+        # by the operations of _one_plus_cos_sin
+        tan_h = np.tan(half_l)
+        opc = np.multiply(tan_h, tan_h)
+        opc += 1.0
+        np.divide(2.0, opc, out=opc)
+        np.put(cs[0], flip, opc)
+        np.put(cs[1], flip, tan_h * opc)
+
+    # d (x, y)_next / dz for z = (yaw0, v, delta, a, r), as ks_linearise: k6 sum_stages of
+    # w (cos, sin) dv_s/dz + w v (-sin, cos) dyaw_s/dz, with dv_s/dz = (0, 1, 0, t_s, 0) and
+    # dyaw_s/dz = yaw_w @ (dg/dz on the grid, d yaw0/dz), contracted in reverse order
+    cs[0] -= 1.0  # (1 + cos, sin) -> (cos, sin)
+    wt = np.matmul(c.w_t, cs)  # (2, 2, M): k6 sum_stages w (cos, sin) (1, t_s)
+    cs *= wv  # w v (cos, sin) of every stage
+    del wv
+    back = np.matmul(rk.yaw_w_t, cs)  # (2, 2n+2, M); last row: the yaw0 column
+    # jac: rows x, y, yaw of next, columns z in the order (yaw0, v, a, delta, r), i.e.
+    # 1 + 2 zq + w for zq = (v, delta) and w = (1, t); the x row is built from the sin terms
+    jac = np.empty((3, 5, m))  # (jac[2, 0] = 1 is not stored)
+    np.multiply(back[::-1, -1], c.sign_k6, out=jac[0:2, 0])
+    # dg/dzq = (q_zq / l_wb) (1, t) on the grid: sum_i back_i q_i with the weights
+    # -+k6 (1, t_i) / l_wb for the x and y rows (cs is no longer needed: its buffer takes the
+    # products)
+    del cs
+    prod = buf[: 2 * q.size].reshape(2, *q.shape)
+    np.multiply(back[::-1, None, :-1], q, out=prod)
+    np.matmul(c.grid_w, prod, out=jac[0:2, 1:].reshape(2, 2, 2, m))
+    del prod, buf
+    jac[0:2, 1:3] += wt
+    np.matmul(c.simpson_w, q, out=jac[2, 1:].reshape(2, 2, m))
+    del q
+
+    # assembled channel-first, then transposed (a contiguous copy each: cheaper than strided
+    # writes with inner loops of 2 to 5 elements)
+    lead = (k_n, t_n)
+    nxt_t = np.empty((5, m))  # next - start
+    np.multiply(k6, back[:, -1], out=nxt_t[0:2])
+    del back
+    nxt_t[KSIdx.YAW] = dyaw0
+    np.multiply(dt, uc.reshape(2, m), out=nxt_t[KSIdx.V :])
+    nxt = np.ascontiguousarray(nxt_t.T).reshape(*lead, 5)
+    del nxt_t
+    nxt += states[:, :-1]
+    a_t = np.zeros((5, 5, m))
+    a_t.reshape(25, m)[::6] = 1.0  # the diagonal
+    a_t[0:2, KSIdx.YAW] = jac[0:2, 0]
+    a_t[0:3, KSIdx.V :] = jac[:, 1::2]
+    a_mat = np.ascontiguousarray(a_t.transpose(2, 0, 1)).reshape(*lead, 5, 5)
+    del a_t
+    b_t = np.zeros((5, 2, m))
+    b_t[0:3] = jac[:, 2::2]
+    del jac
+    b_t.reshape(10, m)[6::3] = dt  # (v, accel) and (delta, steering rate)
+    b_mat = np.ascontiguousarray(b_t.transpose(2, 0, 1)).reshape(*lead, 5, 2)
+    return states, u_clipped, nxt, a_mat, b_mat

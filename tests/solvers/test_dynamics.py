@@ -19,6 +19,7 @@ from solvers.dynamics import (
     ks_linearise,
     ks_rollout,
     ks_rollout_fast,
+    ks_rollout_linearised,
     ks_step,
     ks_step_linearised,
 )
@@ -565,3 +566,155 @@ def test_linearise_matches_reference_random(
     ref = _ks_linearise_reference(ks, u, dt, P, substeps)
     for g, r in zip(got, ref, strict=True):
         assert_same(g, r)
+
+
+# ks_rollout_linearised: ks_rollout_fast followed by ks_linearise about that rollout, in one pass
+
+
+def two_calls(
+    ks0: np.ndarray,
+    u: np.ndarray,
+    dt: float,
+    substeps: int = 4,
+    v_floor: float | None = None,
+    steer_box: bool = False,
+    p: VehicleParams = P,
+) -> tuple[np.ndarray, ...]:
+    states, uc = ks_rollout_fast(ks0, u, dt, p, substeps, v_floor=v_floor, steer_box=steer_box)
+    return (states, uc, *ks_linearise(states[:, :-1], uc, dt, p, substeps))
+
+
+def assert_fused_matches(
+    ks0: np.ndarray,
+    u: np.ndarray,
+    dt: float,
+    substeps: int = 4,
+    v_floor: float | None = None,
+    steer_box: bool = False,
+    p: VehicleParams = P,
+) -> tuple[np.ndarray, ...]:
+    """The rollout and the applied inputs are computed by the same code as ks_rollout_fast:
+    bit-identical. next, A and B to 1e-13 (next also to one ulp, for positions beyond 512 m;
+    observed: next bit-identical, A and B <= 1.1e-14)."""
+    got = ks_rollout_linearised(ks0, u, dt, p, substeps, v_floor=v_floor, steer_box=steer_box)
+    ref = two_calls(ks0, u, dt, substeps, v_floor, steer_box, p)
+    assert len(got) == 5
+    for g, r in zip(got, ref, strict=True):
+        assert g.shape == r.shape
+        assert g.dtype == r.dtype
+        assert g.flags.c_contiguous
+    np.testing.assert_array_equal(got[0], ref[0])
+    np.testing.assert_array_equal(got[1], ref[1])
+    nxt_tol = np.maximum(1e-13, np.spacing(np.abs(ref[2])))
+    assert_same(got[2], ref[2], atol=nxt_tol)
+    assert_same(got[3], ref[3], atol=1e-13)
+    assert_same(got[4], ref[4], atol=1e-13)
+    return got
+
+
+@pytest.mark.parametrize(("k", "t"), [(1, 1), (1, 30), (3, 1), (18, 30), (60, 50), (7, 2)])
+@pytest.mark.parametrize("v_floor", [None, 0.0, 2.0])
+@pytest.mark.parametrize("steer_box", [False, True])
+def test_rollout_linearised_matches_the_two_calls(
+    k: int, t: int, v_floor: float | None, steer_box: bool
+) -> None:
+    # steering at / beyond its limits, rates and accelerations beyond their bounds, speeds
+    # around v_switch, v_min and v_max, braking to exactly v_floor = 0 and staying there
+    for seed in range(3):
+        for dt, substeps in ((0.1, 4), (0.2, 4), (0.05, 1), (0.1, 2), (0.1, 3), (0.2, 5)):
+            ks0, u, _ = edge_case(3000 + 1000 * k + 10 * t + seed, k, t, dt)
+            assert_fused_matches(ks0, u, dt, substeps, v_floor, steer_box)
+
+
+@pytest.mark.parametrize(("k", "t"), [(18, 30), (60, 50)])
+def test_rollout_linearised_matches_the_two_calls_realistic(k: int, t: int) -> None:
+    for seed in range(4):
+        ks0, u = realistic_case(100 + seed, k, t)
+        for dt in (0.1, 0.2):
+            assert_fused_matches(ks0, u, dt, v_floor=0.0, steer_box=True)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    k=st.integers(1, 8),
+    t=st.integers(1, 12),
+    dt=st.sampled_from([0.05, 0.1, 0.2]),
+    substeps=st.integers(1, 5),
+    v_floor=st.sampled_from([None, 0.0, 1.0]),
+    steer_box=st.booleans(),
+)
+def test_rollout_linearised_matches_the_two_calls_random(
+    seed: int, k: int, t: int, dt: float, substeps: int, v_floor: float | None, steer_box: bool
+) -> None:
+    ks0, u, _ = edge_case(seed, k, t, dt)
+    assert_fused_matches(ks0, u, dt, substeps, v_floor, steer_box)
+
+
+def test_rollout_linearised_clipped_inputs_are_a_fixed_point_of_clip_inputs() -> None:
+    # what lets the linearisation use the rollout's inputs: clip_inputs at the rollout's
+    # step-start states gives them back, also where v_floor, steer_box and the angle, rate,
+    # speed and power limits were active
+    for seed in range(40):
+        ks0, u, _ = edge_case(seed, 6, 15)
+        for v_floor in (None, 0.0, 2.0):
+            for steer_box in (False, True):
+                s, uc = ks_rollout_fast(ks0, u, 0.1, P, v_floor=v_floor, steer_box=steer_box)
+                np.testing.assert_array_equal(clip_inputs(s[:, :-1], uc, P), uc)
+
+
+def test_rollout_linearised_where_clip_inputs_changes_the_rollouts_inputs() -> None:
+    # a floor above v_max: at v within V_FLOOR_TOL below it the floor raises accel to a small
+    # positive value which clip_inputs zeroes (v >= v_max); with a tiny dt the floor correction
+    # exceeds the power limit. ks_linearise re-clips: the fused function must do the same.
+    p = VehicleParams()
+    u = np.zeros((2, 3, 2))
+    u[:, :, KSInputIdx.ACCEL] = -1.0
+    for v_floor, dt in ((p.v_max + 1.0, 0.1), (20.0, 1e-12)):
+        ks0 = np.array([[1.0, 2.0, 0.3, v_floor - 0.5 * V_FLOOR_TOL, 0.01]] * 2)
+        s, uc = ks_rollout_fast(ks0, u, dt, p, v_floor=v_floor, steer_box=True)
+        assert not np.array_equal(clip_inputs(s[:, :-1], uc, p), uc)
+        got = ks_rollout_linearised(ks0, u, dt, p, v_floor=v_floor, steer_box=True)
+        for g, r in zip(got, two_calls(ks0, u, dt, 4, v_floor, True, p), strict=True):
+            np.testing.assert_array_equal(g, r)
+
+
+def test_rollout_linearised_large_yaws_and_positions() -> None:
+    # yaws of ~100 rad and positions of ~1e4 m: next stays bit-identical (an ulp of 1e4 m is
+    # 1.8e-12), A and B within 1e-13
+    ks0, u, _ = edge_case(77, 10, 30, 0.2)
+    ks0[:, KSIdx.YAW] += 100.0
+    ks0[:, KSIdx.X : KSIdx.Y + 1] += 1e4
+    got = assert_fused_matches(ks0, u, 0.2, v_floor=0.0, steer_box=True)
+    np.testing.assert_array_equal(got[2], two_calls(ks0, u, 0.2, 4, 0.0, True)[2])
+
+
+def test_rollout_linearised_non_finite_and_empty() -> None:
+    ks0, u, _ = edge_case(9, 4, 6)
+    cases = []
+    for i, col in ((0, KSIdx.X), (1, KSIdx.YAW), (2, KSIdx.V), (3, KSIdx.STEER)):
+        bad = ks0.copy()
+        bad[i, col] = np.nan
+        cases.append((bad, u))
+    bad_u = u.copy()
+    bad_u[1, 2, KSInputIdx.ACCEL] = np.nan
+    bad_u[2, 3, KSInputIdx.STEER_RATE] = np.inf
+    cases += [(ks0, bad_u), (ks0[:0], u[:0]), (ks0, u[:, :0])]
+    for a, b in cases:
+        got = ks_rollout_linearised(a, b, 0.1, P, v_floor=0.0, steer_box=True)
+        for g, r in zip(got, two_calls(a, b, 0.1, 4, 0.0, True), strict=True):
+            assert g.shape == r.shape
+            np.testing.assert_allclose(g, r, rtol=0.0, atol=1e-13)
+
+
+def test_rollout_linearised_other_layouts_and_inputs_unchanged() -> None:
+    ks0, u, _ = edge_case(21, 5, 8)
+    ks0_c, u_c = ks0.copy(), u.copy()
+    assert_fused_matches(
+        np.asfortranarray(ks0), u.transpose(1, 0, 2).copy().transpose(1, 0, 2), 0.1
+    )
+    assert_fused_matches(ks0[::2], u[::2, ::-1], 0.1, v_floor=0.0, steer_box=True)
+    got = ks_rollout_linearised(ks0, u, 0.1, P, v_floor=0.0, steer_box=True)
+    np.testing.assert_array_equal(ks0, ks0_c)
+    np.testing.assert_array_equal(u, u_c)
+    assert not any(np.shares_memory(g, x) for g in got for x in (ks0, u))
