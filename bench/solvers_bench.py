@@ -339,7 +339,16 @@ def bench_stage(
         "n_skipped": int(np.sum(res.iterations == 0)),
         "ratio_stage_vs_bare_update_solve": _ratio(st["median_ms"], bu["median_ms"]),
         "ratio_stage_vs_bare_solve_only": _ratio(st["median_ms"], bs["median_ms"]),
+        # the same data paired: median over repetitions of stage_i / bare_i (each pair ran
+        # back to back, so a change of the machine's speed between repetitions cancels)
+        "ratio_paired_stage_vs_bare_update_solve": _paired_ratio(stage_t, bare_us),
     }
+
+
+def _paired_ratio(a: list[float], b: list[float]) -> float | None:
+    """Median of ``a_i / b_i`` over paired samples; None when ``b`` is all zero."""
+    pairs = [x / y for x, y in zip(a, b, strict=True) if y > 0.0]
+    return float(np.median(pairs)) if pairs else None
 
 
 def _ratio(a: float, b: float) -> float | None:
@@ -455,7 +464,8 @@ def _print(results: dict[str, Any]) -> None:
         print(
             f"{key}: stage median {r['stage']['median_ms']:.2f} ms, p95 {r['stage']['p95_ms']:.2f}"
             f" ms | bare update+solve {r['bare_update_solve']['median_ms']:.2f} ms"
-            f" (ratio {x(r['ratio_stage_vs_bare_update_solve'])}) | bare solve() only"
+            f" (ratio {x(r['ratio_stage_vs_bare_update_solve'])}, paired"
+            f" {x(r['ratio_paired_stage_vs_bare_update_solve'])}) | bare solve() only"
             f" {r['bare_solve_only']['median_ms']:.2f} ms (ratio"
             f" {x(r['ratio_stage_vs_bare_solve_only'])}) | collision"
             f" {r['collision_only']['median_ms']:.2f} ms | statuses {r['status_counts']}"

@@ -159,16 +159,28 @@ def boxes_collide(
         # so the separating-axis test runs only on the pairs whose circles do
         r_e = 0.5 * np.hypot(ego[..., 3], ego[..., 4])  # (K, T)
         r_a = 0.5 * np.hypot(agents[..., 3], agents[..., 4])  # (T, M)
-        dx = agents[None, :, :, 0] - ego[:, :, None, 0]
-        dy = agents[None, :, :, 1] - ego[:, :, None, 1]
-        reach = r_e[:, :, None] + r_a[None]
+        out = np.zeros((ego.shape[0], *valid.shape), dtype=bool)
+        # first per step against the box around all candidates' circles: an agent whose circle
+        # misses it at a step misses every candidate there
+        # (fmin / fmax skip NaN: a candidate with NaN states must not hide the others' pairs)
+        lo = np.fmin.reduce(ego[..., :2] - r_e[..., None], axis=0)  # (T, 2)
+        hi = np.fmax.reduce(ego[..., :2] + r_e[..., None], axis=0)
+        gap = np.maximum(lo[:, None] - agents[..., :2], agents[..., :2] - hi[:, None])
+        np.maximum(gap, 0.0, out=gap)
+        near = valid & (gap[..., 0] ** 2 + gap[..., 1] ** 2 < r_a**2)  # (T, M)
+        t_n, m_n = np.nonzero(near)
+        if t_n.size == 0:
+            return out
+        dx = agents[t_n, m_n, 0][None] - ego[:, t_n, 0]  # (K, P) for the P near pairs
+        dy = agents[t_n, m_n, 1][None] - ego[:, t_n, 1]
+        reach = r_e[:, t_n] + r_a[t_n, m_n][None]
         dx *= dx
         dy *= dy
         dx += dy
         reach *= reach
-        k_i, t_i, m_i = np.nonzero((dx < reach) & valid[None])
-        out = np.zeros(dx.shape, dtype=bool)
+        k_i, p_i = np.nonzero(dx < reach)
         if k_i.size:
+            t_i, m_i = t_n[p_i], m_n[p_i]
             overlap = _box_pair_distance(_parts(ego[k_i, t_i]), _parts(agents[t_i, m_i]), False)
             out[k_i, t_i, m_i] = overlap > 0.0
         return out

@@ -47,6 +47,7 @@ from solvers.dynamics import (
     centre_to_rear,
     ks_linearise,
     ks_rollout_fast,
+    ks_rollout_linearised,
     ks_to_centre_state,
     steer_rates,
 )
@@ -531,7 +532,12 @@ class QPSmoother:
         v_floor = None
         if constraints.speed is not None and constraints.speed.v_min >= 0.0:
             v_floor = constraints.speed.v_min
-        s_bar, u_bar = self._nominal(ks0, base, steer0f, dt, v_floor)
+        # the nominal and its linearisation in one pass (ks_rollout_linearised); ``lin_ok``
+        # marks the rows of ``lin`` that linearise the current (s_bar, u_bar)
+        s_bar, u_bar, lin_nom = self._nominal(ks0, base, steer0f, dt, v_floor, linearise=True)
+        assert lin_nom is not None
+        lin = lin_nom
+        lin_ok = np.ones(k_n, dtype=bool)
 
         layout = self._layout(t_n, constraints, a0f is not None)
         struct = self._structure(layout, dt, k_n)
@@ -544,7 +550,7 @@ class QPSmoother:
             # the same shortcut as without a warm start (the result must not depend on it):
             # check the reference's own rollout, then start the others from the warm start
             idx = np.flatnonzero(active)
-            r_bar, ur_bar = self._nominal(ks0[idx], ref_c[idx], steer0f, dt, v_floor)
+            r_bar, ur_bar, _ = self._nominal(ks0[idx], ref_c[idx], steer0f, dt, v_floor)
             close = self._tracks_reference(r_bar, ur_bar, ref_s[idx], ref_c[idx])
             # only references whose rollout reproduces them can be kept: linearise just those
             sel = np.flatnonzero(close)
@@ -561,6 +567,7 @@ class QPSmoother:
                 s_bar[kept], u_bar[kept] = r_bar[keep], ur_bar[keep]
                 unchanged[kept] = True
                 active[kept] = False
+                lin_ok[kept] = False
         duals: list[FloatArray | None] = [None] * k_n
         primals: list[FloatArray | None] = [None] * k_n
         q_vec = self._q(layout, targets, struct, dt, a0f)
@@ -574,7 +581,10 @@ class QPSmoother:
             if idx.size == 0:
                 break
             # linearise and assemble only the candidates still iterating
-            nxt, a_mat, b_mat = ks_linearise(s_bar[idx, :-1], u_bar[idx], dt, p)
+            if np.all(lin_ok[idx]):
+                nxt, a_mat, b_mat = lin[0][idx], lin[1][idx], lin[2][idx]
+            else:
+                nxt, a_mat, b_mat = ks_linearise(s_bar[idx, :-1], u_bar[idx], dt, p)
             aff = nxt - np.einsum("ktij,ktj->kti", a_mat, s_bar[idx, :-1])
             aff -= np.einsum("ktij,ktj->kti", b_mat, u_bar[idx])
             vals, lo, hi = self._constraint_values(
@@ -650,9 +660,18 @@ class QPSmoother:
             if upd.size:
                 u_cand = u_new[upd]
                 u_cand[:, -1, 1] = 0.0
-                s_roll, u_roll = ks_rollout_fast(
-                    ks0[upd], u_cand, dt, p, v_floor=v_floor, steer_box=True
-                )
+                if it < n_iter - 1:  # another QP may follow: linearise about the rollout too
+                    s_roll, u_roll, *lin_upd = ks_rollout_linearised(
+                        ks0[upd], u_cand, dt, p, v_floor=v_floor, steer_box=True
+                    )
+                    for store, new in zip(lin, lin_upd, strict=True):
+                        store[upd] = new
+                    lin_ok[upd] = True
+                else:
+                    s_roll, u_roll = ks_rollout_fast(
+                        ks0[upd], u_cand, dt, p, v_floor=v_floor, steer_box=True
+                    )
+                    lin_ok[upd] = False
                 s_lin = self._linear_prediction(ks0[upd], a_mat[sel], b_mat[sel], aff[sel], u_cand)
                 res = np.abs(s_lin - s_roll).max(axis=(1, 2))
                 s_bar[upd] = s_roll
@@ -685,15 +704,23 @@ class QPSmoother:
         steer0: float,
         dt: float,
         v_floor: float | None,
-    ) -> tuple[FloatArray, FloatArray]:
+        linearise: bool = False,
+    ) -> tuple[FloatArray, FloatArray, tuple[FloatArray, FloatArray, FloatArray] | None]:
         """KS rollout of ``controls`` (accel, angle) with the angles, starting from steer0, as
-        rates (the last one 0): states ``(K, T+1, 5)`` and the applied inputs ``(K, T, 2)``."""
+        rates (the last one 0): states ``(K, T+1, 5)``, the applied inputs ``(K, T, 2)`` and,
+        with ``linearise``, the step linearisation about them (next, A, B as ks_linearise)."""
         base = np.where(np.isfinite(controls), controls, 0.0)
         angles = base[..., 1].copy()
         angles[:, 0] = steer0
         u = np.stack((base[..., 0], steer_rates(angles, dt)), axis=-1)
         u[:, -1, 1] = 0.0
-        return ks_rollout_fast(ks0, u, dt, self.params, v_floor=v_floor, steer_box=True)
+        if linearise:
+            s, uc, nxt, a_mat, b_mat = ks_rollout_linearised(
+                ks0, u, dt, self.params, v_floor=v_floor, steer_box=True
+            )
+            return s, uc, (nxt, a_mat, b_mat)
+        s, uc = ks_rollout_fast(ks0, u, dt, self.params, v_floor=v_floor, steer_box=True)
+        return s, uc, None
 
     def _tracks_reference(
         self, s_bar: FloatArray, u_bar: FloatArray, ref_s: FloatArray, ref_c: FloatArray

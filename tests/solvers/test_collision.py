@@ -242,3 +242,11 @@ def test_broad_phase_circles_just_touching() -> None:
         assert not boxes_collide(ego, agent, np.ones((1, 1), dtype=bool))[0, 0, 0]
     agent = one([3.999, 0.0, 0.0, 4.0, 2.0])[None, None]
     assert boxes_collide(ego, agent, np.ones((1, 1), dtype=bool))[0, 0, 0]
+
+
+def test_candidate_with_nan_states_hides_no_other_collision() -> None:
+    # the per-step broad phase spans all candidates; one with NaN states must not shrink it
+    ego = np.array([[[0.0, 0.0, 0.0, 4.0, 2.0]], [[np.nan, np.nan, 0.0, 4.0, 2.0]]])
+    agent = one([3.0, 0.5, 0.3, 4.0, 2.0])[None, None]
+    hit = boxes_collide(ego, agent, np.ones((1, 1), dtype=bool))
+    np.testing.assert_array_equal(hit[:, 0, 0], [True, False])
