@@ -515,3 +515,56 @@ def test_eps_first_loose_first_iteration_keeps_bounds() -> None:
     assert np.all(res.status == SolveStatus.SOLVED) and np.all(res.iterations == 2)
     assert np.all(np.abs((res.controls[:, 0, 0] + 4.0) / DT) <= 10.0 + 1e-3)
     assert_hard_bounds(cs, res.states, res.controls)
+
+
+# ------------------------------------------------------------------ fused rollout + linearisation
+
+
+def _rollout_then_linearise(
+    ks0: np.ndarray,
+    u: np.ndarray,
+    dt: float,
+    p: VehicleParams,
+    substeps: int = 4,
+    v_floor: float | None = None,
+    steer_box: bool = False,
+) -> tuple[np.ndarray, ...]:
+    from solvers.dynamics import ks_linearise, ks_rollout_fast
+
+    s, uc = ks_rollout_fast(ks0, u, dt, p, substeps, v_floor, steer_box)
+    return (s, uc, *ks_linearise(s[:, :-1], uc, dt, p, substeps))
+
+
+@pytest.mark.parametrize("warm", [False, True])
+def test_fused_linearisation_bookkeeping_matches_separate_calls(
+    warm: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # the smoother takes each linearisation from the rollout that produced the nominal; the
+    # answer must be that of rolling out and linearising separately (lane changes that need
+    # two SQP iterations, next to agents, with a corridor: every row type the rollouts feed)
+    import solvers.qp_smoother as qp
+
+    x0, ref_s, ref_c = straight(14.0, k=4)
+    lat = np.array([0.0, 1.5, -1.5, 3.0])[:, None] * np.clip(np.arange(31) / 20.0, 0.0, 1.0)
+    nrm = np.array([-np.sin(x0[2]), np.cos(x0[2])])
+    ref_s[..., :2] += lat[..., None] * nrm
+    lane = ref_s[0, :, :2]
+    boxes = np.zeros((31, 2, 5))
+    boxes[:, 0, :2] = ref_s[0, :, :2] + 25.0 * np.array([np.cos(x0[2]), np.sin(x0[2])])
+    boxes[:, 1, :2] = ref_s[0, :, :2] + 3.5 * nrm + 8.0 * np.array([np.cos(x0[2]), np.sin(x0[2])])
+    boxes[..., 2] = x0[2]
+    boxes[..., 3:] = (4.5, 1.9)
+    cs = ConstraintSet.from_vehicle(P).with_(
+        corridor=Corridor(lane, np.full(31, 4.0), np.full(31, -4.0)),
+        keep_out=KeepOut(boxes, np.ones((31, 2), dtype=bool), margin=0.3),
+    )
+    kw = {"warm_controls": shift_controls(ref_c)} if warm else {}
+    fused = QPSmoother(P).smooth(x0, 0.0, ref_s, ref_c, DT, cs, **kw)  # type: ignore[arg-type]
+    # one straight candidate kept by the shortcut, the lane changes through two SQP iterations
+    np.testing.assert_array_equal(fused.iterations, [0, 2, 2, 2])
+    monkeypatch.setattr(qp, "ks_rollout_linearised", _rollout_then_linearise)
+    apart = QPSmoother(P).smooth(x0, 0.0, ref_s, ref_c, DT, cs, **kw)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(fused.status, apart.status)
+    np.testing.assert_array_equal(fused.qp_iterations, apart.qp_iterations)
+    np.testing.assert_allclose(fused.states, apart.states, atol=1e-9)
+    np.testing.assert_allclose(fused.controls, apart.controls, atol=1e-9)
