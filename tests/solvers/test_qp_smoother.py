@@ -539,9 +539,9 @@ def _rollout_then_linearise(
 def test_fused_linearisation_bookkeeping_matches_separate_calls(
     warm: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # the smoother takes each linearisation from the rollout that produced the nominal; the
-    # answer must be that of rolling out and linearising separately (lane changes that need
-    # two SQP iterations, next to agents, with a corridor: every row type the rollouts feed)
+    # the smoother takes each linearisation from the rollout that produced the nominal: the
+    # answer must be converged and that of rolling out and linearising separately (lane
+    # changes that need two SQP iterations, next to agents, with a corridor)
     import solvers.qp_smoother as qp
 
     x0, ref_s, ref_c = straight(14.0, k=4)
@@ -560,8 +560,12 @@ def test_fused_linearisation_bookkeeping_matches_separate_calls(
     )
     kw = {"warm_controls": shift_controls(ref_c)} if warm else {}
     fused = QPSmoother(P).smooth(x0, 0.0, ref_s, ref_c, DT, cs, **kw)  # type: ignore[arg-type]
-    # one straight candidate kept by the shortcut, the lane changes through two SQP iterations
+    # one straight candidate kept by the shortcut, the lane changes through two SQP iterations;
+    # the second QP must be linearised about the first one's rollout (a stale linearisation
+    # leaves residuals of ~40 and MAX_ITER here)
     np.testing.assert_array_equal(fused.iterations, [0, 2, 2, 2])
+    assert np.all(fused.status == SolveStatus.SOLVED)
+    assert fused.dynamics_residual.max() < 1e-3
     monkeypatch.setattr(qp, "ks_rollout_linearised", _rollout_then_linearise)
     apart = QPSmoother(P).smooth(x0, 0.0, ref_s, ref_c, DT, cs, **kw)  # type: ignore[arg-type]
     np.testing.assert_array_equal(fused.status, apart.status)
