@@ -241,18 +241,30 @@ def _ks_linearise_reference(
     return nxt, a_mat, b_mat
 
 
-def random_case(seed: int, k: int = 5, t: int = 20) -> tuple[np.ndarray, np.ndarray]:
+def random_case(
+    seed: int,
+    k: int = 5,
+    t: int = 20,
+    pos_sd: float = 10.0,
+    speeds: tuple[float, float] = (0.0, 35.0),
+    steer: float = 1.0,
+    accel: float = 12.0,
+    rate: float = 0.6,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Random KS states ``(k, 5)`` and inputs ``(k, t, 2)``: positions N(0, pos_sd), any yaw,
+    speeds uniform in ``speeds``, steering within +-steer, accel within +-accel, steering rates
+    within +-rate (the defaults go beyond every bound, so inputs get clipped)."""
     rng = np.random.default_rng(seed)
     ks0 = np.column_stack(
         (
-            rng.normal(0, 10, k),
-            rng.normal(0, 10, k),
+            rng.normal(0, pos_sd, k),
+            rng.normal(0, pos_sd, k),
             rng.uniform(-np.pi, np.pi, k),
-            rng.uniform(0.0, 35.0, k),
-            rng.uniform(-1.0, 1.0, k),
+            rng.uniform(*speeds, k),
+            rng.uniform(-steer, steer, k),
         )
     )
-    u = np.stack((rng.uniform(-12, 12, (k, t)), rng.uniform(-0.6, 0.6, (k, t))), axis=-1)
+    u = np.stack((rng.uniform(-accel, accel, (k, t)), rng.uniform(-rate, rate, (k, t))), axis=-1)
     return ks0, u
 
 
@@ -468,18 +480,7 @@ def test_fast_rollout_matches_reference_random(
 def realistic_case(seed: int, k: int, t: int) -> tuple[np.ndarray, np.ndarray]:
     """The smoother's inputs: states ~100 m, speeds 5-20 m/s, steering within +-0.1 rad, accel
     within +-3 m/s^2 and steering rates within +-0.3 rad/s."""
-    rng = np.random.default_rng(seed)
-    ks0 = np.column_stack(
-        (
-            rng.normal(0, 50, k),
-            rng.normal(0, 50, k),
-            rng.uniform(-np.pi, np.pi, k),
-            rng.uniform(5, 20, k),
-            rng.uniform(-0.1, 0.1, k),
-        )
-    )
-    u = np.stack((rng.uniform(-3, 3, (k, t)), rng.uniform(-0.3, 0.3, (k, t))), axis=-1)
-    return ks0, u
+    return random_case(seed, k, t, pos_sd=50.0, speeds=(5.0, 20.0), steer=0.1, accel=3.0, rate=0.3)
 
 
 @pytest.mark.parametrize(("k", "t"), [(18, 30), (60, 50)])
