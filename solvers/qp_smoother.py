@@ -532,11 +532,11 @@ class QPSmoother:
         v_floor = None
         if constraints.speed is not None and constraints.speed.v_min >= 0.0:
             v_floor = constraints.speed.v_min
-        # the nominal and its linearisation in one pass (ks_rollout_linearised); ``lin_ok``
-        # marks the rows of ``lin`` that linearise the current (s_bar, u_bar)
-        s_bar, u_bar, lin_nom = self._nominal(ks0, base, steer0f, dt, v_floor, linearise=True)
-        assert lin_nom is not None
-        lin = lin_nom
+        # the nominal and its linearisation (next, A, B) in one pass; ``lin_ok`` marks the
+        # rows of ``lin`` that linearise the current (s_bar, u_bar)
+        s_bar, u_bar, *lin = ks_rollout_linearised(
+            ks0, self._nominal_inputs(base, steer0f, dt), dt, p, v_floor=v_floor, steer_box=True
+        )
         lin_ok = np.ones(k_n, dtype=bool)
 
         layout = self._layout(t_n, constraints, a0f is not None)
@@ -550,7 +550,14 @@ class QPSmoother:
             # the same shortcut as without a warm start (the result must not depend on it):
             # check the reference's own rollout, then start the others from the warm start
             idx = np.flatnonzero(active)
-            r_bar, ur_bar, _ = self._nominal(ks0[idx], ref_c[idx], steer0f, dt, v_floor)
+            r_bar, ur_bar = ks_rollout_fast(
+                ks0[idx],
+                self._nominal_inputs(ref_c[idx], steer0f, dt),
+                dt,
+                p,
+                v_floor=v_floor,
+                steer_box=True,
+            )
             close = self._tracks_reference(r_bar, ur_bar, ref_s[idx], ref_c[idx])
             # only references whose rollout reproduces them can be kept: linearise just those
             sel = np.flatnonzero(close)
@@ -697,30 +704,16 @@ class QPSmoother:
             unchanged=unchanged,
         )
 
-    def _nominal(
-        self,
-        ks0: FloatArray,
-        controls: FloatArray,
-        steer0: float,
-        dt: float,
-        v_floor: float | None,
-        linearise: bool = False,
-    ) -> tuple[FloatArray, FloatArray, tuple[FloatArray, FloatArray, FloatArray] | None]:
-        """KS rollout of ``controls`` (accel, angle) with the angles, starting from steer0, as
-        rates (the last one 0): states ``(K, T+1, 5)``, the applied inputs ``(K, T, 2)`` and,
-        with ``linearise``, the step linearisation about them (next, A, B as ks_linearise)."""
+    def _nominal_inputs(self, controls: FloatArray, steer0: float, dt: float) -> FloatArray:
+        """KS inputs ``(K, T, 2)`` (accel, steering rate) that replay ``controls`` (accel,
+        angle; non-finite entries as 0): the angles, starting from steer0, as rates, the last
+        rate 0 (the angle is held over the last step). Their rollout is the first nominal."""
         base = np.where(np.isfinite(controls), controls, 0.0)
         angles = base[..., 1].copy()
         angles[:, 0] = steer0
         u = np.stack((base[..., 0], steer_rates(angles, dt)), axis=-1)
         u[:, -1, 1] = 0.0
-        if linearise:
-            s, uc, nxt, a_mat, b_mat = ks_rollout_linearised(
-                ks0, u, dt, self.params, v_floor=v_floor, steer_box=True
-            )
-            return s, uc, (nxt, a_mat, b_mat)
-        s, uc = ks_rollout_fast(ks0, u, dt, self.params, v_floor=v_floor, steer_box=True)
-        return s, uc, None
+        return u
 
     def _tracks_reference(
         self, s_bar: FloatArray, u_bar: FloatArray, ref_s: FloatArray, ref_c: FloatArray
