@@ -91,6 +91,12 @@ class SmootherConfig:
     # but leaves ~1e-3 residuals when the warm start is far from the new initial state)
     converged_tol: float = 1e-6  # [-] stop iterating a candidate below this dynamics residual
     residual_tol: float = 1e-3  # [-] above this final residual the status is INACCURATE
+    repair_iter: int = 1  # [-] more SQP iterations for a solved candidate whose final residual
+    # is above residual_tol and whose rollout breaks one of the vehicle's own bounds (speed,
+    # accel with the engine limit, steering angle and rate, friction circle) by more than
+    # repair_tol: the linearised friction rows of a candidate pushed far from its reference can
+    # leave its rollout beyond them; the next QP is linearised at that rollout (exact rows)
+    repair_tol: float = 1e-4  # [m/s, m/s^2, rad, rad/s] bound violation that triggers a repair
     trust_v: float = np.inf  # [m/s] per-iteration trust region on the speed (off: it would
     # make stop lines / terminal speeds infeasible in the first iteration)
     trust_steer: float = 0.15  # [rad] per-iteration trust region on the steering angle
@@ -138,6 +144,8 @@ class SmootherConfig:
             raise ValueError("SmootherConfig.n_sqp_iter must be in 1..10")
         if not 1 <= self.n_sqp_iter_warm <= 10:
             raise ValueError("SmootherConfig.n_sqp_iter_warm must be in 1..10")
+        if not (0 <= self.repair_iter <= 10 and self.repair_tol >= 0.0):
+            raise ValueError("SmootherConfig.repair_iter must be in 0..10, repair_tol >= 0")
         if self.keepout_slots < 1:
             raise ValueError("SmootherConfig.keepout_slots must be >= 1")
         if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0 and self.max_iter > 0):
@@ -583,9 +591,13 @@ class QPSmoother:
         usable = (SolveStatus.SOLVED, SolveStatus.INACCURATE, SolveStatus.MAX_ITER)
 
         n_iter = cfg.n_sqp_iter if warm is None else cfg.n_sqp_iter_warm
-        for it in range(n_iter):
+        for it in range(n_iter + cfg.repair_iter):
+            if it >= n_iter:  # repair iterations: only rollouts beyond a vehicle bound
+                active = self._needs_repair(status, residual, unchanged, s_bar, u_bar, dt, v_floor)
             idx = np.flatnonzero(active)
             if idx.size == 0:
+                if it < n_iter:
+                    continue  # (on to the repair check)
                 break
             # linearise and assemble only the candidates still iterating
             if np.all(lin_ok[idx]):
@@ -714,6 +726,32 @@ class QPSmoother:
         u = np.stack((base[..., 0], steer_rates(angles, dt)), axis=-1)
         u[:, -1, 1] = 0.0
         return u
+
+    def _needs_repair(
+        self,
+        status: IntArray,
+        residual: FloatArray,
+        unchanged: NDArray[np.bool_],
+        s_bar: FloatArray,
+        u_bar: FloatArray,
+        dt: float,
+        v_floor: float | None,
+    ) -> NDArray[np.bool_]:
+        """``(K,)`` bool: candidates for a repair iteration (``SmootherConfig.repair_iter``):
+        solved by their last QP (not MAX_ITER: a QP that ran out of iterations would likely do
+        so again), not unchanged, final residual above ``residual_tol``, and a rollout that
+        breaks a vehicle bound by more than ``repair_tol`` (the speed floor is 0 when the QP had
+        one at 0 or above, else the vehicle's v_min)."""
+        cfg = self.config
+        solved = (status == SolveStatus.SOLVED) | (status == SolveStatus.INACCURATE)
+        out = solved & ~unchanged & (residual > cfg.residual_tol)
+        idx = np.flatnonzero(out)
+        if idx.size:
+            bounds = ConstraintSet.from_vehicle(self.params, allow_reverse=v_floor is None)
+            centre = ks_to_centre_state(s_bar[idx], self.params)
+            controls = np.stack((u_bar[idx, :, 0], s_bar[idx, :-1, KSIdx.STEER]), axis=-1)
+            out[idx] = bounds.max_violation(centre, controls, dt) > cfg.repair_tol
+        return out
 
     def _tracks_reference(
         self, s_bar: FloatArray, u_bar: FloatArray, ref_s: FloatArray, ref_c: FloatArray

@@ -572,3 +572,35 @@ def test_fused_linearisation_bookkeeping_matches_separate_calls(
     np.testing.assert_array_equal(fused.qp_iterations, apart.qp_iterations)
     np.testing.assert_allclose(fused.states, apart.states, atol=1e-9)
     np.testing.assert_allclose(fused.controls, apart.controls, atol=1e-9)
+
+
+# ------------------------------------------------------------------ repair iteration
+
+
+def test_repair_iteration_brings_a_rollout_back_inside_the_vehicle_bounds() -> None:
+    # a 3.5 m lane change within 1 s at 20 m/s: after one QP its rollout leaves the friction
+    # circle by ~0.02 m/s^2 (the QP's friction rows are linearised about the straight nominal);
+    # the repair QP, linearised at that rollout, brings it back; a candidate already inside
+    # the bounds (the mild lane change, second) is not repaired
+    x0, ref_s, ref_c = straight(20.0, k=2)
+    nrm = np.array([-np.sin(x0[2]), np.cos(x0[2])])
+    for i, (amp, ramp) in enumerate(((3.5, 10.0), (0.5, 30.0))):
+        ref_s[i, :, :2] += (amp * np.clip(np.arange(31) / ramp, 0.0, 1.0))[:, None] * nrm
+    cs = ConstraintSet.from_vehicle(P)
+    plain = QPSmoother(P, SmootherConfig(n_sqp_iter=1, repair_iter=0))
+    fixed = QPSmoother(P, SmootherConfig(n_sqp_iter=1, repair_iter=1))
+    a = plain.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    b = fixed.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    viol_a = cs.max_violation(a.states, a.controls, DT)
+    viol_b = cs.max_violation(b.states, b.controls, DT)
+    assert viol_a[0] > 1e-2 and a.dynamics_residual[0] > 1e-3
+    assert viol_b[0] < 1e-4
+    np.testing.assert_array_equal(b.iterations, [2, 1])
+    assert b.dynamics_residual[0] < a.dynamics_residual[0]
+    # the candidate that needed no repair is the same in both
+    np.testing.assert_array_equal(a.states[1], b.states[1])
+
+
+def test_repair_config_is_validated() -> None:
+    with pytest.raises(ValueError, match="repair_iter"):
+        SmootherConfig(repair_iter=-1)
