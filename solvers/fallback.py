@@ -33,7 +33,7 @@ FloatArray = NDArray[np.float64]
 
 _FRICTION_MARGIN = 0.98  # [-] share of the friction circle used
 _LAT_SHARE = 0.5  # [-] largest share of a_max given to lateral acceleration while braking
-_V_STOP = 1e-9  # [m/s] below this the vehicle counts as stopped
+_V_STOP = 1e-9  # [m/s] at or below this the vehicle counts as stopped
 
 
 def _pure_pursuit(ks: FloatArray, ref_xy: FloatArray, p: VehicleParams) -> float:
@@ -124,7 +124,8 @@ def max_brake_trajectory(
         accel[i] = a
         ks = ks_step(ks, np.array([a, rate]), dt, p)
         crossed = (v >= 0.0 and ks[KSIdx.V] < 0.0) or (v <= 0.0 and ks[KSIdx.V] > 0.0)
-        if crossed or abs(ks[KSIdx.V]) < _V_STOP:
+        if crossed or abs(ks[KSIdx.V]) <= _V_STOP:  # (<=: a speed of exactly _V_STOP gets no
+            # braking above, so it must snap here, else it is kept for the whole horizon)
             ks[KSIdx.V] = 0.0  # exact standstill (rounding only)
         ks_all[i + 1] = ks
     states = ks_to_centre_state(ks_all, p)

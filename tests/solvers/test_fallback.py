@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from solvers.constraints import ConstraintSet
@@ -21,6 +21,7 @@ def arc(radius: float, n: int = 80) -> np.ndarray:
 
 
 @settings(max_examples=15, deadline=None)
+@example(v0=1e-9, radius=30.0, lateral=0.0, share=0.0)  # exactly the standstill threshold
 @given(
     v0=st.floats(0.0, 40.0),
     radius=st.sampled_from([30.0, 80.0, 400.0]),
