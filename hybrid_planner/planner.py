@@ -178,7 +178,9 @@ class HybridPlanner:
         cs = _timed(timings, "constraints", self._constraints, scene, proposal, pred, feedback)
         # 4. smooth
         candidates, solve_status = _timed(timings, "smooth", self._smooth, scene, proposal, cs)
-        # 5. score
+
+        # 5. score (the reward inputs serve the refinement's re-scoring too)
+        inputs = _timed(timings, "score", self._reward_inputs, scene, proposal, pred, feedback)
         ranking, uncertainty = _timed(
             timings,
             "score",
@@ -188,7 +190,7 @@ class HybridPlanner:
             candidates,
             pred,
             lanes,
-            feedback,
+            inputs,
             solve_status,
         )
         # 5b. refine the best few (optional)
@@ -203,7 +205,7 @@ class HybridPlanner:
                 cs,
                 pred,
                 lanes,
-                feedback,
+                inputs,
                 ranking,
                 uncertainty,
             )
@@ -272,7 +274,7 @@ class HybridPlanner:
         constraints: ConstraintSet,
         pred: Prediction,
         lanes: LaneGraph,
-        feedback: Feedback | None,
+        inputs: RewardInputs,
         ranking: Ranking,
         uncertainty: FloatArray,
     ) -> tuple[Candidates, Ranking, FloatArray]:
@@ -315,8 +317,9 @@ class HybridPlanner:
                 offsets=proposal.offsets[idx],
                 target_speed=proposal.target_speed[idx],
             )
+            # (the reward inputs are the cycle's: the same paths, agents and targets)
             sub_rank, sub_unc = self._rank(
-                scene, sub_prop, sub, pred, lanes, feedback, solve_status.astype(np.int64)
+                scene, sub_prop, sub, pred, lanes, inputs, solve_status.astype(np.int64)
             )
             safety = list(SAFETY_TERMS)
             worse = sub_rank.terms[0, safety] > ranking.terms[i, safety] + 1e-9
@@ -406,14 +409,13 @@ class HybridPlanner:
         candidates: Candidates,
         pred: Prediction,
         lanes: LaneGraph,
-        feedback: Feedback | None,
+        inputs: RewardInputs,
         solve_status: IntArray,
     ) -> tuple[Ranking, FloatArray]:
         cfg = self.config
         first: Scores = score_candidates(
             scene, proposal, candidates, pred, cfg.scoring, cfg.vehicle, lanes
         )
-        inputs = self._reward_inputs(scene, proposal, pred, feedback)
         rterms = reward_terms(candidates.states, inputs, cfg.reward)
         comps = component_costs(rterms, cfg.reward)  # (K, 4), alphas applied
         reward = -comps.sum(axis=1)
@@ -607,10 +609,10 @@ def _make_slow_runner(config: PlannerConfig) -> Any:
 
 
 def _timed(timings: dict[str, float], name: str, fn: Callable[..., R], *args: Any) -> R:
-    """Call ``fn(*args)`` and record its wall time [s] under ``name``."""
+    """Call ``fn(*args)`` and add its wall time [s] to ``timings[name]``."""
     t0 = time.perf_counter()
     out = fn(*args)
-    timings[name] = time.perf_counter() - t0
+    timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
     return out
 
 
