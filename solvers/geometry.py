@@ -116,8 +116,8 @@ def _segment_window(
     j is at least LB_j, the distance between B and the segment's bounding box; and every point
     is at most UB from the polyline, UB being the largest distance of a point to the segments
     that overlap B (or, when none does, to the one nearest B). A segment with LB_j > UB can
-    never be a point's nearest, nor tie with it. Short polylines, or points that are not
-    finite, test every segment.
+    never be a point's nearest, nor tie with it. Short polylines, points that are not finite,
+    or points whose box overlaps most segments test every segment.
     """
     n_seg = seg_len.shape[0]
     every = np.arange(n_seg)
@@ -129,6 +129,8 @@ def _segment_window(
     gap = np.maximum(np.maximum(s_lo - q_hi, q_lo - s_hi), 0.0)  # (P-1, 2)
     lower = np.hypot(gap[:, 0], gap[:, 1])
     near = np.flatnonzero(lower == 0.0)
+    if 2 * near.size > n_seg:  # the points span most of the polyline: a prune would not pay
+        return every
     if near.size == 0:
         near = np.array([int(np.argmin(lower))])
     _, d2 = _segment_distances(ref_xy[near], seg_len[near], tang[near], flat)
