@@ -1372,15 +1372,17 @@ class QPSmoother:
         flat = dist.reshape(k_n, t_n, 3 * m_n)
         n_take = min(n_slots, 3 * m_n)
         pick = np.argsort(flat, axis=-1)[..., :n_take]  # (K, T, n_take)
-        d_pick = np.take_along_axis(flat, pick, axis=-1)
+        kk = np.arange(k_n)[:, None, None]  # (fancy indexing: take_along_axis's own index
+        tt = np.arange(t_n)[None, :, None]  # building costs more than the gather at small K)
+        d_pick = flat[kk, tt, pick]
         disc_idx = pick // m_n
-        nrm_pick = np.take_along_axis(nrm.reshape(k_n, t_n, 3 * m_n, 2), pick[..., None], axis=2)
-        foot_pick = np.take_along_axis(foot.reshape(k_n, t_n, 3 * m_n, 2), pick[..., None], axis=2)
+        nrm_pick = nrm.reshape(k_n, t_n, 3 * m_n, 2)[kk, tt, pick]
+        foot_pick = foot.reshape(k_n, t_n, 3 * m_n, 2)[kk, tt, pick]
         lever = self.params.b + offsets[disc_idx]  # rear axle to disc centre [m]
         dpos = lever[..., None] * np.stack((-s_psi, c_psi), -1)[:, :, None, :]
         g = np.sum(nrm_pick * dpos, axis=-1)
         coef = np.concatenate((nrm_pick, g[..., None]), axis=-1)  # (K, T, n_take, 3)
-        disc_pick = np.take_along_axis(discs, disc_idx[..., None], axis=2)
+        disc_pick = discs[kk, tt, disc_idx]
         # n . (disc(s) - foot) >= need  with  disc(s) ~ disc_bar + d/d(x,y,psi) * delta
         lin_const = (
             np.sum(nrm_pick * (disc_pick - foot_pick), axis=-1)
