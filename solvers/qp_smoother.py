@@ -335,6 +335,16 @@ def _disc_geometry(length: float, width: float) -> tuple[FloatArray, float]:
     return offsets, float(np.hypot(length / 6.0, width / 2.0))
 
 
+def _step_offsets(
+    nxt: FloatArray, a_mat: FloatArray, b_mat: FloatArray, s_bar: FloatArray, u_bar: FloatArray
+) -> FloatArray:
+    """Offsets ``c_i = next_i - A_i s_i - B_i u_i`` ``(K, T, 5)`` of the linearised step model
+    about the nominal states ``s_bar (K, T+1, 5)`` and inputs ``u_bar (K, T, 2)``."""
+    aff = nxt - np.einsum("ktij,ktj->kti", a_mat, s_bar[:, :-1])
+    aff -= np.einsum("ktij,ktj->kti", b_mat, u_bar)
+    return aff
+
+
 @functools.lru_cache(maxsize=64)
 def _indices(lay: _Layout) -> tuple[dict[str, tuple[IntArray, IntArray]], dict[str, FloatArray]]:
     """Local (row, column) index arrays of every constraint block of ``lay`` (and the values
@@ -572,8 +582,7 @@ class QPSmoother:
             if sel.size:
                 r_bar, ur_bar, idx = r_bar[sel], ur_bar[sel], idx[sel]
                 nxt, a_mat, b_mat = ks_linearise(r_bar[:, :-1], ur_bar, dt, p)
-                aff = nxt - np.einsum("ktij,ktj->kti", a_mat, r_bar[:, :-1])
-                aff -= np.einsum("ktij,ktj->kti", b_mat, ur_bar)
+                aff = _step_offsets(nxt, a_mat, b_mat, r_bar, ur_bar)
                 vals, lo, hi = self._constraint_values(
                     struct, constraints, ks0[idx], r_bar, ur_bar, a_mat, b_mat, aff, dt, a0f
                 )
@@ -604,8 +613,7 @@ class QPSmoother:
                 nxt, a_mat, b_mat = lin[0][idx], lin[1][idx], lin[2][idx]
             else:
                 nxt, a_mat, b_mat = ks_linearise(s_bar[idx, :-1], u_bar[idx], dt, p)
-            aff = nxt - np.einsum("ktij,ktj->kti", a_mat, s_bar[idx, :-1])
-            aff -= np.einsum("ktij,ktj->kti", b_mat, u_bar[idx])
+            aff = _step_offsets(nxt, a_mat, b_mat, s_bar[idx], u_bar[idx])
             vals, lo, hi = self._constraint_values(
                 struct, constraints, ks0[idx], s_bar[idx], u_bar[idx], a_mat, b_mat, aff, dt, a0f
             )
