@@ -28,6 +28,7 @@ from solvers.geometry import project_to_polyline, wrap_angle
 from solvers.qp_smoother import QPSmoother, SmootherConfig, shift_controls
 from solvers.status import SolveStatus
 from tests.solvers.cases import QP_BACKENDS, feasible_reference
+from tests.solvers.test_dynamics import two_calls
 
 P = VehicleParams()
 DT = 0.1
@@ -529,10 +530,8 @@ def _rollout_then_linearise(
     v_floor: float | None = None,
     steer_box: bool = False,
 ) -> tuple[np.ndarray, ...]:
-    from solvers.dynamics import ks_linearise, ks_rollout_fast
-
-    s, uc = ks_rollout_fast(ks0, u, dt, p, substeps, v_floor, steer_box)
-    return (s, uc, *ks_linearise(s[:, :-1], uc, dt, p, substeps))
+    """ks_rollout_linearised's signature over the two separate calls."""
+    return two_calls(ks0, u, dt, substeps, v_floor, steer_box, p)
 
 
 @pytest.mark.parametrize("warm", [False, True])
