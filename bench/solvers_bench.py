@@ -291,7 +291,7 @@ def bench_stage(
         for qp in qps:
             s = solvers[qp["k"]]
             t0 = time.perf_counter()
-            osqp_update(s, qp["q"], qp["l"], qp["u"], qp["Ax"])
+            osqp_update(s, qp["q"], qp["l"], qp["u"], qp["Ax"], qp["Px"])
             if qp["y0"] is not None:
                 s.warm_start(x=qp["x0"], y=qp["y0"])
             else:  # as the stage does: the slot keeps its duals from its previous solve

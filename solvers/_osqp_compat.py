@@ -59,13 +59,17 @@ def osqp_status(info: Any) -> SolveStatus:
     return SolveStatus.NON_FINITE  # "unsolved", "interrupted", NaN in data
 
 
-def osqp_update(solver: Any, q: Any, lo: Any, hi: Any, ax: Any) -> None:
-    """``solver.update(q=q, l=lo, u=hi, Ax=ax)`` with contiguous float64 arrays (see above)."""
+def osqp_update(solver: Any, q: Any, lo: Any, hi: Any, ax: Any, px: Any = None) -> None:
+    """``solver.update(q=q, l=lo, u=hi, Ax=ax[, Px=px])`` with contiguous float64 arrays (see
+    above); ``px``: P's upper-triangle values in its CSC order, None to keep P."""
 
     def c(x: Any) -> Any:
         return np.ascontiguousarray(x, dtype=np.float64)
 
-    solver.update(q=c(q), l=c(lo), u=c(hi), Ax=c(ax))
+    if px is None:
+        solver.update(q=c(q), l=c(lo), u=c(hi), Ax=c(ax))
+    else:
+        solver.update(q=c(q), l=c(lo), u=c(hi), Ax=c(ax), Px=c(px))
 
 
 def new_solver() -> Any:

@@ -20,8 +20,10 @@ Jacobians) around the current nominal (s_bar, u_bar) = (rollout of u_bar, u_bar)
 Variables: KS states s_0..s_T (rear axle, 5 each), inputs u_0..u_T-1 (accel, steering rate),
 then the slacks. The sparsity pattern depends only on the *structure* (T, dt, which
 constraints are present, the back end), so one OSQP object per candidate slot is set up once
-per structure and cached; each solve only calls ``update(q, l, u, Ax)`` and ``warm_start``
-(P is constant). After each QP the inputs are rolled out through the nonlinear model (clipped
+per structure and cached; each solve only calls ``update(q, l, u, Px, Ax)`` and
+``warm_start``. The smoother equilibrates the QPs itself (:func:`ruiz_scaling`, once per call
+for all its candidates) and keeps OSQP's scaling off, since osqp 0.6 recomputes its scaling on
+every matrix update. After each QP the inputs are rolled out through the nonlinear model (clipped
 as CommonRoad's checker does), so the returned states are exactly the KS rollout of the
 returned controls; the *dynamics residual* is the largest gap between the linearised model's
 prediction for those inputs and that rollout.
@@ -60,6 +62,7 @@ IntArray = NDArray[np.int64]
 NX = 5
 NU = 2
 _INF = np.inf
+_FREE_BOUND = 1e20  # a bound OSQP treats as finite (its "loose" rows are beyond 1e26)
 # structural non-zeros (row, col) of the KS step Jacobians A (5x5) and B (5x2)
 _A_PATTERN = (
     np.array([0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 3, 4]),
@@ -100,7 +103,8 @@ class SmootherConfig:
     trust_v: float = np.inf  # [m/s] per-iteration trust region on the speed (off: it would
     # make stop lines / terminal speeds infeasible in the first iteration)
     trust_steer: float = 0.15  # [rad] per-iteration trust region on the steering angle
-    eps_abs: float = 1e-4  # OSQP absolute tolerance
+    eps_abs: float = 1e-4  # OSQP absolute tolerance (checked on the equilibrated QP, whose
+    # rows are never scaled down, so a hard row's violation stays within it in its own units)
     eps_rel: float = 1e-4  # OSQP relative tolerance
     eps_first: float | None = None  # OSQP eps_abs/eps_rel of the first SQP iteration when
     # another one follows (its QP only gives the next linearisation point; the tight one then
@@ -110,6 +114,10 @@ class SmootherConfig:
     check_termination: int = 10  # OSQP: check convergence every this many iterations
     max_iter: int = 200  # OSQP iterations per QP (real-time cap; beyond it: MAX_ITER status)
     rho: float = 0.1  # OSQP initial step size
+    scaling_iter: int = 4  # [-] equilibration passes (Ruiz, as OSQP's ``scaling`` setting) of
+    # each candidate's QP, computed by the smoother for all candidates of a call at once and
+    # kept over the call's SQP iterations; OSQP's own scaling is off because osqp 0.6 recomputes
+    # it on every matrix update (0.17 of its 0.21 ms per update of the bench's T=30 QP)
     polish: bool = False  # OSQP solution polishing
     time_limit: float = 0.0  # [s] OSQP time limit per QP (0 = none)
     hard_margin: float = 0.01  # [m] stop line tightened by this (covers solver tolerance)
@@ -152,6 +160,13 @@ class SmootherConfig:
             raise ValueError("SmootherConfig: bad OSQP tolerances / max_iter")
         if not (self.skip_ref_tol >= 0.0 and self.skip_margin >= 0.0):
             raise ValueError("SmootherConfig.skip_ref_tol / skip_margin must be >= 0")
+        if not 0 <= self.scaling_iter <= 50:
+            raise ValueError("SmootherConfig.scaling_iter must be in 0..50")
+        if any(k == "scaling" for k, _ in self.osqp_extra):
+            raise ValueError(
+                "SmootherConfig.osqp_extra may not set 'scaling': the smoother equilibrates the "
+                "QPs itself (SmootherConfig.scaling_iter) and keeps OSQP's scaling off"
+            )
         if not (self.backend == "osqp" or self.backend.startswith("qpsolvers:")):
             raise ValueError(
                 f"SmootherConfig.backend must be 'osqp' or 'qpsolvers:<name>', got {self.backend!r}"
@@ -326,7 +341,77 @@ class _Structure:
     p_full: sp.csc_matrix
     row_sum: sp.csr_matrix  # (m, nnz): sums CSC values into their rows (A z for the checks)
     n_slack_rows: int  # the last rows: slack >= 0
+    a_csr_order: IntArray  # CSC value positions in row-major order (row norms by segments)
+    a_csr_indptr: IntArray  # (m+1,) row starts in that order
+    p_triu_rows: IntArray  # row of each ``p_triu`` value
+    p_triu_cols: IntArray  # column of each ``p_triu`` value
+    p_full_rows: IntArray  # row of each ``p_full`` value
+    p_full_cols: IntArray  # column of each ``p_full`` value
     solvers: list[Any] = field(default_factory=list)
+
+
+_SCALE_MIN, _SCALE_MAX = 1e-4, 1e4  # OSQP's MIN_SCALING / MAX_SCALING
+
+
+def _limit_scaling(v: FloatArray) -> FloatArray:
+    """OSQP's ``limit_scaling``: a norm below 1e-4 counts as 1 (nothing to equilibrate), one
+    above 1e4 is capped."""
+    return np.minimum(np.where(v < _SCALE_MIN, 1.0, v), _SCALE_MAX)
+
+
+def _segment_max(v: FloatArray, indptr: IntArray) -> FloatArray:
+    """``(J, S)`` largest value of each segment ``indptr[s]:indptr[s+1]`` of the non-negative
+    ``v`` ``(J, nnz)`` (columns of a CSC / rows of a CSR matrix); 0 for an empty segment."""
+    ext = np.concatenate((v, np.zeros((v.shape[0], 1))), axis=1)  # (valid start for empties)
+    out = np.maximum.reduceat(ext, indptr[:-1], axis=1)
+    out[:, indptr[1:] == indptr[:-1]] = 0.0
+    return out
+
+
+def ruiz_scaling(
+    struct: _Structure, ax: FloatArray, q: FloatArray, n_iter: int
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Equilibration of J QPs of one structure, as OSQP's own ``scale_data`` computes it.
+
+    Each pass scales the columns of the KKT matrix ``[[P, A^T], [A, 0]]`` by one over the
+    square root of their infinity norms (modified Ruiz), then the cost by one over
+    ``max(mean column norm of P, |q|_inf)``. The scaled QP is ``P' = c D P D``, ``q' = c D q``,
+    ``A' = E A D``, ``l' = E l``, ``u' = E u``; its solution maps back as ``x = D x'``,
+    ``y = E y' / c``.
+
+    Args:
+        struct: the structure (patterns of A and P; P's values are the structure's).
+        ax: ``(J, nnz)`` A values in CSC order.
+        q: ``(J, n)`` linear costs.
+        n_iter: passes (OSQP's ``scaling`` setting; 0: no scaling).
+
+    Returns:
+        ``d`` ``(J, n)``, ``e`` ``(J, m)``, ``c`` ``(J,)``, all positive.
+    """
+    j_n, n = q.shape
+    d = np.ones((j_n, n))
+    e = np.ones((j_n, struct.m))
+    c = np.ones(j_n)
+    a_abs = np.abs(ax)
+    p_abs = np.abs(struct.p_full.data)
+    a_rows, a_cols = struct.a_indices, struct.csc_cols
+    p_rows, p_cols = struct.p_full_rows, struct.p_full_cols
+    for _ in range(n_iter):
+        a_s = a_abs * e[:, a_rows] * d[:, a_cols]
+        p_s = (c[:, None] * p_abs) * d[:, p_rows] * d[:, p_cols]
+        col = np.maximum(
+            _segment_max(p_s, struct.p_full.indptr), _segment_max(a_s, struct.a_indptr)
+        )
+        row = _segment_max(a_s[:, struct.a_csr_order], struct.a_csr_indptr)
+        d_step = 1.0 / np.sqrt(_limit_scaling(col))
+        d *= d_step
+        e *= 1.0 / np.sqrt(_limit_scaling(row))
+        # cost normalisation on the re-scaled P and q
+        p_s *= d_step[:, p_rows] * d_step[:, p_cols]
+        cost = _segment_max(p_s, struct.p_full.indptr).mean(axis=1)
+        q_norm = _limit_scaling(np.abs(c[:, None] * d * q).max(axis=1))
+        c *= 1.0 / _limit_scaling(np.maximum(cost, q_norm))
+    return d, e, c
 
 
 def _disc_geometry(length: float, width: float) -> tuple[FloatArray, float]:
@@ -465,13 +550,15 @@ class QPSmoother:
                 "adaptive_rho_interval": 25,  # fixed (not time-based) so results are repeatable
                 "time_limit": self.config.time_limit,
                 "check_termination": self.config.check_termination,
+                "scaling": 0,  # (the smoother scales: SmootherConfig.scaling_iter)
                 **dict(self.config.osqp_extra),
             }
         )
         #: when True, ``last_qp`` records every QP of the last call (for bare-solve benchmarks)
         self.record_qps = False
-        #: the last call's QPs as dicts (candidate index, q, l, u, Ax, x0, y0, eps: the OSQP
-        #: eps_abs = eps_rel it was solved with, None for the configured ones), in solve order
+        #: the last call's QPs as the solver got them (equilibrated), as dicts (candidate
+        #: index, q, l, u, Ax, Px: None for the structure's, x0, y0, eps: the OSQP eps_abs =
+        #: eps_rel it was solved with, None for the configured ones), in solve order
         self.last_qp: list[dict[str, Any]] = []
 
     # ------------------------------------------------------------------ public API
@@ -592,8 +679,14 @@ class QPSmoother:
                 unchanged[kept] = True
                 active[kept] = False
                 lin_ok[kept] = False
-        duals: list[FloatArray | None] = [None] * k_n
+        duals: list[FloatArray | None] = [None] * k_n  # (in the scaled QP's units)
         primals: list[FloatArray | None] = [None] * k_n
+        # per-candidate equilibration of the OSQP problems (x = D x', y = E y' / c)
+        use_scaling = cfg.backend == "osqp"
+        scaled = np.zeros(k_n, dtype=bool)
+        sc_d = np.ones((k_n, layout.n))
+        sc_e = np.ones((k_n, struct.m))
+        sc_c = np.ones(k_n)
         q_vec = self._q(layout, targets, struct, dt, a0f)
         self.last_qp = []
         n_fixed = layout.ns + NU * t_n
@@ -626,11 +719,46 @@ class QPSmoother:
                 unchanged[idx[keep]] = True
                 active[idx[keep]] = False
                 solve = ~keep
-            ax = vals  # already in the solvers' CSC order
             u_new = u_bar.copy()
             # crossed bounds (e.g. a first-step jerk window from accel0 outside the
             # acceleration limits): infeasible without calling the solver (OSQP rejects l > u)
             crossed = np.any(lo > hi, axis=1)
+            # the QPs as the solver gets them (``vals`` is already in its CSC order)
+            q_s, ax, lo_s, hi_s, px = q_vec[idx], vals, lo, hi, None
+            if use_scaling:
+                # equilibrated once per candidate and call, kept over its SQP iterations
+                fresh = np.flatnonzero(solve & ~crossed & ~scaled[idx])
+                if fresh.size:
+                    kk = idx[fresh]
+                    d1, e1, c1 = ruiz_scaling(
+                        struct,
+                        np.abs(vals[fresh]).max(axis=0, keepdims=True),
+                        np.abs(q_vec[kk]).max(axis=0, keepdims=True),
+                        cfg.scaling_iter,
+                    )
+                    # no row scaled down overall (smallest E = 1): OSQP checks its tolerances
+                    # on the scaled problem, and so a row's violation in its own units stays
+                    # within eps_abs, as with OSQP's own scaling (it checks unscaled residuals)
+                    e1 /= min(1.0, float(e1.min()))
+                    sc_d[kk], sc_e[kk], sc_c[kk] = d1, e1, c1
+                    scaled[kk] = True
+                dd, ee, cc = sc_d[idx], sc_e[idx], sc_c[idx, None]
+                q_s = cc * dd * q_s
+                ax = vals * ee[:, struct.a_indices] * dd[:, struct.csc_cols]
+                lo_s, hi_s = lo * ee, hi * ee
+                px = (
+                    (cc * struct.p_triu.data)
+                    * dd[:, struct.p_triu_rows]
+                    * dd[:, struct.p_triu_cols]
+                )
+                # rows without bounds (keep-out slots without a close pair) as zero rows with
+                # finite bounds: the same problem, but OSQP's constraint types (loose /
+                # inequality) then never change between solves of a slot, and each change
+                # costs a second refactorisation in update()
+                free = np.isneginf(lo_s) & np.isposinf(hi_s)
+                if np.any(free):
+                    ax[free[:, struct.a_indices]] = 0.0
+                    lo_s[free], hi_s[free] = -_FREE_BOUND, _FREE_BOUND
             # primal warm starts: the nominal's states and inputs, the slot's last slacks
             z_all = np.zeros((idx.size, layout.n))
             z_all[:, : layout.ns] = s_bar[idx].reshape(idx.size, -1)
@@ -646,6 +774,8 @@ class QPSmoother:
                 prev = primals[k]
                 if prev is not None:
                     z_init[n_fixed:] = prev[n_fixed:]
+                if use_scaling:
+                    z_init = z_init / dd[j]
                 eps = None
                 if cfg.eps_first is not None and it == 0 and n_iter > 1:
                     eps = cfg.eps_first
@@ -653,17 +783,27 @@ class QPSmoother:
                     self.last_qp.append(
                         {
                             "k": k,
-                            "q": q_vec[k],
-                            "l": lo[j],
-                            "u": hi[j],
+                            "q": q_s[j],
+                            "l": lo_s[j],
+                            "u": hi_s[j],
                             "Ax": ax[j],
+                            "Px": None if px is None else px[j],
                             "x0": z_init.copy(),
                             "y0": duals[k],
                             "eps": eps,
                         }
                     )
                 st, z, y, n_it = self._solve_one(
-                    struct, k, q_vec[k], lo[j], hi[j], ax[j], z_init, duals[k], eps
+                    struct,
+                    k,
+                    q_s[j],
+                    lo_s[j],
+                    hi_s[j],
+                    ax[j],
+                    z_init,
+                    duals[k],
+                    eps,
+                    None if px is None else px[j],
                 )
                 qp_iters[k] += n_it
                 iters[k] += 1
@@ -672,6 +812,8 @@ class QPSmoother:
                         status[k] = SolveStatus.NON_FINITE
                         active[k] = False
                         continue
+                    if use_scaling:
+                        z *= dd[j]
                     # an iterate at max_iter is still used (the rollout keeps it dynamically
                     # feasible); the status of the last QP is what is reported
                     u_new[k] = z[layout.ns : n_fixed].reshape(t_n, NU)
@@ -902,6 +1044,10 @@ class QPSmoother:
         row_sum = sp.csr_matrix(
             (np.ones(rows.size), (a_indices, np.arange(rows.size))), shape=(m, rows.size)
         )
+        a_csr_order = np.argsort(a_indices, kind="stable").astype(np.int64)
+        a_csr_indptr = np.concatenate(([0], np.cumsum(np.bincount(a_indices, minlength=m))))
+        p_triu_cols = np.repeat(np.arange(layout.n), np.diff(p_triu.indptr)).astype(np.int64)
+        p_full_cols = np.repeat(np.arange(layout.n), np.diff(p_full.indptr)).astype(np.int64)
         return _Structure(
             layout=layout,
             perm=perm,
@@ -916,6 +1062,12 @@ class QPSmoother:
             p_full=p_full,
             row_sum=row_sum,
             n_slack_rows=layout.n - layout.ns - NU * layout.t,
+            a_csr_order=a_csr_order,
+            a_csr_indptr=a_csr_indptr.astype(np.int64),
+            p_triu_rows=p_triu.indices.astype(np.int64),
+            p_triu_cols=p_triu_cols,
+            p_full_rows=p_full.indices.astype(np.int64),
+            p_full_cols=p_full_cols,
         )
 
     def _pattern(self, layout: _Layout) -> _Blocks:
@@ -1423,9 +1575,10 @@ class QPSmoother:
         z_init: FloatArray,
         y_init: FloatArray | None,
         eps: float | None = None,
+        px: FloatArray | None = None,
     ) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
         if self.config.backend == "osqp":
-            return self._solve_osqp(struct, k, q, lo, hi, ax, z_init, y_init, eps)
+            return self._solve_osqp(struct, k, q, lo, hi, ax, z_init, y_init, eps, px)
         return self._solve_qpsolvers(struct, q, lo, hi, ax, z_init)
 
     def _solve_osqp(
@@ -1439,17 +1592,23 @@ class QPSmoother:
         z_init: FloatArray,
         y_init: FloatArray | None,
         eps: float | None = None,
+        px: FloatArray | None = None,
     ) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
+        """One QP on candidate slot ``k``'s OSQP object; ``px``: P's values (``p_triu``'s
+        order) when they differ from the structure's (the equilibrated QP)."""
         solver = struct.solvers[k]
         fresh = solver is None
         if solver is None:
             a = sp.csc_matrix(
                 (ax, struct.a_indices, struct.a_indptr), shape=(struct.m, struct.layout.n)
             )
+            p_mat = struct.p_triu.copy()
+            if px is not None:
+                p_mat.data = np.array(px, dtype=np.float64)
             solver = new_solver()
             # private copies: osqp 1.x may keep (and scale) the caller's buffers
             solver.setup(
-                P=struct.p_triu.copy(),
+                P=p_mat,
                 q=q.copy(),
                 A=a.copy(),
                 l=lo.copy(),
@@ -1458,7 +1617,7 @@ class QPSmoother:
             )
             struct.solvers[k] = solver
         else:
-            osqp_update(solver, q, lo, hi, ax)
+            osqp_update(solver, q, lo, hi, ax, px)
         z_init = np.ascontiguousarray(z_init)
         if y_init is not None:
             solver.warm_start(x=z_init, y=np.ascontiguousarray(y_init))

@@ -1,0 +1,118 @@
+"""The smoother's own equilibration of its OSQP problems (``ruiz_scaling``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from solvers.constraints import ConstraintSet, Corridor, JerkBounds, KeepOut, SpeedLimit
+from solvers.dynamics import VehicleParams
+from solvers.qp_smoother import (
+    QPSmoother,
+    SmootherConfig,
+    _segment_max,
+    _Structure,
+    ruiz_scaling,
+)
+from solvers.status import SolveStatus
+from tests.solvers.cases import feasible_reference
+
+P = VehicleParams()
+DT = 0.1
+
+
+def scene() -> tuple[np.ndarray, float, np.ndarray, np.ndarray, ConstraintSet]:
+    """Four references that need correcting (offset sideways from their rollout) against a
+    parked car on the first one's path, a corridor, a speed limit and jerk bounds."""
+    x0, s0, ref_s, ref_c = feasible_reference(3, k=4, v0=12.0)
+    ref_s = ref_s.copy()
+    ref_s[:, 8:, :2] += 0.4 * np.stack((-np.sin(ref_s[:, 8:, 2]), np.cos(ref_s[:, 8:, 2])), -1)
+    boxes = np.zeros((31, 1, 5))
+    boxes[:, 0, :3] = ref_s[0, 20, :3]
+    boxes[:, 0, 2] += 0.3
+    boxes[:, 0, 3:] = (4.5, 1.9)
+    cs = ConstraintSet.from_vehicle(P).with_(
+        jerk=JerkBounds(-10.0, 10.0),
+        corridor=Corridor(ref_s[0, :, :2], np.full(31, 4.0), np.full(31, -4.0)),
+        speed_limit=SpeedLimit(14.0),
+        keep_out=KeepOut(boxes, np.ones((31, 1), dtype=bool), margin=0.3),
+    )
+    return x0, s0, ref_s, ref_c, cs
+
+
+def test_segment_max_matches_a_loop_with_empty_segments() -> None:
+    rng = np.random.default_rng(0)
+    v = rng.uniform(0.0, 5.0, (3, 9))
+    indptr = np.array([0, 0, 2, 2, 5, 9, 9])  # empty first, middle and last segments
+    out = _segment_max(v, indptr)
+    for s in range(len(indptr) - 1):
+        a, b = indptr[s], indptr[s + 1]
+        want = v[:, a:b].max(axis=1) if b > a else np.zeros(3)
+        np.testing.assert_array_equal(out[:, s], want)
+
+
+def _structure_and_qp(sm: QPSmoother, cs: ConstraintSet) -> tuple[_Structure, dict[str, Any]]:
+    x0, s0, ref_s, ref_c, _ = scene()
+    sm.record_qps = True
+    sm.smooth(x0, s0, ref_s, ref_c, DT, cs)
+    (struct,) = sm._cache.values()
+    return struct, sm.last_qp[0]
+
+
+def test_ruiz_scaling_equilibrates_the_kkt_columns() -> None:
+    # the raw QP (no scaling) of the scene, then its scaling by many passes: every column of
+    # the KKT matrix [[P, A^T], [A, 0]] ends with infinity norm ~1 (or was empty / tiny)
+    cs = scene()[-1]
+    sm = QPSmoother(P, SmootherConfig(scaling_iter=0))
+    struct, qp = _structure_and_qp(sm, cs)
+    ax, q = qp["Ax"][None], qp["q"][None]
+    d, e, c = ruiz_scaling(struct, ax, q, 0)
+    assert np.all(d == 1.0) and np.all(e == 1.0) and np.all(c == 1.0)
+    d, e, c = ruiz_scaling(struct, ax, q, 25)
+    assert np.all(d > 0) and np.all(e > 0) and np.all(c > 0)
+    a = sp.csc_matrix(
+        (qp["Ax"], struct.a_indices, struct.a_indptr), shape=(struct.m, struct.layout.n)
+    )
+    p_full = struct.p_full
+    a_s = sp.diags(e[0]) @ a @ sp.diags(d[0])
+    p_s = c[0] * (sp.diags(d[0]) @ p_full @ sp.diags(d[0]))
+    col = np.maximum(abs(a_s).max(axis=0).toarray().ravel(), abs(p_s).max(axis=0).toarray().ravel())
+    row = abs(a_s).max(axis=1).toarray().ravel()
+    raw_col = np.maximum(
+        abs(a).max(axis=0).toarray().ravel(), abs(p_full).max(axis=0).toarray().ravel()
+    )
+    used = raw_col > 1e-4
+    # the cost factor c scales P's part of a column down, so columns are at most ~1
+    assert col[used].max() < 1.0 + 1e-6
+    assert row[row > 1e-4].max() == pytest.approx(1.0, abs=0.05)
+    assert np.ptp(np.log10(row[row > 1e-4])) < np.ptp(
+        np.log10(abs(a).max(axis=1).toarray().ravel()[row > 1e-4])
+    )
+
+
+def test_equilibrated_and_raw_qps_have_the_same_solution() -> None:
+    # one QP per candidate, solved tightly: the result must not depend on the scaling
+    # (x = D x', the duals kept in scaled units, the free rows as zero rows, P updated)
+    x0, s0, ref_s, ref_c, cs = scene()
+    out = []
+    for n_pass in (0, 4):
+        cfg = SmootherConfig(
+            scaling_iter=n_pass, n_sqp_iter=1, eps_abs=1e-8, eps_rel=1e-8, max_iter=100000
+        )
+        out.append(QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs))
+    raw, eq = out
+    assert not np.any(eq.unchanged)
+    assert np.all(raw.qp_iterations < 100000) and np.all(eq.qp_iterations < 100000)
+    np.testing.assert_array_equal(eq.status, raw.status)
+    np.testing.assert_allclose(eq.states, raw.states, atol=1e-5)
+    np.testing.assert_allclose(eq.controls, raw.controls, atol=1e-5)
+
+
+def test_osqp_scaling_setting_is_refused() -> None:
+    with pytest.raises(ValueError, match="scaling"):
+        SmootherConfig(osqp_extra=(("scaling", 10),))
+    with pytest.raises(ValueError, match="scaling_iter"):
+        SmootherConfig(scaling_iter=-1)
