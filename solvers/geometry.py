@@ -145,6 +145,36 @@ def interp_along(ref_xy: FloatArray, values: FloatArray, s: FloatArray) -> Float
     return np.interp(s, cum, values)
 
 
+def _box_frame(
+    dx: FloatArray, dy: FloatArray, c: FloatArray, s: FloatArray, hl: FloatArray, hw: FloatArray
+) -> tuple[FloatArray, ...]:
+    """Point offsets ``dx, dy`` from box centres in the boxes' frames (yaw cos ``c``, sin ``s``,
+    half length ``hl``, half width ``hw``): local x, y, the clamped (closest outside) point
+    qx, qy, the offset ex, ey from it and its length (0 inside)."""
+    lx = c * dx + s * dy
+    ly = -s * dx + c * dy
+    qx = np.minimum(np.maximum(lx, -hl), hl)
+    qy = np.minimum(np.maximum(ly, -hw), hw)
+    ex, ey = lx - qx, ly - qy
+    return lx, ly, qx, qy, ex, ey, np.hypot(ex, ey)
+
+
+def offset_box_distance(
+    dx: FloatArray, dy: FloatArray, c: FloatArray, s: FloatArray, hl: FloatArray, hw: FloatArray
+) -> FloatArray:
+    """The signed distance of :func:`box_closest_point` (the same arithmetic, so the same
+    values) from component arrays: point minus box centre ``dx, dy`` [m], the boxes' yaw
+    cosine and sine, half length and half width [m], all broadcast together. For callers
+    that rank many pairs and need directions for a few: laid out with the long axis last,
+    the components are much faster than ``(..., 2)`` / ``(..., 5)`` arrays with a short
+    last broadcast axis."""
+    lx, ly, _, _, _, _, out_d = _box_frame(dx, dy, c, s, hl, hw)
+    inside = out_d <= 0.0
+    if not inside.any():
+        return out_d
+    return np.where(inside, -np.minimum(hl - np.abs(lx), hw - np.abs(ly)), out_d)
+
+
 def box_closest_point(
     pts: FloatArray,
     boxes: FloatArray,
@@ -166,13 +196,8 @@ def box_closest_point(
     c, s = (np.cos(boxes[..., 2]), np.sin(boxes[..., 2])) if cos_sin is None else cos_sin
     dx = pts[..., 0] - boxes[..., 0]
     dy = pts[..., 1] - boxes[..., 1]
-    lx = c * dx + s * dy
-    ly = -s * dx + c * dy
     hl, hw = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
-    qx = np.minimum(np.maximum(lx, -hl), hl)
-    qy = np.minimum(np.maximum(ly, -hw), hw)
-    ex, ey = lx - qx, ly - qy
-    out_d = np.hypot(ex, ey)
+    lx, ly, qx, qy, ex, ey, out_d = _box_frame(dx, dy, c, s, hl, hw)
     inside = out_d <= 0.0
     if not inside.any():  # every point outside its box (the common case): no face search
         nlx, nly = ex / out_d, ey / out_d

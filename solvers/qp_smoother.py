@@ -53,7 +53,12 @@ from solvers.dynamics import (
     ks_to_centre_state,
     steer_rates,
 )
-from solvers.geometry import box_closest_point, project_to_polyline, wrap_angle
+from solvers.geometry import (
+    box_closest_point,
+    offset_box_distance,
+    project_to_polyline,
+    wrap_angle,
+)
 from solvers.status import SolveStatus
 
 FloatArray = NDArray[np.float64]
@@ -1523,26 +1528,40 @@ class QPSmoother:
             valid = np.broadcast_to(valid_all[None], (k_n, *valid_all.shape))
             cb, sb = cb_all[None], sb_all[None]
         m_n = n_near
-        dist, nrm, foot = box_closest_point(
-            discs[:, :, :, None, :],
-            boxes[:, :, None, :, :],
-            cos_sin=(cb[:, :, None, :], sb[:, :, None, :]),
-        )  # (K, T, 3, n_near)
-        dist = np.where(valid[:, :, None, :], dist, _INF)
-        flat = dist.reshape(k_n, t_n, 3 * m_n)
+        # distances of every disc/agent pair (as (disc, agent, K, T) components: a long last
+        # axis), directions only for the pairs that get a row
+        disc_c = np.moveaxis(discs, (3, 2), (0, 1))[:, :, None]  # (2, 3, 1, K, T)
+        box_c = np.moveaxis(boxes, (2, 3), (1, 0))  # (5, n_near, K|1, T)
+        dist = offset_box_distance(
+            disc_c[0] - box_c[0],
+            disc_c[1] - box_c[1],
+            np.moveaxis(cb, 2, 0),
+            np.moveaxis(sb, 2, 0),
+            0.5 * box_c[3],
+            0.5 * box_c[4],
+        )  # (3, n_near, K, T)
+        dist = np.where(np.moveaxis(valid, 2, 0), dist, _INF)
+        flat = np.moveaxis(dist, (0, 1), (2, 3)).reshape(k_n, t_n, 3 * m_n)
         n_take = min(n_slots, 3 * m_n)
         pick = np.argsort(flat, axis=-1)[..., :n_take]  # (K, T, n_take)
         kk = np.arange(k_n)[:, None, None]  # (fancy indexing: take_along_axis's own index
         tt = np.arange(t_n)[None, :, None]  # building costs more than the gather at small K)
         d_pick = flat[kk, tt, pick]
-        disc_idx = pick // m_n
-        nrm_pick = nrm.reshape(k_n, t_n, 3 * m_n, 2)[kk, tt, pick]
-        foot_pick = foot.reshape(k_n, t_n, 3 * m_n, 2)[kk, tt, pick]
+        disc_idx, agent_idx = pick // m_n, pick % m_n
+        shape_m = (k_n, t_n, m_n)
+        disc_pick = discs[kk, tt, disc_idx]
+        _, nrm_pick, foot_pick = box_closest_point(
+            disc_pick,
+            np.broadcast_to(boxes, (*shape_m, 5))[kk, tt, agent_idx],
+            cos_sin=(
+                np.broadcast_to(cb, shape_m)[kk, tt, agent_idx],
+                np.broadcast_to(sb, shape_m)[kk, tt, agent_idx],
+            ),
+        )  # (K, T, n_take)
         lever = self.params.b + offsets[disc_idx]  # rear axle to disc centre [m]
         dpos = lever[..., None] * np.stack((-s_psi, c_psi), -1)[:, :, None, :]
         g = np.sum(nrm_pick * dpos, axis=-1)
         coef = np.concatenate((nrm_pick, g[..., None]), axis=-1)  # (K, T, n_take, 3)
-        disc_pick = discs[kk, tt, disc_idx]
         # n . (disc(s) - foot) >= need  with  disc(s) ~ disc_bar + d/d(x,y,psi) * delta
         lin_const = (
             np.sum(nrm_pick * (disc_pick - foot_pick), axis=-1)

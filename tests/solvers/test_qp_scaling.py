@@ -17,7 +17,6 @@ from solvers.qp_smoother import (
     _Structure,
     ruiz_scaling,
 )
-from solvers.status import SolveStatus
 from tests.solvers.cases import feasible_reference
 
 P = VehicleParams()
