@@ -386,6 +386,32 @@ class ConstraintSet:
         """A copy with some fields replaced, e.g. ``cs.with_(stop_line=StopLine(...))``."""
         return replace(self, **changes)
 
+    def translated(self, origin: FloatArray) -> ConstraintSet:
+        """The same constraints in the frame whose origin is the map point ``origin (2,)`` [m]:
+        positions (corridor and stop-line polylines, agent boxes, terminal point) minus
+        ``origin``; arc lengths, offsets, speeds and angles are unchanged. ``extra``
+        constraints are kept as they are (their contents are not known here).
+
+        The QP smoother solves in the frame of the ego's start: OSQP's relative tolerance
+        scales with the largest value in the problem, so map coordinates of hundreds of metres
+        would loosen it (to centimetres at 300 m)."""
+        o = np.asarray(origin, dtype=np.float64).reshape(2)
+        changes: dict[str, Any] = {}
+        if self.corridor is not None:
+            changes["corridor"] = replace(self.corridor, ref_xy=self.corridor.ref_xy - o)
+        if self.stop_line is not None:
+            changes["stop_line"] = replace(self.stop_line, ref_xy=self.stop_line.ref_xy - o)
+        if self.keep_out is not None:
+            boxes = self.keep_out.agent_boxes.copy()
+            boxes[..., :2] -= o
+            changes["keep_out"] = replace(self.keep_out, agent_boxes=boxes)
+        if self.terminal is not None and self.terminal.xy is not None:
+            xy = self.terminal.xy
+            changes["terminal"] = replace(
+                self.terminal, xy=(float(xy[0] - o[0]), float(xy[1] - o[1]))
+            )
+        return replace(self, **changes) if changes else self
+
     def items(self) -> list[tuple[str, Any]]:
         """``(name, constraint)`` of every imposed constraint (``extra`` as ``extra[i]``)."""
         out = [(f.name, getattr(self, f.name)) for f in fields(self) if f.name != "extra"]

@@ -634,6 +634,12 @@ class QPSmoother:
         ref_c = np.where(np.isfinite(ref_c), ref_c, 0.0)
         x0f = np.where(np.isfinite(x0a), x0a, 0.0)
         steer0f = float(steer0) if np.isfinite(steer0) else 0.0
+        # solved in the frame of the start position (ConstraintSet.translated: OSQP's relative
+        # tolerance would otherwise scale with map coordinates); results moved back at the end
+        origin = x0f[:2].copy()
+        x0f[:2] = 0.0
+        ref_s[..., :2] -= origin
+        constraints = constraints.translated(origin)
 
         ks0 = np.broadcast_to(centre_state_to_ks(x0f, np.asarray(steer0f), p), (k_n, NX)).copy()
         targets = self._targets(x0f, ref_s, ref_c)
@@ -858,6 +864,7 @@ class QPSmoother:
         solved_like = (status == SolveStatus.SOLVED) & (residual > cfg.residual_tol)
         status[solved_like] = SolveStatus.INACCURATE
         centre = ks_to_centre_state(s_bar, p)
+        centre[..., :2] += origin
         centre[..., 2] = wrap_angle(centre[..., 2])
         controls = np.stack((u_bar[..., 0], s_bar[:, :-1, KSIdx.STEER]), axis=-1)
         return SmoothResult(

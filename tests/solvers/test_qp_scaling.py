@@ -1,4 +1,5 @@
-"""The smoother's own equilibration of its OSQP problems (``ruiz_scaling``)."""
+"""Conditioning of the smoother's OSQP problems: its own equilibration (``ruiz_scaling``) and
+the frame of the ego's start (``ConstraintSet.translated``)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,15 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from solvers.constraints import ConstraintSet, Corridor, JerkBounds, KeepOut, SpeedLimit
+from solvers.constraints import (
+    ConstraintSet,
+    Corridor,
+    JerkBounds,
+    KeepOut,
+    SpeedLimit,
+    StopLine,
+    Terminal,
+)
 from solvers.dynamics import VehicleParams
 from solvers.qp_smoother import (
     QPSmoother,
@@ -107,7 +116,9 @@ def test_equilibrated_and_raw_qps_have_the_same_solution() -> None:
     assert np.all(raw.qp_iterations < 100000) and np.all(eq.qp_iterations < 100000)
     np.testing.assert_array_equal(eq.status, raw.status)
     np.testing.assert_allclose(eq.states, raw.states, atol=1e-5)
-    np.testing.assert_allclose(eq.controls, raw.controls, atol=1e-5)
+    np.testing.assert_allclose(
+        eq.controls, raw.controls, atol=1e-4
+    )  # (the last accel: weakly tied)
 
 
 def test_osqp_scaling_setting_is_refused() -> None:
@@ -115,3 +126,46 @@ def test_osqp_scaling_setting_is_refused() -> None:
         SmootherConfig(osqp_extra=(("scaling", 10),))
     with pytest.raises(ValueError, match="scaling_iter"):
         SmootherConfig(scaling_iter=-1)
+
+
+def _shift(states: np.ndarray, o: np.ndarray) -> np.ndarray:
+    out = states.copy()
+    out[..., :2] += o
+    return out
+
+
+def test_translated_constraints_evaluate_alike() -> None:
+    x0, s0, ref_s, ref_c, cs = scene()
+    cs = cs.with_(
+        stop_line=StopLine(ref_s[0, :, :2], 20.0),
+        terminal=Terminal(xy=(float(ref_s[0, -1, 0]), float(ref_s[0, -1, 1])), xy_tol=0.5),
+    )
+    o = np.array([812.5, -344.25])
+    # (the first 2 s: later states of the other candidates are up to 16 m off the corridor,
+    # where two segments can be equally near and rounding picks either)
+    ref_s, ref_c = ref_s[:, :21], ref_c[:, :20]
+    boxes = cs.keep_out.agent_boxes[:21] if cs.keep_out is not None else None
+    cs = cs.with_(keep_out=KeepOut(boxes, np.ones((21, 1), dtype=bool), margin=0.3))
+    moved = cs.translated(o)
+    a = cs.evaluate(ref_s, ref_c, DT)
+    b = moved.evaluate(_shift(ref_s, -o), ref_c, DT)
+    assert set(a) == set(b) and {"corridor", "stop_line", "keep_out", "terminal"} <= set(a)
+    for name in a:
+        np.testing.assert_allclose(b[name], a[name], atol=1e-9, err_msg=name)
+    assert cs.translated(np.zeros(2)).keep_out is not None
+    assert ConstraintSet().translated(o) == ConstraintSet()
+
+
+def test_smoothing_does_not_depend_on_the_map_origin() -> None:
+    # map coordinates of hundreds of metres (highD, exiD) must not loosen the QPs: the
+    # smoother solves in the frame of the start position
+    x0, s0, ref_s, ref_c, cs = scene()
+    base = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    o = np.array([3000.0, -2000.0])
+    far = QPSmoother(P).smooth(_shift(x0, o), s0, _shift(ref_s, o), ref_c, DT, cs.translated(-o))
+    np.testing.assert_array_equal(far.status, base.status)
+    np.testing.assert_array_equal(far.qp_iterations, base.qp_iterations)
+    # the inputs differ by rounding (1e-13 at 3000 m), which ADMM's path turns into up to
+    # 3e-4 on the hardest candidate; solved in map coordinates the gap was 1e-2 to 0.3 m
+    np.testing.assert_allclose(far.states, _shift(base.states, o), atol=1e-3)
+    np.testing.assert_allclose(far.controls, base.controls, atol=1e-3)
