@@ -125,7 +125,8 @@ class SmootherConfig:
     # it on every matrix update (0.17 of its 0.21 ms per update of the bench's T=30 QP)
     polish: bool = False  # OSQP solution polishing
     time_limit: float = 0.0  # [s] OSQP time limit per QP (0 = none)
-    hard_margin: float = 0.01  # [m] stop line tightened by this (covers solver tolerance)
+    hard_margin: float = 0.01  # [m] stop line tightened by this (covers solver tolerance), but
+    # never to behind the start: an ego within it of the line may creep up to the line
     reuse_duals: bool = True  # warm-start each slot's duals from its previous solve
     skip_feasible: bool = True  # a reference that is already a KS rollout meeting every QP
     # constraint with ``skip_margin`` is returned unchanged (no QP; status SOLVED, iterations 0,
@@ -1440,16 +1441,21 @@ class QPSmoother:
                 proj = project_to_polyline(cs.stop_line.ref_xy, cen_s)
                 coef, const = line_row(proj.tangent, dcen)
                 const = const + proj.s - np.sum(proj.tangent * cen_s, axis=-1)
+                # the margin (solver tolerance) never asks for going back: an ego that starts
+                # within it of the line (stopped there) may stay or creep up to the line (a
+                # limit exactly at the start would leave only v = 0, a set without interior on
+                # which ADMM stalls); one past the line may not move on
+                cen0 = ks0[:, :2] + p.b * np.stack(
+                    (np.cos(ks0[:, KSIdx.YAW]), np.sin(ks0[:, KSIdx.YAW])), axis=-1
+                )
+                s0 = project_to_polyline(cs.stop_line.ref_xy, cen0).s  # (K,)
                 s_stop = cs.stop_line.s_stop
+                margin = self.config.hard_margin
+                s_lim = np.maximum(s_stop - margin, np.minimum(s0 + margin, s_stop))
             else:
-                coef, const, s_stop = np.zeros((k_n, t_n, 3)), np.zeros((k_n, t_n)), 0.0
-            blk.add(
-                *ix["stop"],
-                coef.reshape(k_n, -1),
-                -_INF,
-                s_stop - self.config.hard_margin - const,
-                t_n,
-            )
+                coef, const = np.zeros((k_n, t_n, 3)), np.zeros((k_n, t_n))
+                s_lim = np.zeros(k_n)
+            blk.add(*ix["stop"], coef.reshape(k_n, -1), -_INF, s_lim[:, None] - const, t_n)
 
         # 10. keep-out (soft): disc-to-box distance (linearised) + sk >= radius + margin
         if lay.has_keep:

@@ -197,6 +197,33 @@ def test_stops_before_stop_line(backend: str) -> None:
 
 
 @pytest.mark.parametrize("backend", QP_BACKENDS)
+@pytest.mark.parametrize("gap", [0.005, 0.0])
+def test_stopped_within_the_margin_of_the_line_may_stay(backend: str, gap: float) -> None:
+    # stopped 5 mm (or 0 mm) before the line: tightened by hard_margin (1 cm) the limit would
+    # lie behind the ego, which cannot reverse, and every QP was infeasible (a closed-loop SinD
+    # run fell back to emergency braking for 29 cycles); the limit is now never behind the start
+    x0, ref_s, ref_c = straight(0.0, t=30, k=2)
+    ref_s = ref_s.copy()
+    ref_s[1, 5:, :2] += 0.05 * np.array([-np.sin(x0[2]), np.cos(x0[2])])  # needs a QP
+    lane = np.stack(
+        (
+            x0[0] + np.array([-10.0, 80.0]) * np.cos(x0[2]),
+            x0[1] + np.array([-10.0, 80.0]) * np.sin(x0[2]),
+        ),
+        axis=-1,
+    )
+    s_stop = 10.0 + gap  # the lane starts 10 m behind the ego centre
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, s_stop))
+    res = smoother(backend).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert not res.unchanged[1]
+    assert np.all(np.isin(res.status, (SolveStatus.SOLVED, SolveStatus.INACCURATE))), res.status
+    s = project_to_polyline(lane, res.states[:, :, :2]).s
+    assert s.max() <= s_stop + 1e-4  # never past the line itself
+    assert res.states[:, :, 3].min() >= -1e-6
+    assert_hard_bounds(cs, res.states, res.controls)
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
 def test_infeasible_problem_returns_status(backend: str) -> None:
     # at 25 m/s a stop line 5 m ahead cannot be respected: a status, never an exception
     x0, ref_s, ref_c = straight(25.0, k=2)
