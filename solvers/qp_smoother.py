@@ -125,6 +125,10 @@ class SmootherConfig:
     # it on every matrix update (0.17 of its 0.21 ms per update of the bench's T=30 QP)
     polish: bool = False  # OSQP solution polishing
     time_limit: float = 0.0  # [s] OSQP time limit per QP (0 = none)
+    accel_margin: float = 0.05  # [m/s^2] friction diamond and lateral-acceleration rows
+    # tightened by this (by at most the nominal's lateral acceleration, so not on a straight):
+    # they are linearised in (v, delta), and at 30 m/s a step of 0.5 m/s and 0.01 rad leaves
+    # the rollout ~0.03 m/s^2 beyond a row that the QP met
     hard_margin: float = 0.01  # [m] stop line tightened by this (covers solver tolerance), but
     # never to behind the start: an ego within it of the line may creep up to the line
     reuse_duals: bool = True  # warm-start each slot's duals from its previous solve
@@ -166,6 +170,8 @@ class SmootherConfig:
             raise ValueError("SmootherConfig: bad OSQP tolerances / max_iter")
         if not (self.skip_ref_tol >= 0.0 and self.skip_margin >= 0.0):
             raise ValueError("SmootherConfig.skip_ref_tol / skip_margin must be >= 0")
+        if not (self.accel_margin >= 0.0 and self.hard_margin >= 0.0):
+            raise ValueError("SmootherConfig.accel_margin / hard_margin must be >= 0")
         if not 0 <= self.scaling_iter <= 50:
             raise ValueError("SmootherConfig.scaling_iter must be in 0..50")
         if any(k == "scaling" for k, _ in self.osqp_extra):
@@ -1367,21 +1373,27 @@ class QPSmoother:
         cv = 2.0 * vb * np.tan(db) / p.wheelbase
         cd = vb**2 / (p.wheelbase * np.cos(db) ** 2)
         ay_const = ay_bar - cv * vb - cd * db  # ay ~ ay_const + cv v + cd delta
+        # the rows below are tightened by up to accel_margin, never by more than the nominal's
+        # own lateral acceleration: the linearisation error comes from the lateral part, and
+        # on a straight the diamond then stays the acceleration bound it was
+        tight = np.minimum(self.config.accel_margin, np.abs(ay_bar))
 
         # 6. lateral acceleration bound
         if lay.has_lat:
             a_lat = cs.lateral_accel.a_lat_max if cs is not None and cs.lateral_accel else 1.0
+            a_lat_t = np.maximum(a_lat - tight, 0.0)
             blk.add(
                 *ix["lat"],
                 np.stack((cv, cd), -1).reshape(k_n, -1),
-                -a_lat - ay_const,
-                a_lat - ay_const,
+                -a_lat_t - ay_const,
+                a_lat_t - ay_const,
                 t_n,
             )
 
         # 7. friction diamond |a| + |ay| <= a_max  as  a +- ay in [-a_max, a_max]
         if lay.has_fric:
             am = cs.friction.a_max if cs is not None and cs.friction else 1.0
+            am_t = np.maximum(am - tight, 0.0)[..., None]
             sgn = np.array([1.0, -1.0])
             vals = np.stack(
                 (np.ones((k_n, t_n, 2)), sgn * cv[..., None], sgn * cd[..., None]), axis=-1
@@ -1390,8 +1402,8 @@ class QPSmoother:
             blk.add(
                 *ix["fric"],
                 vals.reshape(k_n, -1),
-                (-am - const).reshape(k_n, -1),
-                (am - const).reshape(k_n, -1),
+                (-am_t - const).reshape(k_n, -1),
+                (am_t - const).reshape(k_n, -1),
                 2 * t_n,
             )
 

@@ -627,6 +627,33 @@ def test_repair_iteration_brings_a_rollout_back_inside_the_vehicle_bounds() -> N
     np.testing.assert_array_equal(a.states[1], b.states[1])
 
 
+def test_accel_margin_keeps_a_fast_turn_inside_the_friction_circle() -> None:
+    # a steady 28 m/s turn at 11.3 of 11.5 m/s^2, nudged 0.6 m in and out: the friction rows
+    # are linearised in (v, delta), and without the margin both results end 1e-3 / 9e-3 m/s^2
+    # beyond the circle (residuals below residual_tol: no repair), with it inside
+    v, ay = 28.0, 11.3
+    delta = float(np.arctan(ay * P.wheelbase / v**2))
+    x0 = np.array([0.0, 0.0, 0.0, v])
+    ctrl = np.zeros((2, 30, 2))
+    ctrl[..., 1] = delta
+    ref = rollout_of(x0, delta, ctrl)
+    nrm = np.stack((-np.sin(ref[..., 2]), np.cos(ref[..., 2])), axis=-1)
+    ramp = np.clip(np.arange(31) / 15.0, 0.0, 1.0)[:, None]
+    ref[0, :, :2] += 0.6 * ramp * nrm[0]
+    ref[1, :, :2] -= 0.6 * ramp * nrm[1]
+    cs = ConstraintSet.from_vehicle(P)
+    out = {}
+    for margin in (0.0, 0.05):
+        sm = QPSmoother(P, SmootherConfig(accel_margin=margin))
+        res = sm.smooth(x0, delta, ref, ctrl, DT, cs)
+        assert np.all(res.status == SolveStatus.SOLVED)
+        out[margin] = cs.evaluate(res.states, res.controls, DT)["friction"].max(axis=1)
+    assert np.all(out[0.0] > 5e-4)
+    assert np.all(out[0.05] < 1e-6)
+
+
 def test_repair_config_is_validated() -> None:
     with pytest.raises(ValueError, match="repair_iter"):
         SmootherConfig(repair_iter=-1)
+    with pytest.raises(ValueError, match="accel_margin"):
+        SmootherConfig(accel_margin=-0.1)
