@@ -359,6 +359,8 @@ class _Structure:
     p_triu_cols: IntArray  # column of each ``p_triu`` value
     p_full_rows: IntArray  # row of each ``p_full`` value
     p_full_cols: IntArray  # column of each ``p_full`` value
+    kkt_col_order: IntArray  # (P, A) values (p_full's, then A's) grouped by column
+    kkt_indptr: IntArray  # (n+1,) column starts in that order
     solvers: list[Any] = field(default_factory=list)
 
 
@@ -372,57 +374,55 @@ def _limit_scaling(v: FloatArray) -> FloatArray:
 
 
 def _segment_max(v: FloatArray, indptr: IntArray) -> FloatArray:
-    """``(J, S)`` largest value of each segment ``indptr[s]:indptr[s+1]`` of the non-negative
-    ``v`` ``(J, nnz)`` (columns of a CSC / rows of a CSR matrix); 0 for an empty segment."""
-    ext = np.concatenate((v, np.zeros((v.shape[0], 1))), axis=1)  # (valid start for empties)
-    out = np.maximum.reduceat(ext, indptr[:-1], axis=1)
-    out[:, indptr[1:] == indptr[:-1]] = 0.0
+    """``(..., S)`` largest value of each segment ``indptr[s]:indptr[s+1]`` along the last axis
+    of the non-negative ``v`` ``(..., nnz)`` (columns of a CSC / rows of a CSR matrix); 0 for
+    an empty segment."""
+    pad = np.zeros((*v.shape[:-1], 1))
+    ext = np.concatenate((v, pad), axis=-1)  # (a valid start index for empty segments)
+    out = np.maximum.reduceat(ext, indptr[:-1], axis=-1)
+    out[..., indptr[1:] == indptr[:-1]] = 0.0
     return out
 
 
 def ruiz_scaling(
-    struct: _Structure, ax: FloatArray, q: FloatArray, n_iter: int
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Equilibration of J QPs of one structure, as OSQP's own ``scale_data`` computes it.
+    struct: _Structure, a_abs: FloatArray, q_abs: FloatArray, n_iter: int
+) -> tuple[FloatArray, FloatArray, float]:
+    """Equilibration of a QP of one structure, as OSQP's own ``scale_data`` computes it.
 
     Each pass scales the columns of the KKT matrix ``[[P, A^T], [A, 0]]`` by one over the
     square root of their infinity norms (modified Ruiz), then the cost by one over
     ``max(mean column norm of P, |q|_inf)``. The scaled QP is ``P' = c D P D``, ``q' = c D q``,
     ``A' = E A D``, ``l' = E l``, ``u' = E u``; its solution maps back as ``x = D x'``,
-    ``y = E y' / c``.
+    ``y = E y' / c``. The smoother passes the largest magnitudes over a call's candidates, so
+    one scaling serves them all.
 
     Args:
         struct: the structure (patterns of A and P; P's values are the structure's).
-        ax: ``(J, nnz)`` A values in CSC order.
-        q: ``(J, n)`` linear costs.
+        a_abs: ``(nnz,)`` magnitudes of A's values in CSC order.
+        q_abs: ``(n,)`` magnitudes of the linear cost.
         n_iter: passes (OSQP's ``scaling`` setting; 0: no scaling).
 
     Returns:
-        ``d`` ``(J, n)``, ``e`` ``(J, m)``, ``c`` ``(J,)``, all positive.
+        ``d`` ``(n,)``, ``e`` ``(m,)``, ``c``, all positive.
     """
-    j_n, n = q.shape
-    d = np.ones((j_n, n))
-    e = np.ones((j_n, struct.m))
-    c = np.ones(j_n)
-    a_abs = np.abs(ax)
+    d = np.ones(struct.layout.n)
+    e = np.ones(struct.m)
+    c = 1.0
     p_abs = np.abs(struct.p_full.data)
-    a_rows, a_cols = struct.a_indices, struct.csc_cols
     p_rows, p_cols = struct.p_full_rows, struct.p_full_cols
     for _ in range(n_iter):
-        a_s = a_abs * e[:, a_rows] * d[:, a_cols]
-        p_s = (c[:, None] * p_abs) * d[:, p_rows] * d[:, p_cols]
-        col = np.maximum(
-            _segment_max(p_s, struct.p_full.indptr), _segment_max(a_s, struct.a_indptr)
-        )
-        row = _segment_max(a_s[:, struct.a_csr_order], struct.a_csr_indptr)
+        a_s = a_abs * (e[struct.a_indices] * d[struct.csc_cols])
+        p_s = p_abs * ((c * d[p_rows]) * d[p_cols])
+        col = _segment_max(np.concatenate((p_s, a_s))[struct.kkt_col_order], struct.kkt_indptr)
+        row = _segment_max(a_s[struct.a_csr_order], struct.a_csr_indptr)
         d_step = 1.0 / np.sqrt(_limit_scaling(col))
         d *= d_step
-        e *= 1.0 / np.sqrt(_limit_scaling(row))
+        e /= np.sqrt(_limit_scaling(row))
         # cost normalisation on the re-scaled P and q
-        p_s *= d_step[:, p_rows] * d_step[:, p_cols]
-        cost = _segment_max(p_s, struct.p_full.indptr).mean(axis=1)
-        q_norm = _limit_scaling(np.abs(c[:, None] * d * q).max(axis=1))
-        c *= 1.0 / _limit_scaling(np.maximum(cost, q_norm))
+        p_s *= d_step[p_rows] * d_step[p_cols]
+        cost = float(_segment_max(p_s, struct.p_full.indptr).mean())
+        q_norm = float(_limit_scaling(np.array(c * float(np.max(d * q_abs)))))
+        c /= float(_limit_scaling(np.array(max(cost, q_norm))))
     return d, e, c
 
 
@@ -699,12 +699,10 @@ class QPSmoother:
                 lin_ok[kept] = False
         duals: list[FloatArray | None] = [None] * k_n  # (in the scaled QP's units)
         primals: list[FloatArray | None] = [None] * k_n
-        # per-candidate equilibration of the OSQP problems (x = D x', y = E y' / c)
+        # one equilibration of the call's OSQP problems (x = D x', y = E y' / c), computed
+        # at its first QPs: (D, E, c, A's value factors E_row D_col, P's scaled values)
         use_scaling = cfg.backend == "osqp"
-        scaled = np.zeros(k_n, dtype=bool)
-        sc_d = np.ones((k_n, layout.n))
-        sc_e = np.ones((k_n, struct.m))
-        sc_c = np.ones(k_n)
+        scale: tuple[FloatArray, FloatArray, float, FloatArray, FloatArray] | None = None
         q_vec = self._q(layout, targets, struct, dt, a0f)
         self.last_qp = []
         n_fixed = layout.ns + NU * t_n
@@ -744,31 +742,28 @@ class QPSmoother:
             # the QPs as the solver gets them (``vals`` is already in its CSC order)
             q_s, ax, lo_s, hi_s, px = q_vec[idx], vals, lo, hi, None
             if use_scaling:
-                # equilibrated once per candidate and call, kept over its SQP iterations
-                fresh = np.flatnonzero(solve & ~crossed & ~scaled[idx])
-                if fresh.size:
-                    kk = idx[fresh]
+                if scale is None and np.any(solve & ~crossed):
+                    # from the largest magnitudes over the candidates solved first (every
+                    # later QP of the call is one of theirs), kept for the whole call
+                    first = np.flatnonzero(solve & ~crossed)
                     d1, e1, c1 = ruiz_scaling(
                         struct,
-                        np.abs(vals[fresh]).max(axis=0, keepdims=True),
-                        np.abs(q_vec[kk]).max(axis=0, keepdims=True),
+                        np.abs(vals[first]).max(axis=0),
+                        np.abs(q_vec[idx[first]]).max(axis=0),
                         cfg.scaling_iter,
                     )
                     # no row scaled down overall (smallest E = 1): OSQP checks its tolerances
                     # on the scaled problem, and so a row's violation in its own units stays
                     # within eps_abs, as with OSQP's own scaling (it checks unscaled residuals)
                     e1 /= min(1.0, float(e1.min()))
-                    sc_d[kk], sc_e[kk], sc_c[kk] = d1, e1, c1
-                    scaled[kk] = True
-                dd, ee, cc = sc_d[idx], sc_e[idx], sc_c[idx, None]
-                q_s = cc * dd * q_s
-                ax = vals * ee[:, struct.a_indices] * dd[:, struct.csc_cols]
+                    a_fac = e1[struct.a_indices] * d1[struct.csc_cols]
+                    p_val = (c1 * struct.p_triu.data) * d1[struct.p_triu_rows]
+                    scale = (d1, e1, c1, a_fac, p_val * d1[struct.p_triu_cols])
+            if use_scaling and scale is not None:
+                dd, ee, cc, a_fac, px = scale
+                q_s = (cc * dd) * q_s
+                ax = vals * a_fac
                 lo_s, hi_s = lo * ee, hi * ee
-                px = (
-                    (cc * struct.p_triu.data)
-                    * dd[:, struct.p_triu_rows]
-                    * dd[:, struct.p_triu_cols]
-                )
                 # rows without bounds (keep-out slots without a close pair) as zero rows with
                 # finite bounds: the same problem, but OSQP's constraint types (loose /
                 # inequality) then never change between solves of a slot, and each change
@@ -792,8 +787,8 @@ class QPSmoother:
                 prev = primals[k]
                 if prev is not None:
                     z_init[n_fixed:] = prev[n_fixed:]
-                if use_scaling:
-                    z_init = z_init / dd[j]
+                if scale is not None:
+                    z_init = z_init / scale[0]
                 eps = None
                 if cfg.eps_first is not None and it == 0 and n_iter > 1:
                     eps = cfg.eps_first
@@ -805,7 +800,7 @@ class QPSmoother:
                             "l": lo_s[j],
                             "u": hi_s[j],
                             "Ax": ax[j],
-                            "Px": None if px is None else px[j],
+                            "Px": px,
                             "x0": z_init.copy(),
                             "y0": duals[k],
                             "eps": eps,
@@ -821,7 +816,7 @@ class QPSmoother:
                     z_init,
                     duals[k],
                     eps,
-                    None if px is None else px[j],
+                    px,
                 )
                 qp_iters[k] += n_it
                 iters[k] += 1
@@ -830,8 +825,8 @@ class QPSmoother:
                         status[k] = SolveStatus.NON_FINITE
                         active[k] = False
                         continue
-                    if use_scaling:
-                        z *= dd[j]
+                    if scale is not None:
+                        z *= scale[0]
                     # an iterate at max_iter is still used (the rollout keeps it dynamically
                     # feasible); the status of the last QP is what is reported
                     u_new[k] = z[layout.ns : n_fixed].reshape(t_n, NU)
@@ -1067,6 +1062,9 @@ class QPSmoother:
         a_csr_indptr = np.concatenate(([0], np.cumsum(np.bincount(a_indices, minlength=m))))
         p_triu_cols = np.repeat(np.arange(layout.n), np.diff(p_triu.indptr)).astype(np.int64)
         p_full_cols = np.repeat(np.arange(layout.n), np.diff(p_full.indptr)).astype(np.int64)
+        both_cols = np.concatenate((p_full_cols, cols[perm]))
+        kkt_col_order = np.argsort(both_cols, kind="stable").astype(np.int64)
+        kkt_indptr = np.concatenate(([0], np.cumsum(np.bincount(both_cols, minlength=layout.n))))
         return _Structure(
             layout=layout,
             perm=perm,
@@ -1087,6 +1085,8 @@ class QPSmoother:
             p_triu_cols=p_triu_cols,
             p_full_rows=p_full.indices.astype(np.int64),
             p_full_cols=p_full_cols,
+            kkt_col_order=kkt_col_order,
+            kkt_indptr=kkt_indptr.astype(np.int64),
         )
 
     def _pattern(self, layout: _Layout) -> _Blocks:

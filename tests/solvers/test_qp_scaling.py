@@ -76,17 +76,17 @@ def test_ruiz_scaling_equilibrates_the_kkt_columns() -> None:
     cs = scene()[-1]
     sm = QPSmoother(P, SmootherConfig(scaling_iter=0))
     struct, qp = _structure_and_qp(sm, cs)
-    ax, q = qp["Ax"][None], qp["q"][None]
+    ax, q = np.abs(qp["Ax"]), np.abs(qp["q"])
     d, e, c = ruiz_scaling(struct, ax, q, 0)
-    assert np.all(d == 1.0) and np.all(e == 1.0) and np.all(c == 1.0)
+    assert np.all(d == 1.0) and np.all(e == 1.0) and c == 1.0
     d, e, c = ruiz_scaling(struct, ax, q, 25)
-    assert np.all(d > 0) and np.all(e > 0) and np.all(c > 0)
+    assert np.all(d > 0) and np.all(e > 0) and c > 0
     a = sp.csc_matrix(
         (qp["Ax"], struct.a_indices, struct.a_indptr), shape=(struct.m, struct.layout.n)
     )
     p_full = struct.p_full
-    a_s = sp.diags(e[0]) @ a @ sp.diags(d[0])
-    p_s = c[0] * (sp.diags(d[0]) @ p_full @ sp.diags(d[0]))
+    a_s = sp.diags(e) @ a @ sp.diags(d)
+    p_s = c * (sp.diags(d) @ p_full @ sp.diags(d))
     col = np.maximum(abs(a_s).max(axis=0).toarray().ravel(), abs(p_s).max(axis=0).toarray().ravel())
     row = abs(a_s).max(axis=1).toarray().ravel()
     raw_col = np.maximum(
