@@ -194,9 +194,26 @@ def box_closest_point(
         closest point on the box boundary.
     """
     c, s = (np.cos(boxes[..., 2]), np.sin(boxes[..., 2])) if cos_sin is None else cos_sin
-    dx = pts[..., 0] - boxes[..., 0]
-    dy = pts[..., 1] - boxes[..., 1]
-    hl, hw = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
+    bx, by = boxes[..., 0], boxes[..., 1]
+    dist, nx, ny, fx, fy = closest_from_offsets(
+        pts[..., 0] - bx, pts[..., 1] - by, c, s, 0.5 * boxes[..., 3], 0.5 * boxes[..., 4], bx, by
+    )
+    return dist, np.stack((nx, ny), axis=-1), np.stack((fx, fy), axis=-1)
+
+
+def closest_from_offsets(
+    dx: FloatArray,
+    dy: FloatArray,
+    c: FloatArray,
+    s: FloatArray,
+    hl: FloatArray,
+    hw: FloatArray,
+    bx: FloatArray,
+    by: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`box_closest_point` from component arrays (as :func:`offset_box_distance`, plus
+    the box centres ``bx, by``): distance, normal x, y and foot point x, y, each shaped like
+    the broadcast inputs (the same arithmetic, so the same values)."""
     lx, ly, qx, qy, ex, ey, out_d = _box_frame(dx, dy, c, s, hl, hw)
     inside = out_d <= 0.0
     if not inside.any():  # every point outside its box (the common case): no face search
@@ -216,6 +233,5 @@ def box_closest_point(
         qx = np.where(inside & use_x, sx * hl, qx)
         qy = np.where(inside & ~use_x, sy * hw, qy)
         dist = np.where(inside, in_d, out_d)
-    normal = np.stack((c * nlx - s * nly, s * nlx + c * nly), axis=-1)
-    foot = np.stack((boxes[..., 0] + c * qx - s * qy, boxes[..., 1] + s * qx + c * qy), axis=-1)
-    return dist, normal, foot
+    nx, ny = c * nlx - s * nly, s * nlx + c * nly
+    return dist, nx, ny, bx + c * qx - s * qy, by + s * qx + c * qy

@@ -54,7 +54,7 @@ from solvers.dynamics import (
     steer_rates,
 )
 from solvers.geometry import (
-    box_closest_point,
+    closest_from_offsets,
     offset_box_distance,
     project_to_polyline,
     wrap_angle,
@@ -1568,38 +1568,41 @@ class QPSmoother:
         dist = np.where(np.moveaxis(valid, 2, 0), dist, _INF)
         flat = np.moveaxis(dist, (0, 1), (2, 3)).reshape(k_n, t_n, 3 * m_n)
         n_take = min(n_slots, 3 * m_n)
-        pick = np.argsort(flat, axis=-1)[..., :n_take]  # (K, T, n_take)
-        kk = np.arange(k_n)[:, None, None]  # (fancy indexing: take_along_axis's own index
-        tt = np.arange(t_n)[None, :, None]  # building costs more than the gather at small K)
+        # the picked pairs as (slot, K, T) components (long axis last, as above)
+        pick = np.moveaxis(np.argsort(flat, axis=-1)[..., :n_take], 2, 0)  # (n_take, K, T)
+        kk = np.arange(k_n)[None, :, None]  # (fancy indexing: take_along_axis's own index
+        tt = np.arange(t_n)[None, None, :]  # building costs more than the gather at small K)
         d_pick = flat[kk, tt, pick]
         disc_idx, agent_idx = pick // m_n, pick % m_n
         shape_m = (k_n, t_n, m_n)
-        disc_pick = discs[kk, tt, disc_idx]
-        _, nrm_pick, foot_pick = box_closest_point(
-            disc_pick,
-            np.broadcast_to(boxes, (*shape_m, 5))[kk, tt, agent_idx],
-            cos_sin=(
-                np.broadcast_to(cb, shape_m)[kk, tt, agent_idx],
-                np.broadcast_to(sb, shape_m)[kk, tt, agent_idx],
-            ),
-        )  # (K, T, n_take)
+        px, py = discs[kk, tt, disc_idx, 0], discs[kk, tt, disc_idx, 1]
+        box = np.moveaxis(np.broadcast_to(boxes, (*shape_m, 5))[kk, tt, agent_idx], -1, 0)
+        _, nx, ny, fx, fy = closest_from_offsets(
+            px - box[0],
+            py - box[1],
+            np.broadcast_to(cb, shape_m)[kk, tt, agent_idx],
+            np.broadcast_to(sb, shape_m)[kk, tt, agent_idx],
+            0.5 * box[3],
+            0.5 * box[4],
+            box[0],
+            box[1],
+        )  # (n_take, K, T)
         lever = self.params.b + offsets[disc_idx]  # rear axle to disc centre [m]
-        dpos = lever[..., None] * np.stack((-s_psi, c_psi), -1)[:, :, None, :]
-        g = np.sum(nrm_pick * dpos, axis=-1)
-        coef = np.concatenate((nrm_pick, g[..., None]), axis=-1)  # (K, T, n_take, 3)
+        g = nx * (lever * -s_psi) + ny * (lever * c_psi)
+        coef = np.stack((nx, ny, g), axis=-1)  # (n_take, K, T, 3)
         # n . (disc(s) - foot) >= need  with  disc(s) ~ disc_bar + d/d(x,y,psi) * delta
         lin_const = (
-            np.sum(nrm_pick * (disc_pick - foot_pick), axis=-1)
-            - np.sum(nrm_pick * rear_s[:, :, None, :], axis=-1)
-            - g * psi_s[..., None]
+            (nx * (px - fx) + ny * (py - fy))
+            - (nx * rear_s[..., 0] + ny * rear_s[..., 1])
+            - g * psi_s
         )
         # demand at most keepout_max_push more distance than the nominal has: a candidate that
         # drives into an agent is the collision check's and the reward's business, and a
         # bigger step would leave the region where the linearisation holds
         lo = np.minimum(need, d_pick + self.config.keepout_max_push) - lin_const
         act = d_pick < need + self.config.keepout_activation
-        coef = np.where(act[..., None], coef, 0.0)
-        lo = np.where(act, lo, -_INF)
+        coef = np.moveaxis(np.where(act[..., None], coef, 0.0), 0, 2)  # (K, T, n_take, 3)
+        lo = np.moveaxis(np.where(act, lo, -_INF), 0, 2)
         if n_take < n_slots:
             pad = n_slots - n_take
             coef = np.concatenate((coef, np.zeros((k_n, t_n, pad, 3))), axis=2)
