@@ -1456,10 +1456,8 @@ class QPSmoother:
                 # the margin (solver tolerance) never asks for going back: an ego that starts
                 # within it of the line (stopped there) may stay or creep up to the line (a
                 # limit exactly at the start would leave only v = 0, a set without interior on
-                # which ADMM stalls); one past the line may not move on
-                cen0 = ks0[:, :2] + p.b * np.stack(
-                    (np.cos(ks0[:, KSIdx.YAW]), np.sin(ks0[:, KSIdx.YAW])), axis=-1
-                )
+                # which ADMM stalls); one already past the line has no feasible QP
+                cen0 = ks_to_centre_state(ks0, p)[:, :2]
                 s0 = project_to_polyline(cs.stop_line.ref_xy, cen0).s  # (K,)
                 s_stop = cs.stop_line.s_stop
                 margin = self.config.hard_margin
