@@ -71,8 +71,9 @@ def _structure_and_qp(sm: QPSmoother, cs: ConstraintSet) -> tuple[_Structure, di
 
 
 def test_ruiz_scaling_equilibrates_the_kkt_columns() -> None:
-    # the raw QP (no scaling) of the scene, then its scaling by many passes: every column of
-    # the KKT matrix [[P, A^T], [A, 0]] ends with infinity norm ~1 (or was empty / tiny)
+    # the raw QP (no scaling) of the scene, then its scaling by many passes: the KKT matrix
+    # [[P, A^T], [A, 0]] ends with column infinity norms at most 1, row norms of A ~1, and the
+    # rows' spread (in decades) smaller than before
     cs = scene()[-1]
     sm = QPSmoother(P, SmootherConfig(scaling_iter=0))
     struct, qp = _structure_and_qp(sm, cs)
