@@ -759,7 +759,7 @@ class QPSmoother:
                     a_fac = e1[struct.a_indices] * d1[struct.csc_cols]
                     p_val = (c1 * struct.p_triu.data) * d1[struct.p_triu_rows]
                     scale = (d1, e1, c1, a_fac, p_val * d1[struct.p_triu_cols])
-            if use_scaling and scale is not None:
+            if scale is not None:  # (only ever set for the OSQP back end)
                 dd, ee, cc, a_fac, px = scale
                 q_s = (cc * dd) * q_s
                 ax = vals * a_fac
