@@ -23,7 +23,13 @@ from numpy.typing import NDArray
 
 from solvers.collision import signed_distance
 from solvers.dynamics import VehicleParams, steer_rates
-from solvers.geometry import check_polyline, interp_along, project_to_polyline
+from solvers.geometry import (
+    PolylineFrame,
+    check_polyline,
+    interp_along,
+    polyline_frame,
+    project_to_polyline,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -194,6 +200,7 @@ class Corridor:
     ref_xy: FloatArray
     left_offset: FloatArray
     right_offset: FloatArray
+    frame: PolylineFrame = field(init=False, repr=False, compare=False)  # of ref_xy
 
     def __post_init__(self) -> None:
         ref = check_polyline(self.ref_xy, "Corridor.ref_xy")
@@ -209,12 +216,13 @@ class Corridor:
         object.__setattr__(self, "ref_xy", ref)
         object.__setattr__(self, "left_offset", left)
         object.__setattr__(self, "right_offset", right)
+        object.__setattr__(self, "frame", polyline_frame(ref))
 
     def bounds_at(self, xy: FloatArray) -> tuple[FloatArray, FloatArray, Any]:
         """Lower/upper offset bounds ``(...)`` [m] at the projections of ``xy (..., 2)``."""
-        proj = project_to_polyline(self.ref_xy, xy)
-        lo = interp_along(self.ref_xy, self.right_offset, proj.s)
-        hi = interp_along(self.ref_xy, self.left_offset, proj.s)
+        proj = project_to_polyline(self.ref_xy, xy, self.frame)
+        lo = interp_along(self.ref_xy, self.right_offset, proj.s, self.frame)
+        hi = interp_along(self.ref_xy, self.left_offset, proj.s, self.frame)
         return lo, hi, proj
 
     def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
@@ -249,6 +257,18 @@ class SpeedLimit:
         return _pos(states[..., 3] - self.values(states.shape[1])[None])
 
 
+def _moved(obj: Any, **changes: Any) -> Any:
+    """A copy of the validated constraint ``obj`` with ``changes`` that keep it valid (moved
+    positions, and what is derived from them), without running its validation again: the
+    smoother translates the scene's constraints on every call."""
+    new = object.__new__(type(obj))
+    for f in fields(obj):
+        object.__setattr__(new, f.name, changes.pop(f.name, getattr(obj, f.name)))
+    if changes:
+        raise TypeError(f"{type(obj).__name__} has no fields {sorted(changes)}")
+    return new
+
+
 @dataclass(frozen=True, slots=True)
 class StopLine:
     """The ego centre's arc length along ``ref_xy (P, 2)`` stays ``<= s_stop`` [m] while active
@@ -257,9 +277,12 @@ class StopLine:
     ref_xy: FloatArray
     s_stop: float
     active: bool = True
+    frame: PolylineFrame = field(init=False, repr=False, compare=False)  # of ref_xy
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "ref_xy", check_polyline(self.ref_xy, "StopLine.ref_xy"))
+        ref = check_polyline(self.ref_xy, "StopLine.ref_xy")
+        object.__setattr__(self, "ref_xy", ref)
+        object.__setattr__(self, "frame", polyline_frame(ref))
         if not np.isfinite(self.s_stop):
             raise ValueError("StopLine.s_stop must be finite")
 
@@ -267,7 +290,7 @@ class StopLine:
         """Violation ``(K, T+1)`` [m]."""
         if not self.active:
             return np.zeros(states.shape[:2])
-        s = project_to_polyline(self.ref_xy, states[..., :2]).s
+        s = project_to_polyline(self.ref_xy, states[..., :2], self.frame).s
         return _pos(s - self.s_stop)
 
 
@@ -398,16 +421,18 @@ class ConstraintSet:
         o = np.asarray(origin, dtype=np.float64).reshape(2)
         changes: dict[str, Any] = {}
         if self.corridor is not None:
-            changes["corridor"] = replace(self.corridor, ref_xy=self.corridor.ref_xy - o)
+            ref = self.corridor.ref_xy - o
+            changes["corridor"] = _moved(self.corridor, ref_xy=ref, frame=polyline_frame(ref))
         if self.stop_line is not None:
-            changes["stop_line"] = replace(self.stop_line, ref_xy=self.stop_line.ref_xy - o)
+            ref = self.stop_line.ref_xy - o
+            changes["stop_line"] = _moved(self.stop_line, ref_xy=ref, frame=polyline_frame(ref))
         if self.keep_out is not None:
             boxes = self.keep_out.agent_boxes.copy()
             boxes[..., :2] -= o
-            changes["keep_out"] = replace(self.keep_out, agent_boxes=boxes)
+            changes["keep_out"] = _moved(self.keep_out, agent_boxes=boxes)
         if self.terminal is not None and self.terminal.xy is not None:
             xy = self.terminal.xy
-            changes["terminal"] = replace(
+            changes["terminal"] = _moved(
                 self.terminal, xy=(float(xy[0] - o[0]), float(xy[1] - o[1]))
             )
         return replace(self, **changes) if changes else self

@@ -46,26 +46,66 @@ def check_polyline(ref_xy: FloatArray, name: str) -> FloatArray:
     return ref
 
 
-def project_to_polyline(ref_xy: FloatArray, pts: FloatArray) -> Projection:
+@dataclass(frozen=True, slots=True)
+class PolylineFrame:
+    """Segment data of a polyline ``(P, 2)`` that every projection onto it needs.
+
+    Attributes:
+        seg_len: ``(P-1,)`` segment lengths [m].
+        tangent: ``(P-1, 2)`` unit segment tangents.
+        cum: ``(P,)`` arc length [m] at the vertices (0 at the first).
+    """
+
+    seg_len: FloatArray
+    tangent: FloatArray
+    cum: FloatArray
+
+
+def polyline_frame(ref_xy: FloatArray) -> PolylineFrame:
+    """:class:`PolylineFrame` of ``ref_xy (P, 2)`` (computed once by constraints that project
+    onto the same polyline many times)."""
+    seg = np.diff(ref_xy, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    return PolylineFrame(
+        seg_len, seg / seg_len[:, None], np.concatenate(([0.0], np.cumsum(seg_len)))
+    )
+
+
+def project_to_polyline(
+    ref_xy: FloatArray, pts: FloatArray, frame: PolylineFrame | None = None
+) -> Projection:
     """Project points ``(..., 2)`` [m] onto the polyline ``ref_xy (P, 2)`` [m].
 
     The nearest segment (clamped distance) is chosen; on the first and last segment the foot
     point may lie on the extension, so arc length and offset stay continuous beyond the ends.
     Only the segments that can be nearest to some point are tested (:func:`_segment_window`:
-    an exact prune, the result is that of testing every segment).
+    an exact prune, the result is that of testing every segment). ``frame``: the polyline's
+    :func:`polyline_frame`, when the caller keeps it.
     """
-    seg = np.diff(ref_xy, axis=0)  # (P-1, 2)
-    seg_len = np.linalg.norm(seg, axis=1)
-    tang = seg / seg_len[:, None]
-    cum = np.concatenate(([0.0], np.cumsum(seg_len)))
+    fr = polyline_frame(ref_xy) if frame is None else frame
+    seg_len, tang, cum = fr.seg_len, fr.tangent, fr.cum
     flat = pts.reshape(-1, 2)
-    win = _segment_window(ref_xy, seg_len, tang, flat)
-    t, d2 = _segment_distances(ref_xy[win], seg_len[win], tang[win], flat)
-    j_win = np.argmin(d2, axis=1)
     n_idx = np.arange(flat.shape[0])
-    tj = t[n_idx, j_win]
-    j = win[j_win]
-    last = seg.shape[0] - 1
+    win, near, t_near, d2_near = _segment_window(ref_xy, seg_len, tang, flat)
+    if near is None:
+        t, d2 = _segment_distances(ref_xy[win], seg_len[win], tang[win], flat)
+        j_win = np.argmin(d2, axis=1)
+        tj, j = t[n_idx, j_win], win[j_win]
+    else:
+        # the window's distances that the prune computed already (``near``) and the rest;
+        # the nearest over both, ties to the lower segment index (as one argmin over the
+        # sorted window)
+        j1 = np.argmin(d2_near, axis=1)
+        tj, j, d_best = t_near[n_idx, j1], near[j1], d2_near[n_idx, j1]
+        extra = win[~np.isin(win, near, assume_unique=True)]
+        if extra.size:
+            t2, d2 = _segment_distances(ref_xy[extra], seg_len[extra], tang[extra], flat)
+            j2 = np.argmin(d2, axis=1)
+            d2_best, k2 = d2[n_idx, j2], extra[j2]
+            other = (d2_best < d_best) | ((d2_best == d_best) & (k2 < j))
+            tj = np.where(other, t2[n_idx, j2], tj)
+            j = np.where(other, k2, j)
+    last = seg_len.shape[0] - 1
     lo = np.where(j == 0, -np.inf, 0.0)
     hi = np.where(j == last, np.inf, seg_len[j])
     tj = np.clip(tj, lo, hi)
@@ -109,8 +149,10 @@ _WINDOW_SLACK = 1e-6  # [m] rounding allowance of the prune's bound comparison
 
 def _segment_window(
     ref_xy: FloatArray, seg_len: FloatArray, tang: FloatArray, flat: FloatArray
-) -> NDArray[np.int64]:
-    """Indices (sorted) of the segments that can be the nearest one of some point of ``flat``.
+) -> tuple[NDArray[np.int64], NDArray[np.int64] | None, FloatArray | None, FloatArray | None]:
+    """Indices (sorted) of the segments that can be the nearest one of some point of ``flat``,
+    and the segments ``near`` whose distances the prune computed on the way (with their ``t``
+    and squared distances, as :func:`_segment_distances`; None when it computed none).
 
     Exact prune: with B the bounding box of the points, the distance from any point to segment
     j is at least LB_j, the distance between B and the segment's bounding box; and every point
@@ -122,7 +164,7 @@ def _segment_window(
     n_seg = seg_len.shape[0]
     every = np.arange(n_seg)
     if n_seg < _WINDOW_MIN_SEGMENTS or flat.shape[0] == 0 or not np.all(np.isfinite(flat)):
-        return every
+        return every, None, None, None
     q_lo, q_hi = flat.min(axis=0), flat.max(axis=0)
     s_lo = np.minimum(ref_xy[:-1], ref_xy[1:])
     s_hi = np.maximum(ref_xy[:-1], ref_xy[1:])
@@ -130,18 +172,21 @@ def _segment_window(
     lower = np.hypot(gap[:, 0], gap[:, 1])
     near = np.flatnonzero(lower == 0.0)
     if 2 * near.size > n_seg:  # the points span most of the polyline: a prune would not pay
-        return every
+        return every, None, None, None
     if near.size == 0:
         near = np.array([int(np.argmin(lower))])
-    _, d2 = _segment_distances(ref_xy[near], seg_len[near], tang[near], flat)
+    t, d2 = _segment_distances(ref_xy[near], seg_len[near], tang[near], flat)
     upper = float(np.sqrt(d2.min(axis=1).max()))
     win = np.flatnonzero(lower <= upper + _WINDOW_SLACK)
-    return win if win.size < n_seg else every
+    return win, near, t, d2
 
 
-def interp_along(ref_xy: FloatArray, values: FloatArray, s: FloatArray) -> FloatArray:
-    """Linear interpolation of per-vertex ``values (P,)`` at arc lengths ``s (...)``."""
-    cum = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(ref_xy, axis=0), axis=1))))
+def interp_along(
+    ref_xy: FloatArray, values: FloatArray, s: FloatArray, frame: PolylineFrame | None = None
+) -> FloatArray:
+    """Linear interpolation of per-vertex ``values (P,)`` at arc lengths ``s (...)``
+    (``frame``: the polyline's :func:`polyline_frame`, when the caller keeps it)."""
+    cum = polyline_frame(ref_xy).cum if frame is None else frame.cum
     return np.interp(s, cum, values)
 
 

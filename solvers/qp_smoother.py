@@ -1450,18 +1450,21 @@ class QPSmoother:
         # 9. stop line (hard, linearised arc length): s_bar + t . (c - c_bar) <= s_stop
         if lay.has_stop:
             if cs is not None and cs.stop_line is not None:
-                proj = project_to_polyline(cs.stop_line.ref_xy, cen_s)
+                sl = cs.stop_line
+                proj = project_to_polyline(sl.ref_xy, cen_s, sl.frame)
                 coef, const = line_row(proj.tangent, dcen)
                 const = const + proj.s - np.sum(proj.tangent * cen_s, axis=-1)
                 # the margin (solver tolerance) never asks for going back: an ego that starts
                 # within it of the line (stopped there) may stay or creep up to the line (a
                 # limit exactly at the start would leave only v = 0, a set without interior on
                 # which ADMM stalls); one already past the line has no feasible QP
-                cen0 = ks_to_centre_state(ks0, p)[:, :2]
-                s0 = project_to_polyline(cs.stop_line.ref_xy, cen0).s  # (K,)
-                s_stop = cs.stop_line.s_stop
+                cen0 = ks_to_centre_state(ks0[:1], p)[:, :2]  # every candidate starts there
+                s0 = project_to_polyline(sl.ref_xy, cen0, sl.frame).s  # (1,)
+                s_stop = sl.s_stop
                 margin = self.config.hard_margin
-                s_lim = np.maximum(s_stop - margin, np.minimum(s0 + margin, s_stop))
+                s_lim = np.broadcast_to(
+                    np.maximum(s_stop - margin, np.minimum(s0 + margin, s_stop)), (k_n,)
+                )
             else:
                 coef, const = np.zeros((k_n, t_n, 3)), np.zeros((k_n, t_n))
                 s_lim = np.zeros(k_n)
