@@ -86,8 +86,8 @@ def project_to_polyline(
     seg_len, tang, cum = fr.seg_len, fr.tangent, fr.cum
     flat = pts.reshape(-1, 2)
     n_idx = np.arange(flat.shape[0])
-    win, near, t_near, d2_near = _segment_window(ref_xy, seg_len, tang, flat)
-    if near is None:
+    win, pre = _segment_window(ref_xy, seg_len, tang, flat)
+    if pre is None:
         t, d2 = _segment_distances(ref_xy[win], seg_len[win], tang[win], flat)
         j_win = np.argmin(d2, axis=1)
         tj, j = t[n_idx, j_win], win[j_win]
@@ -95,6 +95,7 @@ def project_to_polyline(
         # the window's distances that the prune computed already (``near``) and the rest;
         # the nearest over both, ties to the lower segment index (as one argmin over the
         # sorted window)
+        near, t_near, d2_near = pre
         j1 = np.argmin(d2_near, axis=1)
         tj, j, d_best = t_near[n_idx, j1], near[j1], d2_near[n_idx, j1]
         extra = win[~np.isin(win, near, assume_unique=True)]
@@ -149,10 +150,11 @@ _WINDOW_SLACK = 1e-6  # [m] rounding allowance of the prune's bound comparison
 
 def _segment_window(
     ref_xy: FloatArray, seg_len: FloatArray, tang: FloatArray, flat: FloatArray
-) -> tuple[NDArray[np.int64], NDArray[np.int64] | None, FloatArray | None, FloatArray | None]:
+) -> tuple[NDArray[np.int64], tuple[NDArray[np.int64], FloatArray, FloatArray] | None]:
     """Indices (sorted) of the segments that can be the nearest one of some point of ``flat``,
-    and the segments ``near`` whose distances the prune computed on the way (with their ``t``
-    and squared distances, as :func:`_segment_distances`; None when it computed none).
+    and the distances the prune computed on the way: the segments ``near``, with their ``t``
+    and squared distances as :func:`_segment_distances` gives them (None when it computed
+    none).
 
     Exact prune: with B the bounding box of the points, the distance from any point to segment
     j is at least LB_j, the distance between B and the segment's bounding box; and every point
@@ -164,7 +166,7 @@ def _segment_window(
     n_seg = seg_len.shape[0]
     every = np.arange(n_seg)
     if n_seg < _WINDOW_MIN_SEGMENTS or flat.shape[0] == 0 or not np.all(np.isfinite(flat)):
-        return every, None, None, None
+        return every, None
     q_lo, q_hi = flat.min(axis=0), flat.max(axis=0)
     s_lo = np.minimum(ref_xy[:-1], ref_xy[1:])
     s_hi = np.maximum(ref_xy[:-1], ref_xy[1:])
@@ -172,13 +174,13 @@ def _segment_window(
     lower = np.hypot(gap[:, 0], gap[:, 1])
     near = np.flatnonzero(lower == 0.0)
     if 2 * near.size > n_seg:  # the points span most of the polyline: a prune would not pay
-        return every, None, None, None
+        return every, None
     if near.size == 0:
         near = np.array([int(np.argmin(lower))])
     t, d2 = _segment_distances(ref_xy[near], seg_len[near], tang[near], flat)
     upper = float(np.sqrt(d2.min(axis=1).max()))
     win = np.flatnonzero(lower <= upper + _WINDOW_SLACK)
-    return win, near, t, d2
+    return win, (near, t, d2)
 
 
 def interp_along(
