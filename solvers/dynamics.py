@@ -449,11 +449,15 @@ def _rollout_clip(
     p: VehicleParams,
     v_floor: float | None,
     steer_box: bool,
+    bounded: bool = False,
 ) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
     """The input clipping of :func:`ks_rollout_fast`: ``(pre, uc, vd0, converged)`` with the speed
     and steering at every step start ``pre (2, K, T)``, the clipped inputs ``uc (2, K, T)``
     (accel, steering rate), the initial speed and steering ``vd0 (2, K)``, and whether the
-    fixed point was reached (it always is within T passes unless an input or state is NaN)."""
+    fixed point was reached (it always is within T passes unless an input or state is NaN);
+    ``bounded``: :func:`_sequential_clip` instead."""
+    if bounded:
+        return _sequential_clip(ks0, u, dt, p, v_floor, steer_box)
     k_n, t_n = u.shape[0], u.shape[1]
     # channel-first (2, K, T) copies: accel and steering-rate rows are contiguous
     u_raw = np.ascontiguousarray(u.transpose(2, 0, 1), dtype=np.float64)
@@ -493,6 +497,63 @@ def _rollout_clip(
     else:
         pre_step_states()  # (pre was computed from the inputs before the last pass)
     return pre, uc, vd0, converged
+
+
+def _sequential_clip(
+    ks0: FloatArray,
+    u: FloatArray,
+    dt: float,
+    p: VehicleParams,
+    v_floor: float | None,
+    steer_box: bool,
+) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
+    """:func:`_rollout_clip` with the rules of ``ks_rollout_fast(bounded=True)``, step by step
+    (the friction rule couples a step's acceleration and the next step's steering, so the
+    all-steps fixed point need not settle):
+    at every step start the rules of :func:`_rollout_clip`, and the acceleration is clipped to
+    the friction circle's remaining budget ``sqrt(a_max^2 - a_lat^2)``, ``a_lat = v^2 tan(delta)
+    / l_wb``; the steering rate keeps the next step's start within ``|a_lat| <= a_max`` at the
+    next step's speed, as far as the rate limits (which win) allow, and the acceleration is
+    limited so that they allow it."""
+    k_n, t_n = u.shape[0], u.shape[1]
+    u_raw = np.ascontiguousarray(u.transpose(2, 0, 1), dtype=np.float64)
+    uc = np.empty_like(u_raw)
+    vd0 = np.ascontiguousarray(ks0[:, KSIdx.V : KSIdx.STEER + 1].T)  # (2, K)
+    pre = np.empty((2, k_n, t_n))
+    pre[:, :, 0] = vd0
+    tan_max = p.a_max * p.wheelbase  # |v^2 tan(delta)| on the circle with no acceleration
+    step = np.empty((2, k_n))
+    for i in range(t_n):
+        v, d = pre[0, :, i], pre[1, :, i]
+        _clip_accel_rate(v, d, u_raw[0, :, i], u_raw[1, :, i], p, out=step)
+        acc, rate = step
+        budget = np.sqrt(np.maximum(p.a_max**2 - (v**2 * np.tan(d) / p.wheelbase) ** 2, 0.0))
+        np.minimum(np.maximum(acc, -budget), budget, out=acc)
+        # no faster than the speed at which the angle the rate limits leave reachable by the
+        # next step start is still inside the circle
+        toward = np.where(d > 0.0, -p.steer_rate_min, p.steer_rate_max) * dt
+        tan_next = np.tan(np.maximum(np.abs(d) - toward, 0.0))
+        with np.errstate(divide="ignore"):
+            v_cap = np.sqrt(tan_max / tan_next)  # (inf where the angle can reach 0)
+        # (and, unlike CommonRoad's rule, which only stops accelerating at v_max, not past it)
+        np.minimum(acc, np.maximum((np.minimum(v_cap, p.v_max) - v) / dt, 0.0), out=acc)
+        if v_floor is not None:
+            floor_acc = np.where(v >= v_floor - V_FLOOR_TOL, (v_floor - v) / dt, -np.inf)
+            np.maximum(acc, floor_acc, out=acc)
+        if steer_box:
+            inside = (d >= p.steer_min) & (d <= p.steer_max)
+            r_hi = np.where(inside, (p.steer_max - d) / dt, np.inf)
+            r_lo = np.where(inside, (p.steer_min - d) / dt, -np.inf)
+            np.minimum(np.maximum(rate, r_lo), r_hi, out=rate)
+        if i + 1 < t_n:
+            v_next = v + acc * dt
+            d_lim = np.arctan(tan_max / np.maximum(v_next**2, 1e-9))
+            np.minimum(np.maximum(rate, (-d_lim - d) / dt), (d_lim - d) / dt, out=rate)
+            np.minimum(np.maximum(rate, p.steer_rate_min), p.steer_rate_max, out=rate)
+            pre[0, :, i + 1] = v_next
+            pre[1, :, i + 1] = d + rate * dt
+        uc[:, :, i] = step
+    return pre, uc, vd0, True
 
 
 def _rollout_states(
@@ -589,6 +650,7 @@ def ks_rollout_fast(
     substeps: int = 4,
     v_floor: float | None = None,
     steer_box: bool = False,
+    bounded: bool = False,
 ) -> tuple[FloatArray, FloatArray]:
     """:func:`ks_rollout` vectorised over time, and the inputs after clipping.
 
@@ -612,11 +674,19 @@ def ks_rollout_fast(
             ``[steer_min, steer_max]`` stays inside at the end of the step (CommonRoad only
             zeroes the rate once the limit is reached, which lets an angle overshoot by
             up to one step).
+        bounded: if True, the inputs are also clipped step by step so that every step start
+            meets every vehicle bound (:meth:`ConstraintSet.from_vehicle`) when the first one
+            does: CommonRoad's friction circle ``a^2 + (v^2 tan(delta) / l_wb)^2 <= a_max^2``
+            (the accel to the budget the lateral part leaves, the steering rate so that the
+            next step starts inside the circle, and the accel low enough for the rate limits
+            to allow that) and ``v <= v_max`` (CommonRoad only stops accelerating at it).
+            The smoother's last resort for a rollout its QPs left beyond a bound; a python
+            loop over the steps, so slower.
 
     Returns:
         ``states (K, T+1, 5)`` and ``u_clipped (K, T, 2)``, the inputs the rollout applied.
     """
-    pre, uc, vd0, _ = _rollout_clip(ks0, u, dt, p, v_floor, steer_box)
+    pre, uc, vd0, _ = _rollout_clip(ks0, u, dt, p, v_floor, steer_box, bounded)
     out = _rollout_states(ks0, pre, uc, vd0, dt, p, substeps).states
     return out, np.ascontiguousarray(uc.transpose(1, 2, 0))
 

@@ -204,6 +204,10 @@ class SmoothResult:
             constraint of the QP with ``SmootherConfig.skip_margin`` (``skip_feasible``), so it
             was returned as it is (its rollout, status SOLVED, 0 iterations, residual 0)
             without solving a QP.
+        clipped: ``(K,)`` bool: the rollout of the last QP's inputs broke the friction circle
+            or a speed bound (an unconverged QP), so the trajectory is the rollout of those
+            inputs clipped to every vehicle bound step by step (``ks_rollout_fast(...,
+            bounded=True)``); never SOLVED, and its residual includes the change.
     """
 
     states: FloatArray
@@ -214,6 +218,7 @@ class SmoothResult:
     solve_time_s: float
     qp_iterations: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     unchanged: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    clipped: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
 
 def shift_controls(controls: FloatArray) -> FloatArray:
@@ -669,6 +674,7 @@ class QPSmoother:
         iters = np.zeros(k_n, dtype=np.int64)
         qp_iters = np.zeros(k_n, dtype=np.int64)
         unchanged = np.zeros(k_n, dtype=bool)
+        clipped = np.zeros(k_n, dtype=bool)
         if warm is not None and cfg.skip_feasible and np.any(active):
             # the same shortcut as without a warm start (the result must not depend on it):
             # check the reference's own rollout, then start the others from the warm start
@@ -698,7 +704,8 @@ class QPSmoother:
                 active[kept] = False
                 lin_ok[kept] = False
         duals: list[FloatArray | None] = [None] * k_n  # (in the scaled QP's units)
-        primals: list[FloatArray | None] = [None] * k_n
+        primals = np.zeros((k_n, struct.layout.n))  # the slots' last iterates (unscaled)
+        has_primal = np.zeros(k_n, dtype=bool)
         # one equilibration of the call's OSQP problems (x = D x', y = E y' / c), computed
         # at its first QPs: (D, E, c, A's value factors E_row D_col, P's scaled values)
         use_scaling = cfg.backend == "osqp"
@@ -776,22 +783,24 @@ class QPSmoother:
             z_all = np.zeros((idx.size, layout.n))
             z_all[:, : layout.ns] = s_bar[idx].reshape(idx.size, -1)
             z_all[:, layout.ns : n_fixed] = u_bar[idx].reshape(idx.size, -1)
+            again = has_primal[idx]
+            if np.any(again):
+                z_all[again, n_fixed:] = primals[idx[again], n_fixed:]
+            if scale is not None:
+                z_all /= scale[0]
+            eps = None
+            if cfg.eps_first is not None and it == 0 and n_iter > 1:
+                eps = cfg.eps_first
+            z_out = np.empty((idx.size, layout.n))
+            got = np.zeros(idx.size, dtype=bool)  # a usable iterate came back
+            y_out: list[FloatArray | None] = [None] * idx.size
             for j in np.flatnonzero(solve):
                 k = int(idx[j])
+                iters[k] += 1
                 if crossed[j]:
                     status[k] = SolveStatus.INFEASIBLE
                     active[k] = False
-                    iters[k] += 1
                     continue
-                z_init = z_all[j]
-                prev = primals[k]
-                if prev is not None:
-                    z_init[n_fixed:] = prev[n_fixed:]
-                if scale is not None:
-                    z_init = z_init / scale[0]
-                eps = None
-                if cfg.eps_first is not None and it == 0 and n_iter > 1:
-                    eps = cfg.eps_first
                 if self.record_qps:
                     self.last_qp.append(
                         {
@@ -801,41 +810,40 @@ class QPSmoother:
                             "u": hi_s[j],
                             "Ax": ax[j],
                             "Px": px,
-                            "x0": z_init.copy(),
+                            "x0": z_all[j].copy(),
                             "y0": duals[k],
                             "eps": eps,
                         }
                     )
                 st, z, y, n_it = self._solve_one(
-                    struct,
-                    k,
-                    q_s[j],
-                    lo_s[j],
-                    hi_s[j],
-                    ax[j],
-                    z_init,
-                    duals[k],
-                    eps,
-                    px,
+                    struct, k, q_s[j], lo_s[j], hi_s[j], ax[j], z_all[j], duals[k], eps, px
                 )
                 qp_iters[k] += n_it
-                iters[k] += 1
+                status[k] = st
                 if st in usable and z is not None:
-                    if not np.isfinite(z).all():
-                        status[k] = SolveStatus.NON_FINITE
-                        active[k] = False
-                        continue
-                    if scale is not None:
-                        z *= scale[0]
-                    # an iterate at max_iter is still used (the rollout keeps it dynamically
-                    # feasible); the status of the last QP is what is reported
-                    u_new[k] = z[layout.ns : n_fixed].reshape(t_n, NU)
-                    duals[k] = y
-                    primals[k] = z
-                    status[k] = st
+                    z_out[j] = z
+                    got[j] = True
+                    y_out[j] = y
                 else:
-                    status[k] = st
                     active[k] = False
+            # the iterates: non-finite ones end their candidate; an iterate at max_iter is still
+            # used (the rollout keeps it dynamically feasible); the last QP's status is reported
+            rows = np.flatnonzero(got)
+            if rows.size:
+                z_finite = np.isfinite(z_out[rows]).all(axis=1)
+                bad = idx[rows[~z_finite]]
+                status[bad] = SolveStatus.NON_FINITE
+                active[bad] = False
+                rows = rows[z_finite]
+                z_ok = z_out[rows]
+                if scale is not None:
+                    z_ok *= scale[0]
+                kk = idx[rows]
+                u_new[kk] = z_ok[:, layout.ns : n_fixed].reshape(rows.size, t_n, NU)
+                primals[kk] = z_ok
+                has_primal[kk] = True
+                for row, slot in zip(rows.tolist(), kk.tolist(), strict=True):
+                    duals[slot] = y_out[row]
             # nonlinear rollout of the new inputs, and the linear model's prediction for them
             sel = active[idx]
             upd = idx[sel]
@@ -863,7 +871,20 @@ class QPSmoother:
                     # (after a loose first QP the next, tight one always follows)
                     active[upd[res < cfg.converged_tol]] = False
 
-        solved_like = (status == SolveStatus.SOLVED) & (residual > cfg.residual_tol)
+        # last resort: a rollout that its QPs left beyond the friction circle or v_max (those
+        # of an unconverged QP; the rollout's own clipping keeps the other vehicle bounds) is
+        # replaced by the rollout of its inputs clipped to every bound step by step; it is not
+        # the QP's solution any more, so not SOLVED, and its residual grows by the change
+        chk = np.flatnonzero(finite & ~unchanged)
+        over = chk[self._beyond_bounds(s_bar[chk], u_bar[chk], v_floor) > cfg.repair_tol]
+        if over.size:
+            s_sat, u_sat = ks_rollout_fast(
+                ks0[over], u_bar[over], dt, p, v_floor=v_floor, steer_box=True, bounded=True
+            )
+            residual[over] += np.abs(s_sat - s_bar[over]).max(axis=(1, 2))
+            s_bar[over], u_bar[over] = s_sat, u_sat
+            clipped[over] = True
+        solved_like = (status == SolveStatus.SOLVED) & ((residual > cfg.residual_tol) | clipped)
         status[solved_like] = SolveStatus.INACCURATE
         centre = ks_to_centre_state(s_bar, p)
         centre[..., :2] += origin
@@ -878,7 +899,22 @@ class QPSmoother:
             solve_time_s=time.perf_counter() - t_start,
             qp_iterations=qp_iters,
             unchanged=unchanged,
+            clipped=clipped,
         )
+
+    def _beyond_bounds(
+        self, s_bar: FloatArray, u_bar: FloatArray, v_floor: float | None
+    ) -> FloatArray:
+        """``(K,)`` largest violation of the friction circle [m/s^2] and of the speed bounds
+        [m/s] (``[v_floor or v_min, v_max]``) by KS rollouts ``s_bar (K, T+1, 5)`` of inputs
+        ``u_bar (K, T, 2)``: the vehicle bounds that the rollout's clipping does not keep."""
+        p = self.params
+        v, steer = s_bar[..., KSIdx.V], s_bar[:, :-1, KSIdx.STEER]
+        a_lat = v[:, :-1] ** 2 * np.tan(steer) / p.wheelbase
+        fric = np.hypot(u_bar[..., 0], a_lat) - p.a_max
+        v_lo = p.v_min if v_floor is None else v_floor
+        speed = np.maximum(v - p.v_max, v_lo - v)
+        return np.maximum(fric.max(axis=1, initial=0.0), speed.max(axis=1, initial=0.0))
 
     def _nominal_inputs(self, controls: FloatArray, steer0: float, dt: float) -> FloatArray:
         """KS inputs ``(K, T, 2)`` (accel, steering rate) that replay ``controls`` (accel,

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from solvers.constraints import ConstraintSet
 from solvers.dynamics import (
     V_FLOOR_TOL,
     FloatArray,
@@ -22,6 +23,7 @@ from solvers.dynamics import (
     ks_rollout_linearised,
     ks_step,
     ks_step_linearised,
+    ks_to_centre_state,
 )
 
 P = VehicleParams()
@@ -719,3 +721,51 @@ def test_rollout_linearised_other_layouts_and_inputs_unchanged() -> None:
     np.testing.assert_array_equal(ks0, ks0_c)
     np.testing.assert_array_equal(u, u_c)
     assert not any(np.shares_memory(g, x) for g in got for x in (ks0, u))
+
+
+# ------------------------------------------------------------------ bounded rollout
+
+
+def _feasible_starts(rng: np.random.Generator, k: int) -> FloatArray:
+    """KS states ``(k, 5)`` at 0 to v_max with a steering angle inside the friction circle."""
+    ks0 = np.zeros((k, 5))
+    ks0[:, KSIdx.V] = rng.uniform(0.0, P.v_max, k)
+    lim = np.arctan(P.a_max * P.wheelbase / np.maximum(ks0[:, KSIdx.V], 1e-3) ** 2)
+    ks0[:, KSIdx.STEER] = rng.uniform(-1.0, 1.0, k) * np.minimum(lim, P.steer_max)
+    return ks0
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.2, 0.5])
+def test_bounded_rollout_meets_every_vehicle_bound(dt: float) -> None:
+    # random inputs beyond every limit from feasible starts: the plain rollout leaves the
+    # friction circle (and may pass v_max within a step); the bounded one meets every bound at
+    # every step and is the KS rollout of the inputs it reports
+    rng = np.random.default_rng(3)
+    k, t = 600, 30
+    ks0 = _feasible_starts(rng, k)
+    u = np.stack((rng.uniform(-14.0, 14.0, (k, t)), rng.uniform(-0.5, 0.5, (k, t))), axis=-1)
+    bounds = ConstraintSet.from_vehicle(P)
+
+    def violation(bounded: bool) -> tuple[float, FloatArray, FloatArray]:
+        s, uc = ks_rollout_fast(ks0, u, dt, P, v_floor=0.0, steer_box=True, bounded=bounded)
+        ctrl = np.stack((uc[..., 0], s[:, :-1, KSIdx.STEER]), axis=-1)
+        return float(bounds.max_violation(ks_to_centre_state(s, P), ctrl, dt).max()), s, uc
+
+    assert violation(False)[0] > 1.0
+    worst, s, uc = violation(True)
+    assert worst < 1e-9
+    np.testing.assert_allclose(s, ks_rollout(ks0, uc, dt, P), atol=1e-9)
+
+
+def test_bounded_rollout_changes_nothing_inside_the_bounds() -> None:
+    # gentle inputs that keep every bound: the bounded rollout is the plain one (to rounding:
+    # its step-start speeds are sums step by step, not cumulative sums)
+    rng = np.random.default_rng(4)
+    k, t, dt = 200, 30, 0.1
+    ks0 = np.zeros((k, 5))
+    ks0[:, KSIdx.V] = rng.uniform(5.0, 25.0, k)
+    u = np.stack((rng.uniform(-2.0, 2.0, (k, t)), rng.uniform(-0.02, 0.02, (k, t))), axis=-1)
+    plain = ks_rollout_fast(ks0, u, dt, P, v_floor=0.0, steer_box=True)
+    bounded = ks_rollout_fast(ks0, u, dt, P, v_floor=0.0, steer_box=True, bounded=True)
+    np.testing.assert_allclose(bounded[1], plain[1], rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(bounded[0], plain[0], rtol=0.0, atol=1e-9)

@@ -607,7 +607,8 @@ def test_repair_iteration_brings_a_rollout_back_inside_the_vehicle_bounds() -> N
     # a 3.5 m lane change within 1 s at 20 m/s: after one QP its rollout leaves the friction
     # circle by ~0.02 m/s^2 (the QP's friction rows are linearised about the straight nominal);
     # the repair QP, linearised at that rollout, brings it back; a candidate already inside
-    # the bounds (the mild lane change, second) is not repaired
+    # the bounds (the mild lane change, second) is not repaired. Without the repair the last
+    # resort clips the rollout's inputs to the bounds instead (not SOLVED then).
     x0, ref_s, ref_c = straight(20.0, k=2)
     nrm = np.array([-np.sin(x0[2]), np.cos(x0[2])])
     for i, (amp, ramp) in enumerate(((3.5, 10.0), (0.5, 30.0))):
@@ -619,8 +620,11 @@ def test_repair_iteration_brings_a_rollout_back_inside_the_vehicle_bounds() -> N
     b = fixed.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
     viol_a = cs.max_violation(a.states, a.controls, DT)
     viol_b = cs.max_violation(b.states, b.controls, DT)
-    assert viol_a[0] > 1e-2 and a.dynamics_residual[0] > 1e-3
+    np.testing.assert_array_equal(a.clipped, [True, False])
+    assert viol_a[0] < 1e-9 and a.dynamics_residual[0] > 1e-3
+    assert a.status[0] == SolveStatus.INACCURATE
     assert viol_b[0] < 1e-4
+    np.testing.assert_array_equal(b.clipped, [False, False])
     np.testing.assert_array_equal(b.iterations, [2, 1])
     assert b.dynamics_residual[0] < a.dynamics_residual[0]
     # the candidate that needed no repair is the same in both
@@ -629,8 +633,9 @@ def test_repair_iteration_brings_a_rollout_back_inside_the_vehicle_bounds() -> N
 
 def test_accel_margin_keeps_a_fast_turn_inside_the_friction_circle() -> None:
     # a steady 28 m/s turn at 11.3 of 11.5 m/s^2, nudged 0.6 m in and out: the friction rows
-    # are linearised in (v, delta), and without the margin both results end 1e-3 / 9e-3 m/s^2
-    # beyond the circle (residuals below residual_tol: no repair), with it inside
+    # are linearised in (v, delta), and without the margin both rollouts end 1e-3 / 9e-3 m/s^2
+    # beyond the circle (residuals below residual_tol: no repair), so the last resort clips
+    # them (INACCURATE then); with the margin the QPs' own solutions stay inside
     v, ay = 28.0, 11.3
     delta = float(np.arctan(ay * P.wheelbase / v**2))
     x0 = np.array([0.0, 0.0, 0.0, v])
@@ -642,13 +647,15 @@ def test_accel_margin_keeps_a_fast_turn_inside_the_friction_circle() -> None:
     ref[0, :, :2] += 0.6 * ramp * nrm[0]
     ref[1, :, :2] -= 0.6 * ramp * nrm[1]
     cs = ConstraintSet.from_vehicle(P)
-    out = {}
+    out, clipped, status = {}, {}, {}
     for margin in (0.0, 0.05):
         sm = QPSmoother(P, SmootherConfig(accel_margin=margin))
         res = sm.smooth(x0, delta, ref, ctrl, DT, cs)
-        assert np.all(res.status == SolveStatus.SOLVED)
         out[margin] = cs.evaluate(res.states, res.controls, DT)["friction"].max(axis=1)
-    assert np.all(out[0.0] > 5e-4)
+        clipped[margin], status[margin] = res.clipped, res.status
+    assert np.all(clipped[0.0]) and np.all(status[0.0] == SolveStatus.INACCURATE)
+    assert not np.any(clipped[0.05]) and np.all(status[0.05] == SolveStatus.SOLVED)
+    assert np.all(out[0.0] < 1e-9)
     assert np.all(out[0.05] < 1e-6)
 
 
@@ -657,3 +664,28 @@ def test_repair_config_is_validated() -> None:
         SmootherConfig(repair_iter=-1)
     with pytest.raises(ValueError, match="accel_margin"):
         SmootherConfig(accel_margin=-0.1)
+
+
+# ------------------------------------------------------------------ last resort: clipped rollout
+
+
+def test_rollouts_beyond_the_bounds_are_clipped_to_them() -> None:
+    # lane changes of 3.5-7 m within 1 s at 20 m/s, one QP each (no repair): the QPs' friction
+    # rows are linearised about the straight nominal and the rollouts of their inputs leave the
+    # circle; the returned trajectories are the rollouts of those inputs clipped step by step:
+    # every vehicle bound met, the KS rollout of the returned controls, never SOLVED
+    x0, ref_s, ref_c = straight(20.0, k=3)
+    nrm = np.array([-np.sin(x0[2]), np.cos(x0[2])])
+    for i, amp in enumerate((3.5, 5.0, 7.0)):
+        ref_s[i, :, :2] += (amp * np.clip(np.arange(31) / 10.0, 0.0, 1.0))[:, None] * nrm
+    cs = ConstraintSet.from_vehicle(P)
+    cfg = SmootherConfig(n_sqp_iter=1, repair_iter=0)
+    res = QPSmoother(P, cfg).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert np.all(res.clipped)
+    assert np.all(res.status == SolveStatus.INACCURATE)
+    assert cs.max_violation(res.states, res.controls, DT).max() < 1e-9
+    np.testing.assert_allclose(res.states, rollout_of(x0, 0.0, res.controls), atol=1e-9)
+    # with the default iterations (a second QP, a repair) none needs the clip
+    ok = QPSmoother(P).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert not np.any(ok.clipped)
+    assert cs.max_violation(ok.states, ok.controls, DT).max() < 1e-4
