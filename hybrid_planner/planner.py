@@ -8,6 +8,7 @@ from dataclasses import dataclass, replace
 from typing import Any, TypeVar
 
 import numpy as np
+from numpy.typing import NDArray
 
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.fast.pdm import PDMProposer, Proposal
@@ -47,7 +48,12 @@ from solvers.qp_smoother import QPSmoother
 
 R = TypeVar("R")
 # candidates whose smoothing gave one of these may be chosen
-USABLE = (CandidateStatus.OK, CandidateStatus.INACCURATE, CandidateStatus.NOT_SMOOTHED)
+USABLE = (
+    CandidateStatus.OK,
+    CandidateStatus.INACCURATE,
+    CandidateStatus.NOT_SMOOTHED,
+    CandidateStatus.CLIPPED,
+)
 RANKINGS = ("reward", "safety_only", "first")
 UNCERTAIN_TOP = 3  # candidates whose Laplace scale is sampled (the rest: analytic bound)
 STOP_DEADBAND = 1.5  # [m] V_target is 0 this far before where the proposals stop
@@ -244,18 +250,29 @@ class HybridPlanner:
         )
         states = np.where(np.isfinite(res.states), res.states, raw.states)
         controls = np.where(np.isfinite(res.controls), res.controls, raw.controls)
-        status = self._checked_status(states, controls, raw.dt, res.status)
+        status = self._checked_status(states, controls, raw.dt, res.status, res.clipped)
         return Candidates(states, controls, raw.dt, raw.source), status
 
     def _checked_status(
-        self, states: FloatArray, controls: FloatArray, dt: float, solve_status: IntArray
+        self,
+        states: FloatArray,
+        controls: FloatArray,
+        dt: float,
+        solve_status: IntArray,
+        clipped: NDArray[np.bool_] | None = None,
     ) -> IntArray:
         """CandidateStatus of solver output: the solve status (SolveStatus and CandidateStatus
-        share their codes 0-4), BOUND_VIOLATION where a solved (OK / INACCURATE) trajectory
-        breaks a vehicle bound by more than ``BOUND_TOL`` (the QP's friction diamond and
-        lateral rows are linearised; a large correction can leave the rollout beyond them)."""
+        share their codes 0-4), CLIPPED where the smoother clipped an INACCURATE candidate's
+        rollout to the vehicle bounds (``SmoothResult.clipped``; the NLP refiner never does),
+        BOUND_VIOLATION where a solved (OK / INACCURATE / CLIPPED) trajectory still breaks a
+        vehicle bound by more than ``BOUND_TOL`` (an independent check of either solver's
+        output: the QP's friction rows are linearised)."""
         status = np.asarray(solve_status).astype(np.int64)
-        solved = np.isin(status, (CandidateStatus.OK, CandidateStatus.INACCURATE))
+        if clipped is not None and clipped.size:
+            status[clipped & (status == CandidateStatus.INACCURATE)] = CandidateStatus.CLIPPED
+        solved = np.isin(
+            status, (CandidateStatus.OK, CandidateStatus.INACCURATE, CandidateStatus.CLIPPED)
+        )
         if solved.any():
             viol = self.vehicle_bounds.max_violation(states[solved], controls[solved], dt)
             bad = np.flatnonzero(solved)[viol > BOUND_TOL]
@@ -364,7 +381,9 @@ class HybridPlanner:
         else:
             assert isinstance(self.refiner, NLPRefiner)
             res = self.refiner.refine(*args, accel0=self._accel0(scene), time_budget_s=left)
-        status = self._checked_status(res.states, res.controls, candidates.dt, res.status)
+        status = self._checked_status(
+            res.states, res.controls, candidates.dt, res.status, res.clipped
+        )
         return res.states, res.controls, status
 
     def _reward_inputs(

@@ -611,6 +611,8 @@ class CandidateStatus(IntEnum):
     OFFROAD = 6
     NOT_SMOOTHED = 7
     BOUND_VIOLATION = 8  # the solver's trajectory breaks a vehicle bound (never chosen)
+    CLIPPED = 9  # the smoother's last resort: its QPs' inputs clipped to the vehicle bounds
+    # (SmoothResult.clipped; within every vehicle bound, not the QP's solution; usable)
 
 
 @dataclass(frozen=True, slots=True)

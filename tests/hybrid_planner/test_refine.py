@@ -167,6 +167,30 @@ def test_solved_trajectory_beyond_a_vehicle_bound_is_not_usable() -> None:
     assert list(status) == [CandidateStatus.INFEASIBLE, CandidateStatus.MAX_ITER]
 
 
+def test_clipped_smoother_output_is_marked_and_usable() -> None:
+    from hybrid_planner.planner import USABLE
+
+    planner = HybridPlanner(config())
+    t = 10
+    states = np.zeros((3, t + 1, 4))
+    states[:, :, 3] = 20.0
+    controls = np.zeros((3, t, 2))
+    clipped = np.array([True, False, True])
+    status = planner._checked_status(states, controls, 0.1, np.array([1, 1, 3]), clipped)
+    # an INACCURATE clipped candidate is CLIPPED (usable); a clipped MAX_ITER one stays MAX_ITER
+    assert list(status) == [
+        CandidateStatus.CLIPPED,
+        CandidateStatus.INACCURATE,
+        CandidateStatus.MAX_ITER,
+    ]
+    assert CandidateStatus.CLIPPED in USABLE
+    # and the independent bound check still applies to it
+    controls[0, :, 0] = -planner.config.vehicle.a_max
+    controls[0, :, 1] = 0.05
+    status = planner._checked_status(states, controls, 0.1, np.array([1, 1, 3]), clipped)
+    assert status[0] == CandidateStatus.BOUND_VIOLATION
+
+
 def test_path_tube_replaces_the_corridor_for_moving_candidates() -> None:
     from hybrid_planner.planner import PATH_TUBE, _path_tube
     from solvers.constraints import ConstraintSet, Corridor
