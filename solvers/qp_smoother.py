@@ -718,7 +718,7 @@ class QPSmoother:
         n_iter = cfg.n_sqp_iter if warm is None else cfg.n_sqp_iter_warm
         for it in range(n_iter + cfg.repair_iter):
             if it >= n_iter:  # repair iterations: only rollouts beyond a vehicle bound
-                active = self._needs_repair(status, residual, unchanged, s_bar, u_bar, dt, v_floor)
+                active = self._needs_repair(status, residual, unchanged, s_bar, u_bar, v_floor)
             idx = np.flatnonzero(active)
             if idx.size == 0:
                 if it < n_iter:
@@ -905,14 +905,15 @@ class QPSmoother:
     def _beyond_bounds(
         self, s_bar: FloatArray, u_bar: FloatArray, v_floor: float | None
     ) -> FloatArray:
-        """``(K,)`` largest violation of the friction circle [m/s^2] and of the speed bounds
-        [m/s] (``[v_floor or v_min, v_max]``) by KS rollouts ``s_bar (K, T+1, 5)`` of inputs
-        ``u_bar (K, T, 2)``: the vehicle bounds that the rollout's clipping does not keep."""
+        """``(K,)`` largest violation of the friction circle [m/s^2] and of the vehicle's speed
+        bounds [m/s] (``ConstraintSet.from_vehicle``: from 0, or from v_min when the QP had no
+        speed floor, to v_max) by KS rollouts ``s_bar (K, T+1, 5)`` of inputs ``u_bar (K, T,
+        2)``: the vehicle bounds that the rollout's clipping does not keep."""
         p = self.params
         v, steer = s_bar[..., KSIdx.V], s_bar[:, :-1, KSIdx.STEER]
         a_lat = v[:, :-1] ** 2 * np.tan(steer) / p.wheelbase
         fric = np.hypot(u_bar[..., 0], a_lat) - p.a_max
-        v_lo = p.v_min if v_floor is None else v_floor
+        v_lo = p.v_min if v_floor is None else 0.0
         speed = np.maximum(v - p.v_max, v_lo - v)
         return np.maximum(fric.max(axis=1, initial=0.0), speed.max(axis=1, initial=0.0))
 
@@ -934,23 +935,19 @@ class QPSmoother:
         unchanged: NDArray[np.bool_],
         s_bar: FloatArray,
         u_bar: FloatArray,
-        dt: float,
         v_floor: float | None,
     ) -> NDArray[np.bool_]:
         """``(K,)`` bool: candidates for a repair iteration (``SmootherConfig.repair_iter``):
         solved by their last QP (not MAX_ITER: a QP that ran out of iterations would likely do
         so again), not unchanged, final residual above ``residual_tol``, and a rollout that
-        breaks a vehicle bound by more than ``repair_tol`` (the speed floor is 0 when the QP had
-        one at 0 or above, else the vehicle's v_min)."""
+        breaks a vehicle bound by more than ``repair_tol`` (:meth:`_beyond_bounds`: the others
+        the rollout's clipping keeps)."""
         cfg = self.config
         solved = (status == SolveStatus.SOLVED) | (status == SolveStatus.INACCURATE)
         out = solved & ~unchanged & (residual > cfg.residual_tol)
         idx = np.flatnonzero(out)
         if idx.size:
-            bounds = ConstraintSet.from_vehicle(self.params, allow_reverse=v_floor is None)
-            centre = ks_to_centre_state(s_bar[idx], self.params)
-            controls = np.stack((u_bar[idx, :, 0], s_bar[idx, :-1, KSIdx.STEER]), axis=-1)
-            out[idx] = bounds.max_violation(centre, controls, dt) > cfg.repair_tol
+            out[idx] = self._beyond_bounds(s_bar[idx], u_bar[idx], v_floor) > cfg.repair_tol
         return out
 
     def _tracks_reference(
