@@ -77,6 +77,13 @@ def summarize(rows: list[dict[str, Any]], prediction: str) -> dict[str, Any]:
         "feasible": count(ok, "feasible"),
         "cycle_cpu_ms_p50_median": float(np.median(cpu)) if cpu else None,
         "cycle_cpu_ms_p95_max": max((r["cycle_cpu_ms_p95"] for r in ok), default=None),
+        "plan_bound_violation_max": max(
+            (r.get("plan_bound_violation_max", 0.0) for r in ok), default=0.0
+        ),
+        "smoothed_beyond_bounds": int(sum(r.get("smoothed_beyond_bounds", 0) for r in ok)),
+        "smoothed_bound_violation_max": max(
+            (r.get("smoothed_bound_violation_max", 0.0) for r in ok), default=0.0
+        ),
     }
     privileged = " (privileged: recorded future)" if prediction == "recorded" else ""
     lines = [

@@ -33,7 +33,7 @@ from hybrid_planner.adapters.commonroad import (
 from hybrid_planner.adapters.commonroad_goal import goal_reached, goal_time_window
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.metrics import SwitchLog, comfort_stats, cycle_stats, travelled
-from hybrid_planner.planner import HybridPlanner
+from hybrid_planner.planner import BOUND_TOL, HybridPlanner
 from hybrid_planner.runners.executor import plan_inputs
 from hybrid_planner.types import CandidateStatus, EgoState, PlanResult
 from solvers.constraints import ConstraintSet
@@ -124,6 +124,8 @@ def run_scenario(
     over_limit = 0.0  # [m/s] largest excess of the ego's speed over the signed limit
     bounds = ConstraintSet.from_vehicle(params)
     plan_violation = 0.0  # largest vehicle-bound violation of a chosen plan (mixed units)
+    smoothed_violation = 0.0  # the same over every candidate a solver returned
+    smoothed_beyond = 0  # such candidates beyond a vehicle bound by more than BOUND_TOL
     status_counts: dict[str, int] = {}
     initial_in_goal = goal_reached(problem, k0, centre[0])
     reason = "time_window_closed"
@@ -154,6 +156,14 @@ def run_scenario(
             tr = result.trajectory
             viol = bounds.max_violation(tr.states[None], tr.controls[None], tr.dt)
             plan_violation = max(plan_violation, float(viol[0]))
+            solved = ~np.isin(
+                result.status, (CandidateStatus.NOT_SMOOTHED, CandidateStatus.NON_FINITE)
+            )
+            if solved.any():
+                cand = result.candidates
+                viol = bounds.max_violation(cand.states[solved], cand.controls[solved], cand.dt)
+                smoothed_violation = max(smoothed_violation, float(viol.max()))
+                smoothed_beyond += int(np.count_nonzero(viol > BOUND_TOL))
             for s in result.status:
                 name = CandidateStatus(int(s)).name.lower()
                 status_counts[name] = status_counts.get(name, 0) + 1
@@ -215,6 +225,8 @@ def run_scenario(
     planner.close()
     metrics["speed_over_limit_max"] = over_limit
     metrics["plan_bound_violation_max"] = plan_violation
+    metrics["smoothed_bound_violation_max"] = smoothed_violation
+    metrics["smoothed_beyond_bounds"] = smoothed_beyond
     metrics["success"] = bool(
         metrics["goal_reached"] and not metrics["collision"] and not metrics["offroad"]
     )

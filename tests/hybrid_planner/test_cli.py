@@ -106,4 +106,7 @@ def test_commonroad_run_writes_solution_and_metrics(tmp_path: Path) -> None:
     ):
         assert key in m
     assert m["goal_reached"] and not m["collision"] and m["feasible"]
+    # the chosen plans and every candidate a solver returned meet the vehicle bounds
+    assert m["plan_bound_violation_max"] < 1e-4
+    assert m["smoothed_beyond_bounds"] == 0 and m["smoothed_bound_violation_max"] < 1e-4
     assert sol.is_file() and (tmp_path / "run.png").stat().st_size > 10_000
