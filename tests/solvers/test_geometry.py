@@ -56,8 +56,10 @@ def test_pruned_projection_equals_testing_every_segment(
     proj = project_to_polyline(ref, pts)
     with mock.patch.object(geometry, "_WINDOW_MIN_SEGMENTS", 10**9):  # test every segment
         every = project_to_polyline(ref, pts)
+    kept = project_to_polyline(ref, pts, geometry.polyline_frame(ref))  # a caller's frame
     for name in ("s", "d", "tangent", "normal", "foot"):  # the same segment for every point
         np.testing.assert_array_equal(getattr(proj, name), getattr(every, name))
+        np.testing.assert_array_equal(getattr(proj, name), getattr(kept, name))
     # and the arc length is that of a straightforward implementation (it is continuous where
     # two segments are equally near, so rounding in the choice does not matter)
     np.testing.assert_allclose(proj.s.ravel(), brute_force_s(ref, pts), atol=1e-6)

@@ -19,6 +19,7 @@ from solvers.constraints import (
     Terminal,
 )
 from solvers.dynamics import VehicleParams
+from solvers.geometry import polyline_frame
 from solvers.qp_smoother import (
     QPSmoother,
     SmootherConfig,
@@ -155,6 +156,15 @@ def test_translated_constraints_evaluate_alike() -> None:
         np.testing.assert_allclose(b[name], a[name], atol=1e-9, err_msg=name)
     assert cs.translated(np.zeros(2)).keep_out is not None
     assert ConstraintSet().translated(o) == ConstraintSet()
+    # the moved polylines carry their own frames (translated() skips the validation that
+    # computes them), the same as building the constraints anew
+    for moved_c, name in ((moved.corridor, "Corridor"), (moved.stop_line, "StopLine")):
+        assert moved_c is not None
+        fresh = polyline_frame(moved_c.ref_xy)
+        for field in ("seg_len", "tangent", "cum"):
+            np.testing.assert_array_equal(
+                getattr(moved_c.frame, field), getattr(fresh, field), err_msg=name
+            )
 
 
 def test_smoothing_does_not_depend_on_the_map_origin() -> None:
