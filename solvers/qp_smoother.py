@@ -908,13 +908,18 @@ class QPSmoother:
         """``(K,)`` largest violation of the friction circle [m/s^2] and of the vehicle's speed
         bounds [m/s] (``ConstraintSet.from_vehicle``: from 0, or from v_min when the QP had no
         speed floor, to v_max) by KS rollouts ``s_bar (K, T+1, 5)`` of inputs ``u_bar (K, T,
-        2)``: the vehicle bounds that the rollout's clipping does not keep."""
+        2)``: the vehicle bounds that the rollout's clipping does not keep. The start's own
+        speed and lateral acceleration are not counted (a start beyond a bound is given)."""
         p = self.params
         v, steer = s_bar[..., KSIdx.V], s_bar[:, :-1, KSIdx.STEER]
         a_lat = v[:, :-1] ** 2 * np.tan(steer) / p.wheelbase
         fric = np.hypot(u_bar[..., 0], a_lat) - p.a_max
+        # what the start forces is not the QPs' doing: its lateral part and speed are given
+        fric[:, 0] = np.hypot(u_bar[:, 0, 0], a_lat[:, 0]) - np.maximum(
+            p.a_max, np.abs(a_lat[:, 0])
+        )
         v_lo = p.v_min if v_floor is None else 0.0
-        speed = np.maximum(v - p.v_max, v_lo - v)
+        speed = np.maximum(v[:, 1:] - p.v_max, v_lo - v[:, 1:])
         return np.maximum(fric.max(axis=1, initial=0.0), speed.max(axis=1, initial=0.0))
 
     def _nominal_inputs(self, controls: FloatArray, steer0: float, dt: float) -> FloatArray:

@@ -689,3 +689,22 @@ def test_rollouts_beyond_the_bounds_are_clipped_to_them() -> None:
     ok = QPSmoother(P).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
     assert not np.any(ok.clipped)
     assert cs.max_violation(ok.states, ok.controls, DT).max() < 1e-4
+
+
+def test_start_beyond_the_friction_circle_is_given_not_clipped_away() -> None:
+    # an ego at 25 m/s steering at 14 m/s^2 of lateral acceleration (beyond the 11.5 m/s^2
+    # circle): the start is what it is (the QPs' first friction rows cannot hold, so they are
+    # INFEASIBLE and the rollout of the nominal comes back); the last-resort check does not
+    # count the start's own excess, and the trajectories are inside every bound from the next
+    # state on, their first step adding nothing to the start's excess
+    v = 25.0
+    steer0 = float(np.arctan(14.0 * P.wheelbase / v**2))
+    x0, ref_s, ref_c = straight(v, k=2)
+    cs = ConstraintSet.from_vehicle(P)
+    res = QPSmoother(P).smooth(x0, steer0, ref_s, ref_c, DT, cs)
+    assert np.all(res.status != SolveStatus.NON_FINITE)
+    fric = cs.friction.evaluate(res.states, res.controls, DT)
+    assert fric[:, 1:].max() < 1e-6
+    a_lat0 = v**2 * np.tan(steer0) / P.wheelbase
+    assert np.all(np.hypot(res.controls[:, 0, 0], a_lat0) - a_lat0 < 1e-4)
+    np.testing.assert_allclose(res.states, rollout_of(x0, steer0, res.controls), atol=1e-9)
