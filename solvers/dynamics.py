@@ -442,6 +442,24 @@ class _RolloutStages(NamedTuple):
     lin_half: FloatArray | None
 
 
+def _steer_box_clip(steer: FloatArray, rate: FloatArray, dt: float, p: VehicleParams) -> None:
+    """``steer_box``: in place, the steering ``rate`` limited so that an angle ``steer`` inside
+    ``[steer_min, steer_max]`` stays inside at the end of the step."""
+    inside = (steer >= p.steer_min) & (steer <= p.steer_max)
+    r_hi = np.where(inside, (p.steer_max - steer) / dt, np.inf)
+    r_lo = np.where(inside, (p.steer_min - steer) / dt, -np.inf)
+    np.minimum(np.maximum(rate, r_lo), r_hi, out=rate)
+
+
+def _floor_clip(v: FloatArray, acc: FloatArray, v_floor: float, dt: float) -> None:
+    """``v_floor``: in place, the acceleration raised so that a speed ``v`` at or above the
+    floor does not end the step below it. A step that ended exactly at the floor can leave
+    ``v`` a rounding error below it (cumulative sums): it still counts as at the floor, else
+    the car reverses."""
+    floor_acc = np.where(v >= v_floor - V_FLOOR_TOL, (v_floor - v) / dt, -np.inf)
+    np.maximum(acc, floor_acc, out=acc)
+
+
 def _rollout_clip(
     ks0: FloatArray,
     u: FloatArray,
@@ -481,15 +499,9 @@ def _rollout_clip(
         pre_step_states()
         _clip_accel_rate(v_pre, d_pre, u_raw[0], u_raw[1], p, out=new)
         if steer_box:
-            inside = (d_pre >= p.steer_min) & (d_pre <= p.steer_max)
-            r_hi = np.where(inside, (p.steer_max - d_pre) / dt, np.inf)
-            r_lo = np.where(inside, (p.steer_min - d_pre) / dt, -np.inf)
-            np.minimum(np.maximum(new[1], r_lo), r_hi, out=new[1])
+            _steer_box_clip(d_pre, new[1], dt, p)
         if v_floor is not None:
-            # a step that ended exactly at the floor can leave v_pre a rounding error below it
-            # (cumulative sums): it still counts as at the floor, else the car reverses
-            floor_acc = np.where(v_pre >= v_floor - V_FLOOR_TOL, (v_floor - v_pre) / dt, -np.inf)
-            np.maximum(new[0], floor_acc, out=new[0])
+            _floor_clip(v_pre, new[0], v_floor, dt)
         if (new == uc).all():
             converged = True
             break
@@ -538,13 +550,9 @@ def _sequential_clip(
         # (and, unlike CommonRoad's rule, which only stops accelerating at v_max, not past it)
         np.minimum(acc, np.maximum((np.minimum(v_cap, p.v_max) - v) / dt, 0.0), out=acc)
         if v_floor is not None:
-            floor_acc = np.where(v >= v_floor - V_FLOOR_TOL, (v_floor - v) / dt, -np.inf)
-            np.maximum(acc, floor_acc, out=acc)
+            _floor_clip(v, acc, v_floor, dt)
         if steer_box:
-            inside = (d >= p.steer_min) & (d <= p.steer_max)
-            r_hi = np.where(inside, (p.steer_max - d) / dt, np.inf)
-            r_lo = np.where(inside, (p.steer_min - d) / dt, -np.inf)
-            np.minimum(np.maximum(rate, r_lo), r_hi, out=rate)
+            _steer_box_clip(d, rate, dt, p)
         if i + 1 < t_n:
             v_next = v + acc * dt
             d_lim = np.arctan(tan_max / np.maximum(v_next**2, 1e-9))
