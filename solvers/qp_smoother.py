@@ -68,6 +68,7 @@ NX = 5
 NU = 2
 _INF = np.inf
 _FREE_BOUND = 1e20  # a bound OSQP treats as finite (its "loose" rows are beyond 1e26)
+_START_WINDOW = 1e-3  # [m/s^2] a_0's window when the start's lateral acceleration leaves none
 # structural non-zeros (row, col) of the KS step Jacobians A (5x5) and B (5x2)
 _A_PATTERN = (
     np.array([0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 3, 4]),
@@ -1415,11 +1416,16 @@ class QPSmoother:
         # own lateral acceleration: the linearisation error comes from the lateral part, and
         # on a straight the diamond then stays the acceleration bound it was
         tight = np.minimum(self.config.accel_margin, np.abs(ay_bar))
+        # the start's lateral acceleration is given (v_0 and delta_0 are fixed): where it is at
+        # or beyond a (tightened) bound, the first step's rows leave a_0 +-_START_WINDOW instead
+        # of making every QP infeasible
+        start_floor = np.abs(ay_bar[:, 0]) + _START_WINDOW
 
         # 6. lateral acceleration bound
         if lay.has_lat:
             a_lat = cs.lateral_accel.a_lat_max if cs is not None and cs.lateral_accel else 1.0
             a_lat_t = np.maximum(a_lat - tight, 0.0)
+            a_lat_t[:, 0] = np.maximum(a_lat_t[:, 0], start_floor)
             blk.add(
                 *ix["lat"],
                 np.stack((cv, cd), -1).reshape(k_n, -1),
@@ -1432,6 +1438,7 @@ class QPSmoother:
         if lay.has_fric:
             am = cs.friction.a_max if cs is not None and cs.friction else 1.0
             am_t = np.maximum(am - tight, 0.0)[..., None]
+            am_t[:, 0, 0] = np.maximum(am_t[:, 0, 0], start_floor)
             sgn = np.array([1.0, -1.0])
             vals = np.stack(
                 (np.ones((k_n, t_n, 2)), sgn * cv[..., None], sgn * cd[..., None]), axis=-1

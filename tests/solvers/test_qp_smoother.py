@@ -691,18 +691,20 @@ def test_rollouts_beyond_the_bounds_are_clipped_to_them() -> None:
     assert cs.max_violation(ok.states, ok.controls, DT).max() < 1e-4
 
 
-def test_start_beyond_the_friction_circle_is_given_not_clipped_away() -> None:
+def test_start_beyond_the_friction_circle_still_gets_feasible_qps() -> None:
     # an ego at 25 m/s steering at 14 m/s^2 of lateral acceleration (beyond the 11.5 m/s^2
-    # circle): the start is what it is (the QPs' first friction rows cannot hold, so they are
-    # INFEASIBLE and the rollout of the nominal comes back); the last-resort check does not
-    # count the start's own excess, and the trajectories are inside every bound from the next
-    # state on, their first step adding nothing to the start's excess
+    # circle): the start is what it is. The first step's friction rows leave a_0 a small
+    # window (without it every QP was INFEASIBLE and the planner fell back to braking, which
+    # adds to the excess); the last-resort check does not count the start's own excess; the
+    # trajectories steer back inside the circle by the next state
     v = 25.0
     steer0 = float(np.arctan(14.0 * P.wheelbase / v**2))
     x0, ref_s, ref_c = straight(v, k=2)
     cs = ConstraintSet.from_vehicle(P)
     res = QPSmoother(P).smooth(x0, steer0, ref_s, ref_c, DT, cs)
-    assert np.all(res.status != SolveStatus.NON_FINITE)
+    assert np.all(res.status == SolveStatus.INACCURATE)  # (a big correction: residual 0.09)
+    assert not np.any(res.clipped)
+    assert np.all(np.abs(res.controls[:, 0, 0]) < 0.1)
     fric = cs.friction.evaluate(res.states, res.controls, DT)
     assert fric[:, 1:].max() < 1e-6
     a_lat0 = v**2 * np.tan(steer0) / P.wheelbase
