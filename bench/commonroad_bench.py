@@ -8,8 +8,8 @@ Usage::
 Each variant runs every scenario (goal reached, collision, off-road, commonroad_dc feasibility,
 cycle CPU time, comfort, and how many of the candidates a solver returned end beyond a vehicle
 bound, with the largest violation) and writes ``<out>/commonroad_<variant>.json``; a markdown
-summary of all variants goes to ``<out>/commonroad.md``. The reactive planner's figures quoted in issue 2
-come from the issue, not from this run.
+summary of all variants goes to ``<out>/commonroad.md``. The reactive planner's figures quoted in
+issue 2 come from the issue, not from this run.
 """
 
 from __future__ import annotations
