@@ -199,6 +199,15 @@ class NLPRefiner:
         arrays = (x0a, ref_s, ref_c, warm_s, warm_c)
         if not (all(np.all(np.isfinite(a)) for a in arrays) and np.isfinite(steer0)):
             return self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
+        # solved in the frame of the start position, as the smoother does (sqpmethod's steps
+        # became "too small" for its tolerance at map coordinates of hundreds of metres);
+        # results are moved back
+        origin = x0a[:2].copy()
+        x0a = x0a.copy()
+        x0a[:2] = 0.0
+        ref_s = ref_s.copy()
+        ref_s[..., :2] -= origin
+        constraints = constraints.translated(origin)
 
         key = self._key(t_n, float(dt), constraints)
         built = self._cache.get(key)
@@ -231,7 +240,14 @@ class NLPRefiner:
             z = np.asarray(sol["x"]).ravel()
         except RuntimeError:
             return self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
-        status = self._status(stats, built.callback.stopped, z)
+        g = np.asarray(sol["g"]).ravel()
+        violation = float(
+            max(
+                np.max(np.maximum(built.lbg - g, g - built.ubg), initial=0.0),
+                np.max(np.maximum(lbx - z, z - ubx), initial=0.0),
+            )
+        )
+        status = self._status(stats, built.callback.stopped, z, violation, self.config.tol)
         ns = lay["ns"]
         u = z[ns : ns + 2 * t_n].reshape(1, t_n, 2)
         x_nlp = z[:ns].reshape(1, t_n + 1, 5)
@@ -246,7 +262,8 @@ class NLPRefiner:
         )
         s_roll, u_roll = ks_rollout_fast(ks0[None], u, dt, p, v_floor=v_floor, steer_box=True)
         resid = float(np.abs(x_nlp - s_roll).max()) if status != SolveStatus.NON_FINITE else 0.0
-        return self._result(s_roll, u_roll, status, resid, int(stats.get("iter_count", 0)), t_start)
+        n_it = int(stats.get("iter_count", 0))
+        return self._result(s_roll, u_roll, status, resid, n_it, t_start, origin)
 
     # ------------------------------------------------------------------ helpers
 
@@ -275,9 +292,13 @@ class NLPRefiner:
         residual: float,
         iterations: int,
         t_start: float,
+        origin: FloatArray | None = None,
     ) -> SmoothResult:
-        """The K = 1 result of a KS rollout ``s_roll (1, T+1, 5)`` of inputs ``u_roll``."""
+        """The K = 1 result of a KS rollout ``s_roll (1, T+1, 5)`` of inputs ``u_roll``, moved
+        by ``origin (2,)`` when it was solved in the start frame."""
         centre = ks_to_centre_state(s_roll, self.params)
+        if origin is not None:
+            centre[..., :2] += origin
         centre[..., 2] = wrap_angle(centre[..., 2])
         controls = np.stack((u_roll[..., 0], s_roll[:, :-1, KSIdx.STEER]), axis=-1)
         return SmoothResult(
@@ -291,7 +312,15 @@ class NLPRefiner:
         )
 
     @staticmethod
-    def _status(stats: dict[str, Any], stopped: bool, z: FloatArray) -> SolveStatus:
+    def _status(
+        stats: dict[str, Any], stopped: bool, z: FloatArray, violation: float, tol: float
+    ) -> SolveStatus:
+        """SolveStatus of a solve: ``violation`` is the iterate's largest violation of the
+        NLP's constraints and variable bounds (dynamics gaps included). A solver that stopped
+        for another reason than those named below (e.g. sqpmethod's
+        ``Search_Direction_Becomes_Too_Small``, which 1e-12 changes of the warm start can
+        bring about on the bench's scenes) returns INACCURATE when its iterate meets the
+        constraints to ``10 tol``, else INFEASIBLE."""
         if not np.all(np.isfinite(z)):
             return SolveStatus.NON_FINITE
         if stopped:
@@ -307,6 +336,8 @@ class NLPRefiner:
             return SolveStatus.MAX_ITER
         if "nan" in text or "inf" in text or "invalid" in text:
             return SolveStatus.NON_FINITE
+        if violation <= 10.0 * tol:
+            return SolveStatus.INACCURATE
         return SolveStatus.INFEASIBLE
 
     def _key(self, t_n: int, dt: float, cs: ConstraintSet) -> tuple[Any, ...]:

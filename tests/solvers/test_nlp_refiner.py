@@ -84,3 +84,37 @@ def test_accel0_continuity_and_first_step_jerk_bound() -> None:
     assert ref.refine(x0, s0, ref_s, ref_c, DT, cs, accel0=float("nan")).status[0] == (
         SolveStatus.NON_FINITE
     )
+
+
+def test_a_stalled_solve_is_inaccurate_when_its_iterate_is_feasible() -> None:
+    # sqpmethod's "Search_Direction_Becomes_Too_Small" (seen on bench candidates whose warm
+    # start differs by rounding): the iterate is kept; it is INACCURATE when it meets the
+    # constraints (to 10 tol), INFEASIBLE otherwise; the named statuses keep their meaning
+    z = np.zeros(4)
+    stats = {"return_status": "Search_Direction_Becomes_Too_Small", "success": False}
+    assert NLPRefiner._status(stats, False, z, 1e-9, 1e-6) == SolveStatus.INACCURATE
+    assert NLPRefiner._status(stats, False, z, 1e-3, 1e-6) == SolveStatus.INFEASIBLE
+    infeasible = {"return_status": "Infeasible_Problem_Detected", "success": False}
+    assert NLPRefiner._status(infeasible, False, z, 0.0, 1e-6) == SolveStatus.INFEASIBLE
+    assert NLPRefiner._status(stats, True, z, 0.0, 1e-6) == SolveStatus.MAX_ITER
+    assert NLPRefiner._status({"success": True}, False, z, 0.0, 1e-6) == SolveStatus.SOLVED
+    assert NLPRefiner._status(stats, False, z * np.nan, 0.0, 1e-6) == SolveStatus.NON_FINITE
+
+
+def test_refinement_does_not_depend_on_the_map_origin() -> None:
+    # solved in the start frame, as the smoother: the same candidate 3 km away gives the same
+    # (moved) result
+    x0, s0, ref_s, ref_c = feasible_reference(5, k=1, t=20, v0=12.0)
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(ref_s[0, :, :2], 60.0))
+    o = np.array([3000.0, -2000.0])
+    moved_s = ref_s.copy()
+    moved_s[..., :2] += o
+    moved_x0 = x0.copy()
+    moved_x0[:2] += o
+    cfg = RefinerConfig(solver="ipopt", time_budget_s=5.0)
+    a = NLPRefiner(P, cfg).refine(x0, s0, ref_s, ref_c, DT, cs)
+    b = NLPRefiner(P, cfg).refine(moved_x0, s0, moved_s, ref_c, DT, cs.translated(-o))
+    assert a.status[0] == b.status[0] == SolveStatus.SOLVED
+    back = b.states.copy()
+    back[..., :2] -= o
+    np.testing.assert_allclose(back, a.states, atol=1e-8)
