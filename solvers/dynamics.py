@@ -547,8 +547,10 @@ def _sequential_clip(
         tan_next = np.tan(np.maximum(np.abs(d) - toward, 0.0))
         with np.errstate(divide="ignore"):
             v_cap = np.sqrt(tan_max / tan_next)  # (inf where the angle can reach 0)
-        # (and, unlike CommonRoad's rule, which only stops accelerating at v_max, not past it)
+        # (and, unlike CommonRoad's rule, which only stops accelerating at v_max, not past it;
+        # the same in reverse, towards -v_cap and v_min)
         np.minimum(acc, np.maximum((np.minimum(v_cap, p.v_max) - v) / dt, 0.0), out=acc)
+        np.maximum(acc, np.minimum((np.maximum(-v_cap, p.v_min) - v) / dt, 0.0), out=acc)
         if v_floor is not None:
             _floor_clip(v, acc, v_floor, dt)
         if steer_box:
@@ -687,7 +689,8 @@ def ks_rollout_fast(
             does: CommonRoad's friction circle ``a^2 + (v^2 tan(delta) / l_wb)^2 <= a_max^2``
             (the accel to the budget the lateral part leaves, the steering rate so that the
             next step starts inside the circle, and the accel low enough for the rate limits
-            to allow that) and ``v <= v_max`` (CommonRoad only stops accelerating at it).
+            to allow that) and ``v_min <= v <= v_max`` (CommonRoad only stops accelerating at
+            them).
             The smoother's last resort for a rollout its QPs left beyond a bound; a python
             loop over the steps, so slower.
 

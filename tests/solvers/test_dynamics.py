@@ -726,28 +726,30 @@ def test_rollout_linearised_other_layouts_and_inputs_unchanged() -> None:
 # ------------------------------------------------------------------ bounded rollout
 
 
-def _feasible_starts(rng: np.random.Generator, k: int) -> FloatArray:
-    """KS states ``(k, 5)`` at 0 to v_max with a steering angle inside the friction circle."""
+def _feasible_starts(rng: np.random.Generator, k: int, v_lo: float) -> FloatArray:
+    """KS states ``(k, 5)`` at v_lo to v_max with a steering angle inside the friction circle."""
     ks0 = np.zeros((k, 5))
-    ks0[:, KSIdx.V] = rng.uniform(0.0, P.v_max, k)
-    lim = np.arctan(P.a_max * P.wheelbase / np.maximum(ks0[:, KSIdx.V], 1e-3) ** 2)
+    ks0[:, KSIdx.V] = rng.uniform(v_lo, P.v_max, k)
+    lim = np.arctan(P.a_max * P.wheelbase / np.maximum(np.abs(ks0[:, KSIdx.V]), 1e-3) ** 2)
     ks0[:, KSIdx.STEER] = rng.uniform(-1.0, 1.0, k) * np.minimum(lim, P.steer_max)
     return ks0
 
 
 @pytest.mark.parametrize("dt", [0.1, 0.2, 0.5])
-def test_bounded_rollout_meets_every_vehicle_bound(dt: float) -> None:
+@pytest.mark.parametrize("reverse", [False, True])
+def test_bounded_rollout_meets_every_vehicle_bound(dt: float, reverse: bool) -> None:
     # random inputs beyond every limit from feasible starts: the plain rollout leaves the
-    # friction circle (and may pass v_max within a step); the bounded one meets every bound at
-    # every step and is the KS rollout of the inputs it reports
+    # friction circle (and may pass v_max, or v_min in reverse, within a step); the bounded one
+    # meets every bound at every step and is the KS rollout of the inputs it reports
     rng = np.random.default_rng(3)
     k, t = 600, 30
-    ks0 = _feasible_starts(rng, k)
+    ks0 = _feasible_starts(rng, k, P.v_min if reverse else 0.0)
     u = np.stack((rng.uniform(-14.0, 14.0, (k, t)), rng.uniform(-0.5, 0.5, (k, t))), axis=-1)
-    bounds = ConstraintSet.from_vehicle(P)
+    bounds = ConstraintSet.from_vehicle(P, allow_reverse=reverse)
+    v_floor = None if reverse else 0.0
 
     def violation(bounded: bool) -> tuple[float, FloatArray, FloatArray]:
-        s, uc = ks_rollout_fast(ks0, u, dt, P, v_floor=0.0, steer_box=True, bounded=bounded)
+        s, uc = ks_rollout_fast(ks0, u, dt, P, v_floor=v_floor, steer_box=True, bounded=bounded)
         ctrl = np.stack((uc[..., 0], s[:, :-1, KSIdx.STEER]), axis=-1)
         return float(bounds.max_violation(ks_to_centre_state(s, P), ctrl, dt).max()), s, uc
 
