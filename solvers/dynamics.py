@@ -532,7 +532,7 @@ def _sequential_clip(
     uc = np.empty_like(u_raw)
     vd0 = np.ascontiguousarray(ks0[:, KSIdx.V : KSIdx.STEER + 1].T)  # (2, K)
     pre = np.empty((2, k_n, t_n))
-    pre[:, :, 0] = vd0
+    pre[:, :, :1] = vd0[:, :, None]  # (T = 0: nothing)
     tan_max = p.a_max * p.wheelbase  # |v^2 tan(delta)| on the circle with no acceleration
     step = np.empty((2, k_n))
     for i in range(t_n):

@@ -771,3 +771,7 @@ def test_bounded_rollout_changes_nothing_inside_the_bounds() -> None:
     bounded = ks_rollout_fast(ks0, u, dt, P, v_floor=0.0, steer_box=True, bounded=True)
     np.testing.assert_allclose(bounded[1], plain[1], rtol=0.0, atol=1e-12)
     np.testing.assert_allclose(bounded[0], plain[0], rtol=0.0, atol=1e-9)
+    # empty shapes as the plain rollout
+    for k_e, t_e in ((0, 5), (3, 0)):
+        empty = ks_rollout_fast(np.zeros((k_e, 5)), np.zeros((k_e, t_e, 2)), dt, P, bounded=True)
+        assert empty[0].shape == (k_e, t_e + 1, 5) and empty[1].shape == (k_e, t_e, 2)
