@@ -7,6 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from hybrid_planner.geometry import FloatArray
+from solvers.dynamics import lateral_accel
 
 
 def cycle_stats(wall_s: Sequence[float], cpu_s: Sequence[float]) -> dict[str, float]:
@@ -47,7 +48,7 @@ def comfort_stats(
         steer: ``(N,)`` [rad] steering angles.
     """
     jerk = np.diff(accel) / dt if accel.shape[0] > 1 else np.zeros(1)
-    a_lat = states[:, 3] ** 2 * np.tan(steer) / wheelbase
+    a_lat = lateral_accel(states[:, 3], steer, wheelbase)
     return {
         "jerk_rms": float(np.sqrt(np.mean(jerk**2))),
         "jerk_max": float(np.max(np.abs(jerk))),

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from solvers.collision import signed_distance
-from solvers.dynamics import VehicleParams, steer_rates
+from solvers.dynamics import VehicleParams, lateral_accel, steer_rates
 from solvers.geometry import (
     PolylineFrame,
     check_polyline,
@@ -160,7 +160,7 @@ class LateralAccelBound:
 
     def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
         """Violation ``(K, T)`` [m/s^2]."""
-        ay = states[:, :-1, 3] ** 2 * np.tan(controls[..., 1]) / self.wheelbase
+        ay = lateral_accel(states[:, :-1, 3], controls[..., 1], self.wheelbase)
         return _pos(np.abs(ay) - self.a_lat_max)
 
 
@@ -181,7 +181,7 @@ class FrictionCircle:
 
     def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
         """Violation ``(K, T)`` [m/s^2] of the circle itself."""
-        ay = states[:, :-1, 3] ** 2 * np.tan(controls[..., 1]) / self.wheelbase
+        ay = lateral_accel(states[:, :-1, 3], controls[..., 1], self.wheelbase)
         return _pos(np.hypot(controls[..., 0], ay) - self.a_max)
 
 

@@ -87,6 +87,12 @@ class VehicleParams:
         return self.a + self.b
 
 
+def lateral_accel(v: FloatArray, steer: FloatArray, wheelbase: float) -> FloatArray:
+    """The KS model's lateral acceleration ``v^2 tan(delta) / l_wb`` [m/s^2] at speeds ``v``
+    [m/s] and steering angles ``steer`` [rad] (broadcast)."""
+    return v**2 * np.tan(steer) / wheelbase
+
+
 def centre_to_rear(xy: FloatArray, yaw: FloatArray, b: float) -> FloatArray:
     """Rear-axle position ``(..., 2)`` [m] of a centre position ``(..., 2)`` at heading ``yaw``."""
     return np.stack((xy[..., 0] - b * np.cos(yaw), xy[..., 1] - b * np.sin(yaw)), axis=-1)
@@ -539,7 +545,7 @@ def _sequential_clip(
         v, d = pre[0, :, i], pre[1, :, i]
         _clip_accel_rate(v, d, u_raw[0, :, i], u_raw[1, :, i], p, out=step)
         acc, rate = step
-        budget = np.sqrt(np.maximum(p.a_max**2 - (v**2 * np.tan(d) / p.wheelbase) ** 2, 0.0))
+        budget = np.sqrt(np.maximum(p.a_max**2 - lateral_accel(v, d, p.wheelbase) ** 2, 0.0))
         np.minimum(np.maximum(acc, -budget), budget, out=acc)
         # no faster than the speed at which the angle the rate limits leave reachable by the
         # next step start is still inside the circle

@@ -51,6 +51,7 @@ from solvers.dynamics import (
     ks_rollout_fast,
     ks_rollout_linearised,
     ks_to_centre_state,
+    lateral_accel,
     steer_rates,
 )
 from solvers.geometry import (
@@ -913,7 +914,7 @@ class QPSmoother:
         speed and lateral acceleration are not counted (a start beyond a bound is given)."""
         p = self.params
         v, steer = s_bar[..., KSIdx.V], s_bar[:, :-1, KSIdx.STEER]
-        a_lat = v[:, :-1] ** 2 * np.tan(steer) / p.wheelbase
+        a_lat = lateral_accel(v[:, :-1], steer, p.wheelbase)
         fric = np.hypot(u_bar[..., 0], a_lat) - p.a_max
         # what the start forces is not the QPs' doing: its lateral part and speed are given
         fric[:, 0] = np.hypot(u_bar[:, 0, 0], a_lat[:, 0]) - np.maximum(
@@ -1408,7 +1409,7 @@ class QPSmoother:
 
         # lateral acceleration linearisation ay = v^2 tan(delta) / l at states 0..T-1
         vb, db = v_bar[:, :-1], d_bar[:, :-1]
-        ay_bar = vb**2 * np.tan(db) / p.wheelbase
+        ay_bar = lateral_accel(vb, db, p.wheelbase)
         cv = 2.0 * vb * np.tan(db) / p.wheelbase
         cd = vb**2 / (p.wheelbase * np.cos(db) ** 2)
         ay_const = ay_bar - cv * vb - cd * db  # ay ~ ay_const + cv v + cd delta

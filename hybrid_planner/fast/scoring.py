@@ -30,7 +30,7 @@ from hybrid_planner.types import (
     wrap_angle,
 )
 from solvers.collision import boxes_collide
-from solvers.dynamics import VehicleParams
+from solvers.dynamics import VehicleParams, lateral_accel
 
 REAR_END_LATERAL = 1.0  # [m] an agent behind and this close to the ego's axis rear-ends it
 
@@ -233,8 +233,8 @@ def score_candidates(
     terms[:, ScoreTerm.SPEED] = np.mean(excess, axis=1)
     acc = candidates.controls[:, :, CtrlIdx.ACCEL]
     jerk = np.diff(acc, axis=1) / candidates.dt if acc.shape[1] > 1 else np.zeros((k, 1))
-    a_lat = st[:, :-1, StateIdx.V] ** 2 * np.tan(candidates.controls[:, :, CtrlIdx.STEER])
-    a_lat = a_lat / vehicle.wheelbase
+    steer = candidates.controls[:, :, CtrlIdx.STEER]
+    a_lat = lateral_accel(st[:, :-1, StateIdx.V], steer, vehicle.wheelbase)
     terms[:, ScoreTerm.COMFORT] = np.mean(jerk**2, axis=1) + np.mean(a_lat**2, axis=1)
     total = (
         cfg.w_progress * progress
