@@ -92,13 +92,14 @@ def project_to_polyline(
         j_win = np.argmin(d2, axis=1)
         tj, j = t[n_idx, j_win], win[j_win]
     else:
-        # the window's distances that the prune computed already (``near``) and the rest;
-        # the nearest over both, ties to the lower segment index (as one argmin over the
-        # sorted window)
-        near, t_near, d2_near = pre
-        j1 = np.argmin(d2_near, axis=1)
-        tj, j, d_best = t_near[n_idx, j1], near[j1], d2_near[n_idx, j1]
-        extra = win[~np.isin(win, near, assume_unique=True)]
+        # the window's distances that the prune computed already (``near``, with each point's
+        # nearest of them) and the rest; the nearest over both, ties to the lower segment
+        # index (as one argmin over the sorted window)
+        near, t_near, j1, d_best = pre
+        tj, j = t_near[n_idx, j1], near[j1]
+        rest = np.ones(seg_len.shape[0], dtype=bool)
+        rest[near] = False
+        extra = win[rest[win]]
         if extra.size:
             t2, d2 = _segment_distances(ref_xy[extra], seg_len[extra], tang[extra], flat)
             j2 = np.argmin(d2, axis=1)
@@ -111,9 +112,14 @@ def project_to_polyline(
     hi = np.where(j == last, np.inf, seg_len[j])
     tj = np.clip(tj, lo, hi)
     tg = tang[j]
-    nm = np.stack((-tg[:, 1], tg[:, 0]), axis=-1)
+    # (components: reductions over a last axis of length 2 are slow)
+    tx, ty = tg[:, 0], tg[:, 1]
+    nm = np.empty_like(tg)
+    np.negative(ty, out=nm[:, 0])
+    nm[:, 1] = tx
     foot = ref_xy[j] + tj[:, None] * tg
-    d = np.sum((flat - foot) * nm, axis=-1)
+    d = (flat[:, 0] - foot[:, 0]) * nm[:, 0]
+    d += (flat[:, 1] - foot[:, 1]) * nm[:, 1]
     shape = pts.shape[:-1]
     return Projection(
         s=(cum[j] + tj).reshape(shape),
@@ -150,11 +156,15 @@ _WINDOW_SLACK = 1e-6  # [m] rounding allowance of the prune's bound comparison
 
 def _segment_window(
     ref_xy: FloatArray, seg_len: FloatArray, tang: FloatArray, flat: FloatArray
-) -> tuple[NDArray[np.int64], tuple[NDArray[np.int64], FloatArray, FloatArray] | None]:
+) -> tuple[
+    NDArray[np.int64],
+    tuple[NDArray[np.int64], FloatArray, NDArray[np.int64], FloatArray] | None,
+]:
     """Indices (sorted) of the segments that can be the nearest one of some point of ``flat``,
-    and the distances the prune computed on the way: the segments ``near``, with their ``t``
-    and squared distances as :func:`_segment_distances` gives them (None when it computed
-    none).
+    and the distances the prune computed on the way (None when it computed none): the
+    segments ``near``, the points' ``t`` to them as :func:`_segment_distances` gives it, and
+    each point's nearest of them (index into ``near``, first on ties) with its squared
+    distance.
 
     Exact prune: with B the bounding box of the points, the distance from any point to segment
     j is at least LB_j, the distance between B and the segment's bounding box; and every point
@@ -165,9 +175,13 @@ def _segment_window(
     """
     n_seg = seg_len.shape[0]
     every = np.arange(n_seg)
-    if n_seg < _WINDOW_MIN_SEGMENTS or flat.shape[0] == 0 or not np.all(np.isfinite(flat)):
+    if n_seg < _WINDOW_MIN_SEGMENTS or flat.shape[0] == 0:
         return every, None
-    q_lo, q_hi = flat.min(axis=0), flat.max(axis=0)
+    px, py = flat[:, 0], flat[:, 1]
+    q_lo = np.array((px.min(), py.min()))
+    q_hi = np.array((px.max(), py.max()))
+    if not (np.all(np.isfinite(q_lo)) and np.all(np.isfinite(q_hi))):  # (NaN / inf points)
+        return every, None
     s_lo = np.minimum(ref_xy[:-1], ref_xy[1:])
     s_hi = np.maximum(ref_xy[:-1], ref_xy[1:])
     gap = np.maximum(np.maximum(s_lo - q_hi, q_lo - s_hi), 0.0)  # (P-1, 2)
@@ -178,9 +192,11 @@ def _segment_window(
     if near.size == 0:
         near = np.array([int(np.argmin(lower))])
     t, d2 = _segment_distances(ref_xy[near], seg_len[near], tang[near], flat)
-    upper = float(np.sqrt(d2.min(axis=1).max()))
+    j1 = np.argmin(d2, axis=1)
+    d_best = d2[np.arange(flat.shape[0]), j1]
+    upper = float(np.sqrt(d_best.max()))
     win = np.flatnonzero(lower <= upper + _WINDOW_SLACK)
-    return win, (near, t, d2)
+    return win, (near, t, j1, d_best)
 
 
 def interp_along(

@@ -1520,10 +1520,10 @@ class QPSmoother:
         if lay.has_keep:
             n_sl = lay.slots
             if cs is not None and cs.keep_out is not None:
-                coef, lo = self._keepout_rows(cs, rear_s, psi_s, cen_s, n_sl, c_psi, s_psi)
+                vals, lo = self._keepout_rows(cs, rear_s, psi_s, cen_s, n_sl, c_psi, s_psi)
             else:
-                coef, lo = np.zeros((k_n, t_n, n_sl, 3)), np.full((k_n, t_n, n_sl), -_INF)
-            vals = np.concatenate((coef, np.ones((k_n, t_n, n_sl, 1))), axis=3)
+                vals, lo = np.zeros((k_n, t_n, n_sl, 4)), np.full((k_n, t_n, n_sl), -_INF)
+                vals[..., 3] = 1.0
             blk.add(*ix["keep"], vals.reshape(k_n, -1), lo.reshape(k_n, -1), _INF, t_n * n_sl)
 
         # 11. terminal centre position box
@@ -1554,14 +1554,22 @@ class QPSmoother:
         c_psi: FloatArray,
         s_psi: FloatArray,
     ) -> tuple[FloatArray, FloatArray]:
-        """Half-plane rows (K, T, slots, 3) on (x, y, psi) and lower bounds (K, T, slots);
-        ``c_psi``/``s_psi`` are cos/sin of ``psi_s``."""
+        """Half-plane rows ``(K, T, slots, 4)`` on (x, y, psi, slack) and lower bounds
+        ``(K, T, slots)``; ``c_psi``/``s_psi`` are cos/sin of ``psi_s``. A slot without a close
+        pair is a zero row on (x, y, psi) with no lower bound."""
         ko = cs.keep_out
         assert ko is not None
         k_n, t_n = psi_s.shape
         offsets, radius = _disc_geometry(ko.ego_length, ko.ego_width)
-        heading = np.stack((c_psi, s_psi), axis=-1)  # (K, T, 2)
-        discs = cen_s[:, :, None, :] + offsets[None, None, :, None] * heading[:, :, None, :]
+        # the disc centres as components (x|y, disc, K, T): the long axis last
+        discs = np.empty((2, 3, k_n, t_n))
+        np.multiply(offsets[:, None, None], c_psi, out=discs[0])
+        discs[0] += cen_s[..., 0]
+        np.multiply(offsets[:, None, None], s_psi, out=discs[1])
+        discs[1] += cen_s[..., 1]
+        vals = np.zeros((k_n, t_n, n_slots, 4))
+        vals[..., 3] = 1.0  # the slack's coefficient
+        lo_out = np.full((k_n, t_n, n_slots), -_INF)
         boxes_all = ko.agent_boxes[1:]  # (T, M, 5) at states 1..T
         valid_all = ko.valid[1:]
         need = radius + ko.margin
@@ -1578,57 +1586,54 @@ class QPSmoother:
         reach = valid_all & (lower < need + self.config.keepout_activation)
         keep_m = np.flatnonzero(np.any(reach, axis=0))
         if keep_m.size == 0:
-            return np.zeros((k_n, t_n, n_slots, 3)), np.full((k_n, t_n, n_slots), -_INF)
+            return vals, lo_out
         boxes_all = boxes_all[:, keep_m]
         valid_all = valid_all[:, keep_m]
         half_diag = half_diag[:, keep_m]
         # the agents' trigonometry once per box, not per candidate
         cb_all, sb_all = np.cos(boxes_all[..., 2]), np.sin(boxes_all[..., 2])  # (T, M')
-        # pre-filter: the few agents whose centres are nearest (exact distances only for them)
+        # pre-filter: the few agents whose centres are nearest (exact distances only for them);
+        # the agents as components (field, agent, K|1, T)
         n_near = min(boxes_all.shape[1], n_slots + 1)
         if boxes_all.shape[1] > n_near:
             dxy = cen_s[:, :, None, :] - boxes_all[None, :, :, :2]
             gap = np.hypot(dxy[..., 0], dxy[..., 1]) - half_diag[None]
             gap = np.where(valid_all[None], gap, _INF)
             near = np.argpartition(gap, n_near - 1, axis=-1)[..., :n_near]  # (K, T, n_near)
-            t_idx = np.arange(t_n)[None, :, None]
-            boxes = boxes_all[t_idx, near]  # (K, T, n_near, 5)
+            near = np.moveaxis(near, 2, 0)  # (n_near, K, T)
+            t_idx = np.arange(t_n)
+            box_c = np.moveaxis(boxes_all[t_idx, near], 3, 0)  # (5, n_near, K, T)
             valid = valid_all[t_idx, near]
             cb, sb = cb_all[t_idx, near], sb_all[t_idx, near]
         else:
-            boxes = np.broadcast_to(boxes_all[None], (k_n, *boxes_all.shape))
-            valid = np.broadcast_to(valid_all[None], (k_n, *valid_all.shape))
-            cb, sb = cb_all[None], sb_all[None]
+            box_c = boxes_all.transpose(2, 1, 0)[:, :, None, :]  # (5, M', 1, T)
+            valid = valid_all.T[:, None, :]
+            cb, sb = cb_all.T[:, None, :], sb_all.T[:, None, :]
         m_n = n_near
-        # distances of every disc/agent pair (as (disc, agent, K, T) components: a long last
-        # axis), directions only for the pairs that get a row
-        disc_c = np.moveaxis(discs, (3, 2), (0, 1))[:, :, None]  # (2, 3, 1, K, T)
-        box_c = np.moveaxis(boxes, (2, 3), (1, 0))  # (5, n_near, K|1, T)
+        # distances of every disc/agent pair, directions only for the pairs that get a row
         dist = offset_box_distance(
-            disc_c[0] - box_c[0],
-            disc_c[1] - box_c[1],
-            np.moveaxis(cb, 2, 0),
-            np.moveaxis(sb, 2, 0),
+            discs[0][:, None] - box_c[0],
+            discs[1][:, None] - box_c[1],
+            cb,
+            sb,
             0.5 * box_c[3],
             0.5 * box_c[4],
         )  # (3, n_near, K, T)
-        dist = np.where(np.moveaxis(valid, 2, 0), dist, _INF)
-        flat = np.moveaxis(dist, (0, 1), (2, 3)).reshape(k_n, t_n, 3 * m_n)
+        dist = np.where(valid, dist, _INF).reshape(3 * m_n, k_n, t_n)  # pair = disc m_n + agent
         n_take = min(n_slots, 3 * m_n)
-        # the picked pairs as (slot, K, T) components (long axis last, as above)
-        pick = np.moveaxis(np.argsort(flat, axis=-1)[..., :n_take], 2, 0)  # (n_take, K, T)
-        kk = np.arange(k_n)[None, :, None]  # (fancy indexing: take_along_axis's own index
-        tt = np.arange(t_n)[None, None, :]  # building costs more than the gather at small K)
-        d_pick = flat[kk, tt, pick]
-        disc_idx, agent_idx = pick // m_n, pick % m_n
-        shape_m = (k_n, t_n, m_n)
-        px, py = discs[kk, tt, disc_idx, 0], discs[kk, tt, disc_idx, 1]
-        box = np.moveaxis(np.broadcast_to(boxes, (*shape_m, 5))[kk, tt, agent_idx], -1, 0)
+        pick = np.argsort(dist, axis=0)[:n_take]  # (n_take, K, T)
+        kk = np.arange(k_n)[:, None]
+        tt = np.arange(t_n)[None, :]
+        d_pick = dist[pick, kk, tt]
+        disc_idx, agent_idx = np.divmod(pick, m_n)
+        px, py = discs[0][disc_idx, kk, tt], discs[1][disc_idx, kk, tt]
+        shape_c = (m_n, k_n, t_n)
+        box = np.broadcast_to(box_c, (5, *shape_c))[:, agent_idx, kk, tt]  # (5, n_take, K, T)
         _, nx, ny, fx, fy = closest_from_offsets(
             px - box[0],
             py - box[1],
-            np.broadcast_to(cb, shape_m)[kk, tt, agent_idx],
-            np.broadcast_to(sb, shape_m)[kk, tt, agent_idx],
+            np.broadcast_to(cb, shape_c)[agent_idx, kk, tt],
+            np.broadcast_to(sb, shape_c)[agent_idx, kk, tt],
             0.5 * box[3],
             0.5 * box[4],
             box[0],
@@ -1636,7 +1641,6 @@ class QPSmoother:
         )  # (n_take, K, T)
         lever = self.params.b + offsets[disc_idx]  # rear axle to disc centre [m]
         g = nx * (lever * -s_psi) + ny * (lever * c_psi)
-        coef = np.stack((nx, ny, g), axis=-1)  # (n_take, K, T, 3)
         # n . (disc(s) - foot) >= need  with  disc(s) ~ disc_bar + d/d(x,y,psi) * delta
         lin_const = (
             (nx * (px - fx) + ny * (py - fy))
@@ -1648,13 +1652,12 @@ class QPSmoother:
         # bigger step would leave the region where the linearisation holds
         lo = np.minimum(need, d_pick + self.config.keepout_max_push) - lin_const
         act = d_pick < need + self.config.keepout_activation
-        coef = np.moveaxis(np.where(act[..., None], coef, 0.0), 0, 2)  # (K, T, n_take, 3)
-        lo = np.moveaxis(np.where(act, lo, -_INF), 0, 2)
-        if n_take < n_slots:
-            pad = n_slots - n_take
-            coef = np.concatenate((coef, np.zeros((k_n, t_n, pad, 3))), axis=2)
-            lo = np.concatenate((lo, np.full((k_n, t_n, pad), -_INF)), axis=2)
-        return coef, lo
+        dst = vals[:, :, :n_take].transpose(3, 2, 0, 1)  # (4, n_take, K, T) view
+        np.copyto(dst[0], nx, where=act)
+        np.copyto(dst[1], ny, where=act)
+        np.copyto(dst[2], g, where=act)
+        np.copyto(lo_out[:, :, :n_take].transpose(2, 0, 1), lo, where=act)
+        return vals, lo_out
 
     # ------------------------------------------------------------------ solvers
 
