@@ -1460,46 +1460,55 @@ class QPSmoother:
             rear_s = s_bar[:, 1:, :2]
             c_psi, s_psi = np.cos(psi_s), np.sin(psi_s)
             cen_s = rear_s + p.b * np.stack((c_psi, s_psi), axis=-1)
-            dcen = p.b * np.stack((-s_psi, c_psi), axis=-1)  # d c / d psi
+            dcen_x, dcen_y = p.b * -s_psi, p.b * c_psi  # d c / d psi
 
-        def line_row(nrm: FloatArray, grad_psi: FloatArray) -> tuple[FloatArray, FloatArray]:
-            """Coefficients (K, T, 3) of nrm . c(s) on (x, y, psi), and the constant term
-            nrm . c_bar - coeffs . (x_bar, y_bar, psi_bar)."""
-            g = np.sum(nrm * grad_psi, axis=-1)
-            coef = np.concatenate((nrm, g[..., None]), axis=-1)
-            const = np.sum(nrm * cen_s, axis=-1) - np.sum(nrm * rear_s, axis=-1) - g * psi_s
-            return coef, const
+        def line_row(nx: FloatArray, ny: FloatArray, out: FloatArray) -> FloatArray:
+            """Coefficients of (nx, ny) . c(s) on (x, y, psi), written to ``out[..., :3]``
+            (K, T, ..., 4), and the constant term (K, T) nrm . c_bar - coeffs . (x_bar, y_bar,
+            psi_bar) (components: reductions over a last axis of length 2 are slow)."""
+            g = nx * dcen_x + ny * dcen_y
+            for i, v in enumerate((nx, ny, g)):
+                np.copyto(out[..., i], v.reshape(*v.shape, *(1,) * (out.ndim - 3)))
+            const = nx * cen_s[..., 0] + ny * cen_s[..., 1]
+            const -= nx * rear_s[..., 0] + ny * rear_s[..., 1]
+            const -= g * psi_s
+            return const
 
         # 8. corridor (soft): lo <= d + sc,  d - sc <= hi
         if lay.has_corr:
+            vals = np.zeros((k_n, t_n, 2, 4))
+            vals[..., 0, 3], vals[..., 1, 3] = 1.0, -1.0  # the slack's coefficients
             if cs is not None and cs.corridor is not None:
                 c_lo, c_hi, proj = cs.corridor.bounds_at(cen_s)
-                nrm = proj.normal
-                coef, const = line_row(nrm, dcen)
-                const = const - np.sum(nrm * proj.foot, axis=-1)
+                nx, ny = proj.normal[..., 0], proj.normal[..., 1]
+                const = line_row(nx, ny, vals)
+                const -= nx * proj.foot[..., 0] + ny * proj.foot[..., 1]
             else:
-                coef, const = np.zeros((k_n, t_n, 3)), np.zeros((k_n, t_n))
+                const = np.zeros((k_n, t_n))
                 c_lo, c_hi = np.zeros((k_n, t_n)), np.zeros((k_n, t_n))
-            sgn = np.array([1.0, -1.0])
-            vals = np.concatenate(
-                (
-                    np.broadcast_to(coef[:, :, None, :], (k_n, t_n, 2, 3)),
-                    np.broadcast_to(sgn[None, None, :, None], (k_n, t_n, 2, 1)),
-                ),
-                axis=3,
+            lo = np.empty((k_n, t_n, 2))
+            hi = np.empty((k_n, t_n, 2))
+            np.subtract(c_lo, const, out=lo[..., 0])
+            np.subtract(c_hi, const, out=hi[..., 1])
+            lo[..., 1], hi[..., 0] = -_INF, _INF
+            blk.add(
+                *ix["corr"],
+                vals.reshape(k_n, -1),
+                lo.reshape(k_n, -1),
+                hi.reshape(k_n, -1),
+                2 * t_n,
             )
-            lo = np.stack((c_lo - const, np.full((k_n, t_n), -_INF)), axis=-1)
-            hi = np.stack((np.full((k_n, t_n), _INF), c_hi - const), axis=-1)
-            lo, hi = lo.reshape(k_n, -1), hi.reshape(k_n, -1)
-            blk.add(*ix["corr"], vals.reshape(k_n, -1), lo, hi, 2 * t_n)
 
         # 9. stop line (hard, linearised arc length): s_bar + t . (c - c_bar) <= s_stop
         if lay.has_stop:
+            coef = np.zeros((k_n, t_n, 3))
             if cs is not None and cs.stop_line is not None:
                 sl = cs.stop_line
                 proj = project_to_polyline(sl.ref_xy, cen_s, sl.frame)
-                coef, const = line_row(proj.tangent, dcen)
-                const = const + proj.s - np.sum(proj.tangent * cen_s, axis=-1)
+                tx, ty = proj.tangent[..., 0], proj.tangent[..., 1]
+                const = line_row(tx, ty, coef)
+                const += proj.s
+                const -= tx * cen_s[..., 0] + ty * cen_s[..., 1]
                 # the margin (solver tolerance) never asks for going back: an ego that starts
                 # within it of the line (stopped there) may stay or creep up to the line (a
                 # limit exactly at the start would leave only v = 0, a set without interior on
@@ -1512,7 +1521,7 @@ class QPSmoother:
                     np.maximum(s_stop - margin, np.minimum(s0 + margin, s_stop)), (k_n,)
                 )
             else:
-                coef, const = np.zeros((k_n, t_n, 3)), np.zeros((k_n, t_n))
+                const = np.zeros((k_n, t_n))
                 s_lim = np.zeros(k_n)
             blk.add(*ix["stop"], coef.reshape(k_n, -1), -_INF, s_lim[:, None] - const, t_n)
 
@@ -1533,7 +1542,7 @@ class QPSmoother:
                 xy = np.asarray(cs.terminal.xy, dtype=np.float64)
             else:
                 tol, xy = 1.0, np.zeros(2)
-            g = dcen[:, -1]  # (K, 2)
+            g = np.stack((dcen_x[:, -1], dcen_y[:, -1]), axis=-1)  # (K, 2)
             vals = np.stack((np.ones(k_n), g[:, 0], np.ones(k_n), g[:, 1]), axis=-1)
             const = cen_s[:, -1] - rear_s[:, -1] - g * psi_s[:, -1, None]
             blk.add(*ix["term"], vals, xy - tol - const, xy + tol - const, 2)
