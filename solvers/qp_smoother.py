@@ -777,9 +777,9 @@ class QPSmoother:
                 # finite bounds: the same problem, but OSQP's constraint types (loose /
                 # inequality) then never change between solves of a slot, and each change
                 # costs a second refactorisation in update()
-                free = np.isneginf(lo_s) & np.isposinf(hi_s)
-                if np.any(free):
-                    ax[free[:, struct.a_indices]] = 0.0
+                free = (lo_s == -_INF) & (hi_s == _INF)
+                if free.any():
+                    np.copyto(ax, 0.0, where=free[:, struct.a_indices])
                     lo_s[free], hi_s[free] = -_FREE_BOUND, _FREE_BOUND
             # primal warm starts: the nominal's states and inputs, the slot's last slacks
             z_all = np.zeros((idx.size, layout.n))
@@ -796,10 +796,17 @@ class QPSmoother:
             z_out = np.empty((idx.size, layout.n))
             got = np.zeros(idx.size, dtype=bool)  # a usable iterate came back
             y_out: list[FloatArray | None] = [None] * idx.size
-            for j in np.flatnonzero(solve):
-                k = int(idx[j])
-                iters[k] += 1
-                if crossed[j]:
+            # (the bookkeeping per QP in Python lists, written to the arrays after the loop)
+            solve_j = np.flatnonzero(solve)
+            iters[idx[solve_j]] += 1
+            crossed_l = crossed.tolist()
+            idx_l = idx.tolist()
+            done_j: list[int] = []
+            done_st: list[int] = []
+            done_it: list[int] = []
+            for j in solve_j.tolist():
+                k = idx_l[j]
+                if crossed_l[j]:
                     status[k] = SolveStatus.INFEASIBLE
                     active[k] = False
                     continue
@@ -820,14 +827,19 @@ class QPSmoother:
                 st, z, y, n_it = self._solve_one(
                     struct, k, q_s[j], lo_s[j], hi_s[j], ax[j], z_all[j], duals[k], eps, px
                 )
-                qp_iters[k] += n_it
-                status[k] = st
+                done_j.append(j)
+                done_st.append(st)
+                done_it.append(n_it)
                 if st in usable and z is not None:
                     z_out[j] = z
                     got[j] = True
                     y_out[j] = y
-                else:
-                    active[k] = False
+            if done_j:
+                kd = idx[done_j]
+                qp_iters[kd] += done_it
+                st_d = np.array(done_st, dtype=np.int64)
+                status[kd] = st_d
+                active[kd[~got[done_j]]] = False
             # the iterates: non-finite ones end their candidate; an iterate at max_iter is still
             # used (the rollout keeps it dynamically feasible); the last QP's status is reported
             rows = np.flatnonzero(got)
