@@ -427,8 +427,8 @@ class ConstraintSet:
             ref = self.stop_line.ref_xy - o
             changes["stop_line"] = _moved(self.stop_line, ref_xy=ref, frame=polyline_frame(ref))
         if self.keep_out is not None:
-            boxes = self.keep_out.agent_boxes.copy()
-            boxes[..., :2] -= o
+            # (one contiguous pass; x - 0.0 is x, so yaw and size are unchanged)
+            boxes = self.keep_out.agent_boxes - np.array((o[0], o[1], 0.0, 0.0, 0.0))
             changes["keep_out"] = _moved(self.keep_out, agent_boxes=boxes)
         if self.terminal is not None and self.terminal.xy is not None:
             xy = self.terminal.xy

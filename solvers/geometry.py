@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 FloatArray = NDArray[np.float64]
 
@@ -54,11 +56,20 @@ class PolylineFrame:
         seg_len: ``(P-1,)`` segment lengths [m].
         tangent: ``(P-1, 2)`` unit segment tangents.
         cum: ``(P,)`` arc length [m] at the vertices (0 at the first).
+        mid: ``(P-1, 2)`` segment midpoints [m].
     """
 
     seg_len: FloatArray
     tangent: FloatArray
     cum: FloatArray
+    mid: FloatArray
+    _tree: list[Any] = field(default_factory=list, repr=False, compare=False)
+
+    def tree(self) -> Any:
+        """KD-tree (``scipy.spatial.cKDTree``) over the segment midpoints, built on first use."""
+        if not self._tree:
+            self._tree.append(cKDTree(self.mid))
+        return self._tree[0]
 
 
 def polyline_frame(ref_xy: FloatArray) -> PolylineFrame:
@@ -67,7 +78,10 @@ def polyline_frame(ref_xy: FloatArray) -> PolylineFrame:
     seg = np.diff(ref_xy, axis=0)
     seg_len = np.linalg.norm(seg, axis=1)
     return PolylineFrame(
-        seg_len, seg / seg_len[:, None], np.concatenate(([0.0], np.cumsum(seg_len)))
+        seg_len,
+        seg / seg_len[:, None],
+        np.concatenate(([0.0], np.cumsum(seg_len))),
+        ref_xy[:-1] + 0.5 * seg,
     )
 
 
@@ -87,7 +101,11 @@ def project_to_polyline(
     flat = pts.reshape(-1, 2)
     n_idx = np.arange(flat.shape[0])
     win, pre = _segment_window(ref_xy, seg_len, tang, flat)
-    if pre is None:
+    if pre is None and win.size >= _TREE_MIN_SEGMENTS and np.all(np.isfinite(flat)):
+        # a long polyline that the points span: the segments near each point's nearest
+        # midpoint (KD-tree), checked exactly (:func:`_tree_nearest`)
+        tj, j = _tree_nearest(ref_xy, fr, flat)
+    elif pre is None:
         t, d2 = _segment_distances(ref_xy[win], seg_len[win], tang[win], flat)
         j_win = np.argmin(d2, axis=1)
         tj, j = t[n_idx, j_win], win[j_win]
@@ -152,6 +170,66 @@ def _segment_distances(
 
 _WINDOW_MIN_SEGMENTS = 24  # below this many segments every one is tested
 _WINDOW_SLACK = 1e-6  # [m] rounding allowance of the prune's bound comparison
+_TREE_MIN_SEGMENTS = 48  # from this many segments a failed prune uses the KD-tree search
+_TREE_WINDOWS = (2, 8)  # segments tested either side of the one with the nearest midpoint
+_TREE_SLACK = 1e-6  # [m] rounding allowance of the KD-tree search's ball
+_TREE_SURE = 1e-9  # [m] a window segment within the ball by less than this counts as unsure
+
+
+def _tree_nearest(
+    ref_xy: FloatArray, fr: PolylineFrame, flat: FloatArray
+) -> tuple[FloatArray, NDArray[np.int64]]:
+    """Nearest segment ``j (N,)`` of finite points ``flat (N, 2)`` and their ``t`` along it,
+    as testing every segment gives them (ties to the lower index), in ~O(N log P).
+
+    The segments W of a window of ``2 w + 1`` around each point's nearest midpoint (KD-tree)
+    are tested; with ``d`` the smallest distance among them, a segment j can only be as near
+    if ``|p - mid_j| - len_j / 2 <= d``, i.e. if its midpoint lies in the ball of radius ``r =
+    d + max len / 2`` (plus a rounding allowance). Where the ball holds no midpoint but those
+    of W that are surely inside it (counted by the KD-tree, ``query_ball_point(...,
+    return_length=True)``), W's nearest is the nearest. The other points try the next,
+    wider window of ``_TREE_WINDOWS``, then every segment.
+    """
+    seg_len, tang, mid = fr.seg_len, fr.tangent, fr.mid
+    n_seg = seg_len.shape[0]
+    half_max = 0.5 * float(seg_len.max())
+    tree = fr.tree()
+    _, j0 = tree.query(flat)
+    j = np.empty(flat.shape[0], dtype=np.int64)
+    tj = np.empty(flat.shape[0])
+    todo = np.arange(flat.shape[0])
+    for w in _TREE_WINDOWS:
+        n_win = min(2 * w + 1, n_seg)
+        cand = np.clip(j0[todo] - w, 0, n_seg - n_win)[:, None] + np.arange(n_win)  # sorted
+        # the operations of _segment_distances, on the gathered segments (the same values)
+        pts = flat[todo]
+        px, py = pts[:, 0, None], pts[:, 1, None]
+        tx, ty = tang[cand, 0], tang[cand, 1]
+        rx = px - ref_xy[cand, 0]
+        ry = py - ref_xy[cand, 1]
+        t = rx * tx
+        t += ry * ty
+        t_cl = np.clip(t, 0.0, seg_len[cand])
+        rx -= t_cl * tx
+        ry -= t_cl * ty
+        rx *= rx
+        ry *= ry
+        rx += ry
+        k = np.argmin(rx, axis=1)
+        n_idx = np.arange(todo.size)
+        radius = np.sqrt(rx[n_idx, k]) + half_max + _TREE_SLACK
+        to_mid = np.hypot(px - mid[cand, 0], py - mid[cand, 1])
+        sure = np.count_nonzero(to_mid <= radius[:, None] - _TREE_SURE, axis=1)
+        ok = tree.query_ball_point(pts, radius, return_length=True) == sure
+        done = todo[ok]
+        j[done], tj[done] = cand[n_idx[ok], k[ok]], t[n_idx[ok], k[ok]]
+        todo = todo[~ok]
+        if todo.size == 0:
+            return tj, j
+    t_all, d2_all = _segment_distances(ref_xy[:-1], seg_len, tang, flat[todo])
+    j_all = np.argmin(d2_all, axis=1)
+    j[todo], tj[todo] = j_all, t_all[np.arange(todo.size), j_all]
+    return tj, j
 
 
 def _segment_window(

@@ -30,6 +30,15 @@ def brute_force_s(ref: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return cum[j] + np.clip(tj, lo, hi)
 
 
+def every_segment(ref: np.ndarray, pts: np.ndarray) -> geometry.Projection:
+    """``project_to_polyline`` with neither the prune nor the KD-tree search."""
+    with (
+        mock.patch.object(geometry, "_WINDOW_MIN_SEGMENTS", 10**9),
+        mock.patch.object(geometry, "_TREE_MIN_SEGMENTS", 10**9),
+    ):
+        return project_to_polyline(ref, pts)
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
@@ -54,8 +63,7 @@ def test_pruned_projection_equals_testing_every_segment(
         return
     pts = ref[rng.integers(ref.shape[0])] + rng.normal(0.0, spread, (4, 9, 2))
     proj = project_to_polyline(ref, pts)
-    with mock.patch.object(geometry, "_WINDOW_MIN_SEGMENTS", 10**9):  # test every segment
-        every = project_to_polyline(ref, pts)
+    every = every_segment(ref, pts)
     kept = project_to_polyline(ref, pts, geometry.polyline_frame(ref))  # a caller's frame
     for name in ("s", "d", "tangent", "normal", "foot"):  # the same segment for every point
         np.testing.assert_array_equal(getattr(proj, name), getattr(every, name))
@@ -63,6 +71,61 @@ def test_pruned_projection_equals_testing_every_segment(
     # and the arc length is that of a straightforward implementation (it is continuous where
     # two segments are equally near, so rounding in the choice does not matter)
     np.testing.assert_allclose(proj.s.ravel(), brute_force_s(ref, pts), atol=1e-6)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    kind=st.sampled_from(["walk", "arc", "lane", "uneven", "hairpin"]),
+    n_vertices=st.integers(49, 400),
+    spread=st.sampled_from([0.5, 4.0, 30.0, 300.0]),
+)
+def test_kdtree_projection_equals_testing_every_segment(
+    seed: int, kind: str, n_vertices: int, spread: float
+) -> None:
+    # long polylines that the points span (the prune fails): the KD-tree search must pick the
+    # segment that testing every segment picks, ties included
+    rng = np.random.default_rng(seed)
+    if kind == "walk":  # self-crossing, kinked
+        ref = np.cumsum(rng.normal(0.0, 1.5, (n_vertices, 2)), axis=0)
+    elif kind == "arc":  # a loop or more: far-apart segments near each other in space
+        th = np.linspace(0.0, rng.uniform(3.0, 9.0), n_vertices)
+        ref = rng.uniform(10.0, 60.0) * np.stack((np.cos(th), np.sin(th)), axis=-1)
+    elif kind == "lane":  # a resampled lane, 1 m apart
+        x = np.arange(n_vertices, dtype=np.float64)
+        ref = np.stack((x, 0.002 * (x - 0.5 * n_vertices) ** 2), axis=-1)
+    elif kind == "uneven":  # a few long segments among short ones
+        step = np.where(rng.random(n_vertices) < 0.05, 40.0, 0.5)
+        ref = np.stack((np.cumsum(step), rng.normal(0.0, 0.3, n_vertices)), axis=-1)
+    else:  # hairpin: two parallel legs 3 m apart, exact ties between them
+        half = n_vertices // 2
+        x = np.arange(half, dtype=np.float64)
+        ref = np.concatenate(
+            (np.stack((x, np.zeros(half)), -1), np.stack((x[::-1], np.full(half, 3.0)), -1))
+        )
+    keep = np.r_[True, np.linalg.norm(np.diff(ref, axis=0), axis=1) > 1e-6]
+    ref = ref[keep]
+    if ref.shape[0] < 49:
+        return
+    lo, hi = ref.min(axis=0) - spread, ref.max(axis=0) + spread
+    pts = rng.uniform(lo, hi, (30, 40, 2))
+    pts[0, :10] = ref[rng.integers(ref.shape[0], size=10)]  # on vertices
+    pts[0, 10:20] = 0.5 * (ref[:-1] + ref[1:])[rng.integers(ref.shape[0] - 1, size=10)]
+    if kind == "hairpin":
+        pts[1, :, 1] = 1.5  # halfway between the legs
+    seen: list[int] = []
+    real = geometry._tree_nearest
+
+    def spy(*args: object) -> object:
+        seen.append(1)
+        return real(*args)  # type: ignore[arg-type]
+
+    with mock.patch.object(geometry, "_tree_nearest", spy):
+        proj = project_to_polyline(ref, pts)
+    assert seen  # the KD-tree search ran
+    every = every_segment(ref, pts)
+    for name in ("s", "d", "tangent", "normal", "foot"):
+        np.testing.assert_array_equal(getattr(proj, name), getattr(every, name), err_msg=name)
 
 
 def test_long_polyline_far_points_and_nan() -> None:
