@@ -8,6 +8,10 @@ K=18/T=30 and K=20/T=40 (references that are exact KS rollouts, :func:`make_roll
   solvers: ``update`` + ``warm_start`` + ``solve``, and ``solve`` alone; ``setup`` excluded),
   interleaved with the stage runs, as ratios, median and p95; for a cold first cycle and for
   the next cycle warm-started from the previous solution;
+* the same for the smoother calls of the planner in closed loop (``bench_recorded``: the
+  planner's smoothing-stage calls, K=20 candidates of T=40 steps, recorded on CommonRoad dev
+  scenarios of ``../shared/data/commonroad``, replayed in order; skipped with a message when
+  the data is absent);
 * the smoother's per-candidate time against the CasADi refiner (sqpmethod+qrqp and IPOPT) and
   the qpsolvers back ends on the same candidates;
 * numpy separating-axis collision against python-fcl on the same K x T x M boxes.
@@ -21,7 +25,8 @@ import argparse
 import json
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
@@ -36,6 +41,13 @@ from solvers.geometry import project_to_polyline, wrap_angle
 from solvers.qp_smoother import QPSmoother, SmootherConfig, shift_controls
 
 DT = 0.1
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonroad"
+# regular dev scenarios (highway, highway exit, intersection) for the recorded case
+RECORDED = (
+    "highD/DEU_LocationALower43-1_431805_T-1880.cr.xml",
+    "exiD/DEU_AachenBrand-1_431052_T-1127.cr.xml",
+    "SinD/CHN_SIND-831_225_T-300.cr.xml",
+)
 
 
 def lane_arc(radius: float, length: float, n: int = 60) -> np.ndarray:
@@ -240,6 +252,32 @@ def next_cycle(sc: dict[str, Any], res: Any, follow: int) -> dict[str, Any]:
     }
 
 
+def _replay(
+    solvers: list[Any], qps: list[dict[str, Any]], config: SmootherConfig
+) -> tuple[float, float]:
+    """The bare OSQP calls of recorded QPs on the already set-up solvers: seconds for
+    ``update`` + ``warm_start`` + ``solve``, and for ``solve`` alone."""
+    with_update = solve_only = 0.0
+    for qp in qps:
+        s = solvers[qp["k"]]
+        t0 = time.perf_counter()
+        osqp_update(s, qp["q"], qp["l"], qp["u"], qp["Ax"], qp["Px"])
+        if qp["y0"] is not None:
+            s.warm_start(x=qp["x0"], y=qp["y0"])
+        else:  # as the stage does: the slot keeps its duals from its previous solve
+            s.warm_start(x=qp["x0"])
+        if qp["eps"] is not None:  # as the stage: a looser first SQP iteration
+            s.update_settings(eps_abs=qp["eps"], eps_rel=qp["eps"])
+        t1 = time.perf_counter()
+        s.solve()
+        t2 = time.perf_counter()
+        if qp["eps"] is not None:
+            s.update_settings(eps_abs=config.eps_abs, eps_rel=config.eps_rel)
+        with_update += t2 - t0
+        solve_only += t2 - t1
+    return with_update, solve_only
+
+
 def bench_stage(
     k: int,
     t: int,
@@ -287,25 +325,7 @@ def bench_stage(
     solvers = sm.solvers_for(t, DT, cs)
 
     def bare() -> tuple[float, float]:
-        with_update = solve_only = 0.0
-        for qp in qps:
-            s = solvers[qp["k"]]
-            t0 = time.perf_counter()
-            osqp_update(s, qp["q"], qp["l"], qp["u"], qp["Ax"], qp["Px"])
-            if qp["y0"] is not None:
-                s.warm_start(x=qp["x0"], y=qp["y0"])
-            else:  # as the stage does: the slot keeps its duals from its previous solve
-                s.warm_start(x=qp["x0"])
-            if qp["eps"] is not None:  # as the stage: a looser first SQP iteration
-                s.update_settings(eps_abs=qp["eps"], eps_rel=qp["eps"])
-            t1 = time.perf_counter()
-            s.solve()
-            t2 = time.perf_counter()
-            if qp["eps"] is not None:
-                s.update_settings(eps_abs=sm.config.eps_abs, eps_rel=sm.config.eps_rel)
-            with_update += t2 - t0
-            solve_only += t2 - t1
-        return with_update, solve_only
+        return _replay(solvers, qps, sm.config)
 
     # interleaved, so that load changes on the machine hit both alike
     stage_t, smooth_t, bare_us, bare_s = [], [], [], []
@@ -342,6 +362,89 @@ def bench_stage(
         # the same data paired: median over repetitions of stage_i / bare_i (each pair ran
         # back to back, so a change of the machine's speed between repetitions cancels)
         "ratio_paired_stage_vs_bare_update_solve": _paired_ratio(stage_t, bare_us),
+    }
+
+
+@contextmanager
+def _recording(calls: list[tuple[Any, ...]]) -> Iterator[None]:
+    """Record every ``QPSmoother.smooth`` call with more than one candidate (the planner's
+    smoothing stage; its refinement re-solves one) as ``(params, config, args, kwargs)``."""
+    real = QPSmoother.smooth
+
+    def smooth(self: QPSmoother, *args: Any, **kwargs: Any) -> Any:
+        if np.shape(args[2])[0] > 1:
+            calls.append((self.params, self.config, args, kwargs))
+        return real(self, *args, **kwargs)
+
+    QPSmoother.smooth = smooth  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        QPSmoother.smooth = real  # type: ignore[method-assign]
+
+
+def record_planner_calls(files: list[Path], steps: int) -> list[tuple[Any, ...]]:
+    """The smoothing-stage calls of the planner (default configuration, smoothing on) in closed
+    loop on ``files`` for ``steps`` cycles each."""
+    from bench.commonroad_bench import variant_config
+    from hybrid_planner.runners.commonroad import run_scenario
+
+    calls: list[tuple[Any, ...]] = []
+    with _recording(calls):
+        for f in files:
+            run_scenario(f, variant_config("kalman_smoothed"), check=False, max_steps=steps)
+    return calls
+
+
+def bench_recorded(calls: list[tuple[Any, ...]], passes: int) -> dict[str, Any]:
+    """Stage (smooth + collision against the keep-out agents) vs bare OSQP solves, per
+    recorded call, replayed in the recorded order on one smoother per scenario (one pass to
+    set up the solvers and record the QPs, then ``passes`` timed passes; in each, every
+    call's stage run is followed by the bare replay of its QPs, which leaves the solvers'
+    warm starts as the stage run does)."""
+    smoothers: dict[int, QPSmoother] = {}
+    qps: list[list[dict[str, Any]]] = []
+    res_all = []
+    for params, config, args, kwargs in calls:  # set-up pass (excluded), records the QPs
+        sm = smoothers.setdefault(id(params), QPSmoother(params, config))
+        sm.record_qps = True
+        res_all.append(sm.smooth(*args, **kwargs))
+        sm.record_qps = False
+        qps.append(list(sm.last_qp))
+    stage_t: list[list[float]] = [[] for _ in calls]
+    bare_t: list[list[float]] = [[] for _ in calls]
+    for _ in range(passes):
+        for i, (params, _config, args, kwargs) in enumerate(calls):
+            sm = smoothers[id(params)]
+            ko = args[5].keep_out
+            t0 = time.perf_counter()
+            res = sm.smooth(*args, **kwargs)
+            if ko is not None:
+                boxes_collide(ego_boxes(res.states, params), ko.agent_boxes, ko.valid)
+            stage_t[i].append(time.perf_counter() - t0)
+            with_a0 = kwargs.get("accel0") is not None
+            solvers = sm.solvers_for(args[2].shape[1] - 1, args[4], args[5], with_a0)
+            bare_t[i].append(_replay(solvers, qps[i], sm.config)[0])
+    stage = [float(np.median(v)) for v in stage_t]
+    bare = [float(np.median(v)) for v in bare_t]
+    status = np.sum([np.bincount(r.status, minlength=5) for r in res_all], axis=0)
+    n_qp = np.array([len(q) for q in qps])
+    shapes = np.array([np.shape(c[2][2])[:2] for c in calls])
+    return {
+        "calls": len(calls),
+        "K_median": int(np.median(shapes[:, 0])),
+        "T_median": int(np.median(shapes[:, 1])) - 1,
+        "qps_per_call_mean": float(n_qp.mean()),
+        "unchanged_per_call_mean": float(np.mean([np.sum(r.unchanged) for r in res_all])),
+        "osqp_iterations_per_qp_mean": float(
+            np.sum([r.qp_iterations.sum() for r in res_all]) / max(int(n_qp.sum()), 1)
+        ),
+        "status_counts": status.tolist(),
+        "stage": _stats(stage),
+        "bare_update_solve": _stats(bare),
+        "ratio_stage_vs_bare_update_solve": _ratio(float(np.median(stage)), float(np.median(bare))),
+        "ratio_sum_stage_vs_bare": _ratio(float(np.sum(stage)), float(np.sum(bare))),
+        "ratio_paired_stage_vs_bare_update_solve": _paired_ratio(stage, bare),
     }
 
 
@@ -472,6 +575,20 @@ def _print(results: dict[str, Any]) -> None:
             f" | {r['n_qps']} QPs, {r['n_skipped']} unchanged, mean OSQP iters"
             f" {r['osqp_iterations_mean']:.0f}"
         )
+    r = results.get("recorded_planner_calls")
+    if r is None:
+        print(f"recorded planner calls: skipped ({results.get('recorded_skipped')})")
+    else:
+        print(
+            f"recorded planner calls ({r['calls']} calls, K={r['K_median']}, T={r['T_median']}):"
+            f" stage median {r['stage']['median_ms']:.2f} ms, p95 {r['stage']['p95_ms']:.2f} ms"
+            f" | bare update+solve {r['bare_update_solve']['median_ms']:.2f} ms (ratio"
+            f" {x(r['ratio_stage_vs_bare_update_solve'])}, paired"
+            f" {x(r['ratio_paired_stage_vs_bare_update_solve'])}, sums"
+            f" {x(r['ratio_sum_stage_vs_bare'])}) | statuses {r['status_counts']} |"
+            f" {r['qps_per_call_mean']:.1f} QPs and {r['unchanged_per_call_mean']:.1f}"
+            f" unchanged per call, mean OSQP iters {r['osqp_iterations_per_qp_mean']:.0f}"
+        )
     b = results["backends"]
     print(f"per candidate (T=30): osqp smoother {b['osqp_per_candidate']['median_ms']:.2f} ms")
     for name, r in b.items():
@@ -489,11 +606,24 @@ def _print(results: dict[str, Any]) -> None:
         )
 
 
+def _recorded_case(data: Path, steps: int, passes: int) -> dict[str, Any]:
+    files = [data / f for f in RECORDED]
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        return {"recorded_skipped": f"CommonRoad dev scenarios not found: {missing}"}
+    print(f"recording the planner's smoother calls ({len(files)} scenarios x {steps} cycles)")
+    return {"recorded_planner_calls": bench_recorded(record_planner_calls(files, steps), passes)}
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run every benchmark once, print the table and write the JSON."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", default="out/bench/solvers.json", help="where to write results")
     ap.add_argument("--repeats", type=int, default=30, help="timed repetitions per case")
+    ap.add_argument("--data", type=Path, default=DATA, help="CommonRoad dev scenarios")
+    ap.add_argument(
+        "--recorded-steps", type=int, default=20, help="closed-loop cycles per scenario recorded"
+    )
     ns = ap.parse_args(argv)
     rep = max(3, ns.repeats)
     results: dict[str, Any] = {
@@ -513,6 +643,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         ),
         "stage_K60_T50": bench_stage(60, 50, 50, max(3, rep // 3)),
         "stage_K60_T50_warm": bench_stage(60, 50, 50, max(3, rep // 3), warm=True),
+        **_recorded_case(ns.data, ns.recorded_steps, max(3, rep // 6)),
         "backends": bench_backends(max(3, rep // 3)),
         "collision": bench_collision(rep),
     }

@@ -1,0 +1,29 @@
+"""The solver benchmark's recorded closed-loop case runs end to end (tiny sizes)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from bench import solvers_bench
+from tests.hybrid_planner.data_paths import data_dir
+
+
+def test_recorded_planner_calls_are_replayed() -> None:
+    files = [data_dir() / solvers_bench.RECORDED[0]]
+    calls = solvers_bench.record_planner_calls(files, steps=3)
+    assert len(calls) == 3  # one smoothing-stage call per cycle (refinement calls are K = 1)
+    assert all(np.shape(c[2][2])[0] > 1 for c in calls)
+    out = solvers_bench.bench_recorded(calls, passes=1)
+    assert out["calls"] == 3 and out["K_median"] > 1 and out["T_median"] > 1
+    assert out["stage"]["median_ms"] > 0.0 and out["bare_update_solve"]["median_ms"] > 0.0
+    assert sum(out["status_counts"]) == 3 * out["K_median"]
+    # the bare replay solves the QPs the stage solved (every stage call ran some QPs here)
+    assert out["qps_per_call_mean"] >= 1.0
+
+
+def test_recorded_case_skips_without_data(tmp_path: Path) -> None:
+    out = solvers_bench._recorded_case(tmp_path, steps=3, passes=1)
+    assert "recorded_planner_calls" not in out
+    assert "not found" in out["recorded_skipped"]
