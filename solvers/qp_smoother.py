@@ -369,6 +369,7 @@ class _Structure:
     kkt_col_order: IntArray  # (P, A) values (p_full's, then A's) grouped by column
     kkt_indptr: IntArray  # (n+1,) column starts in that order
     solvers: list[Any] = field(default_factory=list)
+    ruiz: _RuizIndex | None = None  # ruiz_scaling's index arrays, built on first use
 
 
 _SCALE_MIN, _SCALE_MAX = 1e-4, 1e4  # OSQP's MIN_SCALING / MAX_SCALING
@@ -389,6 +390,59 @@ def _segment_max(v: FloatArray, indptr: IntArray) -> FloatArray:
     out = np.maximum.reduceat(ext, indptr[:-1], axis=-1)
     out[..., indptr[1:] == indptr[:-1]] = 0.0
     return out
+
+
+@dataclass(frozen=True, slots=True)
+class _RuizIndex:
+    """Index arrays of :func:`ruiz_scaling` for one structure, the KKT values kept in KKT
+    column order (P's, then A's CSC values, grouped by column)."""
+
+    left: IntArray  # per KKT value: its factor's index into concat(c d (n,), e (m,))
+    right: IntArray  # per KKT value: its column (into d)
+    starts: IntArray  # (n,) column starts (reduceat indices)
+    empty_cols: IntArray  # columns without values
+    row_pos: IntArray  # A's values in row-major order, as positions in KKT order
+    row_starts: IntArray  # (m,) row starts in that order
+    empty_rows: IntArray
+    p_pos: IntArray  # P's values (p_full order), as positions in KKT order
+    p_starts: IntArray  # (n,) p_full column starts
+    empty_p: IntArray
+
+
+def _ruiz_index(struct: _Structure) -> _RuizIndex:
+    if struct.ruiz is None:
+        n, n_p = struct.layout.n, struct.p_full_rows.size
+        order = struct.kkt_col_order
+        left = np.concatenate((struct.p_full_rows, n + struct.a_indices))[order]
+        right = np.concatenate((struct.p_full_cols, struct.csc_cols))[order]
+        inv = np.empty_like(order)
+        inv[order] = np.arange(order.size)
+
+        def starts(indptr: IntArray) -> tuple[IntArray, IntArray]:
+            return indptr[:-1].copy(), np.flatnonzero(indptr[1:] == indptr[:-1])
+
+        k_st, k_em = starts(struct.kkt_indptr)
+        r_st, r_em = starts(struct.a_csr_indptr)
+        p_st, p_em = starts(struct.p_full.indptr.astype(np.int64))
+        struct.ruiz = _RuizIndex(
+            left, right, k_st, k_em, inv[n_p + struct.a_csr_order], r_st, r_em,
+            inv[:n_p], p_st, p_em,
+        )  # fmt: skip
+    return struct.ruiz
+
+
+def _max_at(buf: FloatArray, starts: IntArray, empty: IntArray) -> FloatArray:
+    """:func:`_segment_max` of ``buf[:-1]``, ``buf`` ending in a 0 pad, with the segments'
+    starts and empty ones given."""
+    out = np.maximum.reduceat(buf, starts)
+    if empty.size:
+        out[empty] = 0.0
+    return out
+
+
+def _limit(v: float) -> float:
+    """:func:`_limit_scaling` of one value."""
+    return 1.0 if v < _SCALE_MIN else min(v, _SCALE_MAX)
 
 
 def ruiz_scaling(
@@ -412,24 +466,33 @@ def ruiz_scaling(
     Returns:
         ``d`` ``(n,)``, ``e`` ``(m,)``, ``c``, all positive.
     """
+    ix = _ruiz_index(struct)
     d = np.ones(struct.layout.n)
     e = np.ones(struct.m)
     c = 1.0
-    p_abs = np.abs(struct.p_full.data)
     p_rows, p_cols = struct.p_full_rows, struct.p_full_cols
+    # the KKT magnitudes in KKT column order; buffers with a 0 pad for reduceat
+    kkt_abs = np.concatenate((np.abs(struct.p_full.data), a_abs))[struct.kkt_col_order]
+    kkt = np.zeros(kkt_abs.size + 1)
+    rows = np.zeros(ix.row_pos.size + 1)
+    p_s = np.zeros(ix.p_pos.size + 1)
     for _ in range(n_iter):
-        a_s = a_abs * (e[struct.a_indices] * d[struct.csc_cols])
-        p_s = p_abs * ((c * d[p_rows]) * d[p_cols])
-        col = _segment_max(np.concatenate((p_s, a_s))[struct.kkt_col_order], struct.kkt_indptr)
-        row = _segment_max(a_s[struct.a_csr_order], struct.a_csr_indptr)
+        # the scaled magnitudes |E A D| and |c D P D|, column by column
+        fac = np.concatenate((c * d, e))[ix.left]
+        fac *= d[ix.right]
+        np.multiply(kkt_abs, fac, out=kkt[:-1])
+        col = _max_at(kkt, ix.starts, ix.empty_cols)
+        np.take(kkt, ix.row_pos, out=rows[:-1])
+        row = _max_at(rows, ix.row_starts, ix.empty_rows)
         d_step = 1.0 / np.sqrt(_limit_scaling(col))
         d *= d_step
         e /= np.sqrt(_limit_scaling(row))
         # cost normalisation on the re-scaled P and q
-        p_s *= d_step[p_rows] * d_step[p_cols]
-        cost = float(_segment_max(p_s, struct.p_full.indptr).mean())
-        q_norm = float(_limit_scaling(np.array(c * float(np.max(d * q_abs)))))
-        c /= float(_limit_scaling(np.array(max(cost, q_norm))))
+        np.take(kkt, ix.p_pos, out=p_s[:-1])
+        p_s[:-1] *= d_step[p_rows] * d_step[p_cols]
+        cost = float(_max_at(p_s, ix.p_starts, ix.empty_p).mean())
+        q_norm = _limit(c * float(np.max(d * q_abs)))
+        c /= _limit(max(cost, q_norm))
     return d, e, c
 
 
