@@ -818,9 +818,11 @@ class QPSmoother:
                     # from the largest magnitudes over the candidates solved first (every
                     # later QP of the call is one of theirs), kept for the whole call
                     first = np.flatnonzero(solve & ~crossed)
+                    v_first = vals if first.size == vals.shape[0] else vals[first]
                     d1, e1, c1 = ruiz_scaling(
                         struct,
-                        np.abs(vals[first]).max(axis=0),
+                        # (|v| max as max(max v, -min v): the same value, no |v| array)
+                        np.maximum(v_first.max(axis=0), -v_first.min(axis=0)),
                         np.abs(q_vec[idx[first]]).max(axis=0),
                         cfg.scaling_iter,
                     )
