@@ -90,11 +90,13 @@ def project_to_polyline(
 ) -> Projection:
     """Project points ``(..., 2)`` [m] onto the polyline ``ref_xy (P, 2)`` [m].
 
-    The nearest segment (clamped distance) is chosen; on the first and last segment the foot
-    point may lie on the extension, so arc length and offset stay continuous beyond the ends.
-    Only the segments that can be nearest to some point are tested (:func:`_segment_window`:
-    an exact prune, the result is that of testing every segment). ``frame``: the polyline's
-    :func:`polyline_frame`, when the caller keeps it.
+    The nearest segment (clamped distance; ties to the lower index) is chosen; on the first and
+    last segment the foot point may lie on the extension, so arc length and offset stay
+    continuous beyond the ends. Only the segments that can be nearest to some point are tested
+    (:func:`_segment_window`: an exact prune; on a long polyline that the points span, where
+    that prune fails, :func:`_tree_nearest`: a KD-tree search with an exact check). Either way
+    the result is that of testing every segment. ``frame``: the polyline's
+    :func:`polyline_frame`, when the caller keeps it (it also keeps the KD-tree).
     """
     fr = polyline_frame(ref_xy) if frame is None else frame
     seg_len, tang, cum = fr.seg_len, fr.tangent, fr.cum
