@@ -155,15 +155,18 @@ def _segment_distances(
 ) -> tuple[FloatArray, FloatArray]:
     """Along-segment coordinate ``t (N, S)`` [m] (unclamped) and squared distance ``(N, S)``
     [m^2] to the clamped foot point of points ``flat (N, 2)`` against segments given by their
-    start points ``(S, 2)``, lengths ``(S,)`` and unit tangents ``(S, 2)``."""
+    start points ``(S, 2)``, lengths ``(S,)`` and unit tangents ``(S, 2)``, the same for every
+    point, or ``(N, S, 2)``, ``(N, S)``, ``(N, S, 2)``: S segments per point."""
+    if start.ndim == 2:  # (the same segments for every point)
+        start, seg_len, tang = start[None], seg_len[None], tang[None]
     # (N, S) components kept apart: cheaper than (N, S, 2) arrays and einsum
-    rx = flat[:, 0, None] - start[None, :, 0]
-    ry = flat[:, 1, None] - start[None, :, 1]
-    t = rx * tang[None, :, 0]
-    t += ry * tang[None, :, 1]
-    t_cl = np.clip(t, 0.0, seg_len[None, :])
-    rx -= t_cl * tang[None, :, 0]
-    ry -= t_cl * tang[None, :, 1]
+    rx = flat[:, 0, None] - start[..., 0]
+    ry = flat[:, 1, None] - start[..., 1]
+    t = rx * tang[..., 0]
+    t += ry * tang[..., 1]
+    t_cl = np.clip(t, 0.0, seg_len)
+    rx -= t_cl * tang[..., 0]
+    ry -= t_cl * tang[..., 1]
     rx *= rx
     ry *= ry
     rx += ry
@@ -203,24 +206,12 @@ def _tree_nearest(
     for w in _TREE_WINDOWS:
         n_win = min(2 * w + 1, n_seg)
         cand = np.clip(j0[todo] - w, 0, n_seg - n_win)[:, None] + np.arange(n_win)  # sorted
-        # the operations of _segment_distances, on the gathered segments (the same values)
         pts = flat[todo]
-        px, py = pts[:, 0, None], pts[:, 1, None]
-        tx, ty = tang[cand, 0], tang[cand, 1]
-        rx = px - ref_xy[cand, 0]
-        ry = py - ref_xy[cand, 1]
-        t = rx * tx
-        t += ry * ty
-        t_cl = np.clip(t, 0.0, seg_len[cand])
-        rx -= t_cl * tx
-        ry -= t_cl * ty
-        rx *= rx
-        ry *= ry
-        rx += ry
-        k = np.argmin(rx, axis=1)
+        t, d2 = _segment_distances(ref_xy[cand], seg_len[cand], tang[cand], pts)
+        k = np.argmin(d2, axis=1)
         n_idx = np.arange(todo.size)
-        radius = np.sqrt(rx[n_idx, k]) + half_max + _TREE_SLACK
-        to_mid = np.hypot(px - mid[cand, 0], py - mid[cand, 1])
+        radius = np.sqrt(d2[n_idx, k]) + half_max + _TREE_SLACK
+        to_mid = np.hypot(pts[:, 0, None] - mid[cand, 0], pts[:, 1, None] - mid[cand, 1])
         sure = np.count_nonzero(to_mid <= radius[:, None] - _TREE_SURE, axis=1)
         ok = tree.query_ball_point(pts, radius, return_length=True) == sure
         done = todo[ok]
