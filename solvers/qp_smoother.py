@@ -381,17 +381,6 @@ def _limit_scaling(v: FloatArray) -> FloatArray:
     return np.minimum(np.where(v < _SCALE_MIN, 1.0, v), _SCALE_MAX)
 
 
-def _segment_max(v: FloatArray, indptr: IntArray) -> FloatArray:
-    """``(..., S)`` largest value of each segment ``indptr[s]:indptr[s+1]`` along the last axis
-    of the non-negative ``v`` ``(..., nnz)`` (columns of a CSC / rows of a CSR matrix); 0 for
-    an empty segment."""
-    pad = np.zeros((*v.shape[:-1], 1))
-    ext = np.concatenate((v, pad), axis=-1)  # (a valid start index for empty segments)
-    out = np.maximum.reduceat(ext, indptr[:-1], axis=-1)
-    out[..., indptr[1:] == indptr[:-1]] = 0.0
-    return out
-
-
 @dataclass(frozen=True, slots=True)
 class _RuizIndex:
     """Index arrays of :func:`ruiz_scaling` for one structure, the KKT values kept in KKT
@@ -432,8 +421,9 @@ def _ruiz_index(struct: _Structure) -> _RuizIndex:
 
 
 def _max_at(buf: FloatArray, starts: IntArray, empty: IntArray) -> FloatArray:
-    """:func:`_segment_max` of ``buf[:-1]``, ``buf`` ending in a 0 pad, with the segments'
-    starts and empty ones given."""
+    """``(S,)`` largest value of each segment ``starts[s]:starts[s+1]`` (the last one to the
+    end) of the non-negative values ``buf[:-1]`` (columns of a CSC / rows of a CSR matrix), 0
+    for the ``empty`` segments; ``buf`` ends in a 0 pad (a valid start for empty segments)."""
     out = np.maximum.reduceat(buf, starts)
     if empty.size:
         out[empty] = 0.0

@@ -23,7 +23,7 @@ from solvers.geometry import polyline_frame
 from solvers.qp_smoother import (
     QPSmoother,
     SmootherConfig,
-    _segment_max,
+    _max_at,
     _Structure,
     ruiz_scaling,
 )
@@ -54,13 +54,13 @@ def scene() -> tuple[np.ndarray, float, np.ndarray, np.ndarray, ConstraintSet]:
 
 def test_segment_max_matches_a_loop_with_empty_segments() -> None:
     rng = np.random.default_rng(0)
-    v = rng.uniform(0.0, 5.0, (3, 9))
     indptr = np.array([0, 0, 2, 2, 5, 9, 9])  # empty first, middle and last segments
-    out = _segment_max(v, indptr)
-    for s in range(len(indptr) - 1):
-        a, b = indptr[s], indptr[s + 1]
-        want = v[:, a:b].max(axis=1) if b > a else np.zeros(3)
-        np.testing.assert_array_equal(out[:, s], want)
+    empty = np.flatnonzero(indptr[1:] == indptr[:-1])
+    for v in rng.uniform(0.0, 5.0, (3, 9)):
+        out = _max_at(np.append(v, 0.0), indptr[:-1], empty)
+        for s in range(len(indptr) - 1):
+            a, b = indptr[s], indptr[s + 1]
+            assert out[s] == (v[a:b].max() if b > a else 0.0)
 
 
 def _structure_and_qp(sm: QPSmoother, cs: ConstraintSet) -> tuple[_Structure, dict[str, Any]]:
