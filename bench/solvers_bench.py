@@ -41,7 +41,6 @@ from solvers.geometry import project_to_polyline, wrap_angle
 from solvers.qp_smoother import QPSmoother, SmootherConfig, shift_controls
 
 DT = 0.1
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonroad"
 # regular dev scenarios (highway, highway exit, intersection) for the recorded case
 RECORDED = (
     "highD/DEU_LocationALower43-1_431805_T-1880.cr.xml",
@@ -606,7 +605,12 @@ def _print(results: dict[str, Any]) -> None:
         )
 
 
-def _recorded_case(data: Path, steps: int, passes: int) -> dict[str, Any]:
+def _recorded_case(data: Path | None, steps: int, passes: int) -> dict[str, Any]:
+    """The recorded case, from ``data`` (None: the CommonRoad benchmark's data directory)."""
+    if data is None:
+        from bench.commonroad_bench import DATA
+
+        data = DATA
     files = [data / f for f in RECORDED]
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
@@ -620,7 +624,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", default="out/bench/solvers.json", help="where to write results")
     ap.add_argument("--repeats", type=int, default=30, help="timed repetitions per case")
-    ap.add_argument("--data", type=Path, default=DATA, help="CommonRoad dev scenarios")
+    ap.add_argument(
+        "--data", type=Path, default=None, help="CommonRoad dev scenarios (../shared/data/...)"
+    )
     ap.add_argument(
         "--recorded-steps", type=int, default=20, help="closed-loop cycles per scenario recorded"
     )
