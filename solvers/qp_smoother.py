@@ -779,21 +779,25 @@ class QPSmoother:
                 if it < n_iter:
                     continue  # (on to the repair check)
                 break
-            # linearise and assemble only the candidates still iterating
-            if np.all(lin_ok[idx]):
+            # linearise and assemble only the candidates still iterating (their nominal
+            # copied once per iteration)
+            sb, ub = s_bar[idx], u_bar[idx]
+            if idx.size == k_n and np.all(lin_ok):
+                nxt, a_mat, b_mat = lin  # (all of them: no copies)
+            elif np.all(lin_ok[idx]):
                 nxt, a_mat, b_mat = lin[0][idx], lin[1][idx], lin[2][idx]
             else:
-                nxt, a_mat, b_mat = ks_linearise(s_bar[idx, :-1], u_bar[idx], dt, p)
-            aff = _step_offsets(nxt, a_mat, b_mat, s_bar[idx], u_bar[idx])
+                nxt, a_mat, b_mat = ks_linearise(sb[:, :-1], ub, dt, p)
+            aff = _step_offsets(nxt, a_mat, b_mat, sb, ub)
             vals, lo, hi = self._constraint_values(
-                struct, constraints, ks0[idx], s_bar[idx], u_bar[idx], a_mat, b_mat, aff, dt, a0f
+                struct, constraints, ks0[idx], sb, ub, a_mat, b_mat, aff, dt, a0f
             )
             solve = np.ones(idx.size, dtype=bool)
             if it == 0 and warm is None and cfg.skip_feasible:
                 # the nominal is the reference's rollout: its rows decide the shortcut
-                keep = self._tracks_reference(s_bar[idx], u_bar[idx], ref_s[idx], ref_c[idx])
+                keep = self._tracks_reference(sb, ub, ref_s[idx], ref_c[idx])
                 if np.any(keep):
-                    keep &= self._rows_met(struct, vals, lo, hi, s_bar[idx], u_bar[idx])
+                    keep &= self._rows_met(struct, vals, lo, hi, sb, ub)
                 unchanged[idx[keep]] = True
                 active[idx[keep]] = False
                 solve = ~keep
@@ -838,8 +842,8 @@ class QPSmoother:
                     lo_s[free], hi_s[free] = -_FREE_BOUND, _FREE_BOUND
             # primal warm starts: the nominal's states and inputs, the slot's last slacks
             z_all = np.zeros((idx.size, layout.n))
-            z_all[:, : layout.ns] = s_bar[idx].reshape(idx.size, -1)
-            z_all[:, layout.ns : n_fixed] = u_bar[idx].reshape(idx.size, -1)
+            z_all[:, : layout.ns] = sb.reshape(idx.size, -1)
+            z_all[:, layout.ns : n_fixed] = ub.reshape(idx.size, -1)
             again = has_primal[idx]
             if np.any(again):
                 z_all[again, n_fixed:] = primals[idx[again], n_fixed:]
@@ -919,19 +923,28 @@ class QPSmoother:
             if upd.size:
                 u_cand = u_new[upd]
                 u_cand[:, -1, 1] = 0.0
+                if sel.all():
+                    s_lin = self._linear_prediction(ks0[upd], a_mat, b_mat, aff, u_cand)
+                else:
+                    s_lin = self._linear_prediction(
+                        ks0[upd], a_mat[sel], b_mat[sel], aff[sel], u_cand
+                    )
+                # (a_mat / b_mat may be views of lin, written below)
                 if it < n_iter - 1:  # another QP may follow: linearise about the rollout too
                     s_roll, u_roll, *lin_upd = ks_rollout_linearised(
                         ks0[upd], u_cand, dt, p, v_floor=v_floor, steer_box=True
                     )
-                    for store, new in zip(lin, lin_upd, strict=True):
-                        store[upd] = new
+                    if upd.size == k_n:
+                        lin = lin_upd
+                    else:
+                        for store, new in zip(lin, lin_upd, strict=True):
+                            store[upd] = new
                     lin_ok[upd] = True
                 else:
                     s_roll, u_roll = ks_rollout_fast(
                         ks0[upd], u_cand, dt, p, v_floor=v_floor, steer_box=True
                     )
                     lin_ok[upd] = False
-                s_lin = self._linear_prediction(ks0[upd], a_mat[sel], b_mat[sel], aff[sel], u_cand)
                 res = np.abs(s_lin - s_roll).max(axis=(1, 2))
                 s_bar[upd] = s_roll
                 u_bar[upd] = u_roll
