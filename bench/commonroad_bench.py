@@ -6,9 +6,10 @@ Usage::
         [--variants kalman,recorded,kalman_smoothed,...]
 
 Each variant runs every scenario (goal reached, collision, off-road, commonroad_dc feasibility,
-cycle CPU time, comfort, and how many of the candidates a solver returned end beyond a vehicle
-bound, with the largest violation) and writes ``<out>/commonroad_<variant>.json``; a markdown
-summary of all variants goes to ``<out>/commonroad.md``. The reactive planner's figures quoted in
+cycle CPU time, the solver stage's wall time per cycle (smoothing + refinement), comfort, and
+how many of the candidates a solver returned end beyond a vehicle bound, with the largest
+violation) and writes ``<out>/commonroad_<variant>.json``; a markdown summary of all variants
+goes to ``<out>/commonroad.md``. The reactive planner's figures quoted in
 issue 2 come from the issue, not from this run.
 """
 
@@ -107,9 +108,9 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     md = [
         "| variant | success+feasible (regular) | starting in goal | collision | off-road "
-        "| feasible | cycle CPU p50 (median) [ms] | jerk rms | lat. accel rms | slow-call rate "
-        "| solver outputs beyond a vehicle bound (largest) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| feasible | cycle CPU p50 (median) [ms] | solver stage p50 (median) [ms] | jerk rms "
+        "| lat. accel rms | slow-call rate | solver outputs beyond a vehicle bound (largest) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for v in args.variants.split(","):
         table = run_benchmark(files, variant_config(v), workers=args.workers)
@@ -121,7 +122,8 @@ def main() -> None:
             f"| {v} | {s['regular_success_and_feasible']}/{s['regular']} "
             f"| {s['initial_in_goal_success_and_feasible']}/{s['initial_in_goal']} "
             f"| {s['collision']} | {s['offroad']} | {s['feasible']}/{s['scenarios']} "
-            f"| {s['cycle_cpu_ms_p50_median'] or float('nan'):.1f} | {c['jerk_rms']:.2f} "
+            f"| {s['cycle_cpu_ms_p50_median'] or float('nan'):.1f} "
+            f"| {s['solver_stage_ms_p50_median'] or float('nan'):.1f} | {c['jerk_rms']:.2f} "
             f"| {c['lat_accel_rms']:.2f} | {slow_rate(table['scenarios']):.3f} "
             f"| {s['smoothed_beyond_bounds']} ({s['smoothed_bound_violation_max']:.1e}) |"
         )

@@ -115,6 +115,8 @@ def cmd_commonroad(args: argparse.Namespace) -> int:
         "cycle_ms_p95",
         "cycle_cpu_ms_p50",
         "cycle_cpu_ms_p95",
+        "solver_stage_ms_p50",
+        "solver_stage_ms_p95",
     ]
     print(_table([(k, m.get(k)) for k in keys]))
     if args.plot or args.video:

@@ -61,6 +61,9 @@ def summarize(rows: list[dict[str, Any]], prediction: str) -> dict[str, Any]:
         return bool(r.get("success")) and bool(r.get("feasible"))
 
     cpu = [r["cycle_cpu_ms_p50"] for r in ok if np.isfinite(r.get("cycle_cpu_ms_p50", np.nan))]
+    solver = [
+        r["solver_stage_ms_p50"] for r in ok if np.isfinite(r.get("solver_stage_ms_p50", np.nan))
+    ]
     summary = {
         "prediction": prediction,
         "privileged_prediction": prediction == "recorded",
@@ -77,6 +80,7 @@ def summarize(rows: list[dict[str, Any]], prediction: str) -> dict[str, Any]:
         "feasible": count(ok, "feasible"),
         "cycle_cpu_ms_p50_median": float(np.median(cpu)) if cpu else None,
         "cycle_cpu_ms_p95_max": max((r["cycle_cpu_ms_p95"] for r in ok), default=None),
+        "solver_stage_ms_p50_median": float(np.median(solver)) if solver else None,
         "plan_bound_violation_max": max(
             (r.get("plan_bound_violation_max", 0.0) for r in ok), default=0.0
         ),

@@ -118,6 +118,7 @@ def run_scenario(
     inputs: list[np.ndarray] = []
     wall: list[float] = []
     cpu: list[float] = []
+    solver_s: list[float] = []  # per cycle: the solver stage (smoothing + refinement) [s]
     results: list[PlanResult] = []
     fallback_cycles = 0
     switch_log = SwitchLog()
@@ -150,6 +151,9 @@ def run_scenario(
             result = planner.plan(scene)
             wall.append(time.perf_counter() - w0)
             cpu.append(time.process_time() - c0)
+            solver_s.append(
+                result.timings_s.get("smooth", 0.0) + result.timings_s.get("refine", 0.0)
+            )
             if result.chosen < 0:
                 fallback_cycles += 1
             switch_log.add(result.pathway.value, result.switch_reason, result.ask_slow)
@@ -218,6 +222,9 @@ def run_scenario(
         "slow_discards": planner.slow.discards.as_dict() if planner.slow is not None else {},
         "candidate_status_counts": status_counts,
         **cycle_stats(wall, cpu),
+        # the solver stage's wall time per cycle (PlanResult.timings_s "smooth" + "refine")
+        "solver_stage_ms_p50": float(np.percentile(solver_s, 50)) * 1e3 if solver_s else math.nan,
+        "solver_stage_ms_p95": float(np.percentile(solver_s, 95)) * 1e3 if solver_s else math.nan,
         **comfort_stats(
             ks_centre[:, :4], inputs_arr[:, 0], scenario.dt, params.wheelbase, ks_centre[:, 4]
         ),

@@ -109,4 +109,7 @@ def test_commonroad_run_writes_solution_and_metrics(tmp_path: Path) -> None:
     # the chosen plans and every candidate a solver returned meet the vehicle bounds
     assert m["plan_bound_violation_max"] < 1e-4
     assert m["smoothed_beyond_bounds"] == 0 and m["smoothed_bound_violation_max"] < 1e-4
+    # the solver stage is part of every cycle's time
+    assert 0.0 < m["solver_stage_ms_p50"] <= m["cycle_ms_max"]
+    assert m["solver_stage_ms_p50"] <= m["solver_stage_ms_p95"]
     assert sol.is_file() and (tmp_path / "run.png").stat().st_size > 10_000
