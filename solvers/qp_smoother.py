@@ -1044,15 +1044,12 @@ class QPSmoother:
         reference states and controls within ``skip_ref_tol`` (first half of the no-correction
         shortcut; :meth:`_rows_met` is the second)."""
         tol = self.config.skip_ref_tol
-        # the controls first (cheap); the states only for the candidates that pass them
-        ok: NDArray[np.bool_] = np.abs(u_bar[..., 0] - ref_c[..., 0]).max(axis=1) <= tol
+        cen = ks_to_centre_state(s_bar, self.params)
+        err = np.abs(cen - ref_s)
+        err[..., 2] = np.abs(wrap_angle(cen[..., 2] - ref_s[..., 2]))
+        ok: NDArray[np.bool_] = err.max(axis=(1, 2)) <= tol
+        ok &= np.abs(u_bar[..., 0] - ref_c[..., 0]).max(axis=1) <= tol
         ok &= np.abs(s_bar[:, :-1, KSIdx.STEER] - ref_c[..., 1]).max(axis=1) <= tol
-        sel = np.flatnonzero(ok)
-        if sel.size:
-            cen = ks_to_centre_state(s_bar[sel], self.params)
-            err = np.abs(cen - ref_s[sel])
-            err[..., 2] = np.abs(wrap_angle(cen[..., 2] - ref_s[sel, :, 2]))
-            ok[sel] = err.max(axis=(1, 2)) <= tol
         return ok
 
     def _rows_met(
