@@ -261,10 +261,7 @@ def _replay(
         s = solvers[qp["k"]]
         t0 = time.perf_counter()
         osqp_update(s, qp["q"], qp["l"], qp["u"], qp["Ax"], qp["Px"])
-        if qp["y0"] is not None:
-            s.warm_start(x=qp["x0"], y=qp["y0"])
-        else:  # as the stage does: the slot keeps its duals from its previous solve
-            s.warm_start(x=qp["x0"])
+        s.warm_start(x=qp["x0"], y=qp["y0"])
         if qp["eps"] is not None:  # as the stage: a looser first SQP iteration
             s.update_settings(eps_abs=qp["eps"], eps_rel=qp["eps"])
         t1 = time.perf_counter()

@@ -27,6 +27,11 @@ every matrix update. After each QP the inputs are rolled out through the nonline
 as CommonRoad's checker does), so the returned states are exactly the KS rollout of the
 returned controls; the *dynamics residual* is the largest gap between the linearised model's
 prediction for those inputs and that rollout.
+
+Candidates that pass an active stop line are tracked only up to it (:func:`hold_at_stop_line`)
+and, without a warm start, linearised first about braking to it: the hard stop-line row keeps
+every solution behind the line, and the linearisation about a candidate that drives on is far
+from all of them.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from solvers._osqp_compat import new_solver, osqp_settings, osqp_status, osqp_update
-from solvers.constraints import ConstraintSet, check_trajectories
+from solvers.constraints import ConstraintSet, StopLine, check_trajectories
 from solvers.dynamics import (
     KSIdx,
     VehicleParams,
@@ -105,7 +110,9 @@ class SmootherConfig:
     # is above residual_tol and whose rollout breaks one of the vehicle's own bounds (speed,
     # accel with the engine limit, steering angle and rate, friction circle) by more than
     # repair_tol: the linearised friction rows of a candidate pushed far from its reference can
-    # leave its rollout beyond them; the next QP is linearised at that rollout (exact rows)
+    # leave its rollout beyond them; the next QP is linearised at that rollout (exact rows).
+    # Also for a candidate that passes an active stop line (it starts from braking to the
+    # line, far from its solution: hold_at_stop_line)
     repair_tol: float = 1e-4  # [m/s, m/s^2, rad, rad/s] bound violation that triggers a repair
     trust_v: float = np.inf  # [m/s] per-iteration trust region on the speed (off: it would
     # make stop lines / terminal speeds infeasible in the first iteration)
@@ -133,7 +140,9 @@ class SmootherConfig:
     # the rollout ~0.03 m/s^2 beyond a row that the QP met
     hard_margin: float = 0.01  # [m] stop line tightened by this (covers solver tolerance), but
     # never to behind the start: an ego within it of the line may creep up to the line
-    reuse_duals: bool = True  # warm-start each slot's duals from its previous solve
+    reuse_duals: bool = True  # a slot's first QP of a call starts from the duals of the
+    # slot's last solve (the previous call's candidate in that slot) when that one converged,
+    # rescaled to this call's equilibration
     skip_feasible: bool = True  # a reference that is already a KS rollout meeting every QP
     # constraint with ``skip_margin`` is returned unchanged (no QP; status SOLVED, iterations 0,
     # ``SmoothResult.unchanged``): it is not smoothed further for comfort
@@ -228,6 +237,44 @@ def shift_controls(controls: FloatArray) -> FloatArray:
     ``QPSmoother.smooth(..., warm_controls=...)``."""
     c = np.asarray(controls, dtype=np.float64)
     return np.concatenate((c[:, 1:], c[:, -1:]), axis=1)
+
+
+def hold_at_stop_line(
+    states: FloatArray, stop_line: StopLine
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Candidates ``(K, T+1, 4)`` (centre x, y, yaw, v) that pass an active stop line, held
+    at it: from their first state past ``s_stop`` on, the point where they cross it (linear
+    between the states either side; yaw likewise, along the shorter way) with speed 0.
+
+    The smoother tracks these instead of the candidates themselves: the hard stop-line row
+    keeps every solution behind the line anyway, and tracking targets beyond it only pull
+    against that row (on the SinD dev scenarios with a red light, ADMM then needed
+    1000-2000 iterations per QP). Returns the held states (a copy; the input is not changed)
+    and ``(K,)`` bool: which candidates pass the line (a candidate whose start is already
+    past it is not changed: no QP can meet the line then).
+    """
+    held = states.copy()
+    if not stop_line.active:
+        return held, np.zeros(states.shape[0], dtype=bool)
+    s = project_to_polyline(stop_line.ref_xy, states[..., :2], stop_line.frame).s
+    past = s > stop_line.s_stop
+    first = np.argmax(past, axis=1)  # (K,) first state past the line
+    crossing = past.any(axis=1) & (first > 0)
+    if not crossing.any():
+        return held, crossing
+    k = np.flatnonzero(crossing)
+    i = first[k]
+    before, after = states[k, i - 1], states[k, i]
+    f = (stop_line.s_stop - s[k, i - 1]) / (s[k, i] - s[k, i - 1])  # in [0, 1)
+    at = np.empty_like(before)
+    at[:, :2] = before[:, :2] + f[:, None] * (after[:, :2] - before[:, :2])
+    at[:, 2] = before[:, 2] + f * wrap_angle(after[:, 2] - before[:, 2])
+    at[:, 3] = 0.0
+    hold = np.arange(states.shape[1])[None, :] >= i[:, None]  # (n, T+1)
+    sub = held[k]
+    sub[hold] = np.broadcast_to(at[:, None, :], sub.shape)[hold]
+    held[k] = sub
+    return held, crossing
 
 
 # --------------------------------------------------------------------------- problem layout
@@ -369,6 +416,9 @@ class _Structure:
     kkt_col_order: IntArray  # (P, A) values (p_full's, then A's) grouped by column
     kkt_indptr: IntArray  # (n+1,) column starts in that order
     solvers: list[Any] = field(default_factory=list)
+    # per slot: the duals of its last solve, unscaled (the next call's first QP of the slot
+    # starts from them, in that call's scaling: SmootherConfig.reuse_duals)
+    last_duals: list[FloatArray | None] = field(default_factory=list)
     ruiz: _RuizIndex | None = None  # ruiz_scaling's index arrays, built on first use
 
 
@@ -709,9 +759,24 @@ class QPSmoother:
         constraints = constraints.translated(origin)
 
         ks0 = np.broadcast_to(centre_state_to_ks(x0f, np.asarray(steer0f), p), (k_n, NX)).copy()
-        targets = self._targets(x0f, ref_s, ref_c)
+        # candidates that pass an active stop line: tracked only up to it, and (without a
+        # warm start) linearised first about braking to it at a constant rate with their own
+        # steering, where the acceleration bounds allow that (else the QPs are infeasible or
+        # nearly, and OSQP tells sooner from the candidate itself): the linearisation about a
+        # candidate that drives on is far from any solution, and its QP can have no feasible
+        # point (a start stopped at the line against a nominal that moves and turns)
+        sl = constraints.stop_line
+        crossing = np.zeros(k_n, dtype=bool)
+        if sl is not None:
+            held, crossing = hold_at_stop_line(ref_s, sl)
+            crossing &= finite
+        targets = self._targets(x0f, held if crossing.any() else ref_s, ref_c)
         # initial nominal: the given angles, starting from steer0, as rates
         base = warm if warm is not None else ref_c
+        a_stop = self._braking_to(constraints, x0f) if warm is None and crossing.any() else None
+        if a_stop is not None:
+            base = base.copy()
+            base[crossing, :, 0] = a_stop
         v_floor = None
         if constraints.speed is not None and constraints.speed.v_min >= 0.0:
             v_floor = constraints.speed.v_min
@@ -773,7 +838,9 @@ class QPSmoother:
         n_iter = cfg.n_sqp_iter if warm is None else cfg.n_sqp_iter_warm
         for it in range(n_iter + cfg.repair_iter):
             if it >= n_iter:  # repair iterations: only rollouts beyond a vehicle bound
-                active = self._needs_repair(status, residual, unchanged, s_bar, u_bar, v_floor)
+                active = self._needs_repair(
+                    status, residual, unchanged, crossing, s_bar, u_bar, v_floor
+                )
             idx = np.flatnonzero(active)
             if idx.size == 0:
                 if it < n_iter:
@@ -829,6 +896,7 @@ class QPSmoother:
                     scale = (d1, e1, c1, a_fac, p_val * d1[struct.p_triu_cols])
             if scale is not None:  # (only ever set for the OSQP back end)
                 dd, ee, cc, a_fac, px = scale
+                y_fac, y_inv = cc / ee, ee / cc  # unscaled duals y = E y' / c
                 q_s = (cc * dd) * q_s
                 ax = vals * a_fac
                 lo_s, hi_s = lo * ee, hi * ee
@@ -869,6 +937,11 @@ class QPSmoother:
                     status[k] = SolveStatus.INFEASIBLE
                     active[k] = False
                     continue
+                y0, last = duals[k], struct.last_duals[k]
+                if y0 is None and cfg.reuse_duals and last is not None:
+                    # the slot's last duals (last cycle's candidate in that slot), in this
+                    # call's scaling (y' = c y / E): each call has its own equilibration
+                    y0 = last if scale is None else last * y_fac
                 if self.record_qps:
                     self.last_qp.append(
                         {
@@ -879,12 +952,12 @@ class QPSmoother:
                             "Ax": ax[j],
                             "Px": px,
                             "x0": z_all[j].copy(),
-                            "y0": duals[k],
+                            "y0": np.zeros(struct.m) if y0 is None else y0,
                             "eps": eps,
                         }
                     )
                 st, z, y, n_it = self._solve_one(
-                    struct, k, q_s[j], lo_s[j], hi_s[j], ax[j], z_all[j], duals[k], eps, px
+                    struct, k, q_s[j], lo_s[j], hi_s[j], ax[j], z_all[j], y0, eps, px
                 )
                 done_j.append(j)
                 done_st.append(st)
@@ -916,7 +989,14 @@ class QPSmoother:
                 primals[kk] = z_ok
                 has_primal[kk] = True
                 for row, slot in zip(rows.tolist(), kk.tolist(), strict=True):
-                    duals[slot] = y_out[row]
+                    y = y_out[row]
+                    duals[slot] = y
+                    # a later call starts from converged duals only (an unconverged QP's
+                    # duals can be far off, and ADMM then needs its whole budget again)
+                    if y is not None and status[slot] == SolveStatus.SOLVED:
+                        struct.last_duals[slot] = y if scale is None else y * y_inv
+                    else:
+                        struct.last_duals[slot] = None
             # nonlinear rollout of the new inputs, and the linear model's prediction for them
             sel = active[idx]
             upd = idx[sel]
@@ -984,6 +1064,31 @@ class QPSmoother:
             clipped=clipped,
         )
 
+    def _stop_limit(self, sl: StopLine, x0: FloatArray) -> tuple[float, float]:
+        """The stop-line row's limit on the centre's arc length [m] for a start at centre
+        state ``x0 (4,)``, and the start's arc length [m]: the line less ``hard_margin``
+        (solver tolerance), but never behind the start (see the stop-line rows)."""
+        s0 = float(project_to_polyline(sl.ref_xy, x0[None, :2], sl.frame).s[0])
+        margin = self.config.hard_margin
+        return max(sl.s_stop - margin, min(s0 + margin, sl.s_stop)), s0
+
+    def _braking_to(self, cs: ConstraintSet, x0: FloatArray) -> float | None:
+        """[m/s^2] the constant acceleration that stops the start's speed (centre state ``x0
+        (4,)``) at the limit of the stop-line rows of ``cs``; None where that takes more
+        braking than the acceleration bounds allow (the vehicle's ``a_max``, ``cs.accel``)."""
+        assert cs.stop_line is not None
+        s_lim, s0 = self._stop_limit(cs.stop_line, x0)
+        v0 = max(float(x0[3]), 0.0)
+        gap = s_lim - s0
+        brake = self.params.a_max
+        if cs.accel is not None:
+            brake = min(brake, -cs.accel.a_min)
+        if v0 == 0.0:
+            return 0.0
+        if not gap > 0.0 or 0.5 * v0 * v0 / gap > brake:
+            return None
+        return -0.5 * v0 * v0 / gap
+
     def _beyond_bounds(
         self, s_bar: FloatArray, u_bar: FloatArray, v_floor: float | None
     ) -> FloatArray:
@@ -1020,19 +1125,21 @@ class QPSmoother:
         status: IntArray,
         residual: FloatArray,
         unchanged: NDArray[np.bool_],
+        crossing: NDArray[np.bool_],
         s_bar: FloatArray,
         u_bar: FloatArray,
         v_floor: float | None,
     ) -> NDArray[np.bool_]:
         """``(K,)`` bool: candidates for a repair iteration (``SmootherConfig.repair_iter``):
         solved by their last QP (not MAX_ITER: a QP that ran out of iterations would likely do
-        so again), not unchanged, final residual above ``residual_tol``, and a rollout that
-        breaks a vehicle bound by more than ``repair_tol`` (:meth:`_beyond_bounds`: the others
-        the rollout's clipping keeps)."""
+        so again), not unchanged, final residual above ``residual_tol``, and either a rollout
+        that breaks a vehicle bound by more than ``repair_tol`` (:meth:`_beyond_bounds`: the
+        others the rollout's clipping keeps) or a reference that passes the active stop line
+        (``crossing``: it started from braking, far from its solution)."""
         cfg = self.config
         solved = (status == SolveStatus.SOLVED) | (status == SolveStatus.INACCURATE)
         out = solved & ~unchanged & (residual > cfg.residual_tol)
-        idx = np.flatnonzero(out)
+        idx = np.flatnonzero(out & ~crossing)
         if idx.size:
             out[idx] = self._beyond_bounds(s_bar[idx], u_bar[idx], v_floor) > cfg.repair_tol
         return out
@@ -1149,6 +1256,7 @@ class QPSmoother:
             self._cache[key] = st
         while len(st.solvers) < k_n:
             st.solvers.append(None)  # set up lazily with the first data
+            st.last_duals.append(None)
         return st
 
     def _build_structure(self, layout: _Layout, dt: float) -> _Structure:
@@ -1593,13 +1701,8 @@ class QPSmoother:
                 # within it of the line (stopped there) may stay or creep up to the line (a
                 # limit exactly at the start would leave only v = 0, a set without interior on
                 # which ADMM stalls); one already past the line has no feasible QP
-                cen0 = ks_to_centre_state(ks0[:1], p)[:, :2]  # every candidate starts there
-                s0 = project_to_polyline(sl.ref_xy, cen0, sl.frame).s  # (1,)
-                s_stop = sl.s_stop
-                margin = self.config.hard_margin
-                s_lim = np.broadcast_to(
-                    np.maximum(s_stop - margin, np.minimum(s0 + margin, s_stop)), (k_n,)
-                )
+                cen0 = ks_to_centre_state(ks0[0], p)  # every candidate starts there
+                s_lim = np.full(k_n, self._stop_limit(sl, cen0)[0])
             else:
                 const = np.zeros((k_n, t_n))
                 s_lim = np.zeros(k_n)
@@ -1783,7 +1886,6 @@ class QPSmoother:
         """One QP on candidate slot ``k``'s OSQP object; ``px``: P's values (``p_triu``'s
         order) when they differ from the structure's (the equilibrated QP)."""
         solver = struct.solvers[k]
-        fresh = solver is None
         if solver is None:
             a = sp.csc_matrix(
                 (ax, struct.a_indices, struct.a_indptr), shape=(struct.m, struct.layout.n)
@@ -1804,14 +1906,8 @@ class QPSmoother:
             struct.solvers[k] = solver
         else:
             osqp_update(solver, q, lo, hi, ax, px)
-        z_init = np.ascontiguousarray(z_init)
-        if y_init is not None:
-            solver.warm_start(x=z_init, y=np.ascontiguousarray(y_init))
-        elif self.config.reuse_duals and fresh is False:
-            # the slot's duals from its previous solve (last cycle's candidate in that slot)
-            solver.warm_start(x=z_init)
-        else:
-            solver.warm_start(x=z_init, y=np.zeros(struct.m))
+        y0 = np.zeros(struct.m) if y_init is None else np.ascontiguousarray(y_init)
+        solver.warm_start(x=np.ascontiguousarray(z_init), y=y0)
         if eps is not None:
             solver.update_settings(eps_abs=eps, eps_rel=eps)
         res = solver.solve()

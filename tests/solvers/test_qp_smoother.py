@@ -25,7 +25,7 @@ from solvers.dynamics import (
     steer_rates,
 )
 from solvers.geometry import project_to_polyline, wrap_angle
-from solvers.qp_smoother import QPSmoother, SmootherConfig, shift_controls
+from solvers.qp_smoother import QPSmoother, SmootherConfig, hold_at_stop_line, shift_controls
 from solvers.status import SolveStatus
 from tests.solvers.cases import QP_BACKENDS, feasible_reference
 from tests.solvers.test_dynamics import two_calls
@@ -241,6 +241,62 @@ def test_infeasible_problem_returns_status(backend: str) -> None:
     np.testing.assert_allclose(res.states, rollout_of(x0, 0.0, res.controls), atol=1e-9)
 
 
+def through_the_line(t: int = 40) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A SinD red-light cycle: the ego stopped 0.6 m before an active stop line, three
+    feasible candidates (KS rollouts) that drive off through it, two of them turning."""
+    x0 = np.array([3.0, -1.0, 1.58, 0.0])
+    ctrl = np.zeros((3, t, 2))
+    ctrl[..., 0] = np.array([1.5, 1.0, 0.5])[:, None]
+    turn = np.minimum(np.arange(t) * 0.04, 0.35)
+    ctrl[..., 1] = turn[None] * np.array([-1.0, -0.5, 0.0])[:, None]
+    fwd = np.array([np.cos(x0[2]), np.sin(x0[2])])
+    lane = x0[:2] + np.outer(np.array([-10.0, 80.0]), fwd)  # starts 10 m behind the ego
+    return x0, rollout_of(x0, 0.0, ctrl), ctrl, lane
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_candidates_through_an_active_stop_line_converge_behind_it(backend: str) -> None:
+    # linearised about the candidates themselves (driving off and turning), the first QPs of
+    # such candidates had no feasible point or ran out of iterations (statuses MAX_ITER /
+    # INACCURATE, residuals up to 1.2 m); held at the line and started from braking, they stop
+    # there and converge
+    x0, ref_s, ref_c, lane = through_the_line()
+    s_stop = 10.6
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, s_stop))
+    assert project_to_polyline(lane, ref_s[..., :2]).s.max(axis=1).min() > s_stop + 3.0
+    res = smoother(backend).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert np.all(res.status == SolveStatus.SOLVED), res.status
+    assert res.dynamics_residual.max() < 1e-3
+    s = project_to_polyline(lane, res.states[..., :2]).s
+    assert s.max() <= s_stop + 1e-4
+    assert s[:, -1].min() > s_stop - 0.1  # they creep up to the line
+    assert_hard_bounds(cs, res.states, res.controls)
+
+
+def test_hold_at_stop_line() -> None:
+    x0, ref_s, _, lane = through_the_line()
+    s_stop = 10.6
+    line = StopLine(lane, s_stop)
+    held, crossing = hold_at_stop_line(ref_s, line)
+    assert crossing.tolist() == [True, True, True]
+    s_ref = project_to_polyline(lane, ref_s[..., :2]).s
+    s_held = project_to_polyline(lane, held[..., :2]).s
+    for k in range(3):
+        first = int(np.argmax(s_ref[k] > s_stop))
+        np.testing.assert_array_equal(held[k, :first], ref_s[k, :first])  # before: unchanged
+        np.testing.assert_allclose(s_held[k, first:], s_stop, atol=1e-9)  # then at the line
+        assert np.all(held[k, first:] == held[k, first])
+        assert held[k, first, 3] == 0.0
+        lo, hi = np.sort(ref_s[k, first - 1 : first + 1, 2])
+        assert lo <= held[k, first, 2] <= hi
+    # not changed: a line the candidates do not reach, an inactive one, a start past it
+    for other in (StopLine(lane, 40.0), StopLine(lane, s_stop, active=False), StopLine(lane, 5.0)):
+        held, crossing = hold_at_stop_line(ref_s, other)
+        assert not crossing.any()
+        np.testing.assert_array_equal(held, ref_s)
+    assert held is not ref_s
+
+
 def test_terminal_speed_and_speed_limit() -> None:
     x0, ref_s, ref_c = straight(20.0, k=1)
     cs = ConstraintSet.from_vehicle(P).with_(
@@ -310,6 +366,50 @@ def test_sparsity_cached_and_results_repeatable() -> None:
     r3 = sm.smooth(x0, s0, ref_s, ref_c, DT, cs, warm_controls=r1.controls)
     np.testing.assert_allclose(r3.states, r1.states, atol=1e-3)
     assert shift_controls(r1.controls).shape == r1.controls.shape
+
+
+def keep_out_case() -> tuple[np.ndarray, np.ndarray, np.ndarray, ConstraintSet]:
+    """One candidate that clips a parked car (it needs QPs with active soft rows)."""
+    x0, ref_s, ref_c = straight(8.0, k=1)
+    fwd = np.array([np.cos(x0[2]), np.sin(x0[2])])
+    left = np.array([-np.sin(x0[2]), np.cos(x0[2])])
+    boxes = np.tile(np.array([*(x0[:2] + 20.0 * fwd - 1.2 * left), x0[2], 4.5, 1.8]), (31, 1, 1))
+    ko = KeepOut(boxes, np.ones((31, 1), dtype=bool), margin=0.3)
+    return x0, ref_s, ref_c, ConstraintSet.from_vehicle(P).with_(keep_out=ko)
+
+
+def test_reused_duals_are_rescaled_to_the_calls_equilibration() -> None:
+    # each call equilibrates its QPs from its own candidates' magnitudes; the next call's first
+    # QP of a slot starts from the slot's last duals in that call's scaling. Here a second
+    # candidate with positions 60 m/s apart changes the scaling: the same first QP of slot 0
+    # then converges no slower than when its own call is repeated (before the duals were
+    # reused in the old call's units: 170 OSQP iterations against 120)
+    x0, ref_s, ref_c, cs = keep_out_case()
+    _, far, far_c = straight(60.0, k=1)
+    far[..., 3] = 8.0
+    sm = QPSmoother(P, SmootherConfig(n_sqp_iter=1))
+    sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    again = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    both = sm.smooth(x0, 0.0, np.concatenate((ref_s, far)), np.concatenate((ref_c, far_c)), DT, cs)
+    assert again.qp_iterations[0] > 0
+    assert both.qp_iterations[0] <= again.qp_iterations[0]
+
+
+def test_unconverged_duals_are_not_reused() -> None:
+    # a slot whose last QP ran out of iterations starts its next call's QP from zero duals,
+    # as a fresh smoother does (an unconverged QP's duals can be far off: in closed loop on
+    # SinD they left the next calls' QPs at their iteration cap too)
+    x0, ref_s, ref_c, cs = keep_out_case()
+    sm = QPSmoother(P, SmootherConfig(max_iter=10))
+    assert sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs).status[0] == SolveStatus.MAX_ITER
+    x1, ref1, ctl1 = straight(12.0, k=1)
+    ref1[..., :2] += 0.3 * np.array([-np.sin(x1[2]), np.cos(x1[2])])  # needs a QP
+    config = SmootherConfig(max_iter=10)
+    after = sm.smooth(x1, 0.0, ref1, ctl1, DT, cs)
+    fresh = QPSmoother(P, config).smooth(x1, 0.0, ref1, ctl1, DT, cs)
+    assert after.qp_iterations[0] > 0
+    np.testing.assert_array_equal(after.states, fresh.states)
+    np.testing.assert_array_equal(after.qp_iterations, fresh.qp_iterations)
 
 
 @pytest.mark.parametrize("backend", [b for b in QP_BACKENDS if b != "osqp"])
