@@ -148,6 +148,7 @@ class SmootherConfig:
     # ``SmoothResult.unchanged``): it is not smoothed further for comfort
     skip_ref_tol: float = 1e-4  # [m, rad, m/s, m/s^2] rollout of the reference vs the reference
     skip_margin: float = 1e-3  # [row units] every inequality row of the QP met by this much
+    # (the rows linear in the variables themselves, e.g. v >= 0, only to 1e-9)
     backend: str = "osqp"  # "osqp" or "qpsolvers:<name>" (e.g. "qpsolvers:proxqp")
     osqp_extra: tuple[tuple[str, Any], ...] = field(default=())  # more OSQP settings
 
@@ -407,6 +408,9 @@ class _Structure:
     p_full: sp.csc_matrix
     row_sum: sp.csr_matrix  # (m, nnz): sums CSC values into their rows (A z for the checks)
     n_slack_rows: int  # the last rows: slack >= 0
+    exact_rows: NDArray[np.bool_]  # (m,) rows with constant coefficients and no slack: linear
+    # in the variables themselves (bounds on inputs, speed and steering angle; jerk), so met at
+    # the nominal means met, without the shortcut's skip_margin
     a_csr_order: IntArray  # CSC value positions in row-major order (row norms by segments)
     a_csr_indptr: IntArray  # (m+1,) row starts in that order
     p_triu_rows: IntArray  # row of each ``p_triu`` value
@@ -1171,15 +1175,17 @@ class QPSmoother:
         """``(K,)`` bool: the nominal (s_bar, u_bar, zero slack), where the linearised rows equal
         the constraint functions, meets every equality row to 1e-9 and every inequality row
         with ``skip_margin`` (so the hard bounds hold and the soft corridor / speed-limit /
-        keep-out rows need no slack). With :meth:`_tracks_reference` this is the no-correction
-        shortcut: such a candidate is returned unchanged."""
-        margin = self.config.skip_margin
+        keep-out rows need no slack), but the rows that are linear in the variables themselves
+        (``_Structure.exact_rows``: bounds on the inputs, speed and steering angle, jerk) only to
+        1e-9: a stopped candidate sits exactly on v >= 0. With :meth:`_tracks_reference` this is
+        the no-correction shortcut: such a candidate is returned unchanged."""
+        n_chk = struct.m - struct.n_slack_rows  # slack >= 0 rows hold with zero slack
+        margin = np.where(struct.exact_rows[:n_chk], -1e-9, self.config.skip_margin)
         k_n = s_bar.shape[0]
         z = np.zeros((k_n, struct.layout.n))
         z[:, : struct.layout.ns] = s_bar.reshape(k_n, -1)
         z[:, struct.layout.ns : struct.layout.ns + u_bar[0].size] = u_bar.reshape(k_n, -1)
         az = (struct.row_sum @ (vals * z[:, struct.csc_cols]).T).T  # (K, m)
-        n_chk = struct.m - struct.n_slack_rows  # slack >= 0 rows hold with zero slack
         az, lo, hi = az[:, :n_chk], lo[:, :n_chk], hi[:, :n_chk]
         eq = lo == hi
         with np.errstate(invalid="ignore"):
@@ -1288,6 +1294,12 @@ class QPSmoother:
         )
         a_csr_order = np.argsort(a_indices, kind="stable").astype(np.int64)
         a_csr_indptr = np.concatenate(([0], np.cumsum(np.bincount(a_indices, minlength=m))))
+        n_fixed = layout.ns + NU * layout.t
+        varying = np.ones(perm.size, dtype=bool)  # CSC values that change with the nominal
+        for const, dest in zip(blocks.const, block_dest, strict=True):
+            varying[dest] = not const
+        csc_cols = cols[perm]
+        per_row = np.bincount(a_indices, weights=varying | (csc_cols >= n_fixed), minlength=m)
         p_triu_cols = np.repeat(np.arange(layout.n), np.diff(p_triu.indptr)).astype(np.int64)
         p_full_cols = np.repeat(np.arange(layout.n), np.diff(p_full.indptr)).astype(np.int64)
         both_cols = np.concatenate((p_full_cols, cols[perm]))
@@ -1299,14 +1311,15 @@ class QPSmoother:
             template=template,
             block_const=list(blocks.const),
             block_dest=block_dest,
-            csc_cols=cols[perm].astype(np.int64),
+            csc_cols=csc_cols.astype(np.int64),
             a_indices=a_indices,
             a_indptr=csc.indptr.astype(np.int64),
             m=m,
             p_triu=p_triu,
             p_full=p_full,
             row_sum=row_sum,
-            n_slack_rows=layout.n - layout.ns - NU * layout.t,
+            n_slack_rows=layout.n - n_fixed,
+            exact_rows=per_row == 0,
             a_csr_order=a_csr_order,
             a_csr_indptr=a_csr_indptr.astype(np.int64),
             p_triu_rows=p_triu.indices.astype(np.int64),

@@ -523,6 +523,28 @@ def test_shortcut_only_for_consistent_references_meeting_every_row() -> None:
     assert not np.any(off.unchanged) and np.all(off.iterations >= 1)
 
 
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_stopped_candidate_needs_no_qp(backend: str) -> None:
+    # standing still sits exactly on v >= 0 (and a = 0 within its bounds): rows linear in the
+    # variables themselves are met without the shortcut's margin, so a stopped ego's
+    # stand-still candidates need no QP (before: two QPs each, ~140 OSQP iterations, ending
+    # INACCURATE on SinD at a red light)
+    x0, ref_s, ref_c = straight(0.0, k=3)
+    fwd = np.array([np.cos(x0[2]), np.sin(x0[2])])
+    lane = x0[:2] + np.outer(np.array([-10.0, 80.0]), fwd)
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, 12.0))
+    res = smoother(backend).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert res.unchanged.all()
+    assert np.all(res.status == SolveStatus.SOLVED)
+    assert res.qp_iterations.sum() == 0
+    np.testing.assert_allclose(res.states, ref_s, atol=1e-12)
+    # a row that is a linearisation keeps the margin: 1 mm from the stop line is not enough
+    res = smoother(backend).smooth(
+        x0, 0.0, ref_s, ref_c, DT, cs.with_(stop_line=StopLine(lane, 10.0 + 1e-4))
+    )
+    assert not res.unchanged.any()
+
+
 def test_keepout_agent_prefilter_changes_no_row() -> None:
     # far-away agents (dropped by the pre-filter) must not change the keep-out rows
     x0, s0, ref_s, ref_c = feasible_reference(7, k=3, v0=10.0)
