@@ -602,13 +602,16 @@ def _print(results: dict[str, Any]) -> None:
         )
 
 
-def _recorded_case(data: Path | None, steps: int, passes: int) -> dict[str, Any]:
-    """The recorded case, from ``data`` (None: the CommonRoad benchmark's data directory)."""
+def _recorded_case(
+    data: Path | None, steps: int, passes: int, scenarios: tuple[str, ...] = RECORDED
+) -> dict[str, Any]:
+    """The recorded case: ``scenarios`` (paths below ``data``; None: the CommonRoad
+    benchmark's data directory)."""
     if data is None:
         from bench.commonroad_bench import DATA
 
         data = DATA
-    files = [data / f for f in RECORDED]
+    files = [data / f for f in scenarios]
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
         return {"recorded_skipped": f"CommonRoad dev scenarios not found: {missing}"}
@@ -626,6 +629,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     ap.add_argument(
         "--recorded-steps", type=int, default=20, help="closed-loop cycles per scenario recorded"
+    )
+    ap.add_argument(
+        "--recorded",
+        default=",".join(RECORDED),
+        help="comma-separated scenarios (below --data) whose smoother calls are recorded",
     )
     ns = ap.parse_args(argv)
     rep = max(3, ns.repeats)
@@ -646,7 +654,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         ),
         "stage_K60_T50": bench_stage(60, 50, 50, max(3, rep // 3)),
         "stage_K60_T50_warm": bench_stage(60, 50, 50, max(3, rep // 3), warm=True),
-        **_recorded_case(ns.data, ns.recorded_steps, max(3, rep // 6)),
+        **_recorded_case(
+            ns.data, ns.recorded_steps, max(3, rep // 6), tuple(ns.recorded.split(","))
+        ),
         "backends": bench_backends(max(3, rep // 3)),
         "collision": bench_collision(rep),
     }

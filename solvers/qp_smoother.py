@@ -148,7 +148,8 @@ class SmootherConfig:
     # ``SmoothResult.unchanged``): it is not smoothed further for comfort
     skip_ref_tol: float = 1e-4  # [m, rad, m/s, m/s^2] rollout of the reference vs the reference
     skip_margin: float = 1e-3  # [row units] every inequality row of the QP met by this much
-    # (the rows linear in the variables themselves, e.g. v >= 0, only to 1e-9)
+    # (a candidate standing still meets the rows linear in the variables themselves, e.g.
+    # v >= 0, only to 1e-9)
     backend: str = "osqp"  # "osqp" or "qpsolvers:<name>" (e.g. "qpsolvers:proxqp")
     osqp_extra: tuple[tuple[str, Any], ...] = field(default=())  # more OSQP settings
 
@@ -1175,13 +1176,18 @@ class QPSmoother:
         """``(K,)`` bool: the nominal (s_bar, u_bar, zero slack), where the linearised rows equal
         the constraint functions, meets every equality row to 1e-9 and every inequality row
         with ``skip_margin`` (so the hard bounds hold and the soft corridor / speed-limit /
-        keep-out rows need no slack), but the rows that are linear in the variables themselves
-        (``_Structure.exact_rows``: bounds on the inputs, speed and steering angle, jerk) only to
-        1e-9: a stopped candidate sits exactly on v >= 0. With :meth:`_tracks_reference` this is
-        the no-correction shortcut: such a candidate is returned unchanged."""
+        keep-out rows need no slack). A candidate that stands still (speed 0 at states 1..T)
+        meets the rows that are linear in the variables themselves (``_Structure.exact_rows``:
+        bounds on the inputs, speed and steering angle, jerk) to 1e-9 only: it sits exactly on
+        v >= 0, and no QP can move it (the others keep the margin: one that brakes to a stop
+        on that row gets the QP's jerk smoothing). With :meth:`_tracks_reference` this is the
+        no-correction shortcut: such a candidate is returned unchanged."""
         n_chk = struct.m - struct.n_slack_rows  # slack >= 0 rows hold with zero slack
-        margin = np.where(struct.exact_rows[:n_chk], -1e-9, self.config.skip_margin)
         k_n = s_bar.shape[0]
+        still = np.all(np.abs(s_bar[:, 1:, KSIdx.V]) <= 1e-9, axis=1)  # (K,)
+        margin = np.where(
+            still[:, None] & struct.exact_rows[None, :n_chk], -1e-9, self.config.skip_margin
+        )
         z = np.zeros((k_n, struct.layout.n))
         z[:, : struct.layout.ns] = s_bar.reshape(k_n, -1)
         z[:, struct.layout.ns : struct.layout.ns + u_bar[0].size] = u_bar.reshape(k_n, -1)
