@@ -835,6 +835,7 @@ class QPSmoother:
         # at its first QPs: (D, E, c, A's value factors E_row D_col, P's scaled values)
         use_scaling = cfg.backend == "osqp"
         scale: tuple[FloatArray, FloatArray, float, FloatArray, FloatArray] | None = None
+        y_fac: FloatArray | None = None  # with ``scale``: the duals' factors
         q_vec = self._q(layout, targets, struct, dt, a0f)
         self.last_qp = []
         n_fixed = layout.ns + NU * t_n
@@ -899,9 +900,9 @@ class QPSmoother:
                     a_fac = e1[struct.a_indices] * d1[struct.csc_cols]
                     p_val = (c1 * struct.p_triu.data) * d1[struct.p_triu_rows]
                     scale = (d1, e1, c1, a_fac, p_val * d1[struct.p_triu_cols])
+                    y_fac = c1 / e1  # scaled duals y' = c y / E
             if scale is not None:  # (only ever set for the OSQP back end)
                 dd, ee, cc, a_fac, px = scale
-                y_fac, y_inv = cc / ee, ee / cc  # unscaled duals y = E y' / c
                 q_s = (cc * dd) * q_s
                 ax = vals * a_fac
                 lo_s, hi_s = lo * ee, hi * ee
@@ -946,7 +947,7 @@ class QPSmoother:
                 if y0 is None and cfg.reuse_duals and last is not None:
                     # the slot's last duals (last cycle's candidate in that slot), in this
                     # call's scaling (y' = c y / E): each call has its own equilibration
-                    y0 = last if scale is None else last * y_fac
+                    y0 = last if y_fac is None else last * y_fac
                 if self.record_qps:
                     self.last_qp.append(
                         {
@@ -999,7 +1000,7 @@ class QPSmoother:
                     # a later call starts from converged duals only (an unconverged QP's
                     # duals can be far off, and ADMM then needs its whole budget again)
                     if y is not None and status[slot] == SolveStatus.SOLVED:
-                        struct.last_duals[slot] = y if scale is None else y * y_inv
+                        struct.last_duals[slot] = y if y_fac is None else y / y_fac
                     else:
                         struct.last_duals[slot] = None
             # nonlinear rollout of the new inputs, and the linear model's prediction for them
