@@ -74,6 +74,9 @@ NX = 5
 NU = 2
 _INF = np.inf
 _FREE_BOUND = 1e20  # a bound OSQP treats as finite (its "loose" rows are beyond 1e26)
+# SolveStatus values as plain ints for the status arrays: numpy compares an array or a scalar
+# of one with an IntEnum member ~50x slower than with an int (~5 us each)
+_SOLVED, _INACCURATE, _INFEASIBLE, _MAX_ITER, _NON_FINITE = (int(s) for s in SolveStatus)
 _START_WINDOW = 1e-3  # [m/s^2] a_0's window when the start's lateral acceleration leaves none
 # structural non-zeros (row, col) of the KS step Jacobians A (5x5) and B (5x2)
 _A_PATTERN = (
@@ -740,7 +743,7 @@ class QPSmoother:
         p = self.params
         k_n, t_n = ref_c.shape[0], ref_c.shape[1]
 
-        status = np.full(k_n, SolveStatus.SOLVED, dtype=np.int64)
+        status = np.full(k_n, _SOLVED, dtype=np.int64)
         finite = (
             np.all(np.isfinite(ref_s), axis=(1, 2))
             & np.all(np.isfinite(ref_c), axis=(1, 2))
@@ -751,7 +754,7 @@ class QPSmoother:
         if accel0 is not None and not np.isfinite(accel0):
             finite[:] = False
         a0f = None if accel0 is None else (float(accel0) if np.isfinite(accel0) else 0.0)
-        status[~finite] = SolveStatus.NON_FINITE
+        status[~finite] = _NON_FINITE
         ref_s = np.where(np.isfinite(ref_s), ref_s, 0.0)
         ref_c = np.where(np.isfinite(ref_c), ref_c, 0.0)
         x0f = np.where(np.isfinite(x0a), x0a, 0.0)
@@ -794,7 +797,7 @@ class QPSmoother:
 
         layout = self._layout(t_n, constraints, a0f is not None)
         struct = self._structure(layout, dt, k_n)
-        active = status == SolveStatus.SOLVED
+        active = status == _SOLVED
         residual = np.zeros(k_n)
         iters = np.zeros(k_n, dtype=np.int64)
         qp_iters = np.zeros(k_n, dtype=np.int64)
@@ -940,7 +943,7 @@ class QPSmoother:
             for j in solve_j.tolist():
                 k = idx_l[j]
                 if crossed_l[j]:
-                    status[k] = SolveStatus.INFEASIBLE
+                    status[k] = _INFEASIBLE
                     active[k] = False
                     continue
                 y0, last = duals[k], struct.last_duals[k]
@@ -966,7 +969,7 @@ class QPSmoother:
                     struct, k, q_s[j], lo_s[j], hi_s[j], ax[j], z_all[j], y0, eps, px
                 )
                 done_j.append(j)
-                done_st.append(st)
+                done_st.append(int(st))
                 done_it.append(n_it)
                 if st in usable and z is not None:
                     z_out[j] = z
@@ -984,7 +987,7 @@ class QPSmoother:
             if rows.size:
                 z_finite = np.isfinite(z_out[rows]).all(axis=1)
                 bad = idx[rows[~z_finite]]
-                status[bad] = SolveStatus.NON_FINITE
+                status[bad] = _NON_FINITE
                 active[bad] = False
                 rows = rows[z_finite]
                 z_ok = z_out[rows]
@@ -994,12 +997,14 @@ class QPSmoother:
                 u_new[kk] = z_ok[:, layout.ns : n_fixed].reshape(rows.size, t_n, NU)
                 primals[kk] = z_ok
                 has_primal[kk] = True
-                for row, slot in zip(rows.tolist(), kk.tolist(), strict=True):
+                for row, slot, st_k in zip(
+                    rows.tolist(), kk.tolist(), status[kk].tolist(), strict=True
+                ):
                     y = y_out[row]
                     duals[slot] = y
                     # a later call starts from converged duals only (an unconverged QP's
                     # duals can be far off, and ADMM then needs its whole budget again)
-                    if y is not None and status[slot] == SolveStatus.SOLVED:
+                    if y is not None and st_k == _SOLVED:
                         struct.last_duals[slot] = y if y_fac is None else y / y_fac
                     else:
                         struct.last_duals[slot] = None
@@ -1052,8 +1057,8 @@ class QPSmoother:
             residual[over] += np.abs(s_sat - s_bar[over]).max(axis=(1, 2))
             s_bar[over], u_bar[over] = s_sat, u_sat
             clipped[over] = True
-        solved_like = (status == SolveStatus.SOLVED) & ((residual > cfg.residual_tol) | clipped)
-        status[solved_like] = SolveStatus.INACCURATE
+        solved_like = (status == _SOLVED) & ((residual > cfg.residual_tol) | clipped)
+        status[solved_like] = _INACCURATE
         centre = ks_to_centre_state(s_bar, p)
         centre[..., :2] += origin
         centre[..., 2] = wrap_angle(centre[..., 2])
@@ -1143,7 +1148,7 @@ class QPSmoother:
         others the rollout's clipping keeps) or a reference that passes the active stop line
         (``crossing``: it started from braking, far from its solution)."""
         cfg = self.config
-        solved = (status == SolveStatus.SOLVED) | (status == SolveStatus.INACCURATE)
+        solved = (status == _SOLVED) | (status == _INACCURATE)
         out = solved & ~unchanged & (residual > cfg.residual_tol)
         idx = np.flatnonzero(out & ~crossing)
         if idx.size:
