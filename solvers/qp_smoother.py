@@ -715,6 +715,9 @@ class QPSmoother:
             constraints: hard/soft constraints (vehicle limits from ``params`` always apply).
             warm_controls: optional ``(K, T, 2)`` controls (accel, steering angle) to linearise
                 around first, e.g. :func:`shift_controls` of the previous cycle's result.
+                Without them, a candidate that passes an active stop line is linearised first
+                about braking to the line (and with or without them tracked only up to it:
+                :func:`hold_at_stop_line`); with them, about them as given.
             accel0: optional [m/s^2] longitudinal acceleration applied just before this plan
                 (e.g. the previous plan's first one). When given, the jerk cost gets the term
                 ``w_jerk ((a_0 - accel0)/dt)^2`` and, with a jerk bound in ``constraints``,
