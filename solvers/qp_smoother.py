@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 from solvers._osqp_compat import new_solver, osqp_settings, osqp_status, osqp_update
 from solvers.constraints import ConstraintSet, StopLine, check_trajectories
 from solvers.dynamics import (
+    V_FLOOR_TOL,
     KSIdx,
     VehicleParams,
     centre_state_to_ks,
@@ -1017,17 +1018,36 @@ class QPSmoother:
             if upd.size:
                 u_cand = u_new[upd]
                 u_cand[:, -1, 1] = 0.0
-                if sel.all():
-                    s_lin = self._linear_prediction(ks0[upd], a_mat, b_mat, aff, u_cand)
-                else:
-                    s_lin = self._linear_prediction(
-                        ks0[upd], a_mat[sel], b_mat[sel], aff[sel], u_cand
-                    )
-                # (a_mat / b_mat may be views of lin, written below)
+                lin_upd: list[FloatArray] | None = None
                 if it < n_iter - 1:  # another QP may follow: linearise about the rollout too
                     s_roll, u_roll, *lin_upd = ks_rollout_linearised(
                         ks0[upd], u_cand, dt, p, v_floor=v_floor, steer_box=True
                     )
+                else:
+                    s_roll, u_roll = ks_rollout_fast(
+                        ks0[upd], u_cand, dt, p, v_floor=v_floor, steer_box=True
+                    )
+                # the linear prediction for the inputs with the rollout's speed floor applied
+                # (it raises an acceleration that would take the speed below the floor, as
+                # the QP's hard v >= v_min rows ask): the QP meets those rows, and its dynamics
+                # rows, to its tolerance, and a stopped candidate's predicted speed then drifts
+                # ~1e-3 m/s below 0 over the horizon, which is not a linearisation error
+                u_lin = u_cand
+                if v_floor is not None:
+                    raised = (u_roll[..., 0] > u_cand[..., 0]) & (
+                        s_roll[:, 1:, KSIdx.V] <= v_floor + V_FLOOR_TOL
+                    )
+                    if raised.any():
+                        u_lin = u_cand.copy()
+                        u_lin[..., 0][raised] = u_roll[..., 0][raised]
+                if sel.all():
+                    s_lin = self._linear_prediction(ks0[upd], a_mat, b_mat, aff, u_lin)
+                else:
+                    s_lin = self._linear_prediction(
+                        ks0[upd], a_mat[sel], b_mat[sel], aff[sel], u_lin
+                    )
+                # (a_mat / b_mat may be views of lin: written only now)
+                if lin_upd is not None:
                     if upd.size == k_n:
                         lin = lin_upd
                     else:
@@ -1035,17 +1055,17 @@ class QPSmoother:
                             store[upd] = new
                     lin_ok[upd] = True
                 else:
-                    s_roll, u_roll = ks_rollout_fast(
-                        ks0[upd], u_cand, dt, p, v_floor=v_floor, steer_box=True
-                    )
                     lin_ok[upd] = False
                 res = np.abs(s_lin - s_roll).max(axis=(1, 2))
                 s_bar[upd] = s_roll
                 u_bar[upd] = u_roll
                 residual[upd] = res
                 if not (cfg.eps_first is not None and it == 0 and n_iter > 1):
-                    # (after a loose first QP the next, tight one always follows)
-                    active[upd[res < cfg.converged_tol]] = False
+                    # converged: the QP solved and its linearisation holds (after a loose first
+                    # QP the next, tight one always follows; after one that OSQP left
+                    # inaccurate, the next, warm-started one goes on from its iterate)
+                    done = (res < cfg.converged_tol) & (status[upd] == _SOLVED)
+                    active[upd[done]] = False
 
         # last resort: a rollout that its QPs left beyond the friction circle or v_max (those
         # of an unconverged QP; the rollout's own clipping keeps the other vehicle bounds) is

@@ -273,6 +273,38 @@ def test_candidates_through_an_active_stop_line_converge_behind_it(backend: str)
     assert_hard_bounds(cs, res.states, res.controls)
 
 
+def braking_to_a_stop(v0: float, decel: float, t: int = 40) -> tuple[np.ndarray, ...]:
+    """A straight candidate that brakes at ``decel`` to a stop and stands (a KS rollout)."""
+    x0 = np.array([3.0, -1.0, 0.4, v0])
+    ctrl = np.zeros((1, t, 2))
+    v = v0
+    for i in range(t):
+        ctrl[0, i, 0] = decel if v + decel * DT >= 0.0 else -v / DT
+        v += ctrl[0, i, 0] * DT
+    return x0, rollout_of(x0, 0.0, ctrl), ctrl
+
+
+@pytest.mark.parametrize(
+    ("v0", "decel", "accel0"), [(4.0, -3.0, -1.0), (8.0, -4.0, 0.0), (1.0, -1.5, 0.0)]
+)
+def test_braking_to_a_stop_has_no_residual(v0: float, decel: float, accel0: float) -> None:
+    # smoothed with jerk continuity, a stop on a straight has no linearisation error; but the
+    # QP meets v >= 0 and its dynamics rows only to its tolerance, so the linear prediction's
+    # speed drifted ~1e-3 m/s below 0 after the stop while the rollout holds 0, and the
+    # residual (1e-3 here) made such candidates INACCURATE. The prediction now applies the
+    # rollout's speed floor. And a QP that OSQP left inaccurate is followed by the next SQP
+    # iteration even when the linearisation holds (1 m/s: 200 + 90 OSQP iterations, SOLVED)
+    x0, ref_s, ref_c = braking_to_a_stop(v0, decel)
+    res = smoother("osqp").smooth(
+        x0, 0.0, ref_s, ref_c, DT, ConstraintSet.from_vehicle(P), accel0=accel0
+    )
+    assert not res.unchanged[0]
+    assert res.status[0] == SolveStatus.SOLVED
+    assert res.dynamics_residual[0] < 1e-9
+    assert res.states[0, :, 3].min() >= 0.0
+    assert res.states[0, -1, 3] < 1e-3
+
+
 def test_hold_at_stop_line() -> None:
     x0, ref_s, _, lane = through_the_line()
     s_stop = 10.6
