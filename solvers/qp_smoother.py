@@ -777,12 +777,14 @@ class QPSmoother:
         # nearly, and OSQP tells sooner from the candidate itself): the linearisation about a
         # candidate that drives on is far from any solution, and its QP can have no feasible
         # point (a start stopped at the line against a nominal that moves and turns)
-        sl = constraints.stop_line
         crossing = np.zeros(k_n, dtype=bool)
-        if sl is not None:
-            held, crossing = hold_at_stop_line(ref_s, sl)
+        tracked = ref_s
+        if constraints.stop_line is not None:
+            held, crossing = hold_at_stop_line(ref_s, constraints.stop_line)
             crossing &= finite
-        targets = self._targets(x0f, held if crossing.any() else ref_s, ref_c)
+            if crossing.any():
+                tracked = held
+        targets = self._targets(x0f, tracked, ref_c)
         # initial nominal: the given angles, starting from steer0, as rates
         base = warm if warm is not None else ref_c
         a_stop = self._braking_to(constraints, x0f) if warm is None and crossing.any() else None
