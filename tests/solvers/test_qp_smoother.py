@@ -305,6 +305,41 @@ def test_braking_to_a_stop_has_no_residual(v0: float, decel: float, accel0: floa
     assert res.states[0, -1, 3] < 1e-3
 
 
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    v0=st.floats(0.0, 15.0),
+    gap=st.floats(0.0, 40.0),
+)
+def test_property_stop_line_is_held_or_reported(seed: int, v0: float, gap: float) -> None:
+    # random feasible candidates against an active stop line ``gap`` metres ahead on a straight
+    # lane: a status for each (never an exception); every one a KS rollout of its controls;
+    # a SOLVED one stays behind the line (the hard row, exact on a straight lane), an
+    # INACCURATE one nearly, and both never reverse and meet the vehicle bounds
+    x0, s0, ref_s, ref_c = feasible_reference(seed, k=4, t=30, v0=v0)
+    fwd = np.array([np.cos(x0[2]), np.sin(x0[2])])
+    lane = x0[:2] + np.outer(np.array([-10.0, 200.0]), fwd)
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, 10.0 + gap))
+    res = smoother("osqp").smooth(x0, s0, ref_s, ref_c, DT, cs)
+    assert set(res.status.tolist()) <= {int(v) for v in SolveStatus}
+    assert np.all(np.isfinite(res.states))
+    np.testing.assert_allclose(res.states, rollout_of(x0, s0, res.controls), atol=1e-8)
+    ok = np.isin(res.status, (SolveStatus.SOLVED, SolveStatus.INACCURATE))
+    past = project_to_polyline(lane, res.states[:, :, :2]).s.max(axis=1) - (10.0 + gap)
+    # the line less hard_margin (1 cm) is the limit, but never behind the start: from a start
+    # at the line, OSQP's tolerance (eps_rel 1e-4 of the largest row value, ~30 m here) shows
+    assert np.all(past[res.status == SolveStatus.SOLVED] <= 5e-3)
+    assert np.all(past[ok] <= 5e-2)  # INACCURATE: within the solver's reduced accuracy
+    assert np.all(res.states[ok, :, 3] >= -1e-9)
+    if ok.any():
+        assert_hard_bounds(cs, res.states[ok], res.controls[ok])
+    # a line that the start can stop before with the vehicle's braking is held by some candidate
+    # (round 6's smoother failed this at 9 m/s with 9 m to go: all four INFEASIBLE or MAX_ITER;
+    # and it left INACCURATE ones 6 cm past the line; both pass 400 examples now)
+    if v0 * v0 / (2.0 * P.a_max) < gap - 0.5:
+        assert ok.any(), res.status
+
+
 def test_hold_at_stop_line() -> None:
     x0, ref_s, _, lane = through_the_line()
     s_stop = 10.6
