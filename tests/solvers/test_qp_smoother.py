@@ -334,7 +334,7 @@ def test_property_stop_line_is_held_or_reported(seed: int, v0: float, gap: float
     if ok.any():
         assert_hard_bounds(cs, res.states[ok], res.controls[ok])
     # a line that the start can stop before with the vehicle's braking is held by some candidate
-    # (round 6's smoother failed this at 9 m/s with 9 m to go: all four INFEASIBLE or MAX_ITER;
+    # (round 6's smoother failed this at 9 m/s with 9 m to go: no usable candidate of four;
     # and it left INACCURATE ones 6 cm past the line; both pass 400 examples now)
     if v0 * v0 / (2.0 * P.a_max) < gap - 0.5:
         assert ok.any(), res.status
