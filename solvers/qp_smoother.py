@@ -28,10 +28,10 @@ as CommonRoad's checker does), so the returned states are exactly the KS rollout
 returned controls; the *dynamics residual* is the largest gap between the linearised model's
 prediction for those inputs and that rollout.
 
-Candidates that pass an active stop line are tracked only up to it (:func:`hold_at_stop_line`)
-and, without a warm start, linearised first about braking to it: the hard stop-line row keeps
-every solution behind the line, and the linearisation about a candidate that drives on is far
-from all of them.
+Candidates that pass an active stop line are tracked only up to it (:func:`hold_at_stop_line`),
+and a first linearisation point that passes it is replaced by braking to it: the hard stop-line
+row keeps every solution behind the line, and the linearisation about a nominal that drives on
+is far from all of them.
 """
 
 from __future__ import annotations
@@ -716,9 +716,10 @@ class QPSmoother:
             constraints: hard/soft constraints (vehicle limits from ``params`` always apply).
             warm_controls: optional ``(K, T, 2)`` controls (accel, steering angle) to linearise
                 around first, e.g. :func:`shift_controls` of the previous cycle's result.
-                Without them, a candidate that passes an active stop line is linearised first
-                about braking to the line (and with or without them tracked only up to it:
-                :func:`hold_at_stop_line`); with them, about them as given.
+                A candidate that passes an active stop line is tracked only up to it
+                (:func:`hold_at_stop_line`), and a first nominal that passes it (the rollout of
+                the candidate's controls, or of ``warm_controls``) is replaced by braking to
+                the line with the same steering.
             accel0: optional [m/s^2] longitudinal acceleration applied just before this plan
                 (e.g. the previous plan's first one). When given, the jerk cost gets the term
                 ``w_jerk ((a_0 - accel0)/dt)^2`` and, with a jerk bound in ``constraints``,
@@ -771,12 +772,13 @@ class QPSmoother:
         constraints = constraints.translated(origin)
 
         ks0 = np.broadcast_to(centre_state_to_ks(x0f, np.asarray(steer0f), p), (k_n, NX)).copy()
-        # candidates that pass an active stop line: tracked only up to it, and (without a
-        # warm start) linearised first about braking to it at a constant rate with their own
-        # steering, where the acceleration bounds allow that (else the QPs are infeasible or
-        # nearly, and OSQP tells sooner from the candidate itself): the linearisation about a
-        # candidate that drives on is far from any solution, and its QP can have no feasible
-        # point (a start stopped at the line against a nominal that moves and turns)
+        # candidates that pass an active stop line are tracked only up to it, and a first
+        # nominal that passes it (the candidate's rollout, or the warm start's) is replaced by
+        # braking to the line at a constant rate with the same steering, where the
+        # acceleration bounds allow that (else the QPs are infeasible or nearly, and OSQP tells
+        # sooner from the nominal as it is): the linearisation about a nominal that drives on
+        # is far from any solution, and its QP can have no feasible point (a start stopped at
+        # the line against a nominal that moves and turns)
         crossing = np.zeros(k_n, dtype=bool)
         tracked = ref_s
         if constraints.stop_line is not None:
@@ -785,15 +787,20 @@ class QPSmoother:
             if crossing.any():
                 tracked = held
         targets = self._targets(x0f, tracked, ref_c)
-        # initial nominal: the given angles, starting from steer0, as rates
-        base = warm if warm is not None else ref_c
-        a_stop = self._braking_to(constraints, x0f) if warm is None and crossing.any() else None
-        if a_stop is not None:
-            base = base.copy()
-            base[crossing, :, 0] = a_stop
         v_floor = None
         if constraints.speed is not None and constraints.speed.v_min >= 0.0:
             v_floor = constraints.speed.v_min
+        # initial nominal: the given angles, starting from steer0, as rates
+        base = warm if warm is not None else ref_c
+        braked = crossing  # (the reference's rollout passes where the reference does)
+        if warm is not None:
+            braked = self._passes_line(constraints, ks0, warm, steer0f, dt, v_floor) & finite
+        a_stop = self._braking_to(constraints, x0f) if braked.any() else None
+        if a_stop is not None:
+            base = base.copy()
+            base[braked, :, 0] = a_stop
+        else:
+            braked = np.zeros(k_n, dtype=bool)
         # the nominal and its linearisation (next, A, B) in one pass; ``lin_ok`` marks the
         # rows of ``lin`` that linearise the current (s_bar, u_bar)
         s_bar, u_bar, *lin = ks_rollout_linearised(
@@ -854,7 +861,7 @@ class QPSmoother:
         for it in range(n_iter + cfg.repair_iter):
             if it >= n_iter:  # repair iterations: only rollouts beyond a vehicle bound
                 active = self._needs_repair(
-                    status, residual, unchanged, crossing, s_bar, u_bar, v_floor
+                    status, residual, unchanged, braked, s_bar, u_bar, v_floor
                 )
             idx = np.flatnonzero(active)
             if idx.size == 0:
@@ -1100,6 +1107,32 @@ class QPSmoother:
             clipped=clipped,
         )
 
+    def _passes_line(
+        self,
+        cs: ConstraintSet,
+        ks0: FloatArray,
+        controls: FloatArray,
+        steer0: float,
+        dt: float,
+        v_floor: float | None,
+    ) -> NDArray[np.bool_]:
+        """``(K,)`` bool: the rollout of ``controls (K, T, 2)`` (accel, steering angle) from
+        ``ks0 (K, 5)`` passes the active stop line of ``cs`` (none without one)."""
+        sl = cs.stop_line
+        if sl is None or not sl.active:
+            return np.zeros(ks0.shape[0], dtype=bool)
+        s_nom, _ = ks_rollout_fast(
+            ks0,
+            self._nominal_inputs(controls, steer0, dt),
+            dt,
+            self.params,
+            v_floor=v_floor,
+            steer_box=True,
+        )
+        cen = ks_to_centre_state(s_nom, self.params)[..., :2]
+        s_cen = project_to_polyline(sl.ref_xy, cen, sl.frame).s
+        return np.asarray(np.any(s_cen > sl.s_stop, axis=1))
+
     def _stop_limit(self, sl: StopLine, x0: FloatArray) -> tuple[float, float]:
         """The stop-line row's limit on the centre's arc length [m] for a start at centre
         state ``x0 (4,)``, and the start's arc length [m]: the line less ``hard_margin``
@@ -1161,7 +1194,7 @@ class QPSmoother:
         status: IntArray,
         residual: FloatArray,
         unchanged: NDArray[np.bool_],
-        crossing: NDArray[np.bool_],
+        braked: NDArray[np.bool_],
         s_bar: FloatArray,
         u_bar: FloatArray,
         v_floor: float | None,
@@ -1170,12 +1203,12 @@ class QPSmoother:
         solved by their last QP (not MAX_ITER: a QP that ran out of iterations would likely do
         so again), not unchanged, final residual above ``residual_tol``, and either a rollout
         that breaks a vehicle bound by more than ``repair_tol`` (:meth:`_beyond_bounds`: the
-        others the rollout's clipping keeps) or a reference that passes the active stop line
-        (``crossing``: it started from braking, far from its solution)."""
+        others the rollout's clipping keeps) or a first nominal that was braking to the
+        active stop line (``braked``: it started far from its solution)."""
         cfg = self.config
         solved = (status == _SOLVED) | (status == _INACCURATE)
         out = solved & ~unchanged & (residual > cfg.residual_tol)
-        idx = np.flatnonzero(out & ~crossing)
+        idx = np.flatnonzero(out & ~braked)
         if idx.size:
             out[idx] = self._beyond_bounds(s_bar[idx], u_bar[idx], v_floor) > cfg.repair_tol
         return out

@@ -273,6 +273,22 @@ def test_candidates_through_an_active_stop_line_converge_behind_it(backend: str)
     assert_hard_bounds(cs, res.states, res.controls)
 
 
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_warm_start_through_an_active_stop_line_is_replaced_by_braking(backend: str) -> None:
+    # a warm start that drives through the line (e.g. last cycle's plan, before the light
+    # turned red) is as far from the solution as the candidate itself: it is replaced by
+    # braking too; one that stops before the line is used as given
+    x0, ref_s, ref_c, lane = through_the_line()
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, 10.6))
+    sm = smoother(backend)
+    res = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs, warm_controls=ref_c)
+    assert np.all(res.status == SolveStatus.SOLVED), res.status
+    assert project_to_polyline(lane, res.states[..., :2]).s.max() <= 10.6 + 1e-4
+    again = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs, warm_controls=res.controls)
+    assert np.all(again.status == SolveStatus.SOLVED), again.status
+    np.testing.assert_allclose(again.states, res.states, atol=2e-2)
+
+
 def braking_to_a_stop(v0: float, decel: float, t: int = 40) -> tuple[np.ndarray, ...]:
     """A straight candidate that brakes at ``decel`` to a stop and stands (a KS rollout)."""
     x0 = np.array([3.0, -1.0, 0.4, v0])
