@@ -27,3 +27,9 @@ def test_recorded_case_skips_without_data(tmp_path: Path) -> None:
     out = solvers_bench._recorded_case(tmp_path, steps=3, passes=1)
     assert "recorded_planner_calls" not in out
     assert "not found" in out["recorded_skipped"]
+
+
+def test_recorded_case_takes_the_scenarios_it_is_given(tmp_path: Path) -> None:
+    out = solvers_bench._recorded_case(tmp_path, 3, 1, ("SinD/none.cr.xml",))
+    assert "SinD/none.cr.xml" in out["recorded_skipped"]
+    assert solvers_bench.RECORDED[0] not in out["recorded_skipped"]
