@@ -964,6 +964,8 @@ class QPSmoother:
                     # the slot's last duals (last cycle's candidate in that slot), in this
                     # call's scaling (y' = c y / E): each call has its own equilibration
                     y0 = last if y_fac is None else last * y_fac
+                if y0 is None:
+                    y0 = np.zeros(struct.m)
                 if self.record_qps:
                     self.last_qp.append(
                         {
@@ -974,7 +976,7 @@ class QPSmoother:
                             "Ax": ax[j],
                             "Px": px,
                             "x0": z_all[j].copy(),
-                            "y0": np.zeros(struct.m) if y0 is None else y0,
+                            "y0": y0,
                             "eps": eps,
                         }
                     )
@@ -1945,7 +1947,7 @@ class QPSmoother:
         hi: FloatArray,
         ax: FloatArray,
         z_init: FloatArray,
-        y_init: FloatArray | None,
+        y_init: FloatArray,
         eps: float | None = None,
         px: FloatArray | None = None,
     ) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
@@ -1962,7 +1964,7 @@ class QPSmoother:
         hi: FloatArray,
         ax: FloatArray,
         z_init: FloatArray,
-        y_init: FloatArray | None,
+        y_init: FloatArray,
         eps: float | None = None,
         px: FloatArray | None = None,
     ) -> tuple[SolveStatus, FloatArray | None, FloatArray | None, int]:
@@ -1989,8 +1991,7 @@ class QPSmoother:
             struct.solvers[k] = solver
         else:
             osqp_update(solver, q, lo, hi, ax, px)
-        y0 = np.zeros(struct.m) if y_init is None else np.ascontiguousarray(y_init)
-        solver.warm_start(x=np.ascontiguousarray(z_init), y=y0)
+        solver.warm_start(x=np.ascontiguousarray(z_init), y=np.ascontiguousarray(y_init))
         if eps is not None:
             solver.update_settings(eps_abs=eps, eps_rel=eps)
         res = solver.solve()
