@@ -6,8 +6,11 @@ K=18/T=30 and K=20/T=40 (references that are exact KS rollouts, :func:`make_roll
 * the whole smoothing + collision stage (``QPSmoother.smooth`` + ``boxes_collide``) against the
   bare OSQP calls on the same QPs (recorded from the stage, replayed on the already set-up
   solvers: ``update`` + ``warm_start`` + ``solve``, and ``solve`` alone; ``setup`` excluded),
-  interleaved with the stage runs, as ratios, median and p95; for a cold first cycle and for
-  the next cycle warm-started from the previous solution;
+  interleaved with the stage runs, as ratios, median and p95; for a first cycle's call
+  repeated (from the second run on, every candidate slot starts from what the identical
+  previous call left: its duals and OSQP's adapted step size rho), for that call as a new
+  smoother's first call (``QPSmoother.reset`` before each run: zero duals, rho as
+  configured), and for the next cycle warm-started from the previous solution;
 * the same for the smoother calls of the planner in closed loop (``bench_recorded``: the
   planner's smoothing-stage calls, K=20 candidates of T=40 steps, recorded on CommonRoad dev
   scenarios of ``../shared/data/commonroad``, replayed in order; skipped with a message when
@@ -283,6 +286,7 @@ def bench_stage(
     vehicle_only: bool = False,
     rollout_refs: bool = False,
     config: SmootherConfig | None = None,
+    first_call: bool = False,
 ) -> dict[str, Any]:
     """Smoothing + collision stage vs the bare OSQP calls of the same QPs.
 
@@ -292,6 +296,9 @@ def bench_stage(
     which shows what the scene constraints cost.
     ``rollout_refs``: the planner's case (:func:`make_rollout_scene`: references that are exact
     KS rollouts, the planner's constraint set).
+    ``first_call``: every run (stage and bare) as a new smoother's first call
+    (:meth:`QPSmoother.reset` before it, outside the timing): zero duals and OSQP's configured
+    rho, instead of what the identical previous run left in each slot.
     """
     sc = make_rollout_scene(k, t, m) if rollout_refs else make_scene(k, t, m)
     if vehicle_only:
@@ -308,6 +315,7 @@ def bench_stage(
     kwargs = {"warm_controls": sc["warm_controls"]} if warm else {}
     sm.smooth(*args, **kwargs)  # set-up (excluded everywhere)
     agents, valid = sc["agents"], sc["valid"]
+    fresh = sm.reset if first_call else (lambda: None)
 
     def stage() -> None:
         res = sm.smooth(*args, **kwargs)
@@ -315,6 +323,7 @@ def bench_stage(
 
     # the QPs of one call, replayed on the same (already set up) OSQP objects
     sm.record_qps = True
+    fresh()
     res = sm.smooth(*args, **kwargs)
     sm.record_qps = False
     qps = list(sm.last_qp)
@@ -326,8 +335,11 @@ def bench_stage(
     # interleaved, so that load changes on the machine hit both alike
     stage_t, smooth_t, bare_us, bare_s = [], [], [], []
     for _ in range(repeats):
+        fresh()
         stage_t += _time(stage, 1)
+        fresh()
         smooth_t += _time(lambda: sm.smooth(*args, **kwargs), 1)
+        fresh()
         b_us, b_s = bare()
         bare_us.append(b_us)
         bare_s.append(b_s)
@@ -340,6 +352,7 @@ def bench_stage(
         "T": t,
         "M": m,
         "warm_cycle": warm,
+        "first_call": first_call,
         "vehicle_only": vehicle_only,
         "max_dynamics_residual": float(res.dynamics_residual.max()),
         "n_qps": len(qps),
@@ -546,12 +559,14 @@ def bench_collision(repeats: int) -> dict[str, Any]:
 def _print(results: dict[str, Any]) -> None:
     keys = (
         "stage_K18_T30",
+        "stage_K18_T30_first_call",
         "stage_K18_T30_warm",
         "stage_K18_T30_vehicle_only",
         "stage_K18_T30_planner",
         "stage_K20_T40_planner",
         "stage_K20_T40_planner_no_shortcut",
         "stage_K60_T50",
+        "stage_K60_T50_first_call",
         "stage_K60_T50_warm",
     )
 
@@ -645,6 +660,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         },
         "dt": DT,
         "stage_K18_T30": bench_stage(18, 30, 50, rep),
+        "stage_K18_T30_first_call": bench_stage(18, 30, 50, rep, first_call=True),
         "stage_K18_T30_warm": bench_stage(18, 30, 50, rep, warm=True),
         "stage_K18_T30_vehicle_only": bench_stage(18, 30, 50, rep, vehicle_only=True),
         "stage_K18_T30_planner": bench_stage(18, 30, 50, rep, rollout_refs=True),
@@ -653,6 +669,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             20, 40, 50, rep, rollout_refs=True, config=SmootherConfig(skip_feasible=False)
         ),
         "stage_K60_T50": bench_stage(60, 50, 50, max(3, rep // 3)),
+        "stage_K60_T50_first_call": bench_stage(60, 50, 50, max(3, rep // 3), first_call=True),
         "stage_K60_T50_warm": bench_stage(60, 50, 50, max(3, rep // 3), warm=True),
         **_recorded_case(
             ns.data, ns.recorded_steps, max(3, rep // 6), tuple(ns.recorded.split(","))

@@ -694,6 +694,19 @@ class QPSmoother:
 
     # ------------------------------------------------------------------ public API
 
+    def reset(self) -> None:
+        """Forget what earlier calls left to the next one, keeping the OSQP set-up: each
+        candidate slot's duals (``SmootherConfig.reuse_duals``) and its OSQP step size rho,
+        which OSQP adapts during a solve and keeps (the next solve of the slot starts from the
+        adapted value, a warm start that halves the OSQP iterations of repeated calls on the
+        bench scenes). After it the next call gives exactly what a new smoother's first call
+        gives; use it where the scene jumps (a new episode, a relocalised ego)."""
+        for st in self._cache.values():
+            st.last_duals[:] = [None] * len(st.last_duals)
+            for solver in st.solvers:
+                if solver is not None:
+                    solver.update_settings(rho=self.config.rho)
+
     def smooth(
         self,
         x0: FloatArray,

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import solvers_bench
+from solvers.qp_smoother import QPSmoother
 from tests.hybrid_planner.data_paths import data_dir
 
 
@@ -33,3 +34,18 @@ def test_recorded_case_takes_the_scenarios_it_is_given(tmp_path: Path) -> None:
     out = solvers_bench._recorded_case(tmp_path, 3, 1, ("SinD/none.cr.xml",))
     assert "SinD/none.cr.xml" in out["recorded_skipped"]
     assert solvers_bench.RECORDED[0] not in out["recorded_skipped"]
+
+
+def test_first_call_case_times_a_new_smoothers_first_call() -> None:
+    # the bench's first-call case measures what a new smoother's first call solves (zero duals,
+    # OSQP's configured rho); the default case the identical call repeated, whose slots start
+    # from what the previous run left (here fewer OSQP iterations)
+    sc = solvers_bench.make_scene(6, 20, 10)
+    args = (sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], 0.1, sc["constraints"])
+    first = QPSmoother(sc["params"]).smooth(*args)
+    fresh = solvers_bench.bench_stage(6, 20, 10, 3, first_call=True)
+    repeated = solvers_bench.bench_stage(6, 20, 10, 3)
+    assert fresh["first_call"] and not repeated["first_call"]
+    assert fresh["osqp_iterations_mean"] == float(first.qp_iterations.mean())
+    assert repeated["osqp_iterations_mean"] < fresh["osqp_iterations_mean"]
+    assert fresh["ratio_paired_stage_vs_bare_update_solve"] is not None

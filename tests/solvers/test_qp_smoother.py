@@ -495,6 +495,23 @@ def test_unconverged_duals_are_not_reused() -> None:
     np.testing.assert_array_equal(after.qp_iterations, fresh.qp_iterations)
 
 
+@pytest.mark.parametrize("reuse_duals", [False, True])
+def test_reset_gives_a_first_call(reuse_duals: bool) -> None:
+    # OSQP adapts rho during a solve and keeps it, so a slot's next solve starts from it (and,
+    # with reuse_duals, from its duals): a repeated call takes other OSQP iterations. After
+    # reset() the call is a new smoother's first call, bitwise
+    x0, ref_s, ref_c, cs = keep_out_case()
+    sm = QPSmoother(P, SmootherConfig(reuse_duals=reuse_duals))
+    first = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    again = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    sm.reset()
+    after = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert not np.array_equal(again.qp_iterations, first.qp_iterations)
+    np.testing.assert_array_equal(after.qp_iterations, first.qp_iterations)
+    np.testing.assert_array_equal(after.states, first.states)
+    np.testing.assert_array_equal(after.controls, first.controls)
+
+
 @pytest.mark.parametrize("backend", [b for b in QP_BACKENDS if b != "osqp"])
 def test_qpsolvers_backends_agree_with_osqp(backend: str) -> None:
     x0, s0, ref_s, ref_c = feasible_reference(8, k=2, v0=9.0)
