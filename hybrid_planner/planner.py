@@ -135,9 +135,14 @@ class HybridPlanner:
         return self.proposer.horizon
 
     def reset(self) -> None:
-        """Forget everything remembered from a previous scenario (and pending slow answers)."""
+        """Forget everything remembered from a previous scenario (and pending slow answers),
+        including the QP solvers' warm starts (their duals and OSQP's adapted step sizes,
+        :meth:`QPSmoother.reset`), so that a scenario plans the same after any other."""
         self.predictor.reset()
         self.memory = PlannerMemory()
+        for solver in (self.smoother, self.refiner):
+            if isinstance(solver, QPSmoother):
+                solver.reset()
         if self.slow is not None:
             self.slow.close()
             self.slow = _make_slow_runner(self.config)

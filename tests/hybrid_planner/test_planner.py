@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from hybrid_planner.config import PlannerConfig, PredictionConfig
+from hybrid_planner.config import PlannerConfig, PredictionConfig, SlowConfig, SmoothingConfig
 from hybrid_planner.lane_graph import LaneGraph
 from hybrid_planner.planner import HybridPlanner
 from hybrid_planner.prediction import Predictor
@@ -87,6 +87,20 @@ def test_overtakes_slow_lead_by_changing_lane() -> None:
     states, _ = closed_loop(scene, 40, move_agents=True)
     assert states[-1, 1] > 2.0, "expected a lane change to the left lane"
     assert states[:, 3].min() > 10.0
+
+
+def test_reset_plans_a_scenario_as_a_new_planner_does() -> None:
+    # the QP solvers keep warm starts between calls (duals, OSQP's adapted rho); reset() drops
+    # them with the rest of the planner's memory, so results do not depend on what ran before
+    # (e.g. one planner over many seeds)
+    cfg = PlannerConfig(slow=SlowConfig(mode="sync"), smoothing=SmoothingConfig(enabled=True))
+    follow = straight_road_scene(v=15.0, agents=[[45, 0, 0, 0], [45, 3.5, 0, 0], [45, 7, 0, 0]])
+    alone, _ = closed_loop(follow, 12, HybridPlanner(cfg))
+    planner = HybridPlanner(cfg)
+    closed_loop(straight_road_scene(v=20.0, agents=[[40, 0, 0, 5]]), 8, planner)
+    planner.reset()
+    after, _ = closed_loop(follow, 12, planner)
+    np.testing.assert_array_equal(after, alone)
 
 
 def test_plan_result_contract() -> None:
