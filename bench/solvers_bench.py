@@ -371,6 +371,7 @@ def bench_stage(
         # the same data paired: median over repetitions of stage_i / bare_i (each pair ran
         # back to back, so a change of the machine's speed between repetitions cancels)
         "ratio_paired_stage_vs_bare_update_solve": _paired_ratio(stage_t, bare_us),
+        "ratio_paired_quartiles": _paired_quartiles(stage_t, bare_us),
     }
 
 
@@ -454,6 +455,7 @@ def bench_recorded(calls: list[tuple[Any, ...]], passes: int) -> dict[str, Any]:
         "ratio_stage_vs_bare_update_solve": _ratio(float(np.median(stage)), float(np.median(bare))),
         "ratio_sum_stage_vs_bare": _ratio(float(np.sum(stage)), float(np.sum(bare))),
         "ratio_paired_stage_vs_bare_update_solve": _paired_ratio(stage, bare),
+        "ratio_paired_quartiles": _paired_quartiles(stage, bare),
     }
 
 
@@ -461,6 +463,13 @@ def _paired_ratio(a: list[float], b: list[float]) -> float | None:
     """Median of ``a_i / b_i`` over paired samples; None when ``b`` is all zero."""
     pairs = [x / y for x, y in zip(a, b, strict=True) if y > 0.0]
     return float(np.median(pairs)) if pairs else None
+
+
+def _paired_quartiles(a: list[float], b: list[float]) -> list[float] | None:
+    """25th and 75th percentiles of ``a_i / b_i`` (the spread of the paired ratio: the
+    machine's speed changes between repetitions, and Python slows more than OSQP's C)."""
+    pairs = [x / y for x, y in zip(a, b, strict=True) if y > 0.0]
+    return [float(q) for q in np.percentile(pairs, [25.0, 75.0])] if pairs else None
 
 
 def _ratio(a: float, b: float) -> float | None:
@@ -573,13 +582,17 @@ def _print(results: dict[str, Any]) -> None:
     def x(v: float | None) -> str:
         return "n/a" if v is None else f"{v:.2f}x"
 
+    def iqr(v: list[float] | None) -> str:
+        return "" if v is None else f" [{v[0]:.2f}-{v[1]:.2f}]"
+
     for key in keys:
         r = results[key]
         print(
             f"{key}: stage median {r['stage']['median_ms']:.2f} ms, p95 {r['stage']['p95_ms']:.2f}"
             f" ms | bare update+solve {r['bare_update_solve']['median_ms']:.2f} ms"
             f" (ratio {x(r['ratio_stage_vs_bare_update_solve'])}, paired"
-            f" {x(r['ratio_paired_stage_vs_bare_update_solve'])}) | bare solve() only"
+            f" {x(r['ratio_paired_stage_vs_bare_update_solve'])}"
+            f"{iqr(r['ratio_paired_quartiles'])}) | bare solve() only"
             f" {r['bare_solve_only']['median_ms']:.2f} ms (ratio"
             f" {x(r['ratio_stage_vs_bare_solve_only'])}) | collision"
             f" {r['collision_only']['median_ms']:.2f} ms | statuses {r['status_counts']}"
@@ -595,7 +608,8 @@ def _print(results: dict[str, Any]) -> None:
             f" stage median {r['stage']['median_ms']:.2f} ms, p95 {r['stage']['p95_ms']:.2f} ms"
             f" | bare update+solve {r['bare_update_solve']['median_ms']:.2f} ms (ratio"
             f" {x(r['ratio_stage_vs_bare_update_solve'])}, paired"
-            f" {x(r['ratio_paired_stage_vs_bare_update_solve'])}, sums"
+            f" {x(r['ratio_paired_stage_vs_bare_update_solve'])}"
+            f"{iqr(r['ratio_paired_quartiles'])}, sums"
             f" {x(r['ratio_sum_stage_vs_bare'])}) | statuses {r['status_counts']} |"
             f" {r['qps_per_call_mean']:.1f} QPs and {r['unchanged_per_call_mean']:.1f}"
             f" unchanged per call, mean OSQP iters {r['osqp_iterations_per_qp_mean']:.0f}"

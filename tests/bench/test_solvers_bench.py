@@ -49,3 +49,5 @@ def test_first_call_case_times_a_new_smoothers_first_call() -> None:
     assert fresh["osqp_iterations_mean"] == float(first.qp_iterations.mean())
     assert repeated["osqp_iterations_mean"] < fresh["osqp_iterations_mean"]
     assert fresh["ratio_paired_stage_vs_bare_update_solve"] is not None
+    lo, hi = fresh["ratio_paired_quartiles"]
+    assert 0.0 < lo <= fresh["ratio_paired_stage_vs_bare_update_solve"] <= hi
