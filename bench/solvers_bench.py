@@ -365,7 +365,8 @@ def bench_stage(
         "bare_update_solve": bu,
         "bare_solve_only": bs,
         "rollout_refs": rollout_refs,
-        "n_skipped": int(np.sum(res.iterations == 0)),
+        "n_skipped": int(np.sum(res.unchanged)),
+        "n_copies": int(np.sum(res.duplicate_of >= 0)),
         "ratio_stage_vs_bare_update_solve": _ratio(st["median_ms"], bu["median_ms"]),
         "ratio_stage_vs_bare_solve_only": _ratio(st["median_ms"], bs["median_ms"]),
         # the same data paired: median over repetitions of stage_i / bare_i (each pair ran
@@ -446,6 +447,7 @@ def bench_recorded(calls: list[tuple[Any, ...]], passes: int) -> dict[str, Any]:
         "T_median": int(np.median(shapes[:, 1])) - 1,
         "qps_per_call_mean": float(n_qp.mean()),
         "unchanged_per_call_mean": float(np.mean([np.sum(r.unchanged) for r in res_all])),
+        "copies_per_call_mean": float(np.mean([np.sum(r.duplicate_of >= 0) for r in res_all])),
         "osqp_iterations_per_qp_mean": float(
             np.sum([r.qp_iterations.sum() for r in res_all]) / max(int(n_qp.sum()), 1)
         ),
@@ -611,8 +613,9 @@ def _print(results: dict[str, Any]) -> None:
             f" {x(r['ratio_paired_stage_vs_bare_update_solve'])}"
             f"{iqr(r['ratio_paired_quartiles'])}, sums"
             f" {x(r['ratio_sum_stage_vs_bare'])}) | statuses {r['status_counts']} |"
-            f" {r['qps_per_call_mean']:.1f} QPs and {r['unchanged_per_call_mean']:.1f}"
-            f" unchanged per call, mean OSQP iters {r['osqp_iterations_per_qp_mean']:.0f}"
+            f" {r['qps_per_call_mean']:.1f} QPs, {r['unchanged_per_call_mean']:.1f} unchanged and"
+            f" {r['copies_per_call_mean']:.1f} copies per call, mean OSQP iters"
+            f" {r['osqp_iterations_per_qp_mean']:.0f}"
         )
     b = results["backends"]
     print(f"per candidate (T=30): osqp smoother {b['osqp_per_candidate']['median_ms']:.2f} ms")

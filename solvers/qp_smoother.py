@@ -225,6 +225,10 @@ class SmoothResult:
             or a speed bound (an unconverged QP), so the trajectory is the rollout of those
             inputs clipped to every vehicle bound step by step (``ks_rollout_fast(...,
             bounded=True)``); never SOLVED, and its residual includes the change.
+        duplicate_of: ``(K,)`` int: -1, or the first candidate with the same reference (and
+            warm start), whose result this one is (only the first of identical candidates is
+            solved: its ``iterations`` and ``qp_iterations`` say what was spent, those of the
+            copies are 0).
     """
 
     states: FloatArray
@@ -236,6 +240,34 @@ class SmoothResult:
     qp_iterations: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     unchanged: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
     clipped: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    duplicate_of: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
+def first_copies(arrays: list[FloatArray], usable: NDArray[np.bool_]) -> IntArray:
+    """``(K,)``: for each candidate ``k`` with ``usable[k]``, the first usable candidate whose
+    rows ``a[k]`` of every array in ``arrays`` (each ``(K, ...)``) are bitwise the same as its
+    own, if that is an earlier one; else -1. (A weighted sum of each row of the first array,
+    the same operations for every row, finds the candidates that can be equal; only those are
+    compared.)"""
+    k_n = usable.shape[0]
+    out = np.full(k_n, -1, dtype=np.int64)
+    idx = np.flatnonzero(usable)
+    if idx.size < 2:
+        return out
+    first = arrays[0] if idx.size == k_n else arrays[0][idx]
+    flat = first.reshape(idx.size, -1)
+    key = (flat * np.linspace(1.0, 2.0, flat.shape[1])).sum(axis=1)
+    srt = np.sort(key)
+    if not np.any(srt[1:] == srt[:-1]):
+        return out  # no two keys alike: no two candidates alike
+    for pos in range(1, idx.size):
+        k = int(idx[pos])
+        for q in np.flatnonzero(key[:pos] == key[pos]).tolist():
+            j = int(idx[q])
+            if out[j] < 0 and all(np.array_equal(a[j], a[k]) for a in arrays):
+                out[k] = j
+                break
+    return out
 
 
 def shift_controls(controls: FloatArray) -> FloatArray:
@@ -773,6 +805,10 @@ class QPSmoother:
             finite[:] = False
         a0f = None if accel0 is None else (float(accel0) if np.isfinite(accel0) else 0.0)
         status[~finite] = _NON_FINITE
+        # identical candidates (e.g. the proposals of a stopped ego, whose lateral variants do
+        # not move it) are solved once: the first of them in its slot, the others copy it
+        dup_of = first_copies([ref_c, ref_s] + ([warm] if warm is not None else []), finite)
+        copies = np.flatnonzero(dup_of >= 0)
         ref_s = np.where(np.isfinite(ref_s), ref_s, 0.0)
         ref_c = np.where(np.isfinite(ref_c), ref_c, 0.0)
         x0f = np.where(np.isfinite(x0a), x0a, 0.0)
@@ -824,6 +860,7 @@ class QPSmoother:
         layout = self._layout(t_n, constraints, a0f is not None)
         struct = self._structure(layout, dt, k_n)
         active = status == _SOLVED
+        active[copies] = False
         residual = np.zeros(k_n)
         iters = np.zeros(k_n, dtype=np.int64)
         qp_iters = np.zeros(k_n, dtype=np.int64)
@@ -1091,6 +1128,12 @@ class QPSmoother:
                     done = (res < cfg.converged_tol) & (status[upd] == _SOLVED)
                     active[upd[done]] = False
 
+        if copies.size:  # the copies' results (their work counters stay 0)
+            src = dup_of[copies]
+            for arr in (s_bar, u_bar, status, residual, unchanged):
+                arr[copies] = arr[src]
+            for k, j in zip(copies.tolist(), src.tolist(), strict=True):
+                struct.last_duals[k] = struct.last_duals[j]
         # last resort: a rollout that its QPs left beyond the friction circle or v_max (those
         # of an unconverged QP; the rollout's own clipping keeps the other vehicle bounds) is
         # replaced by the rollout of its inputs clipped to every bound step by step; it is not
@@ -1120,6 +1163,7 @@ class QPSmoother:
             qp_iterations=qp_iters,
             unchanged=unchanged,
             clipped=clipped,
+            duplicate_of=dup_of,
         )
 
     def _passes_line(

@@ -25,7 +25,13 @@ from solvers.dynamics import (
     steer_rates,
 )
 from solvers.geometry import project_to_polyline, wrap_angle
-from solvers.qp_smoother import QPSmoother, SmootherConfig, hold_at_stop_line, shift_controls
+from solvers.qp_smoother import (
+    QPSmoother,
+    SmootherConfig,
+    first_copies,
+    hold_at_stop_line,
+    shift_controls,
+)
 from solvers.status import SolveStatus
 from tests.solvers.cases import QP_BACKENDS, feasible_reference
 from tests.solvers.test_dynamics import two_calls
@@ -495,6 +501,48 @@ def test_unconverged_duals_are_not_reused() -> None:
     np.testing.assert_array_equal(after.qp_iterations, fresh.qp_iterations)
 
 
+def test_first_copies_finds_identical_rows_only() -> None:
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(7, 4, 3))
+    b = rng.normal(size=(7, 5))
+    a[3], b[3] = a[1], b[1]  # 3 = 1
+    a[5], b[5] = a[1], b[1]  # 5 = 1 (its first copy, not 3)
+    a[6] = a[2]  # equal in a (the key), not in b
+    # 4 and 0 have the same key (the rows of a weighted by linspace(1, 2, 12)) without being
+    # equal: 2 * 1 - 1 * 2 = 0 exactly
+    a[0], b[4] = 0.0, b[0]
+    a[4] = 0.0
+    a[4, 0, 0], a[4, -1, -1] = 2.0, -1.0
+    usable = np.ones(7, dtype=bool)
+    np.testing.assert_array_equal(first_copies([a, b], usable), [-1, -1, -1, 1, -1, 1, -1])
+    usable[1] = False  # an unusable candidate is nobody's original: 5 copies 3
+    np.testing.assert_array_equal(first_copies([a, b], usable), [-1, -1, -1, -1, -1, 3, -1])
+    assert np.all(first_copies([a[:1], b[:1]], usable[:1]) == -1)
+
+
+def test_identical_candidates_are_solved_once() -> None:
+    # candidates with the same reference get the same result, solved once (the copy's work
+    # counters are 0); the others as in a call without the copy. Before, each copy was solved
+    # in its own slot (on SinD, 16-21 % of the candidates of the planner's calls are copies of
+    # another: a stopped ego's lateral variants)
+    x0, s0, ref_s, ref_c = feasible_reference(4, k=2, v0=9.0)
+    cs = ConstraintSet.from_vehicle(P).with_(jerk=JerkBounds(-4.0, 4.0))
+    cfg = SmootherConfig(skip_feasible=False)
+    both = QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    three = QPSmoother(P, cfg).smooth(x0, s0, ref_s[[0, 0, 1]], ref_c[[0, 0, 1]], DT, cs)
+    np.testing.assert_array_equal(three.duplicate_of, [-1, 0, -1])
+    np.testing.assert_array_equal(both.duplicate_of, [-1, -1])
+    for field in ("states", "controls", "status", "dynamics_residual"):
+        got, ref = getattr(three, field), getattr(both, field)
+        np.testing.assert_array_equal(got[1], got[0])  # the copy is its original's result
+        # the others as without the copy (to rounding: the batched array operations round
+        # differently for another K)
+        np.testing.assert_allclose(got[[0, 2]], ref, rtol=0.0, atol=1e-9)
+    assert three.qp_iterations[1] == 0 and three.iterations[1] == 0
+    np.testing.assert_array_equal(three.qp_iterations[[0, 2]], both.qp_iterations)
+    assert np.all(three.qp_iterations[[0, 2]] > 0)
+
+
 @pytest.mark.parametrize("reuse_duals", [False, True])
 def test_reset_gives_a_first_call(reuse_duals: bool) -> None:
     # OSQP adapts rho during a solve and keeps it, so a slot's next solve starts from it (and,
@@ -699,7 +747,8 @@ def test_accel0_first_step_jerk_within_bound(backend: str) -> None:
     plain = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs)
     assert np.all(plain.unchanged)
     res = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs, accel0=-4.0)
-    assert not np.any(res.unchanged) and np.all(res.iterations >= 1)
+    # (straight() gives two equal candidates: the second is the first's copy, no iterations)
+    assert not np.any(res.unchanged) and np.all(res.iterations[res.duplicate_of < 0] >= 1)
     assert np.all(res.status == SolveStatus.SOLVED), res.status
     jerk0 = (res.controls[:, 0, 0] + 4.0) / DT
     assert np.all(np.abs(jerk0) <= 10.0 + 1e-3), jerk0
@@ -762,7 +811,8 @@ def test_eps_first_loose_first_iteration_keeps_bounds() -> None:
     res = QPSmoother(P, SmootherConfig(eps_first=1e-3)).smooth(
         x0, 0.0, ref_s, ref_c, DT, cs, accel0=-4.0
     )
-    assert np.all(res.status == SolveStatus.SOLVED) and np.all(res.iterations == 2)
+    assert np.all(res.status == SolveStatus.SOLVED)
+    assert np.all(res.iterations[res.duplicate_of < 0] == 2)  # (the second is a copy)
     assert np.all(np.abs((res.controls[:, 0, 0] + 4.0) / DT) <= 10.0 + 1e-3)
     assert_hard_bounds(cs, res.states, res.controls)
 
