@@ -520,14 +520,15 @@ def test_first_copies_finds_identical_rows_only() -> None:
     assert np.all(first_copies([a[:1], b[:1]], usable[:1]) == -1)
 
 
-def test_identical_candidates_are_solved_once() -> None:
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_identical_candidates_are_solved_once(backend: str) -> None:
     # candidates with the same reference get the same result, solved once (the copy's work
     # counters are 0); the others as in a call without the copy. Before, each copy was solved
     # in its own slot (on SinD, 16-21 % of the candidates of the planner's calls are copies of
     # another: a stopped ego's lateral variants)
     x0, s0, ref_s, ref_c = feasible_reference(4, k=2, v0=9.0)
     cs = ConstraintSet.from_vehicle(P).with_(jerk=JerkBounds(-4.0, 4.0))
-    cfg = SmootherConfig(skip_feasible=False)
+    cfg = SmootherConfig(skip_feasible=False, backend=backend)
     both = QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs)
     three = QPSmoother(P, cfg).smooth(x0, s0, ref_s[[0, 0, 1]], ref_c[[0, 0, 1]], DT, cs)
     np.testing.assert_array_equal(three.duplicate_of, [-1, 0, -1])
@@ -540,7 +541,7 @@ def test_identical_candidates_are_solved_once() -> None:
         np.testing.assert_allclose(got[[0, 2]], ref, rtol=0.0, atol=1e-9)
     assert three.qp_iterations[1] == 0 and three.iterations[1] == 0
     np.testing.assert_array_equal(three.qp_iterations[[0, 2]], both.qp_iterations)
-    assert np.all(three.qp_iterations[[0, 2]] > 0)
+    assert np.all(three.iterations[[0, 2]] > 0)  # (qpsolvers reports no OSQP iterations)
 
 
 @pytest.mark.parametrize("reuse_duals", [False, True])
