@@ -34,7 +34,8 @@ def variant_config(name: str) -> PlannerConfig:
     options ``raw`` (solver stage off: no smoothing, no refinement), ``nosmooth`` (refinement
     of the chosen candidate only), ``norefine`` (smoothing only), ``smoothed`` (smoothing on;
     the default), ``safety`` (safety-only ranking),
-    ``first`` (the foundation's first reward), ``fastonly`` (no slow pathway),
+    ``first`` (the foundation's first reward), ``fastonly`` (no slow pathway), ``sync`` (the
+    slow pathway answers within the cycle: runs repeat exactly, for A/B comparisons),
     ``refined[N][nlp]`` (stage 5b on: refine the best N candidates, default 1, with the QP or,
     with ``nlp``, the CasADi refiner), ``wj<w>`` (the refinement's jerk weight), ``nocont`` (no
     jerk continuity from ego.accel)."""
@@ -74,6 +75,8 @@ def variant_config(name: str) -> PlannerConfig:
             cfg = dataclasses.replace(cfg, smoothing=smoothing)
         elif opt == "fastonly":
             cfg = dataclasses.replace(cfg, slow=dataclasses.replace(cfg.slow, enabled=False))
+        elif opt == "sync":
+            cfg = dataclasses.replace(cfg, slow=dataclasses.replace(cfg.slow, mode="sync"))
         else:
             raise SystemExit(f"unknown variant option {opt!r} in {name!r}")
     return cfg

@@ -1,0 +1,19 @@
+"""The CommonRoad benchmark's variant names map onto planner configurations."""
+
+from __future__ import annotations
+
+import pytest
+
+from bench.commonroad_bench import variant_config
+
+
+def test_variant_options() -> None:
+    cfg = variant_config("kalman_smoothed_sync")
+    assert cfg.prediction.method == "kalman"
+    assert cfg.smoothing.enabled and cfg.slow.enabled and cfg.slow.mode == "sync"
+    assert variant_config("kalman").slow.mode == "async"
+    assert not variant_config("recorded_fastonly").slow.enabled
+    raw = variant_config("kalman_raw").smoothing
+    assert not raw.enabled and raw.refine_top == 0
+    with pytest.raises(SystemExit, match="unknown variant option"):
+        variant_config("kalman_bogus")
