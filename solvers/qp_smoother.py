@@ -246,9 +246,9 @@ class SmoothResult:
 def first_copies(arrays: list[FloatArray], usable: NDArray[np.bool_]) -> IntArray:
     """``(K,)``: for each candidate ``k`` with ``usable[k]``, the first usable candidate whose
     rows ``a[k]`` of every array in ``arrays`` (each ``(K, ...)``) equal its own
-    (``np.array_equal``), if that is an earlier one; else -1. (A weighted sum of each row of the first array,
-    the same operations for every row, finds the candidates that can be equal; only those are
-    compared.)"""
+    (``np.array_equal``), if that is an earlier one; else -1. (A weighted sum of each row of
+    the first array, the same operations for every row, finds the candidates that can be
+    equal; only those are compared.)"""
     k_n = usable.shape[0]
     out = np.full(k_n, -1, dtype=np.int64)
     idx = np.flatnonzero(usable)
