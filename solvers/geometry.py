@@ -176,6 +176,7 @@ def _segment_distances(
 _WINDOW_MIN_SEGMENTS = 24  # below this many segments every one is tested
 _WINDOW_SLACK = 1e-6  # [m] rounding allowance of the prune's bound comparison
 _TREE_MIN_SEGMENTS = 48  # from this many segments a failed prune uses the KD-tree search
+_TREE_KNN = 8  # the segments of this many nearest midpoints are tested first
 _TREE_WINDOWS = (2, 8)  # segments tested either side of the one with the nearest midpoint
 _TREE_SLACK = 1e-6  # [m] rounding allowance of the KD-tree search's ball
 _TREE_SURE = 1e-9  # [m] a window segment within the ball by less than this counts as unsure
@@ -187,22 +188,44 @@ def _tree_nearest(
     """Nearest segment ``j (N,)`` of finite points ``flat (N, 2)`` and their ``t`` along it,
     as testing every segment gives them (ties to the lower index), in ~O(N log P).
 
-    The segments W of a window of ``2 w + 1`` around each point's nearest midpoint (KD-tree)
-    are tested; with ``d`` the smallest distance among them, a segment j can only be as near
-    if ``|p - mid_j| - len_j / 2 <= d``, i.e. if its midpoint lies in the ball of radius ``r =
-    d + max len / 2`` (plus a rounding allowance). Where the ball holds no midpoint but those
-    of W that are surely inside it (counted by the KD-tree, ``query_ball_point(...,
-    return_length=True)``), W's nearest is the nearest. The other points try the next,
+    A segment j can only be as near as the nearest ``d`` among tested ones if ``|p - mid_j| -
+    len_j / 2 <= d``, i.e. if its midpoint lies in the ball of radius ``r = d + max len / 2``
+    (plus a rounding allowance). First the segments of each point's ``_TREE_KNN`` nearest
+    midpoints (KD-tree) are tested: where the farthest of those midpoints lies outside the
+    ball, their nearest is the nearest (on the planner's corridors, resampled at 1 m, that
+    decides nearly every point in one query). For the other points, the segments W of a
+    window of ``2 w + 1`` around the nearest midpoint are tested: where the ball holds no
+    midpoint but those of W that are surely inside it (counted by the KD-tree,
+    ``query_ball_point(..., return_length=True)``), W's nearest is the nearest. The other
+    points try the next,
     wider window of ``_TREE_WINDOWS``, then every segment.
     """
     seg_len, tang, mid = fr.seg_len, fr.tangent, fr.mid
     n_seg = seg_len.shape[0]
     half_max = 0.5 * float(seg_len.max())
     tree = fr.tree()
-    _, j0 = tree.query(flat)
     j = np.empty(flat.shape[0], dtype=np.int64)
     tj = np.empty(flat.shape[0])
-    todo = np.arange(flat.shape[0])
+    # first the segments of each point's _TREE_KNN nearest midpoints (sorted, so that ties go
+    # to the lower index): every other segment's midpoint is at least as far as the farthest
+    # of them, so where that is farther than d + max len / 2 their nearest is the nearest
+    n_nn = min(_TREE_KNN, n_seg)
+    d_nn, cand = tree.query(flat, k=n_nn)
+    cand = np.sort(cand, axis=1)
+    t, d2 = _segment_distances(ref_xy[cand], seg_len[cand], tang[cand], flat)
+    k = np.argmin(d2, axis=1)
+    n_idx = np.arange(flat.shape[0])
+    ok = np.sqrt(d2[n_idx, k]) + half_max + _TREE_SLACK < d_nn[:, -1]
+    if n_nn == n_seg:
+        ok[:] = True
+    j[ok], tj[ok] = cand[ok, k[ok]], t[ok, k[ok]]
+    todo = np.flatnonzero(~ok)
+    if todo.size == 0:
+        return tj, j
+    _, j0 = tree.query(flat[todo])
+    j0_all = np.empty(flat.shape[0], dtype=np.int64)
+    j0_all[todo] = j0
+    j0 = j0_all
     for w in _TREE_WINDOWS:
         n_win = min(2 * w + 1, n_seg)
         cand = np.clip(j0[todo] - w, 0, n_seg - n_win)[:, None] + np.arange(n_win)  # sorted

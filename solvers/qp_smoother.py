@@ -247,22 +247,24 @@ def first_copies(arrays: list[FloatArray], usable: NDArray[np.bool_]) -> IntArra
     """``(K,)``: for each candidate ``k`` with ``usable[k]``, the first usable candidate whose
     rows ``a[k]`` of every array in ``arrays`` (each ``(K, ...)``) equal its own
     (``np.array_equal``), if that is an earlier one; else -1. (A weighted sum of each row of
-    the first array, the same operations for every row, finds the candidates that can be
-    equal; only those are compared.)"""
+    every array, the same operations for every row, finds the candidates that can be equal;
+    only those are compared.)"""
     k_n = usable.shape[0]
     out = np.full(k_n, -1, dtype=np.int64)
     idx = np.flatnonzero(usable)
     if idx.size < 2:
         return out
-    first = arrays[0] if idx.size == k_n else arrays[0][idx]
-    flat = first.reshape(idx.size, -1)
-    key = (flat * np.linspace(1.0, 2.0, flat.shape[1])).sum(axis=1)
-    srt = np.sort(key)
-    if not np.any(srt[1:] == srt[:-1]):
+    keys = np.empty((idx.size, len(arrays)))
+    for col, a in enumerate(arrays):
+        flat = (a if idx.size == k_n else a[idx]).reshape(idx.size, -1)
+        keys[:, col] = (flat * np.linspace(1.0, 2.0, flat.shape[1])).sum(axis=1)  # not BLAS
+    same = (keys[:, None, :] == keys[None, :, :]).all(axis=2)
+    np.fill_diagonal(same, False)
+    if not same.any():
         return out  # no two keys alike: no two candidates alike
     for pos in range(1, idx.size):
         k = int(idx[pos])
-        for q in np.flatnonzero(key[:pos] == key[pos]).tolist():
+        for q in np.flatnonzero(same[pos, :pos]).tolist():
             j = int(idx[q])
             if out[j] < 0 and all(np.array_equal(a[j], a[k]) for a in arrays):
                 out[k] = j
