@@ -197,8 +197,7 @@ def _tree_nearest(
     window of ``2 w + 1`` around the nearest midpoint are tested: where the ball holds no
     midpoint but those of W that are surely inside it (counted by the KD-tree,
     ``query_ball_point(..., return_length=True)``), W's nearest is the nearest. The other
-    points try the next,
-    wider window of ``_TREE_WINDOWS``, then every segment.
+    points try the next, wider window of ``_TREE_WINDOWS``, then every segment.
     """
     seg_len, tang, mid = fr.seg_len, fr.tangent, fr.mid
     n_seg = seg_len.shape[0]
