@@ -58,6 +58,12 @@ class RefinerConfig:
     time_budget_s: float = 0.05  # [s] wall-time budget per call
     tol: float = 1e-6  # [-] primal/dual tolerance
     keepout_slots: int = 3  # [-] keep-out half-planes per step
+    # sqpmethod: start qrqp's active set from the constraints and bounds that the warm start
+    # meets within ``active_tol`` (:func:`initial_multipliers`); None: from no active one
+    active_tol: float | None = 1e-4
+    # sqpmethod: qrqp's iterations per QP (the budget is checked between SQP iterations only,
+    # and one qrqp iteration factorises the whole KKT system: ~1 ms at T = 40)
+    qp_max_iter: int = 100
 
     def __post_init__(self) -> None:
         if self.solver not in ("sqpmethod", "ipopt"):
@@ -70,6 +76,10 @@ class RefinerConfig:
             raise ValueError("RefinerConfig.time_budget_s must be > 0")
         if not self.tol > 0.0:
             raise ValueError("RefinerConfig.tol must be > 0")
+        if self.qp_max_iter < 1:
+            raise ValueError("RefinerConfig.qp_max_iter must be >= 1")
+        if self.active_tol is not None and not self.active_tol >= 0.0:
+            raise ValueError("RefinerConfig.active_tol must be >= 0 or None")
 
 
 class _Budget(ca.Callback):
@@ -113,6 +123,25 @@ class _Budget(ca.Callback):
         return [0]
 
 
+_GUESS_LAM = 1e-8  # magnitude of the initial multipliers that mark a row active for qrqp
+
+
+def initial_multipliers(
+    values: FloatArray, lower: FloatArray, upper: FloatArray, tol: float
+) -> FloatArray:
+    """Initial multipliers ``(n,)`` that give CasADi's active-set QP solver (qrqp) the rows
+    active at a warm start as its first active set: ``+1e-8`` where ``values`` is within
+    ``tol`` of (or beyond) ``upper``, ``-1e-8`` where within ``tol`` of ``lower`` (CasADi's
+    sign convention: positive for an upper bound), 0 elsewhere and on equality rows (qrqp
+    keeps those active anyway). qrqp treats a nonzero multiplier as active; the magnitude is
+    too small to change sqpmethod's Lagrangian Hessian or its merit function."""
+    lam = np.zeros(values.shape)
+    ineq = lower < upper
+    lam[ineq & (values <= lower + tol)] = -_GUESS_LAM
+    lam[ineq & (values >= upper - tol)] = _GUESS_LAM
+    return lam
+
+
 @dataclass
 class _Built:
     solver: Any
@@ -122,6 +151,7 @@ class _Built:
     lbg: FloatArray
     ubg: FloatArray
     layout: dict[str, Any]
+    g_fun: Any = None  # g(z, p) as a CasADi Function (for the active-set guess)
 
 
 class NLPRefiner:
@@ -235,7 +265,19 @@ class NLPRefiner:
         built.callback.deadline = time.perf_counter() + budget
         built.callback.stopped = False
         try:
-            sol = built.solver(x0=x_init, p=par, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
+            guess: dict[str, FloatArray] = {}
+            tol = self.config.active_tol
+            if tol is not None and self.config.solver == "sqpmethod":
+                # qrqp starts from the warm start's active rows instead of none: it otherwise
+                # adds them one by one (a factorisation each), ~40 ms for this problem
+                g0 = np.asarray(built.g_fun(x_init, par)).ravel()
+                guess = {
+                    "lam_g0": initial_multipliers(g0, built.lbg, built.ubg, tol),
+                    "lam_x0": initial_multipliers(x_init, lbx, ubx, tol),
+                }
+            sol = built.solver(
+                x0=x_init, p=par, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg, **guess
+            )
             stats = built.solver.stats()
             z = np.asarray(sol["x"]).ravel()
         except RuntimeError:
@@ -517,6 +559,7 @@ class NLPRefiner:
                         "print_iter": False,
                         "print_header": False,
                         "error_on_fail": False,
+                        "max_iter": cfg.qp_max_iter,
                     },
                     "print_header": False,
                     "print_iteration": False,
@@ -524,7 +567,10 @@ class NLPRefiner:
                     "max_iter": cfg.max_iter,
                     "tol_pr": cfg.tol,
                     "tol_du": cfg.tol,
-                    "convexify_strategy": "regularize",
+                    # no "convexify_strategy": its "regularize" (the Gershgorin bound of the
+                    # Hessian) damped every step here, and sqpmethod converged linearly:
+                    # with it 16 of the bench's 18 candidates converged in 208 iterations,
+                    # without it all 18 in 50 (to 1e-7 of IPOPT's optimum)
                 }
             )
         else:
@@ -551,7 +597,14 @@ class NLPRefiner:
             "n_vlim": n_vlim,
         }
         return _Built(
-            solver, cb, int(z.numel()), n_g, np.concatenate(lbg), np.concatenate(ubg), layout
+            solver,
+            cb,
+            int(z.numel()),
+            n_g,
+            np.concatenate(lbg),
+            np.concatenate(ubg),
+            layout,
+            ca.Function("g", [z, pvec], [nlp["g"]]),
         )
 
     def _parameters(

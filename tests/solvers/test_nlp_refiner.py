@@ -118,3 +118,75 @@ def test_refinement_does_not_depend_on_the_map_origin() -> None:
     back = b.states.copy()
     back[..., :2] -= o
     np.testing.assert_allclose(back, a.states, atol=1e-8)
+
+
+def test_initial_multipliers_mark_the_rows_active_at_the_warm_start() -> None:
+    from solvers.nlp_refiner import initial_multipliers
+
+    lower = np.array([0.0, 0.0, -np.inf, 1.0, -1.0, 2.0])
+    upper = np.array([1.0, 1.0, 3.0, np.inf, 1.0, 2.0])
+    values = np.array([0.5, 1.0 - 1e-5, 3.5, 1.0 + 1e-5, -1.0, 2.0])
+    lam = initial_multipliers(values, lower, upper, 1e-4)
+    # inactive; at the upper bound (within tol); beyond it; at the lower bound; at the lower
+    # bound; an equality row (qrqp keeps it active without a guess)
+    np.testing.assert_array_equal(np.sign(lam), [0, 1, 1, -1, -1, 0])
+    assert np.all(np.abs(lam) <= 1e-8)
+    assert not initial_multipliers(values, lower, upper, 0.0)[1]  # 1e-5 inside: not at it
+
+
+def test_the_active_set_guess_changes_no_solution() -> None:
+    # qrqp from the warm start's active rows instead of none (RefinerConfig.active_tol): the
+    # same optimum, also where bounds are active (tighter acceleration and lateral bounds than
+    # the reference's [-3, 2] m/s^2 and 5 m/s^2)
+    from solvers.constraints import AccelBounds, LateralAccelBound
+    from solvers.dynamics import lateral_accel
+
+    x0, s0, ref_s, ref_c = feasible_reference(4, k=1, t=25, v0=14.0)
+    cs = ConstraintSet.from_vehicle(P).with_(
+        accel=AccelBounds(-2.0, 1.5, P.v_switch),
+        lateral_accel=LateralAccelBound(3.0, P.wheelbase),
+    )
+    qp = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    assert qp.status[0] == SolveStatus.SOLVED
+    out = {}
+    for tol in (None, 1e-4):
+        cfg = RefinerConfig(time_budget_s=10.0, active_tol=tol, tol=1e-8)
+        out[tol] = NLPRefiner(P, cfg).refine(
+            x0, s0, ref_s, ref_c, DT, cs, warm=(qp.states, qp.controls)
+        )
+        assert out[tol].status[0] == SolveStatus.SOLVED
+    np.testing.assert_allclose(out[1e-4].states, out[None].states, atol=1e-6)
+    np.testing.assert_allclose(out[1e-4].controls, out[None].controls, atol=1e-6)
+    # the lateral bound is active along the bend (the reference reaches 5 m/s^2)
+    ay = lateral_accel(out[None].states[0, :-1, 3], out[None].controls[0, :, 1], P.wheelbase)
+    assert np.abs(ay).max() > 3.0 - 1e-4
+
+
+def test_refiner_config_checks_the_qp_settings() -> None:
+    with pytest.raises(ValueError, match="qp_max_iter"):
+        RefinerConfig(qp_max_iter=0)
+    with pytest.raises(ValueError, match="active_tol"):
+        RefinerConfig(active_tol=-1.0)
+    # one qrqp iteration per QP still ends in a status, not an exception
+    x0, s0, ref_s, ref_c = feasible_reference(2, k=1, t=15, v0=10.0)
+    out = NLPRefiner(P, RefinerConfig(qp_max_iter=1, time_budget_s=5.0)).refine(
+        x0, s0, ref_s, ref_c, DT, ConstraintSet.from_vehicle(P)
+    )
+    assert out.status[0] in tuple(SolveStatus)
+    assert np.all(np.isfinite(out.states))
+
+
+def test_sqpmethod_converges_along_an_active_lateral_bound() -> None:
+    # with sqpmethod's "regularize" convexification the steps were damped and 5 of these 8
+    # ended MAX_ITER after 30 iterations (linear convergence); IPOPT solves all of them
+    from solvers.constraints import LateralAccelBound
+
+    cs = ConstraintSet.from_vehicle(P).with_(lateral_accel=LateralAccelBound(3.0, P.wheelbase))
+    for seed in range(8):
+        x0, s0, ref_s, ref_c = feasible_reference(seed, k=1, t=25, v0=14.0)
+        qp = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs)
+        out = NLPRefiner(P, RefinerConfig(time_budget_s=10.0)).refine(
+            x0, s0, ref_s, ref_c, DT, cs, warm=(qp.states, qp.controls)
+        )
+        assert out.status[0] == SolveStatus.SOLVED, seed
+        assert out.iterations[0] <= 8, seed
