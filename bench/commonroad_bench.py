@@ -37,8 +37,9 @@ def variant_config(name: str) -> PlannerConfig:
     ``first`` (the foundation's first reward), ``fastonly`` (no slow pathway), ``sync`` (the
     slow pathway answers within the cycle: runs repeat exactly, for A/B comparisons),
     ``refined[N][nlp]`` (stage 5b on: refine the best N candidates, default 1, with the QP or,
-    with ``nlp``, the CasADi refiner), ``wj<w>`` (the refinement's jerk weight), ``nocont`` (no
-    jerk continuity from ego.accel)."""
+    with ``nlp``, the CasADi refiner), ``ipopt`` (that refiner with IPOPT instead of
+    sqpmethod + qrqp), ``wj<w>`` (the refinement's jerk weight), ``nocont`` (no jerk
+    continuity from ego.accel)."""
     base = PlannerConfig()
     pred, *opts = name.split("_")
     cfg = dataclasses.replace(base, prediction=dataclasses.replace(base.prediction, method=pred))
@@ -72,6 +73,9 @@ def variant_config(name: str) -> PlannerConfig:
             cfg = dataclasses.replace(cfg, smoothing=smoothing)
         elif opt == "nocont":
             smoothing = dataclasses.replace(cfg.smoothing, continuity=False)
+            cfg = dataclasses.replace(cfg, smoothing=smoothing)
+        elif opt == "ipopt":  # the NLP refinement with IPOPT instead of sqpmethod + qrqp
+            smoothing = dataclasses.replace(cfg.smoothing, refine_nlp_solver="ipopt")
             cfg = dataclasses.replace(cfg, smoothing=smoothing)
         elif opt == "fastonly":
             cfg = dataclasses.replace(cfg, slow=dataclasses.replace(cfg.slow, enabled=False))

@@ -88,7 +88,7 @@ class SmoothingConfig:
     # collision, off-road, stop-line and route terms
     refine_top: int = 1  # [-] candidates tried for the refinement per cycle (0: off)
     refine_backend: str = "qp"  # "qp": QPSmoother (OSQP); "nlp": NLPRefiner (CasADi)
-    refine_nlp_solver: str = "ipopt"  # the NLP's solver: "ipopt" or "sqpmethod" (with qrqp)
+    refine_nlp_solver: str = "sqpmethod"  # the NLP's solver: "sqpmethod" (qrqp) or "ipopt"
     refine_budget_s: float = 0.03  # [s] per cycle: no refinement starts after it, the NLP
     # stops at it (the QP has OSQP's own iteration cap)
     refine_w_jerk: float = 0.5  # [s^6/m^2] jerk weight of the refinement (smoother: w_jerk)

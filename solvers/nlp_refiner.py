@@ -64,6 +64,9 @@ class RefinerConfig:
     # sqpmethod: qrqp's iterations per QP (the budget is checked between SQP iterations only,
     # and one qrqp iteration factorises the whole KKT system: ~1 ms at T = 40)
     qp_max_iter: int = 100
+    # sqpmethod's convexification of the Lagrangian Hessian: "regularize", or None for the
+    # exact Hessian (see the note in _build)
+    convexify: str | None = None
 
     def __post_init__(self) -> None:
         if self.solver not in ("sqpmethod", "ipopt"):
@@ -76,6 +79,10 @@ class RefinerConfig:
             raise ValueError("RefinerConfig.time_budget_s must be > 0")
         if not self.tol > 0.0:
             raise ValueError("RefinerConfig.tol must be > 0")
+        if self.convexify not in (None, "regularize"):
+            raise ValueError(
+                f"RefinerConfig.convexify must be None or 'regularize', got {self.convexify!r}"
+            )
         if self.qp_max_iter < 1:
             raise ValueError("RefinerConfig.qp_max_iter must be >= 1")
         if self.active_tol is not None and not self.active_tol >= 0.0:
@@ -567,12 +574,14 @@ class NLPRefiner:
                     "max_iter": cfg.max_iter,
                     "tol_pr": cfg.tol,
                     "tol_du": cfg.tol,
-                    # no "convexify_strategy": its "regularize" (the Gershgorin bound of the
-                    # Hessian) damped every step here, and sqpmethod converged linearly:
-                    # with it 16 of the bench's 18 candidates converged in 208 iterations,
-                    # without it all 18 in 50 (to 1e-7 of IPOPT's optimum)
                 }
             )
+            # no convexification by default: "regularize" (a Gershgorin bound of the
+            # Hessian) damped every step here and sqpmethod converged linearly (16 of the
+            # bench's 18 candidates in 208 iterations; without it all 18 in 50, to 1e-7 of
+            # IPOPT's optimum)
+            if cfg.convexify is not None:
+                opts["convexify_strategy"] = cfg.convexify
         else:
             opts.update(
                 {

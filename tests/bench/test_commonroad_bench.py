@@ -15,5 +15,8 @@ def test_variant_options() -> None:
     assert not variant_config("recorded_fastonly").slow.enabled
     raw = variant_config("kalman_raw").smoothing
     assert not raw.enabled and raw.refine_top == 0
+    nlp = variant_config("kalman_refinednlp").smoothing
+    assert nlp.refine_backend == "nlp" and nlp.refine_nlp_solver == "sqpmethod"
+    assert variant_config("kalman_refinednlp_ipopt").smoothing.refine_nlp_solver == "ipopt"
     with pytest.raises(SystemExit, match="unknown variant option"):
         variant_config("kalman_bogus")

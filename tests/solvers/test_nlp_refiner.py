@@ -167,6 +167,8 @@ def test_refiner_config_checks_the_qp_settings() -> None:
         RefinerConfig(qp_max_iter=0)
     with pytest.raises(ValueError, match="active_tol"):
         RefinerConfig(active_tol=-1.0)
+    with pytest.raises(ValueError, match="convexify"):
+        RefinerConfig(convexify="eigen")
     # one qrqp iteration per QP still ends in a status, not an exception
     x0, s0, ref_s, ref_c = feasible_reference(2, k=1, t=15, v0=10.0)
     out = NLPRefiner(P, RefinerConfig(qp_max_iter=1, time_budget_s=5.0)).refine(
@@ -177,16 +179,22 @@ def test_refiner_config_checks_the_qp_settings() -> None:
 
 
 def test_sqpmethod_converges_along_an_active_lateral_bound() -> None:
-    # with sqpmethod's "regularize" convexification the steps were damped and 5 of these 8
-    # ended MAX_ITER after 30 iterations (linear convergence); IPOPT solves all of them
+    # with sqpmethod's "regularize" convexification (RefinerConfig(convexify="regularize"),
+    # the default before) the steps were damped and 5 of these 8 ended MAX_ITER after 30
+    # iterations (linear convergence); IPOPT solves all of them
     from solvers.constraints import LateralAccelBound
 
     cs = ConstraintSet.from_vehicle(P).with_(lateral_accel=LateralAccelBound(3.0, P.wheelbase))
+    stalled = 0
     for seed in range(8):
         x0, s0, ref_s, ref_c = feasible_reference(seed, k=1, t=25, v0=14.0)
         qp = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs)
+        warm = (qp.states, qp.controls)
         out = NLPRefiner(P, RefinerConfig(time_budget_s=10.0)).refine(
-            x0, s0, ref_s, ref_c, DT, cs, warm=(qp.states, qp.controls)
+            x0, s0, ref_s, ref_c, DT, cs, warm=warm
         )
         assert out.status[0] == SolveStatus.SOLVED, seed
         assert out.iterations[0] <= 8, seed
+        damped = NLPRefiner(P, RefinerConfig(time_budget_s=10.0, convexify="regularize"))
+        stalled += damped.refine(x0, s0, ref_s, ref_c, DT, cs, warm=warm).status[0] != 0
+    assert stalled >= 3  # (the option still gives what it gave)
