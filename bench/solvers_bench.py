@@ -42,6 +42,7 @@ from solvers.constraints import ConstraintSet, Corridor, JerkBounds, KeepOut, Sp
 from solvers.dynamics import KSIdx, VehicleParams, centre_state_to_ks, ks_step, ks_to_centre_state
 from solvers.geometry import project_to_polyline, wrap_angle
 from solvers.qp_smoother import QPSmoother, SmootherConfig, shift_controls
+from solvers.status import SolveStatus
 
 DT = 0.1
 # regular dev scenarios (highway, highway exit, intersection) for the recorded case
@@ -479,6 +480,60 @@ def _ratio(a: float, b: float) -> float | None:
     return a / b if b > 0.0 else None
 
 
+# the refiner's sqpmethod settings, from those before round 9 to the default
+REFINER_SETTINGS: dict[str, dict[str, Any]] = {
+    "round 8 (regularize, no active-set guess, qrqp 1000 its)": {
+        "convexify": "regularize",
+        "active_tol": None,
+        "qp_max_iter": 1000,
+    },
+    "exact Hessian": {"active_tol": None, "qp_max_iter": 1000},
+    "+ active-set guess": {"qp_max_iter": 1000},
+    "+ qrqp 100 its per QP (default)": {},
+}
+
+
+def bench_refiner_settings(k: int = 18, t: int = 30) -> dict[str, Any]:
+    """The NLP refiner (sqpmethod + qrqp) with each of :data:`REFINER_SETTINGS` on every
+    candidate of the K/T scene, warm-started from its QP solution (10 s budget, so no budget
+    stop), against IPOPT's optimum (tol 1e-8): per-candidate times (a repeated call, the
+    structure built), statuses, SQP iterations, largest state gap where both solved."""
+    from solvers.nlp_refiner import NLPRefiner, RefinerConfig
+
+    sc = make_scene(k, t, 50)
+    p, cs, x0, s0 = sc["params"], sc["constraints"], sc["x0"], sc["steer0"]
+    sm = QPSmoother(p)
+    cands = []
+    for i in range(k):
+        rs, rc = sc["ref_states"][i : i + 1], sc["ref_controls"][i : i + 1]
+        qp = sm.smooth(x0, s0, rs, rc, DT, cs)
+        cands.append((rs, rc, (qp.states, qp.controls)))
+    ipopt = NLPRefiner(p, RefinerConfig(solver="ipopt", time_budget_s=10.0, tol=1e-8))
+    truth = [ipopt.refine(x0, s0, rs, rc, DT, cs, warm=w) for rs, rc, w in cands]
+    out: dict[str, Any] = {"K": k, "T": t}
+    for name, kw in REFINER_SETTINGS.items():
+        ref = NLPRefiner(p, RefinerConfig(time_budget_s=10.0, **kw))
+        times, status, its, gaps = [], [], 0, [0.0]
+        for (rs, rc, w), best in zip(cands, truth, strict=True):
+            ref.refine(x0, s0, rs, rc, DT, cs, warm=w)
+            t0 = time.perf_counter()
+            res = ref.refine(x0, s0, rs, rc, DT, cs, warm=w)
+            times.append(time.perf_counter() - t0)
+            status.append(int(res.status[0]))
+            its += int(res.iterations[0])
+            if best.status[0] == SolveStatus.SOLVED and res.status[0] == SolveStatus.SOLVED:
+                gaps.append(float(np.abs(best.states - res.states).max()))
+        out[name] = {
+            **_stats(times),
+            "max_ms": 1e3 * max(times),
+            "sum_ms": 1e3 * sum(times),
+            "status_counts": np.bincount(status, minlength=5).tolist(),
+            "sqp_iterations": its,
+            "max_state_gap_to_ipopt": max(gaps),
+        }
+    return out
+
+
 def bench_backends(repeats: int) -> dict[str, Any]:
     """Smoother (OSQP) vs qpsolvers back ends and the CasADi refiner, per candidate."""
     from solvers.nlp_refiner import NLPRefiner, RefinerConfig
@@ -625,6 +680,15 @@ def _print(results: dict[str, Any]) -> None:
                 f"  {name}: {r['median_ms']:.2f} ms ({r['ratio_vs_osqp']:.1f}x osqp),"
                 f" max state gap to osqp {r['max_state_gap_to_osqp']:.2e}"
             )
+    rs = results["refiner_settings"]
+    print(f"NLP refiner settings (sqpmethod, K={rs['K']} T={rs['T']}, each from its QP):")
+    for name, r in rs.items():
+        if isinstance(r, dict):
+            print(
+                f"  {name}: median {r['median_ms']:.1f} ms, max {r['max_ms']:.0f} ms, sum"
+                f" {r['sum_ms']:.0f} ms | statuses {r['status_counts']} | SQP its"
+                f" {r['sqp_iterations']} | gap to IPOPT {r['max_state_gap_to_ipopt']:.1e}"
+            )
     for name, r in results["collision"].items():
         print(
             f"collision {name} ({r['pairs']} pairs): numpy {r['numpy_collide']['median_ms']:.2f}"
@@ -692,6 +756,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ns.data, ns.recorded_steps, max(3, rep // 6), tuple(ns.recorded.split(","))
         ),
         "backends": bench_backends(max(3, rep // 3)),
+        "refiner_settings": bench_refiner_settings(),
         "collision": bench_collision(rep),
     }
     _print(results)

@@ -51,3 +51,16 @@ def test_first_call_case_times_a_new_smoothers_first_call() -> None:
     assert fresh["ratio_paired_stage_vs_bare_update_solve"] is not None
     lo, hi = fresh["ratio_paired_quartiles"]
     assert 0.0 < lo <= fresh["ratio_paired_stage_vs_bare_update_solve"] <= hi
+
+
+def test_refiner_settings_case_runs_every_setting() -> None:
+    from bench.solvers_bench import REFINER_SETTINGS, bench_refiner_settings
+
+    out = bench_refiner_settings(k=3, t=10)
+    for name in REFINER_SETTINGS:
+        r = out[name]
+        assert sum(r["status_counts"]) == 3 and r["sqp_iterations"] >= 0
+        assert r["median_ms"] > 0.0 and r["max_ms"] >= r["median_ms"]
+    # the default solves these as IPOPT does
+    default = out["+ qrqp 100 its per QP (default)"]
+    assert default["status_counts"][0] == 3 and default["max_state_gap_to_ipopt"] < 1e-4
