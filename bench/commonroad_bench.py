@@ -38,7 +38,8 @@ def variant_config(name: str) -> PlannerConfig:
     slow pathway answers within the cycle: runs repeat exactly, for A/B comparisons),
     ``refined[N][nlp]`` (stage 5b on: refine the best N candidates, default 1, with the QP or,
     with ``nlp``, the CasADi refiner), ``ipopt`` (that refiner with IPOPT instead of
-    sqpmethod + qrqp), ``wj<w>`` (the refinement's jerk weight), ``nocont`` (no jerk
+    sqpmethod + qrqp), ``nobudget`` (smoothing every candidate without
+    ``smoothing.budget_s``), ``wj<w>`` (the refinement's jerk weight), ``nocont`` (no jerk
     continuity from ego.accel)."""
     base = PlannerConfig()
     pred, *opts = name.split("_")
@@ -73,6 +74,9 @@ def variant_config(name: str) -> PlannerConfig:
             cfg = dataclasses.replace(cfg, smoothing=smoothing)
         elif opt == "nocont":
             smoothing = dataclasses.replace(cfg.smoothing, continuity=False)
+            cfg = dataclasses.replace(cfg, smoothing=smoothing)
+        elif opt == "nobudget":  # smoothing every candidate without the per-cycle budget
+            smoothing = dataclasses.replace(cfg.smoothing, budget_s=None)
             cfg = dataclasses.replace(cfg, smoothing=smoothing)
         elif opt == "ipopt":  # the NLP refinement with IPOPT instead of sqpmethod + qrqp
             smoothing = dataclasses.replace(cfg.smoothing, refine_nlp_solver="ipopt")

@@ -81,6 +81,9 @@ class SmoothingConfig:
     enabled: bool = False  # smooth every candidate with the OSQP LTV-QP (docs/results.md:
     # on the 21 CommonRoad scenarios it gave the same success and similar comfort as refining
     # only the chosen candidate, at 2.4x the CPU per cycle)
+    budget_s: float | None = 0.05  # [s] per cycle for smoothing every candidate: no QP starts
+    # after it; the candidates left without one stay as proposed (NOT_SMOOTHED), and the first
+    # reward's best are smoothed first. None: no budget
     # refinement after ranking (docs/solvers.md, "Refinement in the planner"): the best
     # ``refine_top`` usable candidates are re-solved without the no-correction shortcut, with a
     # higher jerk weight and jerk continuity from the ego's current acceleration; a refined
@@ -107,6 +110,8 @@ class SmoothingConfig:
                 f"smoothing.refine_nlp_solver: 'ipopt' or 'sqpmethod', got "
                 f"{self.refine_nlp_solver!r}"
             )
+        if self.budget_s is not None and not self.budget_s >= 0.0:
+            raise ValueError(f"smoothing.budget_s: must be >= 0 or None, got {self.budget_s}")
         if not self.refine_budget_s > 0.0:
             raise ValueError("smoothing.refine_budget_s: must be > 0")
         if not (self.refine_w_jerk >= 0.0 and self.refine_w_accel >= 0.0):

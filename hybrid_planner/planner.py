@@ -188,7 +188,9 @@ class HybridPlanner:
         # 3. constraints
         cs = _timed(timings, "constraints", self._constraints, scene, proposal, pred, feedback)
         # 4. smooth
-        candidates, solve_status = _timed(timings, "smooth", self._smooth, scene, proposal, cs)
+        candidates, solve_status = _timed(
+            timings, "smooth", self._smooth, scene, proposal, cs, pred
+        )
 
         # 5. score (the reward inputs serve the refinement's re-scoring too)
         inputs = _timed(timings, "score", self._reward_inputs, scene, proposal, pred, feedback)
@@ -239,11 +241,26 @@ class HybridPlanner:
         )
 
     def _smooth(
-        self, scene: Scene, proposal: Proposal, constraints: ConstraintSet
+        self, scene: Scene, proposal: Proposal, constraints: ConstraintSet, pred: Prediction
     ) -> tuple[Candidates, IntArray]:
         raw = proposal.candidates
         if self.smoother is None:
             return raw, np.full(raw.k, CandidateStatus.NOT_SMOOTHED, dtype=np.int64)
+        budget = self.config.smoothing.budget_s
+        order = None
+        if budget is not None:
+            # the candidates the first reward ranks best (as proposed) are smoothed first, so
+            # that the budget cuts the least promising
+            first = score_candidates(
+                scene,
+                proposal,
+                raw,
+                pred,
+                self.config.scoring,
+                self.config.vehicle,
+                self._lanes(scene),
+            )
+            order = np.argsort(-first.total, kind="stable")
         res = self.smoother.smooth(
             scene.ego.state,
             scene.ego.steer,
@@ -252,10 +269,17 @@ class HybridPlanner:
             raw.dt,
             constraints,
             accel0=self._accel0(scene),
+            time_budget_s=budget,
+            order=order,
         )
         states = np.where(np.isfinite(res.states), res.states, raw.states)
         controls = np.where(np.isfinite(res.controls), res.controls, raw.controls)
         status = self._checked_status(states, controls, raw.dt, res.status, res.clipped)
+        # candidates the budget left without a QP: as proposed (as with smoothing off)
+        skipped = res.over_budget & (res.iterations == 0)
+        if skipped.any():
+            states[skipped], controls[skipped] = raw.states[skipped], raw.controls[skipped]
+            status[skipped] = CandidateStatus.NOT_SMOOTHED
         return Candidates(states, controls, raw.dt, raw.source), status
 
     def _checked_status(

@@ -78,6 +78,7 @@ _FREE_BOUND = 1e20  # a bound OSQP treats as finite (its "loose" rows are beyond
 # SolveStatus values as plain ints for the status arrays: numpy compares an array or a scalar
 # of one with an IntEnum member ~50x slower than with an int (~5 us each)
 _SOLVED, _INACCURATE, _INFEASIBLE, _MAX_ITER, _NON_FINITE = (int(s) for s in SolveStatus)
+_now = time.perf_counter  # the clock of the time budget (a module attribute, for tests)
 _START_WINDOW = 1e-3  # [m/s^2] a_0's window when the start's lateral acceleration leaves none
 # structural non-zeros (row, col) of the KS step Jacobians A (5x5) and B (5x2)
 _A_PATTERN = (
@@ -229,6 +230,11 @@ class SmoothResult:
             warm start), whose result this one is (only the first of identical candidates is
             solved: its ``iterations`` and ``qp_iterations`` say what was spent, those of the
             copies are 0).
+        over_budget: ``(K,)`` bool: the call's ``time_budget_s`` ran out before this
+            candidate's next QP. With ``iterations == 0`` it got none (status MAX_ITER, the
+            trajectory the rollout of its first linearisation point, i.e. of its reference
+            controls or warm start); otherwise it is the result of the QPs it got (its status
+            and residual say how good that is).
     """
 
     states: FloatArray
@@ -241,6 +247,7 @@ class SmoothResult:
     unchanged: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
     clipped: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
     duplicate_of: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    over_budget: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
 
 def first_copies(arrays: list[FloatArray], usable: NDArray[np.bool_]) -> IntArray:
@@ -751,6 +758,8 @@ class QPSmoother:
         constraints: ConstraintSet,
         warm_controls: FloatArray | None = None,
         accel0: float | None = None,
+        time_budget_s: float | None = None,
+        order: IntArray | None = None,
     ) -> SmoothResult:
         """Smooth K candidates from the same initial state.
 
@@ -773,6 +782,13 @@ class QPSmoother:
                 the bound also holds for ``(a_0 - accel0)/dt`` (a hard bound: a window that
                 the acceleration limits at x0 cannot meet makes the QP INFEASIBLE); the
                 no-correction shortcut checks that first-step row too. None: neither.
+            time_budget_s: optional [s] wall-time budget of the call: no QP starts after it
+                (a started one runs to OSQP's own limits). The candidates left are flagged
+                ``SmoothResult.over_budget``; those that got no QP come back as MAX_ITER with
+                the rollout of their first linearisation point. None: no budget.
+            order: optional ``(K,)`` permutation: the order in which the candidates' QPs are
+                solved within each SQP iteration (most important first, so that a budget
+                cuts the least important). None: index order.
 
         Returns:
             :class:`SmoothResult`; infeasible / max-iterations / non-finite candidates come back
@@ -781,10 +797,20 @@ class QPSmoother:
         Raises:
             ValueError: on bad shapes, dt or constraint types (misuse), never for a hard problem.
         """
-        t_start = time.perf_counter()
+        t_start = _now()
         x0a, ref_s, ref_c = self._validate(x0, steer0, ref_states, ref_controls, dt, constraints)
         if accel0 is not None and np.ndim(accel0) != 0:
             raise ValueError("accel0 must be a scalar [m/s^2] or None")
+        if time_budget_s is not None and not (np.ndim(time_budget_s) == 0 and time_budget_s >= 0):
+            raise ValueError("time_budget_s must be a scalar >= 0 [s] or None")
+        rank = np.arange(ref_c.shape[0])
+        if order is not None:
+            order = np.asarray(order)
+            if order.shape != rank.shape or not np.array_equal(np.sort(order), rank):
+                raise ValueError(f"order must be a permutation of range({rank.size})")
+            rank[order] = np.arange(rank.size)  # rank[k]: position of candidate k
+        deadline = None if time_budget_s is None else t_start + float(time_budget_s)
+        out_of_time = False
         if warm_controls is not None:
             warm = np.asarray(warm_controls, dtype=np.float64)
             if warm.shape != ref_c.shape:
@@ -868,6 +894,7 @@ class QPSmoother:
         qp_iters = np.zeros(k_n, dtype=np.int64)
         unchanged = np.zeros(k_n, dtype=bool)
         clipped = np.zeros(k_n, dtype=bool)
+        over_budget = np.zeros(k_n, dtype=bool)
         if warm is not None and cfg.skip_feasible and np.any(active):
             # the same shortcut as without a warm start (the result must not depend on it):
             # check the reference's own rollout, then start the others from the warm start
@@ -915,6 +942,9 @@ class QPSmoother:
                 active = self._needs_repair(
                     status, residual, unchanged, braked, s_bar, u_bar, v_floor
                 )
+            if out_of_time:  # the budget ran out: the candidates still iterating stop here
+                over_budget |= active
+                break
             idx = np.flatnonzero(active)
             if idx.size == 0:
                 if it < n_iter:
@@ -999,14 +1029,26 @@ class QPSmoother:
             y_out: list[FloatArray | None] = [None] * idx.size
             # (the bookkeeping per QP in Python lists, written to the arrays after the loop)
             solve_j = np.flatnonzero(solve)
-            iters[idx[solve_j]] += 1
+            if order is not None:
+                solve_j = solve_j[np.argsort(rank[idx[solve_j]], kind="stable")]
             crossed_l = crossed.tolist()
             idx_l = idx.tolist()
             done_j: list[int] = []
             done_st: list[int] = []
             done_it: list[int] = []
-            for j in solve_j.tolist():
+            solve_l = solve_j.tolist()
+            for pos, j in enumerate(solve_l):
                 k = idx_l[j]
+                if deadline is not None and _now() > deadline:
+                    # no QP starts after the budget: this candidate and those after it stop
+                    # where they are (MAX_ITER if they got no QP)
+                    out_of_time = True
+                    left = idx[solve_l[pos:]]
+                    over_budget[left] = True
+                    active[left] = False
+                    status[left[iters[left] == 0]] = _MAX_ITER
+                    break
+                iters[k] += 1
                 if crossed_l[j]:
                     status[k] = _INFEASIBLE
                     active[k] = False
@@ -1132,7 +1174,7 @@ class QPSmoother:
 
         if copies.size:  # the copies' results (their work counters stay 0)
             src = dup_of[copies]
-            for arr in (s_bar, u_bar, status, residual, unchanged):
+            for arr in (s_bar, u_bar, status, residual, unchanged, over_budget):
                 arr[copies] = arr[src]
             for k, j in zip(copies.tolist(), src.tolist(), strict=True):
                 struct.last_duals[k] = struct.last_duals[j]
@@ -1161,11 +1203,12 @@ class QPSmoother:
             status=status,
             dynamics_residual=residual,
             iterations=iters,
-            solve_time_s=time.perf_counter() - t_start,
+            solve_time_s=_now() - t_start,
             qp_iterations=qp_iters,
             unchanged=unchanged,
             clipped=clipped,
             duplicate_of=dup_of,
+            over_budget=over_budget,
         )
 
     def _passes_line(

@@ -18,5 +18,7 @@ def test_variant_options() -> None:
     nlp = variant_config("kalman_refinednlp").smoothing
     assert nlp.refine_backend == "nlp" and nlp.refine_nlp_solver == "sqpmethod"
     assert variant_config("kalman_refinednlp_ipopt").smoothing.refine_nlp_solver == "ipopt"
+    assert variant_config("kalman_smoothed").smoothing.budget_s == 0.05
+    assert variant_config("kalman_smoothed_nobudget").smoothing.budget_s is None
     with pytest.raises(SystemExit, match="unknown variant option"):
         variant_config("kalman_bogus")

@@ -137,9 +137,26 @@ def test_refinement_after_full_smoothing() -> None:
     assert r.candidates.source[r.chosen].endswith("+refined")
 
 
+def test_smoothing_budget_leaves_the_rest_as_proposed() -> None:
+    # smoothing every candidate within smoothing.budget_s: with none left, no candidate gets a
+    # QP; those that need one stay as proposed (NOT_SMOOTHED, usable, as with smoothing off),
+    # those that need none (already feasible: the no-correction shortcut) are OK
+    scene = straight_road_scene(v=15.0, agents=[[45, 0, 0, 8]])
+    raw = HybridPlanner(config()).plan(scene)
+    r = HybridPlanner(config(enabled=True, budget_s=0.0)).plan(scene)
+    full = HybridPlanner(config(enabled=True, budget_s=None)).plan(scene)
+    assert not np.any(full.status == CandidateStatus.NOT_SMOOTHED)
+    left = r.status == CandidateStatus.NOT_SMOOTHED
+    assert left.any()
+    np.testing.assert_array_equal(r.candidates.states[left], raw.candidates.states[left])
+    # the others needed no QP: the shortcut returns a reference's own rollout
+    np.testing.assert_allclose(r.candidates.states[~left], raw.candidates.states[~left], atol=1e-3)
+
+
 @pytest.mark.parametrize(
     ("data", "match"),
     [
+        ({"budget_s": -1.0}, "budget_s"),
         ({"refine_top": -1}, "refine_top"),
         ({"refine_backend": "ipopt"}, "refine_backend"),
         ({"refine_budget_s": 0.0}, "refine_budget_s"),

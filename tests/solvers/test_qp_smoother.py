@@ -983,3 +983,47 @@ def test_start_beyond_the_friction_circle_still_gets_feasible_qps() -> None:
     a_lat0 = v**2 * np.tan(steer0) / P.wheelbase
     assert np.all(np.hypot(res.controls[:, 0, 0], a_lat0) - a_lat0 < 1e-4)
     np.testing.assert_allclose(res.states, rollout_of(x0, steer0, res.controls), atol=1e-9)
+
+
+class _Clock:
+    """A clock that advances 1 s per reading (deterministic budgets)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        self.t += 1.0
+        return self.t
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_time_budget_stops_starting_qps_in_the_given_order(
+    backend: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import solvers.qp_smoother as qs
+
+    x0, s0, ref_s, ref_c = feasible_reference(6, k=4, v0=9.0)
+    cs = ConstraintSet.from_vehicle(P).with_(jerk=JerkBounds(-4.0, 4.0))
+    cfg = SmootherConfig(skip_feasible=False, backend=backend)
+    full = QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    assert not full.over_budget.any() and np.all(full.iterations == 2)
+    # no budget left: no QP at all; every candidate MAX_ITER with its first nominal's rollout
+    none = QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs, time_budget_s=0.0)
+    assert none.over_budget.all() and np.all(none.iterations == 0)
+    assert np.all(none.status == SolveStatus.MAX_ITER)
+    np.testing.assert_allclose(none.states, ref_s, atol=1e-4)  # (the references' rollouts)
+    # a clock of 1 s per reading and a budget of 2.5 s: the readings at the start of the call
+    # and before the first two QPs fit, the third does not, so the first two candidates in
+    # ``order`` get one QP each and the rest none
+    monkeypatch.setattr(qs, "_now", _Clock())
+    part = QPSmoother(P, cfg).smooth(
+        x0, s0, ref_s, ref_c, DT, cs, time_budget_s=2.5, order=np.array([3, 1, 0, 2])
+    )
+    np.testing.assert_array_equal(part.iterations, [0, 1, 0, 1])
+    assert part.over_budget.all()  # (3 and 1 needed a second QP)
+    np.testing.assert_array_equal(part.status[[0, 2]], [SolveStatus.MAX_ITER] * 2)
+    assert np.all(np.isin(part.status[[1, 3]], (SolveStatus.SOLVED, SolveStatus.INACCURATE)))
+    with pytest.raises(ValueError, match="permutation"):
+        QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs, order=np.array([0, 0, 1, 2]))
+    with pytest.raises(ValueError, match="time_budget_s"):
+        QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs, time_budget_s=-1.0)
