@@ -221,10 +221,8 @@ def _tree_nearest(
     todo = np.flatnonzero(~ok)
     if todo.size == 0:
         return tj, j
-    _, j0 = tree.query(flat[todo])
-    j0_all = np.empty(flat.shape[0], dtype=np.int64)
-    j0_all[todo] = j0
-    j0 = j0_all
+    j0 = np.empty(flat.shape[0], dtype=np.int64)  # nearest midpoint (rows ``todo`` only)
+    j0[todo] = tree.query(flat[todo])[1]
     for w in _TREE_WINDOWS:
         n_win = min(2 * w + 1, n_seg)
         cand = np.clip(j0[todo] - w, 0, n_seg - n_win)[:, None] + np.arange(n_win)  # sorted

@@ -158,7 +158,7 @@ class _Built:
     lbg: FloatArray
     ubg: FloatArray
     layout: dict[str, Any]
-    g_fun: Any = None  # g(z, p) as a CasADi Function (for the active-set guess)
+    g_fun: Any  # g(z, p) as a CasADi Function (for the active-set guess)
 
 
 class NLPRefiner:
