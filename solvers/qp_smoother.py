@@ -806,7 +806,11 @@ class QPSmoother:
         rank = np.arange(ref_c.shape[0])
         if order is not None:
             order = np.asarray(order)
-            if order.shape != rank.shape or not np.array_equal(np.sort(order), rank):
+            if (
+                order.dtype.kind not in "iu"
+                or order.shape != rank.shape
+                or not np.array_equal(np.sort(order), rank)
+            ):
                 raise ValueError(f"order must be a permutation of range({rank.size})")
             rank[order] = np.arange(rank.size)  # rank[k]: position of candidate k
         deadline = None if time_budget_s is None else t_start + float(time_budget_s)
