@@ -534,16 +534,17 @@ def bench_refiner_settings(k: int = 18, t: int = 30) -> dict[str, Any]:
     return out
 
 
-def bench_backends(repeats: int) -> dict[str, Any]:
-    """Smoother (OSQP) vs qpsolvers back ends and the CasADi refiner, per candidate."""
+def bench_backends(repeats: int, k: int = 18, t: int = 30) -> dict[str, Any]:
+    """Smoother (OSQP) vs qpsolvers back ends and the CasADi refiner, per candidate (three
+    candidates of the K/T scene)."""
     from solvers.nlp_refiner import NLPRefiner, RefinerConfig
 
-    sc = make_scene(18, 30, 50)
+    sc = make_scene(k, t, 50)
     p = sc["params"]
     cs = sc["constraints"]
     x0, s0 = sc["x0"], sc["steer0"]
-    picks = [1, 7, 13]  # one candidate per lane-offset group
-    out: dict[str, Any] = {"candidates": picks}
+    picks = [1, k // 3 + 1, 2 * k // 3 + 1]  # one candidate per lane-offset group
+    out: dict[str, Any] = {"candidates": picks, "K": k, "T": t}
     sm = QPSmoother(p)
     one = [(sc["ref_states"][i : i + 1], sc["ref_controls"][i : i + 1]) for i in picks]
     for rs, rc in one:
@@ -672,14 +673,17 @@ def _print(results: dict[str, Any]) -> None:
             f" {r['copies_per_call_mean']:.1f} copies per call, mean OSQP iters"
             f" {r['osqp_iterations_per_qp_mean']:.0f}"
         )
-    b = results["backends"]
-    print(f"per candidate (T=30): osqp smoother {b['osqp_per_candidate']['median_ms']:.2f} ms")
-    for name, r in b.items():
-        if isinstance(r, dict) and "ratio_vs_osqp" in r:
-            print(
-                f"  {name}: {r['median_ms']:.2f} ms ({r['ratio_vs_osqp']:.1f}x osqp),"
-                f" max state gap to osqp {r['max_state_gap_to_osqp']:.2e}"
-            )
+    for b in (results["backends"], results["backends_K60_T50"]):
+        print(
+            f"per candidate (K={b['K']} T={b['T']} scene): osqp smoother"
+            f" {b['osqp_per_candidate']['median_ms']:.2f} ms"
+        )
+        for name, r in b.items():
+            if isinstance(r, dict) and "ratio_vs_osqp" in r:
+                print(
+                    f"  {name}: {r['median_ms']:.2f} ms ({r['ratio_vs_osqp']:.1f}x osqp),"
+                    f" max state gap to osqp {r['max_state_gap_to_osqp']:.2e}"
+                )
     rs = results["refiner_settings"]
     print(f"NLP refiner settings (sqpmethod, K={rs['K']} T={rs['T']}, each from its QP):")
     for name, r in rs.items():
@@ -756,6 +760,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ns.data, ns.recorded_steps, max(3, rep // 6), tuple(ns.recorded.split(","))
         ),
         "backends": bench_backends(max(3, rep // 3)),
+        "backends_K60_T50": bench_backends(max(3, rep // 6), 60, 50),
         "refiner_settings": bench_refiner_settings(),
         "collision": bench_collision(rep),
     }
