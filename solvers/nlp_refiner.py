@@ -62,7 +62,7 @@ class RefinerConfig:
     # meets within ``active_tol`` (:func:`initial_multipliers`); None: from no active one
     active_tol: float | None = 1e-4
     # sqpmethod: qrqp's iterations per QP (the budget is checked between SQP iterations only,
-    # and one qrqp iteration factorises the whole KKT system: ~1 ms at T = 40)
+    # and each qrqp iteration factorises the KKT system: ~0.3 ms at T = 30)
     qp_max_iter: int = 100
     # sqpmethod's convexification of the Lagrangian Hessian: "regularize", or None for the
     # exact Hessian (see the note in _build)
@@ -275,8 +275,8 @@ class NLPRefiner:
             guess: dict[str, FloatArray] = {}
             tol = self.config.active_tol
             if tol is not None and self.config.solver == "sqpmethod":
-                # qrqp starts from the warm start's active rows instead of none: it otherwise
-                # adds them one by one (a factorisation each), ~40 ms for this problem
+                # qrqp starts from the warm start's active rows instead of none: from none it
+                # takes ~50 iterations (a factorisation each) per QP of this problem
                 g0 = np.asarray(built.g_fun(x_init, par)).ravel()
                 guess = {
                     "lam_g0": initial_multipliers(g0, built.lbg, built.ubg, tol),
