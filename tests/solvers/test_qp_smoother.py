@@ -1023,6 +1023,12 @@ def test_time_budget_stops_starting_qps_in_the_given_order(
     assert part.over_budget.all()  # (3 and 1 needed a second QP)
     np.testing.assert_array_equal(part.status[[0, 2]], [SolveStatus.MAX_ITER] * 2)
     assert np.all(np.isin(part.status[[1, 3]], (SolveStatus.SOLVED, SolveStatus.INACCURATE)))
+    # a copy of a candidate the budget cut is cut with it
+    dup = QPSmoother(P, cfg).smooth(
+        x0, s0, ref_s[[0, 0, 1]], ref_c[[0, 0, 1]], DT, cs, time_budget_s=0.0
+    )
+    np.testing.assert_array_equal(dup.duplicate_of, [-1, 0, -1])
+    assert dup.over_budget.all() and np.all(dup.status == SolveStatus.MAX_ITER)
     for bad in (np.array([0, 0, 1, 2]), np.array([0.0, 1.0, 2.0, 3.0]), np.arange(3)):
         with pytest.raises(ValueError, match="permutation"):
             QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs, order=bad)
