@@ -380,12 +380,15 @@ def bench_stage(
 @contextmanager
 def _recording(calls: list[tuple[Any, ...]]) -> Iterator[None]:
     """Record every ``QPSmoother.smooth`` call with more than one candidate (the planner's
-    smoothing stage; its refinement re-solves one) as ``(params, config, args, kwargs)``."""
+    smoothing stage; its refinement re-solves one) as ``(params, config, args, kwargs)``,
+    without a ``time_budget_s`` (a replay does the whole work of the call, so that its QPs are
+    those of the set-up pass)."""
     real = QPSmoother.smooth
 
     def smooth(self: QPSmoother, *args: Any, **kwargs: Any) -> Any:
         if np.shape(args[2])[0] > 1:
-            calls.append((self.params, self.config, args, kwargs))
+            kept = {k: v for k, v in kwargs.items() if k != "time_budget_s"}
+            calls.append((self.params, self.config, args, kept))
         return real(self, *args, **kwargs)
 
     QPSmoother.smooth = smooth  # type: ignore[method-assign]
@@ -396,15 +399,19 @@ def _recording(calls: list[tuple[Any, ...]]) -> Iterator[None]:
 
 
 def record_planner_calls(files: list[Path], steps: int) -> list[tuple[Any, ...]]:
-    """The smoothing-stage calls of the planner (default configuration, smoothing on) in closed
-    loop on ``files`` for ``steps`` cycles each."""
+    """The smoothing-stage calls of the planner (default configuration, smoothing on, no
+    smoothing budget) in closed loop on ``files`` for ``steps`` cycles each."""
     from bench.commonroad_bench import variant_config
     from hybrid_planner.runners.commonroad import run_scenario
 
     calls: list[tuple[Any, ...]] = []
     with _recording(calls):
         for f in files:
-            run_scenario(f, variant_config("kalman_smoothed"), check=False, max_steps=steps)
+            # (without the planner's smoothing budget, which would cut calls by the machine's
+            # speed: every candidate smoothed, as in the rounds before it)
+            run_scenario(
+                f, variant_config("kalman_smoothed_nobudget"), check=False, max_steps=steps
+            )
     return calls
 
 

@@ -16,6 +16,8 @@ def test_recorded_planner_calls_are_replayed() -> None:
     calls = solvers_bench.record_planner_calls(files, steps=3)
     assert len(calls) == 3  # one smoothing-stage call per cycle (refinement calls are K = 1)
     assert all(np.shape(c[2][2])[0] > 1 for c in calls)
+    # replays do each call's whole work: no time budget is recorded
+    assert all("time_budget_s" not in c[3] for c in calls)
     out = solvers_bench.bench_recorded(calls, passes=1)
     assert out["calls"] == 3 and out["K_median"] > 1 and out["T_median"] > 1
     assert out["stage"]["median_ms"] > 0.0 and out["bare_update_solve"]["median_ms"] > 0.0
