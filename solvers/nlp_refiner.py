@@ -176,6 +176,21 @@ class NLPRefiner:
 
     # ------------------------------------------------------------------ public
 
+    def prepare(self, t_n: int, dt: float, constraints: ConstraintSet) -> bool:
+        """Build the NLP for ``t_n`` steps of ``dt`` [s] and the constraint types present in
+        ``constraints`` ahead of the first :meth:`refine` that needs it (the build, 0.2-0.4
+        s at T = 30-40, is otherwise done by that call, outside its time budget). Returns
+        whether it built one (False: already built)."""
+        if not (isinstance(t_n, int | np.integer) and t_n >= 1):
+            raise ValueError(f"prepare: t_n must be an int >= 1, got {t_n!r}")
+        if not (np.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"prepare: dt must be finite and > 0, got {dt!r}")
+        key = self._key(int(t_n), float(dt), constraints)
+        if key in self._cache:
+            return False
+        self._cache[key] = self._build(int(t_n), float(dt), key)
+        return True
+
     def refine(
         self,
         x0: FloatArray,

@@ -198,3 +198,19 @@ def test_sqpmethod_converges_along_an_active_lateral_bound() -> None:
         damped = NLPRefiner(P, RefinerConfig(time_budget_s=10.0, convexify="regularize"))
         stalled += damped.refine(x0, s0, ref_s, ref_c, DT, cs, warm=warm).status[0] != 0
     assert stalled >= 3  # (the option still gives what it gave)
+
+
+def test_prepare_builds_ahead_of_refine() -> None:
+    x0, s0, ref_s, ref_c = feasible_reference(3, k=1, t=15, v0=10.0)
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(ref_s[0, :, :2], 80.0))
+    ref = NLPRefiner(P, RefinerConfig(time_budget_s=5.0))
+    assert ref.prepare(15, DT, cs) and not ref.prepare(15, DT, cs)
+    assert ref.prepare(15, DT, ConstraintSet.from_vehicle(P))  # another structure
+    built = dict(ref._cache)
+    out = ref.refine(x0, s0, ref_s, ref_c, DT, cs)
+    assert ref._cache == built  # refine built nothing
+    fresh = NLPRefiner(P, RefinerConfig(time_budget_s=5.0)).refine(x0, s0, ref_s, ref_c, DT, cs)
+    np.testing.assert_array_equal(out.states, fresh.states)
+    for t_n, dt in ((0, DT), (15, 0.0), (15, float("nan")), (1.5, DT)):
+        with pytest.raises(ValueError, match="prepare"):
+            ref.prepare(t_n, dt, cs)  # type: ignore[arg-type]
