@@ -1,16 +1,21 @@
-"""NLP refiner: agrees with the smoother on easy cases, statuses, built once."""
+"""NLP refiner: agrees with the smoother on easy cases, statuses, built once; the issue's solver
+cases (straight, curvature limit, random feasible references, infeasible) for both solvers."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from solvers.constraints import ConstraintSet, StopLine
-from solvers.dynamics import VehicleParams
+from solvers.constraints import ConstraintSet, JerkBounds, LateralAccelBound, StopLine
+from solvers.dynamics import VehicleParams, centre_state_to_ks, ks_rollout, ks_to_centre_state
+from solvers.geometry import project_to_polyline, wrap_angle
 from solvers.nlp_refiner import NLPRefiner, RefinerConfig
-from solvers.qp_smoother import QPSmoother, SmootherConfig
+from solvers.qp_smoother import QPSmoother, SmootherConfig, SmoothResult
 from solvers.status import SolveStatus
 from tests.solvers.cases import feasible_reference
+from tests.solvers.test_qp_smoother import assert_hard_bounds, rollout_of, straight
 
 P = VehicleParams()
 DT = 0.1
@@ -214,3 +219,104 @@ def test_prepare_builds_ahead_of_refine() -> None:
     for t_n, dt in ((0, DT), (15, 0.0), (15, float("nan")), (1.5, DT)):
         with pytest.raises(ValueError, match="prepare"):
             ref.prepare(t_n, dt, cs)  # type: ignore[arg-type]
+
+
+# --- the issue's solver cases (item 8) for both NLP solvers, as tests/solvers/test_qp_smoother.py
+# runs them for every QP back end. One refiner per solver and module: each NLP structure is
+# built once (0.2-0.4 s) and reused by every example that needs it.
+
+NLP_SOLVERS = ["sqpmethod", "ipopt"]
+_REFINERS: dict[str, NLPRefiner] = {}
+
+
+def refiner(solver: str) -> NLPRefiner:
+    if solver not in _REFINERS:
+        _REFINERS[solver] = NLPRefiner(P, RefinerConfig(solver=solver, time_budget_s=10.0))
+    return _REFINERS[solver]
+
+
+def _assert_refined(out: SmoothResult, x0: np.ndarray, steer0: float, cs: ConstraintSet) -> None:
+    """SOLVED, multiple-shooting gap below 1e-6, every hard bound met, and the states are the
+    KS rollout of the returned controls from exactly x0 / steer0."""
+    assert out.status[0] == SolveStatus.SOLVED, out.status
+    assert out.dynamics_residual[0] < 1e-6, out.dynamics_residual
+    assert_hard_bounds(cs, out.states, out.controls)
+    np.testing.assert_allclose(out.states[0, 0], x0, atol=1e-12)
+    assert out.controls[0, 0, 1] == steer0
+    np.testing.assert_allclose(out.states, rollout_of(x0, steer0, out.controls), atol=1e-9)
+
+
+@pytest.mark.parametrize("solver", NLP_SOLVERS)
+def test_refiner_straight_reference_needs_no_correction(solver: str) -> None:
+    x0, ref_s, ref_c = straight(15.0, k=1)
+    cs = ConstraintSet.from_vehicle(P)
+    out = refiner(solver).refine(x0, 0.0, ref_s, ref_c, DT, cs)
+    _assert_refined(out, x0, 0.0, cs)
+    # sqpmethod starts at the optimum (no iteration); IPOPT's interior point ends within 1e-7
+    np.testing.assert_allclose(out.states, ref_s, atol=1e-6)
+    np.testing.assert_allclose(out.controls, ref_c, atol=1e-6)
+
+
+@pytest.mark.parametrize("solver", NLP_SOLVERS)
+def test_refiner_circle_at_curvature_limit_stays_feasible(solver: str) -> None:
+    # full steering lock at 3 m/s (the smoother's case): the steering bound is active at every
+    # step; IPOPT keeps its iterates strictly inside it, so its circle is ~1e-3 m wider
+    v, t = 3.0, 30
+    ks0 = centre_state_to_ks(np.array([0.0, 0.0, 0.0, v]), np.asarray(P.steer_max), P)
+    ref_s = ks_to_centre_state(ks_rollout(ks0[None], np.zeros((1, t, 2)), DT, P), P)
+    ref_s[..., 2] = wrap_angle(ref_s[..., 2])
+    ref_c = np.stack((np.zeros((1, t)), np.full((1, t), P.steer_max)), axis=-1)
+    cs = ConstraintSet.from_vehicle(P)
+    out = refiner(solver).refine(ref_s[0, 0], P.steer_max, ref_s, ref_c, DT, cs)
+    _assert_refined(out, ref_s[0, 0], P.steer_max, cs)
+    np.testing.assert_allclose(out.states, ref_s, atol=1e-3)
+    radius = P.wheelbase / np.tan(P.steer_max)
+    rear = out.states[0, :, :2] - P.b * np.stack(
+        (np.cos(out.states[0, :, 2]), np.sin(out.states[0, :, 2])), axis=-1
+    )
+    centre = rear[0] + radius * np.array([0.0, 1.0])
+    np.testing.assert_allclose(np.linalg.norm(rear - centre, axis=1), radius, atol=2e-3)
+
+
+@pytest.mark.parametrize("solver", NLP_SOLVERS)
+@settings(
+    max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    seed=st.integers(0, 10_000),
+    v0=st.floats(2.0, 30.0),
+    share=st.floats(-1.0, 1.0),
+    scene=st.booleans(),
+)
+def test_property_refiner_feasible_references(
+    solver: str, seed: int, v0: float, share: float, scene: bool
+) -> None:
+    # random feasible references (KS rollouts, the smoother's property case), with the vehicle
+    # bounds alone or also a jerk and a lateral-acceleration bound: SOLVED within every bound
+    steer0 = share * min(0.05, float(np.arctan(4.0 * P.wheelbase / v0**2)))
+    x0, s0, ref_s, ref_c = feasible_reference(seed, k=1, v0=v0, steer0=steer0)
+    cs = ConstraintSet.from_vehicle(P)
+    if scene:
+        cs = cs.with_(
+            jerk=JerkBounds(-10.0, 10.0), lateral_accel=LateralAccelBound(6.0, P.wheelbase)
+        )
+    _assert_refined(refiner(solver).refine(x0, s0, ref_s, ref_c, DT, cs), x0, s0, cs)
+
+
+@pytest.mark.parametrize("solver", NLP_SOLVERS)
+def test_refiner_infeasible_problem_returns_status(solver: str) -> None:
+    # the smoother's infeasible case (a stop line 5 m ahead at 25 m/s): a status, never an
+    # exception. sqpmethod stalls at an iterate beyond the line (INFEASIBLE, ~20 iterations);
+    # IPOPT does not certify it within its 10 x max_iter iterations (MAX_ITER, ~0.6 s here;
+    # in the planner its 30 ms budget stops it first, also MAX_ITER)
+    x0, ref_s, ref_c = straight(25.0, k=1)
+    fwd = np.array([np.cos(x0[2]), np.sin(x0[2])])
+    lane = x0[:2] + np.outer(np.array([0.0, 100.0]), fwd)
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, 5.0))
+    out = refiner(solver).refine(x0, 0.0, ref_s, ref_c, DT, cs)
+    expected = {"sqpmethod": (SolveStatus.INFEASIBLE,), "ipopt": (SolveStatus.MAX_ITER,)}
+    assert out.status[0] in expected[solver], out.status
+    assert np.all(np.isfinite(out.states))
+    np.testing.assert_allclose(out.states, rollout_of(x0, 0.0, out.controls), atol=1e-9)
+    # the rollout of what it returns does pass the line (no feasible point exists)
+    assert project_to_polyline(lane, out.states[0, :, :2]).s.max() > 5.0
