@@ -291,8 +291,8 @@ class HybridPlanner:
         clipped: NDArray[np.bool_] | None = None,
     ) -> IntArray:
         """CandidateStatus of solver output: the solve status (SolveStatus and CandidateStatus
-        share their codes 0-4), CLIPPED where the smoother clipped an INACCURATE candidate's
-        rollout to the vehicle bounds (``SmoothResult.clipped``; the NLP refiner never does),
+        share their codes 0-4), CLIPPED where the smoother or the refiner clipped an INACCURATE
+        candidate's rollout to the vehicle bounds (``SmoothResult.clipped``),
         BOUND_VIOLATION where a solved (OK / INACCURATE / CLIPPED) trajectory still breaks a
         vehicle bound by more than ``BOUND_TOL`` (an independent check of either solver's
         output: the QP's friction rows are linearised)."""

@@ -16,7 +16,9 @@ The NLP is built once per structure (T, dt, which constraints) as a CasADi ``nlp
 per-cycle quantity a *parameter*; a call only evaluates it (never ``Opti.solve()`` per call).
 ``sqpmethod`` with ``qrqp`` is the default, ``ipopt`` an option. The time budget is enforced by an
 iteration callback that stops the solver (status MAX_ITER) and, for IPOPT, by
-``max_wall_time`` as well.
+``max_wall_time`` as well. An unconverged iterate beyond the vehicle's bounds is returned as
+the rollout of its inputs clipped to them (:func:`solvers.qp_smoother.clip_to_vehicle_bounds`,
+the smoother's last resort), so either solver's output, NON_FINITE aside, is within them.
 """
 
 from __future__ import annotations
@@ -40,7 +42,12 @@ from solvers.dynamics import (
     steer_rates,
 )
 from solvers.geometry import box_closest_point, project_to_polyline, wrap_angle
-from solvers.qp_smoother import SmootherConfig, SmoothResult, _disc_geometry
+from solvers.qp_smoother import (
+    SmootherConfig,
+    SmoothResult,
+    _disc_geometry,
+    clip_to_vehicle_bounds,
+)
 from solvers.status import SolveStatus
 
 FloatArray = NDArray[np.float64]
@@ -222,7 +229,12 @@ class NLPRefiner:
 
         Returns:
             :class:`SmoothResult` with K = 1: states are the KS rollout of the returned controls;
-            ``dynamics_residual`` is the NLP's multiple-shooting gap to that rollout.
+            ``dynamics_residual`` is the NLP's multiple-shooting gap to that rollout (plus the
+            change where ``clipped``); ``over_budget``: the time budget stopped the solver.
+            Every result but a NON_FINITE one is within the vehicle's bounds (speed, steering
+            angle and rate, acceleration with the engine limit, friction circle): an iterate
+            beyond them (one the solver did not converge on) comes back as the rollout of its
+            inputs clipped to them (``clipped``), as the smoother's last resort does.
         """
         t_start = time.perf_counter()
         p = self.params
@@ -326,8 +338,26 @@ class NLPRefiner:
         )
         s_roll, u_roll = ks_rollout_fast(ks0[None], u, dt, p, v_floor=v_floor, steer_box=True)
         resid = float(np.abs(x_nlp - s_roll).max()) if status != SolveStatus.NON_FINITE else 0.0
+        clipped = False
+        if status != SolveStatus.NON_FINITE:
+            # the smoother's last resort, for the same contract: an iterate the solver did not
+            # converge on (MAX_ITER, INFEASIBLE) can lie far beyond the friction circle; its
+            # rollout is then that of its inputs clipped to every vehicle bound (a solved one
+            # meets the exact friction constraint, and is clipped only beyond its tolerance:
+            # then INACCURATE)
+            s_roll, u_roll, clip, change = clip_to_vehicle_bounds(
+                ks0[None], s_roll, u_roll, dt, p, v_floor, self.config.weights.repair_tol
+            )
+            clipped = bool(clip[0])
+            resid += float(change[0])
+            if clipped and status == SolveStatus.SOLVED:
+                status = SolveStatus.INACCURATE
         n_it = int(stats.get("iter_count", 0))
-        return self._result(s_roll, u_roll, status, resid, n_it, t_start, origin)
+        # the budget stopped it: our callback, or IPOPT's max_wall_time (set to the budget)
+        timed_out = built.callback.stopped or "wall" in str(stats.get("return_status", "")).lower()
+        return self._result(
+            s_roll, u_roll, status, resid, n_it, t_start, origin, clipped, timed_out
+        )
 
     # ------------------------------------------------------------------ helpers
 
@@ -357,9 +387,13 @@ class NLPRefiner:
         iterations: int,
         t_start: float,
         origin: FloatArray | None = None,
+        clipped: bool = False,
+        over_budget: bool = False,
     ) -> SmoothResult:
         """The K = 1 result of a KS rollout ``s_roll (1, T+1, 5)`` of inputs ``u_roll``, moved
-        by ``origin (2,)`` when it was solved in the start frame."""
+        by ``origin (2,)`` when it was solved in the start frame; ``clipped``: the rollout is
+        the clipped one (:func:`~solvers.qp_smoother.clip_to_vehicle_bounds`), ``over_budget``:
+        the time budget stopped the solver."""
         centre = ks_to_centre_state(s_roll, self.params)
         if origin is not None:
             centre[..., :2] += origin
@@ -373,6 +407,10 @@ class NLPRefiner:
             iterations=np.array([iterations], dtype=np.int64),
             solve_time_s=time.perf_counter() - t_start,
             qp_iterations=np.array([iterations], dtype=np.int64),
+            unchanged=np.zeros(1, dtype=bool),
+            clipped=np.array([clipped]),
+            duplicate_of=np.full(1, -1, dtype=np.int64),
+            over_budget=np.array([over_budget]),
         )
 
     @staticmethod

@@ -222,10 +222,11 @@ class SmoothResult:
             constraint of the QP with ``SmootherConfig.skip_margin`` (``skip_feasible``), so it
             was returned as it is (its rollout, status SOLVED, 0 iterations, residual 0)
             without solving a QP.
-        clipped: ``(K,)`` bool: the rollout of the last QP's inputs broke the friction circle
-            or a speed bound (an unconverged QP), so the trajectory is the rollout of those
-            inputs clipped to every vehicle bound step by step (``ks_rollout_fast(...,
-            bounded=True)``); never SOLVED, and its residual includes the change.
+        clipped: ``(K,)`` bool: the rollout of the last QP's (or the NLP's) inputs broke the
+            friction circle or a speed bound (an unconverged solve), so the trajectory is the
+            rollout of those inputs clipped to every vehicle bound step by step
+            (:func:`clip_to_vehicle_bounds`); never SOLVED, and its residual includes the
+            change.
         duplicate_of: ``(K,)`` int: -1, or the first candidate with the same reference (and
             warm start), whose result this one is (only the first of identical candidates is
             solved: its ``iterations`` and ``qp_iterations`` say what was spent, those of the
@@ -1187,13 +1188,13 @@ class QPSmoother:
         # replaced by the rollout of its inputs clipped to every bound step by step; it is not
         # the QP's solution any more, so not SOLVED, and its residual grows by the change
         chk = np.flatnonzero(finite & ~unchanged)
-        over = chk[self._beyond_bounds(s_bar[chk], u_bar[chk], v_floor) > cfg.repair_tol]
-        if over.size:
-            s_sat, u_sat = ks_rollout_fast(
-                ks0[over], u_bar[over], dt, p, v_floor=v_floor, steer_box=True, bounded=True
+        if chk.size:
+            s_chk, u_chk, clip, change = clip_to_vehicle_bounds(
+                ks0[chk], s_bar[chk], u_bar[chk], dt, p, v_floor, cfg.repair_tol
             )
-            residual[over] += np.abs(s_sat - s_bar[over]).max(axis=(1, 2))
-            s_bar[over], u_bar[over] = s_sat, u_sat
+            over = chk[clip]
+            residual[over] += change[clip]
+            s_bar[over], u_bar[over] = s_chk[clip], u_chk[clip]
             clipped[over] = True
         solved_like = (status == _SOLVED) & ((residual > cfg.residual_tol) | clipped)
         status[solved_like] = _INACCURATE
@@ -1266,26 +1267,6 @@ class QPSmoother:
             return None
         return -0.5 * v0 * v0 / gap
 
-    def _beyond_bounds(
-        self, s_bar: FloatArray, u_bar: FloatArray, v_floor: float | None
-    ) -> FloatArray:
-        """``(K,)`` largest violation of the friction circle [m/s^2] and of the vehicle's speed
-        bounds [m/s] (``ConstraintSet.from_vehicle``: from 0, or from v_min when the QP had no
-        speed floor, to v_max) by KS rollouts ``s_bar (K, T+1, 5)`` of inputs ``u_bar (K, T,
-        2)``: the vehicle bounds that the rollout's clipping does not keep. The start's own
-        speed and lateral acceleration are not counted (a start beyond a bound is given)."""
-        p = self.params
-        v, steer = s_bar[..., KSIdx.V], s_bar[:, :-1, KSIdx.STEER]
-        a_lat = lateral_accel(v[:, :-1], steer, p.wheelbase)
-        fric = np.hypot(u_bar[..., 0], a_lat) - p.a_max
-        # what the start forces is not the QPs' doing: its lateral part and speed are given
-        fric[:, 0] = np.hypot(u_bar[:, 0, 0], a_lat[:, 0]) - np.maximum(
-            p.a_max, np.abs(a_lat[:, 0])
-        )
-        v_lo = p.v_min if v_floor is None else 0.0
-        speed = np.maximum(v[:, 1:] - p.v_max, v_lo - v[:, 1:])
-        return np.maximum(fric.max(axis=1, initial=0.0), speed.max(axis=1, initial=0.0))
-
     def _nominal_inputs(self, controls: FloatArray, steer0: float, dt: float) -> FloatArray:
         """KS inputs ``(K, T, 2)`` (accel, steering rate) that replay ``controls`` (accel,
         angle; non-finite entries as 0): the angles, starting from steer0, as rates, the last
@@ -1310,7 +1291,7 @@ class QPSmoother:
         """``(K,)`` bool: candidates for a repair iteration (``SmootherConfig.repair_iter``):
         solved by their last QP (not MAX_ITER: a QP that ran out of iterations would likely do
         so again), not unchanged, final residual above ``residual_tol``, and either a rollout
-        that breaks a vehicle bound by more than ``repair_tol`` (:meth:`_beyond_bounds`: the
+        that breaks a vehicle bound by more than ``repair_tol`` (:func:`vehicle_bound_excess`: the
         others the rollout's clipping keeps) or a first nominal that was braking to the
         active stop line (``braked``: it started far from its solution)."""
         cfg = self.config
@@ -1318,7 +1299,9 @@ class QPSmoother:
         out = solved & ~unchanged & (residual > cfg.residual_tol)
         idx = np.flatnonzero(out & ~braked)
         if idx.size:
-            out[idx] = self._beyond_bounds(s_bar[idx], u_bar[idx], v_floor) > cfg.repair_tol
+            out[idx] = (
+                vehicle_bound_excess(s_bar[idx], u_bar[idx], self.params, v_floor) > cfg.repair_tol
+            )
         return out
 
     def _tracks_reference(
@@ -2183,3 +2166,56 @@ __all__ = [
     "shift_controls",
     "solve_qpsolvers",
 ]
+
+
+def vehicle_bound_excess(
+    s_ks: FloatArray, u_ks: FloatArray, params: VehicleParams, v_floor: float | None
+) -> FloatArray:
+    """``(K,)`` largest violation of the friction circle [m/s^2] and of the vehicle's speed
+    bounds [m/s] (``ConstraintSet.from_vehicle``: from 0, or from v_min when there is no speed
+    floor, to v_max) by KS rollouts ``s_ks (K, T+1, 5)`` of inputs ``u_ks (K, T, 2)``: the
+    vehicle bounds that the rollout's own clipping does not keep. The start's own speed and
+    lateral acceleration are not counted (a start beyond a bound is given)."""
+    v, steer = s_ks[..., KSIdx.V], s_ks[:, :-1, KSIdx.STEER]
+    a_lat = lateral_accel(v[:, :-1], steer, params.wheelbase)
+    fric = np.hypot(u_ks[..., 0], a_lat) - params.a_max
+    # what the start forces is not the solver's doing: its lateral part and speed are given
+    fric[:, 0] = np.hypot(u_ks[:, 0, 0], a_lat[:, 0]) - np.maximum(
+        params.a_max, np.abs(a_lat[:, 0])
+    )
+    v_lo = params.v_min if v_floor is None else 0.0
+    speed = np.maximum(v[:, 1:] - params.v_max, v_lo - v[:, 1:])
+    return np.maximum(fric.max(axis=1, initial=0.0), speed.max(axis=1, initial=0.0))
+
+
+def clip_to_vehicle_bounds(
+    ks0: FloatArray,
+    s_ks: FloatArray,
+    u_ks: FloatArray,
+    dt: float,
+    params: VehicleParams,
+    v_floor: float | None,
+    tol: float,
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], FloatArray]:
+    """The last resort of both solvers for an iterate they did not converge on: a rollout
+    ``s_ks (K, T+1, 5)`` of inputs ``u_ks (K, T, 2)`` from ``ks0 (K, 5)`` that breaks the
+    friction circle or a speed bound by more than ``tol`` (:func:`vehicle_bound_excess`) is
+    replaced by the rollout of its inputs clipped to every vehicle bound step by step
+    (``ks_rollout_fast(..., bounded=True)``).
+
+    Returns:
+        states ``(K, T+1, 5)`` and inputs ``(K, T, 2)`` (the replaced ones where clipped),
+        ``clipped (K,)`` and ``change (K,)``: the largest state change of a replaced rollout
+        (0 where not clipped).
+    """
+    clipped = vehicle_bound_excess(s_ks, u_ks, params, v_floor) > tol
+    change = np.zeros(s_ks.shape[0])
+    if not clipped.any():
+        return s_ks, u_ks, clipped, change
+    s_out, u_out = s_ks.copy(), u_ks.copy()
+    s_sat, u_sat = ks_rollout_fast(
+        ks0[clipped], u_ks[clipped], dt, params, v_floor=v_floor, steer_box=True, bounded=True
+    )
+    change[clipped] = np.abs(s_sat - s_ks[clipped]).max(axis=(1, 2))
+    s_out[clipped], u_out[clipped] = s_sat, u_sat
+    return s_out, u_out, clipped, change

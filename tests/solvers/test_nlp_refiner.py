@@ -320,3 +320,29 @@ def test_refiner_infeasible_problem_returns_status(solver: str) -> None:
     np.testing.assert_allclose(out.states, rollout_of(x0, 0.0, out.controls), atol=1e-9)
     # the rollout of what it returns does pass the line (no feasible point exists)
     assert project_to_polyline(lane, out.states[0, :, :2]).s.max() > 5.0
+
+
+@pytest.mark.parametrize("solver", NLP_SOLVERS)
+def test_unconverged_iterate_comes_back_clipped_to_the_vehicle_bounds(solver: str) -> None:
+    # a reference steering up to 0.2 rad at 30 m/s (~70 m/s^2 lateral): stopped after one NLP
+    # iteration the solver's iterate lies far beyond the friction circle; as the smoother's,
+    # the refiner's result is then the rollout of its inputs clipped to the vehicle bounds
+    x0, _, _ = straight(30.0, k=1, t=20)
+    ctrl = np.zeros((1, 20, 2))
+    ctrl[..., 1] = np.minimum(np.arange(20) * 0.02, 0.2)
+    ref_s = rollout_of(x0, 0.0, ctrl)
+    cs = ConstraintSet.from_vehicle(P)
+    assert cs.max_violation(ref_s, ctrl, DT)[0] > 10.0
+    stopped = NLPRefiner(P, RefinerConfig(solver=solver, max_iter=1, time_budget_s=5.0))
+    out = stopped.refine(x0, 0.0, ref_s, ctrl, DT, cs)
+    assert out.status[0] == SolveStatus.MAX_ITER and out.clipped[0] and not out.over_budget[0]
+    assert cs.max_violation(out.states, out.controls, DT)[0] < 1e-9
+    np.testing.assert_allclose(out.states, rollout_of(x0, 0.0, out.controls), atol=1e-9)
+    assert out.dynamics_residual[0] > 1e-3  # the change is in the residual
+    # converged, it needs no clipping
+    done = refiner(solver).refine(x0, 0.0, ref_s, ctrl, DT, cs)
+    assert done.status[0] == SolveStatus.SOLVED and not done.clipped[0]
+    assert cs.max_violation(done.states, done.controls, DT)[0] < 1e-6
+    # a budget stop says so
+    tiny = NLPRefiner(P, RefinerConfig(solver=solver, time_budget_s=1e-6))
+    assert tiny.refine(x0, 0.0, ref_s, ctrl, DT, cs).over_budget[0]
