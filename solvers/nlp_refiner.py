@@ -443,6 +443,14 @@ class NLPRefiner:
         return SolveStatus.INFEASIBLE
 
     def _key(self, t_n: int, dt: float, cs: ConstraintSet) -> tuple[Any, ...]:
+        """Which NLP structure a call needs. The stop line's rows are in every structure,
+        neutral when there is no active line (:meth:`_parameters`): a line turns active and
+        inactive within a run (at every signalised intersection), and each change would
+        otherwise build another NLP (0.2-0.5 s) in that cycle. Rows with slack variables (the
+        keep-out, the speed limit) and the lateral-acceleration row stay in the key: neutral,
+        they changed sqpmethod's path (a slack at its bound needs a multiplier the warm start
+        does not give: a straight reference stalled INACCURATE instead of SOLVED in 0
+        iterations; the neutral lateral row stalled one of the bench's 18 candidates)."""
         return (
             t_n,
             dt,
@@ -450,14 +458,13 @@ class NLPRefiner:
             cs.lateral_accel is not None,
             cs.friction is not None,
             cs.corridor is not None,
-            cs.stop_line is not None and cs.stop_line.active,
             cs.keep_out is not None and cs.keep_out.agent_boxes.shape[1] > 0,
             cs.terminal is not None and cs.terminal.xy is not None,
             cs.speed_limit is not None,
         )
 
     def _build(self, t_n: int, dt: float, key: tuple[Any, ...]) -> _Built:
-        (_, _, has_jerk, has_lat, has_fric, has_corr, has_stop, has_keep, has_txy, has_vlim) = key
+        (_, _, has_jerk, has_lat, has_fric, has_corr, has_keep, has_txy, has_vlim) = key
         p = self.params
         w = self.config.weights
         n_slots = self.config.keepout_slots
@@ -510,9 +517,8 @@ class NLPRefiner:
             pars["cf"] = ca.SX.sym("cf", t_n)
             pars["clo"] = ca.SX.sym("clo", t_n)
             pars["chi"] = ca.SX.sym("chi", t_n)
-        if has_stop:
-            pars["st"] = ca.SX.sym("st", 2, t_n)
-            pars["sc"] = ca.SX.sym("sc", t_n)  # s ~ t . c + sc <= s_stop
+        pars["st"] = ca.SX.sym("st", 2, t_n)  # (every structure: see _key)
+        pars["sc"] = ca.SX.sym("sc", t_n)  # s ~ t . c + sc <= s_stop
         if has_keep:
             pars["kn"] = ca.SX.sym("kn", 2, t_n * n_slots)
             pars["klev"] = ca.SX.sym("klev", t_n * n_slots)
@@ -582,8 +588,7 @@ class NLPRefiner:
             d = ca.sum1(pars["cn"] * cen).T - pars["cf"]
             add(d + sc - pars["clo"], 0.0, np.inf)
             add(d - sc - pars["chi"], -np.inf, 0.0)
-        if has_stop:
-            add(ca.sum1(pars["st"] * cen).T + pars["sc"], -np.inf, 0.0)
+        add(ca.sum1(pars["st"] * cen).T + pars["sc"], -np.inf, 0.0)
         if has_keep:
             heading = ca.vertcat(ca.cos(X[2, 1:]), ca.sin(X[2, 1:]))
             rear = X[0:2, 1:]
@@ -706,11 +711,14 @@ class NLPRefiner:
             vals["cn"] = proj.normal.T
             vals["cf"] = np.sum(proj.normal * proj.foot, axis=-1)
             vals["clo"], vals["chi"] = lo, hi
-        if "st" in sizes:
-            assert cs.stop_line is not None
+        # (the stop line's rows are in every structure, see _key: neutral without an active one)
+        if cs.stop_line is not None and cs.stop_line.active:
             proj = project_to_polyline(cs.stop_line.ref_xy, cen_w)
             vals["st"] = proj.tangent.T
             vals["sc"] = proj.s - np.sum(proj.tangent * cen_w, axis=-1) - cs.stop_line.s_stop
+        else:  # 0 . c - BIG <= 0
+            vals["st"] = np.zeros((2, t_n))
+            vals["sc"] = np.full(t_n, -_BIG)
         if "kn" in sizes:
             vals.update(self._keepout_params(cs, s_w, lay["slots"]))
         if "jerk" in sizes:

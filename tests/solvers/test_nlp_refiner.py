@@ -210,7 +210,7 @@ def test_prepare_builds_ahead_of_refine() -> None:
     cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(ref_s[0, :, :2], 80.0))
     ref = NLPRefiner(P, RefinerConfig(time_budget_s=5.0))
     assert ref.prepare(15, DT, cs) and not ref.prepare(15, DT, cs)
-    assert ref.prepare(15, DT, ConstraintSet.from_vehicle(P))  # another structure
+    assert ref.prepare(15, DT, cs.with_(jerk=JerkBounds(-5.0, 5.0)))  # another structure
     built = dict(ref._cache)
     out = ref.refine(x0, s0, ref_s, ref_c, DT, cs)
     assert ref._cache == built  # refine built nothing
@@ -219,6 +219,35 @@ def test_prepare_builds_ahead_of_refine() -> None:
     for t_n, dt in ((0, DT), (15, 0.0), (15, float("nan")), (1.5, DT)):
         with pytest.raises(ValueError, match="prepare"):
             ref.prepare(t_n, dt, cs)  # type: ignore[arg-type]
+
+
+def test_one_structure_serves_a_stop_line_coming_and_going() -> None:
+    # at a signalised intersection the stop line turns active and inactive within a run: its
+    # rows are in every structure (neutral without an active line), so that builds no other NLP
+    # in that cycle; no line, a far one and an inactive one give the same solution, and a near
+    # one is held
+    x0, s0, ref_s, ref_c = feasible_reference(6, k=1, t=20, v0=12.0)
+    # (straight: the NLP measures the arc length along the line's direction at the warm start)
+    line = x0[:2] + np.outer([0.0, 300.0], [np.cos(x0[2]), np.sin(x0[2])])
+    base = ConstraintSet.from_vehicle(P)
+    sets = {
+        "none": base,
+        "far": base.with_(stop_line=StopLine(line, 900.0)),
+        "inactive": base.with_(stop_line=StopLine(line, 5.0, active=False)),
+    }
+    near = base.with_(stop_line=StopLine(line, 20.0))
+    for solver in NLP_SOLVERS:
+        ref = NLPRefiner(P, RefinerConfig(solver=solver, time_budget_s=10.0, tol=1e-9))
+        assert ref.prepare(20, DT, base) and not ref.prepare(20, DT, near)
+        out = {name: ref.refine(x0, s0, ref_s, ref_c, DT, cs) for name, cs in sets.items()}
+        for name, res in out.items():
+            assert res.status[0] == SolveStatus.SOLVED, (solver, name)
+            np.testing.assert_allclose(res.states, out["none"].states, atol=1e-6, err_msg=name)
+        held = ref.refine(x0, s0, ref_s, ref_c, DT, near)
+        assert held.status[0] == SolveStatus.SOLVED, solver
+        assert project_to_polyline(line, out["none"].states[0, :, :2]).s.max() > 25.0
+        assert project_to_polyline(line, held.states[0, :, :2]).s.max() <= 20.0 + 1e-4
+        assert len(ref._cache) == 1
 
 
 # --- the solver cases (item 8) for both NLP solvers, as tests/solvers/test_qp_smoother.py
