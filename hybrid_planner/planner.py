@@ -147,6 +147,21 @@ class HybridPlanner:
             self.slow.close()
             self.slow = _make_slow_runner(self.config)
 
+    def prepare(self, scene: Scene) -> None:
+        """Build ahead what the solvers build on first use for scenes like ``scene``, so that
+        the first cycle of a loop is not the slow one: plans ``scene`` once without the slow
+        pathway (nothing is sent to it) and then forgets that plan (:meth:`reset`). Afterwards
+        the planner plans exactly as a new one would; what stays is the solvers' structures:
+        the NLP refinement's CasADi NLP (0.2-0.5 s to build at T = 40) and the OSQP set-ups.
+        A constraint combination that appears only later (e.g. the slow pathway's lateral
+        cap) is still built when it first appears."""
+        slow, self.slow = self.slow, None
+        try:
+            self.plan(scene)
+        finally:
+            self.slow = slow
+        self.reset()
+
     def close(self) -> None:
         """Stop the slow pathway's worker thread (the planner can still plan without it)."""
         if self.slow is not None:

@@ -21,6 +21,7 @@ from hybrid_planner.types import (
     ValidationError,
 )
 from solvers.dynamics import centre_state_to_ks, ks_to_centre_state
+from solvers.nlp_refiner import NLPRefiner
 from tests.scenes import make_agents, straight_road_scene
 
 DT_WORLD = 0.2  # [s]
@@ -185,3 +186,21 @@ def test_planner_config_speed_target_from_config() -> None:
     cfg = dataclasses.replace(cfg, fast=dataclasses.replace(cfg.fast, desired_speed=10.0))
     states, _ = closed_loop(straight_road_scene(v=10.0), 30, HybridPlanner(cfg))
     assert abs(states[-1, 3] - 10.0) < 1.0
+
+
+def test_prepare_builds_the_nlp_ahead_and_plans_as_a_new_planner() -> None:
+    # with the NLP refinement the first refining cycle builds a CasADi NLP (0.2-0.5 s);
+    # prepare() does that ahead and leaves a planner that plans exactly as a new one
+    cfg = PlannerConfig(
+        slow=SlowConfig(mode="sync"), smoothing=SmoothingConfig(refine_backend="nlp")
+    )
+    scene = straight_road_scene(v=15.0, agents=[[45, 0, 0, 5], [30, 3.5, 0, 12]])
+    alone, _ = closed_loop(scene, 6, HybridPlanner(cfg))
+    planner = HybridPlanner(cfg)
+    assert isinstance(planner.refiner, NLPRefiner) and not planner.refiner._cache
+    planner.prepare(scene)
+    built = dict(planner.refiner._cache)
+    assert len(built) == 1
+    after, _ = closed_loop(scene, 6, planner)
+    np.testing.assert_array_equal(after, alone)
+    assert planner.refiner._cache == built  # the loop built nothing more
