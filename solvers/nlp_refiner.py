@@ -166,6 +166,7 @@ class _Built:
     ubg: FloatArray
     layout: dict[str, Any]
     g_fun: Any  # g(z, p) as a CasADi Function (for the active-set guess)
+    slack_fun: Any  # the smallest slacks meeting the soft rows at z's states and inputs
 
 
 class NLPRefiner:
@@ -291,6 +292,11 @@ class NLPRefiner:
         x_init = np.concatenate((s_w[0].ravel(), u_w[0].ravel(), np.zeros(lay["n_slack"])))
         lbx, ubx = self._var_bounds(lay, constraints, ks0, s_w[0], dt)
         x_init = np.clip(x_init, lbx, ubx)
+        if lay["n_slack"]:
+            # slacks that meet the soft rows at the warm start (with zero slacks the keep-out
+            # rows, which demand up to keepout_max_push more distance, started violated by
+            # up to 1 m, and sqpmethod had to restore feasibility first)
+            x_init[lay["ns"] + 2 * t_n :] = np.asarray(built.slack_fun(x_init, par)).ravel()
 
         # the budget covers the solve; building the NLP (first call per structure) is excluded
         budget = self.config.time_budget_s
@@ -582,24 +588,33 @@ class NLPRefiner:
             add(j0 - a0[2], 0.0, np.inf)
             add(j0 - a0[3], -np.inf, 0.0)
         cen = X[0:2, 1:] + p.b * ca.vertcat(ca.cos(X[2, 1:]), ca.sin(X[2, 1:]))
+        # the smallest slacks that meet the soft rows at given states and inputs (the start
+        # point's slacks: see refine), in the order of ``sl``
+        need: dict[str, Any] = {}
         if has_vlim:
             add(X[3, 1:].T - sv - pars["vlim"], -np.inf, 0.0)
+            need["v"] = ca.fmax(0.0, X[3, 1:].T - pars["vlim"])
         if has_corr:
             d = ca.sum1(pars["cn"] * cen).T - pars["cf"]
             add(d + sc - pars["clo"], 0.0, np.inf)
             add(d - sc - pars["chi"], -np.inf, 0.0)
+            need["c"] = ca.fmax(0.0, ca.fmax(pars["clo"] - d, d - pars["chi"]))
         add(ca.sum1(pars["st"] * cen).T + pars["sc"], -np.inf, 0.0)
         if has_keep:
             heading = ca.vertcat(ca.cos(X[2, 1:]), ca.sin(X[2, 1:]))
             rear = X[0:2, 1:]
             cols = []
+            deficit = ca.DM.zeros(t_n)
             for j in range(n_slots):
                 idx = list(range(j, t_n * n_slots, n_slots))
                 lev = pars["klev"][idx].T
                 disc = rear + ca.repmat(lev, 2, 1) * heading
                 kn = pars["kn"][:, idx]
-                cols.append(ca.sum1(kn * disc).T - pars["krhs"][idx] + sk)
+                gap = ca.sum1(kn * disc).T - pars["krhs"][idx]
+                cols.append(gap + sk)
+                deficit = ca.fmax(deficit, -gap)
             add(ca.vertcat(*cols), 0.0, np.inf)
+            need["k"] = deficit
         if has_txy:
             c_t = cen[:, -1]
             add(c_t - pars["txy"] + pars["ttol"], 0.0, np.inf)
@@ -672,6 +687,7 @@ class NLPRefiner:
             np.concatenate(ubg),
             layout,
             ca.Function("g", [z, pvec], [nlp["g"]]),
+            ca.Function("slack0", [z, pvec], [ca.vertcat(*[need[k] for k in "ckv" if k in need])]),
         )
 
     def _parameters(

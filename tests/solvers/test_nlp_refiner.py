@@ -375,3 +375,51 @@ def test_unconverged_iterate_comes_back_clipped_to_the_vehicle_bounds(solver: st
     # a budget stop says so
     tiny = NLPRefiner(P, RefinerConfig(solver=solver, time_budget_s=1e-6))
     assert tiny.refine(x0, 0.0, ref_s, ctrl, DT, cs).over_budget[0]
+
+
+def test_start_point_slacks_meet_the_soft_rows() -> None:
+    # a straight warm start (a feasible rollout) above the speed limit, off the corridor and
+    # close beside a parked car: the start point's slacks cover every soft row, so that the
+    # solver starts feasible (with zero slacks the keep-out rows, which ask up to
+    # keepout_max_push more distance, started violated by up to 1 m)
+    from solvers.constraints import Corridor, KeepOut, SpeedLimit
+
+    x0, ref_s, ref_c = straight(15.0, k=1, t=20)
+    fwd = np.array([np.cos(x0[2]), np.sin(x0[2])])
+    left = np.array([-fwd[1], fwd[0]])
+    lane = x0[:2] + np.outer(np.array([-10.0, 400.0]), fwd) + 1.0 * left
+    car = np.zeros((21, 1, 5))
+    car[..., :2] = x0[:2] + 30.0 * fwd + 2.3 * left
+    car[..., 2], car[..., 3], car[..., 4] = x0[2], 4.5, 1.8
+    cs = ConstraintSet.from_vehicle(P).with_(
+        corridor=Corridor(lane, np.full(2, 0.5), np.full(2, -0.5)),
+        speed_limit=SpeedLimit(12.0),
+        keep_out=KeepOut(car, np.ones((21, 1), dtype=bool)),
+    )
+    ref = NLPRefiner(P, RefinerConfig(time_budget_s=10.0))
+    ref.prepare(20, DT, cs)
+    built = next(iter(ref._cache.values()))
+    seen: dict[str, np.ndarray] = {}
+    solver = built.solver
+
+    def spy(**kw: np.ndarray) -> dict[str, object]:
+        seen.update(kw)
+        return solver(**kw)
+
+    built.solver = spy
+    built.solver.stats = solver.stats  # type: ignore[attr-defined]
+    out = ref.refine(x0, 0.0, ref_s, ref_c, DT, cs)
+    assert out.status[0] == SolveStatus.SOLVED
+
+    def worst(z: np.ndarray) -> float:
+        g = np.asarray(built.g_fun(z, seen["p"])).ravel()
+        ineq = built.lbg < built.ubg
+        return float(np.max(np.maximum(built.lbg - g, g - built.ubg)[ineq]))
+
+    z0 = np.asarray(seen["x0"], dtype=np.float64).ravel()
+    n_fixed = built.layout["ns"] + 2 * 20
+    assert np.all(z0[n_fixed:] >= 0.0) and z0[n_fixed:].max() > 0.5
+    assert worst(z0) < 1e-9
+    zero = z0.copy()
+    zero[n_fixed:] = 0.0
+    assert worst(zero) > 0.5
