@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hybrid_planner.config import PlannerConfig, PredictionConfig, SlowConfig, SmoothingConfig
 from hybrid_planner.lane_graph import LaneGraph
@@ -204,3 +206,57 @@ def test_prepare_builds_the_nlp_ahead_and_plans_as_a_new_planner() -> None:
     after, _ = closed_loop(scene, 6, planner)
     np.testing.assert_array_equal(after, alone)
     assert planner.refiner._cache == built  # the loop built nothing more
+
+
+_CONTRACT_PLANNERS: dict[str, HybridPlanner] = {}
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_plan_contract_on_random_scenes(seed: int) -> None:
+    # random straight-road scenes (standstill to 40 m/s, off-centre and yawed, steering,
+    # unknown or harsh current acceleration; up to 7 cars anywhere around, some stopped or
+    # oncoming; a stop line ahead or behind under any light) with each solver-stage set-up
+    # (refinement by QP or NLP, smoothing of every candidate, none): plan() never raises and
+    # returns a finite plan within the vehicle's bounds, starting at the ego's state
+    rng = np.random.default_rng(seed)
+    setups = {
+        "refine_qp": SmoothingConfig(),
+        "refine_nlp": SmoothingConfig(refine_backend="nlp"),
+        "smooth_all": SmoothingConfig(enabled=True),
+        "raw": SmoothingConfig(enabled=False, refine_top=0),
+    }
+    name = list(setups)[int(rng.integers(0, len(setups)))]
+    if name not in _CONTRACT_PLANNERS:
+        cfg = PlannerConfig(slow=SlowConfig(mode="sync"), smoothing=setups[name])
+        _CONTRACT_PLANNERS[name] = HybridPlanner(cfg)
+    planner = _CONTRACT_PLANNERS[name]
+    cars = [
+        [
+            rng.uniform(-30.0, 80.0),
+            rng.choice([0.0, 3.5, 7.0]) + rng.normal(0.0, 0.5),
+            rng.choice([0.0, np.pi, rng.uniform(-np.pi, np.pi)]),
+            rng.uniform(0.0, 35.0),
+        ]
+        for _ in range(int(rng.integers(0, 8)))
+    ]
+    light = [None, TrafficLightState.RED, TrafficLightState.GREEN][int(rng.integers(0, 3))]
+    stop_x = None if rng.random() < 0.5 else float(rng.uniform(-5.0, 80.0))
+    v0 = 0.0 if rng.random() < 0.2 else float(rng.uniform(0.0, 40.0))
+    scene = straight_road_scene(
+        v=v0, agents=cars, light=light, stop_x=stop_x, lane=int(rng.integers(0, 3))
+    )
+    state = scene.ego.state.copy()
+    state[1] += rng.normal(0.0, 1.0)
+    state[2] += rng.normal(0.0, 0.2)
+    steer = 0.0 if rng.random() < 0.5 else float(rng.uniform(-0.3, 0.3))
+    accel = None if rng.random() < 0.3 else float(rng.uniform(-10.0, 4.0))
+    ego = EgoState(state, scene.ego.length, scene.ego.width, accel=accel, steer=steer)
+    result = planner.plan(dataclasses.replace(scene, ego=ego))
+    tr = result.trajectory
+    assert np.all(np.isfinite(tr.states)) and np.all(np.isfinite(tr.controls))
+    np.testing.assert_allclose(tr.states[0], state, atol=1e-9)
+    p = planner.config.vehicle
+    if v0**2 * abs(np.tan(steer)) / p.wheelbase < 0.8 * p.a_max:  # (a start within them)
+        viol = planner.vehicle_bounds.max_violation(tr.states[None], tr.controls[None], tr.dt)
+        assert viol[0] < 1e-4, (name, viol)
