@@ -709,6 +709,80 @@ def _print(results: dict[str, Any]) -> None:
         )
 
 
+STAGE_CASES = (
+    ("stage_K18_T30", "K18 repeated"),
+    ("stage_K18_T30_first_call", "K18 first call"),
+    ("stage_K18_T30_warm", "K18 warm cycle"),
+    ("stage_K18_T30_vehicle_only", "K18 vehicle only"),
+    ("stage_K18_T30_planner", "K18 planner"),
+    ("stage_K20_T40_planner", "K20 planner"),
+    ("stage_K60_T50", "K60 repeated"),
+    ("stage_K60_T50_first_call", "K60 first call"),
+    ("stage_K60_T50_warm", "K60 warm cycle"),
+    ("recorded_planner_calls", "recorded calls"),
+)
+
+
+def plot_results(results: dict[str, Any], path: Path) -> Path:
+    """The figure of one run: stage vs bare-solve medians per case with the paired ratio (the
+    issue's 1.5x and 12 ms marked), per-candidate back ends relative to OSQP for both scenes,
+    and numpy vs python-fcl collision. Returns the path written (PNG)."""
+    from hybrid_planner.viz import _plt
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(17, 5.2), gridspec_kw={"width_ratios": [3, 2, 1]})
+    ax = axes[0]
+    cases = [(k, label) for k, label in STAGE_CASES if k in results]
+    y = np.arange(len(cases))
+    stage = [results[k]["stage"]["median_ms"] for k, _ in cases]
+    bare = [results[k]["bare_update_solve"]["median_ms"] for k, _ in cases]
+    ax.barh(y + 0.2, stage, height=0.4, label="smoothing + collision stage")
+    ax.barh(y - 0.2, bare, height=0.4, label="bare OSQP update + solve")
+    for i, (k, _) in enumerate(cases):
+        r = results[k]["ratio_paired_stage_vs_bare_update_solve"]
+        if r is not None:
+            ax.text(stage[i] * 1.08, y[i] + 0.2, f"{r:.2f}x", va="center", fontsize=8)
+    ax.axvline(12.0, color="k", ls=":", lw=1, label="12 ms")
+    ax.set_xscale("log")
+    ax.set_yticks(y, [label for _, label in cases])
+    ax.invert_yaxis()
+    ax.set_xlabel("median per call [ms] (paired stage / bare ratio; aim 1.5x)")
+    ax.legend(fontsize=8, loc="lower right")
+    ax = axes[1]
+    names: list[str] = []
+    for b in (results["backends"], results["backends_K60_T50"]):
+        names += [n for n, r in b.items() if isinstance(r, dict) and "ratio_vs_osqp" in r]
+    names = list(dict.fromkeys(names))
+    yb = np.arange(len(names))
+    for j, b in enumerate((results["backends"], results["backends_K60_T50"])):
+        vals = [b[n]["ratio_vs_osqp"] if n in b else np.nan for n in names]
+        ax.barh(yb + (0.2 if j == 0 else -0.2), vals, height=0.4, label=f"K={b['K']} T={b['T']}")
+    ax.axvline(1.0, color="k", lw=1)
+    ax.set_yticks(yb, [n.replace("qpsolvers:", "") for n in names])
+    ax.invert_yaxis()
+    ax.set_xlabel("per candidate, x the OSQP smoother")
+    ax.legend(fontsize=8)
+    ax = axes[2]
+    col = results["collision"]
+    labels = list(col)
+    yc = np.arange(len(labels))
+    ax.barh(yc + 0.2, [col[n]["numpy_collide"]["median_ms"] for n in labels], 0.4, label="numpy")
+    ax.barh(yc - 0.2, [col[n]["fcl_collide"]["median_ms"] for n in labels], 0.4, label="fcl")
+    ax.set_xscale("log")
+    ax.set_yticks(yc, labels)
+    ax.invert_yaxis()
+    ax.set_xlabel("collision check [ms]")
+    ax.legend(fontsize=8)
+    fig.suptitle(
+        "python -m bench.solvers_bench (one run; ratios against baselines of the same run)"
+    )
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _recorded_case(
     data: Path | None, steps: int, passes: int, scenarios: tuple[str, ...] = RECORDED
 ) -> dict[str, Any]:
@@ -776,6 +850,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(results, indent=2))
     print(f"wrote {path}")
+    print(f"wrote {plot_results(results, path.with_suffix('.png'))}")
     return results
 
 

@@ -66,3 +66,20 @@ def test_refiner_settings_case_runs_every_setting() -> None:
     # the default solves these as IPOPT does
     default = out["+ qrqp 100 its per QP (default)"]
     assert default["status_counts"][0] == 3 and default["max_state_gap_to_ipopt"] < 1e-4
+
+
+def test_plot_results_writes_the_figure(tmp_path: Path) -> None:
+    # the figure make bench writes beside the JSON (out/bench/solvers.png), from the same dict
+    stage = solvers_bench.bench_stage(4, 10, 5, 3)
+    be = {"K": 4, "T": 10, "osqp_per_candidate": {"median_ms": 1.0}}
+    be["qpsolvers:piqp"] = {"ratio_vs_osqp": 2.0, "median_ms": 2.0, "max_state_gap_to_osqp": 0.0}
+    col = {"numpy_collide": {"median_ms": 0.1}, "fcl_collide": {"median_ms": 10.0}}
+    results = {
+        "stage_K18_T30": stage,
+        "stage_K60_T50": stage,
+        "backends": be,
+        "backends_K60_T50": {**be, "K": 60, "T": 50},
+        "collision": {"K18_T30": col},
+    }
+    out = solvers_bench.plot_results(results, tmp_path / "solvers.png")
+    assert out.is_file() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
