@@ -106,9 +106,11 @@ def main(argv: list[str] | None = None) -> None:
         f"{np.abs(ref.states[0, :, :2] - res.states[best, :, :2]).max():.3f} m"
     )
 
-    from hybrid_planner.viz import _plt
+    import matplotlib
 
-    plt = _plt()
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(10, 3.2))
     for y in (-LANE / 2, LANE / 2, 1.5 * LANE):
         ax.axhline(y, color="0.6", lw=1)
