@@ -193,9 +193,9 @@ def test_planner_config_speed_target_from_config() -> None:
 def test_prepare_builds_the_nlp_ahead_and_plans_as_a_new_planner() -> None:
     # with the NLP refinement the first refining cycle builds a CasADi NLP (0.2-0.5 s);
     # prepare() does that ahead and leaves a planner that plans exactly as a new one
-    cfg = PlannerConfig(
-        slow=SlowConfig(mode="sync"), smoothing=SmoothingConfig(refine_backend="nlp")
-    )
+    # (a budget that never stops the refiner here: plans must not depend on the machine's speed)
+    smoothing = SmoothingConfig(refine_backend="nlp", refine_budget_s=10.0)
+    cfg = PlannerConfig(slow=SlowConfig(mode="sync"), smoothing=smoothing)
     scene = straight_road_scene(v=15.0, agents=[[45, 0, 0, 5], [30, 3.5, 0, 12]])
     alone, _ = closed_loop(scene, 6, HybridPlanner(cfg))
     planner = HybridPlanner(cfg)
