@@ -64,16 +64,16 @@ def main(argv: list[str] | None = None) -> None:
     cs = ConstraintSet.from_vehicle(p).with_(
         jerk=JerkBounds(-8.0, 8.0),
         corridor=Corridor(line, np.full(2, LANE + LANE / 2 - 0.9), np.full(2, -LANE / 2 + 0.9)),
-        keep_out=KeepOut(car, valid, margin=0.3),
+        keep_out=KeepOut(car, valid, margin=0.3, ego_length=p.length, ego_width=p.width),
     )
 
     t0 = time.perf_counter()
     res = QPSmoother(p).smooth(x0, 0.0, ref_s, ref_c, DT, cs)
     t_smooth = time.perf_counter() - t0
-    ego_boxes = np.concatenate(
-        (res.states[..., :3], np.full((*res.states.shape[:2], 2), (p.length, p.width))), axis=-1
-    )
-    hit = boxes_collide(ego_boxes, car, valid).any(axis=(1, 2))  # (K, T+1, M) -> (K,)
+    assert cs.keep_out is not None
+    hit = boxes_collide(cs.keep_out.ego_boxes(res.states), car, valid).any(
+        axis=(1, 2)
+    )  # (K, T+1, M) -> (K,)
     viol = cs.max_violation(res.states, res.controls, DT)
     print(f"smoothed {ref_s.shape[0]} candidates in {t_smooth * 1e3:.1f} ms")
     for k in range(ref_s.shape[0]):

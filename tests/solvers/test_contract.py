@@ -42,6 +42,7 @@ from solvers.geometry import wrap_angle
 from solvers.nlp_refiner import NLPRefiner, RefinerConfig
 from solvers.qp_smoother import QPSmoother, SmoothResult
 from solvers.status import SolveStatus
+from tests.solvers.test_qp_smoother import rollout_of
 
 P = VehicleParams()
 VEHICLE = ConstraintSet.from_vehicle(P)
@@ -151,13 +152,7 @@ def assert_contract(res: SmoothResult, call: dict[str, object]) -> None:
     if not ok.any():
         return
     # the KS rollout of the returned controls from x0 / steer0
-    ks0 = np.tile(centre_state_to_ks(x0, np.asarray(steer0), P), (int(ok.sum()), 1))
-    c = res.controls[ok]
-    u = np.stack((c[..., 0], steer_rates(c[..., 1], dt)), axis=-1)
-    u[:, -1, 1] = 0.0
-    replay = ks_to_centre_state(ks_rollout(ks0, u, dt, P), P)
-    replay[..., 2] = wrap_angle(replay[..., 2])
-    diff = np.abs(replay - res.states[ok])
+    diff = np.abs(rollout_of(x0, steer0, res.controls[ok], dt) - res.states[ok])
     diff[..., 2] = np.abs(wrap_angle(diff[..., 2]))
     assert diff.max() < 1e-6 * max(1.0, float(np.abs(x0[:2]).max()) * 1e-3), diff.max()
     assert np.all(res.controls[ok, 0, 1] == steer0)

@@ -45,10 +45,10 @@ def smoother(backend: str, **kw: object) -> QPSmoother:
     return QPSmoother(P, SmootherConfig(backend=backend, **kw))  # type: ignore[arg-type]
 
 
-def rollout_of(x0: np.ndarray, steer0: float, controls: np.ndarray) -> np.ndarray:
+def rollout_of(x0: np.ndarray, steer0: float, controls: np.ndarray, dt: float = DT) -> np.ndarray:
     ks0 = np.tile(centre_state_to_ks(x0, np.asarray(steer0), P), (controls.shape[0], 1))
-    u = np.stack((controls[..., 0], steer_rates(controls[..., 1], DT)), axis=-1)
-    s = ks_to_centre_state(ks_rollout(ks0, u, DT, P), P)
+    u = np.stack((controls[..., 0], steer_rates(controls[..., 1], dt)), axis=-1)
+    s = ks_to_centre_state(ks_rollout(ks0, u, dt, P), P)
     s[..., 2] = wrap_angle(s[..., 2])
     return s
 
