@@ -43,9 +43,8 @@ def osqp_settings(settings: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def osqp_status(info: Any) -> SolveStatus:
-    """Map an osqp ``results.info`` onto :class:`SolveStatus` by its status text."""
-    text = str(info.status).lower()
+def _status_of(text: str) -> SolveStatus:
+    text = text.lower()
     if text == "solved":
         return SolveStatus.SOLVED
     if text.startswith("solved"):  # "solved inaccurate"
@@ -54,22 +53,42 @@ def osqp_status(info: Any) -> SolveStatus:
         return SolveStatus.INFEASIBLE
     if "maximum iterations" in text or "time limit" in text:
         return SolveStatus.MAX_ITER
-    if "non convex" in text or "nonconvex" in text:
-        return SolveStatus.NON_FINITE
-    return SolveStatus.NON_FINITE  # "unsolved", "interrupted", NaN in data
+    return SolveStatus.NON_FINITE  # "unsolved", "interrupted", "non convex", NaN in data
+
+
+_STATUS_OF: dict[str, SolveStatus] = {}  # status text -> SolveStatus (a handful of texts)
+
+
+def osqp_status(info: Any) -> SolveStatus:
+    """Map an osqp ``results.info`` onto :class:`SolveStatus` by its status text."""
+    text = str(info.status)
+    st = _STATUS_OF.get(text)
+    if st is None:
+        st = _STATUS_OF[text] = _status_of(text)
+    return st
+
+
+def _c(x: Any) -> Any:
+    return np.ascontiguousarray(x, dtype=np.float64)
 
 
 def osqp_update(solver: Any, q: Any, lo: Any, hi: Any, ax: Any, px: Any = None) -> None:
     """``solver.update(q=q, l=lo, u=hi, Ax=ax[, Px=px])`` with contiguous float64 arrays (see
     above); ``px``: P's upper-triangle values in its CSC order, None to keep P."""
-
-    def c(x: Any) -> Any:
-        return np.ascontiguousarray(x, dtype=np.float64)
-
     if px is None:
-        solver.update(q=c(q), l=c(lo), u=c(hi), Ax=c(ax))
+        solver.update(q=_c(q), l=_c(lo), u=_c(hi), Ax=_c(ax))
     else:
-        solver.update(q=c(q), l=c(lo), u=c(hi), Ax=c(ax), Px=c(px))
+        solver.update(q=_c(q), l=_c(lo), u=_c(hi), Ax=_c(ax), Px=_c(px))
+
+
+def osqp_iterate(res: Any) -> tuple[Any, Any]:
+    """``(res.x, res.y)`` of a ``solve()`` result as arrays the caller owns, which the next
+    solve leaves alone: 0.6 returns new arrays on every solve (returned as they are); 1.x is
+    copied (1.1.3 returns fresh arrays too, but its results wrap solver-owned C memory, so
+    this does not rely on it)."""
+    if OSQP_MAJOR < 1:
+        return res.x, res.y
+    return np.array(res.x), np.array(res.y)
 
 
 def new_solver() -> Any:

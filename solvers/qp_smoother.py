@@ -45,7 +45,13 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from solvers._osqp_compat import new_solver, osqp_settings, osqp_status, osqp_update
+from solvers._osqp_compat import (
+    new_solver,
+    osqp_iterate,
+    osqp_settings,
+    osqp_status,
+    osqp_update,
+)
 from solvers.constraints import ConstraintSet, StopLine, check_trajectories
 from solvers.dynamics import (
     V_FLOOR_TOL,
@@ -1041,6 +1047,7 @@ class QPSmoother:
             done_j: list[int] = []
             done_st: list[int] = []
             done_it: list[int] = []
+            started: list[int] = []  # (their iteration counts grow by one after the loop)
             solve_l = solve_j.tolist()
             for pos, j in enumerate(solve_l):
                 k = idx_l[j]
@@ -1053,7 +1060,7 @@ class QPSmoother:
                     active[left] = False
                     status[left[iters[left] == 0]] = _MAX_ITER
                     break
-                iters[k] += 1
+                started.append(k)
                 if crossed_l[j]:
                     status[k] = _INFEASIBLE
                     active[k] = False
@@ -1089,6 +1096,7 @@ class QPSmoother:
                     z_out[j] = z
                     got[j] = True
                     y_out[j] = y
+            iters[started] += 1
             if done_j:
                 kd = idx[done_j]
                 qp_iters[kd] += done_it
@@ -2086,9 +2094,8 @@ class QPSmoother:
         res = solver.solve()
         if eps is not None:
             solver.update_settings(eps_abs=self.config.eps_abs, eps_rel=self.config.eps_rel)
-        st = osqp_status(res.info)
-        # copies: osqp 1.x returns views into solver-owned memory
-        return st, np.array(res.x), np.array(res.y), int(res.info.iter)
+        x, y = osqp_iterate(res)
+        return osqp_status(res.info), x, y, int(res.info.iter)
 
     def _solve_qpsolvers(
         self,
