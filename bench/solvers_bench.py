@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from solvers._osqp_compat import osqp_update
-from solvers.collision import boxes_collide, signed_distance
+from solvers.collision import boxes_collide, signed_distance, state_boxes
 from solvers.constraints import ConstraintSet, Corridor, JerkBounds, KeepOut, SpeedLimit
 from solvers.dynamics import KSIdx, VehicleParams, centre_state_to_ks, ks_step, ks_to_centre_state
 from solvers.geometry import project_to_polyline, wrap_angle
@@ -224,13 +224,6 @@ def _time(fn: Callable[[], Any], repeats: int) -> list[float]:
     return out
 
 
-def ego_boxes(states: np.ndarray, p: VehicleParams) -> np.ndarray:
-    """Ego boxes ``(K, T+1, 5)`` of centre states ``(K, T+1, 4)``."""
-    k, n = states.shape[:2]
-    dims = np.broadcast_to(np.array([p.length, p.width]), (k, n, 2))
-    return np.concatenate((states[..., :3], dims), axis=-1)
-
-
 def _shift(a: np.ndarray) -> np.ndarray:
     """Drop the first step of ``(K, N, d)`` and extrapolate the last one linearly."""
     return np.concatenate((a[:, 1:], 2.0 * a[:, -1:] - a[:, -2:-1]), axis=1)
@@ -320,7 +313,7 @@ def bench_stage(
 
     def stage() -> None:
         res = sm.smooth(*args, **kwargs)
-        boxes_collide(ego_boxes(res.states, p), agents, valid)
+        boxes_collide(state_boxes(res.states, p.length, p.width), agents, valid)
 
     # the QPs of one call, replayed on the same (already set up) OSQP objects
     sm.record_qps = True
@@ -344,7 +337,9 @@ def bench_stage(
         b_us, b_s = bare()
         bare_us.append(b_us)
         bare_s.append(b_s)
-    col_t = _time(lambda: boxes_collide(ego_boxes(res.states, p), agents, valid), repeats)
+    col_t = _time(
+        lambda: boxes_collide(state_boxes(res.states, p.length, p.width), agents, valid), repeats
+    )
     st = _stats(stage_t)
     bu = _stats(bare_us)
     bs = _stats(bare_s)
@@ -439,7 +434,9 @@ def bench_recorded(calls: list[tuple[Any, ...]], passes: int) -> dict[str, Any]:
             t0 = time.perf_counter()
             res = sm.smooth(*args, **kwargs)
             if ko is not None:
-                boxes_collide(ego_boxes(res.states, params), ko.agent_boxes, ko.valid)
+                boxes_collide(
+                    state_boxes(res.states, params.length, params.width), ko.agent_boxes, ko.valid
+                )
             stage_t[i].append(time.perf_counter() - t0)
             with_a0 = kwargs.get("accel0") is not None
             solvers = sm.solvers_for(args[2].shape[1] - 1, args[4], args[5], with_a0)
@@ -605,7 +602,7 @@ def bench_backends(repeats: int, k: int = 18, t: int = 30) -> dict[str, Any]:
 
 def _collision_case(k: int, t: int, repeats: int) -> dict[str, Any]:
     sc = make_scene(k, t, 50)
-    boxes = ego_boxes(sc["ref_states"], sc["params"])
+    boxes = state_boxes(sc["ref_states"], sc["params"].length, sc["params"].width)
     agents, valid = sc["agents"], sc["valid"]
     np_t = _stats(_time(lambda: boxes_collide(boxes, agents, valid), repeats))
     fcl_t = _stats(_time(lambda: boxes_collide(boxes, agents, valid, "fcl"), max(2, repeats // 5)))

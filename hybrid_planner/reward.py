@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hybrid_planner.types import BoxIdx, StateIdx, ValidationError, _array, wrap_angle
-from solvers.collision import box_signed_distance
+from solvers.collision import box_signed_distance, state_boxes
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -428,12 +428,7 @@ def _interp_edge(a: FloatArray, idx: IntArray, w: FloatArray) -> FloatArray:
 
 def _ego_boxes(states: FloatArray, inputs: RewardInputs) -> FloatArray:
     """``(K, T, 5)`` ego boxes at steps 1..T."""
-    k, t1 = states.shape[:2]
-    boxes = np.empty((k, t1 - 1, 5))
-    boxes[..., :3] = states[:, 1:, : StateIdx.YAW + 1]
-    boxes[..., BoxIdx.LENGTH] = inputs.ego_length
-    boxes[..., BoxIdx.WIDTH] = inputs.ego_width
-    return boxes
+    return state_boxes(states[:, 1:], inputs.ego_length, inputs.ego_width)
 
 
 def _check_states(states: FloatArray, inputs: RewardInputs) -> FloatArray:

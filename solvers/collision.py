@@ -22,6 +22,21 @@ _FCL_HEIGHT = 100.0  # [m] tall prisms so fcl never separates boxes along z
 _FCL_TAG_DZ = 0.01  # [m] z offset per object tag (identifies pairs in the callback)
 
 
+def state_boxes(
+    states: FloatArray, length: float, width: float, margin: float = 0.0
+) -> FloatArray:
+    """Boxes ``(..., 5)`` of vehicles at centre states ``(..., >= 3)`` (x [m], y [m], yaw [rad],
+    ...), all ``length`` x ``width`` [m], each side moved out by ``margin`` [m]."""
+    states = np.asarray(states, dtype=np.float64)
+    if states.ndim < 1 or states.shape[-1] < 3:
+        raise ValueError(f"states must have shape (..., >= 3), got {states.shape}")
+    boxes = np.empty((*states.shape[:-1], 5))
+    boxes[..., :3] = states[..., :3]
+    boxes[..., 3] = length + 2.0 * margin
+    boxes[..., 4] = width + 2.0 * margin
+    return boxes
+
+
 def box_corners(boxes: FloatArray) -> FloatArray:
     """Corners ``(..., 4, 2)`` [m] of boxes ``(..., 5)``, counter-clockwise from front-left."""
     boxes = np.asarray(boxes, dtype=np.float64)

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from solvers.collision import signed_distance
+from solvers.collision import signed_distance, state_boxes
 from solvers.dynamics import VehicleParams, lateral_accel, steer_rates
 from solvers.geometry import (
     PolylineFrame,
@@ -327,9 +327,7 @@ class KeepOut:
 
     def ego_boxes(self, states: FloatArray) -> FloatArray:
         """Ego boxes ``(K, T+1, 5)`` of centre states ``(K, T+1, 4)``."""
-        k, n = states.shape[:2]
-        dims = np.broadcast_to(np.array([self.ego_length, self.ego_width]), (k, n, 2))
-        return np.concatenate((states[..., :3], dims), axis=-1)
+        return state_boxes(states, self.ego_length, self.ego_width)
 
     def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
         """Violation ``(K, T+1)`` [m]: ``max(0, margin - min_m distance)``."""

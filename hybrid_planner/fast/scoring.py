@@ -29,7 +29,7 @@ from hybrid_planner.types import (
     StateIdx,
     wrap_angle,
 )
-from solvers.collision import boxes_collide
+from solvers.collision import boxes_collide, state_boxes
 from solvers.dynamics import VehicleParams, lateral_accel
 
 REAR_END_LATERAL = 1.0  # [m] an agent behind and this close to the ego's axis rear-ends it
@@ -67,19 +67,6 @@ class Scores:
     collision_step: IntArray
 
 
-def ego_boxes(states: FloatArray, length: float, width: float, margin: float = 0.0) -> FloatArray:
-    """Oriented boxes ``(..., 5)`` of ego states ``(..., 4)``, inflated by ``margin`` [m]."""
-    shape = states.shape[:-1]
-    return np.concatenate(
-        (
-            states[..., :3],
-            np.full(shape + (1,), length + 2 * margin),
-            np.full(shape + (1,), width + 2 * margin),
-        ),
-        axis=-1,
-    )
-
-
 def at_fault_collisions(
     states: FloatArray,
     ego_len: float,
@@ -98,7 +85,7 @@ def at_fault_collisions(
     """
     if pred.ids.shape[0] == 0:
         return np.zeros(states.shape[:2], dtype=bool)
-    boxes = ego_boxes(states, ego_len, ego_w, margin)
+    boxes = state_boxes(states, ego_len, ego_w, margin)
     hit = boxes_collide(boxes, pred.boxes, pred.valid)  # (K, T+1, M)
     # agent centre in the ego frame: directly behind (same lane) -> rear-ended by the agent;
     # an agent beside the ego, even slightly behind, is the ego's to avoid (lane changes)

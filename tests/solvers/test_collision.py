@@ -7,7 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from solvers.collision import box_corners, box_signed_distance, boxes_collide, signed_distance
+from solvers.collision import (
+    box_corners,
+    box_signed_distance,
+    boxes_collide,
+    signed_distance,
+    state_boxes,
+)
 
 BACKENDS = ["numpy", "fcl"]
 
@@ -250,3 +256,19 @@ def test_candidate_with_nan_states_hides_no_other_collision() -> None:
     agent = one([3.0, 0.5, 0.3, 4.0, 2.0])[None, None]
     hit = boxes_collide(ego, agent, np.ones((1, 1), dtype=bool))
     np.testing.assert_array_equal(hit[:, 0, 0], [True, False])
+
+
+def test_state_boxes() -> None:
+    states = np.array([[[1.0, 2.0, 0.5, 9.0], [3.0, -1.0, -2.0, 0.0]]])  # (1, 2, 4)
+    boxes = state_boxes(states, 4.5, 1.8, margin=0.25)
+    assert boxes.shape == (1, 2, 5)
+    np.testing.assert_array_equal(boxes[..., :3], states[..., :3])
+    np.testing.assert_array_equal(boxes[..., 3], 5.0)
+    np.testing.assert_array_equal(boxes[..., 4], 2.3)
+    # clear of a parked car 5.5 m ahead (centre to centre); with a 1 m margin it overlaps it
+    car = np.array([[[6.5, 2.0, 0.0, 4.5, 1.8]]] * 2)  # (T+1=2, M=1, 5), 5.5 m ahead
+    valid = np.ones((2, 1), dtype=bool)
+    assert not boxes_collide(state_boxes(states, 4.5, 1.8), car, valid)[0, 0, 0]
+    assert boxes_collide(state_boxes(states, 4.5, 1.8, margin=1.0), car, valid)[0, 0, 0]
+    with pytest.raises(ValueError, match="states"):
+        state_boxes(np.zeros((3, 2)), 4.5, 1.8)
