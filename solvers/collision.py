@@ -22,9 +22,7 @@ _FCL_HEIGHT = 100.0  # [m] tall prisms so fcl never separates boxes along z
 _FCL_TAG_DZ = 0.01  # [m] z offset per object tag (identifies pairs in the callback)
 
 
-def state_boxes(
-    states: FloatArray, length: float, width: float, margin: float = 0.0
-) -> FloatArray:
+def state_boxes(states: FloatArray, length: float, width: float, margin: float = 0.0) -> FloatArray:
     """Boxes ``(..., 5)`` of vehicles at centre states ``(..., >= 3)`` (x [m], y [m], yaw [rad],
     ...), all ``length`` x ``width`` [m], each side moved out by ``margin`` [m]."""
     states = np.asarray(states, dtype=np.float64)
@@ -175,6 +173,8 @@ def boxes_collide(
         r_e = 0.5 * np.hypot(ego[..., 3], ego[..., 4])  # (K, T)
         r_a = 0.5 * np.hypot(agents[..., 3], agents[..., 4])  # (T, M)
         out = np.zeros((ego.shape[0], *valid.shape), dtype=bool)
+        if out.size == 0:  # no candidate, step or agent
+            return out
         # first per step against the box around all candidates' circles: an agent whose circle
         # misses it at a step misses every candidate there
         # (fmin / fmax skip NaN: a candidate with NaN states must not hide the others' pairs)

@@ -193,8 +193,8 @@ class Corridor:
 
     Attributes:
         ref_xy: ``(P, 2)`` reference polyline [m].
-        left_offset: ``(P,)`` [m] upper lateral bound.
-        right_offset: ``(P,)`` [m] lower lateral bound.
+        left_offset: ``(P,)`` [m] upper lateral bound (finite).
+        right_offset: ``(P,)`` [m] lower lateral bound (finite).
     """
 
     ref_xy: FloatArray
@@ -211,12 +211,14 @@ class Corridor:
                 raise ValueError(
                     f"Corridor.{name} must have shape ({ref.shape[0]},), got {arr.shape}"
                 )
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"Corridor.{name} must be finite (a wide bound, not inf)")
         if np.any(right > left):
             raise ValueError("Corridor: right_offset must be <= left_offset")
         object.__setattr__(self, "ref_xy", ref)
         object.__setattr__(self, "left_offset", left)
         object.__setattr__(self, "right_offset", right)
-        object.__setattr__(self, "frame", polyline_frame(ref))
+        object.__setattr__(self, "frame", polyline_frame(ref, validate=False))
 
     def bounds_at(self, xy: FloatArray) -> tuple[FloatArray, FloatArray, Any]:
         """Lower/upper offset bounds ``(...)`` [m] at the projections of ``xy (..., 2)``."""
@@ -282,7 +284,7 @@ class StopLine:
     def __post_init__(self) -> None:
         ref = check_polyline(self.ref_xy, "StopLine.ref_xy")
         object.__setattr__(self, "ref_xy", ref)
-        object.__setattr__(self, "frame", polyline_frame(ref))
+        object.__setattr__(self, "frame", polyline_frame(ref, validate=False))
         if not np.isfinite(self.s_stop):
             raise ValueError("StopLine.s_stop must be finite")
 
@@ -420,10 +422,14 @@ class ConstraintSet:
         changes: dict[str, Any] = {}
         if self.corridor is not None:
             ref = self.corridor.ref_xy - o
-            changes["corridor"] = _moved(self.corridor, ref_xy=ref, frame=polyline_frame(ref))
+            changes["corridor"] = _moved(
+                self.corridor, ref_xy=ref, frame=polyline_frame(ref, validate=False)
+            )
         if self.stop_line is not None:
             ref = self.stop_line.ref_xy - o
-            changes["stop_line"] = _moved(self.stop_line, ref_xy=ref, frame=polyline_frame(ref))
+            changes["stop_line"] = _moved(
+                self.stop_line, ref_xy=ref, frame=polyline_frame(ref, validate=False)
+            )
         if self.keep_out is not None:
             # (one contiguous pass; x - 0.0 is x, so yaw and size are unchanged)
             boxes = self.keep_out.agent_boxes - np.array((o[0], o[1], 0.0, 0.0, 0.0))

@@ -72,9 +72,13 @@ class PolylineFrame:
         return self._tree[0]
 
 
-def polyline_frame(ref_xy: FloatArray) -> PolylineFrame:
+def polyline_frame(ref_xy: FloatArray, validate: bool = True) -> PolylineFrame:
     """:class:`PolylineFrame` of ``ref_xy (P, 2)`` (computed once by constraints that project
-    onto the same polyline many times)."""
+    onto the same polyline many times). ``validate``: check the polyline first
+    (:func:`check_polyline`: ValueError for fewer than 2 points, non-finite points or a
+    zero-length segment); False for one the caller has checked (or moved rigidly)."""
+    if validate:
+        ref_xy = check_polyline(ref_xy, "ref_xy")
     seg = np.diff(ref_xy, axis=0)
     seg_len = np.linalg.norm(seg, axis=1)
     return PolylineFrame(

@@ -92,6 +92,8 @@ class RefinerConfig:
             )
         if self.qp_max_iter < 1:
             raise ValueError("RefinerConfig.qp_max_iter must be >= 1")
+        if self.keepout_slots < 1:
+            raise ValueError("RefinerConfig.keepout_slots must be >= 1")
         if self.active_tol is not None and not self.active_tol >= 0.0:
             raise ValueError("RefinerConfig.active_tol must be >= 0 or None")
 
@@ -729,7 +731,7 @@ class NLPRefiner:
             vals["clo"], vals["chi"] = lo, hi
         # (the stop line's rows are in every structure, see _key: neutral without an active one)
         if cs.stop_line is not None and cs.stop_line.active:
-            proj = project_to_polyline(cs.stop_line.ref_xy, cen_w)
+            proj = project_to_polyline(cs.stop_line.ref_xy, cen_w, cs.stop_line.frame)
             vals["st"] = proj.tangent.T
             vals["sc"] = proj.s - np.sum(proj.tangent * cen_w, axis=-1) - cs.stop_line.s_stop
         else:  # 0 . c - BIG <= 0

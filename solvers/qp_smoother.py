@@ -192,6 +192,18 @@ class SmootherConfig:
             raise ValueError("SmootherConfig.keepout_slots must be >= 1")
         if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0 and self.max_iter > 0):
             raise ValueError("SmootherConfig: bad OSQP tolerances / max_iter")
+        if self.eps_first is not None and not self.eps_first > 0.0:
+            raise ValueError("SmootherConfig.eps_first must be > 0 or None")
+        if not (self.rho > 0.0 and self.check_termination >= 0 and self.time_limit >= 0.0):
+            raise ValueError(
+                "SmootherConfig: need rho > 0, check_termination >= 0, time_limit >= 0"
+            )
+        if not (self.converged_tol >= 0.0 and self.residual_tol >= 0.0):
+            raise ValueError("SmootherConfig.converged_tol / residual_tol must be >= 0")
+        if not (self.trust_v > 0.0 and self.trust_steer > 0.0):
+            raise ValueError("SmootherConfig.trust_v / trust_steer must be > 0 (inf: none)")
+        if not (self.keepout_activation >= 0.0 and self.keepout_max_push > 0.0):
+            raise ValueError("SmootherConfig: need keepout_activation >= 0, keepout_max_push > 0")
         if not (self.skip_ref_tol >= 0.0 and self.skip_margin >= 0.0):
             raise ValueError("SmootherConfig.skip_ref_tol / skip_margin must be >= 0")
         if not (self.accel_margin >= 0.0 and self.hard_margin >= 0.0):

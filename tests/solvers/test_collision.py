@@ -272,3 +272,16 @@ def test_state_boxes() -> None:
     assert boxes_collide(state_boxes(states, 4.5, 1.8, margin=1.0), car, valid)[0, 0, 0]
     with pytest.raises(ValueError, match="states"):
         state_boxes(np.zeros((3, 2)), 4.5, 1.8)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "fcl"])
+@pytest.mark.parametrize(("k", "t", "m"), [(0, 5, 3), (2, 0, 3), (2, 5, 0), (0, 0, 0)])
+def test_empty_inputs(backend: str, k: int, t: int, m: int) -> None:
+    # no candidate (a fast pathway that proposed nothing), no step or no agent: empty answers
+    ego = np.zeros((k, t, 5)) + [0.0, 0.0, 0.0, 4.0, 2.0]
+    agents = np.zeros((t, m, 5)) + [1.0, 0.0, 0.0, 4.0, 2.0]
+    valid = np.ones((t, m), dtype=bool)
+    hit = boxes_collide(ego, agents, valid, backend=backend)
+    dist = signed_distance(ego, agents, valid, backend=backend)
+    assert hit.shape == dist.shape == (k, t, m)
+    assert hit.dtype == bool

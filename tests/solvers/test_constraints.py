@@ -109,6 +109,8 @@ def test_constraint_set_from_vehicle() -> None:
         (lambda: SpeedBounds(5.0, 1.0), "SpeedBounds"),
         (lambda: Corridor(np.zeros((1, 2)), np.zeros(1), np.zeros(1)), "ref_xy"),
         (lambda: Corridor(np.eye(2), np.zeros(3), np.zeros(2)), "left_offset"),
+        (lambda: Corridor(np.eye(2), np.full(2, np.nan), np.zeros(2)), "left_offset"),
+        (lambda: Corridor(np.eye(2), np.ones(2), np.full(2, -np.inf)), "right_offset"),
         (lambda: KeepOut(np.zeros((3, 2, 4)), np.ones((3, 2), bool)), "agent_boxes"),
         (lambda: KeepOut(np.zeros((3, 2, 5)), np.ones((3, 1), bool)), "valid"),
         (lambda: SpeedLimit(np.ones((2, 2))), "v_max"),

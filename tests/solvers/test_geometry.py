@@ -5,6 +5,7 @@ from __future__ import annotations
 from unittest import mock
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -174,3 +175,20 @@ def test_offset_box_distance_equals_box_closest_point() -> None:
         ),
         dist[outside],
     )
+
+
+@pytest.mark.parametrize(
+    ("ref", "match"),
+    [
+        (np.zeros((1, 2)), "shape"),  # one point: no segment
+        (np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]), "zero-length"),  # repeated point
+        (np.array([[0.0, 0.0], [np.nan, 1.0]]), "finite"),
+    ],
+)
+def test_projection_onto_a_bad_polyline_says_so(ref: np.ndarray, match: str) -> None:
+    # (without a frame the polyline is checked; before, one point failed inside argmin and a
+    # repeated point gave NaN tangents with a warning)
+    with pytest.raises(ValueError, match=match):
+        project_to_polyline(ref, np.zeros((3, 2)))
+    with pytest.raises(ValueError, match=match):
+        geometry.interp_along(ref, np.zeros(ref.shape[0]), np.zeros(3))

@@ -174,6 +174,8 @@ def test_refiner_config_checks_the_qp_settings() -> None:
         RefinerConfig(active_tol=-1.0)
     with pytest.raises(ValueError, match="convexify"):
         RefinerConfig(convexify="eigen")
+    with pytest.raises(ValueError, match="keepout_slots"):
+        RefinerConfig(keepout_slots=0)
     # one qrqp iteration per QP still ends in a status, not an exception
     x0, s0, ref_s, ref_c = feasible_reference(2, k=1, t=15, v0=10.0)
     out = NLPRefiner(P, RefinerConfig(qp_max_iter=1, time_budget_s=5.0)).refine(

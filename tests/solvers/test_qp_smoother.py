@@ -605,6 +605,27 @@ def test_bad_config_raises() -> None:
         SmootherConfig(backend="gurobi")
 
 
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"rho": -1.0}, "rho"),
+        ({"rho": float("nan")}, "rho"),
+        ({"eps_first": 0.0}, "eps_first"),
+        ({"check_termination": -1}, "check_termination"),
+        ({"time_limit": -1.0}, "time_limit"),
+        ({"converged_tol": -1.0}, "converged_tol"),
+        ({"trust_steer": 0.0}, "trust_steer"),
+        ({"keepout_max_push": 0.0}, "keepout_max_push"),
+        ({"keepout_activation": float("nan")}, "keepout_activation"),
+    ],
+)
+def test_bad_solver_settings_raise_at_construction(change: dict[str, float], match: str) -> None:
+    # (before, a negative rho was accepted here and failed inside OSQP's setup at the first
+    # smooth call)
+    with pytest.raises(ValueError, match=match):
+        SmootherConfig(**change)  # type: ignore[arg-type]
+
+
 # ------------------------------------------------------------------ no-correction shortcut
 
 
