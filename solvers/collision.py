@@ -63,6 +63,13 @@ def _check(ego: FloatArray, agents: FloatArray, valid: BoolArray) -> tuple[Any, 
         raise ValueError(f"agents has T={agents.shape[0]} steps, ego has T={ego.shape[1]}")
     if valid.shape != agents.shape[:2]:
         raise ValueError(f"valid must have shape {agents.shape[:2]}, got {valid.shape}")
+    if np.any(ego[..., 3:5] < 0.0):
+        raise ValueError("ego boxes must have length and width >= 0")
+    shown = agents[valid]  # (the boxes of the agents that exist)
+    if not np.all(np.isfinite(shown)):
+        raise ValueError("agents must be finite where valid (an invalid agent may hold NaN)")
+    if np.any(shown[:, 3:5] < 0.0):
+        raise ValueError("agent boxes must have length and width >= 0")
     return ego, agents, valid
 
 
@@ -164,7 +171,13 @@ def boxes_collide(
         backend: ``"numpy"`` (separating-axis test) or ``"fcl"``.
 
     Returns:
-        ``(K, T, M)`` bool; touching boxes (zero overlap) and invalid agents are False.
+        ``(K, T, M)`` bool; touching boxes (zero overlap) and invalid agents are False, and so
+        is an ego box with a non-finite entry (a candidate that failed upstream hides no
+        other candidate's collision).
+
+    Raises:
+        ValueError: on bad shapes, a negative length or width, or a non-finite box of an agent
+            marked valid.
     """
     ego, agents, valid = _check(ego, agents, valid)
     if backend == "numpy":
@@ -210,7 +223,8 @@ def signed_distance(
     """Signed distance ``(K, T, M)`` [m] between ego and agent boxes at the same step.
 
     Positive: the gap between separated boxes (exact). Negative: minus the penetration depth
-    (the shortest translation that separates them, exact for rectangles). Invalid agents: +inf.
+    (the shortest translation that separates them, exact for rectangles). Invalid agents: +inf;
+    an ego box with a non-finite entry: NaN. Raises as :func:`boxes_collide`.
 
     Args:
         ego: ``(K, T, 5)``; agents: ``(T, M, 5)``; valid: ``(T, M)``; backend as in
@@ -283,7 +297,12 @@ def _fcl_collide(ego: FloatArray, agents: FloatArray, valid: BoolArray) -> BoolA
         m_agents.registerObjects([_fcl_object(agents[t, m], int(m) + 1) for m in idx])
         m_agents.setup()
         m_ego = fcl.DynamicAABBTreeCollisionManager()
-        m_ego.registerObjects([_fcl_object(ego[k, t], -(k + 1)) for k in range(k_n)])
+        # (a candidate with a non-finite box collides with nothing, as in the numpy back end;
+        # python-fcl must not see it: it can crash the process on NaN)
+        ks = np.flatnonzero(np.all(np.isfinite(ego[:, t]), axis=1))
+        if ks.size == 0:
+            continue
+        m_ego.registerObjects([_fcl_object(ego[k, t], -(int(k) + 1)) for k in ks])
         m_ego.setup()
         hits: list[tuple[int, int]] = []
 
@@ -309,6 +328,9 @@ def _fcl_distance(ego: FloatArray, agents: FloatArray, valid: BoolArray) -> Floa
         idx = np.flatnonzero(valid[t])
         agent_objs = [_fcl_object(agents[t, m], 0) for m in idx]
         for k in range(k_n):
+            if not np.all(np.isfinite(ego[k, t])):  # (NaN, as the numpy back end gives)
+                out[k, t, idx] = np.nan
+                continue
             eo = _fcl_object(ego[k, t], 0)
             for m, ao in zip(idx, agent_objs, strict=True):
                 out[k, t, m] = fcl.distance(eo, ao, req, fcl.DistanceResult())

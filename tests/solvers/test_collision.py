@@ -285,3 +285,34 @@ def test_empty_inputs(backend: str, k: int, t: int, m: int) -> None:
     dist = signed_distance(ego, agents, valid, backend=backend)
     assert hit.shape == dist.shape == (k, t, m)
     assert hit.dtype == bool
+
+
+@pytest.mark.parametrize("backend", ["numpy", "fcl"])
+def test_non_finite_ego_box_collides_with_nothing(backend: str) -> None:
+    # (python-fcl crashed the process on a NaN box: the fcl back end must not hand it one)
+    ego = np.array([[[np.nan, 0.0, 0.0, 4.0, 2.0]], [[1.0, 0.0, 0.0, 4.0, 2.0]]])  # (2, 1, 5)
+    agents = np.array([[[2.0, 0.0, 0.0, 4.0, 2.0]]])
+    valid = np.ones((1, 1), dtype=bool)
+    hit = boxes_collide(ego, agents, valid, backend=backend)
+    dist = signed_distance(ego, agents, valid, backend=backend)
+    assert hit[:, 0, 0].tolist() == [False, True]
+    assert np.isnan(dist[0, 0, 0])
+    assert dist[1, 0, 0] == pytest.approx(-2.0)  # 3 m overlap along x, 2 m across
+
+
+@pytest.mark.parametrize("backend", ["numpy", "fcl"])
+def test_bad_boxes_raise(backend: str) -> None:
+    ego = np.array([[[0.0, 0.0, 0.0, 4.0, 2.0]]])
+    agents = np.array([[[5.0, 0.0, 0.0, 4.0, 2.0]]])
+    valid = np.ones((1, 1), dtype=bool)
+    for fn in (boxes_collide, signed_distance):
+        with pytest.raises(ValueError, match="finite where valid"):
+            fn(ego, np.full_like(agents, np.nan), valid, backend=backend)
+        with pytest.raises(ValueError, match="length and width"):
+            fn(ego, agents * [1, 1, 1, -1, 1], valid, backend=backend)
+        with pytest.raises(ValueError, match="length and width"):
+            fn(ego * [1, 1, 1, 1, -1], agents, valid, backend=backend)
+    # an invalid agent may hold anything
+    hidden = np.full_like(agents, np.nan)
+    assert not boxes_collide(ego, hidden, ~valid, backend=backend).any()
+    assert np.all(signed_distance(ego, hidden, ~valid, backend=backend) == np.inf)
