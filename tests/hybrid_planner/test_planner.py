@@ -17,6 +17,7 @@ from hybrid_planner.runners.executor import execute
 from hybrid_planner.types import (
     CandidateStatus,
     EgoState,
+    Lane,
     PlanResult,
     Scene,
     TrafficLightState,
@@ -260,3 +261,52 @@ def test_plan_contract_on_random_scenes(seed: int) -> None:
     if v0**2 * abs(np.tan(steer)) / p.wheelbase < 0.8 * p.a_max:  # (a start within them)
         viol = planner.vehicle_bounds.max_violation(tr.states[None], tr.controls[None], tr.dt)
         assert viol[0] < 1e-4, (name, viol)
+
+
+def _lane_along(centre: np.ndarray, lane_id: int = 0) -> Lane:
+    """A lane 3.5 m wide around the centreline ``(P, 2)``."""
+    c = np.asarray(centre, dtype=np.float64)
+    d = np.gradient(c, axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    n = 1.75 * np.stack((-d[:, 1], d[:, 0]), axis=1)
+    return Lane(id=lane_id, centerline=c, left=c + n, right=c - n, speed_limit=30.0)
+
+
+_XS = np.linspace(-50.0, 350.0, 81)
+_STRAIGHT = np.stack((_XS, np.zeros_like(_XS)), axis=1)
+_HALF_TURN = np.linspace(0.0, np.pi, 40)
+_ODD_SCENES = {
+    # lane geometry the planner must survive: (centreline, ego [x, y, yaw, v])
+    "5 m lane": (np.array([[0.0, 0.0], [5.0, 0.0]]), [0.0, 0.0, 0.0, 15.0]),
+    "repeated vertex": (np.insert(_STRAIGHT, 40, _STRAIGHT[40], axis=0), [0.0, 0.0, 0.0, 15.0]),
+    "U-turn r=8 m": (
+        np.stack((8.0 * np.sin(_HALF_TURN), 8.0 - 8.0 * np.cos(_HALF_TURN)), axis=1),
+        [0.0, 0.0, 0.0, 10.0],
+    ),
+    "90 degree kink": (np.array([[-50.0, 0.0], [20.0, 0.0], [20.0, 100.0]]), [0, 0, 0, 15.0]),
+    "50 m off the lane": (_STRAIGHT, [0.0, 50.0, 0.0, 15.0]),
+    "facing backwards": (_STRAIGHT, [0.0, 0.0, np.pi, 15.0]),
+    "beyond the lane's end": (_STRAIGHT, [400.0, 0.0, 0.0, 15.0]),
+    "above v_max": (_STRAIGHT, [0.0, 0.0, 0.0, 60.0]),
+}
+
+
+@pytest.mark.parametrize("name", list(_ODD_SCENES))
+def test_plan_survives_odd_lanes_and_starts(name: str) -> None:
+    # (probed in round 11 with every solver-stage set-up; the default set-up is kept here)
+    centre, ego = _ODD_SCENES[name]
+    base = straight_road_scene()
+    scene = dataclasses.replace(
+        base,
+        lanes=(_lane_along(centre),),
+        route=(0,),
+        stop_lines=(),
+        ego=EgoState(np.asarray(ego, dtype=np.float64), 4.508, 1.61),
+    )
+    planner = _CONTRACT_PLANNERS.setdefault(
+        "odd", HybridPlanner(PlannerConfig(slow=SlowConfig(mode="sync")))
+    )
+    planner.reset()
+    tr = planner.plan(scene).trajectory
+    assert np.all(np.isfinite(tr.states)) and np.all(np.isfinite(tr.controls))
+    np.testing.assert_allclose(tr.states[0], scene.ego.state, atol=1e-9)
