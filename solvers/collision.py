@@ -291,17 +291,15 @@ def _fcl_collide(ego: FloatArray, agents: FloatArray, valid: BoolArray) -> BoolA
     out = np.zeros((k_n, t_n, m_n), dtype=bool)
     for t in range(t_n):
         idx = np.flatnonzero(valid[t])
-        if idx.size == 0:
+        # (a candidate with a non-finite box collides with nothing, as in the numpy back end;
+        # python-fcl must not see it: it can crash the process on NaN)
+        ks = np.flatnonzero(np.all(np.isfinite(ego[:, t]), axis=1))
+        if idx.size == 0 or ks.size == 0:
             continue
         m_agents = fcl.DynamicAABBTreeCollisionManager()
         m_agents.registerObjects([_fcl_object(agents[t, m], int(m) + 1) for m in idx])
         m_agents.setup()
         m_ego = fcl.DynamicAABBTreeCollisionManager()
-        # (a candidate with a non-finite box collides with nothing, as in the numpy back end;
-        # python-fcl must not see it: it can crash the process on NaN)
-        ks = np.flatnonzero(np.all(np.isfinite(ego[:, t]), axis=1))
-        if ks.size == 0:
-            continue
         m_ego.registerObjects([_fcl_object(ego[k, t], -(int(k) + 1)) for k in ks])
         m_ego.setup()
         hits: list[tuple[int, int]] = []

@@ -1,4 +1,4 @@
-"""Synthetic scenes for tests: a straight multi-lane road along +x."""
+"""Synthetic scenes for tests: a straight multi-lane road along +x, and lanes of any shape."""
 
 from __future__ import annotations
 
@@ -38,6 +38,16 @@ def straight_lanes(n_lanes: int = 3, length: float = 400.0, x0: float = -50.0) -
             )
         )
     return tuple(lanes)
+
+
+def lane_along(centre: np.ndarray, lane_id: int = 0, speed_limit: float = 30.0) -> Lane:
+    """A lane ``LANE_WIDTH`` wide around the centreline ``(P, 2)`` [m] (boundaries offset along
+    the normals of the centreline's tangents, by central differences)."""
+    c = np.asarray(centre, dtype=np.float64)
+    d = np.gradient(c, axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    n = 0.5 * LANE_WIDTH * np.stack((-d[:, 1], d[:, 0]), axis=1)
+    return Lane(id=lane_id, centerline=c, left=c + n, right=c - n, speed_limit=speed_limit)
 
 
 def make_agents(states: Sequence[Sequence[float]], kinds: Sequence[int] | None = None) -> Agents:

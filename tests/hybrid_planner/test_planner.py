@@ -17,7 +17,6 @@ from hybrid_planner.runners.executor import execute
 from hybrid_planner.types import (
     CandidateStatus,
     EgoState,
-    Lane,
     PlanResult,
     Scene,
     TrafficLightState,
@@ -25,7 +24,7 @@ from hybrid_planner.types import (
 )
 from solvers.dynamics import centre_state_to_ks, ks_to_centre_state
 from solvers.nlp_refiner import NLPRefiner
-from tests.scenes import make_agents, straight_road_scene
+from tests.scenes import lane_along, make_agents, straight_road_scene
 
 DT_WORLD = 0.2  # [s]
 
@@ -263,15 +262,6 @@ def test_plan_contract_on_random_scenes(seed: int) -> None:
         assert viol[0] < 1e-4, (name, viol)
 
 
-def _lane_along(centre: np.ndarray, lane_id: int = 0) -> Lane:
-    """A lane 3.5 m wide around the centreline ``(P, 2)``."""
-    c = np.asarray(centre, dtype=np.float64)
-    d = np.gradient(c, axis=0)
-    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-    n = 1.75 * np.stack((-d[:, 1], d[:, 0]), axis=1)
-    return Lane(id=lane_id, centerline=c, left=c + n, right=c - n, speed_limit=30.0)
-
-
 _XS = np.linspace(-50.0, 350.0, 81)
 _STRAIGHT = np.stack((_XS, np.zeros_like(_XS)), axis=1)
 _HALF_TURN = np.linspace(0.0, np.pi, 40)
@@ -298,7 +288,7 @@ def test_plan_survives_odd_lanes_and_starts(name: str) -> None:
     base = straight_road_scene()
     scene = dataclasses.replace(
         base,
-        lanes=(_lane_along(centre),),
+        lanes=(lane_along(centre),),
         route=(0,),
         stop_lines=(),
         ego=EgoState(np.asarray(ego, dtype=np.float64), 4.508, 1.61),
