@@ -7,6 +7,7 @@ that names the offending key path, e.g. ``fast.horizon_s: expected float, got st
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -144,6 +145,10 @@ class SlowConfig:
             raise ValueError(f"slow.cache_mode: off, record or replay, got {self.cache_mode!r}")
         if self.cache_mode != "off" and not self.cache_path:
             raise ValueError("slow.cache_path: needed when cache_mode is record or replay")
+        for name in ("ttl_s", "timeout_s", "max_scene_change"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
+                raise ValueError(f"slow.{name}: must be finite and > 0, got {value!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,7 +211,7 @@ def _from_dict(cls: type[T], data: Any, prefix: str) -> T:
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{prefix or 'config'}: {exc}")
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: {exc}")
 
 
 def _coerce(tp: Any, value: Any, path: str) -> Any:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -26,7 +28,7 @@ from hybrid_planner.reward import (
     reward_uncertainty,
 )
 from hybrid_planner.scene_constraints import scene_constraints, stop_line_gap
-from hybrid_planner.switching import SwitchDecision, SwitchMemory, SwitchReason, decide
+from hybrid_planner.switching import SwitchDecision, SwitchMemory, decide
 from hybrid_planner.traffic_rules import speed_cap
 from hybrid_planner.types import (
     AgentKind,
@@ -35,6 +37,7 @@ from hybrid_planner.types import (
     Feedback,
     FloatArray,
     IntArray,
+    Lane,
     Pathway,
     PlanResult,
     Scene,
@@ -70,17 +73,22 @@ class PlannerMemory:
     """Everything the planner keeps between cycles of one scenario.
 
     Attributes:
-        lane_key: identity of the lane set the lane graph was built for.
+        lane_key: the lane set the lane graph was built for (rebuilt when a lane differs in
+            any field, not only in its id).
         lanes: lane look-ups for the current map.
         feedback: the active slow-pathway feedback, if any.
+        feedback_polled: whether ``feedback`` came from the slow runner's poll (then it ends
+            when the runner drops it: TTL, scene change, a vanished key object) rather than
+            from :meth:`HybridPlanner.set_feedback` (then its TTL ends it).
         switch: the switch's hysteresis and budget state.
         previous: the previous cycle's chosen trajectory.
         cycle: number of cycles planned since :meth:`HybridPlanner.reset`.
     """
 
-    lane_key: tuple[int, ...] | None = None
+    lane_key: tuple[Lane, ...] | None = None
     lanes: LaneGraph | None = None
     feedback: Feedback | None = None
+    feedback_polled: bool = False
     switch: SwitchMemory = SwitchMemory()
     previous: Trajectory | None = None
     cycle: int = 0
@@ -175,8 +183,9 @@ class HybridPlanner:
         self.close()
 
     def set_feedback(self, feedback: Feedback | None) -> None:
-        """Apply a slow-pathway answer from the next cycle on (None clears it)."""
+        """Apply a slow-pathway answer from the next cycle on, until its TTL (None clears it)."""
         self.memory.feedback = feedback
+        self.memory.feedback_polled = False
 
     def plan(self, scene: Scene) -> PlanResult:
         """Plan one cycle for ``scene``; see the class docstring."""
@@ -516,25 +525,23 @@ class HybridPlanner:
         feedback: Feedback | None,
     ) -> SwitchDecision:
         cfg = self.config
-        if not ranking.usable.any():
-            decision = SwitchDecision(True, SwitchReason.ALL_INFEASIBLE)
-            mem = self.memory.switch
-        else:
-            stats = distribution_stats(
-                np.where(ranking.usable, ranking.reward, -np.inf),
-                ranking.usable,
-                ranking.status == CandidateStatus.COLLISION,
-                cfg.switch.temperature,
-            )
-            best = ranking.chosen
-            decision, mem = decide(
-                stats,
-                float(uncertainty[best]),
-                self.memory.switch,
-                scene.t,
-                feedback is not None,
-                cfg.switch,
-            )
+        # (no usable candidate: the stats say so, and the switch fires all_infeasible through
+        # the same hysteresis, interval and budget as every other trigger)
+        stats = distribution_stats(
+            np.where(ranking.usable, ranking.reward, -np.inf),
+            ranking.usable,
+            ranking.status == CandidateStatus.COLLISION,
+            cfg.switch.temperature,
+        )
+        best = ranking.chosen
+        decision, mem = decide(
+            stats,
+            float(uncertainty[best]) if best >= 0 else math.nan,
+            self.memory.switch,
+            scene.t,
+            feedback is not None,
+            cfg.switch,
+        )
         self.memory.switch = mem
         if decision.ask_slow and self.slow is not None:
             self.slow.submit(scene, candidates, scene.t)
@@ -591,11 +598,10 @@ class HybridPlanner:
         return Trajectory(states, controls, self.config.fast.dt)
 
     def _lanes(self, scene: Scene) -> LaneGraph:
-        key = tuple(lane.id for lane in scene.lanes)
         mem = self.memory
-        if mem.lanes is None or mem.lane_key != key:
+        if mem.lanes is None or mem.lane_key is None or not _same_lanes(mem.lane_key, scene.lanes):
             mem.lanes = LaneGraph(scene.lanes)
-            mem.lane_key = key
+        mem.lane_key = scene.lanes  # (the same objects next cycle: an identity check only)
         return mem.lanes
 
     def _active_feedback(self, scene: Scene) -> Feedback | None:
@@ -603,11 +609,32 @@ class HybridPlanner:
             answer = self.slow.poll(scene.t, scene)
             if answer is not None:
                 self.memory.feedback = answer
+                self.memory.feedback_polled = True
+            elif self.memory.feedback_polled:  # the runner dropped it (and counted why)
+                self.memory.feedback = None
+                self.memory.feedback_polled = False
         fb = self.memory.feedback
         if fb is not None and not fb.active(scene.t):
             self.memory.feedback = None
             return None
         return fb
+
+
+def _same_lanes(a: tuple[Lane, ...], b: tuple[Lane, ...]) -> bool:
+    """Whether two lane sets are equal in every field (the same objects: at once)."""
+    if len(a) != len(b):
+        return False
+    for x, y in zip(a, b, strict=True):
+        if x is y:
+            continue
+        for f in dataclasses.fields(Lane):
+            u, v = getattr(x, f.name), getattr(y, f.name)
+            if isinstance(u, np.ndarray):
+                if not np.array_equal(u, v):
+                    return False
+            elif u != v:
+                return False
+    return True
 
 
 def _path_tube(constraints: ConstraintSet, states: FloatArray) -> ConstraintSet:
@@ -660,7 +687,10 @@ def _make_slow_runner(config: PlannerConfig) -> Any:
 
     sc = config.slow
     cache = ReplayCache(sc.cache_path, sc.cache_mode) if sc.cache_mode != "off" else None  # type: ignore[arg-type]
-    backend = None if sc.cache_mode == "replay" else make_backend(sc.backend, **dict(sc.options))
+    options = dict(sc.options)
+    if sc.backend == "openai":  # its retries end with the runner's timeout (the slot frees)
+        options.setdefault("total_timeout_s", sc.timeout_s)
+    backend = None if sc.cache_mode == "replay" else make_backend(sc.backend, **options)
     return AsyncSlowRunner(
         backend,
         ttl_s=sc.ttl_s,

@@ -147,7 +147,10 @@ class RewardConfig:
             v = getattr(self, f)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"RewardConfig.{f}: must be finite and > 0, got {v}")
-        if self.distance_cutoff < self.margin_agent + self.margin_vulnerable:
+        if not (
+            math.isfinite(self.distance_cutoff)
+            and self.distance_cutoff >= self.margin_agent + self.margin_vulnerable
+        ):
             raise ValueError(
                 "RewardConfig.distance_cutoff: must be >= margin_agent + margin_vulnerable, "
                 f"got {self.distance_cutoff}"
@@ -157,7 +160,9 @@ class RewardConfig:
                 f"RewardConfig.uncertainty_method: one of {UNCERTAINTY_METHODS}, "
                 f"got {self.uncertainty_method!r}"
             )
-        if self.uncertainty_samples < 2:
+        if isinstance(self.uncertainty_samples, bool) or not (
+            isinstance(self.uncertainty_samples, int | np.integer) and self.uncertainty_samples >= 2
+        ):
             raise ValueError(
                 f"RewardConfig.uncertainty_samples: must be >= 2, got {self.uncertainty_samples}"
             )

@@ -87,17 +87,20 @@ class SwitchConfig:
                 f"SwitchConfig.flat_entropy: must be in [0, 1], got {self.flat_entropy}"
             )
         for name in ("n_enter", "n_exit"):
-            if int(getattr(self, name)) < 1:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"SwitchConfig.{name}: must be >= 1, got {getattr(self, name)}")
-        if not self.min_interval_s >= 0.0:
+        if not (math.isfinite(self.min_interval_s) and self.min_interval_s >= 0.0):
             raise ValueError(
                 f"SwitchConfig.min_interval_s: must be >= 0, got {self.min_interval_s}"
             )
-        if self.max_calls_per_window < 0:
+        if isinstance(self.max_calls_per_window, bool) or not (
+            isinstance(self.max_calls_per_window, int) and self.max_calls_per_window >= 0
+        ):
             raise ValueError(
                 f"SwitchConfig.max_calls_per_window: must be >= 0, got {self.max_calls_per_window}"
             )
-        if not self.budget_window_s > 0.0:
+        if not (math.isfinite(self.budget_window_s) and self.budget_window_s > 0.0):
             raise ValueError(
                 f"SwitchConfig.budget_window_s: must be > 0, got {self.budget_window_s}"
             )
@@ -182,6 +185,8 @@ def decide(
     Returns:
         The decision with its reason, and the memory to pass to the next cycle.
     """
+    if not math.isfinite(t):
+        raise ValueError(f"decide: t must be finite, got {t}")
     if t < memory.last_request_t:
         raise ValueError(f"decide: time went backwards ({t} < {memory.last_request_t})")
     fired = trigger(stats, uncertainty_best, config)

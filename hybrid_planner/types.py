@@ -147,6 +147,11 @@ def _positive(name: str, value: float) -> float:
     return v
 
 
+def _of_type(name: str, value: Any, cls: type) -> None:
+    if not isinstance(value, cls):
+        raise ValidationError(f"{name}: expected a {cls.__name__}, got {type(value).__name__}")
+
+
 def _set(obj: Any, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)
 
@@ -309,8 +314,8 @@ class Lane:
 
     def __post_init__(self) -> None:
         c = _array(f"lane[{self.id}].centerline", self.centerline, (None, 2))
-        if c.shape[0] < 2:
-            raise ValidationError(f"lane[{self.id}].centerline: needs at least 2 points")
+        if c.shape[0] < 2 or not np.any(c != c[0]):
+            raise ValidationError(f"lane[{self.id}].centerline: needs at least 2 distinct points")
         _set(self, "centerline", c)
         _set(self, "left", _array(f"lane[{self.id}].left", self.left, (c.shape[0], 2)))
         _set(self, "right", _array(f"lane[{self.id}].right", self.right, (c.shape[0], 2)))
@@ -418,7 +423,11 @@ class Scene:
             raise ValidationError(f"scene.t: non-finite value {t}")
         _set(self, "t", t)
         _set(self, "dt", _positive("scene.dt", self.dt))
+        _of_type("scene.ego", self.ego, EgoState)
+        _of_type("scene.agents", self.agents, Agents)
         _set(self, "lanes", tuple(self.lanes))
+        for i, lane in enumerate(self.lanes):
+            _of_type(f"scene.lanes[{i}]", lane, Lane)
         ids = [lane.id for lane in self.lanes]
         if len(set(ids)) != len(ids):
             raise ValidationError("scene.lanes: lane ids must be unique")
@@ -428,6 +437,10 @@ class Scene:
         if missing:
             raise ValidationError(f"scene.route: lane ids {missing} are not in scene.lanes")
         _set(self, "stop_lines", tuple(self.stop_lines))
+        for i, line in enumerate(self.stop_lines):
+            _of_type(f"scene.stop_lines[{i}]", line, StopLine)
+        if self.goal is not None:
+            _of_type("scene.goal", self.goal, GoalRegion)
         sl = float(self.speed_limit)
         if np.isnan(sl) or sl <= 0.0:
             raise ValidationError(f"scene.speed_limit: must be > 0 or inf, got {sl}")
@@ -586,6 +599,7 @@ class Feedback:
             except ValueError:
                 raise ValidationError(f"feedback.meta_actions: unknown meta-action {a!r}")
         _set(self, "meta_actions", tuple(acts))
+        _of_type("feedback.planning_state", self.planning_state, PlanningState)
         if self.v_target is not None:
             v = float(self.v_target)
             if not np.isfinite(v) or v < 0.0:

@@ -15,7 +15,7 @@ import json
 import re
 from typing import Any
 
-from hybrid_planner.slow.schema import AnswerError, SlowAnswer, validate_answer
+from hybrid_planner.slow.schema import ANSWER_FIELDS, AnswerError, SlowAnswer, validate_answer
 from hybrid_planner.types import MetaAction, PlanningState
 
 _FENCE = re.compile(r"```(?:json|JSON)?\s*(.*?)```", re.DOTALL)
@@ -85,7 +85,19 @@ def _replace_outside_strings(text: str, mapping: dict[str, str]) -> str:
 
 
 def _loads(candidate: str) -> Any:
-    """json.loads, then with trailing commas removed, then as a Python literal."""
+    """json.loads, then with trailing commas removed, then as a Python literal.
+
+    Raises:
+        ValueError: when none of them parses (also for nesting too deep for the decoders and
+            for literals that are not data, e.g. ``{[1]: 2}``).
+    """
+    try:
+        return _loads_unchecked(candidate)
+    except (RecursionError, TypeError, MemoryError):
+        raise ValueError("not JSON") from None
+
+
+def _loads_unchecked(candidate: str) -> Any:
     try:
         return json.loads(candidate)
     except json.JSONDecodeError:
@@ -104,21 +116,28 @@ def _loads(candidate: str) -> Any:
     py = _replace_outside_strings(fixed, {"true": "True", "false": "False", "null": "None"})
     try:
         value = ast.literal_eval(py)
-    except (ValueError, SyntaxError, MemoryError, RecursionError):
+    except (ValueError, SyntaxError):
         raise ValueError("not JSON") from None
     return value
+
+
+def _answer_like(obj: dict[str, Any]) -> bool:
+    """Whether a decoded object names at least one answer field (under any spelling)."""
+    return any(_KEY_ALIASES.get(_norm_key(k)) in ANSWER_FIELDS for k in obj)
 
 
 def extract_json(text: str) -> dict[str, Any]:
     """The JSON object in a raw answer.
 
-    Tries, in order: the whole text; the contents of ```` ```json ```` fences; every balanced
-    ``{...}`` span (the first that parses wins). Each candidate may have trailing commas, Python
-    literals (``True``/``None``) or single-quoted strings.
+    Tries the whole text, then the contents of ```` ```json ```` fences and every balanced
+    ``{...}`` span. Each candidate may have trailing commas, Python literals (``True``/``None``)
+    or single-quoted strings. Where the text holds more than one *different* object naming
+    answer fields (a draft and a correction), the answer is ambiguous and rejected; otherwise
+    the answer-like object (or the first object) is returned.
 
     Raises:
         AnswerError: ``not_json`` when nothing parses, ``not_object`` when the JSON found is not
-            an object.
+            an object, ``ambiguous`` for several different answer objects.
     """
     if not isinstance(text, str):
         raise AnswerError("bad_type", f"raw answer: expected text, got {type(text).__name__}")
@@ -128,7 +147,8 @@ def extract_json(text: str) -> dict[str, Any]:
     for c in list(candidates):
         candidates += _balanced_objects(c)
     found_other: Any = None
-    for c in candidates:
+    found: list[dict[str, Any]] = []
+    for n, c in enumerate(candidates):
         if not c:
             continue
         try:
@@ -136,8 +156,21 @@ def extract_json(text: str) -> dict[str, Any]:
         except ValueError:
             continue
         if isinstance(value, dict):
-            return value
+            if n == 0:
+                return value  # the whole text
+            if value not in found:
+                found.append(value)
+            continue
         found_other = value if found_other is None else found_other
+    answers = [v for v in found if _answer_like(v)]
+    if len(answers) > 1:
+        raise AnswerError(
+            "ambiguous",
+            f"{len(answers)} different answer objects in the text (a draft and a "
+            "correction?): not guessing which one is meant",
+        )
+    if answers or found:
+        return answers[0] if answers else found[0]
     if found_other is not None:
         raise AnswerError("not_object", f"JSON found, but it is a {type(found_other).__name__}")
     raise AnswerError("not_json", f"no JSON object in the answer ({stripped[:80]!r})")
@@ -169,6 +202,8 @@ _KEY_ALIASES = {
     "reasoning": "justification",
     "backend": "backend",
 }
+# fields whose value steers the plan: two different spellings of one are ambiguous
+_DECISIVE = frozenset({"plan", "planning_state", "v_target", "key_objects"})
 _OBJECT_ALIASES = {
     "id": "id",
     "object_id": "id",
@@ -214,6 +249,12 @@ _PHRASES: tuple[tuple[MetaAction, re.Pattern[str]], ...] = (
     (MetaAction.YIELD, re.compile(r"\b(yield\w*|give[ _]way)\b")),
     (MetaAction.WAIT, re.compile(r"\b(wait\w*)\b")),
 )
+# a negated clause ("do not stop", "no need to brake", "without stopping", "non-stop") is
+# never mapped: the answer is rejected rather than read as the opposite action
+_NEGATION = re.compile(
+    r"\b(not|don'?t|doesn'?t|never|no[ _]need|without|avoid\w*|non|instead[ _]of|rather[ _]than)"
+    r"\b|n't\b"
+)
 _CLAUSE_SPLIT = re.compile(r"\s*(?:,|;|\.|->|=>|\band then\b|\bthen\b|\band\b|\n)\s*")
 _TRUE = {"true", "yes", "y", "1"}
 _FALSE = {"false", "no", "n", "0", "none"}
@@ -229,7 +270,8 @@ def meta_actions_from_text(text: str) -> tuple[MetaAction, ...] | None:
     """Meta-actions named in ``text``, in order, or None when a clause is ambiguous or empty.
 
     ``"DECELERATE"`` or ``"slow down, then stop"`` map; ``"stop or turn left"`` (one clause, two
-    actions) and ``"drive nicely"`` (no action) do not.
+    actions), ``"drive nicely"`` (no action) and a clause with a negation (``"do not stop"``,
+    ``"no need to brake"``, ``"without stopping"``) do not.
     """
     exact = text.strip().upper().replace(" ", "_").replace("-", "_")
     if exact in MetaAction.__members__:
@@ -246,7 +288,7 @@ def meta_actions_from_text(text: str) -> tuple[MetaAction, ...] | None:
         # "stop line" and "stop sign" are nouns, not actions
         c = re.sub(r"\bstop[ _](lines?|signs?)\b", "", c)
         hits = [a for a, pat in _PHRASES if pat.search(c)]
-        if len(hits) > 1:
+        if len(hits) > 1 or (hits and _NEGATION.search(c)):
             return None
         if len(hits) == 1:
             actions.append(hits[0])
@@ -332,10 +374,15 @@ def simplify(obj: dict[str, Any]) -> dict[str, Any]:
     that validation reports them.
     """
     out: dict[str, Any] = {}
+    spelled: dict[str, str] = {}  # schema key -> the key of obj it was taken from
     for k, v in obj.items():
         key = _KEY_ALIASES.get(_norm_key(k), str(k))
-        if key not in out:
+        if key in out and out[key] != v and key in _DECISIVE:
+            # two spellings of a field that steers the plan, with different values
+            raise AnswerError("ambiguous", f"{spelled[key]!r} and {k!r} both give {key!r}")
+        if key not in out or k == key:  # the schema's own spelling beats an alias
             out[key] = v
+            spelled[key] = str(k)
     if isinstance(out.get("traffic_signs"), str):
         out["traffic_signs"] = [out["traffic_signs"]] if out["traffic_signs"].strip() else []
     if out.get("traffic_signs") is None and "traffic_signs" in out:

@@ -10,13 +10,18 @@ in scene time) or the scene has changed too much since the snapshot. Every failu
 exception or timeout, unparsable or inconsistent answer, stale or outdated answer, replay miss —
 becomes a counted discard in :attr:`AsyncSlowRunner.discards`, never an exception in the caller.
 
-``synchronous=True`` computes the answer inside ``submit`` (deterministic tests and replay); the
-answer still applies only from the next cycle.
+``synchronous=True`` waits inside ``submit`` for the answer (deterministic tests and replay),
+but never longer than ``timeout_s``: a call still running then is abandoned and counted as a
+timeout, as in the asynchronous mode (it finishes on the worker thread, which stays busy until
+it returns; submits meanwhile are skipped). The answer still applies only from the next cycle.
+A hung back-end call cannot be interrupted (Python threads cannot be killed): its daemon thread
+lives until the call returns or the process ends.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -45,6 +50,7 @@ RUNNER_REASONS = (
     "scene_changed",  # the ego moved more than max_scene_change since the snapshot
     "key_object_vanished",  # a key object of the answer is no longer in the scene
     "superseded",  # a newer accepted answer arrived before this one was ever applied
+    "answer_error",  # checking or converting the answer raised something unforeseen (a bug)
 )
 
 
@@ -140,7 +146,8 @@ class AsyncSlowRunner:
         max_scene_change: [m] an answer is dropped once the ego is this far from the snapshot.
         timeout_s: [s] wall time a back-end call may take; later answers are discarded.
         cache: record/replay cache, or None.
-        synchronous: compute the answer inside :meth:`submit` (for deterministic runs).
+        synchronous: wait inside :meth:`submit` for the answer, at most ``timeout_s`` (for
+            deterministic runs).
         camera: camera for the visual prompt (default :meth:`Camera.default`).
         front_image: callable ``scene -> (H, W, 3) uint8`` RGB camera image, or None to render
             a synthetic front view.
@@ -158,8 +165,13 @@ class AsyncSlowRunner:
         camera: Camera | None = None,
         front_image: Callable[[Scene], np.ndarray] | None = None,
     ) -> None:
-        if ttl_s <= 0 or timeout_s <= 0 or max_scene_change <= 0:
-            raise ValueError("AsyncSlowRunner: ttl_s, timeout_s, max_scene_change must be > 0")
+        for name, value in (
+            ("ttl_s", ttl_s),
+            ("timeout_s", timeout_s),
+            ("max_scene_change", max_scene_change),
+        ):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"AsyncSlowRunner.{name}: must be finite and > 0, got {value!r}")
         if backend is None and (cache is None or cache.mode != "replay"):
             raise ValueError("AsyncSlowRunner: backend may only be None in replay mode")
         self.backend = backend
@@ -188,9 +200,8 @@ class AsyncSlowRunner:
         self._applied_seq = -1
         self._closed = False
         self._thread: threading.Thread | None = None
-        if not self.synchronous:
-            # started here, not in submit(): starting a thread can take milliseconds
-            self._ensure_thread()
+        # started here, not in submit(): starting a thread can take milliseconds
+        self._ensure_thread()
 
     # ------------------------------------------------------------------ public
 
@@ -201,7 +212,8 @@ class AsyncSlowRunner:
             return self._queued is not None or self._in_flight is not None
 
     def submit(self, scene: Scene, candidates: Candidates | None, t: float | None = None) -> bool:
-        """Ask the slow pathway about this cycle; never blocks (unless ``synchronous``).
+        """Ask the slow pathway about this cycle; never blocks (``synchronous``: at most
+        ``timeout_s``).
 
         Args:
             scene: the cycle's scene (an immutable snapshot).
@@ -221,18 +233,18 @@ class AsyncSlowRunner:
             self._seq += 1
             req = _Request(self._seq, t_req, scene, candidates, time.perf_counter())
             self._count("submitted")
-            if not self.synchronous:
-                self._queued = req
-                self._ensure_thread()
-                self._wake.notify()
-                return True
-            self._in_flight = req
-        try:
-            self._process(req)
-        finally:
-            with self._lock:
-                self._in_flight = None
-                self._idle.notify_all()
+            self._queued = req
+            self._ensure_thread()
+            self._wake.notify()
+            if self.synchronous:  # wait for the worker, at most timeout_s
+                deadline = req.wall_start + self.timeout_s
+                while self._queued is req or self._in_flight is req:
+                    left = deadline - time.perf_counter()
+                    if left <= 0.0:
+                        req.abandoned = True
+                        self.discards.add("timeout")
+                        break
+                    self._idle.wait(left)
         return True
 
     def poll(self, t: float, scene: Scene) -> Feedback | None:
@@ -290,13 +302,17 @@ class AsyncSlowRunner:
             return True
 
     def close(self, timeout_s: float = 1.0) -> None:
-        """Stop the worker thread (an in-flight call is abandoned, not interrupted)."""
+        """Stop the worker thread: an idle one is joined (at most ``timeout_s``); an in-flight
+        call is abandoned, not interrupted nor waited for (its thread ends when it returns)."""
         with self._lock:
             self._closed = True
             self._queued = None
             self._wake.notify_all()
             thread = self._thread
-        if thread is not None:
+            busy = self._in_flight is not None
+            if self._in_flight is not None:
+                self._in_flight.abandoned = True
+        if thread is not None and not busy:
             thread.join(timeout_s)
 
     def __enter__(self) -> AsyncSlowRunner:
@@ -370,14 +386,19 @@ class AsyncSlowRunner:
         if error is not None:
             self._discard(req, error)
             return
-        assert raw is not None
+        if raw is None:  # a back end (or a recorded line) with no answer and no error
+            self._discard(req, "not_json")
+            return
         try:
             answer = parse_answer(raw, backend=backend_name)
             check_consistency(answer, req.scene)
+            feedback = to_feedback(answer, req.t, self.ttl_s)
         except (AnswerError, ConsistencyError) as exc:
             self._discard(req, exc.reason_code)
             return
-        feedback = to_feedback(answer, req.t, self.ttl_s)
+        except Exception:  # noqa: BLE001 - an answer must never break the planner
+            self._discard(req, "answer_error")
+            return
         with self._lock:
             self._count("answered")
             if req.abandoned:

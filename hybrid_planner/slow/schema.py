@@ -39,6 +39,7 @@ REASON_CODES = (
     "unknown_flag",  # planning_state names a flag PlanningState does not have
     "empty_plan",  # the plan has no meta-action
     "bad_v_target",  # v_target is negative, non-finite or above V_TARGET_MAX
+    "ambiguous",  # several different answers (objects in the text, or aliases of one field)
 )
 
 
@@ -127,6 +128,13 @@ def _require_list(obj: dict[str, Any], name: str) -> list[Any]:
     return list(value)
 
 
+def _is_integral(value: int | float) -> bool:
+    """An int, or a finite float with an integral value (NaN / inf / 1e400 are not ids)."""
+    if isinstance(value, int):
+        return True
+    return math.isfinite(value) and float(value).is_integer()
+
+
 def _key_object(i: int, item: Any) -> KeyObject:
     if not isinstance(item, dict):
         raise AnswerError(
@@ -136,7 +144,7 @@ def _key_object(i: int, item: Any) -> KeyObject:
         if name not in item:
             raise AnswerError("missing_field", f"key_objects[{i}].{name}")
     oid = item["id"]
-    if isinstance(oid, bool) or not isinstance(oid, int | float) or float(oid) != int(oid):
+    if isinstance(oid, bool) or not isinstance(oid, int | float) or not _is_integral(oid):
         raise AnswerError("bad_type", f"key_objects[{i}].id: expected an integer, got {oid!r}")
     for name in ("kind", "behaviour"):
         if not isinstance(item[name], str):
@@ -185,7 +193,11 @@ def _v_target(value: Any) -> float | None:
         return None
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise AnswerError("bad_type", f"v_target: expected a number or null, got {value!r}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer with hundreds of digits
+        msg = f"v_target: a {len(str(value))}-digit number, not in [0, {V_TARGET_MAX}] m/s"
+        raise AnswerError("bad_v_target", msg) from None
     if not math.isfinite(v) or v < 0.0 or v > V_TARGET_MAX:
         raise AnswerError("bad_v_target", f"v_target: {v} not in [0, {V_TARGET_MAX}] m/s")
     return v

@@ -14,9 +14,13 @@ from hybrid_planner.lane_graph import LaneGraph
 from hybrid_planner.planner import HybridPlanner
 from hybrid_planner.prediction import Predictor
 from hybrid_planner.runners.executor import execute
+from hybrid_planner.slow.backends import available_backends, register_backend
+from hybrid_planner.switching import SwitchConfig
 from hybrid_planner.types import (
+    Agents,
     CandidateStatus,
     EgoState,
+    Pathway,
     PlanResult,
     Scene,
     TrafficLightState,
@@ -24,6 +28,7 @@ from hybrid_planner.types import (
 )
 from solvers.dynamics import centre_state_to_ks, ks_to_centre_state
 from solvers.nlp_refiner import NLPRefiner
+from solvers.qp_smoother import SmootherConfig
 from tests.scenes import lane_along, make_agents, straight_road_scene
 
 DT_WORLD = 0.2  # [s]
@@ -300,3 +305,87 @@ def test_plan_survives_odd_lanes_and_starts(name: str) -> None:
     tr = planner.plan(scene).trajectory
     assert np.all(np.isfinite(tr.states)) and np.all(np.isfinite(tr.controls))
     np.testing.assert_allclose(tr.states[0], scene.ego.state, atol=1e-9)
+
+
+class _ScriptedVLM:
+    """A back end whose answer cites a lead vehicle (id 100) and asks to slow to 3 m/s."""
+
+    name = "test_scripted_vlm"
+    calls: list[float] = []
+
+    def ask(self, prompt: object, scene: Scene) -> str:
+        _ScriptedVLM.calls.append(scene.t)
+        return (
+            '{"scene":"s","traffic_signs":[],"key_objects":[{"id":100,"kind":"car",'
+            '"behaviour":"slow lead"}],"planning_state":{"lead_vehicle_slow":true},'
+            '"plan":["DECELERATE"],"v_target":3.0,"justification":"car 100 is slow"}'
+        )
+
+
+if _ScriptedVLM.name not in available_backends():
+    register_backend(_ScriptedVLM.name, lambda **kw: _ScriptedVLM())
+
+
+def test_an_answer_the_runner_dropped_is_no_longer_applied() -> None:
+    """The runner dropped the answer once its key object left the scene (and counted it), but
+    the planner kept applying it from its memory until the TTL ran out."""
+    cfg = PlannerConfig(
+        slow=SlowConfig(backend=_ScriptedVLM.name, mode="sync", ttl_s=3.0),
+        switch=SwitchConfig(tau_reward=1e9, n_enter=1, min_interval_s=100.0),  # asks once
+    )
+    planner = HybridPlanner(cfg)
+    with_lead = straight_road_scene(v=15.0, agents=[[40.0, 0.0, 0.0, 10.0]])
+    with_lead = dataclasses.replace(
+        with_lead, agents=dataclasses.replace(with_lead.agents, ids=np.array([100]))
+    )
+    without = dataclasses.replace(with_lead, agents=Agents.empty())
+    pathways = []
+    for i in range(4):
+        res = planner.plan(dataclasses.replace(with_lead if i < 2 else without, t=0.2 * i))
+        pathways.append(res.pathway)
+    assert pathways == [Pathway.FAST, Pathway.FAST_WITH_FEEDBACK, Pathway.FAST, Pathway.FAST]
+    assert planner.slow is not None
+    assert planner.slow.discards.as_dict() == {"key_object_vanished": 1}
+    assert planner.memory.feedback is None
+
+
+def test_no_usable_candidate_asks_within_the_switch_budget() -> None:
+    """With every candidate unusable the planner asked on every cycle, past the switch's
+    hysteresis, minimum interval, budget and active answer, and recorded none of it."""
+    _ScriptedVLM.calls.clear()
+    cfg = PlannerConfig(
+        smoothing=SmoothingConfig(enabled=True, refine_top=0, budget_s=None),
+        smoother=SmootherConfig(max_iter=1, check_termination=1, skip_feasible=False),
+        slow=SlowConfig(backend=_ScriptedVLM.name, mode="sync", ttl_s=3.0),
+        switch=SwitchConfig(min_interval_s=2.0, max_calls_per_window=3, budget_window_s=60.0),
+    )
+    planner = HybridPlanner(cfg)
+    scene = straight_road_scene(v=15.0)
+    reasons = []
+    for i in range(20):  # 2 s at 10 Hz
+        res = planner.plan(dataclasses.replace(scene, t=0.1 * i))
+        assert res.pathway == Pathway.FALLBACK
+        reasons.append(res.switch_reason)
+    assert reasons[:3] == ["hysteresis_hold", "hysteresis_hold", "all_infeasible"]
+    assert _ScriptedVLM.calls == [pytest.approx(0.2)]
+    assert planner.memory.switch.request_times == (pytest.approx(0.2),)
+
+
+def test_lanes_that_change_under_the_same_ids_rebuild_the_lane_graph() -> None:
+    """The lane graph was cached by lane ids only: a lane moved by 3 m under the same id was
+    planned on with the old geometry."""
+    scene = straight_road_scene(v=10.0, n_lanes=1)
+    (lane,) = scene.lanes
+    moved = dataclasses.replace(
+        lane,
+        centerline=lane.centerline + [0.0, 3.0],
+        left=lane.left + [0.0, 3.0],
+        right=lane.right + [0.0, 3.0],
+    )
+    shifted = dataclasses.replace(scene, lanes=(moved,), t=0.1)
+    fresh = HybridPlanner().plan(shifted).trajectory.states[-1, 1]
+    reused = HybridPlanner()
+    reused.plan(scene)
+    # (not bitwise: the reused planner also has its previous plan)
+    assert reused.plan(shifted).trajectory.states[-1, 1] == pytest.approx(fresh, abs=0.05)
+    assert fresh > 1.0  # it does steer towards the moved lane

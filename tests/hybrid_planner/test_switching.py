@@ -266,3 +266,9 @@ def test_interval_budget_and_reasons_hold_for_any_sequence(
             assert not active
         if active:
             assert d.reason is SwitchReason.FEEDBACK_ACTIVE
+
+
+def test_decide_rejects_a_non_finite_time() -> None:
+    """t = NaN passed `t < last_request_t` and the interval test, so it asked past both."""
+    with pytest.raises(ValueError, match="t must be finite"):
+        decide(LOW, B_LOW, SwitchMemory(unsure=True), math.nan, False, CFG)

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import numpy as np
 import pytest
 
 from hybrid_planner.config import ConfigError, PlannerConfig
+from hybrid_planner.switching import SwitchConfig
 from hybrid_planner.types import (
     Agents,
     Candidates,
@@ -13,6 +17,7 @@ from hybrid_planner.types import (
     Feedback,
     GoalRegion,
     Lane,
+    MetaAction,
     PlanningState,
     Scene,
     Trajectory,
@@ -81,7 +86,7 @@ def test_lane_and_goal_validation() -> None:
     with pytest.raises(ValidationError, match=r"lane\[3\].centerline: needs at least 2"):
         Lane(3, np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)))
     with pytest.raises(ValidationError, match=r"lane\[3\].left: expected shape \(2, 2\)"):
-        Lane(3, np.zeros((2, 2)), np.zeros((3, 2)), np.zeros((2, 2)))
+        Lane(3, np.array([[0.0, 0.0], [1.0, 0.0]]), np.zeros((3, 2)), np.zeros((2, 2)))
     with pytest.raises(ValidationError, match="goal.velocity: bad interval"):
         GoalRegion(velocity=(5.0, 1.0))
     with pytest.raises(ValidationError, match=r"goal.polygons\[0\]: needs at least 3"):
@@ -134,3 +139,53 @@ def test_config_rejects_unknown_keys_and_types(tmp_path) -> None:
         PlannerConfig.from_yaml(bad)
     with pytest.raises(ConfigError, match="no such file"):
         PlannerConfig.from_yaml(tmp_path / "missing.yaml")
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ({"reward": {"distance_cutoff": float("nan")}}, "reward: RewardConfig.distance_cutoff"),
+        ({"slow": {"ttl_s": float("nan")}}, "slow.ttl_s"),
+        ({"slow": {"timeout_s": float("nan")}}, "slow.timeout_s"),
+        ({"slow": {"timeout_s": 0.0}}, "slow.timeout_s"),
+        ({"slow": {"max_scene_change": float("inf")}}, "slow.max_scene_change"),
+        ({"switch": {"min_interval_s": float("inf")}}, "min_interval_s"),
+        ({"switch": {"budget_window_s": float("nan")}}, "budget_window_s"),
+    ],
+)
+def test_config_rejects_non_finite_settings(data: dict[str, Any], match: str) -> None:
+    """NaN passed the `x < limit` / `x <= 0` checks and silently changed behaviour (a NaN
+    distance cutoff zeroed every collision term, a NaN timeout never fired)."""
+    with pytest.raises(ConfigError, match=match):
+        PlannerConfig.from_dict(data)
+
+
+def test_switch_budget_counts_must_be_integers() -> None:
+    for name in ("max_calls_per_window", "n_enter", "n_exit"):
+        with pytest.raises(ValueError, match=name):
+            SwitchConfig(**{name: float("nan")})
+        with pytest.raises(ValueError, match=name):
+            SwitchConfig(**{name: 2.5})
+
+
+def test_scene_and_feedback_fields_have_their_types() -> None:
+    """Scene(ego=None), Scene(stop_lines=("x",)) and Feedback(planning_state=None) were accepted
+    and failed later inside plan() with an AttributeError."""
+    scene = straight_road_scene()
+    for field, value in (
+        ("ego", None),
+        ("agents", None),
+        ("lanes", (None,)),
+        ("stop_lines", ("x",)),
+        ("goal", "somewhere"),
+    ):
+        with pytest.raises(ValidationError, match=f"scene.{field}"):
+            dataclasses.replace(scene, **{field: value})
+    with pytest.raises(ValidationError, match="feedback.planning_state"):
+        Feedback((MetaAction.STOP,), None, None, 1.0)  # type: ignore[arg-type]
+
+
+def test_a_lane_needs_two_distinct_points() -> None:
+    pts = np.zeros((3, 2))
+    with pytest.raises(ValidationError, match=r"lane\[4\].centerline: needs at least 2 distinct"):
+        Lane(4, pts, pts, pts)

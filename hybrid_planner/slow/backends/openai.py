@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import http.client
 import json
+import math
 import os
 import time
 import urllib.error
@@ -40,6 +42,9 @@ class OpenAIConfig:
     model: str = "Qwen/Qwen2-VL-2B-Instruct"  # model name the server knows
     api_key_env: str | None = "OPENAI_API_KEY"  # env var holding the key; unset -> no header
     timeout_s: float = 10.0  # [s] per HTTP attempt
+    total_timeout_s: float | None = None  # [s] all attempts and back-off waits together (the
+    # planner sets it to slow.timeout_s unless given, so that an abandoned call frees the slot
+    # in time); None: only the per-attempt limit
     max_retries: int = 2  # extra attempts after the first
     backoff_s: float = 0.5  # [s] wait before the first retry
     backoff_factor: float = 2.0  # [-] each further wait is this times longer
@@ -49,6 +54,22 @@ class OpenAIConfig:
     temperature: float = 0.0  # [-] sampling temperature
     max_tokens: int = 768  # [-] answer length limit
     system_prompt: str = DEFAULT_SYSTEM_PROMPT
+
+    def __post_init__(self) -> None:
+        for name in ("timeout_s", "total_timeout_s"):
+            value = getattr(self, name)
+            if value is None and name == "total_timeout_s":
+                continue
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"OpenAIConfig.{name}: must be finite and > 0, got {value!r}")
+        if isinstance(self.max_retries, bool) or not (
+            isinstance(self.max_retries, int) and self.max_retries >= 0
+        ):
+            raise ValueError(f"OpenAIConfig.max_retries: an integer >= 0, got {self.max_retries!r}")
+        for name in ("backoff_s", "backoff_factor"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"OpenAIConfig.{name}: must be finite and >= 0, got {value!r}")
 
 
 def image_data_url(image: Any) -> str:
@@ -120,23 +141,24 @@ class OpenAIBackend:
             headers["Authorization"] = f"Bearer {key}"
         return headers
 
-    def _once(self, data: bytes) -> str:
+    def _once(self, data: bytes, timeout_s: float) -> str:
         req = urllib.request.Request(self.url, data=data, headers=self._headers(), method="POST")
         try:
-            with urllib.request.urlopen(req, timeout=self.config.timeout_s) as resp:
+            with urllib.request.urlopen(req, timeout=timeout_s) as resp:
                 payload = resp.read()
         except urllib.error.HTTPError as exc:
             code = "http_429" if exc.code == 429 else f"http_{exc.code // 100}xx"
             raise BackendError(code, f"{self.url}: HTTP {exc.code}") from None
         except TimeoutError:
-            msg = f"{self.url}: no answer in {self.config.timeout_s} s"
+            msg = f"{self.url}: no answer in {timeout_s:.3g} s"
             raise BackendError("timeout", msg) from None
         except urllib.error.URLError as exc:
             if isinstance(exc.reason, TimeoutError):
                 raise BackendError("timeout", f"{self.url}: {exc.reason}") from None
             raise BackendError("connection_error", f"{self.url}: {exc.reason}") from None
-        except (ConnectionError, OSError) as exc:
-            raise BackendError("connection_error", f"{self.url}: {exc}") from None
+        except (ConnectionError, OSError, http.client.HTTPException) as exc:
+            # (HTTPException: e.g. IncompleteRead, a body cut off by the server)
+            raise BackendError("connection_error", f"{self.url}: {exc!r}") from None
         try:
             obj = json.loads(payload)
             content = obj["choices"][0]["message"]["content"]
@@ -149,7 +171,8 @@ class OpenAIBackend:
         return content
 
     def ask(self, prompt: Prompt, scene: Scene) -> str:
-        """POST the prompt; retry retryable failures with exponential back-off.
+        """POST the prompt; retry retryable failures with exponential back-off, within
+        ``total_timeout_s`` when set (no attempt or wait starts that would end after it).
 
         Returns:
             The assistant message's content (JSON text, to be parsed).
@@ -158,11 +181,18 @@ class OpenAIBackend:
             BackendError: ``timeout``, ``connection_error``, ``http_4xx``, ``http_429``,
                 ``http_5xx`` or ``bad_response`` after the last attempt.
         """
+        cfg = self.config
         data = json.dumps(self.request_body(prompt)).encode("utf-8")
-        wait = self.config.backoff_s
-        for attempt in range(self.config.max_retries + 1):
+        deadline = None if cfg.total_timeout_s is None else time.monotonic() + cfg.total_timeout_s
+        wait = cfg.backoff_s
+        for attempt in range(cfg.max_retries + 1):
+            limit = cfg.timeout_s
+            if deadline is not None:
+                limit = min(limit, deadline - time.monotonic())
             try:
-                return self._once(data)
+                if limit <= 0.0:
+                    raise BackendError("timeout", f"{self.url}: total_timeout_s used up")
+                return self._once(data, limit)
             except BackendError as exc:
                 retryable = exc.reason_code in (
                     "timeout",
@@ -170,8 +200,11 @@ class OpenAIBackend:
                     "http_429",
                     "http_5xx",
                 )
-                if not retryable or attempt == self.config.max_retries:
+                last = attempt == cfg.max_retries
+                if deadline is not None and time.monotonic() + wait >= deadline:
+                    last = True  # no time left for a wait and another attempt
+                if not retryable or last:
                     raise
             time.sleep(wait)
-            wait *= self.config.backoff_factor
+            wait *= cfg.backoff_factor
         raise AssertionError("unreachable")  # pragma: no cover

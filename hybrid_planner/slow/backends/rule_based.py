@@ -177,6 +177,9 @@ class RuleBasedBackend:
         gap = s_rel - 0.5 * ego.length - 0.5 * ag.boxes[:, BoxIdx.LENGTH]
         in_lane = np.abs(d) < half + 0.25 * ag.boxes[:, BoxIdx.WIDTH]
         ahead = (gap > -0.5) & (s_rel < lookahead)
+        # a vehicle in the ego lane whose centre is ahead blocks it even when the boxes overlap
+        # (gap < -0.5: already in contact): it is the lead, not "the road ahead is clear"
+        ahead_in_lane = ahead | ((s_rel > 0.0) & (s_rel < lookahead))
         kinds = [AgentKind(int(k)) for k in ag.kinds]
         ids = [int(i) for i in ag.ids]
 
@@ -248,7 +251,7 @@ class RuleBasedBackend:
                         )
                     )
                 continue
-            if in_lane[i] and ahead[i] and (kind == AgentKind.STATIC or kind in _VEHICLES):
+            if in_lane[i] and ahead_in_lane[i] and (kind == AgentKind.STATIC or kind in _VEHICLES):
                 if lead is not None:
                     continue  # hidden behind the lead: the lead decides
                 lead = i

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import base64
 import json
+import socket
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -176,3 +178,84 @@ def test_recorded_vlm_run_replays_without_the_server(tmp_path: Path) -> None:
 
 
 SCENE_SPECS = [(12, AgentKind.CAR, 25.0, 0.0, 0.0, 2.0)]
+
+
+def test_a_truncated_body_is_a_retried_connection_error() -> None:
+    """A server that closes before sending the whole body (http.client.IncompleteRead) escaped
+    as a raw exception: not a BackendError, not retried."""
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(5)
+    hits: list[int] = []
+
+    def serve() -> None:
+        while True:
+            try:
+                conn, _ = sock.accept()
+            except OSError:
+                return
+            hits.append(1)
+            conn.recv(1 << 20)
+            conn.sendall(
+                b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
+                b'Content-Length: 1000\r\n\r\n{"choices"'
+            )
+            conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    port = sock.getsockname()[1]
+    b = make_backend(
+        "openai", base_url=f"http://127.0.0.1:{port}/v1", max_retries=2, backoff_s=0.01
+    )
+    try:
+        with pytest.raises(BackendError) as err:
+            b.ask(build_prompt(SCENE, None), SCENE)
+    finally:
+        sock.close()
+    assert err.value.reason_code == "connection_error" and len(hits) == 3
+
+
+def test_total_timeout_bounds_every_attempt_and_wait() -> None:
+    """The back end's own retries (10 s per attempt x 3 + back-off by default) outlived the
+    runner's timeout, so the slot stayed busy ~30 s after the runner gave up: the planner sets
+    total_timeout_s to slow.timeout_s."""
+    with ChatServer([Reply(GOOD, delay_s=1.0)]) as server:
+        b = backend(server, timeout_s=5.0, max_retries=5, backoff_s=0.05, total_timeout_s=0.4)
+        t0 = time.perf_counter()
+        with pytest.raises(BackendError) as err:
+            b.ask(build_prompt(SCENE, None), SCENE)
+        took = time.perf_counter() - t0
+    assert err.value.reason_code == "timeout"
+    assert took < 0.9
+
+
+def test_planner_ties_the_openai_retries_to_the_slow_timeout() -> None:
+    from hybrid_planner.config import PlannerConfig, SlowConfig
+    from hybrid_planner.planner import _make_slow_runner
+
+    cfg = PlannerConfig(slow=SlowConfig(backend="openai", timeout_s=1.5))
+    runner = _make_slow_runner(cfg)
+    assert runner.backend.config.total_timeout_s == 1.5
+    runner.close()
+    cfg = PlannerConfig(
+        slow=SlowConfig(backend="openai", timeout_s=1.5, options=(("total_timeout_s", 9.0),))
+    )
+    runner = _make_slow_runner(cfg)
+    assert runner.backend.config.total_timeout_s == 9.0  # the user's own choice stands
+    runner.close()
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"timeout_s": 0.0},
+        {"timeout_s": float("nan")},
+        {"total_timeout_s": -1.0},
+        {"max_retries": -1},
+        {"max_retries": 1.5},
+        {"backoff_s": float("inf")},
+    ],
+)
+def test_openai_config_rejects_unusable_values(bad: dict[str, Any]) -> None:
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        OpenAIBackend(**bad)

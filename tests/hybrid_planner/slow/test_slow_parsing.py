@@ -114,3 +114,47 @@ def test_wrong_schema_still_fails_after_simplification() -> None:
     with pytest.raises(AnswerError) as err:
         parse_answer('{"answer": "stop", "confidence": 0.9}')
     assert err.value.reason_code == "missing_field"
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "do not stop",
+        "keep lane, do not stop",
+        "don't accelerate",
+        "never change lanes to the left",
+        "no need to brake",
+        "without stopping",
+        "non-stop",
+        "go straight, don't turn right",
+        "avoid turning left",
+    ],
+)
+def test_negated_actions_are_not_read_as_actions(text: str) -> None:
+    """'Keep the lane and do not stop' was read as [KEEP_LANE, STOP]: the opposite action."""
+    assert meta_actions_from_text(text) is None
+    with pytest.raises(AnswerError) as err:
+        parse_answer(dict(ANSWER, plan=[text]))
+    assert err.value.reason_code == "unknown_meta_action"
+
+
+def test_two_different_answers_in_one_text_are_ambiguous() -> None:
+    """A draft and a correction: the first object used to win silently."""
+    first = json.dumps(dict(ANSWER, plan=["ACCELERATE"], v_target=20.0))
+    second = json.dumps(ANSWER)
+    with pytest.raises(AnswerError) as err:
+        parse_answer(f"First attempt: {first}\nCorrected answer: {second}")
+    assert err.value.reason_code == "ambiguous"
+    # the same object twice (prose and a fence) is not ambiguous, nor a non-answer object
+    ans = parse_answer(f'{second}\n```json\n{second}\n```\nnote: {{"confidence": 0.9}}')
+    assert ans.plan == (MetaAction.STOP,)
+
+
+def test_two_spellings_of_a_plan_field_that_differ_are_ambiguous() -> None:
+    with pytest.raises(AnswerError) as err:
+        parse_answer(dict(ANSWER, actions=["ACCELERATE"]))
+    assert err.value.reason_code == "ambiguous"
+    # the same value twice, or two spellings of the free-text scene: the schema's own wins
+    assert parse_answer(dict(ANSWER, actions=["STOP"])).plan == (MetaAction.STOP,)
+    ans = parse_answer(dict(ANSWER, description="another text"))
+    assert ans.scene == ANSWER["scene"]

@@ -177,3 +177,12 @@ def test_lowest_target_speed_wins_and_answers_are_deterministic() -> None:
     ans = answer(scene)
     assert ans.v_target == pytest.approx(3.0)
     assert {"speed_limit_exceeded", "lead_vehicle_slow"} <= on(ans)
+
+
+@pytest.mark.parametrize("x", [4.4, 3.5, 2.0])
+def test_a_car_overlapping_the_ego_ahead_blocks_the_lane(x: float) -> None:
+    """A stopped car whose box overlaps the ego's (centre 3.5 m ahead: 1 m into it) was not
+    'ahead' (gap > -0.5 m) and the reasoner answered ACCELERATE on a clear road."""
+    ans = answer(make_scene(ego_v=10.0, n_lanes=1, specs=[(5, K.CAR, x, 0.0, 0.0, 0.0)]))
+    assert "lane_blocked" in on(ans) and ans.plan == (M.STOP,)
+    assert [o.id for o in ans.key_objects] == [5]

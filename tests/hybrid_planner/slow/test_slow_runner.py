@@ -147,3 +147,99 @@ def test_replay_of_an_unknown_prompt_is_a_cache_miss(tmp_path: Path) -> None:
     assert runner.discards.as_dict() == {"cache_miss": 1}
     with pytest.raises(ValueError):
         AsyncSlowRunner(None)  # a back end is needed unless replaying
+
+
+class Fixed:
+    """Always the same raw answer (possibly garbage)."""
+
+    name = "fixed"
+
+    def __init__(self, raw: Any) -> None:
+        self.raw = raw
+
+    def ask(self, prompt: Prompt, scene: Scene) -> Any:
+        return self.raw
+
+
+GOOD = (
+    '{"scene":"s","traffic_signs":[],"key_objects":[],"planning_state":{},'
+    '"plan":["KEEP_LANE"],"v_target":10,"justification":"j"}'
+)
+
+
+@pytest.mark.parametrize(
+    ("raw", "reason"),
+    [
+        (
+            GOOD.replace(
+                '"key_objects":[]', '"key_objects":[{"id":NaN,"kind":"c","behaviour":"b"}]'
+            ),
+            "bad_type",
+        ),
+        (
+            GOOD.replace(
+                '"key_objects":[]', '"key_objects":[{"id":Infinity,"kind":"c","behaviour":"b"}]'
+            ),
+            "bad_type",
+        ),
+        (GOOD.replace('"v_target":10', '"v_target":' + "9" * 400), "bad_v_target"),
+        ("[" * 50000 + "]" * 50000, "not_json"),
+        ("{[1]: 2}", "not_json"),
+        (None, "not_json"),
+    ],
+)
+@pytest.mark.parametrize("synchronous", [True, False])
+def test_garbage_answers_are_counted_never_raised(raw: Any, reason: str, synchronous: bool) -> None:
+    """Answers that made the parser raise something other than AnswerError (ValueError on a NaN
+    id, OverflowError, RecursionError, TypeError, an assert on None) escaped submit() in sync
+    mode and killed the worker thread in async mode, uncounted."""
+    scene = make_scene(ego_v=10.0)
+    errors: list[str] = []
+    old_hook = threading.excepthook
+    threading.excepthook = lambda a: errors.append(a.exc_type.__name__)
+    try:
+        with AsyncSlowRunner(Fixed(raw), synchronous=synchronous) as runner:
+            assert runner.submit(scene, straight_candidates(scene), 0.0)
+            assert runner.wait(5.0)
+            assert runner.discards.as_dict() == {reason: 1}
+            assert runner.poll(0.1, scene) is None
+            assert runner._thread is not None and runner._thread.is_alive()
+    finally:
+        threading.excepthook = old_hook
+    assert errors == []
+
+
+def test_sync_submit_waits_at_most_the_timeout() -> None:
+    """Sync mode ran the back end inside submit() without a deadline: a hung back end blocked
+    the planner's cycle for as long as it took."""
+    scene = make_scene(ego_v=15.0, specs=LEAD)
+    backend = Gated()
+    runner = AsyncSlowRunner(backend, timeout_s=0.2, synchronous=True)
+    ok, took = timed(runner.submit, scene, None, 0.0)
+    assert ok and 0.15 < took < 1.0
+    assert runner.discards.as_dict() == {"timeout": 1}
+    assert runner.submit(scene, None, 0.1) is False  # the abandoned call still holds the slot
+    backend.gate.set()
+    assert runner.wait(5.0)
+    assert runner.poll(0.2, scene) is None  # its late answer is not applied
+    assert runner.discards.as_dict() == {"timeout": 1}
+    # a prompt answer within the timeout is waited for (deterministic runs)
+    runner.submit(scene, None, 1.0)
+    assert runner.poll(1.1, scene) is not None
+    runner.close()
+
+
+def test_close_does_not_wait_for_a_hung_call() -> None:
+    backend = Gated()
+    runner = AsyncSlowRunner(backend)
+    runner.submit(make_scene(), None, 0.0)
+    _, took = timed(runner.close)
+    assert took < 0.5
+    backend.gate.set()
+
+
+@pytest.mark.parametrize("name", ["ttl_s", "timeout_s", "max_scene_change"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), 0.0, -1.0])
+def test_runner_rejects_unusable_times(name: str, value: float) -> None:
+    with pytest.raises(ValueError, match=name):
+        AsyncSlowRunner(RuleBasedBackend(), synchronous=True, **{name: value})
