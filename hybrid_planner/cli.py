@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import warnings
@@ -17,6 +18,8 @@ from hybrid_planner.prediction import METHODS
 from hybrid_planner.types import ValidationError
 
 HIGHWAY_ENVS = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
+#: commonroad-io's ``CostFunction`` names (tests check the two agree; no CommonRoad import here)
+COST_FUNCTIONS = ("JB1", "SA1", "WX1", "SM1", "SM2", "SM3", "MW1", "TR1", "TR2")
 
 
 class CliError(Exception):
@@ -49,21 +52,83 @@ def _config(args: argparse.Namespace) -> PlannerConfig:
     return cfg
 
 
-def _write_json(path: str | None, data: Any) -> None:
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def check_output(path: str | None, option: str) -> None:
+    """Before a run: create the folder of an output file and check that it can be written.
+
+    Raises:
+        CliError: the path is a folder, its folder cannot be created, or it is not writable.
+    """
     if not path:
         return
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    if p.is_dir():
+        raise CliError(f"{option}: {p} is a directory")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"{option}: cannot create the folder of {p}: {exc}") from None
+    if not os.access(p.parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise CliError(f"{option}: {p} is not writable")
 
 
-def _json_default(obj: Any) -> Any:
+def check_output_dir(path: str | None, option: str) -> None:
+    """Before a run: create an output folder and check that it can be written (CliError)."""
+    if not path:
+        return
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"{option}: cannot create {p}: {exc}") from None
+    if not os.access(p, os.W_OK):
+        raise CliError(f"{option}: {p} is not writable")
+
+
+def _write_json(path: str | None, data: Any, option: str = "--json") -> None:
+    """Strict JSON (NaN and infinities become null).
+
+    Raises:
+        CliError: the file cannot be written.
+    """
+    if not path:
+        return
+    p = Path(path)
+    text = json.dumps(to_json(data), indent=2, allow_nan=False) + "\n"
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+    except OSError as exc:
+        raise CliError(f"{option}: cannot write {p}: {exc}") from None
+
+
+def to_json(obj: Any) -> Any:
+    """``obj`` with numpy values as Python ones, non-finite floats as None, unknown types as
+    strings: what ``json.dumps(..., allow_nan=False)`` accepts."""
     import numpy as np
 
-    if isinstance(obj, np.generic):
-        return obj.item()
+    if isinstance(obj, dict):
+        return {str(k): to_json(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [to_json(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return obj.tolist()
+        return to_json(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, bool | int | str) or obj is None:
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
     return str(obj)
 
 
@@ -87,6 +152,14 @@ def cmd_commonroad(args: argparse.Namespace) -> int:
     if not Path(args.scenario).is_file():
         raise CliError(f"{args.scenario}: no such file")
     cfg = _config(args)
+    for path, option in (
+        (args.out, "--out"),
+        (args.json, "--json"),
+        (args.log, "--log"),
+        (args.plot, "--plot"),
+        (args.video, "--video"),
+    ):
+        check_output(path, option)
     run = run_scenario(
         args.scenario,
         cfg,
@@ -98,7 +171,6 @@ def cmd_commonroad(args: argparse.Namespace) -> int:
         keep_results=bool(args.plot or args.video),
     )
     m = run.metrics
-    _write_json(args.json, m)
     keys = [
         "scenario",
         "prediction",
@@ -118,7 +190,14 @@ def cmd_commonroad(args: argparse.Namespace) -> int:
         "solver_stage_ms_p50",
         "solver_stage_ms_p95",
     ]
+    if m.get("solution_error"):
+        keys.append("solution_error")
     print(_table([(k, m.get(k)) for k in keys]))
+    errors = []
+    try:  # the summary is out; whatever fails now, the rest is still written
+        _write_json(args.json, m)
+    except CliError as exc:
+        errors.append(str(exc))
     if args.plot or args.video:
         from hybrid_planner.viz import commonroad_plot, commonroad_video
 
@@ -128,6 +207,10 @@ def cmd_commonroad(args: argparse.Namespace) -> int:
         if args.video:
             commonroad_video(run, args.video)
             print(f"video: {args.video}")
+    if args.out and m.get("solution_error"):
+        errors.append(f"--out: solution {args.out} not written: {m['solution_error']}")
+    if errors:
+        raise CliError("; ".join(errors))
     return 0
 
 
@@ -142,6 +225,7 @@ def cmd_highway(args: argparse.Namespace) -> int:
     if getattr(args, "prediction", None):  # an explicit --prediction wins over the preset's
         cfg = replace(cfg, prediction=replace(cfg.prediction, method=args.prediction))
     seeds = parse_seeds(args.seeds)
+    check_output(args.json, "--json")
     summary = run_many(
         lambda: HybridPlanner(cfg),
         args.env,
@@ -150,8 +234,8 @@ def cmd_highway(args: argparse.Namespace) -> int:
         policy_frequency=args.policy_frequency,
         max_steps=args.max_steps,
     )
+    print(json.dumps(to_json(_summary_view(summary)), indent=2))
     _write_json(args.json, summary)
-    print(json.dumps(_summary_view(summary), indent=2, default=_json_default))
     return 0
 
 
@@ -166,7 +250,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from hybrid_planner.viz import highway_plot, save_video
 
     out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_output_dir(args.out_dir, "--out-dir")
     cfg = highway_env_config(_config(args))
     if getattr(args, "prediction", None):  # an explicit --prediction wins over the preset's
         cfg = replace(cfg, prediction=replace(cfg.prediction, method=args.prediction))
@@ -199,7 +283,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         fa = f"{a:.2f}" if isinstance(a, float) else str(a)
         fb = f"{b:.2f}" if isinstance(b, float) else str(b)
         print(f"  {k:<{width}}  {fa:>14}  {fb:>10}")
-    _write_json(str(out / "metrics.json"), {"hybrid_planner": mo, "idm_mobil": mb})
+    _write_json(str(out / "metrics.json"), {"hybrid_planner": mo, "idm_mobil": mb}, "--out-dir")
     highway_plot(ours, out / "demo.png", log_path=out / "cycles.jsonl", baseline=base)
     print(f"plot: {out / 'demo.png'}")
     if ours.frames:
@@ -219,9 +303,11 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     if not files:
         raise CliError(f"{args.dir}: no *.cr.xml scenario files found")
     cfg = _config(args)
-    table = run_benchmark(files, cfg, workers=args.workers, out_dir=args.out_dir)
-    _write_json(args.json, table)
+    check_output(args.json, "--json")
+    check_output_dir(args.out_dir, "--out-dir")
+    table = run_benchmark(files, cfg, workers=args.workers, out_dir=args.out_dir, root=root)
     print(table["summary_text"])
+    _write_json(args.json, table)
     return 0
 
 
@@ -244,7 +330,9 @@ def build_parser() -> argparse.ArgumentParser:
     common(d)
     d.add_argument("--env", default="highway-fast-v0", choices=HIGHWAY_ENVS, help="environment")
     d.add_argument("--seed", type=int, default=0, help="episode seed")
-    d.add_argument("--steps", type=int, default=None, help="cap on policy steps (10 Hz)")
+    d.add_argument(
+        "--steps", type=positive_int, default=None, help="cap on policy steps (10 Hz), >= 1"
+    )
     d.add_argument("--out-dir", default="out/demo", help="where plot, video and JSON go")
     d.add_argument("--no-video", action="store_true", help="do not record a video")
     d.set_defaults(func=cmd_demo)
@@ -269,7 +357,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("BMW_320i", "FORD_ESCORT", "VW_VANAGON"),
         help="CommonRoad vehicle",
     )
-    c.add_argument("--cost-function", default="SM1", help="CommonRoad cost function id")
+    c.add_argument(
+        "--cost-function",
+        default="SM1",
+        choices=COST_FUNCTIONS,
+        help="CommonRoad cost function id written into the solution",
+    )
     c.add_argument("--no-check", action="store_true", help="skip commonroad_dc's solution checks")
     c.set_defaults(func=cmd_commonroad)
 
@@ -283,8 +376,15 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also run highway-env's IDM/MOBIL ego on the same seeds",
     )
-    h.add_argument("--policy-frequency", type=int, default=10, help="[Hz] planning frequency")
-    h.add_argument("--max-steps", type=int, default=None, help="cap on policy steps")
+    h.add_argument(
+        "--policy-frequency", type=positive_int, default=10, help="[Hz] planning frequency"
+    )
+    h.add_argument(
+        "--max-steps",
+        type=positive_int,
+        default=None,
+        help="cap on policy steps, >= 1 (an episode cut short this way is not completed)",
+    )
     h.add_argument(
         "--prediction", choices=("kalman", "lane_cv"), default=None, help="agent prediction"
     )
@@ -293,10 +393,16 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("benchmark", help="closed loop on every *.cr.xml under DIR, in parallel")
     common(b)
     b.add_argument("dir", help="folder searched recursively for *.cr.xml")
-    b.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel processes")
+    b.add_argument(
+        "--workers", type=positive_int, default=os.cpu_count() or 1, help="parallel processes"
+    )
     b.add_argument("--prediction", choices=METHODS, default=None, help="agent prediction")
     b.add_argument("--json", help="table JSON to write")
-    b.add_argument("--out-dir", default=None, help="write each solution XML here")
+    b.add_argument(
+        "--out-dir",
+        default=None,
+        help="write each solution XML here, at its scenario's path relative to DIR",
+    )
     b.set_defaults(func=cmd_benchmark)
     return p
 

@@ -33,13 +33,17 @@ class LanePath:
 
     def crop(self, s_from: float, s_to: float) -> LanePath:
         """The part between arc lengths ``s_from`` and ``s_to`` [m] (arc length restarts at 0;
-        ``lane_start`` shifts with it)."""
+        ``lane_start`` shifts with it).
+
+        Always at least one segment: a window beyond the path's end gives its last segment, one
+        before its start its first.
+        """
         s = self.line.s
-        i0 = max(0, int(np.searchsorted(s, s_from)) - 1)
+        i0 = min(max(0, int(np.searchsorted(s, s_from)) - 1), len(s) - 2)
         i1 = min(len(s), int(np.searchsorted(s, s_to)) + 2)
         if i0 == 0 and i1 == len(s):
             return self
-        i1 = max(i1, i0 + 2)
+        i1 = min(max(i1, i0 + 2), len(s))
         line = Polyline.from_points(self.line.xy[i0:i1])
         return LanePath(
             self.lane_ids,
@@ -72,7 +76,10 @@ class LaneGraph:
         pts, owner = [], []
         self._lines: dict[int, Polyline] = {}
         for lane in lanes:
-            line = Polyline.from_points(lane.centerline)
+            try:
+                line = Polyline.from_points(lane.centerline)
+            except ValueError as exc:
+                raise ValueError(f"lane {lane.id}: centerline: {exc}") from None
             self._lines[lane.id] = line
             dense = line.resample(min(ds, max(line.length / 2.0, 0.1)))
             pts.append(dense.xy)
@@ -336,7 +343,10 @@ class LaneGraph:
                 guard += 1
             left_pts.append(lft.left)
             right_pts.append(rgt.right)
-        return _offsets(line, np.concatenate(left_pts), np.concatenate(right_pts), extend)
+        try:
+            return _offsets(line, np.concatenate(left_pts), np.concatenate(right_pts), extend)
+        except ValueError as exc:
+            raise ValueError(f"lanes {list(lane_ids)}: road edges: {exc}") from None
 
     def lane_offsets(
         self, line: Polyline, left_lanes: tuple[int, ...], right_lanes: tuple[int, ...]

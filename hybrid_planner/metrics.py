@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from hybrid_planner.geometry import FloatArray
+from hybrid_planner.types import CandidateStatus, PlanResult
 from solvers.dynamics import lateral_accel
 
 
@@ -87,3 +89,31 @@ class SwitchLog:
             "switch_reasons": dict(sorted(self.reasons.items())),
             "pathways": dict(sorted(self.pathways.items())),
         }
+
+
+def cycle_record(step: int, result: PlanResult, wall_s: float, cpu_s: float) -> dict[str, Any]:
+    """One line of a per-cycle log (``--log``, ``cycles.jsonl``; docs/metrics.md).
+
+    Args:
+        step: the step the cycle planned at (the scene's step: scenario time step in CommonRoad,
+            0-based policy step in highway-env).
+        result: the cycle's plan.
+        wall_s: [s] wall time of the ``plan`` call.
+        cpu_s: [s] process CPU time of the ``plan`` call.
+    """
+    r = result
+    chosen = int(r.chosen)
+    return {
+        "step": int(step),
+        "chosen": chosen,
+        "source": str(r.candidates.source[chosen]) if chosen >= 0 else "fallback",
+        "pathway": getattr(r.pathway, "value", str(r.pathway)),
+        "switch_reason": r.switch_reason,
+        "ask_slow": bool(r.ask_slow),
+        "best_score": float(np.max(r.scores)) if r.scores.size else None,
+        "uncertainty": float(r.uncertainty[chosen]) if chosen >= 0 else None,
+        "n_ok": int(np.sum(r.status == CandidateStatus.OK)),
+        "wall_ms": wall_s * 1e3,
+        "cpu_ms": cpu_s * 1e3,
+        "timings_ms": {k: float(v) * 1e3 for k, v in r.timings_s.items()},
+    }

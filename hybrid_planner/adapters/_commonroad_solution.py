@@ -27,10 +27,12 @@ from commonroad.common.solution import (
     VehicleType,
 )
 from commonroad.planning.planning_problem import PlanningProblemSet
+from commonroad.prediction.prediction import TrajectoryPrediction
 from commonroad.scenario.scenario import Scenario
 from commonroad.scenario.state import KSState
 from commonroad.scenario.trajectory import Trajectory as CrTrajectory
 
+from hybrid_planner.adapters._commonroad_errors import ScenarioFileError, one_line
 from solvers.dynamics import VehicleParams
 
 
@@ -317,6 +319,12 @@ class ScenarioCollisionChecker:
     Args:
         scenario: the scenario (obstacles as time-variant ``pycrcc`` objects).
         params: ego geometry (length, width of the box centred on the state).
+
+    Raises:
+        ScenarioFileError: commonroad_dc cannot build its checkers for this scenario: a
+            dynamic obstacle state without orientation (named), or any failure inside
+            commonroad_dc (no lanelets, degenerate lanelets, ...), as one line naming the
+            scenario and the cause.
     """
 
     def __init__(self, scenario: Scenario, params: VehicleParams | None = None) -> None:
@@ -324,15 +332,22 @@ class ScenarioCollisionChecker:
         dispatch = _dc("commonroad_dc.collision.collision_detection.pycrcc_collision_dispatch")
 
         self.params = params if params is not None else VehicleParams()
-        self._obstacles = dispatch.create_collision_checker(scenario)
-        boundary = construction.construct(scenario, ["section_triangles", "triangulation"])
-        self._boundary = _dc("commonroad_dc.pycrcc").CollisionChecker()
-        self._boundary.add_collision_object(boundary["triangulation"])
-        # the triangulated boundary only covers a band around the road, so a box entirely
-        # beyond that band would not touch it: there, "no lanelet under the centre" decides
-        road = shapely.union_all(
-            [ll.polygon.shapely_object for ll in scenario.lanelet_network.lanelets]
-        )
+        _require_orientation(scenario)
+        try:
+            self._obstacles = dispatch.create_collision_checker(scenario)
+            boundary = construction.construct(scenario, ["section_triangles", "triangulation"])
+            self._boundary = _dc("commonroad_dc.pycrcc").CollisionChecker()
+            self._boundary.add_collision_object(boundary["triangulation"])
+            # the triangulated boundary only covers a band around the road, so a box entirely
+            # beyond that band would not touch it: there, "no lanelet under the centre" decides
+            road = shapely.union_all(
+                [ll.polygon.shapely_object for ll in scenario.lanelet_network.lanelets]
+            )
+        except Exception as exc:  # commonroad_dc raises anything from IndexError to ValueError
+            raise ScenarioFileError(
+                f"scenario {scenario.scenario_id}: commonroad_dc cannot build its collision "
+                f"checker: {one_line(exc)}"
+            ) from exc
         shapely.prepare(road)
         self._road = road
         self._slices: dict[int, Any] = {}
@@ -407,6 +422,23 @@ class ScenarioCollisionChecker:
             first_offroad_step=first_off,
             collision_obstacle_ids=ids,
         )
+
+
+def _require_orientation(scenario: Scenario) -> None:
+    """commonroad-io builds a trajectory's occupancies from each state's orientation (or
+    ``velocity_y``); without either it fails deep inside with an AttributeError."""
+    for obs in scenario.dynamic_obstacles:
+        pred = obs.prediction
+        states = [obs.initial_state]
+        if isinstance(pred, TrajectoryPrediction):
+            states += list(pred.trajectory.state_list)
+        for st in states:
+            if getattr(st, "orientation", None) is None and getattr(st, "velocity_y", None) is None:
+                raise ScenarioFileError(
+                    f"scenario {scenario.scenario_id}: obstacle {obs.obstacle_id}: state at time "
+                    f"step {st.time_step} has no orientation (commonroad_dc's collision checker "
+                    "needs one)"
+                )
 
 
 def collision_and_offroad(

@@ -2,11 +2,14 @@
 
 The only module (with its ``_commonroad_*`` helpers) that touches CommonRoad types.
 
-* :func:`load_scenario` reads a scenario file and warns when its ``timeStepSize`` disagrees with
-  the recorded motion (:func:`check_time_step`).
+* :func:`load_scenario` reads a scenario file, rejects content the adapter or commonroad_dc
+  cannot use (:func:`validate_scenario`) and warns when its ``timeStepSize`` disagrees with the
+  recorded motion (:func:`check_time_step`).
 * :class:`CommonRoadWorld` turns scenario + planning problem + time step into a ``Scene`` with
   only what is observable at that step. Static parts (lanes, route, goal, stop-line positions)
   and all obstacle states are converted once, into dense arrays, so a scene is a few slices.
+  Static obstacles are in every scene; dynamic ones while they have a recorded state (from a
+  trajectory prediction, or the centres of a set-based prediction's occupancies).
 * :func:`plan_route` searches the lanelet graph (successors plus same-direction lane changes).
 * :func:`write_solution`, :func:`check_solution` and :func:`collision_and_offroad` write and
   check CommonRoad solution files with commonroad_dc (in ``_commonroad_solution``).
@@ -20,17 +23,20 @@ import math
 import os
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import shapely
 from commonroad.common.file_reader import CommonRoadFileReader
+from commonroad.common.util import Interval
 from commonroad.geometry.shape import Circle, Polygon, Rectangle, Shape, ShapeGroup
 from commonroad.planning.planning_problem import PlanningProblem, PlanningProblemSet
-from commonroad.prediction.prediction import TrajectoryPrediction
+from commonroad.prediction.prediction import SetBasedPrediction, TrajectoryPrediction
 from commonroad.scenario.obstacle import DynamicObstacle, Obstacle, ObstacleType
 from commonroad.scenario.scenario import Scenario
 from numpy.typing import ArrayLike
 
+from hybrid_planner.adapters._commonroad_errors import ScenarioFileError, one_line
 from hybrid_planner.adapters._commonroad_map import (
     StopLineTemplate,
     convert_goal,
@@ -75,6 +81,7 @@ __all__ = [
     "load_scenario",
     "make_solution",
     "plan_route",
+    "validate_scenario",
     "vehicle_params",
     "write_solution",
 ]
@@ -102,23 +109,18 @@ _KIND_MAP = {
 }
 
 
-class ScenarioFileError(ValueError):
-    """A scenario file is missing, unreadable or malformed; the message is one line."""
-
-
 # --------------------------------------------------------------------------------------------
 # loading
 
 
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+_one_line = one_line
 
 
 def load_scenario(path: str | os.PathLike[str]) -> tuple[Scenario, PlanningProblemSet]:
     """Read a CommonRoad scenario file.
 
     Emits each :func:`check_time_step` finding with ``warnings.warn`` (``UserWarning``).
+    Content the adapter or commonroad_dc cannot use is rejected (:func:`validate_scenario`).
 
     Args:
         path: ``*.xml`` CommonRoad scenario.
@@ -127,8 +129,9 @@ def load_scenario(path: str | os.PathLike[str]) -> tuple[Scenario, PlanningProbl
         ``(scenario, planning_problem_set)``.
 
     Raises:
-        ScenarioFileError: the file is missing, not a file, unreadable or not a valid
-            CommonRoad scenario (one-line message naming the file).
+        ScenarioFileError: the file is missing, not a file, unreadable, not a valid
+            CommonRoad scenario or has unusable content (one-line message naming the file and,
+            for content, the lanelet, planning problem or obstacle).
     """
     p = Path(path)
     if not p.exists():
@@ -144,11 +147,100 @@ def load_scenario(path: str | os.PathLike[str]) -> tuple[Scenario, PlanningProbl
         scenario, pps = CommonRoadFileReader(str(p)).open()
     except Exception as exc:  # the reader raises anything from ParseError to AttributeError
         raise ScenarioFileError(f"malformed CommonRoad scenario {p}: {_one_line(exc)}") from None
-    if scenario.dt is None or not (float(scenario.dt) > 0.0):
-        raise ScenarioFileError(f"malformed CommonRoad scenario {p}: timeStepSize must be > 0")
+    try:
+        validate_scenario(scenario, pps)
+    except ScenarioFileError as exc:
+        raise ScenarioFileError(f"malformed CommonRoad scenario {p}: {exc}") from None
     for msg in check_time_step(scenario):
         warnings.warn(f"{p.name}: {msg}", UserWarning, stacklevel=2)
     return scenario, pps
+
+
+def _finite(value: object, n: int) -> bool:
+    """``value`` is ``n`` finite numbers (a scalar for n = 1)."""
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return False
+    return arr.shape[0] == n and bool(np.all(np.isfinite(arr)))
+
+
+def _distinct_points(points: object) -> int:
+    """Number of points ``(P, 2)`` left after dropping consecutive duplicates (1e-6 m)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if pts.shape[0] == 0:
+        return 0
+    return 1 + int(np.count_nonzero(np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6))
+
+
+def validate_scenario(
+    scenario: Scenario, planning_problem_set: PlanningProblemSet | None = None
+) -> None:
+    """Reject scenario content that the adapter or commonroad_dc cannot use, naming the part.
+
+    Checks: ``timeStepSize`` finite and > 0; at least one lanelet; every lanelet's bounds finite
+    with at least 2 distinct points each (commonroad_dc triangulates them); every planning
+    problem's initial position, orientation and velocity present and finite; every recorded
+    obstacle state's position finite, and its orientation and velocity where given.
+    (:class:`ScenarioCollisionChecker` additionally needs an orientation on every dynamic
+    obstacle state, which :class:`CommonRoadWorld` can do without.)
+
+    Args:
+        scenario: a loaded scenario.
+        planning_problem_set: its planning problems (None: not checked).
+
+    Raises:
+        ScenarioFileError: one line naming the lanelet, planning problem or obstacle.
+    """
+    dt = scenario.dt
+    if dt is None or not _finite(dt, 1) or not float(dt) > 0.0:
+        raise ScenarioFileError(f"timeStepSize must be finite and > 0, got {dt}")
+    lanelets = scenario.lanelet_network.lanelets
+    if not lanelets:
+        raise ScenarioFileError("the lanelet network has no lanelets")
+    for ll in lanelets:
+        for side, pts in (("left", ll.left_vertices), ("right", ll.right_vertices)):
+            arr = np.asarray(pts, dtype=np.float64)
+            if not np.all(np.isfinite(arr)):
+                raise ScenarioFileError(f"lanelet {ll.lanelet_id}: non-finite {side} bound")
+            if _distinct_points(arr) < 2:
+                raise ScenarioFileError(
+                    f"lanelet {ll.lanelet_id}: zero length ({side} bound has fewer than 2 "
+                    "distinct points)"
+                )
+    for obs in scenario.obstacles:
+        states = [obs.initial_state]
+        pred = getattr(obs, "prediction", None)  # static obstacles have none
+        if isinstance(pred, TrajectoryPrediction):
+            states += list(pred.trajectory.state_list)
+        for name, required in (("position", True), ("orientation", False), ("velocity", False)):
+            values = [getattr(st, name, None) for st in states]
+            given = [(st, x) for st, x in zip(states, values, strict=True) if x is not None]
+            n = 2 if name == "position" else 1
+            try:  # one vectorised test per obstacle; the loop below only names the bad state
+                arr = np.array([x for _, x in given], dtype=np.float64).reshape(len(given), n)
+                ok = len(given) == len(states) or not required
+                ok = ok and bool(np.all(np.isfinite(arr)))
+            except (TypeError, ValueError):
+                ok = False
+            if ok:
+                continue
+            for st, x in zip(states, values, strict=True):
+                if (x is None and required) or (x is not None and not _finite(x, n)):
+                    raise ScenarioFileError(
+                        f"obstacle {obs.obstacle_id}: {name} at time step {st.time_step} "
+                        f"missing or not finite ({x})"
+                    )
+    if planning_problem_set is None:
+        return
+    for pid, pp in planning_problem_set.planning_problem_dict.items():
+        st = pp.initial_state
+        for name, n in (("position", 2), ("orientation", 1), ("velocity", 1)):
+            value = getattr(st, name, None)
+            if not _finite(value, n):
+                raise ScenarioFileError(
+                    f"planning problem {pid}: initial {name} missing or not finite ({value})"
+                )
 
 
 def check_time_step(scenario: Scenario, tolerance: float = DT_TOLERANCE) -> list[str]:
@@ -238,17 +330,113 @@ def _static_centre(shape: Shape) -> tuple[float, float, float]:
     return float(c[0]), float(c[1]), 0.0
 
 
+def _occupancy_centre(shape: Shape) -> tuple[float, float, float | None] | None:
+    """(x, y, yaw or None) of a set-based prediction's occupancy shape; None if it has none.
+
+    Rectangle: its centre and orientation; circle: its centre; polygon: its centroid; shape
+    group: the centre of its bounding box. Only a rectangle gives a heading.
+    """
+    if isinstance(shape, Rectangle):
+        return float(shape.center[0]), float(shape.center[1]), float(shape.orientation)
+    if isinstance(shape, Circle):
+        return float(shape.center[0]), float(shape.center[1]), None
+    if isinstance(shape, Polygon):
+        c = np.asarray(shape.center, dtype=np.float64).reshape(-1)
+        return (float(c[0]), float(c[1]), None) if c.shape[0] == 2 else None
+    if isinstance(shape, ShapeGroup) and shape.shapes:
+        pts = np.concatenate([_shape_points(s) for s in shape.shapes])
+        c = 0.5 * (pts.max(axis=0) + pts.min(axis=0))
+        return float(c[0]), float(c[1]), None
+    return None
+
+
+def _occupancy_steps(time_step: int | Interval) -> range:
+    """The integer time steps an occupancy covers (an exact step, or every step of a range)."""
+    if isinstance(time_step, Interval):
+        return range(int(math.ceil(time_step.start)), int(math.floor(time_step.end)) + 1)
+    return range(int(time_step), int(time_step) + 1)
+
+
+def _dynamic_states(
+    obs: DynamicObstacle, dt: float
+) -> tuple[np.ndarray, FloatArray, FloatArray, FloatArray]:
+    """Recorded states of a dynamic obstacle, sorted by time step.
+
+    From its initial state plus its trajectory prediction's states or, for a set-based
+    prediction, the centres of its occupancies (:func:`_occupancy_centre`; the obstacle's own
+    shape gives the box size). A heading or speed the recording lacks comes from finite
+    differences of the positions; while the obstacle stands still it keeps its last heading.
+
+    Returns:
+        ``ts (n,)`` time steps, ``xy (n, 2)`` [m], ``yaw (n,)`` [rad], ``v (n,)`` [m/s].
+
+    Raises:
+        ScenarioFileError: an occupancy shape without a centre, or a non-finite centre.
+    """
+
+    def row(st: Any) -> tuple[float, float, float | None, float | None]:
+        x, y = np.asarray(st.position, dtype=np.float64).reshape(2)
+        yaw = _optional_float(getattr(st, "orientation", None))
+        return float(x), float(y), yaw, _optional_float(getattr(st, "velocity", None))
+
+    rows = {int(obs.initial_state.time_step): row(obs.initial_state)}
+    pred = obs.prediction
+    if isinstance(pred, TrajectoryPrediction):
+        for st in pred.trajectory.state_list:
+            rows[int(st.time_step)] = row(st)
+    elif isinstance(pred, SetBasedPrediction):
+        for occ in pred.occupancy_set:
+            centre = _occupancy_centre(occ.shape)
+            if centre is None or not all(math.isfinite(c) for c in centre if c is not None):
+                raise ScenarioFileError(
+                    f"obstacle {obs.obstacle_id}: set-based prediction occupancy at time step "
+                    f"{occ.time_step} has no usable centre ({type(occ.shape).__name__})"
+                )
+            for k in _occupancy_steps(occ.time_step):
+                rows.setdefault(k, (centre[0], centre[1], centre[2], None))  # initial state wins
+    ts = np.array(sorted(rows), dtype=np.int64)
+    vals = [rows[int(k)] for k in ts]
+    xy = np.array([(r[0], r[1]) for r in vals], dtype=np.float64).reshape(-1, 2)
+    yaw = np.array([np.nan if r[2] is None else r[2] for r in vals], dtype=np.float64)
+    v = np.array([np.nan if r[3] is None else r[3] for r in vals], dtype=np.float64)
+    if np.isnan(yaw).any() or np.isnan(v).any():
+        d = np.diff(xy, axis=0)
+        seg = np.linalg.norm(d, axis=1)
+        fd_yaw = np.full(len(ts), np.nan)
+        fd_v = np.zeros(len(ts))
+        if len(d):
+            heading = np.arctan2(d[:, 1], d[:, 0])
+            fd_yaw[1:] = np.where(seg > 1e-3, heading, np.nan)
+            fd_yaw[0] = fd_yaw[1]
+            fd_v[1:] = seg / (np.maximum(np.diff(ts), 1) * dt)
+            fd_v[0] = fd_v[1]
+        yaw = np.where(np.isnan(yaw), fd_yaw, yaw)
+        v = np.where(np.isnan(v), fd_v, v)
+        if np.isnan(yaw).any():  # standing still: hold the heading it had (or gets) when moving
+            known = np.flatnonzero(~np.isnan(yaw))
+            if known.size == 0:
+                yaw[:] = 0.0
+            else:
+                idx = np.maximum.accumulate(np.where(~np.isnan(yaw), np.arange(len(yaw)), -1))
+                yaw = np.where(idx >= 0, yaw[np.maximum(idx, 0)], yaw[known[0]])
+    return ts, xy, wrap_angle(yaw), v
+
+
 class _ObstacleTable:
     """All obstacles' recorded states ``(M, T, 4)`` [x, y, yaw, v] with ``valid (M, T)``.
 
-    Steps are scenario time steps 0..T-1. Static obstacles are valid at every step.
+    Steps are scenario time steps 0..T-1, T = ``last_step + 1`` where ``last_step`` is the
+    last step with a recorded dynamic-obstacle state (at least ``min_last_step``). Static
+    obstacles (``static (M,)``) are valid at every step, also outside 0..T-1: :meth:`rows_at`
+    and :meth:`window` include them whatever the step.
     """
 
-    def __init__(self, scenario: Scenario, n_steps: int) -> None:
+    def __init__(self, scenario: Scenario, min_last_step: int = 0) -> None:
         obstacles: list[Obstacle] = [*scenario.dynamic_obstacles, *scenario.static_obstacles]
         m = len(obstacles)
-        self.n_steps = n_steps
+        dt = float(scenario.dt)
         self.ids = np.array([o.obstacle_id for o in obstacles], dtype=np.int64)
+        self.static = np.array([not isinstance(o, DynamicObstacle) for o in obstacles], bool)
         self.kinds = np.array(
             [
                 AgentKind.STATIC
@@ -259,47 +447,49 @@ class _ObstacleTable:
             dtype=np.int64,
         )
         self.size = np.array([_shape_size(o.obstacle_shape) for o in obstacles]).reshape(m, 2)
+        self.static_states = np.zeros((m, 4))
+        recorded: dict[int, tuple[np.ndarray, FloatArray, FloatArray, FloatArray]] = {}
+        last = int(min_last_step)
+        for i, o in enumerate(obstacles):
+            if isinstance(o, DynamicObstacle):
+                recorded[i] = _dynamic_states(o, dt)
+                last = max(last, int(recorded[i][0].max()))
+                continue
+            st = o.initial_state
+            x0, y0, yaw0 = _static_centre(o.obstacle_shape)
+            px, py = np.asarray(getattr(st, "position", (0.0, 0.0)), dtype=np.float64)
+            yaw = float(getattr(st, "orientation", 0.0) or 0.0)
+            cy, sy = math.cos(yaw), math.sin(yaw)
+            self.static_states[i] = (
+                px + cy * x0 - sy * y0,
+                py + sy * x0 + cy * y0,
+                float(wrap_angle(yaw + yaw0)),
+                0.0,
+            )
+        self.last_step = last
+        self.n_steps = n_steps = last + 1
         self.states = np.zeros((m, n_steps, 4))
         self.valid = np.zeros((m, n_steps), dtype=bool)
-        for i, o in enumerate(obstacles):
-            if not isinstance(o, DynamicObstacle):
-                st = o.initial_state
-                x0, y0, yaw0 = _static_centre(o.obstacle_shape)
-                px, py = np.asarray(getattr(st, "position", (0.0, 0.0)), dtype=np.float64)
-                yaw = float(getattr(st, "orientation", 0.0) or 0.0)
-                cy, sy = math.cos(yaw), math.sin(yaw)
-                self.states[i, :] = (
-                    px + cy * x0 - sy * y0,
-                    py + sy * x0 + cy * y0,
-                    yaw + yaw0,
-                    0.0,
-                )
-                self.valid[i, :] = True
-                continue
-            states = [o.initial_state]
-            if isinstance(o.prediction, TrajectoryPrediction):
-                states += list(o.prediction.trajectory.state_list)
-            ts = np.array([s.time_step for s in states], dtype=np.int64)
-            xy = np.array([s.position for s in states], dtype=np.float64).reshape(-1, 2)
-            yaw_l = [getattr(s, "orientation", None) for s in states]
-            v_l = [getattr(s, "velocity", None) for s in states]
-            if any(y is None for y in yaw_l) or any(v is None for v in v_l):
-                d = np.diff(xy, axis=0)
-                fd_yaw = np.arctan2(d[:, 1], d[:, 0]) if len(d) else np.zeros(0)
-                fd_v = np.linalg.norm(d, axis=1) / (np.maximum(np.diff(ts), 1) * scenario.dt)
-                fd_yaw = np.concatenate((fd_yaw[:1], fd_yaw)) if len(d) else np.zeros(1)
-                fd_v = np.concatenate((fd_v[:1], fd_v)) if len(d) else np.zeros(1)
-                yaw_l = [fd_yaw[k] if y is None else y for k, y in enumerate(yaw_l)]
-                v_l = [fd_v[k] if v is None else v for k, v in enumerate(v_l)]
+        self.states[self.static] = self.static_states[self.static, None, :]
+        self.valid[self.static] = True
+        for i, (ts, xy, yaw_a, v_a) in recorded.items():
             keep = (ts >= 0) & (ts < n_steps)
-            ts = ts[keep]
-            self.states[i, ts, 0:2] = xy[keep]
-            self.states[i, ts, 2] = wrap_angle(np.asarray(yaw_l, dtype=np.float64)[keep])
-            self.states[i, ts, 3] = np.asarray(v_l, dtype=np.float64)[keep]
-            self.valid[i, ts] = True
+            k = ts[keep]
+            self.states[i, k, 0:2] = xy[keep]
+            self.states[i, k, 2] = yaw_a[keep]
+            self.states[i, k, 3] = v_a[keep]
+            self.valid[i, k] = True
+
+    def rows_at(self, step: int) -> np.ndarray:
+        """Indices of the obstacles present at ``step``: static ones always, dynamic ones while
+        they have a recorded state."""
+        if 0 <= step < self.n_steps:
+            return np.flatnonzero(self.valid[:, step])
+        return np.flatnonzero(self.static)
 
     def window(self, rows: np.ndarray, start: int, stop: int) -> tuple[FloatArray, BoolArray]:
-        """States ``(n, stop-start, 4)`` and valid mask for steps ``start..stop-1`` (any range)."""
+        """States ``(n, stop-start, 4)`` and valid mask for steps ``start..stop-1`` (any range;
+        static obstacles are valid at every step of it)."""
         n, length = rows.shape[0], stop - start
         out = np.zeros((n, length, 4))
         ok = np.zeros((n, length), dtype=bool)
@@ -307,6 +497,10 @@ class _ObstacleTable:
         if hi > lo:
             out[:, lo - start : hi - start] = self.states[rows, lo:hi]
             ok[:, lo - start : hi - start] = self.valid[rows, lo:hi]
+        st = self.static[rows]
+        if st.any():
+            out[st] = self.static_states[rows[st], None, :]
+            ok[st] = True
         return out, ok
 
 
@@ -329,7 +523,8 @@ class CommonRoadWorld:
         future_len: F, number of future steps (steps ``k+1 .. k+F``) when the future is included.
 
     Raises:
-        ScenarioFileError: the set has no planning problem, or not the requested one.
+        ScenarioFileError: the set has no planning problem, or not the requested one, or the
+            content is unusable (:func:`validate_scenario`).
     """
 
     def __init__(
@@ -355,6 +550,10 @@ class CommonRoadWorld:
             )
         if history_len < 1 or future_len < 1:
             raise ValueError("CommonRoadWorld: history_len and future_len must be >= 1")
+        try:
+            validate_scenario(scenario, planning_problem_set)
+        except ScenarioFileError as exc:
+            raise ScenarioFileError(f"scenario {scenario.scenario_id}: {exc}") from None
         self.scenario = scenario
         self.planning_problem_set = planning_problem_set
         self.planning_problem_id = int(planning_problem_id)
@@ -376,14 +575,11 @@ class CommonRoadWorld:
         self.goal_lane_ids = goal_ids
         self._stop_lines: list[StopLineTemplate] = stop_line_templates(network, self.lanes)
 
-        # last step with any recorded obstacle or goal time; the table covers it
-        last = self.initial_time_step
-        for o in scenario.dynamic_obstacles:
-            if isinstance(o.prediction, TrajectoryPrediction):
-                last = max(last, int(o.prediction.final_time_step))
-            last = max(last, int(o.initial_state.time_step))
-        self.final_time_step = last
-        self._obs = _ObstacleTable(scenario, last + 1)
+        # the table covers every step with a recorded dynamic-obstacle state (and the initial
+        # step); static obstacles are in every scene, also after the last recorded step
+        self._obs = _ObstacleTable(scenario, self.initial_time_step)
+        #: last step with a recorded dynamic-obstacle state (or the initial step if later)
+        self.final_time_step = self._obs.last_step
 
         # lane lookup: every boundary/centre vertex with its lane's index, for radius queries
         self._lane_ids = np.array(list(self.lanes), dtype=np.int64)
@@ -456,17 +652,16 @@ class CommonRoadWorld:
         include_recorded_future: bool | None = None,
         future_len: int | None = None,
     ) -> Agents:
-        """Agents whose recorded state exists at ``time_step``, with H steps of history.
+        """Agents present at ``time_step``, with H steps of history.
 
-        ``history[:, -1]`` is the current step; rows before an agent's first recorded step are
-        invalid (zeros). The recorded future (steps ``k+1 .. k+F``) is added only when asked.
+        Static obstacles are present at every step (with valid history and future at every
+        step); dynamic ones at the steps with a recorded state. ``history[:, -1]`` is the
+        current step; rows before an agent's first recorded step are invalid (zeros). The
+        recorded future (steps ``k+1 .. k+F``) is added only when asked.
         """
         k = int(time_step)
         obs = self._obs
-        if 0 <= k < obs.n_steps:
-            rows = np.flatnonzero(obs.valid[:, k])
-        else:
-            rows = np.zeros(0, dtype=np.int64)
+        rows = obs.rows_at(k)
         hist, hist_ok = obs.window(rows, k - self.history_len + 1, k + 1)
         now = hist[:, -1]
         boxes = np.concatenate((now[:, :3], obs.size[rows]), axis=1)

@@ -1,12 +1,15 @@
 """Closed loop against a CommonRoad scenario's recorded traffic (non-reactive log replay).
 
 Each scenario step the planner sees the scene observable at that step, plans, and the ego
-executes the plan for one step on the KS model (``runners/executor.py``). Recorded obstacles
-follow their log and vanish when their recording ends. The run ends when the goal is reached,
-the goal's time window has closed, the ego has driven past the goal region and moved away from
-it (it cannot reverse), or the ego collides with a recorded obstacle (the outcome is decided).
+executes the plan for one step on the KS model (``runners/executor.py``). Dynamic obstacles
+follow their log (trajectory, or occupancy centres of a set-based prediction) and vanish when
+their recording ends; static obstacles stay for the whole run. The run ends when the goal is
+reached, the goal's time window has closed, the ego has driven past the goal region and moved
+away from it (it cannot reverse), or the ego collides with a recorded obstacle (the outcome is
+decided).
 The executed trajectory is written as a CommonRoad solution and checked with commonroad_dc's
-solution checker.
+solution checker; a solution that cannot be made or written (or a run of zero steps, which has
+none) is recorded as ``metrics["solution_error"]``, the metrics are kept.
 """
 
 from __future__ import annotations
@@ -24,7 +27,9 @@ import shapely
 from hybrid_planner.adapters.commonroad import (
     CommonRoadWorld,
     ScenarioCollisionChecker,
+    ScenarioFileError,
     check_solution,
+    check_time_step,
     load_scenario,
     make_solution,
     vehicle_params,
@@ -32,7 +37,7 @@ from hybrid_planner.adapters.commonroad import (
 )
 from hybrid_planner.adapters.commonroad_goal import goal_reached, goal_time_window
 from hybrid_planner.config import PlannerConfig
-from hybrid_planner.metrics import SwitchLog, comfort_stats, cycle_stats, travelled
+from hybrid_planner.metrics import SwitchLog, comfort_stats, cycle_record, cycle_stats, travelled
 from hybrid_planner.planner import BOUND_TOL, HybridPlanner
 from hybrid_planner.runners.executor import plan_inputs
 from hybrid_planner.types import CandidateStatus, EgoState, PlanResult
@@ -80,17 +85,21 @@ def run_scenario(
         scenario_path: CommonRoad scenario XML.
         config: planner configuration (its ``vehicle`` is replaced by ``vehicle_type``'s).
         solution_path: where to write the solution XML (None: not written, still checked).
+            When it cannot be written (or the run has no step), ``metrics["solution_error"]``
+            says why; nothing raises.
         vehicle_type: CommonRoad vehicle (BMW_320i, FORD_ESCORT, VW_VANAGON).
         cost_function: CommonRoad cost function id written into the solution.
-        log_path: JSON lines, one record per cycle.
+        log_path: JSON lines, one record per cycle (its folder is created).
         check: run commonroad_dc's solution checks (feasibility costs ~10 ms per step).
         keep_results: keep every PlanResult (memory!).
         max_steps: stop after this many steps (None: until the goal's time window closes).
 
     Raises:
-        ScenarioFileError: missing or malformed scenario file.
+        ScenarioFileError: missing or malformed scenario file, or one whose content
+            commonroad_dc cannot check (the message names the file and the cause).
     """
     scenario, pps = load_scenario(scenario_path)
+    dt_warnings = check_time_step(scenario)  # load_scenario warned; the metrics keep them too
     params = vehicle_params(vehicle_type)
     cfg = replace(config or PlannerConfig(), vehicle=params)
     planner = HybridPlanner(cfg)
@@ -110,7 +119,10 @@ def run_scenario(
     if max_steps is not None:
         last_step = min(last_step, k0 + max_steps)
     goal_polys = [shapely.Polygon(p) for p in world.goal.polygons]
-    checker = ScenarioCollisionChecker(scenario, params)
+    try:
+        checker = ScenarioCollisionChecker(scenario, params)
+    except ScenarioFileError as exc:
+        raise ScenarioFileError(f"{scenario_path}: {exc}") from None
 
     ego0 = world.initial_ego(params)
     ks = centre_state_to_ks(ego0.state, 0.0, params)
@@ -131,6 +143,8 @@ def run_scenario(
     initial_in_goal = goal_reached(problem, k0, centre[0])
     reason = "time_window_closed"
     best_dist = math.inf
+    if log_path is not None:
+        Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     log = open(log_path, "w") if log_path is not None else None  # noqa: SIM115
     try:
         k = k0
@@ -180,7 +194,7 @@ def run_scenario(
             c = np.concatenate((ks_to_centre_state(ks, params), ks[4:5]))
             centre.append(c)
             if log is not None:
-                log.write(json.dumps(_cycle_record(k - 1, result, wall[-1], cpu[-1])) + "\n")
+                log.write(json.dumps(cycle_record(k - 1, result, wall[-1], cpu[-1])) + "\n")
             if goal_reached(problem, k, c):
                 reason = "goal_reached"
                 break
@@ -204,6 +218,7 @@ def run_scenario(
         "scenario": str(scenario.scenario_id),
         "file": str(scenario_path),
         "dt": float(scenario.dt),
+        "dt_warnings": dt_warnings,
         "prediction": cfg.prediction.method,
         "privileged_prediction": recorded,
         "goal_reached": reason == "goal_reached",
@@ -239,36 +254,35 @@ def run_scenario(
     )
     if ks_centre.shape[0] >= 2:
         pp_id = world.planning_problem_id
-        if solution_path is not None:
-            solution = write_solution(
-                solution_path, scenario, pps, pp_id, ks_centre, k0, vehicle_type, cost_function
-            )
-        else:
+        # the run's metrics are worth keeping whatever goes wrong with its solution
+        solution = None
+        try:
             solution = make_solution(
                 scenario, pps, pp_id, ks_centre, k0, vehicle_type, cost_function
             )
-        if check:
+        except Exception as exc:
+            metrics["solution_error"] = f"cannot make the solution: {_one_line(exc)}"
+        if solution is not None and solution_path is not None:
+            try:
+                write_solution(
+                    solution_path, scenario, pps, pp_id, ks_centre, k0, vehicle_type, cost_function
+                )
+            except Exception as exc:
+                metrics["solution_error"] = f"cannot write {solution_path}: {_one_line(exc)}"
+        if check and solution is not None:
             res = check_solution(scenario, pps, solution)
             metrics["solution_check"] = {k: v for k, v in res.items() if k != "messages"} | {
                 "messages": res.get("messages", {})
             }
             metrics["feasible"] = bool(res.get("solution_feasible", False))
             metrics["starts_at_correct_state"] = bool(res.get("starts_at_correct_state", False))
+    else:
+        metrics["solution_error"] = (
+            f"no step executed (termination: {reason}): there is no trajectory to write"
+        )
     return ScenarioRun(metrics, ks_centre, inputs_arr, results, world)
 
 
-def _cycle_record(step: int, r: PlanResult, wall: float, cpu: float) -> dict[str, Any]:
-    return {
-        "step": step,
-        "chosen": r.chosen,
-        "source": r.candidates.source[r.chosen] if r.chosen >= 0 else "fallback",
-        "pathway": r.pathway.value,
-        "switch_reason": r.switch_reason,
-        "ask_slow": r.ask_slow,
-        "best_score": float(np.max(r.scores)),
-        "uncertainty": float(r.uncertainty[r.chosen]) if r.chosen >= 0 else None,
-        "n_ok": int(np.sum(r.status == CandidateStatus.OK)),
-        "wall_ms": wall * 1e3,
-        "cpu_ms": cpu * 1e3,
-        "timings_ms": {k: v * 1e3 for k, v in r.timings_s.items()},
-    }
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__

@@ -8,9 +8,9 @@ route to the env's destination) and steps the env with no action; it is measured
 
 Success definitions (``arrival_status``): intersection ``has_arrived``, merge ``x > 370 m``,
 roundabout on ``('nx','nxs')``/``('nxs','nxr')``; highway has none, there completion means the
-episode ran to its time limit without a crash. ``arrived`` is True once the ego has met its
-definition at any step; the episode still runs until the env ends it (``stop_on_arrival``
-ends it at once).
+episode ran to its time limit without a crash (the env truncated it: a run cut short by
+``max_steps`` has not completed). ``arrived`` is True once the ego has met its definition at
+any step; the episode still runs until the env ends it (``stop_on_arrival`` ends it at once).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from hybrid_planner.adapters.highway_env import (
 )
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.configs import highway_env_config
-from hybrid_planner.metrics import SwitchLog
+from hybrid_planner.metrics import SwitchLog, cycle_record
 from hybrid_planner.planner import HybridPlanner
 from hybrid_planner.types import PlanResult, Scene
 
@@ -66,7 +66,8 @@ class EpisodeResult:
         seed: the reset seed.
         crashed: the ego collided at some step.
         arrived: the ego met the env's success definition at some step; None where undefined.
-        completed: arrived where defined, else (highway) ran to the time limit without a crash.
+        completed: arrived where defined, else (highway) ran to the env's time limit (the env
+            truncated the episode) without a crash; never for an episode without a step.
         offroad: the ego was off every lane (``not on_road``) at some step.
         steps: policy steps taken.
         duration_s: [s] simulated time.
@@ -159,6 +160,7 @@ class _Recorder:
         self.record_frames = record_frames
         self.crashed = False
         self.offroad = False
+        self.truncated = False  # the env ended the episode at its time limit
         self.arrived: bool | None = arrival_status(env)
         self.distance = 0.0
         self.speeds: list[float] = []
@@ -190,13 +192,15 @@ class _Recorder:
         t0 = time.perf_counter()
         _, _, terminated, truncated, _ = self.env.step(action)
         self.env_step_ms.append((time.perf_counter() - t0) * 1e3)
+        self.truncated = bool(truncated) and not bool(terminated)
         self.observe()
         return terminated or truncated
 
     def result(self, env_id: str, seed: int, steps: int) -> EpisodeResult:
         duration = steps * env_dt(self.env)
-        timed_out = not self.crashed
+        timed_out = self.truncated and not self.crashed
         completed = bool(self.arrived) if self.arrived is not None else timed_out
+        completed = completed and steps > 0
         return EpisodeResult(
             env_id=env_id,
             seed=seed,
@@ -215,6 +219,8 @@ class _Recorder:
 
 def _max_steps(env: HighwayEnvWrapper, max_steps: int | None) -> int:
     if max_steps is not None:
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         return max_steps
     u: Any = env.unwrapped
     limit = env.max_duration or float(u.config.get("duration", 60.0))
@@ -246,8 +252,10 @@ def run_episode(
         max_steps: cap on policy steps (default: the env's time limit).
         record_frames: keep rgb frames in ``EpisodeResult.frames`` (the initial one, then one
             per step).
-        log_path: write one JSON line per step (time, ego state, action, cycle times, pathway)
-            and a final line with the episode metrics.
+        log_path: write one JSON line per cycle (the fields of
+            :func:`hybrid_planner.metrics.cycle_record`, ``step`` = the 0-based policy step
+            planned at, plus time, ego state, action, crashed, arrived after the step) and a
+            final line with the episode metrics.
         stop_on_arrival: end the episode as soon as the ego has arrived.
         history_length: H of the scene's history buffers.
         controller: tracking controller (default :class:`TrackingController` at the policy
@@ -293,22 +301,22 @@ def run_episode(
                 switch_log.add(pw, result.switch_reason, result.ask_slow)
                 accel, steer = ctrl.control(result.trajectory, scene.ego.state)
                 done = rec.step(to_action(accel, steer))
-                steps += 1
                 if log is not None:
-                    rec_line = {
-                        "step": steps,
-                        "t": scene.t,
-                        "ego": [float(x) for x in scene.ego.state],
-                        "accel": accel,
-                        "steer": steer,
-                        "cycle_ms": cycle_ms[-1],
-                        "cycle_cpu_ms": cycle_cpu_ms[-1],
-                        "pathway": pw,
-                        "switch_reason": result.switch_reason,
-                        "crashed": rec.crashed,
-                        "arrived": rec.arrived,
-                    }
+                    rec_line = cycle_record(
+                        steps, result, cycle_ms[-1] * 1e-3, cycle_cpu_ms[-1] * 1e-3
+                    )
+                    rec_line.update(
+                        t=scene.t,
+                        ego=[float(x) for x in scene.ego.state],
+                        accel=accel,
+                        steer=steer,
+                        cycle_ms=cycle_ms[-1],
+                        cycle_cpu_ms=cycle_cpu_ms[-1],
+                        crashed=rec.crashed,
+                        arrived=rec.arrived,
+                    )
                     log.write(json.dumps(rec_line) + "\n")
+                steps += 1
                 if done or (stop_on_arrival and rec.arrived):
                     break
             out = rec.result(env_id, seed, steps)

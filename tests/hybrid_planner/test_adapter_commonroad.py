@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 import time
 import warnings
+import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from functools import cache
 from pathlib import Path
 
@@ -473,3 +475,196 @@ def test_data_present_or_skipped() -> None:
         require(None)
     assert len(files) == 21
     assert all(f.with_name(f.name.replace(".cr.xml", ".solution.xml")).is_file() for f in files)
+
+
+# --------------------------------------------------------------------------------------------
+# edited copies of a real file: static obstacles, set-based predictions, broken content
+
+
+def _edit(src: Path, dst: Path, fn: Callable[[ET.Element], None]) -> Path:
+    """Copy a scenario file with ``fn`` applied to its XML root."""
+    tree = ET.parse(src)
+    fn(tree.getroot())
+    tree.write(dst, encoding="unicode")
+    return dst
+
+
+def _before_problem(root: ET.Element, elem: ET.Element) -> None:
+    root.insert(list(root).index(root.find("planningProblem")), elem)  # type: ignore[arg-type]
+
+
+def _parked(oid: int, x: float, y: float, yaw: float = 0.0) -> ET.Element:
+    return ET.fromstring(
+        f'<staticObstacle id="{oid}"><type>parkedVehicle</type><shape><rectangle>'
+        "<length>4.5</length><width>2.0</width></rectangle></shape><initialState>"
+        "<time><exact>0</exact></time><position><point>"
+        f"<x>{x}</x><y>{y}</y></point></position><orientation><exact>{yaw}</exact></orientation>"
+        "<velocity><exact>0.0</exact></velocity></initialState></staticObstacle>"
+    )
+
+
+def _highd() -> Path:
+    return require(scenario_params("highD", True)[0].values[0])
+
+
+@pytest.mark.parametrize("keep_traffic", [True, False], ids=["with-traffic", "alone"])
+def test_static_obstacles_present_at_every_step(tmp_path: Path, keep_traffic: bool) -> None:
+    def add(root: ET.Element) -> None:
+        if not keep_traffic:
+            for e in root.findall("dynamicObstacle"):
+                root.remove(e)
+        _before_problem(root, _parked(900, 300.0, -33.2, 0.1))
+
+    sc, pps = load_scenario(_edit(_highd(), tmp_path / "s.cr.xml", add))
+    world = CommonRoadWorld(sc, pps, history_len=5, future_len=4)
+    last = world.final_time_step
+    assert last == (75 if keep_traffic else 0)
+    for k in (0, 1, last, last + 1, 500, 1879):
+        ag = world.agents_at(k, include_recorded_future=True)
+        assert 900 in ag.ids.tolist(), k
+        i = ag.ids.tolist().index(900)
+        np.testing.assert_allclose(ag.boxes[i], (300.0, -33.2, 0.1, 4.5, 2.0))
+        assert ag.velocity[i] == 0.0 and ag.kinds[i] == AgentKind.STATIC
+        # the whole history (also before step 0) and the whole recorded future are valid
+        assert ag.history_valid[i].all() and ag.future_valid is not None
+        assert ag.future_valid[i].all() and ag.future is not None
+        np.testing.assert_allclose(ag.history[i, :, :2], np.tile((300.0, -33.2), (5, 1)))
+        np.testing.assert_allclose(ag.future[i, :, :2], np.tile((300.0, -33.2), (4, 1)))
+        if k > last:  # dynamic obstacles still vanish after their recording
+            assert ag.ids.tolist() == [900]
+
+
+def _occupancy_set(shapes: list[str], start: int) -> str:
+    occ = "".join(
+        f"<occupancy><shape>{shp}</shape><time><exact>{start + j}</exact></time></occupancy>"
+        for j, shp in enumerate(shapes)
+    )
+    return f"<occupancySet>{occ}</occupancySet>"
+
+
+def _set_based(oid: int, x0: float, y: float, shapes: list[str]) -> ET.Element:
+    return ET.fromstring(
+        f'<dynamicObstacle id="{oid}"><type>car</type><shape><rectangle><length>4.0</length>'
+        "<width>2.0</width></rectangle></shape><initialState><time><exact>0</exact></time>"
+        f"<position><point><x>{x0}</x><y>{y}</y></point></position><orientation><exact>0.0"
+        "</exact></orientation><velocity><exact>10.0</exact></velocity></initialState>"
+        f"{_occupancy_set(shapes, 1)}</dynamicObstacle>"
+    )
+
+
+def test_set_based_prediction_becomes_states(tmp_path: Path) -> None:
+    n, step = 20, 2.0  # occupancies at steps 1..20, centres 2 m apart: 10 m/s at dt 0.2 s
+    rects = [
+        f"<rectangle><length>4.6</length><width>2.2</width><orientation>0.05</orientation>"
+        f"<center><x>{50.0 + step * k}</x><y>-37.1</y></center></rectangle>"
+        for k in range(1, n + 1)
+    ]
+    circles = [
+        f"<circle><radius>1.5</radius><center><x>{80.0 + step * k}</x><y>-41.1</y></center>"
+        "</circle>"
+        for k in range(1, n + 1)
+    ]
+
+    def add(root: ET.Element) -> None:
+        for e in root.findall("dynamicObstacle"):
+            root.remove(e)
+        _before_problem(root, _set_based(901, 50.0, -37.1, rects))
+        _before_problem(root, _set_based(902, 80.0, -41.1, circles))
+
+    sc, pps = load_scenario(_edit(_highd(), tmp_path / "s.cr.xml", add))
+    assert type(sc.obstacle_by_id(901).prediction).__name__ == "SetBasedPrediction"
+    world = CommonRoadWorld(sc, pps)
+    assert world.final_time_step == n
+    for k in (1, 7, n):
+        ag = world.agents_at(k)
+        assert sorted(ag.ids.tolist()) == [901, 902]
+        i, j = ag.ids.tolist().index(901), ag.ids.tolist().index(902)
+        # rectangle: its centre and orientation; circle: its centre, heading along the motion
+        np.testing.assert_allclose(ag.boxes[i, :3], (50.0 + step * k, -37.1, 0.05))
+        np.testing.assert_allclose(ag.boxes[j, :3], (80.0 + step * k, -41.1, 0.0), atol=1e-9)
+        np.testing.assert_allclose(ag.boxes[i, 3:], (4.0, 2.0))  # the obstacle's own shape
+        assert ag.velocity[i] == pytest.approx(step / sc.dt)
+        assert ag.velocity[j] == pytest.approx(step / sc.dt)
+    assert world.agents_at(n + 1).n == 0  # gone when the occupancies end
+
+
+def _no_lanelets(root: ET.Element) -> None:
+    for e in root.findall("lanelet") + root.findall("trafficSign"):
+        root.remove(e)
+
+
+def _zero_length_lanelet(root: ET.Element) -> None:
+    lanelet = ET.fromstring(
+        '<lanelet id="77"><leftBound><point><x>30</x><y>-20</y></point><point><x>30</x>'
+        "<y>-20</y></point></leftBound><rightBound><point><x>30</x><y>-23</y></point>"
+        "<point><x>30</x><y>-23</y></point></rightBound>"
+        "<laneletType>unknown</laneletType></lanelet>"
+    )
+    root.insert(1 + list(root).index(root.find("lanelet")), lanelet)  # type: ignore[arg-type]
+
+
+def _set_text(path: str, text: str) -> Callable[[ET.Element], None]:
+    def fn(root: ET.Element) -> None:
+        elem = root.find(path)
+        assert elem is not None, path
+        elem.text = text
+
+    return fn
+
+
+CONTENT_ERRORS: dict[str, tuple[Callable[[ET.Element], None], str]] = {
+    "no_lanelets": (_no_lanelets, "no lanelets"),
+    "zero_length_lanelet": (_zero_length_lanelet, "lanelet 77: zero length"),
+    "dt_inf": (lambda r: r.set("timeStepSize", "inf"), "timeStepSize must be finite"),
+    "nan_initial_position": (
+        _set_text("planningProblem/initialState/position/point/x", "nan"),
+        "planning problem 100781: initial position",
+    ),
+    "nan_obstacle_position": (
+        _set_text("dynamicObstacle/trajectory/state/position/point/y", "nan"),
+        r"obstacle \d+: position at time step",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CONTENT_ERRORS))
+def test_broken_content_is_one_line_error_naming_it(tmp_path: Path, case: str) -> None:
+    fn, match = CONTENT_ERRORS[case]
+    bad = _edit(_highd(), tmp_path / f"{case}.cr.xml", fn)
+    with pytest.raises(ScenarioFileError, match=match) as err:
+        load_scenario(bad)
+    assert str(bad) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_obstacle_states_without_orientation(tmp_path: Path) -> None:
+    def strip(root: ET.Element) -> None:
+        for st in root.findall("dynamicObstacle/trajectory/state"):
+            st.remove(st.find("orientation"))  # type: ignore[arg-type]
+
+    bad = _edit(_highd(), tmp_path / "noyaw.cr.xml", strip)
+    sc, pps = load_scenario(bad)
+    ref, _ = _load(_highd())
+    # the world copes (heading from the motion) ...
+    world = CommonRoadWorld(sc, pps)
+    ag = world.agents_at(10)
+    for i, oid in enumerate(ag.ids):
+        yaw = ref.obstacle_by_id(int(oid)).state_at_time(10).orientation
+        assert abs(math.remainder(ag.boxes[i, 2] - yaw, 2 * math.pi)) < 0.05
+    # ... commonroad_dc does not: a clear error naming the obstacle, not an AttributeError
+    with pytest.raises(ScenarioFileError, match=r"obstacle \d+: state at time step \d+ has no"):
+        ScenarioCollisionChecker(sc)
+    from hybrid_planner.runners.commonroad import run_scenario
+
+    with pytest.raises(ScenarioFileError, match="noyaw.cr.xml: .*no orientation"):
+        run_scenario(bad, max_steps=1, check=False)
+
+
+def test_collision_checker_failure_is_scenario_error(tmp_path: Path) -> None:
+    # bypassing load_scenario's checks: commonroad_dc's own failure, named and in one line
+    from commonroad.common.file_reader import CommonRoadFileReader
+
+    fn, _ = CONTENT_ERRORS["no_lanelets"]
+    bad = _edit(_highd(), tmp_path / "nolanes.cr.xml", fn)
+    sc, _ = CommonRoadFileReader(str(bad)).open()
+    with pytest.raises(ScenarioFileError, match="cannot build its collision checker: IndexError"):
+        ScenarioCollisionChecker(sc)

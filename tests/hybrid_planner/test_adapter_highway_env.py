@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from typing import Any
@@ -443,3 +444,38 @@ def test_highway_env_preset() -> None:
     assert cfg.scoring == base.scoring and cfg.reward == base.reward and cfg.slow == base.slow
     assert highway_env_config() == cfg
     assert default_planner().config == cfg
+
+
+# --------------------------------------------------------------------------------------------
+# completion and the per-cycle log
+
+
+def test_completion_needs_the_time_limit_or_arrival() -> None:
+    # highway has no arrival: completed = the env ended the episode at its time limit
+    full = run_episode(
+        LaneFollowPlanner(), "highway-fast-v0", seed=0, config_overrides={"duration": 2}
+    )
+    assert not full.crashed and full.steps == 20 and full.completed
+    capped = run_episode(LaneFollowPlanner(), "highway-fast-v0", seed=0, max_steps=5)
+    assert not capped.crashed and capped.steps == 5 and not capped.completed
+    base = run_idm_baseline("highway-fast-v0", seed=0, max_steps=5)
+    assert not base.crashed and not base.completed
+    assert summarize([full, capped])["completion_rate"] == 0.5
+    with pytest.raises(ValueError, match="max_steps"):
+        run_episode(LaneFollowPlanner(), "highway-fast-v0", seed=0, max_steps=0)
+
+
+def test_cycle_log_has_the_documented_fields(tmp_path: Any) -> None:
+    log = tmp_path / "cycles.jsonl"
+    run_episode(LaneFollowPlanner(), "highway-fast-v0", seed=0, max_steps=3, log_path=log)
+    lines = [json.loads(line) for line in log.read_text().splitlines()]
+    cycles, final = lines[:-1], lines[-1]
+    assert "episode" in final and len(cycles) == 3
+    documented = {
+        "step", "chosen", "source", "pathway", "switch_reason", "ask_slow", "best_score",
+        "uncertainty", "n_ok", "wall_ms", "cpu_ms", "timings_ms",
+    }  # fmt: skip
+    for k, rec in enumerate(cycles):
+        assert documented <= set(rec)
+        assert rec["step"] == k and rec["t"] == pytest.approx(0.1 * k)  # the step planned at
+        assert rec["source"] == "lane_follow" and rec["timings_ms"] == {"plan": 0.0}

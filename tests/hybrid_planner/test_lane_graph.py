@@ -77,3 +77,23 @@ def test_touching_lanes_are_concatenated_as_before() -> None:
     assert np.allclose(p.line.xy[:, 1], 0.0)
     # the first point of lane 1 is dropped (old behaviour); + the map-end extension
     assert p.line.length == pytest.approx(40.0 + 150.0, abs=1e-6)
+
+
+def test_crop_beyond_the_end_keeps_the_last_segment() -> None:
+    g = LaneGraph(
+        (_lane(0, _straight(0.0, 30.0, 0.0), succ=(1,)), _lane(1, _straight(30.0, 60.0, 0.0)))
+    )
+    path = g.path((0, 1))
+    end = path.line.length
+    for s_from, s_to in ((end + 5.0, end + 50.0), (end, end + 1.0), (1e4, 2e4)):
+        crop = path.crop(s_from, s_to)
+        assert crop.line.xy.shape[0] >= 2
+        np.testing.assert_allclose(crop.line.xy[-1], path.line.xy[-1])
+    assert path.crop(-50.0, -10.0).line.xy.shape[0] >= 2
+
+
+def test_zero_length_lane_is_named() -> None:
+    dot = np.array([[5.0, 0.0], [5.0, 1e-9]])  # distinct for Lane, not for a polyline
+    bad = Lane(7, dot, dot + [0.0, 2.0], dot - [0.0, 2.0], 15.0, (), ())
+    with pytest.raises(ValueError, match="lane 7: centerline: .*2 distinct points"):
+        LaneGraph((_lane(0, _straight(0.0, 30.0, 0.0)), bad))
