@@ -56,6 +56,22 @@ def _check_range(lo: float, hi: float, name: str) -> None:
         raise ValueError(f"{name}: need lower <= upper, got {lo} > {hi}")
 
 
+def _real(value: Any, name: str) -> float:
+    """``value`` as a float if it is a real scalar (not a bool); ValueError naming it else."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        if not (isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf"):
+            raise ValueError(f"{name} must be a real scalar, got {value!r}")
+    return float(value)
+
+
+def _finite_positive(value: Any, name: str) -> float:
+    """``value`` as a float if it is finite and > 0; ValueError naming it else."""
+    f = _real(value, name)
+    if not (np.isfinite(f) and f > 0.0):
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return f
+
+
 @dataclass(frozen=True, slots=True)
 class SpeedBounds:
     """``v_min <= v <= v_max`` [m/s] at every state (hard)."""
@@ -83,6 +99,8 @@ class AccelBounds:
 
     def __post_init__(self) -> None:
         _check_range(self.a_min, self.a_max, "AccelBounds")
+        if self.v_switch is not None:
+            _finite_positive(self.v_switch, "AccelBounds.v_switch")
 
     def upper(self, v: FloatArray) -> FloatArray:
         """Upper acceleration bound [m/s^2] at speeds ``v`` [m/s]."""
@@ -142,7 +160,7 @@ class JerkBounds:
 
     def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
         """Violation ``(K, T)`` [m/s^3] (last column always 0)."""
-        j = np.zeros_like(controls[..., 0])
+        j = np.zeros_like(controls[..., 0], dtype=np.float64)  # (int controls: not truncated)
         j[:, :-1] = np.diff(controls[..., 0], axis=-1) / dt
         return _pos(self.j_min - j) + _pos(j - self.j_max)
 
@@ -157,6 +175,7 @@ class LateralAccelBound:
     def __post_init__(self) -> None:
         if not (self.a_lat_max > 0.0 and self.wheelbase > 0.0):
             raise ValueError("LateralAccelBound: a_lat_max and wheelbase must be > 0")
+        _finite_positive(self.wheelbase, "LateralAccelBound.wheelbase")  # (a_lat_max: inf = none)
 
     def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
         """Violation ``(K, T)`` [m/s^2]."""
@@ -178,6 +197,7 @@ class FrictionCircle:
     def __post_init__(self) -> None:
         if not (self.a_max > 0.0 and self.wheelbase > 0.0):
             raise ValueError("FrictionCircle: a_max and wheelbase must be > 0")
+        _finite_positive(self.wheelbase, "FrictionCircle.wheelbase")  # (a_max: inf = none)
 
     def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
         """Violation ``(K, T)`` [m/s^2] of the circle itself."""
@@ -185,7 +205,7 @@ class FrictionCircle:
         return _pos(np.hypot(controls[..., 0], ay) - self.a_max)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class Corridor:
     """Road corridor: the ego centre's signed lateral offset from ``ref_xy`` stays within
     ``[right_offset(s), left_offset(s)]`` (soft). Offsets are per polyline vertex, linear in
@@ -195,6 +215,10 @@ class Corridor:
         ref_xy: ``(P, 2)`` reference polyline [m].
         left_offset: ``(P,)`` [m] upper lateral bound (finite).
         right_offset: ``(P,)`` [m] lower lateral bound (finite).
+
+    The arrays are copies of the caller's (a later change to those does not reach the cached
+    frame); equality and hash are by identity (``eq=False``), as for every constraint that
+    holds arrays.
     """
 
     ref_xy: FloatArray
@@ -203,9 +227,9 @@ class Corridor:
     frame: PolylineFrame = field(init=False, repr=False, compare=False)  # of ref_xy
 
     def __post_init__(self) -> None:
-        ref = check_polyline(self.ref_xy, "Corridor.ref_xy")
-        left = np.asarray(self.left_offset, dtype=np.float64)
-        right = np.asarray(self.right_offset, dtype=np.float64)
+        ref = check_polyline(np.array(self.ref_xy, dtype=np.float64), "Corridor.ref_xy")
+        left = np.array(self.left_offset, dtype=np.float64)
+        right = np.array(self.right_offset, dtype=np.float64)
         for name, arr in (("left_offset", left), ("right_offset", right)):
             if arr.shape != (ref.shape[0],):
                 raise ValueError(
@@ -233,17 +257,20 @@ class Corridor:
         return _pos(lo - proj.d) + _pos(proj.d - hi)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class SpeedLimit:
-    """``v <= v_max`` [m/s], a scalar or one value per state ``(T+1,)``. Soft in the smoother
-    (heavily penalised slack), since the ego may start above a new limit."""
+    """``v <= v_max`` [m/s], a scalar or one value per state ``(T+1,)`` (inf: no limit there).
+    Soft in the smoother (heavily penalised slack), since the ego may start above a new limit.
+    An array is copied; equality and hash are by identity (``eq=False``)."""
 
     v_max: float | FloatArray
 
     def __post_init__(self) -> None:
-        arr = np.asarray(self.v_max, dtype=np.float64)
+        arr = np.array(self.v_max, dtype=np.float64)
         if arr.ndim > 1 or not np.all(arr >= 0.0):
             raise ValueError("SpeedLimit.v_max must be a scalar or (T+1,) array of values >= 0")
+        if arr.ndim == 1:
+            object.__setattr__(self, "v_max", arr)
 
     def values(self, n_states: int) -> FloatArray:
         """Limit per state ``(T+1,)`` [m/s]."""
@@ -271,10 +298,11 @@ def _moved(obj: Any, **changes: Any) -> Any:
     return new
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class StopLine:
-    """The ego centre's arc length along ``ref_xy (P, 2)`` stays ``<= s_stop`` [m] while active
-    (hard, linearised in the smoother)."""
+    """The ego centre's arc length along ``ref_xy (P, 2)`` stays ``<= s_stop`` [m] while
+    ``active`` (a bool; hard, linearised in the smoother). ``ref_xy`` is copied; equality and
+    hash are by identity (``eq=False``)."""
 
     ref_xy: FloatArray
     s_stop: float
@@ -282,11 +310,14 @@ class StopLine:
     frame: PolylineFrame = field(init=False, repr=False, compare=False)  # of ref_xy
 
     def __post_init__(self) -> None:
-        ref = check_polyline(self.ref_xy, "StopLine.ref_xy")
+        ref = check_polyline(np.array(self.ref_xy, dtype=np.float64), "StopLine.ref_xy")
         object.__setattr__(self, "ref_xy", ref)
         object.__setattr__(self, "frame", polyline_frame(ref, validate=False))
-        if not np.isfinite(self.s_stop):
+        if not np.isfinite(_real(self.s_stop, "StopLine.s_stop")):
             raise ValueError("StopLine.s_stop must be finite")
+        if not isinstance(self.active, bool | np.bool_):
+            raise ValueError(f"StopLine.active must be a bool, got {self.active!r}")
+        object.__setattr__(self, "active", bool(self.active))
 
     def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
         """Violation ``(K, T+1)`` [m]."""
@@ -296,15 +327,17 @@ class StopLine:
         return _pos(s - self.s_stop)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class KeepOut:
     """Keep a distance of at least ``margin`` [m] from every valid predicted agent box (soft).
 
     Attributes:
         agent_boxes: ``(T+1, M, 5)`` x, y, yaw, length, width per state index.
         valid: ``(T+1, M)`` bool.
-        margin: [m] required box-to-box distance.
-        ego_length, ego_width: [m] ego box (BMW 320i by default).
+        margin: [m] required box-to-box distance (finite, >= 0).
+        ego_length, ego_width: [m] ego box (BMW 320i by default; finite, > 0).
+
+    The arrays are copies of the caller's; equality and hash are by identity (``eq=False``).
     """
 
     agent_boxes: FloatArray
@@ -315,15 +348,19 @@ class KeepOut:
 
     def __post_init__(self) -> None:
         boxes = np.asarray(self.agent_boxes, dtype=np.float64)
-        valid = np.asarray(self.valid, dtype=bool)
+        valid = np.array(self.valid, dtype=bool)
         if boxes.ndim != 3 or boxes.shape[-1] != 5:
             raise ValueError(f"KeepOut.agent_boxes must have shape (T+1, M, 5), got {boxes.shape}")
         if valid.shape != boxes.shape[:2]:
             raise ValueError(f"KeepOut.valid must have shape {boxes.shape[:2]}, got {valid.shape}")
         if not np.all(np.isfinite(boxes[valid])):
             raise ValueError("KeepOut.agent_boxes must be finite where valid")
-        if self.margin < 0.0:
-            raise ValueError("KeepOut.margin must be >= 0")
+        # (NaN slipped through "< 0", and the solvers then dropped the keep-out silently)
+        margin = _real(self.margin, "KeepOut.margin")
+        if not (np.isfinite(margin) and margin >= 0.0):
+            raise ValueError(f"KeepOut.margin must be finite and >= 0, got {self.margin!r}")
+        for name in ("ego_length", "ego_width"):
+            _finite_positive(getattr(self, name), f"KeepOut.{name}")
         object.__setattr__(self, "agent_boxes", np.where(valid[..., None], boxes, 0.0))
         object.__setattr__(self, "valid", valid)
 
@@ -356,8 +393,13 @@ class Terminal:
 
     def __post_init__(self) -> None:
         _check_range(self.v_min, self.v_max, "Terminal")
-        if self.xy is not None and not self.xy_tol > 0.0:
-            raise ValueError("Terminal.xy_tol must be > 0")
+        if self.xy is not None:
+            xy = np.asarray(self.xy)
+            if xy.shape != (2,) or xy.dtype.kind not in "iuf" or not np.all(np.isfinite(xy)):
+                raise ValueError(f"Terminal.xy must be None or two finite values, got {self.xy!r}")
+            object.__setattr__(self, "xy", (float(xy[0]), float(xy[1])))
+            if not self.xy_tol > 0.0:  # (inf: no position window)
+                raise ValueError("Terminal.xy_tol must be > 0")
 
     def evaluate(self, states: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
         """Violation ``(K, T+1)``, non-zero only in the last column ([m/s] + [m])."""
@@ -374,7 +416,14 @@ class Terminal:
 @dataclass(frozen=True, slots=True)
 class ConstraintSet:
     """The constraints of one cycle; ``None`` = not imposed. Built with
-    :meth:`from_vehicle` and extended with :meth:`with_` (dataclasses.replace)."""
+    :meth:`from_vehicle` and extended with :meth:`with_` (dataclasses.replace).
+
+    Each field holds its own type or None (ValueError naming the field otherwise: a wrong
+    object failed deep inside the solvers, or was evaluated as the wrong check); ``extra`` is a
+    tuple (a list is taken as one) of objects with an ``evaluate``. Equality and hash are
+    field-wise; the constraints that hold arrays (corridor, speed limit, stop line, keep-out)
+    compare by identity.
+    """
 
     speed: SpeedBounds | None = None
     accel: AccelBounds | None = None
@@ -389,6 +438,28 @@ class ConstraintSet:
     keep_out: KeepOut | None = None
     terminal: Terminal | None = None
     extra: tuple[Any, ...] = field(default=())  # more objects with an ``evaluate`` (check only)
+
+    def __post_init__(self) -> None:
+        # (runs on every with_ / translated, i.e. once per solver call: ~2 us)
+        for name, kind in _FIELD_TYPES:
+            value = getattr(self, name)
+            if value is not None and type(value) is not kind and not isinstance(value, kind):
+                raise ValueError(
+                    f"ConstraintSet.{name} must be a {kind.__name__} or None, "
+                    f"got {type(value).__name__}"
+                )
+        extra = self.extra
+        if type(extra) is not tuple:
+            if not isinstance(extra, tuple | list):
+                raise ValueError(
+                    "ConstraintSet.extra must be a tuple of constraints, "
+                    f"got {type(extra).__name__}"
+                )
+            extra = tuple(extra)
+            object.__setattr__(self, "extra", extra)
+        for i, con in enumerate(extra):
+            if not callable(getattr(con, "evaluate", None)):
+                raise ValueError(f"ConstraintSet.extra[{i}] has no evaluate method")
 
     @classmethod
     def from_vehicle(cls, params: VehicleParams, allow_reverse: bool = False) -> ConstraintSet:
@@ -465,3 +536,20 @@ class ConstraintSet:
         for v in viol.values():
             out = np.maximum(out, v.max(axis=1))
         return out
+
+
+# (ConstraintSet's fields and their types, for its check)
+_FIELD_TYPES: tuple[tuple[str, type], ...] = (
+    ("speed", SpeedBounds),
+    ("accel", AccelBounds),
+    ("steer", SteerBounds),
+    ("steer_rate", SteerRateBounds),
+    ("jerk", JerkBounds),
+    ("lateral_accel", LateralAccelBound),
+    ("friction", FrictionCircle),
+    ("corridor", Corridor),
+    ("speed_limit", SpeedLimit),
+    ("stop_line", StopLine),
+    ("keep_out", KeepOut),
+    ("terminal", Terminal),
+)

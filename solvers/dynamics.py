@@ -18,10 +18,12 @@ delta [rad] and inputs ``(..., 2)`` = accel [m/s^2], steering rate [rad/s].
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,6 +32,13 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
 V_FLOOR_TOL = 1e-9  # [m/s] a speed this far below ``v_floor`` is taken as at the floor
+# [rad] / [m/s] a steering angle or speed this close to (or beyond) its limit counts as at it
+# (CommonRoad's "no further steering / acceleration at the limit" rules, :func:`clip_inputs`):
+# the sequential rollout (RK4 sub-steps) and the closed-form one (cumulative sums) round the
+# same angle or speed differently by ~1e-14, and with an exact comparison a value that should
+# land exactly on its limit (e.g. 0.766 + 0.3 rad = 1.066 rad) stopped there in one and
+# overshot by a whole step in the other
+LIMIT_TOL = 1e-9
 
 
 class KSIdx(IntEnum):
@@ -71,11 +80,23 @@ class VehicleParams:
     a_max: float = 11.5  # [m/s^2] also the friction-circle radius
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(
+                value, int | float | np.integer | np.floating
+            ):
+                raise ValueError(f"VehicleParams.{f.name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"VehicleParams.{f.name} must be finite, got {value}")
         for name in ("length", "width", "a", "b", "a_max", "v_switch"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"VehicleParams.{name} must be > 0, got {getattr(self, name)}")
-        if not (self.steer_min < 0.0 < self.steer_max):
-            raise ValueError("VehicleParams: need steer_min < 0 < steer_max")
+        # (the KS model's tan(delta) changes sign at +-pi/2; CommonRoad's vehicles: 0.55-1.066)
+        if not (-0.5 * math.pi < self.steer_min < 0.0 < self.steer_max < 0.5 * math.pi):
+            raise ValueError(
+                "VehicleParams: need -pi/2 < steer_min < 0 < steer_max < pi/2, got "
+                f"steer_min={self.steer_min}, steer_max={self.steer_max}"
+            )
         if not (self.steer_rate_min < 0.0 < self.steer_rate_max):
             raise ValueError("VehicleParams: need steer_rate_min < 0 < steer_rate_max")
         if not self.v_min < self.v_max:
@@ -103,21 +124,70 @@ def rear_to_centre(xy: FloatArray, yaw: FloatArray, b: float) -> FloatArray:
     return np.stack((xy[..., 0] + b * np.cos(yaw), xy[..., 1] + b * np.sin(yaw)), axis=-1)
 
 
+def check_step_args(dt: Any, substeps: Any = 4, v_floor: Any = None) -> None:
+    """Raise ValueError unless ``dt`` is a finite scalar > 0 [s], ``substeps`` an integer >= 1
+    and ``v_floor`` None or a finite scalar [m/s] (the checks of the public KS functions; a
+    few hundred ns)."""
+    if (
+        isinstance(dt, bool)
+        or not isinstance(dt, int | float | np.integer | np.floating)
+        or not 0.0 < dt < math.inf
+    ):
+        raise ValueError(f"dt must be a finite scalar > 0 [s], got {dt!r}")
+    if isinstance(substeps, bool) or not isinstance(substeps, int | np.integer) or substeps < 1:
+        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+    if v_floor is not None and (
+        isinstance(v_floor, bool)
+        or not isinstance(v_floor, int | float | np.integer | np.floating)
+        or not math.isfinite(v_floor)
+    ):
+        raise ValueError(f"v_floor must be None or a finite scalar [m/s], got {v_floor!r}")
+
+
+def check_ks_batch(ks: Any, u: Any) -> tuple[FloatArray, FloatArray]:
+    """``(ks, u)`` as float64 arrays (no copy when they are already), checked: KS states
+    ``(..., 5)`` and inputs ``(..., 2)`` with the same leading shape; ValueError otherwise."""
+    ks_a = np.asarray(ks, dtype=np.float64)
+    u_a = np.asarray(u, dtype=np.float64)
+    if ks_a.ndim < 1 or ks_a.shape[-1] != 5:
+        raise ValueError(f"KS states must have shape (..., 5), got {ks_a.shape}")
+    if u_a.shape != (*ks_a.shape[:-1], 2):
+        raise ValueError(f"inputs must have shape {(*ks_a.shape[:-1], 2)}, got {u_a.shape}")
+    return ks_a, u_a
+
+
+def check_rollout_args(ks0: Any, u: Any) -> tuple[FloatArray, FloatArray]:
+    """``(ks0, u)`` as float64 arrays (no copy when they are already), checked: initial KS
+    states ``(K, 5)`` and inputs ``(K, T, 2)``; ValueError otherwise."""
+    ks_a = np.asarray(ks0, dtype=np.float64)
+    u_a = np.asarray(u, dtype=np.float64)
+    if ks_a.ndim != 2 or ks_a.shape[1] != 5:
+        raise ValueError(f"ks0 must have shape (K, 5), got {ks_a.shape}")
+    if u_a.ndim != 3 or u_a.shape[0] != ks_a.shape[0] or u_a.shape[2] != 2:
+        raise ValueError(f"u must have shape ({ks_a.shape[0]}, T, 2), got {u_a.shape}")
+    return ks_a, u_a
+
+
 def clip_inputs(ks: FloatArray, u: FloatArray, p: VehicleParams) -> FloatArray:
     """Apply CommonRoad's steering and acceleration constraints to inputs ``u (..., 2)``.
 
-    Mirrors ``vehiclemodels.utils.steering_constraints`` / ``acceleration_constraints``.
+    Mirrors ``vehiclemodels.utils.steering_constraints`` / ``acceleration_constraints``, with
+    one difference: an angle or speed within :data:`LIMIT_TOL` of its limit counts as at it
+    (CommonRoad compares exactly), so that the sequential and the closed-form rollout, which
+    round it differently, take the same branch.
     """
     steer = ks[..., KSIdx.STEER]
     v = ks[..., KSIdx.V]
     rate = np.clip(u[..., KSInputIdx.STEER_RATE], p.steer_rate_min, p.steer_rate_max)
-    at_limit = ((steer <= p.steer_min) & (rate <= 0.0)) | ((steer >= p.steer_max) & (rate >= 0.0))
+    at_limit = ((steer <= p.steer_min + LIMIT_TOL) & (rate <= 0.0)) | (
+        (steer >= p.steer_max - LIMIT_TOL) & (rate >= 0.0)
+    )
     rate = np.where(at_limit, 0.0, rate)
     with np.errstate(divide="ignore"):
         pos_limit = np.where(v > p.v_switch, p.a_max * p.v_switch / np.maximum(v, 1e-9), p.a_max)
     acc = u[..., KSInputIdx.ACCEL]
-    acc = np.where((v <= p.v_min) & (acc <= 0.0), 0.0, acc)
-    acc = np.where((v >= p.v_max) & (acc >= 0.0), 0.0, acc)
+    acc = np.where((v <= p.v_min + LIMIT_TOL) & (acc <= 0.0), 0.0, acc)
+    acc = np.where((v >= p.v_max - LIMIT_TOL) & (acc >= 0.0), 0.0, acc)
     acc = np.clip(acc, -p.a_max, pos_limit)
     return np.stack((acc, rate), axis=-1)
 
@@ -147,6 +217,8 @@ def ks_step(
     and integrated by classical RK4 with ``substeps`` sub-steps; at dt = 0.2 s the difference to
     scipy's ``odeint`` is below 1e-6 m.
     """
+    check_step_args(dt, substeps)
+    ks, u = check_ks_batch(ks, u)
     uc = clip_inputs(ks, u, p)
     h = dt / substeps
     x = ks
@@ -161,6 +233,8 @@ def ks_step(
 
 def ks_rollout(ks0: FloatArray, u: FloatArray, dt: float, p: VehicleParams) -> FloatArray:
     """Roll out ``(K, 5)`` initial KS states under inputs ``(K, T, 2)``; returns ``(K, T+1, 5)``."""
+    check_step_args(dt)
+    ks0, u = check_rollout_args(ks0, u)
     k, t = u.shape[0], u.shape[1]
     out = np.empty((k, t + 1, 5))
     out[:, 0] = ks0
@@ -172,10 +246,12 @@ def ks_rollout(ks0: FloatArray, u: FloatArray, dt: float, p: VehicleParams) -> F
 def centre_state_to_ks(
     state: FloatArray, steer: FloatArray | float, p: VehicleParams
 ) -> FloatArray:
-    """Centre states ``(..., 4)`` [x, y, yaw, v] and steering ``(...)`` -> KS ``(..., 5)``."""
+    """Centre states ``(..., 4)`` [x, y, yaw, v] and steering ``(...)`` (or a scalar, broadcast
+    to the states) -> KS ``(..., 5)``."""
     yaw = state[..., 2]
     rear = centre_to_rear(state[..., :2], yaw, p.b)
-    return np.concatenate((rear, state[..., 2:4], np.asarray(steer)[..., None]), axis=-1)
+    delta = np.broadcast_to(np.asarray(steer, dtype=np.float64), state.shape[:-1])
+    return np.concatenate((rear, state[..., 2:4], delta[..., None]), axis=-1)
 
 
 def ks_to_centre_state(ks: FloatArray, p: VehicleParams) -> FloatArray:
@@ -189,8 +265,10 @@ def steer_rates(steer: FloatArray, dt: float) -> FloatArray:
     """Steering rates ``(..., T)`` [rad/s] of a trajectory's steering angles ``(..., T)``.
 
     ``Trajectory.controls[i, STEER]`` is the steering angle at ``states[i]``; the steering moves
-    linearly to the next angle over the step, and is held over the last step.
+    linearly to the next angle over the step, and is held over the last step. Always float64
+    (integer angles are not truncated).
     """
+    steer = np.asarray(steer, dtype=np.float64)
     rates = np.zeros_like(steer)
     rates[..., :-1] = np.diff(steer, axis=-1) / dt
     return rates
@@ -277,6 +355,8 @@ def ks_step_linearised(
         ``next (..., 5)`` (equal to ``ks_step(ks, u, dt, p, substeps)``), ``A (..., 5, 5)`` =
         d next / d ks and ``B (..., 5, 2)`` = d next / d u.
     """
+    check_step_args(dt, substeps)
+    ks, u = check_ks_batch(ks, u)
     uc = clip_inputs(ks, u, p)
     h = dt / substeps
     lead = ks.shape[:-1]
@@ -318,12 +398,12 @@ def _clip_accel_rate(
     rate_c = out[1]
     np.maximum(rate, p.steer_rate_min, out=rate_c)
     np.minimum(rate_c, p.steer_rate_max, out=rate_c)
-    lo, hi = steer <= p.steer_min, steer >= p.steer_max
+    lo, hi = steer <= p.steer_min + LIMIT_TOL, steer >= p.steer_max - LIMIT_TOL
     if lo.any() or hi.any():
         np.putmask(rate_c, (lo & (rate_c <= 0.0)) | (hi & (rate_c >= 0.0)), 0.0)
     # (the divisor is >= 1e-9: no division by zero to silence)
     pos_limit = np.where(v > p.v_switch, p.a_max * p.v_switch / np.maximum(v, 1e-9), p.a_max)
-    lo, hi = v <= p.v_min, v >= p.v_max
+    lo, hi = v <= p.v_min + LIMIT_TOL, v >= p.v_max - LIMIT_TOL
     if lo.any() or hi.any():
         # clip_inputs' two "no further acceleration at the speed limit" rules in one mask (they
         # cannot both apply, and where one applies acc = 0 already satisfies the other)
@@ -550,7 +630,9 @@ def _sequential_clip(
         # no faster than the speed at which the angle the rate limits leave reachable by the
         # next step start is still inside the circle
         toward = np.where(d > 0.0, -p.steer_rate_min, p.steer_rate_max) * dt
-        tan_next = np.tan(np.maximum(np.abs(d) - toward, 0.0))
+        # (an angle beyond pi/2, i.e. a start beyond any vehicle's limits, counts as pi/2: tan
+        # would turn negative there and the square root NaN)
+        tan_next = np.tan(np.minimum(np.maximum(np.abs(d) - toward, 0.0), 0.5 * np.pi))
         with np.errstate(divide="ignore"):
             v_cap = np.sqrt(tan_max / tan_next)  # (inf where the angle can reach 0)
         # (and, unlike CommonRoad's rule, which only stops accelerating at v_max, not past it;
@@ -702,7 +784,13 @@ def ks_rollout_fast(
 
     Returns:
         ``states (K, T+1, 5)`` and ``u_clipped (K, T, 2)``, the inputs the rollout applied.
+
+    Raises:
+        ValueError: on shapes other than these, a dt that is not a finite scalar > 0, substeps
+            not an integer >= 1 or a non-finite v_floor.
     """
+    check_step_args(dt, substeps, v_floor)
+    ks0, u = check_rollout_args(ks0, u)
     pre, uc, vd0, _ = _rollout_clip(ks0, u, dt, p, v_floor, steer_box, bounded)
     out = _rollout_states(ks0, pre, uc, vd0, dt, p, substeps).states
     return out, np.ascontiguousarray(uc.transpose(1, 2, 0))
@@ -728,6 +816,8 @@ def ks_linearise(
     Returns:
         ``next (..., 5)``, ``A (..., 5, 5)``, ``B (..., 5, 2)`` as :func:`ks_step_linearised`.
     """
+    check_step_args(dt, substeps)
+    ks, u = check_ks_batch(ks, u)
     lead = ks.shape[:-1]
     n = substeps
     h = dt / n
@@ -846,13 +936,13 @@ def _floor_keeps_clip(v_floor: float, dt: float, p: VehicleParams) -> bool:
     The floor only raises accel, to ``f = (v_floor - v) / dt`` where ``v_floor - V_FLOOR_TOL <=
     v``; clip_inputs would change that only if ``f > 0`` (``v < v_floor``) and either ``f``
     exceeds the engine-power limit at ``v`` (at least ``a_max min(1, v_switch / v_floor)`` for
-    ``v < v_floor``) or ``v >= v_max`` (only possible if ``v_floor > v_max``). Checked with a
-    factor-2 margin on the rounding of ``f``; False (the caller then re-clips) for NaN or
-    absurd parameters, e.g. dt ~ 1e-10 s.
+    ``v < v_floor``) or ``v >= v_max - LIMIT_TOL`` (only possible if ``v_floor > v_max -
+    LIMIT_TOL``). Checked with a factor-2 margin on the rounding of ``f``; False (the caller
+    then re-clips) for NaN or absurd parameters, e.g. dt ~ 1e-10 s.
     """
     f_max = 2.0 * (V_FLOOR_TOL + 1e-15 * abs(v_floor)) / dt
     pos_min = p.a_max * min(1.0, p.v_switch / v_floor) if v_floor > 0.0 else p.a_max
-    return bool(v_floor <= p.v_max and f_max < 0.5 * pos_min)
+    return bool(v_floor <= p.v_max - LIMIT_TOL and f_max < 0.5 * pos_min)
 
 
 def ks_rollout_linearised(
@@ -908,7 +998,12 @@ def ks_rollout_linearised(
         (one step from every step-start state: to rounding, but not bitwise, ``states[:, 1:]``),
         ``A (K, T, 5, 5)`` = d next / d states[:, :-1] and ``B (K, T, 5, 2)`` =
         d next / d u_clipped, as ks_linearise (all C-contiguous).
+
+    Raises:
+        ValueError: as :func:`ks_rollout_fast`.
     """
+    check_step_args(dt, substeps, v_floor)
+    ks0, u = check_rollout_args(ks0, u)
     k_n, t_n = u.shape[0], u.shape[1]
     n = substeps
     h = dt / n

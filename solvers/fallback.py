@@ -74,7 +74,7 @@ def max_brake_trajectory(
         steer0: [rad] current steering angle.
         ref_xy: ``(P, 2)`` [m] centreline of the current lane (direction of travel).
         dt: [s] step.
-        T: number of steps.
+        T: number of steps (an integer >= 1).
         params: vehicle parameters (limits of the feasibility checker).
 
     Returns:
@@ -90,10 +90,12 @@ def max_brake_trajectory(
     if not np.isfinite(steer0):
         raise ValueError("steer0 must be finite")
     ref = check_polyline(ref_xy, "ref_xy")
-    if not dt > 0.0:
-        raise ValueError(f"dt must be > 0, got {dt}")
-    if int(T) != T or T < 1:
-        raise ValueError(f"T must be a positive int, got {T}")
+    if isinstance(dt, bool) or not isinstance(dt, int | float | np.integer | np.floating):
+        raise ValueError(f"dt must be a finite scalar > 0, got {dt!r}")
+    if not (np.isfinite(dt) and dt > 0.0):
+        raise ValueError(f"dt must be a finite scalar > 0, got {dt}")
+    if isinstance(T, bool) or not isinstance(T, int | np.integer) or T < 1:
+        raise ValueError(f"T must be an integer >= 1, got {T!r}")
     horizon = int(T)
     p = params
     steer_init = float(np.clip(steer0, p.steer_min, p.steer_max))

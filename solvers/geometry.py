@@ -13,8 +13,17 @@ FloatArray = NDArray[np.float64]
 
 
 def wrap_angle(angle: FloatArray) -> FloatArray:
-    """Wrap angles [rad] to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
+    """Wrap angles [rad] to (-pi, pi]; an angle already there is returned unchanged (bitwise:
+    ``pi - mod(pi - a, 2 pi)`` alone moves ~20 % of them by an ulp, so a trajectory's first
+    yaw was not exactly its start's)."""
+    a = np.asarray(angle)
+    out = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    keep = np.abs(a) < np.pi  # (pi and -pi: the formula gives pi exactly)
+    if out.ndim == 0:
+        scalar: Any = out.dtype.type  # (as the formula's scalar, np.float64 for a float)
+        return scalar(a) if keep else out
+    np.copyto(out, a, where=keep)
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,7 +111,14 @@ def project_to_polyline(
     the result is that of testing every segment. ``frame``: the polyline's
     :func:`polyline_frame`, when the caller keeps it (it also keeps the KD-tree).
     """
-    fr = polyline_frame(ref_xy) if frame is None else frame
+    if frame is None:
+        ref_xy = check_polyline(ref_xy, "ref_xy")
+        fr = polyline_frame(ref_xy, validate=False)
+    else:
+        fr = frame
+    pts = np.asarray(pts, dtype=np.float64)
+    if pts.ndim < 1 or pts.shape[-1] != 2:
+        raise ValueError(f"pts must have shape (..., 2), got {pts.shape}")
     seg_len, tang, cum = fr.seg_len, fr.tangent, fr.cum
     flat = pts.reshape(-1, 2)
     n_idx = np.arange(flat.shape[0])

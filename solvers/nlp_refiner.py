@@ -46,7 +46,9 @@ from solvers.qp_smoother import (
     SmootherConfig,
     SmoothResult,
     _disc_geometry,
+    check_call,
     clip_to_vehicle_bounds,
+    start_steer_ok,
 )
 from solvers.status import SolveStatus
 
@@ -76,12 +78,19 @@ class RefinerConfig:
     convexify: str | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.weights, SmootherConfig):
+            raise ValueError(
+                f"RefinerConfig.weights must be a SmootherConfig, got {type(self.weights)}"
+            )
         if self.solver not in ("sqpmethod", "ipopt"):
             raise ValueError(
                 f"RefinerConfig.solver must be 'sqpmethod' or 'ipopt', got {self.solver!r}"
             )
-        if self.max_iter < 1:
-            raise ValueError("RefinerConfig.max_iter must be >= 1")
+        for name in ("max_iter", "qp_max_iter", "keepout_slots"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"RefinerConfig.{name} must be an integer >= 1, got {value!r}")
+            object.__setattr__(self, name, int(value))  # (CasADi's options want a Python int)
         if not self.time_budget_s > 0.0:
             raise ValueError("RefinerConfig.time_budget_s must be > 0")
         if not self.tol > 0.0:
@@ -90,10 +99,6 @@ class RefinerConfig:
             raise ValueError(
                 f"RefinerConfig.convexify must be None or 'regularize', got {self.convexify!r}"
             )
-        if self.qp_max_iter < 1:
-            raise ValueError("RefinerConfig.qp_max_iter must be >= 1")
-        if self.keepout_slots < 1:
-            raise ValueError("RefinerConfig.keepout_slots must be >= 1")
         if self.active_tol is not None and not self.active_tol >= 0.0:
             raise ValueError("RefinerConfig.active_tol must be >= 0 or None")
 
@@ -195,6 +200,10 @@ class NLPRefiner:
             raise ValueError(f"prepare: t_n must be an int >= 1, got {t_n!r}")
         if not (np.isfinite(dt) and dt > 0.0):
             raise ValueError(f"prepare: dt must be finite and > 0, got {dt!r}")
+        if not isinstance(constraints, ConstraintSet):
+            raise ValueError(
+                f"prepare: constraints must be a ConstraintSet, got {type(constraints)}"
+            )
         key = self._key(int(t_n), float(dt), constraints)
         if key in self._cache:
             return False
@@ -241,30 +250,24 @@ class NLPRefiner:
         """
         t_start = time.perf_counter()
         p = self.params
-        x0a = np.asarray(x0, dtype=np.float64)
-        if x0a.shape != (4,):
-            raise ValueError(f"x0 must have shape (4,), got {x0a.shape}")
-        ref_s, ref_c = check_trajectories(ref_states, ref_controls)
+        # (the smoother's checks: ValueError on misuse)
+        x0a, ref_s, ref_c = check_call(
+            x0, steer0, ref_states, ref_controls, dt, constraints, accel0, time_budget_s
+        )
         if ref_s.shape[0] != 1:
             raise ValueError(f"ref_states must hold exactly one candidate, got K={ref_s.shape[0]}")
-        if not (isinstance(dt, (int, float, np.floating)) and dt > 0.0):
-            raise ValueError(f"dt must be > 0, got {dt}")
-        if not isinstance(constraints, ConstraintSet):
-            raise ValueError("constraints must be a ConstraintSet")
-        if accel0 is not None and not np.isfinite(accel0):
-            return self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, time.perf_counter())
         if warm is None:
             warm_s, warm_c = ref_s, ref_c
         else:
             warm_s, warm_c = check_trajectories(*warm)
             if warm_s.shape != ref_s.shape:
                 raise ValueError(f"warm states must have shape {ref_s.shape}, got {warm_s.shape}")
+        if accel0 is not None and not np.isfinite(accel0):
+            return self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
         t_n = ref_c.shape[1]
-        ko = constraints.keep_out
-        if ko is not None and ko.agent_boxes.shape[0] != t_n + 1:
-            raise ValueError("constraints.keep_out.agent_boxes must have T+1 steps")
         arrays = (x0a, ref_s, ref_c, warm_s, warm_c)
-        if not (all(np.all(np.isfinite(a)) for a in arrays) and np.isfinite(steer0)):
+        # (a start steering at or beyond +-pi/2 is NON_FINITE, as in the smoother)
+        if not (all(np.all(np.isfinite(a)) for a in arrays) and start_steer_ok(steer0)):
             return self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
         # solved in the frame of the start position, as the smoother does (sqpmethod's steps
         # became "too small" for its tolerance at map coordinates of hundreds of metres);
@@ -293,6 +296,13 @@ class NLPRefiner:
         par = self._parameters(lay, constraints, ks0, x0a, ref_s[0], ref_c[0], s_w[0], dt, accel0)
         x_init = np.concatenate((s_w[0].ravel(), u_w[0].ravel(), np.zeros(lay["n_slack"])))
         lbx, ubx = self._var_bounds(lay, constraints, ks0, s_w[0], dt)
+        if np.any(lbx > ubx):
+            # bounds that exclude each other (e.g. SpeedBounds above the vehicle's v_max):
+            # INFEASIBLE before the solver (CasADi rejects lb > ub), as the smoother; the warm
+            # start's rollout, clipped to the vehicle bounds like any unconverged iterate
+            return self._finish(
+                u_w, None, SolveStatus.INFEASIBLE, 0, False, ks0, dt, constraints, t_start, origin
+            )
         x_init = np.clip(x_init, lbx, ubx)
         if lay["n_slack"]:
             # slacks that meet the soft rows at the warm start (with zero slacks the keep-out
@@ -337,6 +347,32 @@ class NLPRefiner:
         x_nlp = z[:ns].reshape(1, t_n + 1, 5)
         if status == SolveStatus.NON_FINITE:
             u = u_w
+        n_it = int(stats.get("iter_count", 0))
+        # the budget stopped it: our callback, or IPOPT's max_wall_time (set to the budget)
+        timed_out = built.callback.stopped or "wall" in str(stats.get("return_status", "")).lower()
+        return self._finish(
+            u, x_nlp, status, n_it, timed_out, ks0, dt, constraints, t_start, origin
+        )
+
+    # ------------------------------------------------------------------ helpers
+
+    def _finish(
+        self,
+        u: FloatArray,
+        x_nlp: FloatArray | None,
+        status: SolveStatus,
+        n_it: int,
+        timed_out: bool,
+        ks0: FloatArray,
+        dt: float,
+        constraints: ConstraintSet,
+        t_start: float,
+        origin: FloatArray,
+    ) -> SmoothResult:
+        """The result of inputs ``u (1, T, 2)`` (the iterate's, or the warm start's): their
+        rollout, clipped to the vehicle bounds unless NON_FINITE; ``x_nlp (1, T+1, 5)``: the
+        NLP's states, for the multiple-shooting gap (None: no solve, gap 0)."""
+        p = self.params
         u = u.copy()
         u[:, -1, 1] = 0.0
         v_floor = (
@@ -345,7 +381,9 @@ class NLPRefiner:
             else None
         )
         s_roll, u_roll = ks_rollout_fast(ks0[None], u, dt, p, v_floor=v_floor, steer_box=True)
-        resid = float(np.abs(x_nlp - s_roll).max()) if status != SolveStatus.NON_FINITE else 0.0
+        resid = 0.0
+        if status != SolveStatus.NON_FINITE and x_nlp is not None:
+            resid = float(np.abs(x_nlp - s_roll).max())
         clipped = False
         if status != SolveStatus.NON_FINITE:
             # the smoother's last resort, for the same contract: an iterate the solver did not
@@ -360,14 +398,9 @@ class NLPRefiner:
             resid += float(change[0])
             if clipped and status == SolveStatus.SOLVED:
                 status = SolveStatus.INACCURATE
-        n_it = int(stats.get("iter_count", 0))
-        # the budget stopped it: our callback, or IPOPT's max_wall_time (set to the budget)
-        timed_out = built.callback.stopped or "wall" in str(stats.get("return_status", "")).lower()
         return self._result(
             s_roll, u_roll, status, resid, n_it, t_start, origin, clipped, timed_out
         )
-
-    # ------------------------------------------------------------------ helpers
 
     def _failed(
         self,
@@ -753,7 +786,11 @@ class NLPRefiner:
             vals["txy"] = np.asarray(cs.terminal.xy, dtype=np.float64)
             vals["ttol"] = np.array([cs.terminal.xy_tol])
         # CasADi vec() is column-major
-        return np.concatenate([np.asarray(vals[k]).reshape(-1, order="F") for k in sizes])
+        vec = np.concatenate([np.asarray(vals[k]).reshape(-1, order="F") for k in sizes])
+        # an infinite bound (JerkBounds(-inf, j), SpeedLimit entries, LateralAccelBound,
+        # FrictionCircle, Terminal.xy_tol: "no bound") becomes the finite stand-in of an
+        # absent one: inf in a row gave inf - inf, and CasADi stopped at the first evaluation
+        return np.clip(vec, -_BIG, _BIG)
 
     def _keepout_params(self, cs: ConstraintSet, s_w: FloatArray, n_slots: int) -> dict[str, Any]:
         ko = cs.keep_out

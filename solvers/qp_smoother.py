@@ -182,6 +182,20 @@ class SmootherConfig:
                 raise ValueError(f"SmootherConfig.{name} must be >= 0")
         if not self.w_slack_l2 > 0.0:
             raise ValueError("SmootherConfig.w_slack_l2 must be > 0 (keeps the QP strictly convex)")
+        # (NaN and 2.5 passed the range checks below and failed later, inside range() or OSQP)
+        for name in (
+            "n_sqp_iter",
+            "n_sqp_iter_warm",
+            "repair_iter",
+            "keepout_slots",
+            "max_iter",
+            "check_termination",
+            "scaling_iter",
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer):
+                raise ValueError(f"SmootherConfig.{name} must be an integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
         if not 1 <= self.n_sqp_iter <= 10:
             raise ValueError("SmootherConfig.n_sqp_iter must be in 1..10")
         if not 1 <= self.n_sqp_iter_warm <= 10:
@@ -817,11 +831,9 @@ class QPSmoother:
             ValueError: on bad shapes, dt or constraint types (misuse), never for a hard problem.
         """
         t_start = _now()
-        x0a, ref_s, ref_c = self._validate(x0, steer0, ref_states, ref_controls, dt, constraints)
-        if accel0 is not None and np.ndim(accel0) != 0:
-            raise ValueError("accel0 must be a scalar [m/s^2] or None")
-        if time_budget_s is not None and not (np.ndim(time_budget_s) == 0 and time_budget_s >= 0):
-            raise ValueError("time_budget_s must be a scalar >= 0 [s] or None")
+        x0a, ref_s, ref_c = check_call(
+            x0, steer0, ref_states, ref_controls, dt, constraints, accel0, time_budget_s
+        )
         rank = np.arange(ref_c.shape[0])
         if order is not None:
             order = np.asarray(order)
@@ -850,7 +862,7 @@ class QPSmoother:
             & np.all(np.isfinite(ref_c), axis=(1, 2))
             & (np.all(np.isfinite(warm), axis=(1, 2)) if warm is not None else True)
         )
-        if not (np.all(np.isfinite(x0a)) and np.isfinite(steer0)):
+        if not (np.all(np.isfinite(x0a)) and start_steer_ok(steer0)):
             finite[:] = False
         if accel0 is not None and not np.isfinite(accel0):
             finite[:] = False
@@ -1374,39 +1386,6 @@ class QPSmoother:
             in_ok = (az >= lo + margin) & (az <= hi - margin)
         met: NDArray[np.bool_] = np.all(np.where(eq, eq_ok, in_ok), axis=1)
         return met
-
-    # ------------------------------------------------------------------ validation
-
-    def _validate(
-        self,
-        x0: Any,
-        steer0: Any,
-        ref_states: Any,
-        ref_controls: Any,
-        dt: float,
-        constraints: Any,
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        x0a = np.asarray(x0, dtype=np.float64)
-        if x0a.shape != (4,):
-            raise ValueError(f"x0 must have shape (4,), got {x0a.shape}")
-        if np.ndim(steer0) != 0:
-            raise ValueError("steer0 must be a scalar [rad]")
-        ref_s, ref_c = check_trajectories(ref_states, ref_controls)
-        if ref_s.shape[0] < 1:
-            raise ValueError("ref_states must hold at least one candidate (K >= 1)")
-        if not (isinstance(dt, (int, float, np.floating)) and dt > 0.0 and np.isfinite(dt)):
-            raise ValueError(f"dt must be a finite scalar > 0, got {dt}")
-        if not isinstance(constraints, ConstraintSet):
-            raise ValueError(f"constraints must be a ConstraintSet, got {type(constraints)}")
-        ko = constraints.keep_out
-        if ko is not None and ko.agent_boxes.shape[0] != ref_s.shape[1]:
-            raise ValueError(
-                f"constraints.keep_out.agent_boxes has {ko.agent_boxes.shape[0]} steps, "
-                f"need T+1 = {ref_s.shape[1]}"
-            )
-        if constraints.speed_limit is not None:
-            constraints.speed_limit.values(ref_s.shape[1])  # raises on a bad length
-        return x0a, ref_s, ref_c
 
     # ------------------------------------------------------------------ structure
 
@@ -2185,6 +2164,60 @@ __all__ = [
     "shift_controls",
     "solve_qpsolvers",
 ]
+
+
+def start_steer_ok(steer0: Any) -> bool:
+    """Whether a start steering angle ``steer0`` [rad] can be planned from: finite and inside
+    (-pi/2, pi/2), where the KS model's ``tan(delta)`` keeps its sign (an angle beyond the
+    vehicle's own limits but inside that is a start beyond a bound, given like any other).
+    Both solvers make every candidate NON_FINITE otherwise."""
+    return bool(abs(steer0) < 0.5 * np.pi)  # (False for NaN)
+
+
+def check_call(
+    x0: Any,
+    steer0: Any,
+    ref_states: Any,
+    ref_controls: Any,
+    dt: Any,
+    constraints: Any,
+    accel0: Any = None,
+    time_budget_s: Any = None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The misuse checks of :meth:`QPSmoother.smooth` and :meth:`NLPRefiner.refine` (shared):
+    ``(x0, ref_states, ref_controls)`` as float64 arrays; ValueError naming the argument on
+    bad shapes or types, a dt that is not a finite scalar > 0, a non-scalar ``steer0`` or
+    ``accel0``, a ``time_budget_s`` that is not a scalar >= 0 (NaN included), a constraints
+    object that is not a :class:`ConstraintSet` or whose keep-out / speed limit does not have
+    T+1 steps. Non-finite values of ``x0``, ``steer0``, the references and ``accel0`` are not
+    misuse: they make candidates NON_FINITE."""
+    x0a = np.asarray(x0, dtype=np.float64)
+    if x0a.shape != (4,):
+        raise ValueError(f"x0 must have shape (4,), got {x0a.shape}")
+    if np.ndim(steer0) != 0:
+        raise ValueError("steer0 must be a scalar [rad]")
+    ref_s, ref_c = check_trajectories(ref_states, ref_controls)
+    if ref_s.shape[0] < 1:
+        raise ValueError("ref_states must hold at least one candidate (K >= 1)")
+    if isinstance(dt, bool) or not (
+        isinstance(dt, (int, float, np.floating)) and dt > 0.0 and np.isfinite(dt)
+    ):
+        raise ValueError(f"dt must be a finite scalar > 0, got {dt}")
+    if not isinstance(constraints, ConstraintSet):
+        raise ValueError(f"constraints must be a ConstraintSet, got {type(constraints)}")
+    ko = constraints.keep_out
+    if ko is not None and ko.agent_boxes.shape[0] != ref_s.shape[1]:
+        raise ValueError(
+            f"constraints.keep_out.agent_boxes has {ko.agent_boxes.shape[0]} steps, "
+            f"need T+1 = {ref_s.shape[1]}"
+        )
+    if constraints.speed_limit is not None:
+        constraints.speed_limit.values(ref_s.shape[1])  # raises on a bad length
+    if accel0 is not None and np.ndim(accel0) != 0:
+        raise ValueError("accel0 must be a scalar [m/s^2] or None")
+    if time_budget_s is not None and not (np.ndim(time_budget_s) == 0 and time_budget_s >= 0):
+        raise ValueError("time_budget_s must be a scalar >= 0 [s] or None")
+    return x0a, ref_s, ref_c
 
 
 def vehicle_bound_excess(

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from solvers.constraints import ConstraintSet, JerkBounds, LateralAccelBound, StopLine
@@ -267,10 +267,13 @@ def refiner(solver: str) -> NLPRefiner:
 
 
 def _assert_refined(out: SmoothResult, x0: np.ndarray, steer0: float, cs: ConstraintSet) -> None:
-    """SOLVED, multiple-shooting gap below 1e-6, every hard bound met, and the states are the
-    KS rollout of the returned controls from exactly x0 / steer0."""
+    """SOLVED, multiple-shooting gap below 1e-5, every hard bound met, and the states are the
+    KS rollout of the returned controls from exactly x0 / steer0. (sqpmethod's tolerance,
+    1e-6, bounds each step's defect; the gap to the rollout adds them up over the steps:
+    1.1e-6 at 3 m/s in the pinned example of the property test, below 7e-7 in 150 random
+    ones.)"""
     assert out.status[0] == SolveStatus.SOLVED, out.status
-    assert out.dynamics_residual[0] < 1e-6, out.dynamics_residual
+    assert out.dynamics_residual[0] < 1e-5, out.dynamics_residual
     assert_hard_bounds(cs, out.states, out.controls)
     np.testing.assert_allclose(out.states[0, 0], x0, atol=1e-12)
     assert out.controls[0, 0, 1] == steer0
@@ -319,6 +322,7 @@ def test_refiner_circle_at_curvature_limit_stays_feasible(solver: str) -> None:
     share=st.floats(-1.0, 1.0),
     scene=st.booleans(),
 )
+@example(seed=117, v0=3.0, share=1.0, scene=False)  # (sqpmethod: gap 1.1e-6)
 def test_property_refiner_feasible_references(
     solver: str, seed: int, v0: float, share: float, scene: bool
 ) -> None:
