@@ -32,8 +32,9 @@ DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonr
 def variant_config(name: str) -> PlannerConfig:
     """``<prediction>[_<option>...]``: prediction ``kalman`` | ``lane_cv`` | ``recorded``;
     options ``raw`` (solver stage off: no smoothing, no refinement), ``nosmooth`` (refinement
-    of the chosen candidate only), ``norefine`` (smoothing only), ``smoothed`` (smoothing on;
-    the default), ``safety`` (safety-only ranking),
+    of the chosen candidate only: the default configuration already), ``norefine`` (smoothing
+    only), ``smoothed`` (smoothing of every candidate on, besides the refinement), ``safety``
+    (safety-only ranking),
     ``first`` (the foundation's first reward), ``fastonly`` (no slow pathway), ``sync`` (the
     slow pathway answers within the cycle: runs repeat exactly, for A/B comparisons),
     ``refined[N][nlp]`` (stage 5b on: refine the best N candidates, default 1, with the QP or,
@@ -42,7 +43,13 @@ def variant_config(name: str) -> PlannerConfig:
     ``smoothing.budget_s``), ``wj<w>`` (the refinement's jerk weight), ``nocont`` (no jerk
     continuity from ego.accel)."""
     base = PlannerConfig()
-    pred, *opts = name.split("_")
+    # (lane_cv is one prediction name with an underscore)
+    pred, *opts = (
+        ["lane_cv", *name[len("lane_cv_") :].split("_")]
+        if (name == "lane_cv" or name.startswith("lane_cv_"))
+        else name.split("_")
+    )
+    opts = [o for o in opts if o]
     cfg = dataclasses.replace(base, prediction=dataclasses.replace(base.prediction, method=pred))
     for opt in opts:
         if opt == "smoothed":

@@ -40,6 +40,9 @@ STEPS = [
 
 
 def main() -> int:
+    if len(sys.argv) > 1:  # (no options: `--help` must not start an hour of benchmarks)
+        print(__doc__.strip() + "\n\nusage: python -m bench.run_all   (no options; or: make bench)")
+        return 0 if sys.argv[1] in ("-h", "--help") else 2
     failed = []
     for step in STEPS:
         print(f"\n>>> python -m {' '.join(step)}", flush=True)

@@ -1,6 +1,6 @@
 """Slow-pathway feedback -> constraints of the smoothing stage and conditioning of the proposals.
 
-Each mapping is a small pure function (DESIGN.md; issue "Slow pathway", item 6):
+Each mapping is a small pure function (docs/slow_pathway.md, "The cycle"):
 
 - STOP / YIELD / WAIT -> :func:`stop_constraint`: the centre must stay behind the nearest stop
   line on the ego's path, else behind the nearest agent in the path, else within a comfortable

@@ -1,4 +1,4 @@
-"""The planning cycle (DESIGN.md, "One planning cycle"): the only place that orders the stages."""
+"""The planning cycle: the only place that orders the stages (see :class:`HybridPlanner`)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Data types of one planning cycle (DESIGN.md, "Contracts").
+"""Data types of one planning cycle (the contracts between the stages).
 
 Every type is a frozen, slotted dataclass that validates in ``__post_init__``: shapes, dtypes and
 finiteness are checked, arrays are copied to ``float64`` and made read-only, and a failure raises
@@ -462,8 +462,10 @@ class Scene:
 class Trajectory:
     """One trajectory: ``states (T+1, 4)`` [x, y, yaw, v], ``controls (T, 2)`` [accel, steer].
 
-    ``states[0]`` is the state at the scene's time; ``controls[i]`` is held from ``states[i]``
-    to ``states[i+1]`` over ``dt`` seconds.
+    ``states[0]`` is the state at the scene's time; over the step from ``states[i]`` to
+    ``states[i+1]`` (``dt`` seconds) the acceleration ``controls[i, 0]`` is held and the
+    steering angle moves linearly from ``controls[i, 1]`` (the angle at ``states[i]``) to the
+    next step's angle (held over the last step; ``solvers.dynamics.steer_rates``).
     """
 
     states: FloatArray

@@ -9,7 +9,7 @@ Jacobians) around the current nominal (s_bar, u_bar) = (rollout of u_bar, u_bar)
               + w_slack_l2 |slack|^2 + w_slack_l1 sum(slack)
     s.t. s_0 = x0 (with steer0),  s_i+1 = A_i s_i + B_i u_i + c_i,
          hard: accel (incl. the engine limit at v_bar), steering rate (0 on the last step),
-               steering angle, speed (bounds, speed limit, terminal), jerk, lateral
+               steering angle, speed (bounds, terminal), jerk, lateral
                acceleration and the friction diamond |a| + |v psi'| <= a_max (linearised),
                stop line and terminal position (linearised);
          soft: speed limit (one slack per step: the ego may start above it), corridor

@@ -300,7 +300,8 @@ class CollisionResult:
 
     Attributes:
         collision: the ego's box overlaps a recorded obstacle at some step.
-        offroad: the ego's box overlaps the road boundary at some step.
+        offroad: the ego's box overlaps the road boundary, or its centre is on no lanelet, at
+            some step.
         first_collision_step: scenario time step of the first collision, or None.
         first_offroad_step: scenario time step of the first boundary violation, or None.
         collision_obstacle_ids: ids of the obstacles hit at the first collision step.

@@ -1,4 +1,4 @@
-"""Slow pathway: scene QA with a VLM or the rule-based reasoner (DESIGN.md, "slow pathway").
+"""Slow pathway: scene QA with a VLM or the rule-based reasoner (docs/slow_pathway.md).
 
 ``schema`` (one answer schema), ``prompts`` (BEV and visual prompts), ``backends`` (registry:
 ``rule_based`` default, ``openai``), ``parsing`` (tolerant JSON), ``consistency`` (hallucination

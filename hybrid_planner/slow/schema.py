@@ -1,4 +1,4 @@
-"""One answer schema for every slow-pathway back end (DESIGN.md, "What the slow pathway answers").
+"""One answer schema for every slow-pathway back end (docs/slow_pathway.md).
 
 A back end answers five aspects — the scene, traffic signs and lights, key objects and their
 behaviour, a binary planning state and a plan of meta-actions with a target speed and a
