@@ -22,3 +22,10 @@ def test_variant_options() -> None:
     assert variant_config("kalman_smoothed_nobudget").smoothing.budget_s is None
     with pytest.raises(SystemExit, match="unknown variant option"):
         variant_config("kalman_bogus")
+
+
+def test_lane_cv_is_one_prediction_name() -> None:
+    """``lane_cv`` was split at its underscore: 'unknown variant option cv'."""
+    assert variant_config("lane_cv").prediction.method == "lane_cv"
+    cfg = variant_config("lane_cv_fastonly_sync")
+    assert cfg.prediction.method == "lane_cv" and not cfg.slow.enabled and cfg.slow.mode == "sync"
