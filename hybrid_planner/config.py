@@ -24,6 +24,20 @@ class ConfigError(ValueError):
     """A configuration key is unknown or has the wrong type or value."""
 
 
+def _positive_fields(obj: Any, section: str, names: str) -> None:
+    for name in names.split():
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{section}.{name}: must be finite and > 0, got {v!r}")
+
+
+def _nonnegative_fields(obj: Any, section: str, names: str) -> None:
+    for name in names.split():
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"{section}.{name}: must be finite and >= 0, got {v!r}")
+
+
 @dataclass(frozen=True, slots=True)
 class FastConfig:
     """Rule-based fast pathway (PDM-style proposals)."""
@@ -45,6 +59,25 @@ class FastConfig:
     curve_lat_accel: float = 3.0  # [m/s^2] proposals slow down for curves to keep below this
     curve_decel: float = 2.0  # [m/s^2] braking allowed when slowing down for a curve ahead
 
+    def __post_init__(self) -> None:
+        _positive_fields(
+            self,
+            "fast",
+            "horizon_s dt desired_speed idm_time_headway idm_accel idm_decel max_decel"
+            " lookahead_gain lookahead_min curve_lat_accel curve_decel",
+        )
+        _nonnegative_fields(self, "fast", "idm_min_gap stop_margin")
+        if round(self.horizon_s / self.dt) < 1:
+            raise ValueError(
+                f"fast.horizon_s: {self.horizon_s} s is less than one step of {self.dt} s"
+            )
+        for name in ("lateral_offsets", "target_speed_factors"):
+            values = getattr(self, name)
+            if not values or not all(
+                isinstance(v, int | float) and math.isfinite(v) for v in values
+            ):
+                raise ValueError(f"fast.{name}: a non-empty tuple of finite numbers, got {values}")
+
 
 @dataclass(frozen=True, slots=True)
 class PredictionConfig:
@@ -55,6 +88,10 @@ class PredictionConfig:
     process_noise_yaw_rate: float = 0.2  # [rad/s^2] yaw acceleration std of the CTRV model
     measurement_noise_pos: float = 0.3  # [m] position measurement std
     ctrv_min_yaw_rate: float = 0.05  # [rad/s] below it the CV model is used
+
+    def __post_init__(self) -> None:
+        _positive_fields(self, "prediction", "process_noise_accel measurement_noise_pos")
+        _nonnegative_fields(self, "prediction", "process_noise_yaw_rate ctrv_min_yaw_rate")
 
 
 @dataclass(frozen=True, slots=True)

@@ -60,7 +60,9 @@ class LanePath:
         return self.lane_ids[: max(n, 1)]
 
 
-MAP_END_EXTENSION = 150.0  # [m] straight continuation of a path whose last lane has no successor
+MAP_END_EXTENSION = 400.0  # [m] straight continuation of a path whose last lane has no successor
+# (longer than any horizon drives: 60 m/s for 6 s; with 150 m the ego braked at 45 m/s near a
+# map's end, its candidates running past the path's end scored off-road)
 JOIN_GAP = 1.0  # [m] consecutive lanes whose end and start are farther apart get a smooth join
 JOIN_TRIM = 1.2  # [-] at such a join both lanes are cut back by this x the gap ...
 JOIN_TRIM_MAX_FRACTION = 0.4  # [-] ... but by at most this fraction of their length

@@ -5,8 +5,12 @@ Three methods, chosen by ``PredictionConfig.method``:
 - ``kalman``: a filterpy Kalman filter per agent (constant-velocity model on position and
   velocity, plus a constant-turn-rate filter on heading) is kept across cycles and updated with
   each observation; the future follows CTRV when the estimated yaw rate is significant, CV
-  otherwise. Position covariances are propagated analytically and returned for the reward's
-  uncertainty.
+  otherwise. A track starts afresh from the observation when time went backwards (a new
+  scenario reusing ids without :meth:`Predictor.reset`) or when the observed position is
+  implausible for it (squared Mahalanobis distance of the position innovation above
+  :data:`TRACK_GATE`: an id re-associated to another object); a second, different
+  observation at the same time is filtered in without a prediction step. Position
+  covariances are propagated analytically and returned for the reward's uncertainty.
 - ``lane_cv``: constant speed along the agent's nearest lane (and its successors), keeping the
   agent's lateral offset.
 - ``recorded``: the recorded future of the log (``Agents.future``). This is **privileged**
@@ -37,6 +41,9 @@ from hybrid_planner.types import (
 )
 
 METHODS = ("kalman", "lane_cv", "recorded")
+#: squared Mahalanobis distance of a position innovation beyond which a Kalman track is
+#: restarted from the observation (chi-square with 2 dof: 13.8 at 99.9 %; 100 is ~10 sigma)
+TRACK_GATE = 100.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,7 +72,7 @@ class Prediction:
 class _Track:
     """Filters of one agent: CV on [x, y, vx, vy] and CTRV-heading on [yaw, yaw_rate]."""
 
-    __slots__ = ("kf", "yaw_kf", "t")
+    __slots__ = ("kf", "yaw_kf", "t", "z")
 
     def __init__(self, z: FloatArray, t: float, cfg: PredictionConfig) -> None:
         self.kf = KalmanFilter(dim_x=4, dim_z=4)
@@ -80,19 +87,36 @@ class _Track:
         self.yaw_kf.R = np.array([[0.02**2]])
         self.yaw_kf.P = np.diag([0.02**2, 0.3**2])
         self.t = t
+        self.z = np.array(z, dtype=np.float64)
+
+    def plausible(self, z: FloatArray, t: float, cfg: PredictionConfig) -> bool:
+        """Whether observation ``z`` at ``t`` can continue this track: time did not go back
+        and the position innovation is within :data:`TRACK_GATE` (squared Mahalanobis)."""
+        dt = t - self.t
+        if dt < 0.0:
+            return False
+        x, p = self.kf.x, self.kf.P
+        f = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+        pred = (f @ x)[:2]
+        s = (f @ p @ f.T + _cv_q(dt, cfg.process_noise_accel**2))[:2, :2] + self.kf.R[:2, :2]
+        d = np.asarray(z[:2], dtype=np.float64) - pred
+        return bool(d @ np.linalg.solve(s, d) <= TRACK_GATE)
 
     def step(self, z: FloatArray, t: float, cfg: PredictionConfig) -> None:
         dt = t - self.t
-        if dt <= 0.0:
-            return
-        self.kf.F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
-        self.kf.Q = _cv_q(dt, cfg.process_noise_accel**2)
-        self.kf.predict()
+        if dt < 0.0 or (dt == 0.0 and np.array_equal(z, self.z)):
+            return  # (the same observation again)
+        self.z = np.array(z, dtype=np.float64)
+        if dt > 0.0:
+            self.kf.F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+            self.kf.Q = _cv_q(dt, cfg.process_noise_accel**2)
+            self.kf.predict()
         self.kf.update(np.array([z[0], z[1], z[3] * np.cos(z[2]), z[3] * np.sin(z[2])]))
-        self.yaw_kf.F = np.array([[1.0, dt], [0.0, 1.0]])
-        q = cfg.process_noise_yaw_rate**2
-        self.yaw_kf.Q = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
-        self.yaw_kf.predict()
+        if dt > 0.0:
+            self.yaw_kf.F = np.array([[1.0, dt], [0.0, 1.0]])
+            q = cfg.process_noise_yaw_rate**2
+            self.yaw_kf.Q = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+            self.yaw_kf.predict()
         # measure the heading unwrapped around the prediction
         yaw_meas = self.yaw_kf.x[0] + wrap_angle(z[2] - self.yaw_kf.x[0])
         self.yaw_kf.update(np.array([yaw_meas]))
@@ -154,6 +178,8 @@ class Predictor:
                 yaw[i] = z_now[2]
                 continue
             track = self._tracks.get(aid)
+            if track is not None and not track.plausible(z_now, scene.t, cfg):
+                track = None  # time went back, or the id now names another object: restart
             if track is None:
                 # initialise from the oldest observed history entry, then filter forward
                 valid = np.flatnonzero(ag.history_valid[i])
@@ -241,6 +267,13 @@ class Predictor:
             seq = lanes.lane_sequence(lid, v * t[-1] + 20.0)
             path = lanes.path(seq).line
             s0, lat0 = path.project(xy[None])
+            if s0[0] <= 0.0:  # before the lane's start (agents entering the map): along the
+                # first segment's extension, not clamped to the start point
+                tg = path.xy[1] - path.xy[0]
+                tg = tg / np.linalg.norm(tg)
+                d = xy - path.xy[0]
+                s0 = np.array([d @ tg])
+                lat0 = np.array([tg[0] * d[1] - tg[1] * d[0]])
             s = s0[0] + v * t
             heading = path.heading(s)
             centre = path.interpolate(s)

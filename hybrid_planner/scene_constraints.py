@@ -13,7 +13,7 @@ import numpy as np
 
 from hybrid_planner.lane_graph import LanePath
 from hybrid_planner.prediction import Prediction
-from hybrid_planner.traffic_rules import speed_cap
+from hybrid_planner.traffic_rules import speed_cap, stop_line_binds
 from hybrid_planner.types import Scene, StateIdx
 from solvers.constraints import ConstraintSet, Corridor, KeepOut, SpeedLimit, StopLine
 from solvers.dynamics import VehicleParams
@@ -26,16 +26,18 @@ SPEED_LIMIT_TOLERANCE = 0.5  # [m/s] the smoother's speed limit sits this far ab
 
 
 def stop_line_gap(scene: Scene, path: LanePath) -> float | None:
-    """Distance [m] from the ego's front to the nearest active stop line ahead on ``path``,
-    or None when there is none."""
+    """Distance [m] from the ego's front to the nearest stop line on ``path`` that binds it
+    (:func:`~hybrid_planner.traffic_rules.stop_line_binds`: 0 for one at or just behind the
+    front), or None when there is none."""
     line = path.line
     front = float(line.project(scene.ego.state[None, :2])[0][0]) + scene.ego.length / 2.0
+    v = float(scene.ego.state[StateIdx.V])
     gaps = []
     for sl in scene.stop_lines:
         if sl.active and sl.lane_id in path.lane_ids:
             s_stop = float(line.project(sl.points.mean(axis=0)[None])[0][0])
-            if s_stop > front:
-                gaps.append(s_stop - front)
+            if stop_line_binds(sl, s_stop, front, v):
+                gaps.append(max(s_stop - front, 0.0))
     return min(gaps) if gaps else None
 
 

@@ -20,7 +20,12 @@ from hybrid_planner.feedback import speed_target, wants_stop
 from hybrid_planner.geometry import FloatArray, Polyline
 from hybrid_planner.lane_graph import LaneGraph, LanePath
 from hybrid_planner.prediction import Prediction
-from hybrid_planner.traffic_rules import GOAL_SPEED_MARGIN, speed_cap
+from hybrid_planner.traffic_rules import (
+    GOAL_SPEED_MARGIN,
+    STOP_LINE_BEHIND,
+    speed_cap,
+    stop_line_binds,
+)
 from hybrid_planner.types import (
     BoxIdx,
     Candidates,
@@ -220,14 +225,12 @@ class PDMProposer:
                 continue
             s_stop, _ = line.project(sl.points.mean(axis=0)[None])
             front = s_ego[0] + ego.length / 2.0
-            if s_stop[0] < front - 0.5:
-                continue  # already past it
-            v = float(ego.state[StateIdx.V])
-            gap = s_stop[0] - front
-            needed = v * v / (2.0 * max(gap, 0.1))
-            if sl.light is not None and sl.light.value == "yellow" and needed > 4.0:
-                continue  # yellow and too close to stop comfortably: go
-            cols_s.append(np.full((t1, 1), s_stop[0] - self.config.stop_margin))
+            if not stop_line_binds(sl, float(s_stop[0]), front, float(ego.state[StateIdx.V])):
+                continue  # passed, or yellow and too close to stop comfortably: go
+            # (never behind the point where the simulation stops looking: a line at or just
+            # behind the front still holds the ego)
+            s_obs = max(s_stop[0] - self.config.stop_margin, front - STOP_LINE_BEHIND + 0.01)
+            cols_s.append(np.full((t1, 1), s_obs))
             cols_v.append(np.zeros((t1, 1)))
         if not cols_s:
             return np.full((t1, 1), np.inf), np.zeros((t1, 1))
@@ -374,12 +377,14 @@ class PDMProposer:
             # friction circle and never reverse
             yaw_rate = v * np.tan(steer) / wb
             a_lim = np.sqrt(np.maximum(zero, a_fric2 - (v * yaw_rate) ** two))
-            acc = np.maximum(np.minimum(np.maximum(acc, -a_lim), a_lim), -v / c_dt)
+            # (a reversing start brakes to 0 within the limit, not at -v / dt beyond it)
+            acc = np.minimum(np.maximum(np.maximum(acc, -a_lim), -v / c_dt), a_lim)
             out = controls[i]
             out[0] = acc
             out[1] = steer
+            forward = v >= zero  # (a reversing start comes to rest within the limit)
             step(s, acc, rate)
-            np.maximum(v, zero, out=v)
+            np.maximum(v, zero, out=v, where=forward)
             np.cos(yaw, cos_sin[0])
             np.sin(yaw, cos_sin[1])
             out = states[i + 1]
@@ -402,7 +407,7 @@ def curve_speed_profile(line: Polyline, a_lat: float, decel: float) -> FloatArra
     ds = np.maximum(np.diff(s), 1e-6)
     kappa = np.abs(np.diff(heading)) / (0.5 * (ds[1:] + ds[:-1]))
     kappa = np.concatenate(([kappa[0]], kappa, [kappa[-1]]))
-    width = max(1, int(round(5.0 / float(np.mean(ds)))))
+    width = min(max(1, int(round(5.0 / float(np.mean(ds))))), kappa.shape[0])
     kappa = np.convolve(kappa, np.ones(width) / width, mode="same")
     v_curve = np.sqrt(a_lat / np.maximum(kappa, 1e-6))
     # v(s_i) = min_{j >= i} sqrt(v_curve_j^2 + 2 decel (s_j - s_i)): a suffix minimum

@@ -17,7 +17,7 @@ from hybrid_planner.fast.pdm import Proposal
 from hybrid_planner.geometry import FloatArray
 from hybrid_planner.lane_graph import LaneGraph
 from hybrid_planner.prediction import Prediction
-from hybrid_planner.traffic_rules import speed_cap
+from hybrid_planner.traffic_rules import speed_cap, stop_line_binds
 from hybrid_planner.types import (
     BoolArray,
     Candidates,
@@ -169,6 +169,7 @@ def score_candidates(
     k, t1 = st.shape[0], st.shape[1]
     terms = np.zeros((k, len(ScoreTerm)))
     ego = scene.ego
+    v_ego = float(ego.state[StateIdx.V])
     # collision
     keeps_lane = proposal.path_index == proposal.ego_path
     coll = at_fault_collisions(st, ego.length, ego.width, pred, cfg.safety_margin, keeps_lane)
@@ -198,7 +199,12 @@ def score_candidates(
             if sl.active and sl.lane_id in path.lane_ids:
                 s_stop, _ = path.line.project(sl.points.mean(axis=0)[None])
                 front = s + ego.length / 2.0
-                crossed = (front[:, 0] < s_stop[0]) & (front[:, -1] > s_stop[0] + 0.1)
+                if not stop_line_binds(sl, float(s_stop[0]), float(front[0, 0]), v_ego):
+                    continue  # passed, or yellow and too close to stop: going is allowed
+                # crossing: moving on past it (a front already up to 0.5 m over it counts
+                # from where it is)
+                start = np.maximum(front[:, 0], s_stop[0])
+                crossed = front[:, -1] > start + 0.1
                 stop_cost[sel] += crossed
         if corridor and path.lane_ids:
             # off-route: a lane the candidate reaches within its horizon is not on the route

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hybrid_planner.fast.pdm import curve_speed_profile
-from hybrid_planner.lane_graph import JOIN_GAP, LaneGraph
+from hybrid_planner.lane_graph import JOIN_GAP, MAP_END_EXTENSION, LaneGraph
 from hybrid_planner.types import Lane
 
 
@@ -76,7 +76,7 @@ def test_touching_lanes_are_concatenated_as_before() -> None:
     assert p.lane_start == pytest.approx([0.0, 20.0])
     assert np.allclose(p.line.xy[:, 1], 0.0)
     # the first point of lane 1 is dropped (old behaviour); + the map-end extension
-    assert p.line.length == pytest.approx(40.0 + 150.0, abs=1e-6)
+    assert p.line.length == pytest.approx(40.0 + MAP_END_EXTENSION, abs=1e-6)
 
 
 def test_crop_beyond_the_end_keeps_the_last_segment() -> None:
