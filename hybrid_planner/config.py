@@ -182,10 +182,7 @@ class SlowConfig:
             raise ValueError(f"slow.cache_mode: off, record or replay, got {self.cache_mode!r}")
         if self.cache_mode != "off" and not self.cache_path:
             raise ValueError("slow.cache_path: needed when cache_mode is record or replay")
-        for name in ("ttl_s", "timeout_s", "max_scene_change"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
-                raise ValueError(f"slow.{name}: must be finite and > 0, got {value!r}")
+        _positive_fields(self, "slow", "ttl_s timeout_s max_scene_change")
 
 
 @dataclass(frozen=True, slots=True)
