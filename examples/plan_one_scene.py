@@ -54,10 +54,13 @@ def main() -> None:
     with HybridPlanner(PlannerConfig(slow=SlowConfig(mode="sync"))) as planner:
         result = planner.plan(scene)
     best = result.chosen
-    print(f"{result.candidates.k} candidates; chosen {result.candidates.source[best]}")
+    if best < 0:  # no usable candidate: the braking fallback
+        print(f"{result.candidates.k} candidates, none usable: {result.pathway.value}")
+    else:
+        print(f"{result.candidates.k} candidates; chosen {result.candidates.source[best]}")
+        terms = dict(zip(result.term_names, result.score_terms[best], strict=True))
+        print("non-zero terms:", {k: round(float(v), 3) for k, v in terms.items() if abs(v) > 1e-6})
     print("end state x, y, yaw, v:", np.round(result.trajectory.states[-1], 2))
-    terms = dict(zip(result.term_names, result.score_terms[best], strict=True))
-    print("non-zero terms:", {k: round(float(v), 3) for k, v in terms.items() if abs(v) > 1e-6})
     print(f"switch: ask_slow={result.ask_slow} reason={result.switch_reason}")
     print("timings [ms]:", {k: round(v * 1e3, 1) for k, v in result.timings_s.items()})
 

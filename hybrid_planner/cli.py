@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import warnings
@@ -14,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from hybrid_planner.config import ConfigError, PlannerConfig
+from hybrid_planner.metrics import to_json
 from hybrid_planner.prediction import METHODS
 from hybrid_planner.types import ValidationError
 
@@ -110,26 +110,6 @@ def _write_json(path: str | None, data: Any, option: str = "--json") -> None:
         p.write_text(text)
     except OSError as exc:
         raise CliError(f"{option}: cannot write {p}: {exc}") from None
-
-
-def to_json(obj: Any) -> Any:
-    """``obj`` with numpy values as Python ones, non-finite floats as None, unknown types as
-    strings: what ``json.dumps(..., allow_nan=False)`` accepts."""
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): to_json(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [to_json(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_json(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, bool | int | str) or obj is None:
-        return obj
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    return str(obj)
 
 
 def _table(rows: list[tuple[str, Any]]) -> str:

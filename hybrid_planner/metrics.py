@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -14,7 +16,7 @@ from solvers.dynamics import lateral_accel
 
 def cycle_stats(wall_s: Sequence[float], cpu_s: Sequence[float]) -> dict[str, float]:
     """p50/p95/max of cycle wall time and p50/p95 of process CPU time, in ms."""
-    if not wall_s:
+    if len(wall_s) == 0:
         nan = float("nan")
         return {k: nan for k in _CYCLE_KEYS}
     w = np.asarray(wall_s) * 1e3
@@ -110,10 +112,35 @@ def cycle_record(step: int, result: PlanResult, wall_s: float, cpu_s: float) -> 
         "pathway": getattr(r.pathway, "value", str(r.pathway)),
         "switch_reason": r.switch_reason,
         "ask_slow": bool(r.ask_slow),
-        "best_score": float(np.max(r.scores)) if r.scores.size else None,
+        # (null on a fallback cycle: every score is -inf)
+        "best_score": float(np.max(r.scores)) if np.isfinite(r.scores).any() else None,
         "uncertainty": float(r.uncertainty[chosen]) if chosen >= 0 else None,
         "n_ok": int(np.sum(r.status == CandidateStatus.OK)),
         "wall_ms": wall_s * 1e3,
         "cpu_ms": cpu_s * 1e3,
         "timings_ms": {k: float(v) * 1e3 for k, v in r.timings_s.items()},
     }
+
+
+def to_json(obj: Any) -> Any:
+    """``obj`` with numpy values as Python ones, non-finite floats as None, unknown types as
+    strings: what ``json.dumps(..., allow_nan=False)`` accepts."""
+    if isinstance(obj, dict):
+        return {str(k): to_json(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [to_json(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_json(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, bool | int | str) or obj is None:
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    return str(obj)
+
+
+def json_line(record: Any) -> str:
+    """One line of a JSON-lines log: strict JSON (:func:`to_json`; never ``NaN`` or
+    ``-Infinity``, e.g. a fallback cycle's best score of -inf is null)."""
+    return json.dumps(to_json(record), allow_nan=False)

@@ -31,11 +31,14 @@ def save_video(frames: Sequence[np.ndarray], path: str | Path, fps: int = 10) ->
     import imageio.v2 as imageio
 
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    if not frames:
+    if len(frames) == 0:
         raise ValueError("save_video: no frames")
+    if p.suffix.lower() not in (".gif", ".mp4"):
+        raise ValueError(f"save_video: {p}: the file name must end in .mp4 or .gif")
+    p.parent.mkdir(parents=True, exist_ok=True)
     if p.suffix.lower() == ".gif":
-        imageio.mimsave(p, list[Any](frames), duration=1.0 / fps, loop=0)
+        # (pillow's GIF writer takes the frame duration in milliseconds)
+        imageio.mimsave(p, list[Any](frames), duration=1000.0 / fps, loop=0)
         return p
     # even frame sizes for yuv420p
     h, w = frames[0].shape[:2]
@@ -57,7 +60,7 @@ def highway_plot(
     ax = axes[0]
     lp = Path(log_path) if log_path else None
     if lp is not None and lp.is_file():
-        recs = [json.loads(line) for line in lp.read_text().splitlines()]
+        recs = [json.loads(line) for line in lp.read_text().splitlines() if line.strip()]
         recs = [r for r in recs if "ego" in r]
         t = [r["t"] for r in recs]
         ax.plot(t, [r["ego"][3] for r in recs], label="ego speed [m/s]")

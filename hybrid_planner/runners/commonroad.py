@@ -14,7 +14,6 @@ none) is recorded as ``metrics["solution_error"]``, the metrics are kept.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -37,7 +36,14 @@ from hybrid_planner.adapters.commonroad import (
 )
 from hybrid_planner.adapters.commonroad_goal import goal_reached, goal_time_window
 from hybrid_planner.config import PlannerConfig
-from hybrid_planner.metrics import SwitchLog, comfort_stats, cycle_record, cycle_stats, travelled
+from hybrid_planner.metrics import (
+    SwitchLog,
+    comfort_stats,
+    cycle_record,
+    cycle_stats,
+    json_line,
+    travelled,
+)
 from hybrid_planner.planner import BOUND_TOL, HybridPlanner
 from hybrid_planner.runners.executor import plan_inputs
 from hybrid_planner.types import CandidateStatus, EgoState, PlanResult
@@ -194,7 +200,7 @@ def run_scenario(
             c = np.concatenate((ks_to_centre_state(ks, params), ks[4:5]))
             centre.append(c)
             if log is not None:
-                log.write(json.dumps(cycle_record(k - 1, result, wall[-1], cpu[-1])) + "\n")
+                log.write(json_line(cycle_record(k - 1, result, wall[-1], cpu[-1])) + "\n")
             if goal_reached(problem, k, c):
                 reason = "goal_reached"
                 break

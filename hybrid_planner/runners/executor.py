@@ -9,6 +9,8 @@ feasible by construction.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from hybrid_planner.geometry import FloatArray
@@ -27,6 +29,13 @@ def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehiclePar
         dt_world: [s] the world's step.
         p: vehicle parameters.
     """
+    if not (math.isfinite(dt_world) and dt_world > 0.0):
+        raise ValueError(f"plan_inputs: dt_world must be finite and > 0, got {dt_world}")
+    if plan.horizon * plan.dt < dt_world - 1e-9:
+        raise ValueError(
+            f"plan_inputs: the plan covers {plan.horizon * plan.dt:.3g} s, less than the world "
+            f"step of {dt_world:.3g} s"
+        )
     t = np.arange(plan.horizon + 1) * plan.dt
     steer = np.append(plan.controls[:, CtrlIdx.STEER], plan.controls[-1, CtrlIdx.STEER])
     v_next = float(np.interp(dt_world, t, plan.states[:, StateIdx.V]))

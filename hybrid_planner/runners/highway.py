@@ -15,7 +15,6 @@ any step; the episode still runs until the env ends it (``stop_on_arrival`` ends
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -38,7 +37,7 @@ from hybrid_planner.adapters.highway_env import (
 )
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.configs import highway_env_config
-from hybrid_planner.metrics import SwitchLog, cycle_record
+from hybrid_planner.metrics import SwitchLog, cycle_record, json_line
 from hybrid_planner.planner import HybridPlanner
 from hybrid_planner.types import PlanResult, Scene
 
@@ -315,7 +314,7 @@ def run_episode(
                         crashed=rec.crashed,
                         arrived=rec.arrived,
                     )
-                    log.write(json.dumps(rec_line) + "\n")
+                    log.write(json_line(rec_line) + "\n")
                 steps += 1
                 if done or (stop_on_arrival and rec.arrived):
                     break
@@ -328,7 +327,7 @@ def run_episode(
             out.switch_reasons = dict(switch_log.reasons)
             out.slow_calls = switch_log.asks
             if log is not None:
-                log.write(json.dumps({"episode": out.metrics()}) + "\n")
+                log.write(json_line({"episode": out.metrics()}) + "\n")
         finally:
             if log is not None:
                 log.close()

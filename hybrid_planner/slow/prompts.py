@@ -277,8 +277,8 @@ def format_agent_table(table: FloatArray) -> str:
     lines = ["id kind x y yaw v length"]
     for row in table:
         lines.append(
-            f"{int(row[0])} {_kind_name(row[1])} {row[2]:.2f} {row[3]:.2f} {row[4]:.2f} "
-            f"{row[5]:.2f} {row[6]:.2f}"
+            f"{int(row[0])} {_kind_name(row[1])} {_f2(row[2])} {_f2(row[3])} {_f2(row[4])} "
+            f"{_f2(row[5])} {_f2(row[6])}"
         )
     return "\n".join(lines)
 
@@ -322,7 +322,7 @@ def build_text(scene: Scene, candidates: Candidates | None, max_agents: int = 32
                 else f"traffic light {sl.light_id if sl.light_id is not None else '?'} "
                 f"{sl.light.value}"
             )
-            lines.append(f"- lane {sl.lane_id}, x {mid[0]:.2f}, y {mid[1]:.2f}, {light}")
+            lines.append(f"- lane {sl.lane_id}, x {_f2(mid[0])}, y {_f2(mid[1])}, {light}")
     else:
         lines.append("Stop lines: none.")
     table = agent_table(scene, max_agents)
@@ -336,8 +336,8 @@ def build_text(scene: Scene, candidates: Candidates | None, max_agents: int = 32
         ends = to_ego_frame(scene, candidates.states[:, -1, : StateIdx.Y + 1])
         for i in range(candidates.k):
             lines.append(
-                f"- {i} {candidates.source[i]} {ends[i, 0]:.2f} {ends[i, 1]:.2f} "
-                f"{candidates.states[i, -1, StateIdx.V]:.2f}"
+                f"- {i} {candidates.source[i]} {_f2(ends[i, 0])} {_f2(ends[i, 1])} "
+                f"{_f2(candidates.states[i, -1, StateIdx.V])}"
             )
     lines.append("Answer five questions:")
     lines.extend(FIVE_QUESTIONS)
@@ -386,6 +386,12 @@ def _px(points: FloatArray) -> NDArray[np.int32]:
     return np.round(points).astype(np.int32).reshape(-1, 1, 2)
 
 
+def _f2(x: float) -> str:
+    """``x`` with two decimals, never ``-0.00`` (float noise around 0 must not change the
+    prompt's text, nor so its hash)."""
+    return f"{round(float(x), 2) + 0.0:.2f}"
+
+
 def _bgr(c: tuple[int, int, int]) -> tuple[int, int, int]:
     # Images stay RGB; OpenCV only sees colours, so drawing with RGB tuples keeps RGB order.
     return (int(c[0]), int(c[1]), int(c[2]))
@@ -420,7 +426,10 @@ def render_bev(
         pts = view.to_pixels(to_ego_frame(scene, sl.points))
         cv2.polylines(img, [_px(pts)], False, _bgr(LIGHT_COLOURS[sl.light]), 2, cv2.LINE_AA)
     ag = scene.agents
-    for i in range(ag.n):
+    # larger footprints first, ties by id: a pedestrian is never hidden under a car, and the
+    # image does not depend on the order of the agent arrays
+    area = ag.boxes[:, BoxIdx.LENGTH] * ag.boxes[:, BoxIdx.WIDTH]
+    for i in np.lexsort((ag.ids, -area)):
         b = ag.boxes[i]
         corners = to_ego_frame(scene, _box_corners(*(float(v) for v in b)))
         pix = view.to_pixels(corners)
@@ -458,6 +467,52 @@ def _clip_segments(cam: FloatArray, near: float) -> tuple[FloatArray, FloatArray
     return a, b
 
 
+_PIXEL_LIMIT = 1e5  # [px] drawing coordinates are clipped to +-this (OpenCV's integer range)
+
+
+def _clip_to_box(ua: FloatArray, ub: FloatArray, lim: float) -> tuple[FloatArray, FloatArray]:
+    """Segments ``ua -> ub (M, 2)`` clipped to the square ``[-lim, lim]^2`` (Liang-Barsky):
+    the kept part of each segment on the same line (clipping u and v apart moved endpoints off
+    it); segments entirely outside are dropped."""
+    d = ub - ua
+    t0 = np.zeros(ua.shape[0])
+    t1 = np.ones(ua.shape[0])
+    keep = np.ones(ua.shape[0], dtype=bool)
+    for axis in range(2):
+        for p, q in ((-d[:, axis], ua[:, axis] + lim), (d[:, axis], lim - ua[:, axis])):
+            parallel = p == 0.0
+            keep &= ~(parallel & (q < 0.0))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                r = np.where(parallel, 0.0, q / np.where(parallel, 1.0, p))
+            t0 = np.where(~parallel & (p < 0.0), np.maximum(t0, r), t0)
+            t1 = np.where(~parallel & (p > 0.0), np.minimum(t1, r), t1)
+    keep &= t0 <= t1
+    a = ua + t0[:, None] * d
+    b = ua + t1[:, None] * d
+    return a[keep], b[keep]
+
+
+def _clip_polygon_to_box(poly: FloatArray, lim: float) -> FloatArray:
+    """A convex polygon ``(P, 2)`` clipped to ``[-lim, lim]^2`` (Sutherland-Hodgman)."""
+    out = poly
+    for axis in range(2):
+        for sign in (1.0, -1.0):
+            if out.shape[0] == 0:
+                return out
+            inside = sign * out[:, axis] <= lim
+            nxt = np.roll(out, -1, axis=0)
+            nxt_in = np.roll(inside, -1)
+            pts = []
+            for p, q, pi, qi in zip(out, nxt, inside, nxt_in, strict=True):
+                if pi:
+                    pts.append(p)
+                if pi != qi:
+                    t = (sign * lim - p[axis]) / (q[axis] - p[axis])
+                    pts.append(p + t * (q - p))
+            out = np.array(pts).reshape(-1, 2)
+    return out
+
+
 def _draw_ground_polyline(
     img: ImageArray,
     camera: Camera,
@@ -475,8 +530,9 @@ def _draw_ground_polyline(
     k = camera.intrinsics
     ua = (a @ k.T)[:, :2] / a[:, 2:3]
     ub = (b @ k.T)[:, :2] / b[:, 2:3]
-    lim = 1e5  # keep OpenCV's integer coordinates in range
-    ua, ub = np.clip(ua, -lim, lim), np.clip(ub, -lim, lim)
+    ua, ub = _clip_to_box(ua, ub, _PIXEL_LIMIT)
+    if ua.shape[0] == 0:
+        return
     segs = np.round(np.stack([ua, ub], axis=1)).astype(np.int32)  # (M, 2, 2)
     cv2.polylines(img, list(segs.reshape(-1, 2, 1, 2)), False, colour, thickness, cv2.LINE_AA)
 
@@ -514,7 +570,9 @@ def render_front_view(scene: Scene, camera: Camera, max_range: float = 120.0) ->
     ag = scene.agents
     if ag.n:
         xy = to_ego_frame(scene, ag.boxes[:, : BoxIdx.Y + 1])
-        order = np.argsort(-np.linalg.norm(xy, axis=1), kind="stable")  # far to near
+        # far to near; equal distances by id, so that the image does not depend on the
+        # order of the agent arrays
+        order = np.lexsort((ag.ids, -np.linalg.norm(xy, axis=1)))
         for i in order:
             _draw_cuboid(img, camera, scene, i)
     return img
@@ -529,22 +587,35 @@ def _draw_cuboid(img: ImageArray, camera: Camera, scene: Scene, i: int) -> None:
         [np.column_stack([base, np.zeros(4)]), np.column_stack([base, np.full(4, height)])]
     )
     cam = camera.to_camera(corners)
-    if np.any(cam[:, 2] < 0.5):
-        return  # (partly) behind the camera: not visible in a forward view
-    uv = (cam @ camera.intrinsics.T)[:, :2] / cam[:, 2:3]
-    w, h = camera.image_size
-    if uv[:, 0].max() < 0 or uv[:, 0].min() >= w or uv[:, 1].max() < 0 or uv[:, 1].min() >= h:
-        return
-    uv = np.clip(uv, -1e5, 1e5)
-    colour = KIND_COLOURS.get(kind, KIND_COLOURS[AgentKind.UNKNOWN])
-    hull = cv2.convexHull(np.round(uv).astype(np.int32))
-    cv2.fillConvexPoly(img, hull, _bgr(colour), cv2.LINE_AA)
-    dark = tuple(int(0.5 * c) for c in colour)
+    # the box's edges clipped to the near plane: an agent beside the ego (partly behind the
+    # camera) shows its part in front of it, only one wholly behind it is not drawn
     edges = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4)]
     edges += [(j, j + 4) for j in range(4)]
-    pts = np.round(uv).astype(int)
-    for a, b in edges:
-        cv2.line(img, (int(pts[a, 0]), int(pts[a, 1])), (int(pts[b, 0]), int(pts[b, 1])), dark, 1)
+    ia, ib = np.array(edges).T
+    a, b = [], []
+    for j0, j1 in zip(ia, ib, strict=True):
+        ea, eb = _clip_segments(cam[[j0, j1]], 0.5)
+        a.append(ea)
+        b.append(eb)
+    ca, cb = np.concatenate(a), np.concatenate(b)
+    if ca.shape[0] == 0:
+        return  # wholly behind the camera
+    k = camera.intrinsics
+    ua = (ca @ k.T)[:, :2] / ca[:, 2:3]
+    ub = (cb @ k.T)[:, :2] / cb[:, 2:3]
+    w, h = camera.image_size
+    uv = np.concatenate([ua, ub])
+    if uv[:, 0].max() < 0 or uv[:, 0].min() >= w or uv[:, 1].max() < 0 or uv[:, 1].min() >= h:
+        return
+    colour = KIND_COLOURS.get(kind, KIND_COLOURS[AgentKind.UNKNOWN])
+    hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    hull = _clip_polygon_to_box(hull, _PIXEL_LIMIT)
+    if hull.shape[0] >= 3:
+        cv2.fillConvexPoly(img, np.round(hull).astype(np.int32), _bgr(colour), cv2.LINE_AA)
+    dark = tuple(int(0.5 * c) for c in colour)
+    ua, ub = _clip_to_box(ua, ub, _PIXEL_LIMIT)
+    for pa, pb in zip(np.round(ua).astype(int), np.round(ub).astype(int), strict=True):
+        cv2.line(img, (int(pa[0]), int(pa[1])), (int(pb[0]), int(pb[1])), dark, 1)
 
 
 def draw_waypoints(
@@ -618,6 +689,14 @@ def build_prompt(
     camera = camera or Camera.default()
     text = build_text(scene, candidates, max_agents)
     bev = render_bev(scene, candidates, bev_view)
+    if front_image is not None:
+        front_image = np.asarray(front_image)
+        w, h = camera.image_size
+        if front_image.shape != (h, w, 3) or front_image.dtype != np.uint8:
+            raise ValidationError(
+                f"build_prompt: the front image must be ({h}, {w}, 3) uint8 RGB (camera image "
+                f"size), got {front_image.shape} {front_image.dtype}"
+            )
     front = render_front_view(scene, camera) if front_image is None else front_image
     if candidates is not None:
         front = draw_waypoints(front, scene, candidates, camera)

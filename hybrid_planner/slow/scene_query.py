@@ -36,6 +36,11 @@ def project(polyline: FloatArray, points: FloatArray) -> tuple[FloatArray, Float
         ``heading (N,)`` [rad] of the polyline there.
     """
     pl = np.asarray(polyline, dtype=np.float64)
+    # repeated consecutive vertices are dropped: a zero-length segment has no heading (it gave
+    # heading 0 and no extrapolation at a lane's start)
+    pl = pl[np.concatenate(([True], np.any(np.diff(pl, axis=0) != 0.0, axis=1)))]
+    if pl.shape[0] < 2:
+        raise ValueError("project: the polyline needs at least 2 distinct points")
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     seg = pl[1:] - pl[:-1]  # (S, 2)
     seg_len = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)

@@ -11,7 +11,9 @@ from slow_scenes import make_scene, straight_candidates
 
 from hybrid_planner.slow.prompts import (
     AGENT_TABLE_COLUMNS,
+    KIND_COLOURS,
     Camera,
+    _draw_ground_polyline,
     agent_table,
     build_prompt,
     project_waypoints,
@@ -118,3 +120,60 @@ def test_given_camera_image_gets_the_waypoints() -> None:
     assert prompt.front_image.any() and not black.any()
     with pytest.raises(ValueError, match="front image"):
         build_prompt(scene, cands, cam, front_image=np.zeros((10, 10, 3), dtype=np.uint8))
+
+
+def _pixels(image: np.ndarray, kind: AgentKind) -> int:
+    return int(np.sum(np.all(image == np.array(KIND_COLOURS[kind], np.uint8), axis=2)))
+
+
+@pytest.mark.parametrize("x", [3.0, 3.5])
+def test_an_agent_beside_the_ego_is_in_the_front_view(x: float) -> None:
+    """A car whose rear was within 0.5 m of the camera plane (a cut-in, a lead at the bumper)
+    was dropped from the front view whole; its part in front of the camera is drawn."""
+    scene = make_scene(specs=[(1, AgentKind.CAR, x, 3.5, 0.0, 10.0)], n_lanes=2)
+    assert _pixels(build_prompt(scene, None).front_image, AgentKind.CAR) > 10_000
+
+
+def test_lane_lines_stay_on_their_line_for_a_long_lens() -> None:
+    """Endpoints beyond OpenCV's range were clipped per coordinate, which moved them off
+    the line (a 30-degree lens drew a lane boundary at the wrong slope)."""
+    cam = Camera.default(width=1920, height=1080, hfov=np.deg2rad(30.0))
+    img = np.zeros((1080, 1920, 3), dtype=np.uint8)
+    pts = np.array([[0.0, 21.75], [120.0, 21.75]])
+    _draw_ground_polyline(img, cam, pts, (255, 255, 255), 1)
+    # every drawn pixel lies on the projected line (to the antialiasing's 2 px)
+    rows, cols = np.nonzero(img[..., 0] > 128)
+    assert rows.size > 0
+    far = cam.to_camera(np.array([[120.0, 21.75, 0.0], [30.0, 21.75, 0.0]]))
+    uv = (far @ cam.intrinsics.T)[:, :2] / far[:, 2:3]
+    (u0, v0), (u1, v1) = uv
+    dist = np.abs((u1 - u0) * (rows - v0) - (v1 - v0) * (cols - u0)) / np.hypot(u1 - u0, v1 - v0)
+    assert dist.max() < 2.5
+
+
+def test_the_images_do_not_depend_on_the_agents_order() -> None:
+    """The BEV drew agents in array order: a pedestrian under a car vanished in one order and
+    the prompt's hash depended on it."""
+    specs = [
+        (1, AgentKind.CAR, 12.0, 0.0, 0.0, 5.0),
+        (2, AgentKind.PEDESTRIAN, 12.0, 0.5, 1.5, 1.0),
+    ]
+    a = build_prompt(make_scene(specs=specs), None)
+    b = build_prompt(make_scene(specs=specs[::-1]), None)
+    assert np.array_equal(a.bev_image, b.bev_image) and a.hash == b.hash
+    assert _pixels(a.bev_image, AgentKind.PEDESTRIAN) > 0
+
+
+def test_a_front_image_of_the_wrong_kind_is_rejected() -> None:
+    """A [0, 1] float image became black, a grey one went through unchecked without candidates."""
+    scene = make_scene()
+    cam = Camera.default(width=320, height=240)
+    for bad in (np.full((240, 320, 3), 0.5), np.zeros((240, 320), np.uint8)):
+        with pytest.raises(ValueError, match="front image"):
+            build_prompt(scene, None, cam, front_image=bad)
+
+
+def test_float_noise_does_not_change_the_text() -> None:
+    a = build_prompt(make_scene(specs=[(1, AgentKind.CAR, 20.0, 1e-12, 0.0, 5.0)]), None)
+    b = build_prompt(make_scene(specs=[(1, AgentKind.CAR, 20.0, -1e-12, 0.0, 5.0)]), None)
+    assert "-0.00" not in b.text and a.text == b.text

@@ -1,0 +1,89 @@
+"""Metrics, logs, the executor, videos and lane queries on edge cases a probe found."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybrid_planner.metrics import cycle_record, cycle_stats, json_line
+from hybrid_planner.runners.executor import plan_inputs
+from hybrid_planner.slow.scene_query import project
+from hybrid_planner.types import Candidates, CandidateStatus, Pathway, PlanResult, Trajectory
+from hybrid_planner.viz import save_video
+from solvers.dynamics import VehicleParams
+
+
+def _fallback_result() -> PlanResult:
+    k, t = 3, 10
+    states = np.zeros((k, t + 1, 4))
+    controls = np.zeros((k, t, 2))
+    cands = Candidates(states, controls, 0.1, tuple(f"c{i}" for i in range(k)))
+    return PlanResult(
+        trajectory=Trajectory(states[0], controls[0], 0.1),
+        candidates=cands,
+        scores=np.full(k, -np.inf),
+        score_terms=np.zeros((k, 1)),
+        term_names=("x",),
+        uncertainty=np.zeros(k),
+        status=np.full(k, int(CandidateStatus.INFEASIBLE)),
+        chosen=-1,
+        pathway=Pathway.FALLBACK,
+        switch_reason="all_infeasible",
+        ask_slow=True,
+        timings_s={"total": 0.01},
+    )
+
+
+def test_a_fallback_cycle_logs_strict_json() -> None:
+    """Every score is -inf on a fallback cycle: the log line held -Infinity."""
+    line = json_line(cycle_record(5, _fallback_result(), 0.01, 0.01))
+    rec = json.loads(line)
+    assert rec["best_score"] is None and rec["chosen"] == -1
+    assert "Infinity" not in line and "NaN" not in line
+
+
+def test_cycle_stats_take_arrays() -> None:
+    """`if not wall_s` failed on arrays ('truth value ambiguous')."""
+    out = cycle_stats(np.array([0.01, 0.02]), np.array([0.01, 0.02]))
+    assert out["cycle_ms_max"] == pytest.approx(20.0)
+    assert np.isnan(cycle_stats(np.array([]), np.array([]))["cycle_ms_p50"])
+
+
+def test_the_executor_rejects_a_bad_world_step_or_a_plan_too_short() -> None:
+    """dt_world 0 divided by zero, -0.1 accelerated on a braking plan, and a plan shorter than
+    the world step diluted its braking (-3 m/s^2 executed as -0.6)."""
+    p = VehicleParams()
+    ks = np.array([0.0, 0.0, 0.0, 10.0, 0.0])
+    states = np.column_stack((np.zeros(3), np.zeros(3), np.zeros(3), [10.0, 9.7, 9.4]))
+    plan = Trajectory(states, np.column_stack((np.full(2, -3.0), np.zeros(2))), 0.1)
+    for bad in (0.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="dt_world"):
+            plan_inputs(ks, plan, bad, p)
+    with pytest.raises(ValueError, match="less than the world step"):
+        plan_inputs(ks, plan, 0.5, p)
+    assert plan_inputs(ks, plan, 0.2, p)[0] == pytest.approx(-3.0)
+
+
+def test_gif_frames_last_one_period(tmp_path: Path) -> None:
+    """imageio's pillow writer takes milliseconds: 1 / fps gave 0 ms frames."""
+    from PIL import Image
+
+    frames = [np.full((8, 8, 3), i * 40, dtype=np.uint8) for i in range(4)]
+    path = save_video(frames, tmp_path / "v.gif", fps=10)
+    with Image.open(path) as im:
+        im.seek(1)
+        assert im.info["duration"] == 100
+    with pytest.raises(ValueError, match=".mp4 or .gif"):
+        save_video(frames, tmp_path / "v")
+
+
+def test_lane_projection_ignores_a_repeated_vertex() -> None:
+    """A zero-length first segment won the tie, with heading 0 and no extrapolation before
+    the start (the prompt then said the ego was on no lane)."""
+    line = np.array([[0.0, 0.0], [0.0, 0.0], [-10.0, 0.0], [-20.0, 0.0]])
+    s, d, heading = project(line, np.array([[0.5, 0.0], [-5.0, 1.0]]))
+    assert s == pytest.approx([-0.5, 5.0]) and d == pytest.approx([0.0, -1.0])
+    assert heading == pytest.approx([np.pi, np.pi])
