@@ -51,6 +51,14 @@ def comfort_stats(
         wheelbase: [m] for the kinematic lateral acceleration ``v^2 tan(delta) / l_wb``.
         steer: ``(N,)`` [rad] steering angles.
     """
+    n = states.shape[0]
+    if accel.shape != (max(n - 1, 0),) or steer.shape != (n,):
+        raise ValueError(
+            f"comfort_stats: states {states.shape} need accel ({n - 1},) and steer ({n},), got "
+            f"{accel.shape} and {steer.shape}"
+        )
+    if not (np.isfinite(dt) and dt > 0.0):
+        raise ValueError(f"comfort_stats: dt must be finite and > 0, got {dt}")
     jerk = np.diff(accel) / dt if accel.shape[0] > 1 else np.zeros(1)
     a_lat = lateral_accel(states[:, 3], steer, wheelbase)
     return {

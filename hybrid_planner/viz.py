@@ -129,8 +129,24 @@ def commonroad_plot(run: ScenarioRun, path: str | Path) -> Path:
     return p
 
 
-def commonroad_video(run: ScenarioRun, path: str | Path, fps: int = 5) -> Path:
-    """Animation of a CommonRoad run: agents at each step, candidates and the chosen plan."""
+def commonroad_video(
+    run: ScenarioRun, path: str | Path, fps: int = 5, ego_size: tuple[float, float] | None = None
+) -> Path:
+    """Animation of a CommonRoad run: agents at each step, candidates and the chosen plan.
+
+    ``ego_size``: (length, width) [m] of the ego's box; default the default vehicle's
+    (:class:`~solvers.dynamics.VehicleParams`, BMW 320i).
+    """
+    from solvers.dynamics import VehicleParams
+
+    length, width = (
+        ego_size
+        if ego_size is not None
+        else (
+            VehicleParams().length,
+            VehicleParams().width,
+        )
+    )
     plt = _plt()
     world = run.world
     frames = []
@@ -148,7 +164,7 @@ def commonroad_video(run: ScenarioRun, path: str | Path, fps: int = 5) -> Path:
         tr = result.trajectory.states
         ax.plot(tr[:, 0], tr[:, 1], color="tab:blue", lw=2)
         e = run.ks_centre[i]
-        _box(ax, np.array([e[0], e[1], e[2], 4.5, 1.8]), "tab:blue")
+        _box(ax, np.array([e[0], e[1], e[2], length, width]), "tab:blue")
         ax.set_xlim(e[0] - 50, e[0] + 50)
         ax.set_ylim(e[1] - 37, e[1] + 37)
         ax.set_aspect("equal")

@@ -148,6 +148,8 @@ class Camera:
             )
         if not (np.all(np.isfinite(k)) and np.all(np.isfinite(e))):
             raise ValidationError("camera: non-finite intrinsics or extrinsics")
+        if not (k[0, 0] > 0.0 and k[1, 1] > 0.0):
+            raise ValidationError(f"camera: focal lengths must be > 0, got {k[0, 0]}, {k[1, 1]}")
         w, h = (int(x) for x in self.image_size)
         if w <= 0 or h <= 0:
             raise ValidationError(f"camera.image_size: must be positive, got {self.image_size}")
@@ -248,6 +250,8 @@ def agent_table(scene: Scene, max_agents: int = 32) -> FloatArray:
 
     Columns are :data:`AGENT_TABLE_COLUMNS` in the ego frame.
     """
+    if isinstance(max_agents, bool) or not (isinstance(max_agents, int) and max_agents >= 0):
+        raise ValidationError(f"agent_table: max_agents must be an integer >= 0, not {max_agents}")
     ag = scene.agents
     if ag.n == 0:
         return np.zeros((0, 7))
@@ -362,6 +366,15 @@ class BevView:
     size: tuple[int, int] = (384, 384)
     resolution: float = 0.25
     ego_row: float = 0.75
+
+    def __post_init__(self) -> None:
+        w, h = self.size
+        if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
+            raise ValidationError(f"bev_view.size: two integers > 0, got {self.size}")
+        if not (np.isfinite(self.resolution) and self.resolution > 0.0):
+            raise ValidationError(f"bev_view.resolution: must be > 0 [m/px], not {self.resolution}")
+        if not 0.0 <= self.ego_row <= 1.0:
+            raise ValidationError(f"bev_view.ego_row: must be in [0, 1], got {self.ego_row}")
 
     def to_pixels(self, xy_ego: FloatArray) -> FloatArray:
         """Ego-frame points ``(..., 2)`` [m] -> pixel (column, row) ``(..., 2)`` [px]."""

@@ -87,3 +87,32 @@ def test_lane_projection_ignores_a_repeated_vertex() -> None:
     s, d, heading = project(line, np.array([[0.5, 0.0], [-5.0, 1.0]]))
     assert s == pytest.approx([-0.5, 5.0]) and d == pytest.approx([0.0, -1.0])
     assert heading == pytest.approx([np.pi, np.pi])
+
+
+def test_prompt_views_and_tables_reject_unusable_settings() -> None:
+    """A resolution of 0 drew garbage (division by zero), a negative one mirrored the raster,
+    max_agents=-1 cut one agent, a zero focal length was accepted."""
+    from hybrid_planner.slow.prompts import BevView, Camera, agent_table
+    from hybrid_planner.types import ValidationError
+    from tests.scenes import straight_road_scene
+
+    for bad in ({"resolution": 0.0}, {"resolution": -0.25}, {"size": (0, 0)}, {"ego_row": 2.0}):
+        with pytest.raises(ValidationError, match="bev_view"):
+            BevView(**bad)  # type: ignore[arg-type]
+    with pytest.raises(ValidationError, match="max_agents"):
+        agent_table(straight_road_scene(agents=[[20.0, 0.0, 0.0, 5.0]]), -1)
+    k = np.array(Camera.default().intrinsics)
+    k[0, 0] = 0.0
+    with pytest.raises(ValidationError, match="focal"):
+        Camera(k, Camera.default().extrinsics, Camera.default().image_size)
+
+
+def test_comfort_stats_check_their_inputs() -> None:
+    from hybrid_planner.metrics import comfort_stats
+
+    states = np.zeros((4, 4))
+    with pytest.raises(ValueError, match="accel"):
+        comfort_stats(states, np.zeros(5), 0.1, 2.6, np.zeros(4))
+    with pytest.raises(ValueError, match="dt"):
+        comfort_stats(states, np.zeros(3), 0.0, 2.6, np.zeros(4))
+    assert comfort_stats(states, np.zeros(3), 0.1, 2.6, np.zeros(4))["jerk_rms"] == 0.0
