@@ -18,6 +18,12 @@ four things:
 
 highway-env's screen y axis points down; its maths is an ordinary x/y frame and we use its
 coordinates as they are (yaw counter-clockwise from +x in that frame, lateral +lat = left).
+Known consequence (not changed yet): highway-env names left and right as seen on its screen,
+so our Scene is its world mirrored: its LANE_LEFT lane (id - 1) is our right neighbour, its
+intersection's "left turn" is a right turn in the Scene, and its right-hand traffic is
+left-hand traffic here. The dynamics and the closed loop are consistent (a positive steering
+command turns the car towards +y in both); only the meaning of left and right differs, e.g.
+the rule-based reasoner's "overtake on the free left lane" overtakes on highway-env's right.
 """
 
 from __future__ import annotations
@@ -195,14 +201,15 @@ def env_dt(env: gym.Env[Any, Any]) -> float:
 def arrival_status(env: gym.Env[Any, Any]) -> bool | None:
     """Whether the ego has arrived now, by the env's own definition; None where none exists.
 
-    intersection: ``env.has_arrived(ego)``; merge: ``x > 370 m``; roundabout: on
-    ``('nx', 'nxs')`` or ``('nxs', 'nxr')``; highway and others: None.
+    intersection: ``env.has_arrived(ego)`` by the route's own exit (highway-env's test
+    accepts any exit: leaving by the wrong one is not an arrival); merge: ``x > 370 m``;
+    roundabout: on ``('nx', 'nxs')`` or ``('nxs', 'nxr')``; highway and others: None.
     """
     u = _u(env)
     ego = u.vehicle
     name = type(u).__name__
     if name.startswith("IntersectionEnv"):
-        return bool(u.has_arrived(ego))
+        return bool(u.has_arrived(ego)) and ego.lane_index[1] == route_destination(env)
     if name == "MergeEnv":
         return bool(ego.position[0] > MERGE_X_GOAL)
     if name.startswith("RoundaboutEnv"):
@@ -265,6 +272,12 @@ def _speed_limit(lane: Any) -> float:
     return float(sl) if sl is not None and float(sl) > 0.0 else float("inf")
 
 
+def _heading_change(a: FloatArray, b: FloatArray) -> float:
+    """|heading change| [rad] from the end of polyline ``a`` to the start of ``b``."""
+    da, db = a[-1] - a[-2], b[1] - b[0]
+    return abs(math.atan2(da[0] * db[1] - da[1] * db[0], float(da @ db)))
+
+
 def _build_lane_map(net: Any) -> LaneMap:
     indices: list[LaneIndex] = []
     for _from, tos in net.graph.items():
@@ -292,8 +305,12 @@ def _build_lane_map(net: Any) -> LaneMap:
             if touching:
                 connected.extend(touching)
             elif min(dist) < _NEAR_TOL:
-                # Roundabout entries and exits start a few metres off the ring's lane ends.
-                connected.append(road[int(np.argmin(dist))])
+                # Roundabout entries and exits start a few metres off the ring's lane ends;
+                # not a lane running back the way this one came (an intersection's exit and
+                # the same arm's incoming lane lie 4 m apart: a U-turn, no successor)
+                near = road[int(np.argmin(dist))]
+                if _heading_change(samples[idx][0], samples[near][0]) < 0.5 * math.pi:
+                    connected.append(near)
         successors[idx] = connected
     predecessors: dict[LaneIndex, list[LaneIndex]] = {idx: [] for idx in indices}
     for idx, succ in successors.items():

@@ -66,7 +66,8 @@ class EpisodeResult:
         crashed: the ego collided at some step.
         arrived: the ego met the env's success definition at some step; None where undefined.
         completed: arrived where defined, else (highway) ran to the env's time limit (the env
-            truncated the episode) without a crash; never for an episode without a step.
+            truncated the episode); without a crash and never off the road; never for an
+            episode without a step.
         offroad: the ego was off every lane (``not on_road``) at some step.
         steps: policy steps taken.
         duration_s: [s] simulated time.
@@ -205,7 +206,8 @@ class _Recorder:
             seed=seed,
             crashed=self.crashed,
             arrived=self.arrived,
-            completed=completed and not self.crashed,
+            # (as the CommonRoad runner's success: no crash and never off the road)
+            completed=completed and not self.crashed and not self.offroad,
             offroad=self.offroad,
             steps=steps,
             duration_s=duration,

@@ -479,3 +479,57 @@ def test_cycle_log_has_the_documented_fields(tmp_path: Any) -> None:
         assert documented <= set(rec)
         assert rec["step"] == k and rec["t"] == pytest.approx(0.1 * k)  # the step planned at
         assert rec["source"] == "lane_follow" and rec["timings_ms"] == {"plan": 0.0}
+
+
+def test_intersection_arrival_needs_the_route_exit() -> None:
+    """highway-env's has_arrived accepts any exit: leaving by the wrong one counted as an
+    arrival (and so as completed)."""
+    env = make_env("intersection-v0", seed=0)
+    u = env.unwrapped
+    ego = u.vehicle
+    got = {}
+    for idx in [("il1", "o1", 0), ("il2", "o2", 0), ("il3", "o3", 0)]:
+        lane = u.road.network.get_lane(idx)
+        ego.position = lane.position(30.0, 0.0)
+        ego.heading = lane.heading_at(30.0)
+        ego.on_state_update()
+        got[idx[1]] = arrival_status(env)
+    env.close()
+    assert got == {"o1": True, "o2": False, "o3": False}
+
+
+def test_an_intersection_exit_does_not_continue_into_the_opposite_lane() -> None:
+    """The 8.5 m 'near successor' rule for roundabout gaps linked every intersection exit to
+    the same arm's incoming lane 4 m away: a U-turn."""
+    env = make_env("intersection-v0", seed=0)
+    lm = lane_map(env)
+    env.close()
+    for lane in lm.lanes:
+        idx = lm.indices[lane.id]
+        if idx[0].startswith("il") and idx[1].startswith("o"):
+            succ = [lm.indices[s] for s in lane.successors]
+            assert not any(s[1].startswith("ir") for s in succ), (idx, succ)
+
+
+def test_roundabout_entries_still_join_the_ring() -> None:
+    env = make_env("roundabout-v0", seed=0)
+    lm = lane_map(env)
+    env.close()
+    ends = {lm.indices[lane.id] for lane in lm.lanes if not lane.successors}
+    # only the four exits' last lanes end (the ring and its entries keep their successors)
+    assert ends == {("sxs", "sxr", 0), ("exs", "exr", 0), ("nxs", "nxr", 0), ("wxs", "wxr", 0)}
+
+
+def test_an_episode_off_the_road_is_not_completed() -> None:
+    """completed ignored off-road: a planner driving 12 m beside the road 'completed'
+    highway-fast and 'arrived' on merge (the CommonRoad runner's success needs no off-road)."""
+    from hybrid_planner.runners.highway import _Recorder
+
+    env = make_env("highway-fast-v0", seed=0, config_overrides={"vehicles_count": 0})
+    rec = _Recorder(env, record_frames=False)
+    rec.truncated = True  # the env's time limit
+    assert rec.result("highway-fast-v0", 0, 300).completed
+    rec.offroad = True
+    res = rec.result("highway-fast-v0", 0, 300)
+    env.close()
+    assert res.offroad and not res.completed
