@@ -53,7 +53,10 @@ class Proposal:
         path_index: ``(K,)`` which path each candidate follows.
         offsets: ``(K,)`` [m] lateral offset from the path's centreline.
         target_speed: ``(K,)`` [m/s] IDM target speed.
-        ego_path: index of the path of the ego's current lane.
+        ego_path: index of the path of the ego's current lane; with a slow-pathway lane
+            change (``LANE_CHANGE_*`` feedback) the current lane is not proposed and it is the
+            target lane's path (then the at-fault collision rule treats the candidates on it
+            as keeping their lane).
     """
 
     candidates: Candidates
