@@ -24,18 +24,22 @@ class ConfigError(ValueError):
     """A configuration key is unknown or has the wrong type or value."""
 
 
+def check_number(name: str, value: Any, *, zero_ok: bool = False) -> None:
+    """ValueError naming ``name`` unless ``value`` is a finite real number > 0 (>= 0 with
+    ``zero_ok``); a bool is not a number here. One check for every setting of that kind."""
+    ok = not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
+    if not (ok and (value >= 0 if zero_ok else value > 0)):
+        raise ValueError(f"{name}: must be finite and {'>=' if zero_ok else '>'} 0, got {value!r}")
+
+
 def _positive_fields(obj: Any, section: str, names: str) -> None:
     for name in names.split():
-        v = getattr(obj, name)
-        if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-            raise ValueError(f"{section}.{name}: must be finite and > 0, got {v!r}")
+        check_number(f"{section}.{name}", getattr(obj, name))
 
 
 def _nonnegative_fields(obj: Any, section: str, names: str) -> None:
     for name in names.split():
-        v = getattr(obj, name)
-        if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-            raise ValueError(f"{section}.{name}: must be finite and >= 0, got {v!r}")
+        check_number(f"{section}.{name}", getattr(obj, name), zero_ok=True)
 
 
 @dataclass(frozen=True, slots=True)

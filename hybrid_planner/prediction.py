@@ -96,7 +96,7 @@ class _Track:
         if dt < 0.0:
             return False
         x, p = self.kf.x, self.kf.P
-        f = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+        f = _cv_f(dt)
         pred = (f @ x)[:2]
         s = (f @ p @ f.T + _cv_q(dt, cfg.process_noise_accel**2))[:2, :2] + self.kf.R[:2, :2]
         d = np.asarray(z[:2], dtype=np.float64) - pred
@@ -108,7 +108,7 @@ class _Track:
             return  # (the same observation again)
         self.z = np.array(z, dtype=np.float64)
         if dt > 0.0:
-            self.kf.F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+            self.kf.F = _cv_f(dt)
             self.kf.Q = _cv_q(dt, cfg.process_noise_accel**2)
             self.kf.predict()
         self.kf.update(np.array([z[0], z[1], z[3] * np.cos(z[2]), z[3] * np.sin(z[2])]))
@@ -121,6 +121,11 @@ class _Track:
         yaw_meas = self.yaw_kf.x[0] + wrap_angle(z[2] - self.yaw_kf.x[0])
         self.yaw_kf.update(np.array([yaw_meas]))
         self.t = t
+
+
+def _cv_f(dt: float) -> FloatArray:
+    """Transition matrix of a 2-D constant-velocity model on [x, y, vx, vy] over ``dt``."""
+    return np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
 
 
 def _cv_q(dt: float, q: float) -> FloatArray:

@@ -113,9 +113,6 @@ _KIND_MAP = {
 # loading
 
 
-_one_line = one_line
-
-
 def load_scenario(path: str | os.PathLike[str]) -> tuple[Scenario, PlanningProblemSet]:
     """Read a CommonRoad scenario file.
 
@@ -142,11 +139,11 @@ def load_scenario(path: str | os.PathLike[str]) -> tuple[Scenario, PlanningProbl
         with open(p, "rb") as fh:
             fh.read(1)
     except OSError as exc:
-        raise ScenarioFileError(f"cannot read scenario file {p}: {_one_line(exc)}") from None
+        raise ScenarioFileError(f"cannot read scenario file {p}: {one_line(exc)}") from None
     try:
         scenario, pps = CommonRoadFileReader(str(p)).open()
     except Exception as exc:  # the reader raises anything from ParseError to AttributeError
-        raise ScenarioFileError(f"malformed CommonRoad scenario {p}: {_one_line(exc)}") from None
+        raise ScenarioFileError(f"malformed CommonRoad scenario {p}: {one_line(exc)}") from None
     try:
         validate_scenario(scenario, pps)
     except ScenarioFileError as exc:

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import shapely
 
+from hybrid_planner.adapters._commonroad_errors import one_line
 from hybrid_planner.adapters.commonroad import (
     CommonRoadWorld,
     ScenarioCollisionChecker,
@@ -267,14 +268,16 @@ def run_scenario(
                 scenario, pps, pp_id, ks_centre, k0, vehicle_type, cost_function
             )
         except Exception as exc:
-            metrics["solution_error"] = f"cannot make the solution: {_one_line(exc)}"
+            metrics["solution_error"] = f"cannot make the solution: {one_line(exc, whole=True)}"
         if solution is not None and solution_path is not None:
             try:
                 write_solution(
                     solution_path, scenario, pps, pp_id, ks_centre, k0, vehicle_type, cost_function
                 )
             except Exception as exc:
-                metrics["solution_error"] = f"cannot write {solution_path}: {_one_line(exc)}"
+                metrics["solution_error"] = (
+                    f"cannot write {solution_path}: {one_line(exc, whole=True)}"
+                )
         if check and solution is not None:
             res = check_solution(scenario, pps, solution)
             metrics["solution_check"] = {k: v for k, v in res.items() if k != "messages"} | {
@@ -287,8 +290,3 @@ def run_scenario(
             f"no step executed (termination: {reason}): there is no trajectory to write"
         )
     return ScenarioRun(metrics, ks_centre, inputs_arr, results, world)
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__

@@ -21,7 +21,6 @@ lives until the call returns or the process ends.
 from __future__ import annotations
 
 import json
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from hybrid_planner.config import check_number
 from hybrid_planner.slow.backends import BackendError, SlowBackend
 from hybrid_planner.slow.consistency import ConsistencyError, DiscardCounter, check_consistency
 from hybrid_planner.slow.parsing import parse_answer
@@ -170,8 +170,7 @@ class AsyncSlowRunner:
             ("timeout_s", timeout_s),
             ("max_scene_change", max_scene_change),
         ):
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"AsyncSlowRunner.{name}: must be finite and > 0, got {value!r}")
+            check_number(f"AsyncSlowRunner.{name}", value)
         if backend is None and (cache is None or cache.mode != "replay"):
             raise ValueError("AsyncSlowRunner: backend may only be None in replay mode")
         self.backend = backend

@@ -15,7 +15,6 @@ import base64
 import dataclasses
 import http.client
 import json
-import math
 import os
 import time
 import urllib.error
@@ -23,6 +22,7 @@ import urllib.request
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from hybrid_planner.config import check_number
 from hybrid_planner.slow.backends import BackendError
 from hybrid_planner.slow.prompts import Prompt, encode_png
 from hybrid_planner.slow.schema import ANSWER_JSON_SCHEMA
@@ -56,20 +56,15 @@ class OpenAIConfig:
     system_prompt: str = DEFAULT_SYSTEM_PROMPT
 
     def __post_init__(self) -> None:
-        for name in ("timeout_s", "total_timeout_s"):
-            value = getattr(self, name)
-            if value is None and name == "total_timeout_s":
-                continue
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"OpenAIConfig.{name}: must be finite and > 0, got {value!r}")
+        check_number("OpenAIConfig.timeout_s", self.timeout_s)
+        if self.total_timeout_s is not None:
+            check_number("OpenAIConfig.total_timeout_s", self.total_timeout_s)
         if isinstance(self.max_retries, bool) or not (
             isinstance(self.max_retries, int) and self.max_retries >= 0
         ):
             raise ValueError(f"OpenAIConfig.max_retries: an integer >= 0, got {self.max_retries!r}")
         for name in ("backoff_s", "backoff_factor"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"OpenAIConfig.{name}: must be finite and >= 0, got {value!r}")
+            check_number(f"OpenAIConfig.{name}", getattr(self, name), zero_ok=True)
 
 
 def image_data_url(image: Any) -> str:
