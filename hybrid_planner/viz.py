@@ -97,7 +97,31 @@ def _draw_map(ax: Any, run: ScenarioRun) -> None:
 
 
 def commonroad_plot(run: ScenarioRun, path: str | Path) -> Path:
-    """Map, goal, executed ego path and speed profile of a CommonRoad closed-loop run."""
+    """Map, goal, executed ego path and speed profile of a CommonRoad closed-loop run.
+
+    Raises:
+        ValueError: before anything is drawn or written, if ``run.ks_centre`` is not ``(N, 5)``
+            with N >= 1, if any executed state is non-finite (a broken run is reported, not
+            drawn with holes), or if ``run.inputs`` is not ``(N-1, 2)``.
+    """
+    ks = np.asarray(run.ks_centre, dtype=np.float64)
+    if ks.ndim != 2 or ks.shape[1] != 5 or ks.shape[0] == 0:
+        raise ValueError(
+            f"commonroad_plot: run.ks_centre: expected (N, 5) with at least one state, "
+            f"got {ks.shape}"
+        )
+    bad = np.flatnonzero(~np.all(np.isfinite(ks), axis=1))
+    if bad.size:
+        raise ValueError(
+            f"commonroad_plot: run.ks_centre: non-finite state at row(s) {bad[:10].tolist()}"
+            f"{' ...' if bad.size > 10 else ''} of {ks.shape[0]}"
+        )
+    inputs = np.asarray(run.inputs, dtype=np.float64)
+    if inputs.shape != (ks.shape[0] - 1, 2):
+        raise ValueError(
+            f"commonroad_plot: run.inputs: expected {(ks.shape[0] - 1, 2)} (one per step), "
+            f"got {inputs.shape}"
+        )
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [2, 1]})
     ax = axes[0]

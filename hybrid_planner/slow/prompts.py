@@ -281,7 +281,7 @@ def format_agent_table(table: FloatArray) -> str:
     lines = ["id kind x y yaw v length"]
     for row in table:
         lines.append(
-            f"{int(row[0])} {_kind_name(row[1])} {_f2(row[2])} {_f2(row[3])} {_f2(row[4])} "
+            f"{int(row[0])} {_kind_name(row[1])} {_f2(row[2])} {_f2(row[3])} {_yaw2(row[4])} "
             f"{_f2(row[5])} {_f2(row[6])}"
         )
     return "\n".join(lines)
@@ -399,87 +399,6 @@ def _px(points: FloatArray) -> NDArray[np.int32]:
     return np.round(points).astype(np.int32).reshape(-1, 1, 2)
 
 
-def _f2(x: float) -> str:
-    """``x`` with two decimals, never ``-0.00`` (float noise around 0 must not change the
-    prompt's text, nor so its hash)."""
-    return f"{round(float(x), 2) + 0.0:.2f}"
-
-
-def _bgr(c: tuple[int, int, int]) -> tuple[int, int, int]:
-    # Images stay RGB; OpenCV only sees colours, so drawing with RGB tuples keeps RGB order.
-    return (int(c[0]), int(c[1]), int(c[2]))
-
-
-def render_bev(
-    scene: Scene, candidates: Candidates | None = None, view: BevView | None = None
-) -> ImageArray:
-    """Render the BEV raster.
-
-    Args:
-        scene: the scene.
-        candidates: ``(K, T+1, 4)`` trajectories to draw, or None.
-        view: raster geometry (default :class:`BevView`).
-
-    Returns:
-        ``(H, W, 3) uint8`` RGB image, ego at ``view.ego_row`` facing up.
-    """
-    view = view or BevView()
-    w, h = view.size
-    img = np.full((h, w, 3), 30, dtype=np.uint8)
-    for lane in scene.lanes:
-        poly = np.concatenate([lane.left, lane.right[::-1]], axis=0)
-        cv2.fillPoly(img, [_px(view.to_pixels(to_ego_frame(scene, poly)))], (55, 55, 55))
-    for lane in scene.lanes:
-        for bound in (lane.left, lane.right):
-            pts = view.to_pixels(to_ego_frame(scene, bound))
-            cv2.polylines(img, [_px(pts)], False, _bgr(LANE_COLOUR), 1, cv2.LINE_AA)
-        pts = view.to_pixels(to_ego_frame(scene, lane.centerline))
-        cv2.polylines(img, [_px(pts)], False, _bgr(CENTRE_COLOUR), 1, cv2.LINE_AA)
-    for sl in scene.stop_lines:
-        pts = view.to_pixels(to_ego_frame(scene, sl.points))
-        cv2.polylines(img, [_px(pts)], False, _bgr(LIGHT_COLOURS[sl.light]), 2, cv2.LINE_AA)
-    ag = scene.agents
-    # larger footprints first, ties by id: a pedestrian is never hidden under a car, and the
-    # image does not depend on the order of the agent arrays
-    area = ag.boxes[:, BoxIdx.LENGTH] * ag.boxes[:, BoxIdx.WIDTH]
-    for i in np.lexsort((ag.ids, -area)):
-        b = ag.boxes[i]
-        corners = to_ego_frame(scene, _box_corners(*(float(v) for v in b)))
-        pix = view.to_pixels(corners)
-        colour = KIND_COLOURS.get(AgentKind(int(ag.kinds[i])), KIND_COLOURS[AgentKind.UNKNOWN])
-        cv2.fillPoly(img, [_px(pix)], _bgr(colour))
-        # the front edge in white shows the heading
-        cv2.line(img, tuple(_px(pix[3])[0, 0]), tuple(_px(pix[0])[0, 0]), (255, 255, 255), 1)
-    if candidates is not None:
-        for k in range(candidates.k):
-            pts = view.to_pixels(to_ego_frame(scene, candidates.states[k, :, : StateIdx.Y + 1]))
-            colour = CANDIDATE_PALETTE[k % len(CANDIDATE_PALETTE)]
-            cv2.polylines(img, [_px(pts)], False, _bgr(colour), 1, cv2.LINE_AA)
-    ego = scene.ego
-    corners = _box_corners(0.0, 0.0, 0.0, ego.length, ego.width)
-    pix = view.to_pixels(corners)
-    cv2.fillPoly(img, [_px(pix)], _bgr(EGO_COLOUR))
-    cv2.line(img, tuple(_px(pix[3])[0, 0]), tuple(_px(pix[0])[0, 0]), (255, 255, 255), 1)
-    return img
-
-
-# --------------------------------------------------------------------------------------------
-# front view
-
-
-def _clip_segments(cam: FloatArray, near: float) -> tuple[FloatArray, FloatArray]:
-    """Clip a camera-frame polyline ``(P, 3)`` to ``z >= near``; returns segment ends (M, 3)."""
-    a, b = cam[:-1], cam[1:]
-    keep = (a[:, 2] >= near) | (b[:, 2] >= near)
-    a, b = a[keep].copy(), b[keep].copy()
-    for p, q in ((a, b), (b, a)):
-        bad = p[:, 2] < near
-        if np.any(bad):
-            t = (near - p[bad, 2]) / (q[bad, 2] - p[bad, 2])
-            p[bad] = p[bad] + t[:, None] * (q[bad] - p[bad])
-    return a, b
-
-
 _PIXEL_LIMIT = 1e5  # [px] drawing coordinates are clipped to +-this (OpenCV's integer range)
 
 
@@ -506,7 +425,10 @@ def _clip_to_box(ua: FloatArray, ub: FloatArray, lim: float) -> tuple[FloatArray
 
 
 def _clip_polygon_to_box(poly: FloatArray, lim: float) -> FloatArray:
-    """A convex polygon ``(P, 2)`` clipped to ``[-lim, lim]^2`` (Sutherland-Hodgman)."""
+    """A polygon ``(P, 2)`` clipped to ``[-lim, lim]^2`` (Sutherland-Hodgman).
+
+    A concave polygon (a curved lane) may come back with edges along the box's sides joining its
+    parts; they lie at +-``lim``, far outside any image, so filling in the image is unchanged."""
     out = poly
     for axis in range(2):
         for sign in (1.0, -1.0):
@@ -524,6 +446,140 @@ def _clip_polygon_to_box(poly: FloatArray, lim: float) -> FloatArray:
                     pts.append(p + t * (q - p))
             out = np.array(pts).reshape(-1, 2)
     return out
+
+
+def _inside_limit(points: FloatArray) -> bool:
+    return bool(np.all(np.abs(points) <= _PIXEL_LIMIT))
+
+
+def _draw_polyline(
+    img: ImageArray, points: FloatArray, colour: tuple[int, int, int], thickness: int
+) -> None:
+    """Draw a pixel polyline ``(P, 2)`` [px] anti-aliased.
+
+    Points beyond +-``_PIXEL_LIMIT`` (geometry far away: int32 would overflow) are not clamped
+    one by one, which would bend the visible part: each segment is clipped to the limit on its
+    own line, and segments wholly outside are left out.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if _inside_limit(p):
+        cv2.polylines(img, [_px(p)], False, colour, thickness, cv2.LINE_AA)
+        return
+    a, b = _clip_to_box(p[:-1], p[1:], _PIXEL_LIMIT)
+    if a.shape[0]:
+        segs = np.round(np.stack([a, b], axis=1)).astype(np.int32)  # (M, 2, 2)
+        cv2.polylines(img, list(segs.reshape(-1, 2, 1, 2)), False, colour, thickness, cv2.LINE_AA)
+
+
+def _fill_polygon(img: ImageArray, points: FloatArray, colour: tuple[int, int, int]) -> None:
+    """Fill a pixel polygon ``(P, 2)`` [px], clipped to +-``_PIXEL_LIMIT`` where it reaches out."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if not _inside_limit(p):
+        p = _clip_polygon_to_box(p, _PIXEL_LIMIT)
+        if p.shape[0] < 3:
+            return
+    cv2.fillPoly(img, [_px(p)], colour)
+
+
+def _draw_segment(
+    img: ImageArray, pa: FloatArray, pb: FloatArray, colour: tuple[int, int, int]
+) -> None:
+    """A thin line ``pa -> pb`` [px], clipped on its line to +-``_PIXEL_LIMIT``."""
+    a, b = np.asarray(pa, dtype=np.float64)[None], np.asarray(pb, dtype=np.float64)[None]
+    if not (_inside_limit(a) and _inside_limit(b)):
+        a, b = _clip_to_box(a, b, _PIXEL_LIMIT)
+        if a.shape[0] == 0:
+            return
+    cv2.line(img, tuple(_px(a)[0, 0]), tuple(_px(b)[0, 0]), colour, 1)
+
+
+def _f2(x: float) -> str:
+    """``x`` with two decimals, never ``-0.00`` (float noise around 0 must not change the
+    prompt's text, nor so its hash)."""
+    return f"{round(float(x), 2) + 0.0:.2f}"
+
+
+def _yaw2(a: float) -> str:
+    """A yaw [rad] with two decimals, wrapped to (-pi, pi] first; a value that rounds to -3.14
+    prints as 3.14: pi - eps and -pi + eps are the same heading and must not change the
+    prompt's text, nor so its hash (the printed range is [-3.13, 3.14])."""
+    r = round(float(wrap(np.array(float(a)))), 2)
+    return _f2(3.14 if r <= -3.14 else r)
+
+
+def _bgr(c: tuple[int, int, int]) -> tuple[int, int, int]:
+    # Images stay RGB; OpenCV only sees colours, so drawing with RGB tuples keeps RGB order.
+    return (int(c[0]), int(c[1]), int(c[2]))
+
+
+def render_bev(
+    scene: Scene, candidates: Candidates | None = None, view: BevView | None = None
+) -> ImageArray:
+    """Render the BEV raster.
+
+    Args:
+        scene: the scene.
+        candidates: ``(K, T+1, 4)`` trajectories to draw, or None.
+        view: raster geometry (default :class:`BevView`).
+
+    Returns:
+        ``(H, W, 3) uint8`` RGB image, ego at ``view.ego_row`` facing up.
+    """
+    view = view or BevView()
+    w, h = view.size
+    img = np.full((h, w, 3), 30, dtype=np.uint8)
+    for lane in scene.lanes:
+        poly = np.concatenate([lane.left, lane.right[::-1]], axis=0)
+        _fill_polygon(img, view.to_pixels(to_ego_frame(scene, poly)), (55, 55, 55))
+    for lane in scene.lanes:
+        for bound in (lane.left, lane.right):
+            pts = view.to_pixels(to_ego_frame(scene, bound))
+            _draw_polyline(img, pts, _bgr(LANE_COLOUR), 1)
+        pts = view.to_pixels(to_ego_frame(scene, lane.centerline))
+        _draw_polyline(img, pts, _bgr(CENTRE_COLOUR), 1)
+    for sl in scene.stop_lines:
+        pts = view.to_pixels(to_ego_frame(scene, sl.points))
+        _draw_polyline(img, pts, _bgr(LIGHT_COLOURS[sl.light]), 2)
+    ag = scene.agents
+    # larger footprints first, ties by id: a pedestrian is never hidden under a car, and the
+    # image does not depend on the order of the agent arrays
+    area = ag.boxes[:, BoxIdx.LENGTH] * ag.boxes[:, BoxIdx.WIDTH]
+    for i in np.lexsort((ag.ids, -area)):
+        b = ag.boxes[i]
+        corners = to_ego_frame(scene, _box_corners(*(float(v) for v in b)))
+        pix = view.to_pixels(corners)
+        colour = KIND_COLOURS.get(AgentKind(int(ag.kinds[i])), KIND_COLOURS[AgentKind.UNKNOWN])
+        _fill_polygon(img, pix, _bgr(colour))
+        # the front edge in white shows the heading
+        _draw_segment(img, pix[3], pix[0], (255, 255, 255))
+    if candidates is not None:
+        for k in range(candidates.k):
+            pts = view.to_pixels(to_ego_frame(scene, candidates.states[k, :, : StateIdx.Y + 1]))
+            colour = CANDIDATE_PALETTE[k % len(CANDIDATE_PALETTE)]
+            _draw_polyline(img, pts, _bgr(colour), 1)
+    ego = scene.ego
+    corners = _box_corners(0.0, 0.0, 0.0, ego.length, ego.width)
+    pix = view.to_pixels(corners)
+    cv2.fillPoly(img, [_px(pix)], _bgr(EGO_COLOUR))
+    cv2.line(img, tuple(_px(pix[3])[0, 0]), tuple(_px(pix[0])[0, 0]), (255, 255, 255), 1)
+    return img
+
+
+# --------------------------------------------------------------------------------------------
+# front view
+
+
+def _clip_segments(cam: FloatArray, near: float) -> tuple[FloatArray, FloatArray]:
+    """Clip a camera-frame polyline ``(P, 3)`` to ``z >= near``; returns segment ends (M, 3)."""
+    a, b = cam[:-1], cam[1:]
+    keep = (a[:, 2] >= near) | (b[:, 2] >= near)
+    a, b = a[keep].copy(), b[keep].copy()
+    for p, q in ((a, b), (b, a)):
+        bad = p[:, 2] < near
+        if np.any(bad):
+            t = (near - p[bad, 2]) / (q[bad, 2] - p[bad, 2])
+            p[bad] = p[bad] + t[:, None] * (q[bad] - p[bad])
+    return a, b
 
 
 def _draw_ground_polyline(
@@ -729,8 +785,19 @@ def build_prompt(
 
 
 def encode_png(image: ImageArray) -> bytes:
-    """PNG bytes of an RGB ``(H, W, 3) uint8`` image."""
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
+    """PNG bytes of an RGB ``(H, W, 3) uint8`` image.
+
+    Raises:
+        ValidationError: (a ValueError) for anything else (grey, RGBA, float, uint16, empty):
+            the prompt images are RGB uint8, and the caller converts others itself.
+    """
+    arr = np.asarray(image)
+    if not (arr.ndim == 3 and arr.shape[2] == 3 and arr.dtype == np.uint8 and arr.size > 0):
+        raise ValidationError(
+            f"encode_png: expected an RGB (H, W, 3) uint8 image with H, W > 0, got "
+            f"{arr.shape} {arr.dtype}"
+        )
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(arr), cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError("cv2.imencode failed to write a PNG")
     return bytes(buf.tobytes())
