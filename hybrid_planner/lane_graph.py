@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from hybrid_planner.geometry import FloatArray, Polyline
-from hybrid_planner.types import Lane, wrap_angle
+from hybrid_planner.types import Lane, Scene, StateIdx, ValidationError, wrap_angle
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,10 +67,22 @@ JOIN_GAP = 1.0  # [m] consecutive lanes whose end and start are farther apart ge
 JOIN_TRIM = 1.2  # [-] at such a join both lanes are cut back by this x the gap ...
 JOIN_TRIM_MAX_FRACTION = 0.4  # [-] ... but by at most this fraction of their length
 JOIN_SPACING = 0.5  # [m] point spacing of a join's connecting curve
+OPPOSITE_HEADING = 0.5 * np.pi  # [rad] a neighbour whose heading differs by more than this
+# where the two centrelines come closest runs the other way (the highway-env adapter's threshold)
+GAP_SAMPLES = 64  # [-] most points of a lane compared with its neighbour for that check
 
 
 class LaneGraph:
-    """Static look-ups over a tuple of lanes; build once per map and reuse."""
+    """Static look-ups over a tuple of lanes; build once per map and reuse.
+
+    Every consumer of lane changes (:meth:`route_corridor`, the road edges of :meth:`path`,
+    the LANE_CHANGE_* corridor in ``hybrid_planner.feedback``, the proposer's neighbour-lane
+    paths) reads ``left_neighbor`` / ``right_neighbor`` from :attr:`lanes`, so they must be
+    same-direction lanes as :class:`~hybrid_planner.types.Lane` documents: the constructor
+    raises :class:`~hybrid_planner.types.ValidationError` for a neighbour that runs the other
+    way (see :func:`neighbour_heading_gap`). A neighbour id that is not among the lanes (a map
+    cropped around the ego) is allowed and ignored.
+    """
 
     def __init__(self, lanes: tuple[Lane, ...], ds: float = 1.0) -> None:
         self.lanes = {lane.id: lane for lane in lanes}
@@ -86,6 +98,7 @@ class LaneGraph:
             dense = line.resample(min(ds, max(line.length / 2.0, 0.1)))
             pts.append(dense.xy)
             owner.append(np.full(dense.xy.shape[0], lane.id))
+        self._check_neighbour_directions(lanes)
         # smooth joins to successors that start off this lane's end (see path()): an ego driving
         # along one is still on this lane for nearest_lane, not on whatever lane is closest
         self._connectors: dict[int, list[Polyline]] = {}
@@ -104,9 +117,40 @@ class LaneGraph:
         self._tree = cKDTree(np.concatenate(pts)) if pts else None
         self._path_cache: dict[tuple[int, ...], LanePath] = {}
 
+    def _check_neighbour_directions(self, lanes: tuple[Lane, ...]) -> None:
+        """Raise for a left/right neighbour that runs opposite to its lane.
+
+        Refused rather than dropped: the slow pathway reads the neighbours from the Scene
+        itself, so a graph that quietly dropped one would plan lane changes the slow pathway
+        does not know about (and the other way round); a Scene naming an oncoming lane as a
+        neighbour breaks ``Lane``'s contract, which the adapters keep (CommonRoad's
+        ``adj_*_same_direction``, highway-env's heading check).
+        """
+        for lane in lanes:
+            for attr in ("left_neighbor", "right_neighbor"):
+                nb = getattr(lane, attr)
+                if nb is None or nb not in self._lines or nb == lane.id:
+                    continue
+                gap = neighbour_heading_gap(self._lines[lane.id], self._lines[nb])
+                if gap > OPPOSITE_HEADING:
+                    raise ValidationError(
+                        f"lane {lane.id}: {attr} {nb} runs the opposite way (headings differ by "
+                        f"{np.rad2deg(gap):.0f} deg where the centrelines come closest); "
+                        f"neighbours must be same-direction lanes: set {attr} to None"
+                    )
+
     def centreline(self, lane_id: int) -> Polyline:
         """The lane's centreline as a polyline."""
         return self._lines[lane_id]
+
+    def ego_lane(self, scene: Scene) -> int | None:
+        """The lane the ego is on: :meth:`nearest_lane` at its position and yaw, route first.
+
+        The one answer to "which lane is the ego on" for the proposer, the lane-change
+        feedback and its completion (``hybrid_planner.feedback``).
+        """
+        ego = scene.ego.state
+        return self.nearest_lane(ego[:2], float(ego[StateIdx.YAW]), prefer=set(scene.route))
 
     def nearest_lane(
         self,
@@ -359,6 +403,28 @@ class LaneGraph:
         left = np.concatenate([self.lanes[i].left for i in left_lanes])
         right = np.concatenate([self.lanes[i].right for i in right_lanes])
         return _offsets(line, left, right, extend)
+
+
+def neighbour_heading_gap(lane: Polyline, neighbour: Polyline) -> float:
+    """Heading difference [rad] in [0, pi] of two centrelines where they come closest.
+
+    ``lane`` is sampled about every 1 m (at most ``GAP_SAMPLES`` points, coarser on long
+    lanes); at the sample and the ``neighbour`` segment that lie closest together the two
+    tangent headings are compared. Above ``OPPOSITE_HEADING`` (pi/2) the neighbour runs the
+    other way.
+    """
+    n = int(min(GAP_SAMPLES, max(2, np.ceil(lane.length) + 1)))
+    s = np.linspace(0.0, lane.length, n)
+    p = lane.interpolate(s)  # (n, 2)
+    # brute-force point-to-segment distances (n, M-1): no KD-tree to build for a one-off check
+    a, d = neighbour.xy[:-1], np.diff(neighbour.xy, axis=0)
+    r = p[:, None, :] - a[None]
+    u = np.clip(np.sum(r * d, axis=2) / np.maximum(np.sum(d * d, axis=1), 1e-12), 0.0, 1.0)
+    dist2 = np.sum((r - u[..., None] * d) ** 2, axis=2)
+    i, j = np.unravel_index(int(np.argmin(dist2)), dist2.shape)
+    h_lane = float(lane.heading(s[i : i + 1])[0])
+    h_nb = float(np.arctan2(d[j, 1], d[j, 0]))
+    return abs(float(wrap_angle(h_nb - h_lane)))
 
 
 def _offsets(
