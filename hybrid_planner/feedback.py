@@ -7,7 +7,9 @@ Each mapping is a small pure function (docs/slow_pathway.md, "The cycle"):
   stopping distance; the proposals' target speed becomes 0.
 - LANE_CHANGE_LEFT / _RIGHT -> :func:`lane_change_corridor`: the corridor spans the current and
   the target lane only (no drifting to the other side), and the proposer keeps only candidates
-  on the target lane (``PDMProposer.reference_paths``).
+  on the target lane (``PDMProposer.reference_paths``). One lane change per answer: once the
+  ego is on the target lane the request is done (:class:`LaneChangeProgress`), otherwise the
+  "neighbour of the current lane" would move on with the ego to the next lane over.
 - DECELERATE / ACCELERATE and ``v_target`` -> :func:`speed_target`: the cruise speed the
   proposals' IDM profiles aim for (the efficiency term's V_target).
 - planning-state flags -> :func:`safety_margins`: with pedestrians or cyclists flagged the
@@ -16,6 +18,8 @@ Each mapping is a small pure function (docs/slow_pathway.md, "The cycle"):
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -30,6 +34,8 @@ if TYPE_CHECKING:
     from hybrid_planner.fast.pdm import Proposal
 
 STOPPING = frozenset({MetaAction.STOP, MetaAction.YIELD, MetaAction.WAIT})
+LANE_CHANGES = frozenset({MetaAction.LANE_CHANGE_LEFT, MetaAction.LANE_CHANGE_RIGHT})
+LANE_CHANGE_REACH = 500.0  # [m] lanes along the road ahead that count as the start / target lane
 COMFORT_DECEL = 3.0  # [m/s^2] deceleration of a stop with nothing to stop at
 STOP_GAP = 2.0  # [m] gap kept to an agent the ego stops behind
 DECELERATE_FACTOR = 0.6  # [-] DECELERATE without v_target: aim for this share of the speed
@@ -110,6 +116,9 @@ def lane_change_corridor(
 ) -> Corridor | None:
     """Corridor over the current and the target lane of LANE_CHANGE_*, or None.
 
+    The target is the current lane's neighbour on that side in ``lanes``, a same-direction lane
+    (:class:`LaneGraph` refuses lanes whose neighbour runs the other way).
+
     None too when the target lane does not exist (the consistency check discards such answers
     before they get here; this keeps the mapping total).
     """
@@ -120,8 +129,7 @@ def lane_change_corridor(
     right = MetaAction.LANE_CHANGE_RIGHT in acts
     if left == right:
         return None
-    ego = scene.ego.state
-    current = lanes.nearest_lane(ego[:2], float(ego[StateIdx.YAW]), prefer=set(scene.route))
+    current = lanes.ego_lane(scene)
     if current is None:
         return None
     target = lanes.lanes[current].left_neighbor if left else lanes.lanes[current].right_neighbor
@@ -134,6 +142,72 @@ def lane_change_corridor(
     lo_lanes, hi_lanes = (cur_seq, tgt_seq) if left else (tgt_seq, cur_seq)
     left_off, right_off = lanes.lane_offsets(path.line, hi_lanes, lo_lanes)
     return Corridor(path.line.xy, left_off, right_off)
+
+
+@dataclass
+class LaneChangeProgress:
+    """Where a LANE_CHANGE_* answer found the ego, and whether the change is done.
+
+    Attributes:
+        feedback: the answer (by identity: a new answer starts a new lane change).
+        origin: the lane the ego was on when the answer was first applied, and its successors
+            (``LANE_CHANGE_REACH`` along the road, on the route at forks).
+        target: the neighbour(s) on the asked side(s), and their successors.
+        done: the ego has been on a target lane (sticky).
+    """
+
+    feedback: Feedback
+    origin: frozenset[int]
+    target: frozenset[int]
+    done: bool = False
+
+    @classmethod
+    def start(cls, scene: Scene, lanes: LaneGraph, feedback: Feedback) -> LaneChangeProgress:
+        """The progress of ``feedback``'s lane change, begun in ``scene``."""
+        lane = lanes.ego_lane(scene)
+        origin: set[int] = set()
+        target: set[int] = set()
+        if lane is not None:
+            origin.update(lanes.lane_sequence(lane, LANE_CHANGE_REACH, scene.route))
+            acts = set(feedback.meta_actions)
+            cur = lanes.lanes[lane]
+            for act, nb in (
+                (MetaAction.LANE_CHANGE_LEFT, cur.left_neighbor),
+                (MetaAction.LANE_CHANGE_RIGHT, cur.right_neighbor),
+            ):
+                if act in acts and nb is not None and nb in lanes.lanes:
+                    target.update(lanes.lane_sequence(nb, LANE_CHANGE_REACH, scene.route))
+        return cls(feedback, frozenset(origin), frozenset(target))
+
+    def update(self, scene: Scene, lanes: LaneGraph) -> bool:
+        """Whether the lane change is done, looking at the ego's lane in ``scene``.
+
+        Done once the ego's lane (:meth:`LaneGraph.ego_lane`) is a target lane, or is off the
+        start lanes with one of them as its neighbour on the side it came from (the target
+        road's lanelets beyond ``LANE_CHANGE_REACH`` or not on its chain of successors).
+        """
+        if self.done or not self.target:
+            return self.done
+        lane = lanes.ego_lane(scene)
+        if lane is None or lane in self.origin:
+            return False
+        if lane in self.target:
+            self.done = True
+        else:
+            cur = lanes.lanes[lane]
+            acts = set(self.feedback.meta_actions)
+            back = (
+                cur.right_neighbor if MetaAction.LANE_CHANGE_LEFT in acts else None,
+                cur.left_neighbor if MetaAction.LANE_CHANGE_RIGHT in acts else None,
+            )
+            self.done = any(nb is not None and nb in self.origin for nb in back)
+        return self.done
+
+
+def without_lane_change(feedback: Feedback) -> Feedback:
+    """``feedback`` with its LANE_CHANGE_* meta-actions removed (the rest still applies)."""
+    kept = tuple(a for a in feedback.meta_actions if a not in LANE_CHANGES)
+    return dataclasses.replace(feedback, meta_actions=kept)
 
 
 def safety_margins(state: PlanningState) -> tuple[float | None, float | None]:

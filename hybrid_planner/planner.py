@@ -15,7 +15,12 @@ from numpy.typing import NDArray
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.fast.pdm import PDMProposer, Proposal
 from hybrid_planner.fast.scoring import Scores, ScoreTerm, mission_cost, score_candidates
-from hybrid_planner.feedback import feedback_constraints
+from hybrid_planner.feedback import (
+    LANE_CHANGES,
+    LaneChangeProgress,
+    feedback_constraints,
+    without_lane_change,
+)
 from hybrid_planner.lane_graph import LaneGraph, LanePath
 from hybrid_planner.prediction import Prediction, Predictor
 from hybrid_planner.reward import (
@@ -80,6 +85,9 @@ class PlannerMemory:
         feedback_polled: whether ``feedback`` came from the slow runner's poll (then it ends
             when the runner drops it: TTL, scene change, a vanished key object) rather than
             from :meth:`HybridPlanner.set_feedback` (then its TTL ends it).
+        lane_change: the active feedback's LANE_CHANGE_* request, where it started and whether
+            the ego has reached the target lane (then the request is removed from the
+            feedback the cycle uses: one lane change per answer).
         switch: the switch's hysteresis and budget state.
         previous: the previous cycle's chosen trajectory.
         cycle: number of cycles planned since :meth:`HybridPlanner.reset`.
@@ -89,6 +97,7 @@ class PlannerMemory:
     lanes: LaneGraph | None = None
     feedback: Feedback | None = None
     feedback_polled: bool = False
+    lane_change: LaneChangeProgress | None = None
     switch: SwitchMemory = SwitchMemory()
     previous: Trajectory | None = None
     cycle: int = 0
@@ -203,7 +212,7 @@ class HybridPlanner:
 
     def _plan_impl(self, scene: Scene, timings: dict[str, float]) -> PlanResult:
         lanes = self._lanes(scene)
-        feedback = self._active_feedback(scene)
+        feedback = self._lane_change_feedback(scene, lanes, self._active_feedback(scene))
         dt = self.config.fast.dt
         # 1. predict
         pred = _timed(timings, "predict", self.predictor.predict, scene, self.horizon, dt, lanes)
@@ -618,6 +627,18 @@ class HybridPlanner:
             self.memory.feedback = None
             return None
         return fb
+
+    def _lane_change_feedback(
+        self, scene: Scene, lanes: LaneGraph, fb: Feedback | None
+    ) -> Feedback | None:
+        """``fb`` without its LANE_CHANGE_* once the ego has reached the target lane."""
+        mem = self.memory
+        if fb is None or not LANE_CHANGES & set(fb.meta_actions):
+            mem.lane_change = None
+            return fb
+        if mem.lane_change is None or mem.lane_change.feedback is not fb:
+            mem.lane_change = LaneChangeProgress.start(scene, lanes, fb)
+        return without_lane_change(fb) if mem.lane_change.update(scene, lanes) else fb
 
 
 def _same_lanes(a: tuple[Lane, ...], b: tuple[Lane, ...]) -> bool:

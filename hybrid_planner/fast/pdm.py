@@ -16,7 +16,7 @@ import numpy as np
 
 from hybrid_planner.config import FastConfig
 from hybrid_planner.fast._ks_fast import FusedKSStep
-from hybrid_planner.feedback import speed_target, wants_stop
+from hybrid_planner.feedback import LANE_CHANGES, speed_target, wants_stop
 from hybrid_planner.geometry import FloatArray, Polyline
 from hybrid_planner.lane_graph import LaneGraph, LanePath
 from hybrid_planner.prediction import Prediction
@@ -27,6 +27,7 @@ from hybrid_planner.traffic_rules import (
     stop_line_binds,
 )
 from hybrid_planner.types import (
+    BoolArray,
     BoxIdx,
     Candidates,
     Feedback,
@@ -41,6 +42,7 @@ LAT_ACCEL_MAX = 4.0  # [m/s^2] proposals keep lateral acceleration below this
 IN_PATH_HALF_WIDTH = 1.1  # [m] an agent centre this close (+ its half width) blocks a path
 PATH_BEHIND = 20.0  # [m] reference paths start this far behind the ego
 LOCAL_WINDOW = 12  # [points] the nearest path point is searched this far ahead of the last one
+NO_PATH = -1  # Proposal.current_path where the current lane is not among the paths
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,10 +55,13 @@ class Proposal:
         path_index: ``(K,)`` which path each candidate follows.
         offsets: ``(K,)`` [m] lateral offset from the path's centreline.
         target_speed: ``(K,)`` [m/s] IDM target speed.
-        ego_path: index of the path of the ego's current lane; with a slow-pathway lane
-            change (``LANE_CHANGE_*`` feedback) the current lane is not proposed and it is the
-            target lane's path (then the at-fault collision rule treats the candidates on it
-            as keeping their lane).
+        ego_path: index of the path the constraints follow (corridor, stop line, fallback):
+            the ego's current lane; with a slow-pathway lane change (``LANE_CHANGE_*``
+            feedback) the current lane is not proposed and it is the target lane's path.
+        current_path: index of the path of the ego's current lane, which decides whether a
+            candidate keeps its lane (:attr:`keeps_lane`, for the at-fault collision rule);
+            ``NO_PATH`` (-1) where the current lane is not among ``paths`` (a slow-pathway
+            lane change: every candidate leaves it); None (the default): ``ego_path``.
     """
 
     candidates: Candidates
@@ -65,6 +70,21 @@ class Proposal:
     offsets: FloatArray
     target_speed: FloatArray
     ego_path: int
+    current_path: int | None = None
+
+    def __post_init__(self) -> None:
+        cp = self.current_path
+        if cp is not None and not NO_PATH <= cp < len(self.paths):
+            raise ValueError(
+                f"Proposal.current_path: {cp} is neither NO_PATH (-1) nor a path index "
+                f"(0..{len(self.paths) - 1})"
+            )
+
+    @property
+    def keeps_lane(self) -> BoolArray:
+        """``(K,)`` whether each candidate follows the ego's current lane (any offset)."""
+        cp = self.ego_path if self.current_path is None else self.current_path
+        return np.asarray(self.path_index == cp)
 
 
 class PDMProposer:
@@ -105,17 +125,22 @@ class PDMProposer:
 
     def reference_paths(
         self, scene: Scene, lanes: LaneGraph, feedback: Feedback | None
-    ) -> tuple[list[LanePath], int]:
-        """Paths for the current lane and, where they exist, its left and right neighbours."""
+    ) -> tuple[list[LanePath], int, int]:
+        """Paths for the current lane and, where they exist, its left and right neighbours.
+
+        Returns:
+            The paths, the index of the one the constraints follow (``Proposal.ego_path``) and
+            the index of the current lane's (``Proposal.current_path``, ``NO_PATH`` where a
+            slow-pathway lane change leaves it out).
+        """
         ego = scene.ego.state
         v = float(ego[StateIdx.V])
         length = max(v, self.config.desired_speed) * self.config.horizon_s + 40.0
-        lane = lanes.nearest_lane(ego[:2], float(ego[StateIdx.YAW]), prefer=set(scene.route))
+        lane = lanes.ego_lane(scene)
         if lane is None:
-            return [_straight_path(ego, length)], 0
+            return [_straight_path(ego, length)], 0, 0
         starts = [lane]
-        allowed = {MetaAction.LANE_CHANGE_LEFT, MetaAction.LANE_CHANGE_RIGHT}
-        wanted = set(feedback.meta_actions) & allowed if feedback is not None else set()
+        wanted = set(feedback.meta_actions) & LANE_CHANGES if feedback is not None else set()
         if self.config.use_neighbor_lanes:
             cur = lanes.lanes[lane]
             for side, nb in (
@@ -124,15 +149,17 @@ class PDMProposer:
             ):
                 if nb is not None and nb in lanes.lanes and (not wanted or side in wanted):
                     starts.append(nb)
+        current = 0
         if wanted and len(starts) > 1:
             starts = starts[1:]  # the slow pathway asked to leave the current lane
+            current = NO_PATH  # (every candidate changes lanes: the at-fault rule needs it)
         paths = []
         for s in starts:
             behind = _behind(lanes, s, ego)
             full = lanes.path(lanes.lane_sequence(s, length + behind, scene.route))
             # only the part around the ego matters (lanes may be kilometres long)
             paths.append(full.crop(behind - PATH_BEHIND, behind + length))
-        return paths, 0
+        return paths, 0, current
 
     def propose(
         self,
@@ -143,7 +170,7 @@ class PDMProposer:
     ) -> Proposal:
         """K candidates ``(K, T+1, 4)`` at ``config.dt`` from the scene's ego state."""
         cfg = self.config
-        paths, ego_path = self.reference_paths(scene, lanes, feedback)
+        paths, ego_path, current_path = self.reference_paths(scene, lanes, feedback)
         v_des = self.desired_speed(scene, feedback)
         factors = (0.0,) if wants_stop(feedback) else cfg.target_speed_factors
         pi, off, vt = [], [], []
@@ -163,7 +190,9 @@ class PDMProposer:
             for p, o, v in zip(path_index, offsets_arr, target, strict=True)
         )
         cands = Candidates(states, controls, cfg.dt, src)
-        return Proposal(cands, tuple(paths), path_index, offsets_arr, target, ego_path)
+        return Proposal(
+            cands, tuple(paths), path_index, offsets_arr, target, ego_path, current_path
+        )
 
     # ------------------------------------------------------------------------------------
 

@@ -171,7 +171,9 @@ def score_candidates(
     ego = scene.ego
     v_ego = float(ego.state[StateIdx.V])
     # collision
-    keeps_lane = proposal.path_index == proposal.ego_path
+    # (not ``ego_path``: under lane-change feedback that is the target lane, and a candidate
+    # changing into it in front of a faster follower is the ego's fault)
+    keeps_lane = proposal.keeps_lane
     coll = at_fault_collisions(st, ego.length, ego.width, pred, cfg.safety_margin, keeps_lane)
     first = np.where(coll.any(axis=1), np.argmax(coll, axis=1), -1)
     terms[:, ScoreTerm.COLLISION] = np.where(first >= 0, 1.0 - 0.5 * first / t1, 0.0)
