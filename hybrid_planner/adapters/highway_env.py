@@ -16,14 +16,16 @@ four things:
   on highway-env's CG bicycle; :func:`to_action` normalises it to the action space.
 * :func:`arrival_status` says whether the ego has arrived, per env, or None where undefined.
 
-highway-env's screen y axis points down; its maths is an ordinary x/y frame and we use its
-coordinates as they are (yaw counter-clockwise from +x in that frame, lateral +lat = left).
-Known consequence (not changed yet): highway-env names left and right as seen on its screen,
-so our Scene is its world mirrored: its LANE_LEFT lane (id - 1) is our right neighbour, its
-intersection's "left turn" is a right turn in the Scene, and its right-hand traffic is
-left-hand traffic here. The dynamics and the closed loop are consistent (a positive steering
-command turns the car towards +y in both); only the meaning of left and right differs, e.g.
-the rule-based reasoner's "overtake on the free left lane" overtakes on highway-env's right.
+Frames. highway-env draws its world with the screen's y axis pointing down and names left and
+right as seen on that screen: its LANE_LEFT lane (index - 1) is the one above on the screen, at
+smaller y, and its traffic keeps to the right as drawn. Read as an ordinary y-up x/y frame, that
+world is mirrored (left would be right, right-hand traffic left-hand). The Scene is therefore
+highway-env's world reflected in the x axis: ``(x, y) -> (x, -y)``, ``yaw -> -yaw``, steering
+``-delta`` (both ways: :func:`to_action` sends ``-steer``, ``EgoState.steer`` is
+``-action["steering"]``). In the Scene, yaw is counter-clockwise from +x as everywhere in the
+library, a lane's ``left`` boundary and ``left_neighbor`` are on the left of its driving
+direction as highway-env's screen shows it, and traffic keeps right. Only this module converts;
+road-network queries (``lane_index``, routes, arrival) stay in highway-env's own coordinates.
 """
 
 from __future__ import annotations
@@ -251,8 +253,15 @@ _CONNECT_TOL = 1.0  # [m] end-to-start distance under which two lanes are connec
 _NEAR_TOL = 8.5
 
 
+def to_scene_xy(points: Any) -> FloatArray:
+    """highway-env positions ``(..., 2)`` [m] -> Scene positions (reflected in the x axis)."""
+    out = np.array(points, dtype=np.float64)
+    out[..., 1] = 0.0 - out[..., 1]  # (0 - y: no -0.0)
+    return out
+
+
 def _sample_lane(lane: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Centreline, left and right boundary ``(P, 2)`` [m] of a highway-env lane."""
+    """Centreline, left and right boundary ``(P, 2)`` [m] of a highway-env lane, Scene frame."""
     length = float(lane.length)
     n = int(min(MAX_LANE_POINTS, max(2, math.ceil(length / LANE_SPACING) + 1)))
     s = np.linspace(0.0, length, n)
@@ -262,9 +271,10 @@ def _sample_lane(lane: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
     for i, si in enumerate(s):
         half = 0.5 * float(lane.width_at(si))
         centre[i] = lane.position(si, 0.0)
-        left[i] = lane.position(si, half)  # +lat is to the left in the x/y frame
-        right[i] = lane.position(si, -half)
-    return centre, left, right
+        # highway-env's +lat is to the right of the driving direction as its screen shows it
+        left[i] = lane.position(si, -half)
+        right[i] = lane.position(si, half)
+    return to_scene_xy(centre), to_scene_xy(left), to_scene_xy(right)
 
 
 def _speed_limit(lane: Any) -> float:
@@ -324,7 +334,8 @@ def _build_lane_map(net: Any) -> LaneMap:
         mid = 0.5 * float(lane.length)
         p0 = lane.position(mid, 0.0)
         h0 = float(lane.heading_at(mid))
-        normal = np.array([-math.sin(h0), math.cos(h0)])  # left of the driving direction
+        # highway-env's +lat side: the right as its screen shows it, the Scene's right
+        normal = np.array([-math.sin(h0), math.cos(h0)])
         left_nb: int | None = None
         right_nb: int | None = None
         for side in net.side_lanes(idx):
@@ -335,9 +346,9 @@ def _build_lane_map(net: Any) -> LaneMap:
                 continue  # opposite direction
             offset = float(np.dot(other.position(s_o, 0.0) - p0, normal))
             if offset > 0.0:
-                left_nb = ids[side]
-            else:
                 right_nb = ids[side]
+            else:
+                left_nb = ids[side]
         out.append(
             Lane(
                 id=ids[idx],
@@ -472,12 +483,12 @@ def route_lane_ids(
 
 
 def _lane_polygon(lane: Any, s0: float, s1: float) -> FloatArray:
-    """Polygon ``(P, 2)`` [m] of the lane between arc lengths ``s0`` and ``s1``."""
+    """Polygon ``(P, 2)`` [m] of the lane between arc lengths ``s0`` and ``s1``, Scene frame."""
     n = int(max(2, min(50, math.ceil((s1 - s0) / LANE_SPACING) + 1)))
     s = np.linspace(s0, s1, n)
-    left = [lane.position(si, 0.5 * lane.width_at(si)) for si in s]
-    right = [lane.position(si, -0.5 * lane.width_at(si)) for si in s]
-    return np.asarray(left + right[::-1], dtype=np.float64)
+    side_a = [lane.position(si, 0.5 * lane.width_at(si)) for si in s]
+    side_b = [lane.position(si, -0.5 * lane.width_at(si)) for si in s]
+    return to_scene_xy(side_a + side_b[::-1])
 
 
 _GOAL_CACHE: weakref.WeakKeyDictionary[Any, tuple[GoalRegion | None]] = weakref.WeakKeyDictionary()
@@ -535,11 +546,12 @@ def _goal_region(env: gym.Env[Any, Any]) -> GoalRegion | None:
 
 
 def _vehicle_state(v: Any) -> FloatArray:
+    """``(4,)`` x [m], y [m], yaw [rad], v [m/s] of a highway-env vehicle or object, Scene frame."""
     return np.array(
         [
             float(v.position[0]),
-            float(v.position[1]),
-            float(wrap_angle(float(v.heading))),
+            0.0 - float(v.position[1]),
+            float(wrap_angle(0.0 - float(v.heading))),
             float(getattr(v, "speed", 0.0)),
         ]
     )
@@ -660,7 +672,7 @@ def scene_from_env(env: gym.Env, history: SceneHistory) -> Scene:
         length=float(ego.LENGTH),
         width=float(ego.WIDTH),
         accel=float(action["acceleration"]) if "acceleration" in action else None,
-        steer=float(action.get("steering", 0.0)),
+        steer=0.0 - float(action.get("steering", 0.0)),  # highway-env's steering, mirrored
         history=ego_hist,
         history_valid=ego_valid,
     )
@@ -705,9 +717,13 @@ def scene_from_env(env: gym.Env, history: SceneHistory) -> Scene:
 
 
 def to_action(accel: float, steer: float) -> np.ndarray:
-    """(acceleration [m/s^2], steering [rad]) -> ``ContinuousAction`` input ``(2,)`` in [-1, 1]."""
+    """(acceleration [m/s^2], steering [rad]) -> ``ContinuousAction`` input ``(2,)`` in [-1, 1].
+
+    ``steer`` is in the Scene frame (positive turns towards +y of the Scene, i.e. left); the
+    action carries highway-env's ``-steer`` (the Scene is its world mirrored, module docstring).
+    """
     return np.clip(
-        np.array([accel / ACCEL_LIMIT, steer / STEER_LIMIT], dtype=np.float32), -1.0, 1.0
+        np.array([accel / ACCEL_LIMIT, -steer / STEER_LIMIT], dtype=np.float32), -1.0, 1.0
     )
 
 

@@ -25,6 +25,7 @@ from hybrid_planner.adapters.highway_env import (  # noqa: E402
     make_env,
     scene_from_env,
     to_action,
+    to_scene_xy,
 )
 from hybrid_planner.runners.highway import (  # noqa: E402
     EpisodeResult,
@@ -152,19 +153,18 @@ def test_lanes_built_and_valid(env_id: str) -> None:
             # s is along the base line for sine lanes, so chords may be a little longer
             assert step.max() <= 1.1 * max(2.0, hw.length / 399)
             for pt in lane.centerline[:: max(1, p // 7)]:
-                _, lat = hw.local_coordinates(pt)
+                # the Scene is highway-env's world reflected in the x axis (an involution)
+                _, lat = hw.local_coordinates(to_scene_xy(pt))
                 assert abs(lat) < 1e-6
-            # left boundary is +width/2 to the left (+lat) of the centre, right boundary -width/2
+            # the left boundary is width/2 to the left of the Scene's driving direction
             for k in (0, p // 2, p - 1):
                 w = float(np.linalg.norm(lane.left[k] - lane.right[k]))
                 assert w == pytest.approx(hw.width_at(0.0), abs=1e-6)
-                tangent = np.array([math.cos(hw.heading_at(0.0)), math.sin(hw.heading_at(0.0))])
                 if k == 0:
-                    cross = (
-                        tangent[0] * (lane.left[0] - lane.centerline[0])[1]
-                        - tangent[1] * (lane.left[0] - lane.centerline[0])[0]
-                    )
-                    assert cross > 0.0
+                    h = -float(hw.heading_at(0.0))  # Scene yaw
+                    tangent = np.array([math.cos(h), math.sin(h)])
+                    rel = lane.left[0] - lane.centerline[0]
+                    assert tangent[0] * rel[1] - tangent[1] * rel[0] > 0.0
             assert lane.speed_limit == pytest.approx(float(hw.speed_limit))
             for s in lane.successors:
                 assert lm.lane(s).predecessors.count(lane.id) == 1
@@ -184,7 +184,9 @@ def test_lanes_built_and_valid(env_id: str) -> None:
         route_idx = [lm.indices[r] for r in scene.route]
         if env_id == "highway-fast-v0":
             assert len(lm.lanes) == 3 and scene.goal is None
-            assert lm.lane(lm.ids[("0", "1", 1)]).left_neighbor == lm.ids[("0", "1", 2)]
+            # highway-env's LANE_LEFT lane (index - 1) is the Scene's left neighbour
+            assert lm.lane(lm.ids[("0", "1", 1)]).left_neighbor == lm.ids[("0", "1", 0)]
+            assert lm.lane(lm.ids[("0", "1", 1)]).right_neighbor == lm.ids[("0", "1", 2)]
         elif env_id == "merge-v0":
             assert route_idx[-1][:2] == ("c", "d") and scene.goal is not None
         elif env_id == "roundabout-v0":
@@ -230,11 +232,12 @@ def test_scene_agents_match_road_vehicles() -> None:
             others = [v for v in u.road.vehicles if v is not u.vehicle]
             n_obj = len(u.road.objects)
             assert scene.agents.n == len(others) + n_obj
-            assert np.allclose(scene.ego.state[:2], u.vehicle.position)
+            assert np.allclose(scene.ego.state[:2], to_scene_xy(u.vehicle.position))
+            assert scene.ego.state[2] == pytest.approx(-u.vehicle.heading, abs=1e-12)
             assert scene.ego.state[3] == pytest.approx(u.vehicle.speed)
             assert (scene.ego.length, scene.ego.width) == (5.0, 2.0)
             for j, v in enumerate(others):
-                assert np.allclose(scene.agents.boxes[j, :2], v.position)
+                assert np.allclose(scene.agents.boxes[j, :2], to_scene_xy(v.position))
                 assert scene.agents.velocity[j] == pytest.approx(v.speed)
                 assert scene.agents.kinds[j] == AgentKind.CAR
             assert np.all(
@@ -260,8 +263,60 @@ def test_scene_agents_match_road_vehicles() -> None:
 
 
 def test_to_action_normalisation() -> None:
-    assert np.allclose(to_action(2.5, math.pi / 8), [0.5, 0.5])
-    assert np.allclose(to_action(-20.0, -3.0), [-1.0, -1.0])
+    # highway-env's steering is the Scene's mirrored (module docstring)
+    assert np.allclose(to_action(2.5, math.pi / 8), [0.5, -0.5])
+    assert np.allclose(to_action(-20.0, -3.0), [-1.0, 1.0])
+
+
+def _heading_change(line: np.ndarray) -> float:
+    d = np.diff(line, axis=0)
+    yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    return float(yaw[-1] - yaw[0])
+
+
+def test_scene_left_and_right_are_highway_env_left_and_right() -> None:
+    """The Scene is highway-env's world as its screen shows it, in a y-up frame."""
+    env = make_env("highway-fast-v0", seed=0)
+    try:
+        lm = lane_map(env)
+        lanes = [lm.lane(lm.ids[("0", "1", i)]) for i in range(3)]
+        # highway-env's LANE_LEFT goes to index - 1: the Scene's left neighbour, on the left
+        assert [la.left_neighbor for la in lanes] == [None, lanes[0].id, lanes[1].id]
+        assert [la.right_neighbor for la in lanes] == [lanes[1].id, lanes[2].id, None]
+        assert lanes[0].centerline[0, 1] > lanes[1].centerline[0, 1]  # driving +x: left is +y
+    finally:
+        env.close()
+    env = make_env("intersection-v0", seed=0)
+    try:
+        lm = lane_map(env)
+        # highway-env's _make_road: ir0 -> il1 is its "left turn", ir0 -> il3 its "right turn"
+        left = lm.lane(lm.ids[("ir0", "il1", 0)]).centerline
+        right = lm.lane(lm.ids[("ir0", "il3", 0)]).centerline
+        assert _heading_change(left) == pytest.approx(math.pi / 2, abs=0.2)  # (chords)
+        assert _heading_change(right) == pytest.approx(-math.pi / 2, abs=0.2)
+    finally:
+        env.close()
+    env = make_env("roundabout-v0", seed=0)
+    try:
+        lm = lane_map(env)
+        ring = lm.lane(lm.ids[("se", "ex", 0)]).centerline
+        assert _heading_change(ring) > 0.5  # right-hand traffic: counter-clockwise ring
+    finally:
+        env.close()
+
+
+def test_positive_scene_steering_turns_left_in_the_scene() -> None:
+    env = make_env("highway-fast-v0", seed=0, config_overrides={"vehicles_count": 0})
+    try:
+        history = SceneHistory()
+        yaw0 = scene_from_env(env, history).ego.state[2]
+        for _ in range(3):
+            env.step(to_action(0.0, 0.02))
+        scene = scene_from_env(env, history)
+        assert scene.ego.state[2] > yaw0 + 0.01
+        assert scene.ego.steer == pytest.approx(0.02, abs=1e-6)  # read back in the Scene frame
+    finally:
+        env.close()
 
 
 @pytest.mark.parametrize("v", [10.0, 20.0, 30.0])
@@ -306,22 +361,22 @@ def test_controller_in_env_lane_change() -> None:
         )  # fmt: skip
         assert target_id is not None
         target = u.road.network.get_lane(lm.indices[target_id])
-        s0, lat0 = u.vehicle.lane.local_coordinates(u.vehicle.position)
-        v = float(u.vehicle.speed)
-        _, lat_t = target.local_coordinates(u.vehicle.position)
-        dy = -lat_t  # lateral move in the (straight, +x) lane frame
+        history = SceneHistory()
+        ego0 = scene_from_env(env, history).ego.state
+        v = float(ego0[3])
+        dy = float(lm.lane(target_id).centerline[0, 1] - ego0[1])  # Scene frame, lanes along +x
         base = _lane_change_trajectory(v, dy=dy, steps=80)
         states = base.states.copy()
-        states[:, 0] += u.vehicle.position[0]
-        states[:, 1] += u.vehicle.position[1]
+        states[:, 0] += ego0[0]
+        states[:, 1] += ego0[1]
         traj = Trajectory(states, base.controls, base.dt)
         ctrl = TrackingController(hold_dt=0.1)
         errs = []
         for k in range(70):
-            ego = u.vehicle
-            state = np.array([*ego.position, ego.heading, ego.speed])
+            state = scene_from_env(env, history).ego.state
             env.step(to_action(*ctrl.control(traj, state, t_since_plan=k * 0.1)))
-            errs.append(_dist_to_polyline(traj.states[:, :2], np.asarray(u.vehicle.position)))
+            pos = to_scene_xy(u.vehicle.position)
+            errs.append(_dist_to_polyline(traj.states[:, :2], pos))
         assert not u.vehicle.crashed
         assert max(errs) < 0.3
         assert u.vehicle.lane_index == lm.indices[target_id]
