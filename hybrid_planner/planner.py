@@ -19,6 +19,8 @@ from hybrid_planner.feedback import (
     LANE_CHANGES,
     LaneChangeProgress,
     feedback_constraints,
+    stop_distance,
+    wants_stop,
     without_lane_change,
 )
 from hybrid_planner.lane_graph import LaneGraph, LanePath
@@ -46,6 +48,7 @@ from hybrid_planner.types import (
     Pathway,
     PlanResult,
     Scene,
+    StateIdx,
     Trajectory,
     ValidationError,
 )
@@ -466,21 +469,34 @@ class HybridPlanner:
             left_offset=path.left,
             right_offset=path.right,
             speed_limit=np.full(self.horizon + 1, speed_cap(scene)),
-            v_target=self._reward_v_target(scene, path, feedback),
+            v_target=self._reward_v_target(scene, path, pred, feedback),
             dt=self.config.fast.dt,
             agent_vulnerable=vulnerable,
         )
 
-    def _reward_v_target(self, scene: Scene, path: LanePath, feedback: Feedback | None) -> float:
+    def _reward_v_target(
+        self, scene: Scene, path: LanePath, pred: Prediction, feedback: Feedback | None
+    ) -> float:
         """The efficiency term's V_target [m/s]: the cruise speed, lowered to what still stops
-        comfortably before an active stop line on the ego's path (0 at the line)."""
-        v = self.proposer.desired_speed(scene, feedback)
-        gap = stop_line_gap(scene, path)
-        if gap is not None:
-            # where the proposals' IDM settles, plus a dead band against creeping
-            margin = self.config.fast.stop_margin + self.config.fast.idm_min_gap + STOP_DEADBAND
-            v_stop = float(np.sqrt(2.0 * self.config.fast.idm_decel * max(gap - margin, 0.0)))
-            v = min(v, v_stop)
+        comfortably before an active stop line on the ego's path (0 at the line) and, under a
+        slow-pathway STOP / YIELD / WAIT, before its stop point (:func:`stop_distance`: the
+        proposals stop there, not at once)."""
+        fast = self.config.fast
+        # where the proposals' IDM settles, plus a dead band against creeping
+        margin = fast.idm_min_gap + STOP_DEADBAND
+        gaps = []
+        line_gap = stop_line_gap(scene, path)
+        if line_gap is not None:
+            gaps.append(line_gap - fast.stop_margin)
+        if wants_stop(feedback):
+            ego = scene.ego
+            s_ego = float(path.line.project(ego.state[None, :2])[0][0])
+            gaps.append(stop_distance(scene, path, pred) - s_ego)  # (centre to centre)
+            v = min(float(ego.state[StateIdx.V]), self.proposer.desired_speed(scene, None))
+        else:
+            v = self.proposer.desired_speed(scene, feedback)
+        for gap in gaps:
+            v = min(v, float(np.sqrt(2.0 * fast.idm_decel * max(gap - margin, 0.0))))
         return v
 
     def _rank(

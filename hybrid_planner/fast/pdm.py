@@ -16,7 +16,7 @@ import numpy as np
 
 from hybrid_planner.config import FastConfig
 from hybrid_planner.fast._ks_fast import FusedKSStep
-from hybrid_planner.feedback import LANE_CHANGES, speed_target, wants_stop
+from hybrid_planner.feedback import LANE_CHANGES, speed_target, stop_distance, wants_stop
 from hybrid_planner.geometry import FloatArray, Polyline
 from hybrid_planner.lane_graph import LaneGraph, LanePath
 from hybrid_planner.prediction import Prediction
@@ -43,6 +43,7 @@ IN_PATH_HALF_WIDTH = 1.1  # [m] an agent centre this close (+ its half width) bl
 PATH_BEHIND = 20.0  # [m] reference paths start this far behind the ego
 LOCAL_WINDOW = 12  # [points] the nearest path point is searched this far ahead of the last one
 NO_PATH = -1  # Proposal.current_path where the current lane is not among the paths
+STOP_FACTORS = (0.0, 1.0)  # target-speed factors under STOP / YIELD / WAIT (propose)
 
 
 @dataclass(frozen=True, slots=True)
@@ -171,8 +172,17 @@ class PDMProposer:
         """K candidates ``(K, T+1, 4)`` at ``config.dt`` from the scene's ego state."""
         cfg = self.config
         paths, ego_path, current_path = self.reference_paths(scene, lanes, feedback)
-        v_des = self.desired_speed(scene, feedback)
-        factors = (0.0,) if wants_stop(feedback) else cfg.target_speed_factors
+        stop = wants_stop(feedback)
+        if stop:
+            # STOP / YIELD / WAIT: a stop at the feedback's stop point (a standing obstacle
+            # there, the IDM cruising at no more than the current speed: it brakes as hard as
+            # that stop needs, not harder) and the stop at once (target 0, braking up to
+            # max_decel) for the ranking to take where it must
+            factors: tuple[float, ...] = STOP_FACTORS
+            v_des = min(float(scene.ego.state[StateIdx.V]), self.desired_speed(scene, None))
+        else:
+            factors = cfg.target_speed_factors
+            v_des = self.desired_speed(scene, feedback)
         pi, off, vt = [], [], []
         for p in range(len(paths)):
             offsets = cfg.lateral_offsets if p == ego_path else (0.0,)
@@ -184,7 +194,10 @@ class PDMProposer:
         path_index = np.array(pi, dtype=np.int64)
         offsets_arr = np.array(off)
         target = np.array(vt)
-        states, controls = self._simulate(scene, prediction, paths, path_index, offsets_arr, target)
+        stops = [stop_distance(scene, pp, prediction) if stop else None for pp in paths]
+        states, controls = self._simulate(
+            scene, prediction, paths, path_index, offsets_arr, target, stops
+        )
         src = tuple(
             f"pdm/path{p}/off{o:+.1f}/v{v:.1f}"
             for p, o, v in zip(path_index, offsets_arr, target, strict=True)
@@ -197,12 +210,14 @@ class PDMProposer:
     # ------------------------------------------------------------------------------------
 
     def _obstacles(
-        self, scene: Scene, prediction: Prediction, path: LanePath
+        self, scene: Scene, prediction: Prediction, path: LanePath, stop_at: float | None = None
     ) -> tuple[FloatArray, FloatArray]:
         """Rear-end arc length ``(T+1, M')`` and speed along ``path`` of blocking obstacles.
 
         Agents (predicted) within the path's width and active stop lines on its lanes become
-        obstacles; entries that do not block are +inf.
+        obstacles; entries that do not block are +inf. ``stop_at`` [m]: the arc length the
+        ego's centre must not pass (a slow-pathway stop, :func:`stop_distance`): a standing
+        obstacle where the IDM stops the front ``stop_margin`` before that point.
         """
         t1 = self.horizon + 1
         line = path.line
@@ -252,11 +267,20 @@ class PDMProposer:
             if keep.any():
                 cols_s.append(s_col[:, keep])
                 cols_v.append(v_col[:, keep])
+        front = s_ego[0] + ego.length / 2.0
+        if stop_at is not None:
+            # placed so that the IDM's standstill gap (idm_min_gap) leaves the front stop_margin
+            # before the point, and never behind where the simulation stops looking (the ego
+            # is held)
+            cfg = self.config
+            s_obs = stop_at + ego.length / 2.0 + cfg.idm_min_gap - cfg.stop_margin
+            s_obs = max(s_obs, front - STOP_LINE_BEHIND + 0.01)
+            cols_s.append(np.full((t1, 1), s_obs))
+            cols_v.append(np.zeros((t1, 1)))
         for sl in scene.stop_lines:
             if not sl.active or sl.lane_id not in path.lane_ids:
                 continue
             s_stop, _ = line.project(sl.points.mean(axis=0)[None])
-            front = s_ego[0] + ego.length / 2.0
             if not stop_line_binds(sl, float(s_stop[0]), front, float(ego.state[StateIdx.V])):
                 continue  # passed, or yellow and too close to stop comfortably: go
             # (never behind the point where the simulation stops looking: a line at or just
@@ -276,6 +300,7 @@ class PDMProposer:
         path_index: IntArray,
         offsets: FloatArray,
         target: FloatArray,
+        stops: list[float | None] | None = None,
     ) -> tuple[FloatArray, FloatArray]:
         cfg, p = self.config, self.vehicle
         k, t_steps, dt = path_index.shape[0], self.horizon, cfg.dt
@@ -292,7 +317,10 @@ class PDMProposer:
                 extra = np.arange(1, n_pts - n + 1) * (pp.line.s[-1] - pp.line.s[-2])
                 pxy[j, n:] = pp.line.xy[-1] + extra[:, None] * d
                 ps[j, n:] = pp.line.s[-1] + extra
-        obst = [self._obstacles(scene, prediction, pp) for pp in paths]
+        stops = [None] * len(paths) if stops is None else stops  # slow-pathway stop points
+        obst = [
+            self._obstacles(scene, prediction, pp, st) for pp, st in zip(paths, stops, strict=True)
+        ]
         # speed allowed by the curvature ahead, per path point (padded with the last value)
         v_allow = np.empty((len(paths), n_pts))
         for j, pp in enumerate(paths):

@@ -120,14 +120,54 @@ def _plan(scene: Scene, feedback: Feedback):
     return planner, result
 
 
+def _drive(planner: HybridPlanner, scene: Scene, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Follow each plan's first step: executed states ``(steps + 1, 4)``, accelerations."""
+    states, accel = [scene.ego.state.copy()], []
+    for _ in range(steps):
+        traj = planner.plan(scene).trajectory
+        accel.append(float(traj.controls[0, 0]))
+        ego = dataclasses.replace(scene.ego, state=traj.states[1].copy())
+        scene = dataclasses.replace(scene, ego=ego, t=scene.t + scene.dt)
+        states.append(scene.ego.state.copy())
+    return np.asarray(states), np.asarray(accel)
+
+
 @pytest.mark.parametrize("action", [A.STOP, A.WAIT, A.YIELD])
 def test_stopping_actions_are_honoured(action: MetaAction) -> None:
     scene = straight_road_scene(v=12.0)
-    _, result = _plan(scene, fb(action))
-    traj = result.trajectory.states
+    planner, result = _plan(scene, fb(action))
+    traj = result.trajectory
     limit = 12.0**2 / 6.0  # comfortable stopping distance: nothing to stop at
-    assert traj[-1, StateIdx.V] < 0.5
-    assert traj[:, 0].max() <= limit + 0.3
+    assert traj.states[:, 0].max() <= limit + 0.3
+    assert np.all(np.diff(traj.states[:, StateIdx.V]) <= 1e-9)  # braking all along
+    # in closed loop the ego stops there, braking as that stop needs, not as hard as it can
+    # (the proposals stopped at once, at max_decel: 8 m/s^2 from 12 m/s)
+    states, accel = _drive(planner, scene, 60)
+    assert states[-1, StateIdx.V] < 0.05 and states[:, 0].max() <= limit + 0.3
+    assert accel.min() > -0.7 * planner.config.fast.max_decel
+
+
+def test_stop_answer_stops_at_the_red_line_not_short_of_it() -> None:
+    """A STOP 55 m before a red line stops the ego at the line, as without the answer."""
+    scene = straight_road_scene(v=12.0, light=TrafficLightState.RED, stop_x=60.0)
+    ends = {}
+    for name, answer in (("none", None), ("stop", fb(A.STOP))):
+        planner = smoothed_planner()
+        planner.set_feedback(answer)
+        states, accel = _drive(planner, scene, 120)
+        front = states[:, 0] + scene.ego.length / 2
+        assert states[-1, StateIdx.V] < 0.05 and front.max() <= 60.0
+        assert accel.min() > -0.6 * planner.config.fast.max_decel
+        ends[name] = front[-1]
+    assert abs(ends["stop"] - ends["none"]) < 1.0  # (the old proposals stopped 47 m short)
+
+
+def test_stop_answer_keeps_a_standing_ego_standing() -> None:
+    scene = straight_road_scene(v=0.0)
+    planner = smoothed_planner()
+    planner.set_feedback(fb(A.STOP))
+    states, _ = _drive(planner, scene, 20)
+    assert np.abs(states[:, StateIdx.V]).max() < 1e-6 and np.ptp(states[:, 0]) < 1e-6
 
 
 def test_yield_stops_behind_the_agent() -> None:
