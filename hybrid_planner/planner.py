@@ -492,7 +492,10 @@ class HybridPlanner:
             ego = scene.ego
             s_ego = float(path.line.project(ego.state[None, :2])[0][0])
             gaps.append(stop_distance(scene, path, pred) - s_ego)  # (centre to centre)
-            v = min(float(ego.state[StateIdx.V]), self.proposer.desired_speed(scene, None))
+            # (a standing ego's speed may be -1e-17: V_target is >= 0)
+            v = max(
+                0.0, min(float(ego.state[StateIdx.V]), self.proposer.desired_speed(scene, None))
+            )
         else:
             v = self.proposer.desired_speed(scene, feedback)
         for gap in gaps:

@@ -179,7 +179,8 @@ class PDMProposer:
             # that stop needs, not harder) and the stop at once (target 0, braking up to
             # max_decel) for the ranking to take where it must
             factors: tuple[float, ...] = STOP_FACTORS
-            v_des = min(float(scene.ego.state[StateIdx.V]), self.desired_speed(scene, None))
+            v_ego = max(float(scene.ego.state[StateIdx.V]), 0.0)
+            v_des = min(v_ego, self.desired_speed(scene, None))
         else:
             factors = cfg.target_speed_factors
             v_des = self.desired_speed(scene, feedback)

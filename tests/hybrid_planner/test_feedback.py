@@ -162,8 +162,9 @@ def test_stop_answer_stops_at_the_red_line_not_short_of_it() -> None:
     assert abs(ends["stop"] - ends["none"]) < 1.0  # (the old proposals stopped 47 m short)
 
 
-def test_stop_answer_keeps_a_standing_ego_standing() -> None:
-    scene = straight_road_scene(v=0.0)
+@pytest.mark.parametrize("v0", [0.0, -5.551115123125783e-17])  # (the second seen in SinD 451)
+def test_stop_answer_keeps_a_standing_ego_standing(v0: float) -> None:
+    scene = straight_road_scene(v=v0)
     planner = smoothed_planner()
     planner.set_feedback(fb(A.STOP))
     states, _ = _drive(planner, scene, 20)
