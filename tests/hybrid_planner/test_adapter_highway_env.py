@@ -274,35 +274,31 @@ def _heading_change(line: np.ndarray) -> float:
     return float(yaw[-1] - yaw[0])
 
 
+def _lane_map_of(env_id: str) -> Any:
+    env = make_env(env_id, seed=0)
+    try:
+        return lane_map(env)
+    finally:
+        env.close()
+
+
 def test_scene_left_and_right_are_highway_env_left_and_right() -> None:
     """The Scene is highway-env's world as its screen shows it, in a y-up frame."""
-    env = make_env("highway-fast-v0", seed=0)
-    try:
-        lm = lane_map(env)
-        lanes = [lm.lane(lm.ids[("0", "1", i)]) for i in range(3)]
-        # highway-env's LANE_LEFT goes to index - 1: the Scene's left neighbour, on the left
-        assert [la.left_neighbor for la in lanes] == [None, lanes[0].id, lanes[1].id]
-        assert [la.right_neighbor for la in lanes] == [lanes[1].id, lanes[2].id, None]
-        assert lanes[0].centerline[0, 1] > lanes[1].centerline[0, 1]  # driving +x: left is +y
-    finally:
-        env.close()
-    env = make_env("intersection-v0", seed=0)
-    try:
-        lm = lane_map(env)
-        # highway-env's _make_road: ir0 -> il1 is its "left turn", ir0 -> il3 its "right turn"
-        left = lm.lane(lm.ids[("ir0", "il1", 0)]).centerline
-        right = lm.lane(lm.ids[("ir0", "il3", 0)]).centerline
-        assert _heading_change(left) == pytest.approx(math.pi / 2, abs=0.2)  # (chords)
-        assert _heading_change(right) == pytest.approx(-math.pi / 2, abs=0.2)
-    finally:
-        env.close()
-    env = make_env("roundabout-v0", seed=0)
-    try:
-        lm = lane_map(env)
-        ring = lm.lane(lm.ids[("se", "ex", 0)]).centerline
-        assert _heading_change(ring) > 0.5  # right-hand traffic: counter-clockwise ring
-    finally:
-        env.close()
+    lm = _lane_map_of("highway-fast-v0")
+    lanes = [lm.lane(lm.ids[("0", "1", i)]) for i in range(3)]
+    # highway-env's LANE_LEFT goes to index - 1: the Scene's left neighbour, on the left
+    assert [la.left_neighbor for la in lanes] == [None, lanes[0].id, lanes[1].id]
+    assert [la.right_neighbor for la in lanes] == [lanes[1].id, lanes[2].id, None]
+    assert lanes[0].centerline[0, 1] > lanes[1].centerline[0, 1]  # driving +x: left is +y
+    lm = _lane_map_of("intersection-v0")
+    # highway-env's _make_road: ir0 -> il1 is its "left turn", ir0 -> il3 its "right turn"
+    left = lm.lane(lm.ids[("ir0", "il1", 0)]).centerline
+    right = lm.lane(lm.ids[("ir0", "il3", 0)]).centerline
+    assert _heading_change(left) == pytest.approx(math.pi / 2, abs=0.2)  # (chords)
+    assert _heading_change(right) == pytest.approx(-math.pi / 2, abs=0.2)
+    lm = _lane_map_of("roundabout-v0")
+    ring = lm.lane(lm.ids[("se", "ex", 0)]).centerline
+    assert _heading_change(ring) > 0.5  # right-hand traffic: counter-clockwise ring
 
 
 def test_positive_scene_steering_turns_left_in_the_scene() -> None:
