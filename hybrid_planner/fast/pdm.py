@@ -43,7 +43,8 @@ IN_PATH_HALF_WIDTH = 1.1  # [m] an agent centre this close (+ its half width) bl
 PATH_BEHIND = 20.0  # [m] reference paths start this far behind the ego
 LOCAL_WINDOW = 12  # [points] the nearest path point is searched this far ahead of the last one
 NO_PATH = -1  # Proposal.current_path where the current lane is not among the paths
-STOP_FACTORS = (0.0, 1.0)  # target-speed factors under STOP / YIELD / WAIT (propose)
+STOP_FACTORS = (0.0, 1.0)  # target-speed factors under STOP / YIELD / WAIT (propose) ...
+STOP_MOVING = 0.1  # [m/s] ... from this speed on (below it only the stop at once, 0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,9 +179,10 @@ class PDMProposer:
             # there, the IDM cruising at no more than the current speed: it brakes as hard as
             # that stop needs, not harder) and the stop at once (target 0, braking up to
             # max_decel) for the ranking to take where it must
-            factors: tuple[float, ...] = STOP_FACTORS
             v_ego = max(float(scene.ego.state[StateIdx.V]), 0.0)
             v_des = min(v_ego, self.desired_speed(scene, None))
+            # (standing: both would be the same candidate)
+            factors: tuple[float, ...] = STOP_FACTORS if v_des >= STOP_MOVING else (0.0,)
         else:
             factors = cfg.target_speed_factors
             v_des = self.desired_speed(scene, feedback)

@@ -167,6 +167,8 @@ def test_stop_answer_keeps_a_standing_ego_standing(v0: float) -> None:
     scene = straight_road_scene(v=v0)
     planner = smoothed_planner()
     planner.set_feedback(fb(A.STOP))
+    source = planner.plan(scene).candidates.source
+    assert len(set(source)) == len(source)  # one standing candidate per path and offset
     states, _ = _drive(planner, scene, 20)
     assert np.abs(states[:, StateIdx.V]).max() < 1e-6 and np.ptp(states[:, 0]) < 1e-6
 
