@@ -327,7 +327,8 @@ class PDMProposer:
         # speed allowed by the curvature ahead, per path point (padded with the last value)
         v_allow = np.empty((len(paths), n_pts))
         for j, pp in enumerate(paths):
-            va = curve_speed_profile(pp.line, cfg.curve_lat_accel, cfg.curve_decel)
+            # (the lanes' limits ahead too: Scene.speed_limit is the one at the ego)
+            va = curve_speed_profile(pp.line, cfg.curve_lat_accel, cfg.curve_decel, pp.speed_limit)
             v_allow[j, : va.shape[0]] = va
             v_allow[j, va.shape[0] :] = va[-1]
         m_max = max(o[0].shape[1] for o in obst)
@@ -457,26 +458,40 @@ class PDMProposer:
         return states.transpose(2, 0, 1).copy(), controls.transpose(2, 0, 1).copy()
 
 
-def curve_speed_profile(line: Polyline, a_lat: float, decel: float) -> FloatArray:
+def curve_speed_profile(
+    line: Polyline, a_lat: float, decel: float, v_max: FloatArray | None = None
+) -> FloatArray:
     """``(P,)`` [m/s] highest speed at each point of ``line`` from which every curve ahead can
-    be taken at lateral acceleration ``a_lat`` [m/s^2], braking at most ``decel`` [m/s^2].
+    be taken at lateral acceleration ``a_lat`` [m/s^2], and every point ahead at no more than
+    its ``v_max`` ``(P,)`` [m/s] (a lane's speed limit, inf where none), braking at most
+    ``decel`` [m/s^2].
 
     Curvature is the heading change per metre, smoothed over 5 m (lane joins have kinks).
     """
     s, xy = line.s, line.xy
+    cap = np.full(xy.shape[0], np.inf) if v_max is None else np.asarray(v_max, dtype=np.float64)
+    if cap.shape != (xy.shape[0],):
+        raise ValueError(f"curve_speed_profile: v_max must be ({xy.shape[0]},), got {cap.shape}")
     if xy.shape[0] < 3:
-        return np.full(xy.shape[0], np.inf)
+        v_curve = np.full(xy.shape[0], np.inf)
+    else:
+        v_curve = _curve_speeds(s, xy, a_lat)
+    v_curve = np.minimum(v_curve, cap)
+    # v(s_i) = min_{j >= i} sqrt(v_curve_j^2 + 2 decel (s_j - s_i)): a suffix minimum
+    key = v_curve**2 + 2.0 * decel * s
+    suffix = np.minimum.accumulate(key[::-1])[::-1]
+    return np.sqrt(np.maximum(suffix - 2.0 * decel * s, 0.0))
+
+
+def _curve_speeds(s: FloatArray, xy: FloatArray, a_lat: float) -> FloatArray:
+    """``(P,)`` [m/s] speed at each point (of 3 or more) that takes its curvature at ``a_lat``."""
     heading = np.unwrap(np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0])))
     ds = np.maximum(np.diff(s), 1e-6)
     kappa = np.abs(np.diff(heading)) / (0.5 * (ds[1:] + ds[:-1]))
     kappa = np.concatenate(([kappa[0]], kappa, [kappa[-1]]))
     width = min(max(1, int(round(5.0 / float(np.mean(ds))))), kappa.shape[0])
     kappa = np.convolve(kappa, np.ones(width) / width, mode="same")
-    v_curve = np.sqrt(a_lat / np.maximum(kappa, 1e-6))
-    # v(s_i) = min_{j >= i} sqrt(v_curve_j^2 + 2 decel (s_j - s_i)): a suffix minimum
-    key = v_curve**2 + 2.0 * decel * s
-    suffix = np.minimum.accumulate(key[::-1])[::-1]
-    return np.sqrt(np.maximum(suffix - 2.0 * decel * s, 0.0))
+    return np.sqrt(a_lat / np.maximum(kappa, 1e-6))
 
 
 def _behind(lanes: LaneGraph, lane_id: int, ego: FloatArray) -> float:

@@ -124,7 +124,8 @@ def test_curve_speed_profile_on_short_paths(n: int) -> None:
 def test_the_map_end_is_not_a_wall_at_motorway_speed() -> None:
     """At 45 m/s, 5 m before the map's end, the 4 s horizon ran past the 150 m straight
     continuation: its candidates scored off-road and the ego braked at 6.7 m/s^2."""
-    lanes = straight_lanes(1, length=200.0)  # ends at x = 150
+    # ends at x = 150 (lanes signed as the scene: the proposals keep to the lanes' limits)
+    lanes = tuple(dataclasses.replace(la, speed_limit=50.0) for la in straight_lanes(1, 200.0))
     scene = Scene(
         t=0.0,
         dt=0.1,
@@ -156,3 +157,53 @@ def test_fast_and_prediction_settings_are_checked(section: str, field: str, valu
     """These failed late (IndexError at index -9e18, NaN boxes, 'K >= 1 and T >= 1')."""
     with pytest.raises(ValueError, match=f"{section}.{field}"):
         PlannerConfig.from_dict({section: {field: value}})
+
+
+def test_curve_speed_profile_slows_before_a_lower_limit_ahead() -> None:
+    line = Polyline.from_points(np.stack((np.linspace(0, 200, 201), np.zeros(201)), axis=1))
+    limit = np.where(line.s < 100.0, 30.0, 10.0)
+    v = curve_speed_profile(line, 3.0, 2.0, limit)
+    at = np.searchsorted(line.s, [0.0, 50.0, 100.0, 150.0])
+    assert v[at[2]] == pytest.approx(10.0) and v[at[3]] == pytest.approx(10.0)
+    # braking at 2 m/s^2 towards it
+    assert v[at[1]] == pytest.approx(np.sqrt(10.0**2 + 2 * 2.0 * 50.0))
+    assert v[at[0]] == pytest.approx(np.sqrt(10.0**2 + 2 * 2.0 * 100.0))
+    assert curve_speed_profile(line, 3.0, 2.0, np.full(201, 30.0))[0] == pytest.approx(30.0)
+    with pytest.raises(ValueError, match="v_max"):
+        curve_speed_profile(line, 3.0, 2.0, limit[:-1])
+
+
+def test_the_ego_slows_for_a_lower_limit_on_the_lane_ahead() -> None:
+    """``Scene.speed_limit`` is the limit at the ego; the proposals used only that one and
+    drove into a 10 m/s lane at 25 m/s."""
+    fast, slow = straight_lanes(1, length=300.0, x0=-200.0)[0], straight_lanes(1, 300.0, 100.0)[0]
+    lanes = (
+        dataclasses.replace(fast, successors=(1,)),
+        dataclasses.replace(slow, id=1, speed_limit=10.0, predecessors=(0,)),
+    )
+    scene = Scene(
+        t=0.0,
+        dt=0.1,
+        ego=EgoState(np.array([-100.0, 0.0, 0.0, 25.0]), EGO_LENGTH, 1.61),
+        agents=Agents.empty(),
+        lanes=lanes,
+        route=(0, 1),
+        speed_limit=30.0,
+    )
+    planner = HybridPlanner(CFG)
+    at_limit = None
+    for _ in range(150):
+        nxt = planner.plan(scene).trajectory.states[1].copy()
+        lane_limit = 30.0 if nxt[0] < 100.0 else 10.0
+        scene = dataclasses.replace(
+            scene,
+            ego=dataclasses.replace(scene.ego, state=nxt),
+            t=scene.t + 0.1,
+            speed_limit=lane_limit,
+        )
+        if at_limit is None and nxt[0] >= 100.0:
+            at_limit = float(nxt[3])
+    # braking before it, as for a curve ahead (the IDM's free-road term lags a falling target
+    # speed by ~25 %: 13.6 m/s at the limit's start; the code before arrived at 25 m/s) ...
+    assert at_limit is not None and at_limit < 15.0
+    assert scene.ego.state[3] <= 10.5  # ... and at the limit on the lane
