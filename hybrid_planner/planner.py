@@ -29,6 +29,7 @@ from hybrid_planner.reward import (
     TERM_NAMES,
     RewardComponent,
     RewardInputs,
+    combine,
     component_costs,
     distribution_stats,
     reward_terms,
@@ -517,12 +518,12 @@ class HybridPlanner:
             scene, proposal, candidates, pred, cfg.scoring, cfg.vehicle, lanes
         )
         rterms = reward_terms(candidates.states, inputs, cfg.reward)
-        comps = component_costs(rterms, cfg.reward)  # (K, 4), alphas applied
-        reward = -comps.sum(axis=1)
+        reward = combine(rterms, cfg.reward)  # (K,) the paper's F, alphas applied
         if cfg.ranking == "first":
             total = first.total
         elif cfg.ranking == "safety_only":
-            total = -comps[:, RewardComponent.SAFETY] - mission_cost(first.terms, cfg.scoring)
+            safety = component_costs(rterms, cfg.reward)[:, RewardComponent.SAFETY]  # (alpha not)
+            total = -cfg.reward.alpha_safety * safety - mission_cost(first.terms, cfg.scoring)
         else:
             total = reward - mission_cost(first.terms, cfg.scoring)
         usable = np.isin(solve_status, USABLE)

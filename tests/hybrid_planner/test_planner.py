@@ -389,3 +389,38 @@ def test_lanes_that_change_under_the_same_ids_rebuild_the_lane_graph() -> None:
     # (not bitwise: the reused planner also has its previous plan)
     assert reused.plan(shifted).trajectory.states[-1, 1] == pytest.approx(fresh, abs=0.05)
     assert fresh > 1.0  # it does steer towards the moved lane
+
+
+@pytest.mark.parametrize("ranking", ["reward", "safety_only"])
+def test_the_ranking_uses_the_papers_reward_with_its_alphas(
+    ranking: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``Ranking.reward`` is F = -(2 C_safety + C_comfort + ...) (reward.combine); it was the
+    sum of the components without the alphas, so safety counted half of what the paper says
+    in the ranking and in the switch's reward statistics."""
+    from hybrid_planner.fast.scoring import mission_cost
+    from hybrid_planner.reward import RewardComponent, RewardTerm, combine, component_costs
+
+    cfg = PlannerConfig(slow=SlowConfig(enabled=False), ranking=ranking)
+    planner = HybridPlanner(cfg)
+    seen = []
+    rank = planner._rank
+
+    def spy(*args: object) -> object:
+        out = rank(*args)  # type: ignore[arg-type]
+        seen.append(out[0])
+        return out
+
+    monkeypatch.setattr(planner, "_rank", spy)
+    # a slower car ahead and one beside: a safety cost that differs between candidates
+    scene = straight_road_scene(v=15.0, agents=[[25.0, 0.0, 0.0, 8.0], [5.0, 3.5, 0.0, 15.0]])
+    planner.plan(scene)
+    r = seen[0]
+    n_first = r.terms.shape[1] - len(RewardTerm)
+    rterms, first = r.terms[:, n_first:], r.terms[:, :n_first]
+    safety = component_costs(rterms, cfg.reward)[:, RewardComponent.SAFETY]
+    assert np.ptp(safety) > 1e-3  # (the alpha matters in this scene)
+    np.testing.assert_allclose(r.reward, combine(rterms, cfg.reward), rtol=0, atol=1e-12)
+    if ranking == "safety_only":
+        expected = -cfg.reward.alpha_safety * safety - mission_cost(first, cfg.scoring)
+        np.testing.assert_allclose(r.total[r.usable], expected[r.usable], rtol=0, atol=1e-12)
