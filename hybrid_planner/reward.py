@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -93,6 +94,19 @@ if [TERM_COMPONENT[t] for t in RewardTerm] != sorted(TERM_COMPONENT[t] for t in 
 
 UNCERTAINTY_METHODS = ("sampled", "analytic")
 
+CUTOFF_NEGLECTED_COLLISION = 1e-4
+"""[-] Largest raw collision term ``exp(-d / sigma_coll)`` (1 at contact) that
+``RewardConfig.distance_cutoff`` may neglect: the cutoff must leave at least
+``ln(1 / CUTOFF_NEGLECTED_COLLISION)`` = 9.2 decay lengths beyond the vulnerable margin."""
+
+_SHARP_TURN = 0.35
+"""[rad] Turn of the reference at a vertex (between its two segments) above which
+:func:`_project` compares both segments at that vertex. A lane resampled at 1 m turns by at
+most 0.2 rad per vertex down to a 5 m radius, so its projection never needs the comparison."""
+
+_PLACEHOLDER_BOX = np.array([0.0, 0.0, 0.0, 1.0, 1.0])
+"""Box put in place of a non-finite or unsized one of an *invalid* agent step (never used)."""
+
 
 @dataclass(frozen=True, slots=True)
 class RewardConfig:
@@ -109,7 +123,9 @@ class RewardConfig:
     margin_agent: float = 1.0  # [m] clearance to agents below which C_dist grows
     margin_vulnerable: float = 1.0  # [m] extra clearance to pedestrians, cyclists, motorcycles
     margin_edge: float = 0.3  # [m] clearance to road edges below which C_dist grows
-    distance_cutoff: float = 5.0  # [m] exact box distances only below this circle-bound gap
+    # [m] exact box distances only below this circle-bound gap; >= margin_agent +
+    # margin_vulnerable and >= margin_vulnerable + 9.2 sigma_coll (see __post_init__)
+    distance_cutoff: float = 5.0
     w_dev: float = 1.0  # [-] W_deviation, weight of sum (1 - cos(heading error))
     w_overspeed: float = 2.0  # [s/m] W_speed of safety, per m/s above the limit
     # comfort (limits after nuPlan's comfort thresholds where it has one)
@@ -155,6 +171,18 @@ class RewardConfig:
                 "RewardConfig.distance_cutoff: must be >= margin_agent + margin_vulnerable, "
                 f"got {self.distance_cutoff}"
             )
+        # Beyond the cutoff a pair's effective distance is >= distance_cutoff -
+        # margin_vulnerable and its collision term is dropped: keep that term negligible.
+        decay = math.log(1.0 / CUTOFF_NEGLECTED_COLLISION)
+        need = self.margin_vulnerable + decay * self.sigma_coll
+        if self.distance_cutoff < need:
+            raise ValueError(
+                f"RewardConfig.distance_cutoff / sigma_coll: distance_cutoff "
+                f"({self.distance_cutoff} m) must be >= margin_vulnerable + {decay:.2f} "
+                f"sigma_coll = {need:.3f} m for sigma_coll = {self.sigma_coll} m, or the "
+                f"collision term exp(-d / sigma_coll) it neglects exceeds "
+                f"{CUTOFF_NEGLECTED_COLLISION:g}; raise distance_cutoff or lower sigma_coll"
+            )
         if self.uncertainty_method not in UNCERTAINTY_METHODS:
             raise ValueError(
                 f"RewardConfig.uncertainty_method: one of {UNCERTAINTY_METHODS}, "
@@ -176,14 +204,18 @@ class RewardInputs:
         ego_length: [m] ego bounding-box length.
         ego_width: [m] ego bounding-box width.
         agent_boxes: ``(T+1, M, 5)`` predicted agent boxes x [m], y [m], yaw [rad], length [m],
-            width [m] at the candidates' time steps (row 0 = now).
+            width [m] at the candidates' time steps (row 0 = now). Finite with length and
+            width > 0 where ``agent_valid``; elsewhere anything (NaN placeholders too), never
+            read: such a box is replaced by a finite dummy box when it is not finite and sized.
         agent_valid: ``(T+1, M)`` which predicted boxes exist.
         ref_xy: ``(P, 2)`` [m] route reference polyline (P >= 2), in driving direction.
         ref_yaw: ``(P,)`` [rad] reference heading at each point.
         left_offset: ``(P,)`` [m] signed lateral offset of the left road edge from the reference
-            (left of the reference is positive).
+            (left of the reference is positive); ``+inf`` where there is no left edge.
         right_offset: ``(P,)`` [m] signed lateral offset of the right road edge (usually < 0);
-            ``right_offset <= left_offset``. Use ``+-inf`` where there is no edge.
+            ``right_offset <= left_offset``; ``-inf`` where there is no right edge. (An edge at
+            ``-inf`` on the left or ``+inf`` on the right would put the whole road off it: an
+            error.)
         speed_limit: ``(T+1,)`` [m/s] limit at each step, ``inf`` where none.
         v_target: [m/s] target speed (scene or slow-pathway feedback), >= 0.
         dt: [s] step of the candidates.
@@ -212,6 +244,9 @@ class RewardInputs:
     # lookup tables of the projection (one gather per point instead of one per quantity)
     ref_m2t: FloatArray = field(init=False, repr=False)  # (2, P) [m] -2 ref_local.T
     segment_table: FloatArray = field(init=False, repr=False)  # (n_SEG, P-1), see _SEG
+    # (P,) vertices where the reference turns by more than _SHARP_TURN (never the end points)
+    sharp_vertex: BoolArray = field(init=False, repr=False)
+    any_sharp: bool = field(init=False, repr=False)  # sharp_vertex.any()
     edges_finite: bool = field(init=False, repr=False)  # both edge offsets finite everywhere
 
     def __post_init__(self) -> None:
@@ -225,18 +260,13 @@ class RewardInputs:
         if not (math.isfinite(vt) and vt >= 0.0):
             raise ValidationError(f"reward_inputs.v_target: must be finite and >= 0, got {vt}")
         set_(self, "v_target", vt)
-        boxes = _array("reward_inputs.agent_boxes", self.agent_boxes, (None, None, 5))
+        boxes = _array("reward_inputs.agent_boxes", self.agent_boxes, (None, None, 5), finite=False)
         t1, m = boxes.shape[:2]
         if t1 < 2:
             raise ValidationError("reward_inputs.agent_boxes: needs T+1 >= 2 steps")
-        if np.any(boxes[..., BoxIdx.LENGTH : BoxIdx.WIDTH + 1] <= 0.0):
-            raise ValidationError("reward_inputs.agent_boxes: length and width must be > 0")
-        set_(self, "agent_boxes", boxes)
-        set_(
-            self,
-            "agent_valid",
-            _array("reward_inputs.agent_valid", self.agent_valid, (t1, m), dtype=np.bool_),
-        )
+        valid = _array("reward_inputs.agent_valid", self.agent_valid, (t1, m), dtype=np.bool_)
+        set_(self, "agent_boxes", _checked_boxes(boxes, valid))
+        set_(self, "agent_valid", valid)
         vul = np.zeros(m, dtype=bool) if self.agent_vulnerable is None else self.agent_vulnerable
         set_(
             self,
@@ -257,6 +287,16 @@ class RewardInputs:
         right = _array("reward_inputs.right_offset", self.right_offset, (p,), finite=False)
         if np.any(np.isnan(left)) or np.any(np.isnan(right)):
             raise ValidationError("reward_inputs.left_offset/right_offset: NaN")
+        if np.any(left == -np.inf):
+            raise ValidationError(
+                "reward_inputs.left_offset: -inf (no left edge is +inf, the left offset of an "
+                "edge infinitely far to the left)"
+            )
+        if np.any(right == np.inf):
+            raise ValidationError(
+                "reward_inputs.right_offset: +inf (no right edge is -inf, the right offset of "
+                "an edge infinitely far to the right)"
+            )
         if np.any(right > left):
             raise ValidationError("reward_inputs.right_offset: must be <= left_offset")
         set_(self, "left_offset", left)
@@ -282,6 +322,10 @@ class RewardInputs:
         if edges_finite:
             np.subtract(left[1:], left[:-1], out=segment[_SEG.DLEFT])
             np.subtract(right[1:], right[:-1], out=segment[_SEG.DRIGHT])
+        # turn at each interior vertex, from the two segments' directions (not ref_yaw)
+        cos_turn = np.einsum("ij,ij->i", seg[:-1], seg[1:]) / (seg_len[:-1] * seg_len[1:])
+        sharp = np.zeros(p, dtype=bool)
+        sharp[1:-1] = cos_turn < math.cos(_SHARP_TURN)
         derived = (
             ("ref_s", s),
             ("seg_vec", seg),
@@ -290,11 +334,13 @@ class RewardInputs:
             ("ref_sq", np.sum(local * local, axis=1)),
             ("ref_m2t", np.ascontiguousarray(-2.0 * local.T)),
             ("segment_table", segment),
+            ("sharp_vertex", sharp),
         )
         for name, arr in derived:
             arr.setflags(write=False)
             set_(self, name, arr)
         set_(self, "edges_finite", edges_finite)
+        set_(self, "any_sharp", bool(sharp.any()))
 
     @property
     def horizon(self) -> int:
@@ -311,6 +357,34 @@ class RewardInputs:
     def n_agents(self) -> int:
         """Number of agents M."""
         return int(self.agent_boxes.shape[1])
+
+
+def _checked_boxes(boxes: FloatArray, valid: BoolArray) -> FloatArray:
+    """``boxes (T+1, M, 5)`` checked where ``valid``: finite, length and width > 0. Invalid steps
+    are never read (their pairs are skipped, their covariance zeroed); the ones that are not
+    finite and sized are replaced by :data:`_PLACEHOLDER_BOX` so that no NaN or inf gets into
+    the vectorised geometry at all. Returns ``boxes`` itself when nothing is replaced."""
+    size = boxes[..., BoxIdx.LENGTH : BoxIdx.WIDTH + 1]
+    if boxes.size == 0 or (np.isfinite(boxes).all() and size.min() > 0.0):
+        return boxes  # the common case, in two reductions
+    finite = np.isfinite(boxes)
+    good = np.all(finite, axis=-1) & np.all(size > 0.0, axis=-1)  # (T+1, M); NaN size: False
+    bad_valid = ~good & valid
+    if bad_valid.any():
+        t, m = (int(i) for i in np.argwhere(bad_valid)[0])
+        if not finite[t, m].all():
+            c = int(np.flatnonzero(~finite[t, m])[0])
+            raise ValidationError(
+                f"reward_inputs.agent_boxes: non-finite value at index {(t, m, c)} "
+                "(a valid agent step)"
+            )
+        raise ValidationError(
+            f"reward_inputs.agent_boxes: length and width must be > 0 (a valid agent step), "
+            f"got {boxes[t, m, BoxIdx.LENGTH]}, {boxes[t, m, BoxIdx.WIDTH]} at index {(t, m)}"
+        )
+    out = np.where(good[..., None], boxes, _PLACEHOLDER_BOX)
+    out.setflags(write=False)
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -336,6 +410,20 @@ class DistributionStats:
     entropy: float
     share_infeasible: float
     share_colliding: float
+
+    def __post_init__(self) -> None:
+        # a NaN compares false everywhere and would read as "confident" in the switch
+        best = float(self.best)
+        if math.isnan(best) or best == math.inf:
+            raise ValueError(f"DistributionStats.best: must be finite or -inf, got {best}")
+        for name in ("margin_top2", "spread"):
+            v = float(getattr(self, name))
+            if not v >= 0.0:  # NaN too; inf allowed
+                raise ValueError(f"DistributionStats.{name}: must be >= 0 (or inf), got {v}")
+        for name in ("entropy", "share_infeasible", "share_colliding"):
+            v = float(getattr(self, name))
+            if not 0.0 <= v <= 1.0:  # NaN too
+                raise ValueError(f"DistributionStats.{name}: must be in [0, 1], got {v}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -374,10 +462,15 @@ class _SEG(IntEnum):
 def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
     """Project ``xy (..., 2)`` onto the reference polyline.
 
-    The segment is the one after the nearest vertex if the point lies ahead of that vertex,
-    else the one before it (the nearest segment for a polyline that does not come back close
-    to itself within a segment length). Beyond the first and last point the end segments are
-    extended, so progress keeps counting past the reference's end.
+    The segment is one of the two at the nearest vertex: the one after it if the point lies
+    ahead of that vertex, else the one before it. Where the reference turns by more than
+    :data:`_SHARP_TURN` at that vertex (a coarse or kinked reference) both are compared and
+    the closer projection is taken (ties keep the first choice); at gentler vertices the first
+    choice is kept as it is (its distance then exceeds the closer one's by at most
+    ``d (1 - cos _SHARP_TURN)``, 6 % of the distance ``d``, and only in a thin wedge on the
+    inside of a bend), so that finely resampled lanes give exactly what they always gave.
+    Beyond the first and last point the end segments are extended, so progress keeps counting
+    past the reference's end.
     """
     shape = xy.shape[:-1]
     q = xy.reshape(-1, 2) - inputs.ref_xy[0]  # local origin: large map coordinates lose no bits
@@ -392,6 +485,8 @@ def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
     fwd = rel_v[:, 0] * seg_a[:, 0] + rel_v[:, 1] * seg_a[:, 1] >= 0.0
     fwd &= v <= last
     idx = np.where(fwd, v, np.maximum(v - 1, 0))
+    if inputs.any_sharp:
+        _closer_at_sharp(q, v, idx, inputs)
     seg = np.take(inputs.segment_table, idx, axis=1)  # (n_SEG, N)
     rel_x = qx - seg[_SEG.X]
     rel_y = qy - seg[_SEG.Y]
@@ -421,6 +516,33 @@ def _project(xy: FloatArray, inputs: RewardInputs) -> _Frenet:
     )
 
 
+def _closer_at_sharp(q: FloatArray, v: IntArray, idx: IntArray, inputs: RewardInputs) -> None:
+    """For the points ``q (N, 2)`` (relative to the reference's first point) whose nearest
+    vertex ``v (N,)`` is sharp, set ``idx (N,)`` in place to the closer of the two segments
+    at ``v``, measured to each segment's projected point as :func:`_project` takes it (clamped
+    to the segment, extended beyond the reference's ends)."""
+    pts = np.flatnonzero(inputs.sharp_vertex[v])
+    if pts.size == 0:
+        return
+    qp, vp, first = q[pts], v[pts], idx[pts]
+    other = np.where(first == vp, vp - 1, vp)  # a sharp vertex has a segment on either side
+    d_first = _segment_dist_sq(qp, first, inputs)
+    d_other = _segment_dist_sq(qp, other, inputs)
+    idx[pts] = np.where(d_other < d_first, other, first)
+
+
+def _segment_dist_sq(q: FloatArray, i: IntArray, inputs: RewardInputs) -> FloatArray:
+    """``(N,)`` [m^2] squared distance of ``q (N, 2)`` to its projection on segments ``i``."""
+    rel = q - inputs.ref_local[i]
+    sv = inputs.seg_vec[i]
+    u = (rel[:, 0] * sv[:, 0] + rel[:, 1] * sv[:, 1]) / (inputs.seg_len[i] ** 2)
+    last = inputs.seg_len.shape[0] - 1
+    extrapolate = ((i == 0) & (u < 0.0)) | ((i == last) & (u > 1.0))
+    u = np.where(extrapolate, u, np.clip(u, 0.0, 1.0))
+    gap = rel - u[:, None] * sv
+    return np.asarray(np.sum(gap * gap, axis=1))
+
+
 def _interp_edge(a: FloatArray, idx: IntArray, w: FloatArray) -> FloatArray:
     """Edge offsets ``a (P,)`` interpolated on segments ``idx`` at fractions ``w`` [m]; an
     infinite offset (no edge) is taken from the nearer point, never inf - inf = nan."""
@@ -438,8 +560,10 @@ def _ego_boxes(states: FloatArray, inputs: RewardInputs) -> FloatArray:
 
 def _check_states(states: FloatArray, inputs: RewardInputs) -> FloatArray:
     s = np.asarray(states, dtype=np.float64)
-    if s.ndim != 3 or s.shape[2] != 4 or s.shape[0] < 1:
+    if s.ndim != 3 or s.shape[2] != 4:
         raise ValidationError(f"states: expected shape (K, T+1, 4), got {s.shape}")
+    if s.shape[0] < 1:
+        raise ValidationError(f"states: needs K >= 1 candidates, got shape {s.shape}")
     if s.shape[1] != inputs.horizon + 1:
         raise ValidationError(
             f"states: {s.shape[1]} steps, but reward inputs have T+1 = {inputs.horizon + 1}"
@@ -541,12 +665,12 @@ def _nearest_agent_boxes(
     vulnerable margin): exact (:func:`solvers.collision.box_signed_distance`, negative =
     penetration) for every valid pair whose bounding circles come closer than ``cutoff``,
     ``+inf`` for the others and for invalid agents. Beyond the cutoff the clearance terms are
-    zero anyway and the collision term is below ``exp(-cutoff / sigma_coll)`` (see
-    ``RewardConfig.distance_cutoff``), so only the few near pairs pay for the exact box
-    distance. A broad phase against the bounding box of all K ego centres per step
-    (:func:`_near_columns`) first drops the agents that are far from every candidate, without
-    changing which pairs are computed. The minimum is taken over the pairs of each (k, t)
-    directly, never over a dense ``(K, T, M)`` array.
+    zero anyway and the collision term is below ``exp(-(cutoff - offset) / sigma_coll)``, at
+    most :data:`CUTOFF_NEGLECTED_COLLISION` (see ``RewardConfig.distance_cutoff``), so only the
+    few near pairs pay for the exact box distance. A broad phase against the bounding box of
+    all K ego centres per step (:func:`_near_columns`) first drops the agents that are far
+    from every candidate, without changing which pairs are computed. The minimum is taken over
+    the pairs of each (k, t) directly, never over a dense ``(K, T, M)`` array.
 
     All ego boxes must have the same length and width (one ego).
 
@@ -782,14 +906,20 @@ def reward_terms(states: FloatArray, inputs: RewardInputs, config: RewardConfig)
 
 @functools.lru_cache(maxsize=16)
 def _weights(config: RewardConfig) -> tuple[FloatArray, FloatArray]:
-    """Per-term weight ``W * alpha`` and offset ``c * alpha`` (the only place weights live);
-    read-only, cached per (frozen, hashable) config."""
-    alpha = {
-        RewardComponent.SAFETY: config.alpha_safety,
-        RewardComponent.COMFORT: config.alpha_comfort,
-        RewardComponent.EFFICIENCY: config.alpha_efficiency,
-        RewardComponent.ECONOMY: config.alpha_economic,
-    }
+    """Per-term weight ``W * alpha`` and offset ``c * alpha``; read-only, cached per (frozen,
+    hashable) config."""
+    w, c = _term_weights(config)
+    alpha = _term_alpha(config)
+    scale, offset = w * alpha, c * alpha
+    scale.setflags(write=False)
+    offset.setflags(write=False)
+    return scale, offset
+
+
+@functools.lru_cache(maxsize=16)
+def _term_weights(config: RewardConfig) -> tuple[FloatArray, FloatArray]:
+    """Per-term weight ``W`` and offset ``c``, alpha not applied (the only place weights
+    live); read-only, cached per config."""
     w = {
         RewardTerm.COLLISION: config.w_coll,
         RewardTerm.AGENT_CLEARANCE: config.w_dist,
@@ -805,11 +935,22 @@ def _weights(config: RewardConfig) -> tuple[FloatArray, FloatArray]:
         RewardTerm.ENERGY_ACCEL: config.k_a,
     }
     c = {RewardTerm.ENERGY_SPEED: config.c_v, RewardTerm.ENERGY_ACCEL: config.c_a}
-    scale = np.array([w[term] * alpha[TERM_COMPONENT[term]] for term in RewardTerm])
-    offset = np.array([c.get(term, 0.0) * alpha[TERM_COMPONENT[term]] for term in RewardTerm])
+    scale = np.array([float(w[term]) for term in RewardTerm])
+    offset = np.array([float(c.get(term, 0.0)) for term in RewardTerm])
     scale.setflags(write=False)
     offset.setflags(write=False)
     return scale, offset
+
+
+def _check_terms(terms: ArrayLike, caller: str) -> FloatArray:
+    """``terms`` as float64 with ``len(RewardTerm)`` columns on the last axis."""
+    t = np.asarray(terms, dtype=np.float64)
+    if t.ndim == 0 or t.shape[-1] != len(RewardTerm):
+        raise ValueError(
+            f"{caller}: terms must be (..., {len(RewardTerm)}), one column per RewardTerm, "
+            f"got shape {t.shape}"
+        )
+    return t
 
 
 def weighted_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
@@ -822,8 +963,13 @@ def weighted_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
     Returns:
         ``(..., len(RewardTerm))`` weighted costs [reward units], >= 0; their sum is ``-combine``.
     """
+    return _weighted_costs(terms, config, "weighted_costs")
+
+
+def _weighted_costs(terms: ArrayLike, config: RewardConfig, caller: str) -> FloatArray:
+    """:func:`weighted_costs`, naming ``caller`` in the shape error."""
     scale, offset = _weights(config)
-    return np.asarray(terms, dtype=np.float64) * scale + offset
+    return _check_terms(terms, caller) * scale + offset
 
 
 def combine(terms: FloatArray, config: RewardConfig) -> FloatArray:
@@ -836,11 +982,14 @@ def combine(terms: FloatArray, config: RewardConfig) -> FloatArray:
     Returns:
         ``(K,)`` reward [reward units], <= 0.
     """
-    return -np.sum(weighted_costs(terms, config), axis=-1)
+    return -np.sum(_weighted_costs(terms, config, "combine"), axis=-1)
 
 
 def component_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
     """The paper's C_safety, C_comfort, C_efficiency, C_economic (W applied, alpha not).
+
+    Each is the sum of its raw terms times ``W`` plus the economy's ``c``, whatever its alpha
+    (also 0); ``combine`` is ``-sum(alpha * component_costs)``.
 
     Args:
         terms: ``(K, len(RewardTerm))`` raw terms.
@@ -849,10 +998,9 @@ def component_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
     Returns:
         ``(K, 4)`` component costs, columns indexed by :class:`RewardComponent`.
     """
-    wc = weighted_costs(terms, config)
-    alpha = _term_alpha(config)  # (n_terms,)
-    # divide the alpha back out; a zero alpha leaves a zero component either way
-    per_term = np.divide(wc, alpha, out=np.zeros(wc.shape), where=alpha > 0.0)
+    w, c = _term_weights(config)
+    # W and c alone: never alpha applied and divided back out, so a zero alpha keeps its cost
+    per_term = _check_terms(terms, "component_costs") * w + c
     # the terms of a component are adjacent columns (checked at import), summed in order
     return np.add.reduceat(per_term, _COMPONENT_START, axis=-1)
 
@@ -865,7 +1013,7 @@ def _term_alpha(config: RewardConfig) -> FloatArray:
         config.alpha_efficiency,
         config.alpha_economic,
     )
-    return np.array([alpha[TERM_COMPONENT[term]] for term in RewardTerm])
+    return np.array([float(alpha[TERM_COMPONENT[term]]) for term in RewardTerm])
 
 
 def score(
@@ -893,20 +1041,35 @@ def top_k(scores: FloatArray, k: int) -> IntArray:
     """Indices of the ``k`` highest scores, best first; ties keep the lower index first.
 
     Args:
-        scores: ``(K,)`` rewards (``-inf`` allowed for rejected candidates, NaN is not).
-        k: how many; clipped to K.
+        scores: ``(K,)`` rewards, finite or ``-inf`` (rejected candidates); NaN and ``+inf``
+            are errors.
+        k: how many, an int >= 0 (not a bool); clipped to K.
 
     Returns:
         ``(min(k, K),)`` int64 indices.
     """
+    if isinstance(k, bool | np.bool_):
+        raise TypeError(f"top_k: k must be an int >= 0, got the bool {k}")
+    try:
+        n = operator.index(k)
+    except TypeError:
+        raise TypeError(f"top_k: k must be an int >= 0, got {k!r}") from None
+    s = _check_scores(scores, "top_k")
+    if n < 0:
+        raise ValueError(f"top_k: k must be an int >= 0, got {n}")
+    return np.argsort(-s, kind="stable")[:n].astype(np.int64)
+
+
+def _check_scores(scores: ArrayLike, caller: str) -> FloatArray:
+    """``scores`` as a float64 ``(K,)`` array, finite or ``-inf``."""
     s = np.asarray(scores, dtype=np.float64)
     if s.ndim != 1:
-        raise ValueError(f"top_k: scores must be (K,), got shape {s.shape}")
+        raise ValueError(f"{caller}: scores must be (K,), got shape {s.shape}")
     if np.any(np.isnan(s)):
-        raise ValueError("top_k: NaN score")
-    if k < 0:
-        raise ValueError(f"top_k: k must be >= 0, got {k}")
-    return np.argsort(-s, kind="stable")[:k].astype(np.int64)
+        raise ValueError(f"{caller}: NaN score")
+    if np.any(s == np.inf):
+        raise ValueError(f"{caller}: +inf score (scores must be finite, or -inf if rejected)")
+    return s
 
 
 def distribution_stats(
@@ -915,7 +1078,8 @@ def distribution_stats(
     """The reward distribution check over the candidates.
 
     Args:
-        scores: ``(K,)`` rewards, higher is better (``-inf`` for rejected candidates).
+        scores: ``(K,)`` rewards, higher is better: finite, or ``-inf`` for rejected candidates
+            (NaN and ``+inf`` are errors).
         feasible: ``(K,)`` which candidates are dynamically feasible.
         colliding: ``(K,)`` which candidates collide.
         temperature: [reward] softmax temperature, > 0: reward differences well below it count
@@ -931,8 +1095,7 @@ def distribution_stats(
         raise ValueError(f"distribution_stats: scores must be (K,) with K >= 1, got {s.shape}")
     if feas.shape != s.shape or coll.shape != s.shape:
         raise ValueError("distribution_stats: feasible and colliding must have the shape of scores")
-    if np.any(np.isnan(s)):
-        raise ValueError("distribution_stats: NaN score")
+    s = _check_scores(s, "distribution_stats")
     if not (math.isfinite(temperature) and temperature > 0.0):
         raise ValueError(f"distribution_stats: temperature must be > 0, got {temperature}")
     adm = np.sort(s[feas & np.isfinite(s)])[::-1]
@@ -969,22 +1132,29 @@ def laplace_scale(samples: ArrayLike, axis: int = -1) -> FloatArray:
     """Maximum-likelihood Laplace scale: mean absolute deviation from the median.
 
     Args:
-        samples: reward samples, any shape.
+        samples: reward samples, finite, at least one dimension, at least one sample along
+            ``axis``.
         axis: the sample axis.
 
     Returns:
         ``b`` [units of the samples] with ``axis`` removed, >= 0.
+
+    Raises:
+        ValueError: for a scalar, no samples, or a non-finite sample.
     """
     x = np.asarray(samples, dtype=np.float64)
+    if x.ndim == 0:
+        raise ValueError("laplace_scale: samples must have a sample axis, got a scalar")
     n = x.shape[axis]
-    if n == 0 or np.isnan(x).any():
-        med = np.median(x, axis=axis, keepdims=True)  # NaN (or empty) slices as numpy has them
-    else:
-        # the median from a sort: for a few samples much cheaper than np.median, same value
-        xs = np.sort(x, axis=axis)
-        med = np.take(xs, [n // 2], axis=axis)
-        if n % 2 == 0:
-            med = (np.take(xs, [n // 2 - 1], axis=axis) + med) / 2.0
+    if n == 0:
+        raise ValueError(f"laplace_scale: no samples along axis {axis} (shape {x.shape})")
+    if not np.isfinite(x).all():
+        raise ValueError("laplace_scale: non-finite sample")
+    # the median from a sort: for a few samples much cheaper than np.median, same value
+    xs = np.sort(x, axis=axis)
+    med = np.take(xs, [n // 2], axis=axis)
+    if n % 2 == 0:
+        med = (np.take(xs, [n // 2 - 1], axis=axis) + med) / 2.0
     return np.asarray(np.mean(np.abs(x - med), axis=axis))
 
 
@@ -996,13 +1166,21 @@ def laplace_nll(residual: ArrayLike, b: ArrayLike, eps: float = 1e-6) -> FloatAr
 
     Args:
         residual: reward minus predicted reward [reward], any shape.
-        b: predicted scale [reward], broadcastable to ``residual``, > 0.
-        eps: [reward] floor on ``b``.
+        b: predicted scale [reward], broadcastable to ``residual``, >= 0 (NaN propagates).
+        eps: [reward] floor on ``b``, finite and > 0.
 
     Returns:
         Elementwise NLL [nats], broadcast shape (average it for a loss).
+
+    Raises:
+        ValueError: for a negative ``b`` or ``eps`` not finite and > 0.
     """
-    bb = np.maximum(np.asarray(b, dtype=np.float64), eps)
+    if not (math.isfinite(eps) and eps > 0.0):
+        raise ValueError(f"laplace_nll: eps must be finite and > 0, got {eps}")
+    b_arr = np.asarray(b, dtype=np.float64)
+    if np.any(b_arr < 0.0):
+        raise ValueError("laplace_nll: negative scale b (a Laplace scale is >= 0)")
+    bb = np.maximum(b_arr, eps)
     return np.asarray(np.log(2.0 * bb) + np.abs(np.asarray(residual, dtype=np.float64)) / bb)
 
 
@@ -1086,11 +1264,17 @@ def reward_uncertainty(
         cov: ``(T+1, M, 2, 2)`` [m^2] position covariance of each predicted agent centre
             (ignored where the agent is invalid).
         config: reward configuration (method and S).
-        rng: the cycle's generator; seed it per cycle for reproducible plans.
+        rng: the cycle's generator (a ``np.random.Generator``, needed by ``"sampled"``; unused
+            by ``"analytic"``); seed it per cycle for reproducible plans.
 
     Returns:
         ``(K,)`` b [reward units], >= 0; exactly 0 without agents or with zero covariance.
     """
+    if config.uncertainty_method == "sampled" and not isinstance(rng, np.random.Generator):
+        raise TypeError(
+            "reward_uncertainty: the sampled method needs rng, a np.random.Generator "
+            f"(np.random.default_rng(seed)), got {type(rng).__name__}"
+        )
     states = _check_states(states, inputs)
     c = _check_cov(cov, inputs)
     a, b, d, det = _cov_entries(c)  # (T+1, M) each; also the PSD check for both methods

@@ -29,6 +29,8 @@ import math
 from dataclasses import dataclass, replace
 from enum import StrEnum
 
+import numpy as np
+
 from hybrid_planner.reward import DistributionStats
 
 
@@ -86,19 +88,17 @@ class SwitchConfig:
             raise ValueError(
                 f"SwitchConfig.flat_entropy: must be in [0, 1], got {self.flat_entropy}"
             )
-        for name in ("n_enter", "n_exit"):
+        for name, least in (("n_enter", 1), ("n_exit", 1), ("max_calls_per_window", 0)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"SwitchConfig.{name}: must be >= 1, got {getattr(self, name)}")
+            # numpy integers are ints here (a config built from arrays); bools are not
+            if isinstance(value, bool | np.bool_) or not (
+                isinstance(value, int | np.integer) and value >= least
+            ):
+                raise ValueError(f"SwitchConfig.{name}: must be an int >= {least}, got {value!r}")
+            object.__setattr__(self, name, int(value))
         if not (math.isfinite(self.min_interval_s) and self.min_interval_s >= 0.0):
             raise ValueError(
                 f"SwitchConfig.min_interval_s: must be >= 0, got {self.min_interval_s}"
-            )
-        if isinstance(self.max_calls_per_window, bool) or not (
-            isinstance(self.max_calls_per_window, int) and self.max_calls_per_window >= 0
-        ):
-            raise ValueError(
-                f"SwitchConfig.max_calls_per_window: must be >= 0, got {self.max_calls_per_window}"
             )
         if not (math.isfinite(self.budget_window_s) and self.budget_window_s > 0.0):
             raise ValueError(
@@ -119,6 +119,8 @@ class SwitchMemory:
         last_request_t: [s] time of the latest request ever, ``-inf`` if none.
         feedback_was_active: whether an answer was active on the previous cycle.
         renew_pending: an answer expired while unsure and has not been renewed yet.
+        last_t: [s] time of the previous cycle, ``-inf`` before the first; the next cycle's
+            ``t`` must not be earlier.
     """
 
     unsure: bool = False
@@ -129,6 +131,7 @@ class SwitchMemory:
     last_request_t: float = -math.inf
     feedback_was_active: bool = False
     renew_pending: bool = False
+    last_t: float = -math.inf
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,12 +149,21 @@ def trigger(
 
     Args:
         stats: reward distribution of this cycle's candidates.
-        uncertainty_best: [reward] Laplace scale b of the best candidate's reward.
+        uncertainty_best: [reward] Laplace scale b of the best candidate's reward, >= 0, or NaN
+            when it could not be estimated (then it counts as high).
         config: thresholds.
 
     Returns:
         One of :data:`TRIGGERS`, or None when the fast pathway is confident.
+
+    Raises:
+        ValueError: for a negative ``uncertainty_best`` (a scale is >= 0; ``-inf`` included).
     """
+    if uncertainty_best < 0.0:
+        raise ValueError(
+            f"trigger: uncertainty_best is a Laplace scale, must be >= 0 (or NaN when it "
+            f"could not be estimated), got {uncertainty_best}"
+        )
     if stats.share_infeasible >= 1.0 or not math.isfinite(stats.best):
         return SwitchReason.ALL_INFEASIBLE
     if stats.best < config.tau_reward:
@@ -176,9 +188,11 @@ def decide(
 
     Args:
         stats: reward distribution of this cycle's candidates (``reward.distribution_stats``).
-        uncertainty_best: [reward] Laplace scale b of the best candidate's reward.
+        uncertainty_best: [reward] Laplace scale b of the best candidate's reward, >= 0 or NaN
+            (see :func:`trigger`).
         memory: the switch's memory after the previous cycle (``SwitchMemory()`` at reset).
-        t: [s] scene time of this cycle; must not decrease between cycles.
+        t: [s] scene time of this cycle; must not decrease between cycles (checked against
+            ``memory.last_t``).
         feedback_active: whether a slow-pathway answer is still valid at ``t``.
         config: thresholds, hysteresis and budget.
 
@@ -187,8 +201,9 @@ def decide(
     """
     if not math.isfinite(t):
         raise ValueError(f"decide: t must be finite, got {t}")
-    if t < memory.last_request_t:
-        raise ValueError(f"decide: time went backwards ({t} < {memory.last_request_t})")
+    last = max(memory.last_t, memory.last_request_t)
+    if t < last:
+        raise ValueError(f"decide: time went backwards ({t} < {last}, the previous cycle's)")
     fired = trigger(stats, uncertainty_best, config)
 
     # Hysteresis counters run every cycle, also while an answer is active, so that the state
@@ -218,6 +233,7 @@ def decide(
         request_times=requests,
         feedback_was_active=feedback_active,
         renew_pending=renew,
+        last_t=t,
     )
 
     if feedback_active:
