@@ -95,6 +95,7 @@ class PlannerMemory:
         switch: the switch's hysteresis and budget state.
         previous: the previous cycle's chosen trajectory.
         cycle: number of cycles planned since :meth:`HybridPlanner.reset`.
+        last_t: [s] the previous cycle's scene time (None before the first).
     """
 
     lane_key: tuple[Lane, ...] | None = None
@@ -105,6 +106,7 @@ class PlannerMemory:
     switch: SwitchMemory = SwitchMemory()
     previous: Trajectory | None = None
     cycle: int = 0
+    last_t: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -122,8 +124,9 @@ class Ranking:
 class HybridPlanner:
     """FASIONAD-style planner: ``HybridPlanner(config).plan(scene) -> PlanResult``.
 
-    Call :meth:`reset` once per scenario; :meth:`plan` once per cycle; :meth:`close` (or use it
-    as a context manager) to stop the slow pathway's worker. ``plan`` validates its input,
+    Call :meth:`reset` once per scenario; :meth:`plan` once per cycle (a scene earlier than the
+    previous cycle's is taken as a new scenario: ``plan`` resets first); :meth:`close` (or use
+    it as a context manager) to stop the slow pathway's worker. ``plan`` validates its input,
     times each stage and never raises for solver trouble: failing candidates get a status, and
     when none is usable a braking fallback is returned with ``pathway=FALLBACK``.
 
@@ -204,12 +207,15 @@ class HybridPlanner:
         """Plan one cycle for ``scene``; see the class docstring."""
         if not isinstance(scene, Scene):
             raise ValidationError(f"plan: expected a Scene, got {type(scene).__name__}")
+        if self.memory.last_t is not None and scene.t < self.memory.last_t:
+            self.reset()  # time went back: a new scenario without reset(), started as after it
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         result = self._plan_impl(scene, timings)
         timings["total"] = time.perf_counter() - t0
         self.memory.previous = result.trajectory
         self.memory.cycle += 1
+        self.memory.last_t = scene.t
         return result
 
     # ------------------------------------------------------------------------------------

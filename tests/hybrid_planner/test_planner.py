@@ -424,3 +424,24 @@ def test_the_ranking_uses_the_papers_reward_with_its_alphas(
     if ranking == "safety_only":
         expected = -cfg.reward.alpha_safety * safety - mission_cost(first, cfg.scoring)
         np.testing.assert_allclose(r.total[r.usable], expected[r.usable], rtol=0, atol=1e-12)
+
+
+def test_a_scene_earlier_than_the_last_cycle_starts_a_new_scenario() -> None:
+    """Planning an earlier time without reset() (a new scenario) raised in the switch once
+    the previous scenario had asked the slow pathway ("t before the last request")."""
+    cfg = PlannerConfig(slow=SlowConfig(mode="sync"), switch=SwitchConfig(n_enter=1))
+    with HybridPlanner(cfg) as planner:
+        scene = straight_road_scene(v=15.0, agents=[[12.0, 0.0, 0.0, 0.0]])
+        asked = False
+        for i in range(10):
+            res = planner.plan(dataclasses.replace(scene, t=5.0 + 0.1 * i))
+            asked = asked or res.ask_slow
+        assert asked  # (the switch holds a request time of >= 5 s)
+        res = planner.plan(dataclasses.replace(scene, t=0.0))
+        assert planner.memory.cycle == 1 and planner.memory.last_t == 0.0  # as after reset()
+        fresh = HybridPlanner(cfg)
+        try:
+            expected = fresh.plan(dataclasses.replace(scene, t=0.0))
+        finally:
+            fresh.close()
+        np.testing.assert_allclose(res.trajectory.states, expected.trajectory.states, atol=1e-9)
