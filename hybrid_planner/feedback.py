@@ -26,6 +26,7 @@ import numpy as np
 
 from hybrid_planner.lane_graph import LaneGraph, LanePath
 from hybrid_planner.prediction import Prediction
+from hybrid_planner.traffic_rules import stop_line_on
 from hybrid_planner.types import BoxIdx, Feedback, MetaAction, PlanningState, Scene, StateIdx
 from solvers.constraints import ConstraintSet, Corridor, KeepOut, LateralAccelBound, StopLine
 from solvers.dynamics import VehicleParams
@@ -85,10 +86,9 @@ def stop_distance(scene: Scene, path: LanePath, pred: Prediction) -> float:
     front = s_ego + half
     for_stop = []
     for sl in scene.stop_lines:
-        if sl.lane_id in path.lane_ids:
-            s = float(line.project(sl.points.mean(axis=0)[None])[0][0])
-            if s > front:
-                for_stop.append(s - half)
+        s = stop_line_on(path, sl)
+        if s is not None and s > front:
+            for_stop.append(s - half)
     if for_stop:
         return min(for_stop)
     if pred.ids.shape[0]:

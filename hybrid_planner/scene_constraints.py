@@ -13,8 +13,8 @@ import numpy as np
 
 from hybrid_planner.lane_graph import LanePath
 from hybrid_planner.prediction import Prediction
-from hybrid_planner.traffic_rules import speed_cap, stop_line_binds
-from hybrid_planner.types import Scene, StateIdx
+from hybrid_planner.traffic_rules import speed_cap, stop_line_binds, stop_line_on
+from hybrid_planner.types import BoxIdx, Scene, StateIdx
 from solvers.constraints import ConstraintSet, Corridor, KeepOut, SpeedLimit, StopLine
 from solvers.dynamics import VehicleParams
 
@@ -34,10 +34,9 @@ def stop_line_gap(scene: Scene, path: LanePath) -> float | None:
     v = float(scene.ego.state[StateIdx.V])
     gaps = []
     for sl in scene.stop_lines:
-        if sl.active and sl.lane_id in path.lane_ids:
-            s_stop = float(line.project(sl.points.mean(axis=0)[None])[0][0])
-            if stop_line_binds(sl, s_stop, front, v):
-                gaps.append(max(s_stop - front, 0.0))
+        s_stop = stop_line_on(path, sl) if sl.active else None
+        if s_stop is not None and stop_line_binds(sl, s_stop, front, v):
+            gaps.append(max(s_stop - front, 0.0))
     return min(gaps) if gaps else None
 
 
@@ -46,9 +45,10 @@ def scene_constraints(
 ) -> ConstraintSet:
     """Constraints for smoothing the proposal's candidates in ``scene``.
 
-    Keep-out applies to agents ahead of the ego now (a follower closing in from behind is not
-    the ego's to avoid in a non-reactive replay, and pushing away from it would speed the ego
-    up); the stop line is the nearest active one ahead of the ego's front on its path.
+    Keep-out applies to agents ahead of or beside the ego now (whose front is ahead of the ego's
+    centre along its heading: a follower closing in from behind is not the ego's to avoid in a
+    non-reactive replay, and pushing away from it would speed the ego up); the stop line is the
+    nearest active one ahead of the ego's front on its path.
     """
     path = proposal.paths[proposal.ego_path]
     line = path.line
@@ -67,7 +67,11 @@ def scene_constraints(
     if pred.ids.shape[0]:
         ego = scene.ego.state
         rel = pred.boxes[0, :, :2] - ego[None, :2]
-        ahead = rel[:, 0] * np.cos(ego[StateIdx.YAW]) + rel[:, 1] * np.sin(ego[StateIdx.YAW]) > 0
+        along = rel[:, 0] * np.cos(ego[StateIdx.YAW]) + rel[:, 1] * np.sin(ego[StateIdx.YAW])
+        # ahead: the agent's front (half its length, as if aligned) ahead of the ego's centre,
+        # so that a car beside the ego counts too (its centre may be behind the ego's); a
+        # follower's front is behind the ego's rear
+        ahead = along + pred.boxes[0, :, BoxIdx.LENGTH] / 2.0 > 0.0
         valid = pred.valid & ahead[None, :]
         cs = cs.with_(
             keep_out=KeepOut(pred.boxes, valid, KEEP_OUT_MARGIN, scene.ego.length, scene.ego.width)

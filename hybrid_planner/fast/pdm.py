@@ -21,10 +21,12 @@ from hybrid_planner.geometry import FloatArray, Polyline
 from hybrid_planner.lane_graph import LaneGraph, LanePath
 from hybrid_planner.prediction import Prediction
 from hybrid_planner.traffic_rules import (
-    GOAL_SPEED_MARGIN,
     STOP_LINE_BEHIND,
+    goal_speed_band,
+    goal_speed_need,
     speed_cap,
     stop_line_binds,
+    stop_line_on,
 )
 from hybrid_planner.types import (
     BoolArray,
@@ -120,9 +122,8 @@ class PDMProposer:
         if scene.goal is not None and scene.goal.velocity is not None and not slowing:
             # a cruise speed (ours or the slow pathway's) stays inside the goal's interval; an
             # explicit STOP / YIELD / WAIT / DECELERATE is obeyed even if it misses the goal
-            lo, hi = scene.goal.velocity
-            margin = GOAL_SPEED_MARGIN * (hi - lo)
-            v = float(np.clip(v, max(lo + margin, 0.0), max(hi - margin, 0.0)))
+            lo, hi = goal_speed_band(scene) or (0.0, np.inf)
+            v = float(np.clip(v, max(lo, 0.0), max(hi, 0.0)))
         return float(max(v, 0.0))
 
     def reference_paths(
@@ -281,14 +282,14 @@ class PDMProposer:
             cols_s.append(np.full((t1, 1), s_obs))
             cols_v.append(np.zeros((t1, 1)))
         for sl in scene.stop_lines:
-            if not sl.active or sl.lane_id not in path.lane_ids:
+            s_stop = stop_line_on(path, sl) if sl.active else None
+            if s_stop is None:
                 continue
-            s_stop, _ = line.project(sl.points.mean(axis=0)[None])
-            if not stop_line_binds(sl, float(s_stop[0]), front, float(ego.state[StateIdx.V])):
+            if not stop_line_binds(sl, s_stop, front, float(ego.state[StateIdx.V])):
                 continue  # passed, or yellow and too close to stop comfortably: go
             # (never behind the point where the simulation stops looking: a line at or just
             # behind the front still holds the ego)
-            s_obs = max(s_stop[0] - self.config.stop_margin, front - STOP_LINE_BEHIND + 0.01)
+            s_obs = max(s_stop - self.config.stop_margin, front - STOP_LINE_BEHIND + 0.01)
             cols_s.append(np.full((t1, 1), s_obs))
             cols_v.append(np.zeros((t1, 1)))
         if not cols_s:
@@ -326,9 +327,12 @@ class PDMProposer:
         ]
         # speed allowed by the curvature ahead, per path point (padded with the last value)
         v_allow = np.empty((len(paths), n_pts))
+        need = goal_speed_need(scene)
         for j, pp in enumerate(paths):
-            # (the lanes' limits ahead too: Scene.speed_limit is the one at the ego)
-            va = curve_speed_profile(pp.line, cfg.curve_lat_accel, cfg.curve_decel, pp.speed_limit)
+            # the lanes' limits ahead too (Scene.speed_limit is the one at the ego), raised to
+            # what the goal demands as speed_cap raises the scene's
+            limit = pp.speed_limit if need is None else np.maximum(pp.speed_limit, need)
+            va = curve_speed_profile(pp.line, cfg.curve_lat_accel, cfg.curve_decel, limit)
             v_allow[j, : va.shape[0]] = va
             v_allow[j, va.shape[0] :] = va[-1]
         m_max = max(o[0].shape[1] for o in obst)

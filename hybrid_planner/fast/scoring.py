@@ -17,7 +17,7 @@ from hybrid_planner.fast.pdm import Proposal
 from hybrid_planner.geometry import FloatArray
 from hybrid_planner.lane_graph import LaneGraph
 from hybrid_planner.prediction import Prediction
-from hybrid_planner.traffic_rules import speed_cap, stop_line_binds
+from hybrid_planner.traffic_rules import speed_cap, stop_line_binds, stop_line_on
 from hybrid_planner.types import (
     BoolArray,
     Candidates,
@@ -198,14 +198,14 @@ def score_candidates(
         progress[sel] = s[:, -1] - s[:, 0]
         terms[sel, ScoreTerm.LANE_OFFSET] = np.mean(np.abs(lat), axis=1)
         for sl in scene.stop_lines:
-            if sl.active and sl.lane_id in path.lane_ids:
-                s_stop, _ = path.line.project(sl.points.mean(axis=0)[None])
+            s_line = stop_line_on(path, sl) if sl.active else None
+            if s_line is not None:
                 front = s + ego.length / 2.0
-                if not stop_line_binds(sl, float(s_stop[0]), float(front[0, 0]), v_ego):
+                if not stop_line_binds(sl, s_line, float(front[0, 0]), v_ego):
                     continue  # passed, or yellow and too close to stop: going is allowed
                 # crossing: moving on past it (a front already up to 0.5 m over it counts
                 # from where it is)
-                start = np.maximum(front[:, 0], s_stop[0])
+                start = np.maximum(front[:, 0], s_line)
                 crossed = front[:, -1] > start + 0.1
                 stop_cost[sel] += crossed
         if corridor and path.lane_ids:
