@@ -9,6 +9,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from hybrid_planner.types import ValidationError
+
 FloatArray = NDArray[np.float64]
 
 
@@ -22,15 +24,27 @@ class Polyline:
 
     @staticmethod
     def from_points(xy: FloatArray) -> Polyline:
-        """Build from points, dropping consecutive duplicates (needs >= 2 distinct points)."""
+        """Build from finite points, dropping consecutive duplicates (within 1e-6 m; needs >= 2
+        distinct points).
+
+        Raises:
+            ValidationError: not ``(P, 2)``, a NaN / inf coordinate, or fewer than 2 distinct
+                points.
+        """
         pts = np.asarray(xy, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 2:
-            raise ValueError(f"polyline: expected (P, 2) points, got {pts.shape}")
+            raise ValidationError(f"polyline: expected (P, 2) points, got {pts.shape}")
+        bad = ~np.isfinite(pts).all(axis=1)
+        if bad.any():
+            raise ValidationError(
+                f"polyline: points must be finite, point {int(np.argmax(bad))} is "
+                f"{pts[int(np.argmax(bad))].tolist()}"
+            )
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         keep = np.concatenate(([True], seg > 1e-6))
         pts = pts[keep]
         if pts.shape[0] < 2:
-            raise ValueError("polyline: needs at least 2 distinct points")
+            raise ValidationError("polyline: needs at least 2 distinct points")
         s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))))
         return Polyline(pts, s)
 
@@ -40,7 +54,8 @@ class Polyline:
         return float(self.s[-1])
 
     def resample(self, ds: float) -> Polyline:
-        """Uniformly spaced copy with spacing close to ``ds`` [m]."""
+        """Uniformly spaced copy with spacing close to ``ds`` [m] (finite, > 0)."""
+        check_spacing("resample: ds", ds)
         n = max(2, int(np.ceil(self.length / ds)) + 1)
         return Polyline.from_points(self.interpolate(np.linspace(0.0, self.length, n)))
 
@@ -108,8 +123,32 @@ class Polyline:
         return s.reshape(pts.shape[:-1]), lat.reshape(pts.shape[:-1])
 
 
+def check_spacing(name: str, ds: float) -> None:
+    """Raise :class:`ValidationError` unless ``ds`` is a finite number > 0."""
+    if not np.isfinite(ds) or ds <= 0.0:
+        raise ValidationError(f"{name}: must be finite and > 0, got {ds}")
+
+
+MITRE_LIMIT = 4.0  # [-] most a vertex of offset_points moves, in multiples of |offset|
+
+
 def offset_points(line: Polyline, offset: float) -> FloatArray:
-    """Points of ``line`` shifted by ``offset`` [m] to the left (negative: right)."""
-    yaw = line.heading(line.s)
-    normal = np.stack((-np.sin(yaw), np.cos(yaw)), axis=-1)
-    return line.xy + offset * normal
+    """Points ``(P, 2)`` of ``line`` shifted by ``offset`` [m] to the left (negative: right).
+
+    Each inner vertex moves along the bisector of its two segments' normals, scaled by
+    1 / cos(half the turn) so that both shifted segments lie ``|offset|`` from their originals
+    (a mitre join; the scale is capped at ``MITRE_LIMIT`` at hairpins). The end points move
+    along their segment's normal.
+    """
+    d = np.diff(line.xy, axis=0)
+    d = d / np.linalg.norm(d, axis=1)[:, None]
+    n = np.stack((-d[:, 1], d[:, 0]), axis=1)  # (P-1, 2) left normal of each segment
+    n_in = np.concatenate((n[:1], n))  # (P, 2) normal of the segment into each vertex
+    n_out = np.concatenate((n, n[-1:]))  # ... and out of it
+    bis = n_in + n_out
+    norm = np.linalg.norm(bis, axis=1)
+    # a full reversal has no bisector: move along the incoming normal
+    bis = np.where(norm[:, None] > 1e-9, bis / np.maximum(norm, 1e-9)[:, None], n_in)
+    cos_half = np.sum(bis * n_in, axis=1)
+    scale = 1.0 / np.maximum(cos_half, 1.0 / MITRE_LIMIT)
+    return line.xy + offset * scale[:, None] * bis

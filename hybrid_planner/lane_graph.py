@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from hybrid_planner.geometry import FloatArray, Polyline
+from hybrid_planner.geometry import FloatArray, Polyline, check_spacing
 from hybrid_planner.types import Lane, Scene, StateIdx, ValidationError, wrap_angle
 
 
@@ -36,8 +36,17 @@ class LanePath:
         ``lane_start`` shifts with it).
 
         Always at least one segment: a window beyond the path's end gives its last segment, one
-        before its start its first.
+        before its start its first. ``lane_ids`` is kept whole, including lanes the window cut
+        away (``lane_start`` of those lies outside ``[0, length]``); use :meth:`lanes_until`
+        with the crop's arc lengths to ask which lanes it reaches.
+
+        Raises:
+            ValidationError: ``s_from`` or ``s_to`` not finite, or ``s_from > s_to``.
         """
+        if not (np.isfinite(s_from) and np.isfinite(s_to)) or s_from > s_to:
+            raise ValidationError(
+                f"crop: needs finite s_from <= s_to, got s_from={s_from}, s_to={s_to}"
+            )
         s = self.line.s
         i0 = min(max(0, int(np.searchsorted(s, s_from)) - 1), len(s) - 2)
         i1 = min(len(s), int(np.searchsorted(s, s_to)) + 2)
@@ -63,6 +72,11 @@ class LanePath:
 MAP_END_EXTENSION = 400.0  # [m] straight continuation of a path whose last lane has no successor
 # (longer than any horizon drives: 60 m/s for 6 s; with 150 m the ego braked at 45 m/s near a
 # map's end, its candidates running past the path's end scored off-road)
+EXTEND_MIN_SEGMENT = 1e-3  # [m] the extension's direction is that of the last segment longer
+# than this: a repeated last point or sub-mm survey jitter at a lane's end must not set it (SinD's
+# lanelets end in segments as short as 3.5 mm, so a longer threshold would move their extensions)
+TOUCH_GAP = 1e-6  # [m] a successor starting this close to its predecessor's end starts there
+# (its first point is dropped, as Polyline.from_points drops consecutive duplicates)
 JOIN_GAP = 1.0  # [m] consecutive lanes whose end and start are farther apart get a smooth join
 JOIN_TRIM = 1.2  # [-] at such a join both lanes are cut back by this x the gap ...
 JOIN_TRIM_MAX_FRACTION = 0.4  # [-] ... but by at most this fraction of their length
@@ -85,6 +99,24 @@ class LaneGraph:
     """
 
     def __init__(self, lanes: tuple[Lane, ...], ds: float = 1.0) -> None:
+        """Build the look-ups.
+
+        Args:
+            lanes: the map's lanes; ids must be unique.
+            ds: [m] point spacing of :meth:`path`'s centreline (finite, > 0).
+
+        Raises:
+            ValidationError: a duplicate lane id, a bad ``ds``, a centreline that is not a
+                polyline of finite points, or a neighbour that runs the other way.
+        """
+        seen_ids: set[int] = set()
+        for lane in lanes:
+            if lane.id in seen_ids:
+                raise ValidationError(
+                    f"lanes: duplicate lane id {lane.id}; lane ids must be unique"
+                )
+            seen_ids.add(lane.id)
+        check_spacing("LaneGraph: ds", ds)
         self.lanes = {lane.id: lane for lane in lanes}
         self.ds = ds
         pts, owner = [], []
@@ -93,7 +125,7 @@ class LaneGraph:
             try:
                 line = Polyline.from_points(lane.centerline)
             except ValueError as exc:
-                raise ValueError(f"lane {lane.id}: centerline: {exc}") from None
+                raise ValidationError(f"lane {lane.id}: centerline: {exc}") from None
             self._lines[lane.id] = line
             dense = line.resample(min(ds, max(line.length / 2.0, 0.1)))
             pts.append(dense.xy)
@@ -141,7 +173,14 @@ class LaneGraph:
 
     def centreline(self, lane_id: int) -> Polyline:
         """The lane's centreline as a polyline."""
+        self._check_ids("centreline", (lane_id,))
         return self._lines[lane_id]
+
+    def _check_ids(self, where: str, lane_ids: tuple[int, ...]) -> None:
+        """Raise :class:`ValidationError` naming the first of ``lane_ids`` not in the graph."""
+        for lid in lane_ids:
+            if lid not in self.lanes:
+                raise ValidationError(f"{where}: unknown lane id {lid}")
 
     def ego_lane(self, scene: Scene) -> int | None:
         """The lane the ego is on: :meth:`nearest_lane` at its position and yaw, route first.
@@ -165,11 +204,19 @@ class LaneGraph:
         of it. Lanes whose heading differs from ``yaw`` by more than 60 degrees are skipped;
         lanes in ``prefer`` (the route) win ties within 1 m. Returns None when no lane is within
         ``max_dist`` [m].
+
+        Raises:
+            ValidationError: ``xy`` is not a finite ``(2,)`` point or ``yaw`` is not finite.
         """
+        xy = np.asarray(xy, dtype=np.float64)
+        if xy.shape != (2,) or not np.isfinite(xy).all():
+            raise ValidationError(f"nearest_lane: xy must be a finite (2,) point, got {xy!r}")
+        if yaw is not None and not np.isfinite(yaw):
+            raise ValidationError(f"nearest_lane: yaw must be finite or None, got {yaw}")
         if self._tree is None:
             return None
         k = min(32, len(self._owner))
-        dist, idx = self._tree.query(np.asarray(xy, dtype=np.float64), k=k)
+        dist, idx = self._tree.query(xy, k=k)
         dist, idx = np.atleast_1d(dist), np.atleast_1d(idx)
         best: tuple[float, int] | None = None
         seen: set[int] = set()
@@ -189,8 +236,8 @@ class LaneGraph:
                     if dyaw > np.pi / 3:
                         continue
                     cost += 2.0 * dyaw
-                # being beyond a lane's ends counts as distance too
-                cost += max(0.0, -float(s[0])) + max(0.0, float(s[0]) - line.length)
+                # beyond a lane's ends project() clamps to the end point, so |lat| is already
+                # the distance from that end point: no separate term for being past an end
                 lane_cost = cost if lane_cost is None else min(lane_cost, cost)
             if lane_cost is None:
                 continue
@@ -205,8 +252,14 @@ class LaneGraph:
     ) -> tuple[int, ...]:
         """Lanes from ``start`` along successors until ``min_length`` [m] is covered.
 
-        At a fork the successor on ``route`` is taken, else the first listed.
+        At a fork the successor on ``route`` is taken, else the first listed. A lane is not
+        visited twice: on a ring road the sequence stops after one lap, possibly short of
+        ``min_length``, and :meth:`path` does not extend it (its last lane has successors).
+
+        Raises:
+            ValidationError: ``start`` is not a lane of the graph.
         """
+        self._check_ids("lane_sequence", (start,))
         seq = [start]
         total = self._lines[start].length
         on_route = set(route)
@@ -229,6 +282,9 @@ class LaneGraph:
         cached = self._path_cache.get(lane_ids)
         if cached is not None:
             return cached
+        if not lane_ids:
+            raise ValidationError("path: lane_ids is empty")
+        self._check_ids("path", lane_ids)
         gaps = [
             float(np.linalg.norm(self._lines[b].xy[0] - self._lines[a].xy[-1]))
             for a, b in zip(lane_ids[:-1], lane_ids[1:], strict=True)
@@ -241,26 +297,33 @@ class LaneGraph:
             total = 0.0
             for n, lid in enumerate(lane_ids):
                 c = self.lanes[lid].centerline
-                c = c if n == 0 else c[1:]
+                # a successor starting where its predecessor ends starts there; one up to
+                # JOIN_GAP off keeps its first point (a short straight step, not a diagonal
+                # across the successor's first segment)
+                step = 0.0 if n == 0 else gaps[n - 1]
+                if n > 0 and step <= TOUCH_GAP:
+                    c, step = c[1:], 0.0
                 pts.append(c)
                 limits.append(np.full(c.shape[0], self.lanes[lid].speed_limit))
-                starts_l.append(total)
-                total += self._lines[lid].length
+                starts_l.append(total + step)
+                total += step + self._lines[lid].length
             raw_pts = np.concatenate(pts)
             start_idx = None
         # where the map ends (a scenario's edge, not a wall) the path continues straight so that
         # candidates and their scoring do not treat the map's end as an obstacle
-        extend = not any(s in self.lanes for s in self.lanes[lane_ids[-1]].successors)
+        extend = self._ends_map(lane_ids[-1])
+        direction = _end_direction(raw_pts)
         if extend:
-            raw_pts = _extend(raw_pts)
+            raw_pts = _extend(raw_pts, direction)
             limits.append(limits[-1][-1:])
         raw = Polyline.from_points(raw_pts)
         line = raw.resample(self.ds)
-        # speed limit: nearest raw vertex
+        # speed limit: that of the first raw vertex at or after each point, i.e. of the lane
+        # whose segment the point lies on (a point exactly on a junction vertex: the earlier lane)
         lim_raw = np.concatenate(limits)
         raw_s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(raw_pts, axis=0), axis=1))))
         j = np.clip(np.searchsorted(raw_s, line.s), 0, len(lim_raw) - 1)
-        left, right = self._edges(lane_ids, line, extend)
+        left, right = self._edges(lane_ids, line, direction if extend else None)
         starts = np.array(starts_l) if start_idx is None else raw_s[start_idx]
         lp = LanePath(lane_ids, line, left, right, lim_raw[j], starts)
         self._path_cache[lane_ids] = lp
@@ -307,9 +370,11 @@ class LaneGraph:
                 limits.append(np.full(conn.shape[0], lim))
                 start_idx[i] = count + conn.shape[0] // 2
                 count += conn.shape[0]
-            elif i > 0:
+            elif i > 0 and gaps[i - 1] <= TOUCH_GAP:
                 c = c[1:]  # starts where the previous lane ended
                 start_idx[i] = count - 1
+            elif i > 0:
+                start_idx[i] = count  # up to JOIN_GAP off: keeps its first point
             pts.append(c)
             limits.append(np.full(c.shape[0], limit))
             count += c.shape[0]
@@ -371,10 +436,16 @@ class LaneGraph:
             cur = next((s for s in succ if s in corridor), succ[0] if succ else None)
         return False
 
+    def _ends_map(self, lane_id: int) -> bool:
+        """True when ``lane_id`` has no successor in the graph (the map ends there)."""
+        return not any(s in self.lanes for s in self.lanes[lane_id].successors)
+
     def _edges(
-        self, lane_ids: tuple[int, ...], line: Polyline, extend: bool
+        self, lane_ids: tuple[int, ...], line: Polyline, extend: FloatArray | None
     ) -> tuple[FloatArray, FloatArray]:
-        """Lateral offsets of the outermost same-direction boundaries along ``line``."""
+        """Lateral offsets of the outermost same-direction boundaries along ``line``; with
+        ``extend`` (the unit direction ``(2,)`` of the path's map-end extension) both boundaries
+        continue parallel to it."""
         left_pts, right_pts = [], []
         for lid in lane_ids:
             lane = self.lanes[lid]
@@ -390,7 +461,9 @@ class LaneGraph:
             left_pts.append(lft.left)
             right_pts.append(rgt.right)
         try:
-            return _offsets(line, np.concatenate(left_pts), np.concatenate(right_pts), extend)
+            return _offsets(
+                line, np.concatenate(left_pts), np.concatenate(right_pts), extend, extend
+            )
         except ValueError as exc:
             raise ValueError(f"lanes {list(lane_ids)}: road edges: {exc}") from None
 
@@ -398,11 +471,27 @@ class LaneGraph:
         self, line: Polyline, left_lanes: tuple[int, ...], right_lanes: tuple[int, ...]
     ) -> tuple[FloatArray, FloatArray]:
         """Offsets ``(P,)`` [m] along ``line`` of the left boundary of ``left_lanes`` (>= 0.5)
-        and the right boundary of ``right_lanes`` (<= -0.5): a corridor over chosen lanes."""
-        extend = not any(s in self.lanes for s in self.lanes[left_lanes[-1]].successors)
+        and the right boundary of ``right_lanes`` (<= -0.5): a corridor over chosen lanes.
+
+        Each side is extended on its own where its last lane ends the map, parallel to that
+        lane's centreline extension (as :meth:`path` extends it).
+
+        Raises:
+            ValidationError: ``left_lanes`` or ``right_lanes`` empty or naming unknown lanes.
+        """
+        if not left_lanes or not right_lanes:
+            raise ValidationError(
+                f"lane_offsets: left_lanes and right_lanes must be non-empty, got "
+                f"{left_lanes}, {right_lanes}"
+            )
+        self._check_ids("lane_offsets", (*left_lanes, *right_lanes))
+        ext = [
+            _end_direction(self.lanes[lanes[-1]].centerline) if self._ends_map(lanes[-1]) else None
+            for lanes in (left_lanes, right_lanes)
+        ]
         left = np.concatenate([self.lanes[i].left for i in left_lanes])
         right = np.concatenate([self.lanes[i].right for i in right_lanes])
-        return _offsets(line, left, right, extend)
+        return _offsets(line, left, right, ext[0], ext[1])
 
 
 def neighbour_heading_gap(lane: Polyline, neighbour: Polyline) -> float:
@@ -428,11 +517,29 @@ def neighbour_heading_gap(lane: Polyline, neighbour: Polyline) -> float:
 
 
 def _offsets(
-    line: Polyline, left_b: FloatArray, right_b: FloatArray, extend: bool
+    line: Polyline,
+    left_b: FloatArray,
+    right_b: FloatArray,
+    extend_left: FloatArray | None,
+    extend_right: FloatArray | None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Distances from ``line``'s points to two boundary polylines, as signed offsets."""
-    if extend:
-        left_b, right_b = _extend(left_b), _extend(right_b)
+    """Distances from ``line``'s points to two boundary polylines, as signed offsets.
+
+    A boundary with an ``extend_*`` direction ``(2,)`` continues straight along it past its
+    end: the centreline's extension direction, so that beyond the map's end the boundary runs
+    parallel to the extended centreline and the offsets stay those at the map's end (a
+    boundary extended along its own last segment would cross or leave the centreline where
+    the lane narrows or widens there).
+
+    The distances are taken as magnitudes: where a path point lies outside a boundary (a
+    smooth join cutting across the straight step between two lanes' boundaries) the offset is
+    that point's distance to the boundary, not negative. Keeping the sign would floor the
+    corridor to 0.5 m at highway-env's roundabout joins, so the magnitude is kept on purpose.
+    """
+    if extend_left is not None:
+        left_b = _extend(left_b, extend_left)
+    if extend_right is not None:
+        right_b = _extend(right_b, extend_right)
     # exact distance to the boundary polylines; a small floor keeps the corridor non-empty
     _, dl = Polyline.from_points(left_b).project(line.xy)
     _, dr = Polyline.from_points(right_b).project(line.xy)
@@ -456,8 +563,21 @@ def _hermite(p0: FloatArray, h0: float, p1: FloatArray, h1: float) -> FloatArray
     )
 
 
-def _extend(points: FloatArray) -> FloatArray:
-    """Append one point ``MAP_END_EXTENSION`` [m] straight on along the last segment."""
-    d = points[-1] - points[-2]
-    d = d / max(float(np.linalg.norm(d)), 1e-9)
-    return np.concatenate((points, points[-1:] + MAP_END_EXTENSION * d[None]))
+def _end_direction(points: FloatArray) -> FloatArray:
+    """Unit direction ``(2,)`` of the last segment of ``points (P, 2)`` longer than
+    ``EXTEND_MIN_SEGMENT`` (repeated points and sub-mm jitter at the end are skipped); the
+    overall chord when there is none."""
+    seg_len = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    long_enough = np.nonzero(seg_len > EXTEND_MIN_SEGMENT)[0]
+    if long_enough.size:
+        k = int(long_enough[-1])
+        d = points[k + 1] - points[k]
+    else:
+        d = points[-1] - points[0]
+    return d / max(float(np.linalg.norm(d)), 1e-9)
+
+
+def _extend(points: FloatArray, direction: FloatArray) -> FloatArray:
+    """Append one point ``MAP_END_EXTENSION`` [m] on from the last point along the unit
+    ``direction (2,)``."""
+    return np.concatenate((points, points[-1:] + MAP_END_EXTENSION * direction[None]))

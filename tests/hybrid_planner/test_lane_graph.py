@@ -73,9 +73,10 @@ def test_touching_lanes_are_concatenated_as_before() -> None:
     b = _straight(20.0 + 0.5 * JOIN_GAP, 40.0, 0.0)  # within the join tolerance
     g = LaneGraph((_lane(0, a, succ=(1,)), _lane(1, b, pred=(0,))))
     p = g.path((0, 1))
-    assert p.lane_start == pytest.approx([0.0, 20.0])
+    # lane 1 starts where it starts, 0.5 m on (its first point was dropped and lane_start
+    # ignored the gap before the gap rule of TOUCH_GAP); + the map-end extension
+    assert p.lane_start == pytest.approx([0.0, 20.5])
     assert np.allclose(p.line.xy[:, 1], 0.0)
-    # the first point of lane 1 is dropped (old behaviour); + the map-end extension
     assert p.line.length == pytest.approx(40.0 + MAP_END_EXTENSION, abs=1e-6)
 
 
