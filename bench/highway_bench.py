@@ -24,7 +24,7 @@ from hybrid_planner.cli import HIGHWAY_ENVS, parse_seeds
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.configs import highway_env_config
 
-VARIANTS = ("default", "fast_only", "first_reward", "safety_only", "raw")
+VARIANTS = ("default", "fast_only", "first_reward", "safety_only", "raw", "alpha_safety_1")
 
 
 def variant_config(name: str) -> PlannerConfig:
@@ -36,6 +36,8 @@ def variant_config(name: str) -> PlannerConfig:
         return dataclasses.replace(cfg, ranking="first")
     if name == "safety_only":
         return dataclasses.replace(cfg, ranking="safety_only")
+    if name == "alpha_safety_1":  # the reward's safety weighed as the other components
+        return dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, alpha_safety=1.0))
     if name == "raw":  # the solver stage off: no smoothing, no refinement
         raw = dataclasses.replace(cfg.smoothing, enabled=False, refine_top=0)
         return dataclasses.replace(cfg, smoothing=raw)
