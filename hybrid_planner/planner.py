@@ -49,7 +49,6 @@ from hybrid_planner.types import (
     Pathway,
     PlanResult,
     Scene,
-    StateIdx,
     Trajectory,
     ValidationError,
 )
@@ -499,10 +498,7 @@ class HybridPlanner:
             ego = scene.ego
             s_ego = float(path.line.project(ego.state[None, :2])[0][0])
             gaps.append(stop_distance(scene, path, pred) - s_ego)  # (centre to centre)
-            # (a standing ego's speed may be -1e-17: V_target is >= 0)
-            v = max(
-                0.0, min(float(ego.state[StateIdx.V]), self.proposer.desired_speed(scene, None))
-            )
+            v = self.proposer.stop_cruise_speed(scene)
         else:
             v = self.proposer.desired_speed(scene, feedback)
         for gap in gaps:

@@ -126,6 +126,13 @@ class PDMProposer:
             v = float(np.clip(v, max(lo, 0.0), max(hi, 0.0)))
         return float(max(v, 0.0))
 
+    def stop_cruise_speed(self, scene: Scene) -> float:
+        """Cruise speed [m/s] under STOP / YIELD / WAIT: no faster than now (nor than the
+        cruise speed without feedback); the stop point then brakes the proposals. >= 0 (a
+        standing ego's speed may be -1e-17)."""
+        v_ego = max(float(scene.ego.state[StateIdx.V]), 0.0)
+        return min(v_ego, self.desired_speed(scene, None))
+
     def reference_paths(
         self, scene: Scene, lanes: LaneGraph, feedback: Feedback | None
     ) -> tuple[list[LanePath], int, int]:
@@ -180,8 +187,7 @@ class PDMProposer:
             # there, the IDM cruising at no more than the current speed: it brakes as hard as
             # that stop needs, not harder) and the stop at once (target 0, braking up to
             # max_decel) for the ranking to take where it must
-            v_ego = max(float(scene.ego.state[StateIdx.V]), 0.0)
-            v_des = min(v_ego, self.desired_speed(scene, None))
+            v_des = self.stop_cruise_speed(scene)
             # (standing: both would be the same candidate)
             factors: tuple[float, ...] = STOP_FACTORS if v_des >= STOP_MOVING else (0.0,)
         else:
