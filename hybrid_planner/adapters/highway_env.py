@@ -720,7 +720,8 @@ def to_action(accel: float, steer: float) -> np.ndarray:
     """(acceleration [m/s^2], steering [rad]) -> ``ContinuousAction`` input ``(2,)`` in [-1, 1].
 
     ``steer`` is in the Scene frame (positive turns towards +y of the Scene, i.e. left); the
-    action carries highway-env's ``-steer`` (the Scene is its world mirrored, module docstring).
+    action carries highway-env's ``-steer`` (the Scene is its frame reflected in the x axis,
+    module docstring).
     """
     return np.clip(
         np.array([accel / ACCEL_LIMIT, -steer / STEER_LIMIT], dtype=np.float32), -1.0, 1.0
