@@ -88,7 +88,11 @@ def vehicle_params(vehicle_type: str = "BMW_320i") -> VehicleParams:
         raise ValueError(
             f"unknown vehicle type {vehicle_type!r} (known: {', '.join(sorted(factories))})"
         )
-    p = factories[vehicle_type]()
+    return vehicle_params_from(factories[vehicle_type]())
+
+
+def vehicle_params_from(p: Any) -> VehicleParams:
+    """:class:`VehicleParams` of a ``vehiclemodels`` parameter set (``parameters_vehicleN()``)."""
     return VehicleParams(
         length=float(p.l),
         width=float(p.w),

@@ -160,6 +160,7 @@ def test_vehicle_params_reject_unusable_values(kw: dict[str, Any], field: str) -
 
 def test_vehicle_params_accept_commonroads_vehicles() -> None:
     pytest.importorskip("vehiclemodels")
+
     from vehiclemodels import (
         parameters_vehicle1,
         parameters_vehicle2,
@@ -167,27 +168,15 @@ def test_vehicle_params_accept_commonroads_vehicles() -> None:
         parameters_vehicle4,
     )
 
+    from hybrid_planner.adapters._commonroad_solution import vehicle_params_from
+
     for make in (
         parameters_vehicle1.parameters_vehicle1,
         parameters_vehicle2.parameters_vehicle2,
         parameters_vehicle3.parameters_vehicle3,
         parameters_vehicle4.parameters_vehicle4,
     ):
-        q = make()
-        VehicleParams(
-            length=float(q.l),
-            width=float(q.w),
-            a=float(q.a),
-            b=float(q.b),
-            steer_min=float(q.steering.min),
-            steer_max=float(q.steering.max),
-            steer_rate_min=float(q.steering.v_min),
-            steer_rate_max=float(q.steering.v_max),
-            v_min=float(q.longitudinal.v_min),
-            v_max=float(q.longitudinal.v_max),
-            v_switch=float(q.longitudinal.v_switch),
-            a_max=float(q.longitudinal.a_max),
-        )
+        vehicle_params_from(make())  # (VehicleParams validates on construction)
 
 
 def test_steer_rates_of_integer_angles_are_not_truncated() -> None:
