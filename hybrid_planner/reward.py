@@ -943,14 +943,38 @@ def _term_weights(config: RewardConfig) -> tuple[FloatArray, FloatArray]:
 
 
 def _check_terms(terms: ArrayLike, caller: str) -> FloatArray:
-    """``terms`` as float64 with ``len(RewardTerm)`` columns on the last axis."""
+    """``terms`` as float64 with ``len(RewardTerm)`` columns on the last axis, each a cost
+    >= 0 (``+inf`` allowed: an infinite cost); NaN or a negative value (``-inf`` too) is a
+    ValueError naming the first such term and its index."""
     t = np.asarray(terms, dtype=np.float64)
     if t.ndim == 0 or t.shape[-1] != len(RewardTerm):
         raise ValueError(
             f"{caller}: terms must be (..., {len(RewardTerm)}), one column per RewardTerm, "
             f"got shape {t.shape}"
         )
+    if not (t >= 0.0).all():  # False for NaN too
+        at = tuple(int(i) for i in np.argwhere(~(t >= 0.0))[0])
+        value = float(t[at])
+        what = "NaN" if math.isnan(value) else f"negative ({value})"
+        name = RewardTerm(at[-1]).name
+        lead = at[:-1]
+        where = "" if not lead else f" of candidate {lead[0] if len(lead) == 1 else lead}"
+        raise ValueError(
+            f"{caller}: raw term {name}{where} is {what} (terms[{', '.join(map(str, at))}]); "
+            "raw terms are costs, >= 0 (+inf allowed)"
+        )
     return t
+
+
+def _weighted(t: FloatArray, scale: FloatArray, offset: FloatArray) -> FloatArray:
+    """``t * scale + offset`` for checked terms ``t`` (weights finite and >= 0), a ``+inf``
+    term's cost ``+inf`` whatever its weight (``0 * inf`` would be NaN)."""
+    if np.isfinite(t).all():
+        return t * scale + offset
+    with np.errstate(invalid="ignore"):
+        out = t * scale + offset
+    out[np.isposinf(t)] = np.inf
+    return out
 
 
 def weighted_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
@@ -962,6 +986,8 @@ def weighted_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
 
     Returns:
         ``(..., len(RewardTerm))`` weighted costs [reward units], >= 0; their sum is ``-combine``.
+        The terms are checked as in :func:`combine` (NaN or negative: ValueError; ``+inf``
+        gives an infinite cost whatever the weight).
     """
     return _weighted_costs(terms, config, "weighted_costs")
 
@@ -969,18 +995,23 @@ def weighted_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
 def _weighted_costs(terms: ArrayLike, config: RewardConfig, caller: str) -> FloatArray:
     """:func:`weighted_costs`, naming ``caller`` in the shape error."""
     scale, offset = _weights(config)
-    return _check_terms(terms, caller) * scale + offset
+    return _weighted(_check_terms(terms, caller), scale, offset)
 
 
 def combine(terms: FloatArray, config: RewardConfig) -> FloatArray:
     """The reward: minus the weighted sum of the raw terms (higher is better).
 
     Args:
-        terms: ``(K, len(RewardTerm))`` (or any leading shape) raw terms.
+        terms: ``(K, len(RewardTerm))`` (or any leading shape) raw terms, costs >= 0 as
+            :func:`reward_terms` returns them; ``+inf`` is an infinite cost (F = ``-inf``, a
+            rejected candidate, whatever the term's weight).
         config: the weights.
 
     Returns:
-        ``(K,)`` reward [reward units], <= 0.
+        ``(K,)`` reward [reward units], <= 0 (``-inf`` where a term is ``+inf``).
+
+    Raises:
+        ValueError: for a wrong shape, or a NaN or negative term (naming it and its index).
     """
     return -np.sum(_weighted_costs(terms, config, "combine"), axis=-1)
 
@@ -997,10 +1028,13 @@ def component_costs(terms: FloatArray, config: RewardConfig) -> FloatArray:
 
     Returns:
         ``(K, 4)`` component costs, columns indexed by :class:`RewardComponent`.
+
+    Raises:
+        ValueError: as :func:`combine` (wrong shape, NaN or negative term).
     """
     w, c = _term_weights(config)
     # W and c alone: never alpha applied and divided back out, so a zero alpha keeps its cost
-    per_term = _check_terms(terms, "component_costs") * w + c
+    per_term = _weighted(_check_terms(terms, "component_costs"), w, c)
     # the terms of a component are adjacent columns (checked at import), summed in order
     return np.add.reduceat(per_term, _COMPONENT_START, axis=-1)
 
@@ -1140,11 +1174,23 @@ def laplace_scale(samples: ArrayLike, axis: int = -1) -> FloatArray:
         ``b`` [units of the samples] with ``axis`` removed, >= 0.
 
     Raises:
-        ValueError: for a scalar, no samples, or a non-finite sample.
+        ValueError: for a scalar, an ``axis`` out of range, no samples, or a non-finite sample.
+        TypeError: for an ``axis`` that is not an int (a bool neither).
     """
     x = np.asarray(samples, dtype=np.float64)
     if x.ndim == 0:
         raise ValueError("laplace_scale: samples must have a sample axis, got a scalar")
+    if isinstance(axis, bool | np.bool_):
+        raise TypeError(f"laplace_scale: axis must be an int, got the bool {axis}")
+    try:
+        axis = operator.index(axis)
+    except TypeError:
+        raise TypeError(f"laplace_scale: axis must be an int, got {axis!r}") from None
+    if not -x.ndim <= axis < x.ndim:
+        raise ValueError(
+            f"laplace_scale: axis {axis} out of range for samples of shape {x.shape} "
+            f"(ndim {x.ndim}: -{x.ndim} <= axis < {x.ndim})"
+        )
     n = x.shape[axis]
     if n == 0:
         raise ValueError(f"laplace_scale: no samples along axis {axis} (shape {x.shape})")

@@ -109,6 +109,57 @@ def test_term_arrays_need_one_column_per_term() -> None:
         combine(np.float64(1.0), CFG)  # type: ignore[arg-type]
 
 
+_TERM_FNS = (combine, component_costs, weighted_costs)
+
+
+@pytest.mark.parametrize("fn", _TERM_FNS, ids=lambda f: f.__name__)
+@pytest.mark.parametrize(
+    ("value", "what"),
+    [(np.nan, "NaN"), (-0.5, r"negative \(-0\.5\)"), (-np.inf, r"negative \(-inf\)")],
+)
+def test_nan_or_negative_terms_are_rejected_naming_the_term_and_index(
+    fn: Any, value: float, what: str
+) -> None:
+    """Raw terms are costs >= 0; a NaN or negative one was summed into F silently (a NaN F,
+    or a negative cost raising a candidate's reward above 0)."""
+    terms = np.ones((5, len(RewardTerm)))
+    terms[3, RewardTerm.SPEED_ERROR] = value
+    terms[4, RewardTerm.COLLISION] = value  # the first one (row-major) is named
+    msg = rf"{fn.__name__}: raw term SPEED_ERROR of candidate 3 is {what} \(terms\[3, 8\]\)"
+    with pytest.raises(ValueError, match=msg):
+        fn(terms, CFG)
+    # one candidate (no leading axis) and a batch of batches name their index likewise
+    with pytest.raises(ValueError, match=rf"raw term SPEED_ERROR is {what} \(terms\[8\]\)"):
+        fn(terms[3], CFG)
+    with pytest.raises(ValueError, match=r"SPEED_ERROR of candidate \(1, 0\).*terms\[1, 0, 8\]"):
+        fn(terms[1:].reshape(2, 2, -1), CFG)
+
+
+@pytest.mark.parametrize("cfg", [CFG, RewardConfig(w_coll=0.0), RewardConfig(alpha_safety=0.0)])
+def test_an_infinite_term_is_an_infinite_cost_whatever_its_weight(cfg: RewardConfig) -> None:
+    """+inf is allowed (an infeasible candidate): F = -inf, which top_k and distribution_stats
+    take as a rejected candidate; a zero weight made it 0 * inf = NaN."""
+    terms = np.ones((3, len(RewardTerm)))
+    terms[1, RewardTerm.COLLISION] = np.inf
+    f = combine(terms, cfg)
+    assert f[1] == -np.inf and np.isfinite(f[[0, 2]]).all()
+    assert top_k(f, 3)[-1] == 1
+    wc = weighted_costs(terms, cfg)
+    assert wc[1, RewardTerm.COLLISION] == np.inf and np.isfinite(np.delete(wc, 1, axis=0)).all()
+    comp = component_costs(terms, cfg)
+    assert comp[1, RewardComponent.SAFETY] == np.inf
+    assert np.isfinite(comp[[0, 2]]).all() and np.isfinite(np.delete(comp[1], 0)).all()
+
+
+def test_the_terms_of_reward_terms_pass_the_check() -> None:
+    """What the planner passes to combine: reward_terms' own output, finite and >= 0."""
+    for seed in range(3):
+        states, inputs = highway_scene(seed)
+        terms = reward_terms(states, inputs, CFG)
+        assert (terms >= 0.0).all() and np.isfinite(terms).all()
+        assert np.isfinite(combine(terms, CFG)).all()
+
+
 # --------------------------------------------------------------------------------------------
 # distance cutoff against sigma_coll
 
@@ -305,6 +356,23 @@ def test_laplace_scale_rejects_empty_non_finite_and_scalar_samples() -> None:
     with pytest.raises(ValueError, match="scalar"):
         laplace_scale(5.0)
     assert laplace_scale([1.0, 2.0, 3.0, 10.0]) == 2.5
+
+
+def test_laplace_scale_rejects_an_axis_out_of_range_up_front() -> None:
+    """An out-of-range axis raised numpy's IndexError / AxisError from inside the median."""
+    x = np.arange(12.0).reshape(3, 4)
+    for axis in (2, -3, 7):
+        with pytest.raises(ValueError, match=rf"laplace_scale: axis {axis} out of range.*\(3, 4\)"):
+            laplace_scale(x, axis=axis)
+    with pytest.raises(ValueError, match="laplace_scale: axis 1 out of range"):
+        laplace_scale([1.0, 2.0], axis=1)
+    for bad in (1.0, True, "0", None):
+        with pytest.raises(TypeError, match="laplace_scale: axis must be an int"):
+            laplace_scale(x, axis=bad)  # type: ignore[arg-type]
+    # in range, negative and numpy integers too: the same as before
+    np.testing.assert_array_equal(laplace_scale(x, axis=-2), laplace_scale(x, axis=0))
+    np.testing.assert_array_equal(laplace_scale(x, axis=np.int64(1)), laplace_scale(x))
+    assert laplace_scale(x, axis=0).shape == (4,)
 
 
 def test_laplace_nll_rejects_a_negative_scale_and_a_bad_floor() -> None:
