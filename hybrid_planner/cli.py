@@ -1,4 +1,5 @@
-"""Command line: ``hybrid-planner {demo,commonroad,highway,benchmark} ...`` (``--help`` on each)."""
+"""Command line: ``hybrid-planner {demo,commonroad,highway,benchmark,openloop} ...`` (``--help``
+on each)."""
 
 from __future__ import annotations
 
@@ -291,6 +292,39 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_openloop(args: argparse.Namespace) -> int:
+    from hybrid_planner.runners.openloop import plot_summary, run_openloop, summary_table
+
+    root = Path(args.dir)
+    if not root.is_dir():
+        raise CliError(f"{args.dir}: no such directory")
+    if not any(root.rglob("*.cr.xml")):
+        raise CliError(f"{args.dir}: no *.cr.xml scenario files found")
+    try:
+        horizons = [float(h) for h in args.horizons.split(",")]
+    except ValueError:
+        raise CliError(f"--horizons: cannot parse {args.horizons!r} (use e.g. 1,2,3)") from None
+    cfg = _config(args)
+    check_output(args.json, "--json")
+    check_output(args.plot, "--plot")
+    try:
+        result = run_openloop(
+            root,
+            cfg,
+            cruise=args.cruise,
+            horizons_s=horizons,
+            stride_s=args.stride,
+            max_samples_per_file=args.max_samples_per_file,
+        )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(summary_table(result))
+    _write_json(args.json, result)
+    if args.plot:
+        plot_summary(result, args.plot)
+    return 0
+
+
 # ------------------------------------------------------------------------------------------
 
 
@@ -384,6 +418,35 @@ def build_parser() -> argparse.ArgumentParser:
         help="write each solution XML here, at its scenario's path relative to DIR",
     )
     b.set_defaults(func=cmd_benchmark)
+
+    o = sub.add_parser(
+        "openloop",
+        help="open-loop L2 and collision rate on recorded vehicles of every *.cr.xml under DIR",
+    )
+    common(o)
+    o.add_argument("dir", help="folder searched recursively for *.cr.xml")
+    o.add_argument("--json", help="summary and per-sample rows JSON to write")
+    o.add_argument("--plot", help="PNG bar chart of the mean L2 per horizon")
+    o.add_argument(
+        "--prediction", choices=("kalman", "lane_cv"), default=None, help="agent prediction"
+    )
+    o.add_argument(
+        "--cruise",
+        choices=("current", "config"),
+        default="current",
+        help="planner cruise speed: the vehicle's recorded speed now, or the config's",
+    )
+    o.add_argument("--horizons", default="1,2,3", help="[s] horizons, multiples of each file's dt")
+    o.add_argument(
+        "--stride", type=float, default=2.0, help="[s] between two samples of one vehicle"
+    )
+    o.add_argument(
+        "--max-samples-per-file",
+        type=positive_int,
+        default=20,
+        help="samples per file, spread evenly over the file's",
+    )
+    o.set_defaults(func=cmd_openloop)
     return p
 
 

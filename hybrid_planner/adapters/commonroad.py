@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -708,6 +709,7 @@ class CommonRoadWorld:
         *,
         include_recorded_future: bool | None = None,
         future_len: int | None = None,
+        route: Sequence[int] | None = None,
     ) -> Scene:
         """The scene observable at ``time_step`` with the caller's ego.
 
@@ -716,19 +718,32 @@ class CommonRoadWorld:
             ego: the simulated ego (state and history come from the caller).
             include_recorded_future: override the world's default (privileged input).
             future_len: override F.
+            route: lanelet ids to use as the route, in order, instead of the planning
+                problem's (e.g. another road user's route, for open-loop evaluation); used
+                as given.
 
         Returns:
             Scene with the agents present at k, lanes within ``lane_radius`` of the ego plus
             the route, the route from the ego's current route lanelet on, stop lines on those
             lanes with light states at k, the goal and the speed limit at the ego.
+
+        Raises:
+            ValueError: a ``route`` lanelet that is not in the map.
         """
         xy = ego.state[:2]
-        near = set(self.lanes_near(xy)) | self._route_set
+        if route is None:
+            route_set = self._route_set
+        else:
+            route_set = {int(i) for i in route}
+            unknown = sorted(route_set - set(self.lanes))
+            if unknown:
+                raise ValueError(f"route: lanelets {unknown} are not in the map")
+        near = set(self.lanes_near(xy)) | route_set
         lanes = tuple(self.lanes[i] for i in self._lane_ids if int(i) in near)
         ego_lanes = self.lanes_at(xy)
-        route = self._route_from(ego_lanes)
+        route_ids = self._route_from(ego_lanes) if route is None else tuple(int(i) for i in route)
         # at intersections lanelets overlap: the limit of the lane being driven (on the route)
-        on_route = [i for i in ego_lanes if i in self._route_set]
+        on_route = [i for i in ego_lanes if i in route_set]
         limits = [self.lanes[i].speed_limit for i in (on_route or ego_lanes)]
         return Scene(
             t=self.time_of(time_step),
@@ -738,7 +753,7 @@ class CommonRoadWorld:
                 time_step, include_recorded_future=include_recorded_future, future_len=future_len
             ),
             lanes=lanes,
-            route=route,
+            route=route_ids,
             stop_lines=self.stop_lines_at(time_step, near),
             goal=self.goal,
             speed_limit=min(limits) if limits else float("inf"),

@@ -1,0 +1,551 @@
+"""Open-loop evaluation on recorded traffic: each recorded vehicle in turn is the ego.
+
+For a sample (a recorded vehicle at a time step k of a CommonRoad file) the planner plans one
+cycle from the vehicle's recorded state, with every other road user as it was recorded, and
+the plan is compared with what the vehicle did next (the nuScenes-style open-loop metrics the
+FASIONAD paper reports):
+
+* **L2 at 1 / 2 / 3 s**: distance [m] between the plan's centre position and the recorded one
+  at that time;
+* **collision within 1 / 2 / 3 s**: whether the plan's box (the recorded vehicle's size) overlaps
+  a box of another recorded road user at any recorded step up to that time (the others as they
+  were recorded, not reacting to the plan).
+
+A constant-velocity extrapolation of the same state (straight on at the current speed and
+heading) is scored the same way in the same run, as the baseline to read the planner's figures
+against.
+
+What the planner gets per sample: the vehicle's recorded state now (its speed along the
+heading), its past ``history_len`` recorded states, its acceleration and a steering angle from
+its recorded speed and yaw rate (kinematic single-track: ``atan(l_wb psi' / v)``), the other road
+users now with their recorded history (never their future), the lanes, stop lines and lights at
+k, and a **route** from the lanelet it is on to the lanelet of its last recorded position (the
+shortest route, as a navigation system given its destination would plan; the nuScenes
+evaluation gives a driving command for the same purpose). There is no goal region: the planner
+drives on along the route. It plans one cycle from a reset state, so the slow pathway, whose
+answers apply from the next cycle, is off.
+
+The time step is the file's (0.2 s highD / exiD, 0.5 s SinD): the horizons must be multiples of
+it. Samples are taken every ``stride_s`` seconds of each vehicle's recording from the step at
+which it has ``history_len`` recorded states on, while its recording covers the longest
+horizon; ``max_samples_per_file`` spreads a cap evenly over a file's samples.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from hybrid_planner.config import PlannerConfig
+from hybrid_planner.planner import HybridPlanner
+from hybrid_planner.types import AgentKind, Agents, EgoState, Scene, wrap_angle
+from solvers.collision import boxes_collide, state_boxes
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+HORIZONS_S = (1.0, 2.0, 3.0)  # [s] the paper's (and nuScenes') open-loop horizons
+VEHICLE_KINDS = (AgentKind.CAR, AgentKind.TRUCK, AgentKind.BUS, AgentKind.MOTORCYCLE)
+HISTORY_LEN = 10  # recorded states the ego's history holds (the closed-loop runner's H)
+STEER_SPEED_MIN = 1.0  # [m/s] below this the steering angle is not estimated (left 0)
+CRUISE = ("current", "config")  # the planner's cruise speed per sample (evaluate_file)
+CRUISE_MIN = 5.0  # [m/s] below this, cruise="current" keeps the configuration's cruise speed
+OVER_LIMIT_TOL = 0.5  # [m/s] a recorded speed this far above the signed limit is speeding
+_STEP_TOL = 1e-6  # horizons within this of a multiple of dt count as one
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One ego (a recorded vehicle) at one time step of a scenario file."""
+
+    file: str
+    scenario_id: str
+    obstacle_id: int
+    time_step: int
+
+
+def horizon_steps(horizons_s: Sequence[float], dt: float) -> list[int]:
+    """The horizons [s] as whole steps of ``dt`` [s].
+
+    Raises:
+        ValueError: empty, non-positive or non-increasing horizons, or one that is not a
+            multiple of ``dt``.
+    """
+    if not horizons_s:
+        raise ValueError("horizons: at least one is needed")
+    if not (math.isfinite(dt) and dt > 0.0):
+        raise ValueError(f"dt must be finite and > 0, got {dt}")
+    steps = []
+    for h in horizons_s:
+        if not (math.isfinite(h) and h > 0.0):
+            raise ValueError(f"horizons: each must be finite and > 0, got {h}")
+        n = round(h / dt)
+        if abs(n * dt - h) > _STEP_TOL * max(1.0, h):
+            raise ValueError(f"horizon {h} s is not a multiple of the file's dt {dt} s")
+        steps.append(int(n))
+    if any(b <= a for a, b in zip(steps, steps[1:], strict=False)):
+        raise ValueError(f"horizons must increase, got {list(horizons_s)}")
+    return steps
+
+
+def at_times(states: FloatArray, dt: float, times: FloatArray) -> FloatArray:
+    """Centre states ``(N, 4)`` of a trajectory ``states (T+1, 4)`` at ``dt`` [s] interpolated
+    linearly at ``times (N,)`` [s] from its start (yaw along the shorter way round).
+
+    Raises:
+        ValueError: a time outside the trajectory's ``[0, T dt]``.
+    """
+    states = np.asarray(states, dtype=np.float64)
+    times = np.asarray(times, dtype=np.float64)
+    t_end = (states.shape[0] - 1) * dt
+    if times.size and (times.min() < -_STEP_TOL or times.max() > t_end + _STEP_TOL):
+        raise ValueError(f"times must lie within the trajectory's 0..{t_end:.3f} s")
+    u = np.clip(times / dt, 0.0, states.shape[0] - 1)
+    i = np.minimum(np.floor(u).astype(np.int64), states.shape[0] - 2)
+    f = (u - i)[:, None]
+    a, b = states[i], states[i + 1]
+    out = a + f * (b - a)
+    out[:, 2] = wrap_angle(a[:, 2] + f[:, 0] * wrap_angle(b[:, 2] - a[:, 2]))
+    return out
+
+
+def constant_velocity(state: FloatArray, n_steps: int, dt: float) -> FloatArray:
+    """States ``(n_steps+1, 4)`` straight on from ``state (4,)`` at its speed and heading."""
+    x, y, yaw, v = (float(c) for c in state)
+    t = np.arange(n_steps + 1) * dt
+    return np.stack(
+        (
+            x + v * np.cos(yaw) * t,
+            y + v * np.sin(yaw) * t,
+            np.full_like(t, yaw),
+            np.full_like(t, v),
+        ),
+        axis=1,
+    )
+
+
+def l2_errors(pred_xy: FloatArray, true_xy: FloatArray, steps: Sequence[int]) -> FloatArray:
+    """Distances ``(len(steps),)`` [m] between ``pred_xy`` and ``true_xy`` (both ``(F+1, 2)``,
+    row 0 = now) at the given step indices."""
+    idx = np.asarray(steps, dtype=np.int64)
+    return np.linalg.norm(np.asarray(pred_xy)[idx] - np.asarray(true_xy)[idx], axis=1)
+
+
+def collisions_within(
+    ego_states: FloatArray,
+    length: float,
+    width: float,
+    others: FloatArray,
+    others_valid: BoolArray,
+    steps: Sequence[int],
+) -> BoolArray:
+    """Whether the ego overlaps another road user at any step ``1..n`` for each ``n`` in
+    ``steps``.
+
+    Args:
+        ego_states: ``(F+1, >= 3)`` ego centre states, row 0 = now (not checked: the start is
+            the recording's, not the plan's).
+        length, width: [m] the ego's box.
+        others: ``(F+1, M, 5)`` other road users' boxes at the same steps.
+        others_valid: ``(F+1, M)`` which of them exist.
+        steps: horizons as step indices (each <= F).
+
+    Returns:
+        ``(len(steps),)`` bool.
+    """
+    n_max = max(steps)
+    ego_boxes = state_boxes(np.asarray(ego_states)[1 : n_max + 1], length, width)[None]
+    if others.shape[1] == 0:
+        return np.zeros(len(steps), dtype=bool)
+    hit = boxes_collide(ego_boxes, others[1 : n_max + 1], others_valid[1 : n_max + 1])[0]
+    first = np.cumsum(hit.any(axis=1)) > 0  # (n_max,) any overlap up to each step
+    return np.array([bool(first[n - 1]) for n in steps])
+
+
+def _history_steer(history: FloatArray, valid: BoolArray, dt: float, wheelbase: float) -> float:
+    """Steering angle [rad] from the last two recorded states (yaw rate and speed)."""
+    if history.shape[0] < 2 or not (valid[-1] and valid[-2]):
+        return 0.0
+    v = float(history[-1, 3])
+    if abs(v) < STEER_SPEED_MIN:
+        return 0.0
+    rate = float(wrap_angle(history[-1, 2] - history[-2, 2])) / dt
+    return float(math.atan(wheelbase * rate / v))
+
+
+def ego_from_agent(agents: Agents, i: int, dt: float, wheelbase: float) -> EgoState:
+    """The recorded road user ``i`` of ``agents`` as an :class:`EgoState` (see the module's
+    docstring for the acceleration and steering estimates)."""
+    hist, ok = agents.history[i], agents.history_valid[i]
+    box = agents.boxes[i]
+    accel = None
+    if hist.shape[0] >= 2 and ok[-1] and ok[-2]:
+        accel = float(hist[-1, 3] - hist[-2, 3]) / dt
+    return EgoState(
+        state=np.array([box[0], box[1], box[2], agents.velocity[i]]),
+        length=float(box[3]),
+        width=float(box[4]),
+        accel=accel,
+        steer=_history_steer(hist, ok, dt, wheelbase),
+        history=hist[:-1],
+        history_valid=ok[:-1],
+    )
+
+
+def without(agents: Agents, i: int) -> Agents:
+    """``agents`` without row ``i``, and without their recorded future (never an input)."""
+    keep = np.arange(agents.ids.shape[0]) != i
+    return Agents(
+        ids=agents.ids[keep],
+        kinds=agents.kinds[keep],
+        boxes=agents.boxes[keep],
+        velocity=agents.velocity[keep],
+        history=agents.history[keep],
+        history_valid=agents.history_valid[keep],
+    )
+
+
+def cruise_speed(ego: EgoState, config: PlannerConfig) -> float:
+    """The ``cruise="current"`` cruise speed [m/s]: the vehicle's speed now, or the
+    configuration's ``fast.desired_speed`` below ``CRUISE_MIN`` (a standing or crawling
+    driver, e.g. at a red light, will not stay at that speed)."""
+    v0 = float(ego.state[3])
+    return v0 if v0 >= CRUISE_MIN else float(config.fast.desired_speed)
+
+
+def _future_boxes(agents: Agents, n: int) -> tuple[FloatArray, BoolArray]:
+    """Boxes ``(n+1, M, 5)`` and validity ``(n+1, M)`` of every agent now and at the next ``n``
+    recorded steps (sizes as now)."""
+    assert agents.future is not None and agents.future_valid is not None
+    m = agents.ids.shape[0]
+    boxes = np.zeros((n + 1, m, 5))
+    valid = np.zeros((n + 1, m), dtype=bool)
+    boxes[0] = agents.boxes
+    valid[0] = True
+    boxes[1:, :, :3] = np.swapaxes(agents.future[:, :n, :3], 0, 1)
+    boxes[1:, :, 3:] = agents.boxes[None, :, 3:]
+    valid[1:] = np.swapaxes(agents.future_valid[:, :n], 0, 1)
+    return boxes, valid
+
+
+def open_loop_config(config: PlannerConfig | None = None) -> PlannerConfig:
+    """``config`` (default :class:`PlannerConfig`) with the slow pathway off (one cycle per
+    sample: its answers would apply from the next cycle)."""
+    cfg = config or PlannerConfig()
+    return replace(cfg, slow=replace(cfg.slow, enabled=False))
+
+
+def evaluate_file(
+    path: str | Path,
+    config: PlannerConfig | None = None,
+    *,
+    cruise: str = "current",
+    horizons_s: Sequence[float] = HORIZONS_S,
+    stride_s: float = 2.0,
+    max_samples_per_file: int | None = 20,
+    progress: bool = False,
+) -> list[dict[str, Any]]:
+    """Open-loop rows (one per sample) of one CommonRoad file; see the module docstring.
+
+    Args:
+        path: CommonRoad scenario file.
+        config: planner configuration (:func:`open_loop_config` turns the slow pathway off).
+        cruise: ``"current"``: the planner's cruise speed (``fast.desired_speed``; signed
+            limits still apply) is the vehicle's recorded speed now, the speed its driver
+            chose (:func:`cruise_speed`; a new planner per sample); ``"config"``: the
+            configuration's (30 m/s by default), one planner for the file.
+        horizons_s: [s] horizons, multiples of the file's dt, within the planner's horizon.
+        stride_s: [s] time between two samples of one vehicle.
+        max_samples_per_file: cap on samples (spread evenly over the file's), None: all.
+        progress: a tqdm bar over the samples.
+
+    Each row: ``file``, ``scenario_id``, ``obstacle_id``, ``time_step``, ``t``, ``dt``,
+    ``kind``, ``speed`` [m/s], ``speed_limit`` [m/s] (signed limit at the vehicle, inf where
+    none), ``route_found``, ``l2_planner`` / ``l2_cv`` (lists [m], one per horizon),
+    ``collision_planner`` / ``collision_cv`` (lists of bool), ``fallback`` (the planner used
+    its braking fallback), ``plan_ms``.
+
+    Raises:
+        ScenarioFileError: a missing or malformed file.
+        ValueError: horizons that are not multiples of the file's dt, a horizon beyond the
+            planner's, ``stride_s`` not positive.
+    """
+    from hybrid_planner.adapters._commonroad_map import shortest_route, start_lanelets
+    from hybrid_planner.adapters.commonroad import CommonRoadWorld, load_scenario
+
+    if not (math.isfinite(stride_s) and stride_s > 0.0):
+        raise ValueError(f"stride_s must be finite and > 0, got {stride_s}")
+    if max_samples_per_file is not None and max_samples_per_file < 1:
+        raise ValueError(f"max_samples_per_file must be >= 1 or None, got {max_samples_per_file}")
+    if cruise not in CRUISE:
+        raise ValueError(f"cruise must be one of {CRUISE}, got {cruise!r}")
+    cfg = open_loop_config(config)
+    if max(horizons_s) > cfg.fast.horizon_s + _STEP_TOL:
+        raise ValueError(
+            f"horizon {max(horizons_s)} s is beyond the planner's {cfg.fast.horizon_s} s"
+        )
+    scenario, pps = load_scenario(path)
+    dt = float(scenario.dt)
+    steps = horizon_steps(horizons_s, dt)
+    n_future = steps[-1]
+    world = CommonRoadWorld(
+        scenario,
+        pps,
+        history_len=HISTORY_LEN,
+        include_recorded_future=True,
+        future_len=n_future,
+    )
+    network = scenario.lanelet_network
+    stride = max(1, round(stride_s / dt))
+    # candidate samples: every vehicle, every ``stride`` steps of its recording, with a full
+    # history and the longest horizon recorded
+    samples: list[Sample] = []
+    last_state: dict[int, Any] = {}
+    for obs in scenario.dynamic_obstacles:
+        traj = getattr(obs.prediction, "trajectory", None)
+        if traj is None or not traj.state_list:
+            continue
+        first = int(obs.initial_state.time_step)
+        last = int(traj.state_list[-1].time_step)
+        last_state[int(obs.obstacle_id)] = traj.state_list[-1]
+        for k in range(first + HISTORY_LEN - 1, last - n_future + 1, stride):
+            samples.append(Sample(str(path), str(scenario.scenario_id), int(obs.obstacle_id), k))
+    samples.sort(key=lambda s: (s.time_step, s.obstacle_id))
+    if max_samples_per_file is not None and len(samples) > max_samples_per_file:
+        pick = np.linspace(0, len(samples) - 1, max_samples_per_file).round().astype(int)
+        samples = [samples[i] for i in np.unique(pick)]
+
+    def route_of(ego: EgoState, obstacle_id: int) -> tuple[int, ...]:
+        end = last_state[obstacle_id]
+        return shortest_route(
+            network,
+            start_lanelets(network, ego.state[:2], float(ego.state[2])),
+            start_lanelets(network, np.asarray(end.position), float(end.orientation)),
+        )
+
+    rows: list[dict[str, Any]] = []
+    shared = HybridPlanner(cfg) if cruise == "config" else None
+    try:
+        for smp in tqdm(samples, desc=Path(path).name, disable=not progress, leave=False):
+            row = _evaluate_sample(world, smp, cfg, shared, steps, route_of)
+            if row is not None:
+                rows.append(row)
+    finally:
+        if shared is not None:
+            shared.close()
+    return rows
+
+
+def _evaluate_sample(
+    world: Any,
+    smp: Sample,
+    cfg: PlannerConfig,
+    shared: HybridPlanner | None,
+    steps: list[int],
+    route_of: Callable[[EgoState, int], tuple[int, ...]],
+) -> dict[str, Any] | None:
+    """One sample's row; None where the vehicle is not a usable ego at that step (not a
+    vehicle, or a gap in its recording)."""
+    dt = float(world.dt)
+    n_future = steps[-1]
+    agents = world.agents_at(smp.time_step)
+    hit = np.flatnonzero(agents.ids == smp.obstacle_id)
+    if hit.size != 1:
+        return None
+    i = int(hit[0])
+    kind = AgentKind(int(agents.kinds[i]))
+    fut, fut_ok = agents.future, agents.future_valid
+    if kind not in VEHICLE_KINDS or fut is None or fut_ok is None or not fut_ok[i, :n_future].all():
+        return None
+    ego = ego_from_agent(agents, i, dt, cfg.vehicle.wheelbase)
+    route = route_of(ego, smp.obstacle_id)
+    base = world.scene(smp.time_step, ego, include_recorded_future=False, route=route)
+    scene: Scene = replace(base, agents=without(agents, i), goal=None)
+    if shared is not None:
+        planner = shared
+        planner.reset()
+    else:  # the driver's speed now as the cruise speed
+        planner = HybridPlanner(
+            replace(cfg, fast=replace(cfg.fast, desired_speed=cruise_speed(ego, cfg)))
+        )
+    try:
+        t0 = time.perf_counter()
+        result = planner.plan(scene)
+        plan_ms = 1e3 * (time.perf_counter() - t0)
+    finally:
+        if shared is None:
+            planner.close()
+    truth = np.concatenate((ego.state[None], fut[i, :n_future]), axis=0)
+    tr = result.trajectory
+    plan_at = at_times(tr.states, tr.dt, np.arange(n_future + 1, dtype=np.float64) * dt)
+    cv = constant_velocity(ego.state, n_future, dt)
+    keep = np.arange(agents.ids.shape[0]) != i
+    boxes, valid = _future_boxes(agents, n_future)
+    boxes, valid = boxes[:, keep], valid[:, keep]
+    return {
+        "file": smp.file,
+        "scenario_id": smp.scenario_id,
+        "obstacle_id": smp.obstacle_id,
+        "time_step": smp.time_step,
+        "t": smp.time_step * dt,
+        "dt": dt,
+        "kind": kind.name.lower(),
+        "speed": float(ego.state[3]),
+        "speed_limit": float(scene.speed_limit),
+        "route_found": bool(route),
+        "l2_planner": l2_errors(plan_at[:, :2], truth[:, :2], steps).tolist(),
+        "l2_cv": l2_errors(cv[:, :2], truth[:, :2], steps).tolist(),
+        "collision_planner": collisions_within(
+            plan_at, ego.length, ego.width, boxes, valid, steps
+        ).tolist(),
+        "collision_cv": collisions_within(cv, ego.length, ego.width, boxes, valid, steps).tolist(),
+        "fallback": bool(result.chosen < 0),
+        "plan_ms": plan_ms,
+    }
+
+
+def summarize(rows: Iterable[dict[str, Any]], horizons_s: Sequence[float]) -> dict[str, Any]:
+    """Mean L2 [m] and collision rate per horizon for the planner and the constant-velocity
+    baseline, their ratios (planner / baseline; None where the baseline is 0), the sample count,
+    the fallback count and the median planning time [ms]."""
+    rows = list(rows)
+    out: dict[str, Any] = {"samples": len(rows), "horizons_s": list(horizons_s)}
+    if not rows:
+        return out
+    for who in ("planner", "cv"):
+        l2 = np.array([r[f"l2_{who}"] for r in rows], dtype=np.float64)
+        col = np.array([r[f"collision_{who}"] for r in rows], dtype=np.float64)
+        out[f"l2_{who}"] = l2.mean(axis=0).tolist()
+        out[f"collision_rate_{who}"] = col.mean(axis=0).tolist()
+    out["l2_ratio"] = [
+        (p / c if c > 0 else None) for p, c in zip(out["l2_planner"], out["l2_cv"], strict=True)
+    ]
+    out["collision_ratio"] = [
+        (p / c if c > 0 else None)
+        for p, c in zip(out["collision_rate_planner"], out["collision_rate_cv"], strict=True)
+    ]
+    out["fallbacks"] = int(sum(r["fallback"] for r in rows))
+    out["routes_missing"] = int(sum(not r["route_found"] for r in rows))
+    out["plan_ms_p50"] = float(np.median([r["plan_ms"] for r in rows]))
+    return out
+
+
+def dataset_of(path: str | Path, root: str | Path) -> str:
+    """The first folder of ``path`` below ``root`` (e.g. ``highD``), or ``"."``."""
+    rel = Path(path).absolute().relative_to(Path(root).absolute())
+    return rel.parts[0] if len(rel.parts) > 1 else "."
+
+
+def run_openloop(
+    root: str | Path,
+    config: PlannerConfig | None = None,
+    *,
+    cruise: str = "current",
+    horizons_s: Sequence[float] = HORIZONS_S,
+    stride_s: float = 2.0,
+    max_samples_per_file: int | None = 20,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Open-loop evaluation of every ``*.cr.xml`` under ``root`` (recursively).
+
+    Args: as :func:`evaluate_file`.
+
+    Returns:
+        ``{"summary": {"all": ..., "all_within_limit": ..., <dataset>: ..., "kind:<kind>":
+        ...}, "rows": [...], "files": N, "cruise": ...}``: :func:`summarize` over all
+        samples, over those whose driver was not above the signed limit (by more than
+        ``OVER_LIMIT_TOL``) at the sample's time (the planner keeps to limits; highD drivers
+        often do not), per dataset folder and per vehicle kind (the planner's vehicle model is
+        the configuration's, a car by default, whatever the recorded vehicle); rows as
+        :func:`evaluate_file`.
+
+    Raises:
+        ValueError: no scenario file under ``root``, or bad options (:func:`evaluate_file`).
+    """
+    files = sorted(Path(root).rglob("*.cr.xml"))
+    if not files:
+        raise ValueError(f"no *.cr.xml file under {root}")
+    rows: list[dict[str, Any]] = []
+    for f in tqdm(files, desc="openloop", disable=not progress):
+        for r in evaluate_file(
+            f,
+            config,
+            cruise=cruise,
+            horizons_s=horizons_s,
+            stride_s=stride_s,
+            max_samples_per_file=max_samples_per_file,
+        ):
+            r["dataset"] = dataset_of(f, root)
+            rows.append(r)
+    summary = {"all": summarize(rows, horizons_s)}
+    # the planner keeps to signed limits, recorded drivers do not always: the samples whose
+    # driver was within the limit (+ OVER_LIMIT_TOL) at the sample's time, on their own
+    summary["all_within_limit"] = summarize(
+        (r for r in rows if r["speed"] <= r["speed_limit"] + OVER_LIMIT_TOL), horizons_s
+    )
+    for ds in sorted({r["dataset"] for r in rows}):
+        summary[ds] = summarize((r for r in rows if r["dataset"] == ds), horizons_s)
+    for kind in sorted({r["kind"] for r in rows}):
+        summary[f"kind:{kind}"] = summarize((r for r in rows if r["kind"] == kind), horizons_s)
+    return {"summary": summary, "rows": rows, "files": len(files), "cruise": cruise}
+
+
+def summary_table(result: dict[str, Any]) -> str:
+    """A markdown table of :func:`run_openloop`'s summary: per group, mean L2 [m] and
+    collision rate at each horizon for the planner and the constant-velocity baseline."""
+    groups = result["summary"]
+    hs = groups["all"]["horizons_s"]
+    head = ["group", "samples"]
+    head += [f"L2 {h:g}s plan / CV" for h in hs] + [f"coll. {h:g}s plan / CV" for h in hs]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, s in groups.items():
+        if not s["samples"]:
+            lines.append(f"| {name} | 0 |" + " - |" * (2 * len(hs)))
+            continue
+        cells = [name, str(s["samples"])]
+        cells += [f"{p:.2f} / {c:.2f}" for p, c in zip(s["l2_planner"], s["l2_cv"], strict=True)]
+        cells += [
+            f"{p:.3f} / {c:.3f}"
+            for p, c in zip(s["collision_rate_planner"], s["collision_rate_cv"], strict=True)
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_summary(result: dict[str, Any], path: str | Path) -> Path:
+    """Bar chart of mean L2 per horizon, planner next to the constant-velocity baseline, for
+    all samples and per dataset (the per-kind groups are in the table), written to ``path``
+    (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = {
+        k: v for k, v in result["summary"].items() if v["samples"] and not k.startswith("kind:")
+    }
+    hs = result["summary"]["all"]["horizons_s"]
+    fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups), 3.2), squeeze=False)
+    x = np.arange(len(hs))
+    for ax, (name, s) in zip(axes[0], groups.items(), strict=True):
+        ax.bar(x - 0.2, s["l2_planner"], 0.4, label="planner")
+        ax.bar(x + 0.2, s["l2_cv"], 0.4, label="const. velocity")
+        ax.set_xticks(x, [f"{h:g} s" for h in hs])
+        ax.set_title(f"{name} ({s['samples']})", fontsize=9)
+        ax.set_ylabel("mean L2 [m]")
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(f"open loop, cruise = {result.get('cruise', '?')}", fontsize=10)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
