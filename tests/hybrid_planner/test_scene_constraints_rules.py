@@ -65,3 +65,33 @@ def test_a_car_beside_the_ego_gets_a_keep_out() -> None:
     cs = scene_constraints(scene, prop, _pred(boxes), VehicleParams())
     assert cs.keep_out is not None
     assert cs.keep_out.valid[0].tolist() == [True, True, False]  # beside, ahead, behind
+
+
+def test_keep_out_ahead_is_along_the_path_not_the_heading() -> None:
+    """After a hairpin the agents ahead on the path lie behind the ego's heading: the old test
+    (along the ego's heading) left such an agent out of the keep-out."""
+    from hybrid_planner.types import EgoState, Scene
+    from tests.scenes import lane_along, make_agents
+
+    # out along +x to x = 60, a half circle of radius 12 m, back along -x at y = 24
+    out = np.stack((np.linspace(-60.0, 60.0, 121), np.zeros(121)), axis=1)
+    a = np.linspace(-np.pi / 2, np.pi / 2, 40)[1:-1]
+    turn = np.stack((60.0 + 12.0 * np.cos(a), 12.0 + 12.0 * np.sin(a)), axis=1)
+    back = np.stack((np.linspace(60.0, -60.0, 121), np.full(121, 24.0)), axis=1)
+    lane = lane_along(np.concatenate((out, turn, back)))
+    scene = Scene(
+        t=0.0,
+        dt=0.1,
+        ego=EgoState(np.array([0.0, 0.0, 0.0, 10.0]), length=4.5, width=1.8),
+        agents=make_agents([]),
+        lanes=(lane,),
+        route=(0,),
+    )
+    path = LaneGraph(scene.lanes).path((0,))
+    cand = Candidates(np.zeros((1, 11, 4)), np.zeros((1, 10, 2)), 0.1, ("x",))
+    prop = Proposal(cand, (path,), np.zeros(1, int), np.zeros(1), np.zeros(1), 0)
+    # on the way back (behind the ego's heading, 110 m ahead on the path), a follower, a lead
+    boxes = [[-10.0, 24.0, np.pi, 4.5, 1.8], [-20.0, 0.0, 0.0, 4.5, 1.8], [20, 0, 0, 4.5, 1.8]]
+    cs = scene_constraints(scene, prop, _pred(boxes), VehicleParams())
+    assert cs.keep_out is not None
+    assert cs.keep_out.valid[0].tolist() == [True, False, True]
