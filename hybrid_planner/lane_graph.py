@@ -215,22 +215,25 @@ class LaneGraph:
             raise ValidationError(f"nearest_lane: yaw must be finite or None, got {yaw}")
         if self._tree is None:
             return None
-        k = min(32, len(self._owner))
-        dist, idx = self._tree.query(xy, k=k)
-        dist, idx = np.atleast_1d(dist), np.atleast_1d(idx)
+        # every lane with a sample within max_dist + half the sample spacing: all those whose
+        # centreline (or join) comes within max_dist, however many samples of other lanes lie
+        # nearer (a fixed number of nearest samples missed lanes where many overlap), taken
+        # in the order of their nearest sample (which decides ties, as before)
+        idx = np.asarray(self._tree.query_ball_point(xy, max_dist + 0.5 * self.ds), dtype=int)
+        if idx.size == 0:
+            return None
+        dist = np.linalg.norm(self._tree.data[idx] - xy, axis=1)
+        order = np.lexsort((idx, dist))
+        owners = self._owner[idx[order]]
+        _, first = np.unique(owners, return_index=True)
         best: tuple[float, int] | None = None
-        seen: set[int] = set()
-        for d, i in zip(dist, idx, strict=True):
-            if not np.isfinite(d) or d > max_dist:
-                break
-            lid = int(self._owner[i])
-            if lid in seen:
-                continue
-            seen.add(lid)
+        for lid in owners[np.sort(first)].tolist():
             lane_cost: float | None = None
             for line in (self._lines[lid], *self._connectors.get(lid, ())):
                 s, lat = line.project(np.asarray(xy, dtype=np.float64)[None])
                 cost = abs(float(lat[0]))
+                if cost > max_dist:
+                    continue
                 if yaw is not None:
                     dyaw = abs(wrap_angle(float(line.heading(s)[0]) - yaw))
                     if dyaw > np.pi / 3:

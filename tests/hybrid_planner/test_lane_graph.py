@@ -98,3 +98,21 @@ def test_zero_length_lane_is_named() -> None:
     bad = Lane(7, dot, dot + [0.0, 2.0], dot - [0.0, 2.0], 15.0, (), ())
     with pytest.raises(ValueError, match="lane 7: centerline: .*2 distinct points"):
         LaneGraph((_lane(0, _straight(0.0, 30.0, 0.0)), bad))
+
+
+def test_nearest_lane_finds_a_lane_behind_many_overlapping_ones() -> None:
+    """Only the 32 nearest centreline samples were looked at: where many lanes overlap (an
+    intersection), a lane 4 m away whose heading fits was missed behind six lanes 1 m away
+    running across the ego's heading, and the answer was None."""
+    from tests.scenes import lane_along
+
+    xs = np.linspace(-30.0, 30.0, 61)
+    crossing = []
+    for i in range(6):  # six lanes across (heading +y), all within 1 m of the query point
+        x = -0.5 + 0.2 * i
+        crossing.append(lane_along(np.stack((np.full(61, x), xs), axis=1), lane_id=i))
+    along = lane_along(np.stack((xs, np.full(61, 4.0)), axis=1), lane_id=9)  # heading +x
+    graph = LaneGraph((*crossing, along))
+    assert graph.nearest_lane(np.zeros(2), yaw=0.0) == 9
+    assert graph.nearest_lane(np.zeros(2), yaw=np.pi / 2) in range(6)
+    assert graph.nearest_lane(np.array([0.0, 20.0]), yaw=0.0) is None  # 16 m: beyond max_dist
