@@ -204,3 +204,146 @@ def test_offset_points_keeps_the_offset_at_a_corner() -> None:
     shifted = Polyline.from_points(off)
     _, lat = line.project(shifted.interpolate(np.array([4.5, 14.5])))
     assert np.allclose(lat, 1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# K. Polyline.project: the nearest point, also where the line comes back close to itself
+
+
+def _project_three_segments(line: Polyline, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """REFERENCE, a copy of ``Polyline.project`` before it searched the whole line: only the
+    three segments around the nearest 1 m sample (not the nearest point where the line comes
+    back close to itself)."""
+    pts = np.asarray(pts, dtype=np.float64)
+    flat = pts.reshape(-1, 2)
+    tree, seg_of, segments = line._segment_index()
+    _, nearest = tree.query(flat)
+    n_seg = line.xy.shape[0] - 1
+    cand = seg_of[nearest][:, None] + np.array([-1, 0, 1])
+    cand = np.minimum(np.maximum(cand, 0), n_seg - 1)
+    ax, ay, dx, dy, len2 = (row.take(cand) for row in segments[:5])
+    px, py = flat[:, 0, None], flat[:, 1, None]
+    rx, ry = px - ax, py - ay
+    u = np.minimum(np.maximum((rx * dx + ry * dy) / len2, 0.0), 1.0)
+    dist2 = (px - (ax + u * dx)) ** 2 + (py - (ay + u * dy)) ** 2
+    pick = dist2.argmin(1) + 3 * np.arange(flat.shape[0])
+    seg = cand.take(pick)
+    s = line.s[seg] + u.take(pick) * segments[5].take(seg)
+    cross = dx.take(pick) * ry.take(pick) - dy.take(pick) * rx.take(pick)
+    lat = np.where(cross < 0.0, -1.0, 1.0) * np.sqrt(dist2.take(pick))
+    return s.reshape(pts.shape[:-1]), lat.reshape(pts.shape[:-1])
+
+
+def _project_every_segment(
+    line: Polyline, pts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Brute force over all segments: distance, arc length and signed lateral offset of the
+    nearest point, and whether one segment alone is nearest (by more than 1e-6 m)."""
+    a, d = line.xy[:-1], np.diff(line.xy, axis=0)
+    len2 = np.maximum(np.sum(d * d, axis=1), 1e-12)
+    r = pts[:, None, :] - a[None]  # (N, S, 2)
+    u = np.clip(np.sum(r * d, axis=2) / len2, 0.0, 1.0)
+    dist = np.linalg.norm(r - u[..., None] * d, axis=2)
+    j = np.argmin(dist, axis=1)
+    rows = np.arange(pts.shape[0])
+    best = dist[rows, j]
+    s = line.s[j] + u[rows, j] * np.sqrt(len2[j])
+    cross = d[j, 0] * r[rows, j, 1] - d[j, 1] * r[rows, j, 0]
+    lat = np.where(cross < 0.0, -1.0, 1.0) * best
+    unique = np.sort(dist, axis=1)[:, 1] > best + 1e-6 if dist.shape[1] > 1 else best >= 0.0
+    return best, s, lat, unique
+
+
+def test_project_takes_the_nearer_leg_of_a_hairpin() -> None:
+    # out along y = 0 (samples at whole metres), back along y = 3 (vertices at half metres):
+    # at (5.5, 1.48) the nearest sample is (5.5, 3) on the way back, 1.52 m away, but the
+    # outbound leg is nearer, 1.48 m
+    back = np.column_stack((np.r_[10.0, np.arange(9.5, 0.0, -1.0)], np.full(11, 3.0)))
+    line = Polyline.from_points(np.concatenate(([[0.0, 0.0], [10.0, 0.0]], back)))
+    pts = np.array([[5.5, 1.48], [2.5, 1.49], [5.5, 1.53]])
+    s, lat = line.project(pts)
+    assert np.allclose(s, [5.5, 2.5, 17.5]) and np.allclose(lat, [1.48, 1.49, 1.47])
+    s_old, lat_old = _project_three_segments(line, pts)  # the return leg: 1.52 m, s = 17.5
+    assert np.allclose(s_old[:2], [17.5, 20.5]) and np.allclose(lat_old[:2], [1.52, 1.51])
+
+
+def _self_approaching(rng: np.random.Generator, kind: int) -> np.ndarray:
+    n = int(rng.integers(2, 60))
+    if kind == 0:  # points anywhere in a box: zigzags crossing themselves
+        return rng.uniform(-10.0, 10.0, (n, 2))
+    if kind == 1:  # random walk with steps from 0.1 m to several metres
+        return np.cumsum(rng.normal(0.0, rng.uniform(0.1, 3.0), (n, 2)), axis=0)
+    if kind == 2:  # spiral: the turns come back within a few metres of each other
+        t = np.linspace(0.0, rng.uniform(4.0, 15.0), n + 3)
+        return np.column_stack((np.cos(t), np.sin(t))) * (1.0 + t)[:, None]
+    # hairpin / U-turn: two legs 0.3 to 4 m apart, sampled at unrelated spacings
+    gap, length = rng.uniform(0.3, 4.0), rng.uniform(5.0, 40.0)
+    out = np.linspace(0.0, length, int(rng.integers(2, 30)))
+    back = np.linspace(length, rng.uniform(-3.0, 3.0), int(rng.integers(2, 30)))
+    bend = rng.uniform(0.0, gap, int(rng.integers(0, 4)))
+    return np.concatenate(
+        (
+            np.column_stack((out, np.zeros_like(out))),
+            np.column_stack((length + gap / 2.0 * np.sin(np.pi * bend / gap), bend)),
+            np.column_stack((back, np.full_like(back, gap))),
+        )
+    )
+
+
+@pytest.mark.parametrize("n_pts", [5, 64, 300])  # both of the KD-tree query's modes
+def test_project_is_the_nearest_point_on_self_approaching_lines(n_pts: int) -> None:
+    rng = np.random.default_rng(n_pts)
+    old_missed = 0
+    for trial in range(300):
+        xy = _self_approaching(rng, trial % 4)
+        if np.all(np.linalg.norm(np.diff(xy, axis=0), axis=1) <= 1e-6):
+            continue
+        line = Polyline.from_points(xy)
+        lo, hi = line.xy.min(axis=0) - 3.0, line.xy.max(axis=0) + 3.0
+        pts = rng.uniform(lo, hi, (n_pts, 2))
+        pts[: n_pts // 5] = rng.normal(line.xy[0], 15.0, (n_pts // 5, 2))  # far ones too
+        pts[n_pts // 5 : n_pts // 3] = np.round(pts[n_pts // 5 : n_pts // 3])  # lattice: ties
+        s, lat = line.project(pts)
+        best, s_ref, lat_ref, unique = _project_every_segment(line, pts)
+        np.testing.assert_allclose(np.abs(lat), best, rtol=0.0, atol=1e-9)
+        # the point at s is the nearest point
+        on_line = np.linalg.norm(line.interpolate(s) - pts, axis=1)
+        np.testing.assert_allclose(on_line, best, rtol=0.0, atol=1e-9)
+        # one segment nearest: the same arc length and side
+        np.testing.assert_allclose(s[unique], s_ref[unique], rtol=0.0, atol=1e-9)
+        side = unique & (best > 1e-9)
+        assert np.array_equal(np.sign(lat[side]), np.sign(lat_ref[side]))
+        old_missed += int(np.sum(np.abs(_project_three_segments(line, pts)[1]) > best + 1e-6))
+    assert old_missed > 0  # the cases are ones the three-segment search gets wrong
+
+
+def _smooth_lane(rng: np.random.Generator) -> np.ndarray:
+    """A lane centreline: heading within +-0.8 rad (never comes back), radius >= ~35 m,
+    vertices every 0.5 to 2 m (jittered by up to 30 % on every other lane), far from 0."""
+    ds, n = rng.uniform(0.5, 2.0), int(rng.integers(20, 400))
+    step = ds * (1.0 + rng.uniform(-0.3, 0.3, n) * rng.integers(0, 2))
+    s = np.cumsum(step)
+    heading = rng.uniform(0.0, 0.8) * np.sin(s / rng.uniform(30.0, 200.0) + rng.uniform(0, 6))
+    heading += rng.uniform(-np.pi, np.pi)
+    xy = np.cumsum(step[:, None] * np.column_stack((np.cos(heading), np.sin(heading))), axis=0)
+    return xy + rng.uniform(-1e4, 1e4, 2)
+
+
+@pytest.mark.parametrize("n_pts", [7, 64, 500])
+def test_project_is_bitwise_the_three_segment_search_on_smooth_lanes(n_pts: int) -> None:
+    rng = np.random.default_rng(100 + n_pts)
+    for _ in range(200):
+        line = Polyline.from_points(_smooth_lane(rng))
+        s_q = rng.uniform(-10.0, line.length + 10.0, n_pts)
+        normal = line.heading(s_q) + np.pi / 2.0
+        off = rng.uniform(-10.0, 10.0, n_pts)
+        pts = line.interpolate(s_q) + off[:, None] * np.column_stack(
+            (np.cos(normal), np.sin(normal))
+        )
+        j = rng.integers(0, line.xy.shape[0] - 1, n_pts // 4)
+        pts[: j.size] = line.xy[j]  # on vertices
+        pts[j.size : 2 * j.size] = (line.xy[j] + line.xy[j + 1]) / 2.0  # mid-segment
+        pts[-j.size :] = np.round(pts[-j.size :] * 2.0) / 2.0  # ties between samples
+        s, lat = line.project(pts)
+        s_old, lat_old = _project_three_segments(line, pts)
+        assert np.array_equal(s, s_old) and np.array_equal(lat, lat_old)
