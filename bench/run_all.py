@@ -1,7 +1,8 @@
 """``make bench``: every benchmark, one after the other; tables land in ``out/bench/``.
 
 Solvers (``bench.solvers_bench``), the 21 CommonRoad dev scenarios for several planner variants
-(``bench.commonroad_bench``), highway-env 4 envs x 50 seeds next to IDM/MOBIL
+(``bench.commonroad_bench``), open loop on their recorded vehicles next to constant velocity
+(``hybrid-planner openloop``), highway-env 4 envs x 50 seeds next to IDM/MOBIL
 (``bench.highway_bench``) and the slow-pathway figures (``bench.slow_bench``). Benchmarks print
 ratios against baselines measured in the same run and never assert times.
 """
@@ -21,6 +22,15 @@ STEPS = [
         "kalman_fastonly_raw,kalman_fastonly_smoothed,recorded_smoothed,kalman_fastonly_refinednlp",
         "--out",
         "out/bench",
+    ],
+    [
+        "hybrid_planner.cli",
+        "openloop",
+        "../shared/data/commonroad",
+        "--json",
+        "out/bench/openloop.json",
+        "--plot",
+        "out/bench/openloop.png",
     ],
     ["bench.highway_bench", "--seeds", "0-49", "--out", "out/bench"],
     [
