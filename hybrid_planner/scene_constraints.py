@@ -45,10 +45,10 @@ def scene_constraints(
 ) -> ConstraintSet:
     """Constraints for smoothing the proposal's candidates in ``scene``.
 
-    Keep-out applies to agents ahead of or beside the ego now (whose front is ahead of the ego's
-    centre along the ego's path: a follower closing in from behind is not the ego's to avoid in a
-    non-reactive replay, and pushing away from it would speed the ego up); the stop line is the
-    nearest active one ahead of the ego's front on its path.
+    Keep-out applies to agents ahead of or beside the ego now (whose front is ahead of the
+    ego's centre along its heading or its path: a follower closing in from behind is not the
+    ego's to avoid in a non-reactive replay, and pushing away from it would speed the ego up);
+    the stop line is the nearest active one ahead of the ego's front on its path.
     """
     path = proposal.paths[proposal.ego_path]
     line = path.line
@@ -65,14 +65,20 @@ def scene_constraints(
         s_ego = float(line.project(scene.ego.state[None, :2])[0][0])
         cs = cs.with_(stop_line=StopLine(line.xy, s_ego + gap))
     if pred.ids.shape[0]:
-        # ahead along the ego's path: the agent's front (half its length, as if aligned) ahead
-        # of the ego's centre, so that a car beside the ego counts too (its centre may be
-        # behind the ego's); a follower's front is behind the ego's rear. Along the path, not
-        # the ego's heading: after a hairpin or a turn the agents ahead on the path lie
-        # beside or behind the ego's heading
-        s_ego = float(line.project(scene.ego.state[None, :2])[0][0])
+        # ahead: the agent's front (half its length, as if aligned) ahead of the ego's centre,
+        # so that a car beside the ego counts too (its centre may be behind the ego's); a
+        # follower's front is behind the ego's rear. Ahead along the ego's heading (crossing
+        # traffic whose projection onto the path falls behind the ego) or along its path
+        # (after a hairpin or a turn the agents ahead on the path lie beside or behind the
+        # ego's heading; an agent before the path's start projects onto the start, s = 0, and
+        # is not ahead on it: a follower behind a path cropped just behind the ego)
+        ego = scene.ego.state
+        half = pred.boxes[0, :, BoxIdx.LENGTH] / 2.0
+        rel = pred.boxes[0, :, :2] - ego[None, :2]
+        along = rel[:, 0] * np.cos(ego[StateIdx.YAW]) + rel[:, 1] * np.sin(ego[StateIdx.YAW])
+        s_ego = float(line.project(ego[None, :2])[0][0])
         s_agent = line.project(pred.boxes[0, :, :2])[0]
-        ahead = s_agent + pred.boxes[0, :, BoxIdx.LENGTH] / 2.0 > s_ego
+        ahead = (along + half > 0.0) | ((s_agent > 0.0) & (s_agent + half > s_ego))
         valid = pred.valid & ahead[None, :]
         cs = cs.with_(
             keep_out=KeepOut(pred.boxes, valid, KEEP_OUT_MARGIN, scene.ego.length, scene.ego.width)

@@ -95,3 +95,19 @@ def test_keep_out_ahead_is_along_the_path_not_the_heading() -> None:
     cs = scene_constraints(scene, prop, _pred(boxes), VehicleParams())
     assert cs.keep_out is not None
     assert cs.keep_out.valid[0].tolist() == [True, False, True]
+
+
+def test_a_follower_behind_the_paths_start_gets_no_keep_out() -> None:
+    """An agent before the start of a path cropped just behind the ego projects onto the
+    start (s = 0) and must not count as ahead on the path (a follower 25 m behind did, and
+    the keep-out pushed the ego at a highway-env junction)."""
+    scene = straight_road_scene(v=10.0, n_lanes=1)
+    full = LaneGraph(scene.lanes).path((0,))
+    s_ego = float(full.line.project(scene.ego.state[None, :2])[0][0])
+    path = full.crop(s_ego - 1.0, s_ego + 100.0)  # starts 1 m behind the ego's centre
+    cand = Candidates(np.zeros((1, 11, 4)), np.zeros((1, 10, 2)), 0.1, ("x",))
+    prop = Proposal(cand, (path,), np.zeros(1, int), np.zeros(1), np.zeros(1), 0)
+    boxes = [[-25.0, 0, 0, 4.5, 1.8], [-3.0, 0, 0, 4.5, 1.8], [20, 0, 0, 4.5, 1.8]]
+    cs = scene_constraints(scene, prop, _pred(boxes), VehicleParams())
+    assert cs.keep_out is not None
+    assert cs.keep_out.valid[0].tolist() == [False, False, True]
