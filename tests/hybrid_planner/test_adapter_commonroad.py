@@ -334,6 +334,22 @@ def test_ego_comes_from_caller() -> None:
     assert scene.ego is ego
 
 
+def test_scene_takes_a_route_of_the_callers() -> None:
+    """``route=`` replaces the planning problem's route (open-loop evaluation: another road
+    user's route); its lanes are in the scene, an unknown lanelet is an error."""
+    p = require(scenario_params("highD", True)[0].values[0])
+    world = _world(p)
+    ego = world.initial_ego()
+    own = world.scene(3, ego)
+    other = tuple(i for i in world.lanes if i not in own.route)[:1]
+    assert other, "a highD map has lanelets off the planning problem's route"
+    scene = world.scene(3, ego, route=other)
+    assert scene.route == other
+    assert set(other) <= {lane.id for lane in scene.lanes}
+    with pytest.raises(ValueError, match="not in the map"):
+        world.scene(3, ego, route=(-12345,))
+
+
 # --------------------------------------------------------------------------------------------
 # routes
 
