@@ -724,9 +724,9 @@ def plot_results(results: dict[str, Any], path: Path) -> Path:
     """The figure of one run: stage vs bare-solve medians per case with the paired ratio (the
     issue's 1.5x and 12 ms marked), per-candidate back ends relative to OSQP for both scenes,
     and numpy vs python-fcl collision. Returns the path written (PNG)."""
-    from hybrid_planner.viz import _plt
+    from hybrid_planner.viz import pyplot, save_figure
 
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(17, 5.2), gridspec_kw={"width_ratios": [3, 2, 1]})
     ax = axes[0]
     cases = [(k, label) for k, label in STAGE_CASES if k in results]
@@ -773,10 +773,7 @@ def plot_results(results: dict[str, Any], path: Path) -> Path:
     fig.suptitle(
         "python -m bench.solvers_bench (one run; ratios against baselines of the same run)"
     )
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 

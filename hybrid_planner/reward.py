@@ -27,6 +27,7 @@ import math
 import operator
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -1082,16 +1083,22 @@ def top_k(scores: FloatArray, k: int) -> IntArray:
     Returns:
         ``(min(k, K),)`` int64 indices.
     """
-    if isinstance(k, bool | np.bool_):
-        raise TypeError(f"top_k: k must be an int >= 0, got the bool {k}")
-    try:
-        n = operator.index(k)
-    except TypeError:
-        raise TypeError(f"top_k: k must be an int >= 0, got {k!r}") from None
+    n = _int_arg(k, "top_k: k", "an int >= 0")
     s = _check_scores(scores, "top_k")
     if n < 0:
         raise ValueError(f"top_k: k must be an int >= 0, got {n}")
     return np.argsort(-s, kind="stable")[:n].astype(np.int64)
+
+
+def _int_arg(value: Any, name: str, what: str) -> int:
+    """``value`` as an int (numpy ints too); TypeError naming ``name`` for a bool or a
+    non-integer."""
+    if isinstance(value, bool | np.bool_):
+        raise TypeError(f"{name} must be {what}, got the bool {value}")
+    try:
+        return operator.index(value)
+    except TypeError:
+        raise TypeError(f"{name} must be {what}, got {value!r}") from None
 
 
 def _check_scores(scores: ArrayLike, caller: str) -> FloatArray:
@@ -1180,12 +1187,7 @@ def laplace_scale(samples: ArrayLike, axis: int = -1) -> FloatArray:
     x = np.asarray(samples, dtype=np.float64)
     if x.ndim == 0:
         raise ValueError("laplace_scale: samples must have a sample axis, got a scalar")
-    if isinstance(axis, bool | np.bool_):
-        raise TypeError(f"laplace_scale: axis must be an int, got the bool {axis}")
-    try:
-        axis = operator.index(axis)
-    except TypeError:
-        raise TypeError(f"laplace_scale: axis must be an int, got {axis!r}") from None
+    axis = _int_arg(axis, "laplace_scale: axis", "an int")
     if not -x.ndim <= axis < x.ndim:
         raise ValueError(
             f"laplace_scale: axis {axis} out of range for samples of shape {x.shape} "

@@ -14,13 +14,24 @@ if TYPE_CHECKING:
     from hybrid_planner.runners.highway import EpisodeResult
 
 
-def _plt() -> Any:
+def pyplot() -> Any:
+    """matplotlib.pyplot on the Agg back end (no screen needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Lay out ``fig``, write it to ``path`` (PNG; the folder is created) and close it."""
+    fig.tight_layout()
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(p, dpi=110)
+    pyplot().close(fig)
+    return p
 
 
 def save_video(frames: Sequence[np.ndarray], path: str | Path, fps: int = 10) -> Path:
@@ -55,7 +66,7 @@ def highway_plot(
     baseline: EpisodeResult | None = None,
 ) -> Path:
     """Speed and cycle time of a highway-env episode (speed from the per-cycle log if given)."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     ax = axes[0]
     lp = Path(log_path) if log_path else None
@@ -77,12 +88,7 @@ def highway_plot(
         ax2.hist(baseline.cycle_ms, bins=30, alpha=0.6, label="IDM/MOBIL")
     ax2.set_xlabel("cycle wall time [ms]")
     ax2.legend()
-    fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return save_figure(fig, path)
 
 
 def _draw_map(ax: Any, run: ScenarioRun) -> None:
@@ -122,7 +128,7 @@ def commonroad_plot(run: ScenarioRun, path: str | Path) -> Path:
             f"commonroad_plot: run.inputs: expected {(ks.shape[0] - 1, 2)} (one per step), "
             f"got {inputs.shape}"
         )
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [2, 1]})
     ax = axes[0]
     _draw_map(ax, run)
@@ -145,12 +151,7 @@ def commonroad_plot(run: ScenarioRun, path: str | Path) -> Path:
         axes[1].step(t[:-1], run.inputs[:, 0], where="post", label="a [m/s^2]")
     axes[1].set_xlabel("t [s]")
     axes[1].legend()
-    fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return save_figure(fig, path)
 
 
 def commonroad_video(
@@ -171,7 +172,7 @@ def commonroad_video(
             VehicleParams().width,
         )
     )
-    plt = _plt()
+    plt = pyplot()
     world = run.world
     frames = []
     for i, result in enumerate(run.results):

@@ -524,11 +524,9 @@ def plot_summary(result: dict[str, Any], path: str | Path) -> Path:
     """Bar chart of mean L2 per horizon, planner next to the constant-velocity baseline, for
     all samples and per dataset (the per-kind groups are in the table), written to ``path``
     (PNG)."""
-    import matplotlib
+    from hybrid_planner.viz import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     groups = {
         k: v for k, v in result["summary"].items() if v["samples"] and not k.startswith("kind:")
     }
@@ -543,9 +541,4 @@ def plot_summary(result: dict[str, Any], path: str | Path) -> Path:
         ax.set_ylabel("mean L2 [m]")
     axes[0][0].legend(fontsize=8)
     fig.suptitle(f"open loop, cruise = {result.get('cruise', '?')}", fontsize=10)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, path)
