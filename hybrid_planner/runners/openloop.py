@@ -62,6 +62,12 @@ OVER_LIMIT_TOL = 0.5  # [m/s] a recorded speed this far above the signed limit i
 _STEP_TOL = 1e-6  # horizons within this of a multiple of dt count as one
 
 
+class OpenLoopOptionError(ValueError):
+    """Options that cannot evaluate a file (horizons that are not whole steps of its dt, a
+    horizon beyond the planner's, a bad stride, cap or cruise): the caller's error, raised,
+    never recorded as one file's failure."""
+
+
 @dataclass(frozen=True, slots=True)
 class Sample:
     """One ego (a recorded vehicle) at one time step of a scenario file."""
@@ -76,23 +82,23 @@ def horizon_steps(horizons_s: Sequence[float], dt: float) -> list[int]:
     """The horizons [s] as whole steps of ``dt`` [s].
 
     Raises:
-        ValueError: empty, non-positive or non-increasing horizons, or one that is not a
-            multiple of ``dt``.
+        OpenLoopOptionError: (a ValueError) empty, non-positive or non-increasing horizons,
+            or one that is not a multiple of ``dt``.
     """
     if not horizons_s:
-        raise ValueError("horizons: at least one is needed")
+        raise OpenLoopOptionError("horizons: at least one is needed")
     if not (math.isfinite(dt) and dt > 0.0):
-        raise ValueError(f"dt must be finite and > 0, got {dt}")
+        raise OpenLoopOptionError(f"dt must be finite and > 0, got {dt}")
     steps = []
     for h in horizons_s:
         if not (math.isfinite(h) and h > 0.0):
-            raise ValueError(f"horizons: each must be finite and > 0, got {h}")
+            raise OpenLoopOptionError(f"horizons: each must be finite and > 0, got {h}")
         n = round(h / dt)
         if abs(n * dt - h) > _STEP_TOL * max(1.0, h):
-            raise ValueError(f"horizon {h} s is not a multiple of the file's dt {dt} s")
+            raise OpenLoopOptionError(f"horizon {h} s is not a multiple of the file's dt {dt} s")
         steps.append(int(n))
     if any(b <= a for a, b in zip(steps, steps[1:], strict=False)):
-        raise ValueError(f"horizons must increase, got {list(horizons_s)}")
+        raise OpenLoopOptionError(f"horizons must increase, got {list(horizons_s)}")
     return steps
 
 
@@ -275,21 +281,23 @@ def evaluate_file(
 
     Raises:
         ScenarioFileError: a missing or malformed file.
-        ValueError: horizons that are not multiples of the file's dt, a horizon beyond the
-            planner's, ``stride_s`` not positive.
+        OpenLoopOptionError: (a ValueError) horizons that are not multiples of the file's dt,
+            a horizon beyond the planner's, ``stride_s`` not positive, a bad cap or cruise.
     """
     from hybrid_planner.adapters._commonroad_map import shortest_route, start_lanelets
     from hybrid_planner.adapters.commonroad import CommonRoadWorld, load_scenario
 
     if not (math.isfinite(stride_s) and stride_s > 0.0):
-        raise ValueError(f"stride_s must be finite and > 0, got {stride_s}")
+        raise OpenLoopOptionError(f"stride_s must be finite and > 0, got {stride_s}")
     if max_samples_per_file is not None and max_samples_per_file < 1:
-        raise ValueError(f"max_samples_per_file must be >= 1 or None, got {max_samples_per_file}")
+        raise OpenLoopOptionError(
+            f"max_samples_per_file must be >= 1 or None, got {max_samples_per_file}"
+        )
     if cruise not in CRUISE:
-        raise ValueError(f"cruise must be one of {CRUISE}, got {cruise!r}")
+        raise OpenLoopOptionError(f"cruise must be one of {CRUISE}, got {cruise!r}")
     cfg = open_loop_config(config)
     if max(horizons_s) > cfg.fast.horizon_s + _STEP_TOL:
-        raise ValueError(
+        raise OpenLoopOptionError(
             f"horizon {max(horizons_s)} s is beyond the planner's {cfg.fast.horizon_s} s"
         )
     scenario, pps = load_scenario(path)
@@ -460,7 +468,9 @@ def run_openloop(
 
     Returns:
         ``{"summary": {"all": ..., "all_within_limit": ..., <dataset>: ..., "kind:<kind>":
-        ...}, "rows": [...], "files": N, "cruise": ...}``: :func:`summarize` over all
+        ...}, "rows": [...], "files": N, "errors": [{"file", "error"}], "cruise": ...}``
+        (a file that cannot be read or evaluated is an entry of ``errors``, the others are
+        still evaluated): :func:`summarize` over all
         samples, over those whose driver was not above the signed limit (by more than
         ``OVER_LIMIT_TOL``) at the sample's time (the planner keeps to limits; highD drivers
         often do not), per dataset folder and per vehicle kind (the planner's vehicle model is
@@ -468,21 +478,30 @@ def run_openloop(
         :func:`evaluate_file`.
 
     Raises:
-        ValueError: no scenario file under ``root``, or bad options (:func:`evaluate_file`).
+        ValueError: no scenario file under ``root``; :class:`OpenLoopOptionError` for bad
+            options (:func:`evaluate_file`).
     """
     files = sorted(Path(root).rglob("*.cr.xml"))
     if not files:
         raise ValueError(f"no *.cr.xml file under {root}")
     rows: list[dict[str, Any]] = []
+    errors: list[dict[str, str]] = []
     for f in tqdm(files, desc="openloop", disable=not progress):
-        for r in evaluate_file(
-            f,
-            config,
-            cruise=cruise,
-            horizons_s=horizons_s,
-            stride_s=stride_s,
-            max_samples_per_file=max_samples_per_file,
-        ):
+        try:
+            got = evaluate_file(
+                f,
+                config,
+                cruise=cruise,
+                horizons_s=horizons_s,
+                stride_s=stride_s,
+                max_samples_per_file=max_samples_per_file,
+            )
+        except OpenLoopOptionError:
+            raise
+        except Exception as exc:  # one broken file is a result, not the end of the run
+            errors.append({"file": str(f), "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        for r in got:
             r["dataset"] = dataset_of(f, root)
             rows.append(r)
     summary = {"all": summarize(rows, horizons_s)}
@@ -495,7 +514,13 @@ def run_openloop(
         summary[ds] = summarize((r for r in rows if r["dataset"] == ds), horizons_s)
     for kind in sorted({r["kind"] for r in rows}):
         summary[f"kind:{kind}"] = summarize((r for r in rows if r["kind"] == kind), horizons_s)
-    return {"summary": summary, "rows": rows, "files": len(files), "cruise": cruise}
+    return {
+        "summary": summary,
+        "rows": rows,
+        "files": len(files),
+        "errors": errors,
+        "cruise": cruise,
+    }
 
 
 def summary_table(result: dict[str, Any]) -> str:
@@ -517,6 +542,8 @@ def summary_table(result: dict[str, Any]) -> str:
             for p, c in zip(s["collision_rate_planner"], s["collision_rate_cv"], strict=True)
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    for err in result.get("errors", []):
+        lines.append(f"\nnot evaluated: {err['file']}: {err['error']}")
     return "\n".join(lines)
 
 

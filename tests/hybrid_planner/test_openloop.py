@@ -178,9 +178,17 @@ def test_cli_openloop_writes_summary_rows_and_plot(
     )
     assert len(data["rows"]) == 2 and data["rows"][0]["dataset"] == "highD"
     assert png.stat().st_size > 0
+    assert data["errors"] == []
     # horizons that are not whole steps of the file's 0.2 s: one line, exit 2
     assert main([*argv, "--horizons", "1,2.1"]) == 2
     assert "not a multiple" in capsys.readouterr().err
+    # a broken file beside it is reported, the good one still evaluated
+    (root / "broken.cr.xml").write_text("<commonRoad><not closed")
+    assert main([*argv, "--max-samples-per-file", "2"]) == 0
+    assert "not evaluated:" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    assert data["files"] == 2 and len(data["rows"]) == 2
+    assert [Path(e["file"]).name for e in data["errors"]] == ["broken.cr.xml"]
 
 
 def test_cli_openloop_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
