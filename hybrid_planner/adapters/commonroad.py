@@ -420,6 +420,14 @@ def _dynamic_states(
     return ts, xy, wrap_angle(yaw), v
 
 
+def agent_kind(obstacle: Any) -> AgentKind:
+    """The :class:`AgentKind` of a CommonRoad obstacle (a static obstacle is STATIC whatever
+    its type; types without a kind here are UNKNOWN)."""
+    if not isinstance(obstacle, DynamicObstacle):
+        return AgentKind.STATIC
+    return _KIND_MAP.get(obstacle.obstacle_type, AgentKind.UNKNOWN)
+
+
 class _ObstacleTable:
     """All obstacles' recorded states ``(M, T, 4)`` [x, y, yaw, v] with ``valid (M, T)``.
 
@@ -435,15 +443,7 @@ class _ObstacleTable:
         dt = float(scenario.dt)
         self.ids = np.array([o.obstacle_id for o in obstacles], dtype=np.int64)
         self.static = np.array([not isinstance(o, DynamicObstacle) for o in obstacles], bool)
-        self.kinds = np.array(
-            [
-                AgentKind.STATIC
-                if not isinstance(o, DynamicObstacle)
-                else _KIND_MAP.get(o.obstacle_type, AgentKind.UNKNOWN)
-                for o in obstacles
-            ],
-            dtype=np.int64,
-        )
+        self.kinds = np.array([agent_kind(o) for o in obstacles], dtype=np.int64)
         self.size = np.array([_shape_size(o.obstacle_shape) for o in obstacles]).reshape(m, 2)
         self.static_states = np.zeros((m, 4))
         recorded: dict[int, tuple[np.ndarray, FloatArray, FloatArray, FloatArray]] = {}

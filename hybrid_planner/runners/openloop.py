@@ -285,7 +285,7 @@ def evaluate_file(
             a horizon beyond the planner's, ``stride_s`` not positive, a bad cap or cruise.
     """
     from hybrid_planner.adapters._commonroad_map import shortest_route, start_lanelets
-    from hybrid_planner.adapters.commonroad import CommonRoadWorld, load_scenario
+    from hybrid_planner.adapters.commonroad import CommonRoadWorld, agent_kind, load_scenario
 
     if not (math.isfinite(stride_s) and stride_s > 0.0):
         raise OpenLoopOptionError(f"stride_s must be finite and > 0, got {stride_s}")
@@ -313,13 +313,13 @@ def evaluate_file(
     )
     network = scenario.lanelet_network
     stride = max(1, round(stride_s / dt))
-    # candidate samples: every vehicle, every ``stride`` steps of its recording, with a full
-    # history and the longest horizon recorded
+    # candidate samples: every vehicle (VEHICLE_KINDS), every ``stride`` steps of its
+    # recording, with a full history and the longest horizon recorded
     samples: list[Sample] = []
     last_state: dict[int, Any] = {}
     for obs in scenario.dynamic_obstacles:
         traj = getattr(obs.prediction, "trajectory", None)
-        if traj is None or not traj.state_list:
+        if agent_kind(obs) not in VEHICLE_KINDS or traj is None or not traj.state_list:
             continue
         first = int(obs.initial_state.time_step)
         last = int(traj.state_list[-1].time_step)
