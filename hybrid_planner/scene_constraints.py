@@ -59,10 +59,10 @@ def scene_constraints(
     if np.isfinite(limit):
         v0 = float(scene.ego.state[StateIdx.V])
         cs = cs.with_(speed_limit=SpeedLimit(max(limit + SPEED_LIMIT_TOLERANCE, v0)))
+    ego = scene.ego.state
+    s_ego = float(line.project(ego[None, :2])[0][0])  # the ego centre's arc length on the path
     gap = stop_line_gap(scene, path)
-    if gap is not None:
-        # the constraint is on the centre's arc length
-        s_ego = float(line.project(scene.ego.state[None, :2])[0][0])
+    if gap is not None:  # (the constraint is on the centre's arc length)
         cs = cs.with_(stop_line=StopLine(line.xy, s_ego + gap))
     if pred.ids.shape[0]:
         # ahead: the agent's front (half its length, as if aligned) ahead of the ego's centre,
@@ -72,11 +72,9 @@ def scene_constraints(
         # (after a hairpin or a turn the agents ahead on the path lie beside or behind the
         # ego's heading; an agent before the path's start projects onto the start, s = 0, and
         # is not ahead on it: a follower behind a path cropped just behind the ego)
-        ego = scene.ego.state
         half = pred.boxes[0, :, BoxIdx.LENGTH] / 2.0
         rel = pred.boxes[0, :, :2] - ego[None, :2]
         along = rel[:, 0] * np.cos(ego[StateIdx.YAW]) + rel[:, 1] * np.sin(ego[StateIdx.YAW])
-        s_ego = float(line.project(ego[None, :2])[0][0])
         s_agent = line.project(pred.boxes[0, :, :2])[0]
         ahead = (along + half > 0.0) | ((s_agent > 0.0) & (s_agent + half > s_ego))
         valid = pred.valid & ahead[None, :]
