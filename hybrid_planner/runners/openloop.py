@@ -187,9 +187,16 @@ def _history_steer(history: FloatArray, valid: BoolArray, dt: float, wheelbase: 
     return float(math.atan(wheelbase * rate / v))
 
 
-def ego_from_agent(agents: Agents, i: int, dt: float, wheelbase: float) -> EgoState:
+def ego_from_agent(
+    agents: Agents,
+    i: int,
+    dt: float,
+    wheelbase: float,
+    steer_range: tuple[float, float] = (-math.inf, math.inf),
+) -> EgoState:
     """The recorded road user ``i`` of ``agents`` as an :class:`EgoState` (see the module's
-    docstring for the acceleration and steering estimates)."""
+    docstring for the acceleration and steering estimates; the steering clipped to
+    ``steer_range`` [rad], the planner's vehicle's: recorded yaw is noisy)."""
     hist, ok = agents.history[i], agents.history_valid[i]
     box = agents.boxes[i]
     accel = None
@@ -200,7 +207,7 @@ def ego_from_agent(agents: Agents, i: int, dt: float, wheelbase: float) -> EgoSt
         length=float(box[3]),
         width=float(box[4]),
         accel=accel,
-        steer=_history_steer(hist, ok, dt, wheelbase),
+        steer=float(np.clip(_history_steer(hist, ok, dt, wheelbase), *steer_range)),
         history=hist[:-1],
         history_valid=ok[:-1],
     )
@@ -373,7 +380,8 @@ def _evaluate_sample(
     fut, fut_ok = agents.future, agents.future_valid
     if kind not in VEHICLE_KINDS or fut is None or fut_ok is None or not fut_ok[i, :n_future].all():
         return None
-    ego = ego_from_agent(agents, i, dt, cfg.vehicle.wheelbase)
+    veh = cfg.vehicle
+    ego = ego_from_agent(agents, i, dt, veh.wheelbase, (veh.steer_min, veh.steer_max))
     route = route_of(ego, smp.obstacle_id)
     base = world.scene(smp.time_step, ego, include_recorded_future=False, route=route)
     scene: Scene = replace(base, agents=without(agents, i), goal=None)

@@ -88,6 +88,8 @@ def test_ego_from_agent_estimates_accel_and_steering() -> None:
     assert ego.history.shape == (2, 4)  # now is the state, not a history row
     np.testing.assert_allclose(ego.state, [0.0, 0.0, 0.195, 10.0])
     assert (ego.length, ego.width) == (4.5, 1.8)
+    # clipped to the planner's vehicle's steering range
+    assert ol.ego_from_agent(_agents(hist), 0, dt, wheelbase, (-0.01, 0.01)).steer == 0.01
     # standing: no steering estimate
     hist[:, 3] = 0.2
     assert ol.ego_from_agent(_agents(hist), 0, dt, wheelbase).steer == 0.0
