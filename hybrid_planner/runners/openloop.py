@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -48,6 +48,7 @@ from hybrid_planner.config import PlannerConfig
 from hybrid_planner.planner import HybridPlanner
 from hybrid_planner.types import AgentKind, Agents, EgoState, Scene, wrap_angle
 from solvers.collision import boxes_collide, state_boxes
+from solvers.dynamics import VehicleParams
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -291,9 +292,6 @@ def evaluate_file(
         OpenLoopOptionError: (a ValueError) horizons that are not multiples of the file's dt,
             a horizon beyond the planner's, ``stride_s`` not positive, a bad cap or cruise.
     """
-    from hybrid_planner.adapters._commonroad_map import shortest_route, start_lanelets
-    from hybrid_planner.adapters.commonroad import CommonRoadWorld, agent_kind, load_scenario
-
     if not (math.isfinite(stride_s) and stride_s > 0.0):
         raise OpenLoopOptionError(f"stride_s must be finite and > 0, got {stride_s}")
     if max_samples_per_file is not None and max_samples_per_file < 1:
@@ -307,84 +305,148 @@ def evaluate_file(
         raise OpenLoopOptionError(
             f"horizon {max(horizons_s)} s is beyond the planner's {cfg.fast.horizon_s} s"
         )
-    scenario, pps = load_scenario(path)
-    dt = float(scenario.dt)
-    steps = horizon_steps(horizons_s, dt)
-    n_future = steps[-1]
-    world = CommonRoadWorld(
-        scenario,
-        pps,
-        history_len=HISTORY_LEN,
-        include_recorded_future=True,
-        future_len=n_future,
-    )
-    network = scenario.lanelet_network
-    stride = max(1, round(stride_s / dt))
-    # candidate samples: every vehicle (VEHICLE_KINDS), every ``stride`` steps of its
-    # recording, with a full history and the longest horizon recorded
-    samples: list[Sample] = []
-    last_state: dict[int, Any] = {}
-    for obs in scenario.dynamic_obstacles:
-        traj = getattr(obs.prediction, "trajectory", None)
-        if agent_kind(obs) not in VEHICLE_KINDS or traj is None or not traj.state_list:
-            continue
-        first = int(obs.initial_state.time_step)
-        last = int(traj.state_list[-1].time_step)
-        last_state[int(obs.obstacle_id)] = traj.state_list[-1]
-        for k in range(first + HISTORY_LEN - 1, last - n_future + 1, stride):
-            samples.append(Sample(str(path), str(scenario.scenario_id), int(obs.obstacle_id), k))
-    samples.sort(key=lambda s: (s.time_step, s.obstacle_id))
-    if max_samples_per_file is not None and len(samples) > max_samples_per_file:
-        pick = np.linspace(0, len(samples) - 1, max_samples_per_file).round().astype(int)
-        samples = [samples[i] for i in np.unique(pick)]
-
-    def route_of(ego: EgoState, obstacle_id: int) -> tuple[int, ...]:
-        end = last_state[obstacle_id]
-        return shortest_route(
-            network,
-            start_lanelets(network, ego.state[:2], float(ego.state[2])),
-            start_lanelets(network, np.asarray(end.position), float(end.orientation)),
-        )
-
+    recording = RecordedFile(path, max(horizons_s))
+    steps = horizon_steps(horizons_s, recording.dt)
+    samples = recording.samples(stride_s, max_samples_per_file)
     rows: list[dict[str, Any]] = []
     shared = HybridPlanner(cfg) if cruise == "config" else None
     try:
         for smp in tqdm(samples, desc=Path(path).name, disable=not progress, leave=False):
-            row = _evaluate_sample(world, smp, cfg, shared, steps, route_of)
-            if row is not None:
-                rows.append(row)
+            rec = recording.build(smp, cfg.vehicle)
+            if rec is not None:
+                rows.append(_evaluate_sample(rec, cfg, shared, steps))
     finally:
         if shared is not None:
             shared.close()
     return rows
 
 
+@dataclass(frozen=True, slots=True)
+class RecordedSample:
+    """A recorded vehicle as the ego at one step, with what it did next.
+
+    Attributes:
+        sample: which file, vehicle and step.
+        scene: the planner's input (module docstring): the vehicle as ego, the other road
+            users now with their history (no future), the route, no goal.
+        kind: the vehicle's kind.
+        truth: ``(F+1, 4)`` its recorded centre states, row 0 = now, at ``scene.dt``.
+        others: ``(F+1, M, 5)`` the other road users' boxes (the scene's agents, same order)
+            now and at the next F recorded steps (sizes as now).
+        others_valid: ``(F+1, M)`` which of them exist.
+    """
+
+    sample: Sample
+    scene: Scene
+    kind: AgentKind
+    truth: FloatArray
+    others: FloatArray
+    others_valid: BoolArray
+
+
+class RecordedFile:
+    """The samples of one CommonRoad file (module docstring): every vehicle at every step
+    with ``history_len`` recorded states up to it and ``future_s`` recorded after it.
+
+    Raises:
+        ScenarioFileError: a missing or malformed file.
+        OpenLoopOptionError: ``future_s`` is not a multiple of the file's dt.
+    """
+
+    def __init__(self, path: str | Path, future_s: float, history_len: int = HISTORY_LEN) -> None:
+        from hybrid_planner.adapters.commonroad import CommonRoadWorld, load_scenario
+
+        self.path = str(path)
+        self.scenario, pps = load_scenario(path)
+        self.dt = float(self.scenario.dt)
+        self.n_future = horizon_steps([future_s], self.dt)[0]
+        self.history_len = int(history_len)
+        self.world = CommonRoadWorld(
+            self.scenario,
+            pps,
+            history_len=self.history_len,
+            include_recorded_future=True,
+            future_len=self.n_future,
+        )
+
+    def samples(self, stride_s: float, max_samples: int | None = None) -> list[Sample]:
+        """Every vehicle's steps ``stride_s`` [s] apart (in time-step order), at most
+        ``max_samples`` of them spread evenly (None: all)."""
+        from hybrid_planner.adapters.commonroad import agent_kind
+
+        if not (math.isfinite(stride_s) and stride_s > 0.0):
+            raise OpenLoopOptionError(f"stride_s must be finite and > 0, got {stride_s}")
+        stride = max(1, round(stride_s / self.dt))
+        scenario = self.scenario
+        out: list[Sample] = []
+        for obs in scenario.dynamic_obstacles:
+            traj = getattr(obs.prediction, "trajectory", None)
+            if agent_kind(obs) not in VEHICLE_KINDS or traj is None or not traj.state_list:
+                continue
+            first = int(obs.initial_state.time_step)
+            last = int(traj.state_list[-1].time_step)
+            for k in range(first + self.history_len - 1, last - self.n_future + 1, stride):
+                out.append(Sample(self.path, str(scenario.scenario_id), int(obs.obstacle_id), k))
+        out.sort(key=lambda s: (s.time_step, s.obstacle_id))
+        if max_samples is not None and len(out) > max_samples:
+            pick = np.linspace(0, len(out) - 1, max_samples).round().astype(int)
+            out = [out[i] for i in np.unique(pick)]
+        return out
+
+    def route(self, ego: EgoState, obstacle_id: int) -> tuple[int, ...]:
+        """The shortest route from the lanelet ``ego`` is on to that of the vehicle's last
+        recorded position (empty where none is found)."""
+        from hybrid_planner.adapters._commonroad_map import shortest_route, start_lanelets
+
+        network = self.scenario.lanelet_network
+        end = self.scenario.obstacle_by_id(obstacle_id).prediction.trajectory.state_list[-1]
+        return shortest_route(
+            network,
+            start_lanelets(network, ego.state[:2], float(ego.state[2])),
+            start_lanelets(network, np.asarray(end.position), float(end.orientation)),
+        )
+
+    def build(self, smp: Sample, vehicle: VehicleParams) -> RecordedSample | None:
+        """The sample's scene and recorded future; None where the vehicle is not a usable ego
+        at that step (not a vehicle, or a gap in its recording). ``vehicle``: the planner's,
+        for the steering estimate's wheelbase and range."""
+        world = self.world
+        n_future = self.n_future
+        agents = world.agents_at(smp.time_step)
+        hit = np.flatnonzero(agents.ids == smp.obstacle_id)
+        if hit.size != 1:
+            return None
+        i = int(hit[0])
+        kind = AgentKind(int(agents.kinds[i]))
+        fut, fut_ok = agents.future, agents.future_valid
+        if (
+            kind not in VEHICLE_KINDS
+            or fut is None
+            or fut_ok is None
+            or not fut_ok[i, :n_future].all()
+        ):
+            return None
+        steer_range = (vehicle.steer_min, vehicle.steer_max)
+        ego = ego_from_agent(agents, i, self.dt, vehicle.wheelbase, steer_range)
+        route = self.route(ego, smp.obstacle_id)
+        base = world.scene(smp.time_step, ego, include_recorded_future=False, route=route)
+        scene: Scene = replace(base, agents=without(agents, i), goal=None)
+        truth = np.concatenate((ego.state[None], fut[i, :n_future]), axis=0)
+        keep = np.arange(agents.ids.shape[0]) != i
+        boxes, valid = _future_boxes(agents, n_future)
+        return RecordedSample(smp, scene, kind, truth, boxes[:, keep], valid[:, keep])
+
+
 def _evaluate_sample(
-    world: Any,
-    smp: Sample,
+    rec: RecordedSample,
     cfg: PlannerConfig,
     shared: HybridPlanner | None,
     steps: list[int],
-    route_of: Callable[[EgoState, int], tuple[int, ...]],
-) -> dict[str, Any] | None:
-    """One sample's row; None where the vehicle is not a usable ego at that step (not a
-    vehicle, or a gap in its recording)."""
-    dt = float(world.dt)
+) -> dict[str, Any]:
+    """One sample's row (:func:`evaluate_file`)."""
+    smp, scene, ego = rec.sample, rec.scene, rec.scene.ego
+    dt = float(scene.dt)
     n_future = steps[-1]
-    agents = world.agents_at(smp.time_step)
-    hit = np.flatnonzero(agents.ids == smp.obstacle_id)
-    if hit.size != 1:
-        return None
-    i = int(hit[0])
-    kind = AgentKind(int(agents.kinds[i]))
-    fut, fut_ok = agents.future, agents.future_valid
-    if kind not in VEHICLE_KINDS or fut is None or fut_ok is None or not fut_ok[i, :n_future].all():
-        return None
-    veh = cfg.vehicle
-    ego = ego_from_agent(agents, i, dt, veh.wheelbase, (veh.steer_min, veh.steer_max))
-    route = route_of(ego, smp.obstacle_id)
-    base = world.scene(smp.time_step, ego, include_recorded_future=False, route=route)
-    scene: Scene = replace(base, agents=without(agents, i), goal=None)
     if shared is not None:
         planner = shared
         planner.reset()
@@ -399,13 +461,11 @@ def _evaluate_sample(
     finally:
         if shared is None:
             planner.close()
-    truth = np.concatenate((ego.state[None], fut[i, :n_future]), axis=0)
+    truth = rec.truth[: n_future + 1]
     tr = result.trajectory
     plan_at = at_times(tr.states, tr.dt, np.arange(n_future + 1, dtype=np.float64) * dt)
     cv = constant_velocity(ego.state, n_future, dt)
-    keep = np.arange(agents.ids.shape[0]) != i
-    boxes, valid = _future_boxes(agents, n_future)
-    boxes, valid = boxes[:, keep], valid[:, keep]
+    boxes, valid = rec.others[: n_future + 1], rec.others_valid[: n_future + 1]
     return {
         "file": smp.file,
         "scenario_id": smp.scenario_id,
@@ -413,10 +473,10 @@ def _evaluate_sample(
         "time_step": smp.time_step,
         "t": smp.time_step * dt,
         "dt": dt,
-        "kind": kind.name.lower(),
+        "kind": rec.kind.name.lower(),
         "speed": float(ego.state[3]),
         "speed_limit": float(scene.speed_limit),
-        "route_found": bool(route),
+        "route_found": bool(scene.route),
         "l2_planner": l2_errors(plan_at[:, :2], truth[:, :2], steps).tolist(),
         "l2_cv": l2_errors(cv[:, :2], truth[:, :2], steps).tolist(),
         "collision_planner": collisions_within(
