@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import warnings
@@ -48,6 +49,10 @@ def parse_seeds(text: str) -> list[int]:
 
 def _config(args: argparse.Namespace) -> PlannerConfig:
     cfg = PlannerConfig.from_yaml(args.config) if args.config else PlannerConfig()
+    if getattr(args, "learned", None):
+        if not Path(args.learned).is_file():
+            raise CliError(f"--learned: {args.learned}: no such checkpoint file")
+        cfg = replace(cfg, learned=replace(cfg.learned, checkpoint=args.learned))
     if getattr(args, "prediction", None):
         cfg = replace(cfg, prediction=replace(cfg.prediction, method=args.prediction))
     return cfg
@@ -292,6 +297,18 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def _only(text: str | None) -> tuple[str, ...] | None:
+    """``--only``: None (every file), the learned pathway's held-out files for ``holdout``
+    (learning.dataset.HOLDOUT), or comma-separated file stems."""
+    if not text:
+        return None
+    if text == "holdout":
+        from learning.dataset import HOLDOUT
+
+        return HOLDOUT
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
 def cmd_openloop(args: argparse.Namespace) -> int:
     from hybrid_planner.runners.openloop import plot_summary, run_openloop, summary_table
 
@@ -315,6 +332,7 @@ def cmd_openloop(args: argparse.Namespace) -> int:
             horizons_s=horizons,
             stride_s=args.stride,
             max_samples_per_file=args.max_samples_per_file,
+            only=_only(args.only),
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -322,6 +340,59 @@ def cmd_openloop(args: argparse.Namespace) -> int:
     _write_json(args.json, result)
     if args.plot:
         plot_summary(result, args.plot)
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from learning.dataset import HOLDOUT, DatasetError, file_stem
+    from learning.train import TrainConfig, plot_history, train_on_files
+
+    root = Path(args.dir)
+    if not root.is_dir():
+        raise CliError(f"{args.dir}: no such directory")
+    files = sorted(root.rglob("*.cr.xml"))
+    if not files:
+        raise CliError(f"{args.dir}: no *.cr.xml scenario files found")
+    if args.holdout == "default":
+        holdout: tuple[str, ...] = HOLDOUT
+    elif args.holdout == "none":
+        holdout = ()
+    else:
+        holdout = tuple(h.strip() for h in args.holdout.split(",") if h.strip())
+        unknown = sorted(set(holdout) - {file_stem(f) for f in files})
+        if unknown:
+            raise CliError(f"--holdout: no such file under {args.dir}: {', '.join(unknown)}")
+    if not (math.isfinite(args.stride) and args.stride > 0):
+        raise CliError(f"--stride: must be finite and > 0, got {args.stride}")
+    check_output(args.out, "--out")
+    check_output(args.json, "--json")
+    check_output(args.plot, "--plot")
+    try:
+        result = train_on_files(
+            files,
+            args.out,
+            holdout=holdout,
+            train_cfg=TrainConfig(epochs=args.epochs, seed=args.seed),
+            stride_s=args.stride,
+        )
+    except DatasetError as exc:
+        raise CliError(str(exc)) from None
+    final = result["final"]
+    print(
+        f"trained on {result['train_samples']} samples of {len(result['train_files'])} files "
+        f"in {result['seconds']:.0f} s -> {result['checkpoint']}"
+    )
+    if final is not None:
+        l2 = " / ".join(f"{a:.2f}" for a in final["l2_top1"])
+        cv = " / ".join(f"{a:.2f}" for a in final["l2_cv"])
+        print(
+            f"held out ({result['holdout_samples']} samples of {len(result['holdout_files'])} "
+            f"files): min ADE {final['min_ade']:.2f} m; most likely mode L2 at "
+            f"{final['l2_times_s']} s: {l2} m (constant velocity {cv} m)"
+        )
+    _write_json(args.json, result)
+    if args.plot:
+        plot_history(result, args.plot)
     return 0
 
 
@@ -339,6 +410,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--config", help="planner configuration YAML (unknown keys are errors)")
+        sp.add_argument(
+            "--learned",
+            metavar="CKPT",
+            help="add the learned fast pathway's candidates (a 'train' checkpoint)",
+        )
 
     d = sub.add_parser("demo", help="highway-env closed loop: metrics table, plot and video")
     common(d)
@@ -446,7 +522,32 @@ def build_parser() -> argparse.ArgumentParser:
         default=20,
         help="samples per file, spread evenly over the file's",
     )
+    o.add_argument(
+        "--only",
+        help="just these files: comma-separated stems (name without .cr.xml), or 'holdout' "
+        "(the files the learned pathway's training holds out by default)",
+    )
     o.set_defaults(func=cmd_openloop)
+
+    t = sub.add_parser(
+        "train", help="train the learned fast pathway on the *.cr.xml files under DIR"
+    )
+    t.add_argument("dir", help="folder searched recursively for *.cr.xml")
+    t.add_argument("--out", required=True, help="checkpoint file to write (.pt)")
+    t.add_argument(
+        "--holdout",
+        default="default",
+        help="files held out for validation: 'default' (learning.dataset.HOLDOUT), 'none', "
+        "or comma-separated file stems",
+    )
+    t.add_argument("--epochs", type=positive_int, default=20, help="training epochs")
+    t.add_argument("--seed", type=int, default=0, help="random seed")
+    t.add_argument(
+        "--stride", type=float, default=0.2, help="[s] between two samples of one vehicle"
+    )
+    t.add_argument("--json", help="training summary and per-epoch history JSON to write")
+    t.add_argument("--plot", help="PNG training curves")
+    t.set_defaults(func=cmd_train)
     return p
 
 

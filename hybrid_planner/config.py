@@ -190,11 +190,32 @@ class SlowConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class LearnedConfig:
+    """The learned fast pathway (package ``learning``, docs/learning.md): a trained generator
+    whose candidates join the rule-based proposals before smoothing. Off (no checkpoint) by
+    default; torch and the checkpoint are loaded only when one is named."""
+
+    checkpoint: str = ""  # path of a ``hybrid-planner train`` checkpoint; "" = no learned pathway
+    max_candidates: int = 6  # the most likely modes proposed per cycle
+    # torch's intra-op threads for the process (torch.set_num_threads) when a checkpoint is
+    # loaded; 0 leaves torch's setting. One network call on one scene is ~2 ms on one thread
+    # and several times slower with threads competing (benchmark workers, the slow pathway)
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        for name, least in (("max_candidates", 1), ("torch_threads", 0)):
+            n = getattr(self, name)
+            if not isinstance(n, int) or isinstance(n, bool) or n < least:
+                raise ValueError(f"learned.{name}: an int >= {least}, got {n!r}")
+
+
+@dataclass(frozen=True, slots=True)
 class PlannerConfig:
     """Top-level configuration of :class:`hybrid_planner.planner.HybridPlanner`."""
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     fast: FastConfig = field(default_factory=FastConfig)
+    learned: LearnedConfig = field(default_factory=LearnedConfig)
     prediction: PredictionConfig = field(default_factory=PredictionConfig)
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)

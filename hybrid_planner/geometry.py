@@ -255,3 +255,21 @@ def offset_points(line: Polyline, offset: float) -> FloatArray:
     cos_half = np.sum(bis * n_in, axis=1)
     scale = 1.0 / np.maximum(cos_half, 1.0 / MITRE_LIMIT)
     return line.xy + offset * scale[:, None] * bis
+
+
+def to_frame(points: FloatArray, origin: FloatArray, yaw: float) -> FloatArray:
+    """Points ``(..., 2)`` [m] -> the frame at ``origin (2,)`` turned by ``yaw`` [rad] (e.g. the
+    ego frame: origin at its centre, +x along its heading, +y to its left)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rel = np.asarray(points, dtype=np.float64) - np.asarray(origin, dtype=np.float64)[:2]
+    return np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+
+
+def from_frame(points: FloatArray, origin: FloatArray, yaw: float) -> FloatArray:
+    """Inverse of :func:`to_frame`."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    p = np.asarray(points, dtype=np.float64)
+    o = np.asarray(origin, dtype=np.float64)
+    return np.stack(
+        [o[0] + c * p[..., 0] - s * p[..., 1], o[1] + s * p[..., 0] + c * p[..., 1]], -1
+    )

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hybrid_planner.config import PlannerConfig
-from hybrid_planner.fast.pdm import PDMProposer, Proposal
+from hybrid_planner.fast.pdm import PDMProposer, Proposal, with_candidates
 from hybrid_planner.fast.scoring import Scores, ScoreTerm, mission_cost, score_candidates
 from hybrid_planner.feedback import (
     LANE_CHANGES,
@@ -140,6 +140,7 @@ class HybridPlanner:
         if self.config.ranking not in RANKINGS:
             raise ValueError(f"ranking: {self.config.ranking!r} not in {RANKINGS}")
         self.proposer = PDMProposer(self.config.fast, self.config.vehicle)
+        self.generator = _make_generator(self.config)
         self.predictor = Predictor(self.config.prediction)
         self.smoother = (
             QPSmoother(self.config.vehicle, self.config.smoother)
@@ -227,6 +228,8 @@ class HybridPlanner:
         pred = _timed(timings, "predict", self.predictor.predict, scene, self.horizon, dt, lanes)
         # 2. propose
         proposal = _timed(timings, "propose", self.proposer.propose, scene, pred, lanes, feedback)
+        if self.generator is not None:  # the learned fast pathway's candidates join them
+            proposal = _timed(timings, "learned", self._learned, scene, proposal, feedback)
         # 3. constraints
         cs = _timed(timings, "constraints", self._constraints, scene, proposal, pred, feedback)
         # 4. smooth
@@ -271,6 +274,20 @@ class HybridPlanner:
         return self._result(
             scene, proposal, candidates, ranking, uncertainty, decision, feedback, timings
         )
+
+    def _learned(self, scene: Scene, proposal: Proposal, feedback: Feedback | None) -> Proposal:
+        cfg = self.config
+        assert self.generator is not None
+        extra = self.generator.propose(
+            scene,
+            self.horizon,
+            cfg.fast.dt,
+            cfg.vehicle,
+            cfg.learned.max_candidates,
+            cfg.fast.max_decel,
+            feedback,
+        )
+        return with_candidates(proposal, extra)
 
     def _constraints(
         self, scene: Scene, proposal: Proposal, pred: Prediction, feedback: Feedback | None
@@ -721,6 +738,35 @@ def _make_refiner(config: PlannerConfig) -> QPSmoother | NLPRefiner | None:
             weights=weights, solver=sc.refine_nlp_solver, time_budget_s=sc.refine_budget_s
         ),
     )
+
+
+def _make_generator(config: PlannerConfig) -> Any:
+    """The learned fast pathway's generator from ``config.learned`` (None without a
+    checkpoint). ``learning`` and torch are imported only here (docs/learning.md).
+
+    Raises:
+        learning.train.CheckpointError: (a ValueError) the checkpoint cannot be loaded, or
+            its model was trained for another horizon or step than ``config.fast``'s.
+        ImportError: torch is not installed.
+    """
+    if not config.learned.checkpoint:
+        return None
+    from learning.generator import LearnedGenerator
+    from learning.train import CheckpointError
+
+    gen = LearnedGenerator.from_checkpoint(config.learned.checkpoint)
+    if config.learned.torch_threads:
+        import torch
+
+        torch.set_num_threads(config.learned.torch_threads)
+    mc = gen.model.model_cfg
+    t_n = int(round(config.fast.horizon_s / config.fast.dt))
+    if mc.horizon != t_n or not math.isclose(mc.dt, config.fast.dt, rel_tol=1e-9):
+        raise CheckpointError(
+            f"{config.learned.checkpoint}: trained for {mc.horizon} steps of {mc.dt} s, the "
+            f"planner plans {t_n} steps of {config.fast.dt} s (fast.horizon_s / fast.dt)"
+        )
+    return gen
 
 
 def _make_slow_runner(config: PlannerConfig) -> Any:

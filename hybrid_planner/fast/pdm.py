@@ -10,7 +10,7 @@ friction-circle limits are applied at each step, and the vehicle never reverses.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -89,6 +89,43 @@ class Proposal:
         """``(K,)`` whether each candidate follows the ego's current lane (any offset)."""
         cp = self.ego_path if self.current_path is None else self.current_path
         return np.asarray(self.path_index == cp)
+
+
+def with_candidates(proposal: Proposal, extra: Candidates) -> Proposal:
+    """``proposal`` with ``extra`` candidates (e.g. the learned generator's) appended.
+
+    Each extra candidate is assigned the proposal's path it stays nearest to (smallest mean
+    absolute lateral distance over its states): the path its drivable-area, progress and
+    route terms are measured along; its ``offsets`` entry is that mean signed lateral distance
+    [m] and its ``target_speed`` its final speed [m/s].
+
+    Raises:
+        ValueError: ``extra`` at another dt or horizon than the proposal's candidates.
+    """
+    base = proposal.candidates
+    if extra.k == 0:
+        return proposal
+    if extra.states.shape[1:] != base.states.shape[1:] or abs(extra.dt - base.dt) > 1e-12:
+        raise ValueError(
+            f"extra candidates {extra.states.shape[1:]} at {extra.dt} s do not match the "
+            f"proposal's {base.states.shape[1:]} at {base.dt} s"
+        )
+    lat = np.stack([path.line.project(extra.states[:, :, :2])[1] for path in proposal.paths])
+    nearest = np.argmin(np.abs(lat).mean(axis=2), axis=0)  # (K_extra,)
+    offsets = lat[nearest, np.arange(extra.k)].mean(axis=1)
+    cands = Candidates(
+        np.concatenate((base.states, extra.states)),
+        np.concatenate((base.controls, extra.controls)),
+        base.dt,
+        base.source + extra.source,
+    )
+    return replace(
+        proposal,
+        candidates=cands,
+        path_index=np.concatenate((proposal.path_index, nearest.astype(np.int64))),
+        offsets=np.concatenate((proposal.offsets, offsets)),
+        target_speed=np.concatenate((proposal.target_speed, extra.states[:, -1, 3])),
+    )
 
 
 class PDMProposer:

@@ -147,6 +147,7 @@ def run_scenario(
     smoothed_violation = 0.0  # the same over every candidate a solver returned
     smoothed_beyond = 0  # such candidates beyond a vehicle bound by more than BOUND_TOL
     status_counts: dict[str, int] = {}
+    chosen_counts: dict[str, int] = {}  # cycles per source of the chosen candidate
     initial_in_goal = goal_reached(problem, k0, centre[0])
     reason = "time_window_closed"
     best_dist = math.inf
@@ -177,6 +178,12 @@ def run_scenario(
             )
             if result.chosen < 0:
                 fallback_cycles += 1
+            family = (
+                result.candidates.source[result.chosen].split("/")[0]
+                if result.chosen >= 0
+                else "fallback"
+            )
+            chosen_counts[family] = chosen_counts.get(family, 0) + 1
             switch_log.add(result.pathway.value, result.switch_reason, result.ask_slow)
             tr = result.trajectory
             viol = bounds.max_violation(tr.states[None], tr.controls[None], tr.dt)
@@ -243,6 +250,7 @@ def run_scenario(
         **switch_log.summary(),
         "slow_discards": planner.slow.discards.as_dict() if planner.slow is not None else {},
         "candidate_status_counts": status_counts,
+        "chosen_source_counts": chosen_counts,
         **cycle_stats(wall, cpu),
         # the solver stage's wall time per cycle (PlanResult.timings_s "smooth" + "refine")
         "solver_stage_ms_p50": float(np.percentile(solver_s, 50)) * 1e3 if solver_s else math.nan,

@@ -285,7 +285,9 @@ def evaluate_file(
     ``kind``, ``speed`` [m/s], ``speed_limit`` [m/s] (signed limit at the vehicle, inf where
     none), ``route_found``, ``l2_planner`` / ``l2_cv`` (lists [m], one per horizon),
     ``collision_planner`` / ``collision_cv`` (lists of bool), ``fallback`` (the planner used
-    its braking fallback), ``plan_ms``.
+    its braking fallback), ``plan_ms``; with a learned generator in the configuration
+    (``learned.checkpoint``) also ``l2_learned`` / ``collision_learned`` (its most likely
+    mode on its own, as proposed) and ``learned_chosen`` (the plan is a learned candidate).
 
     Raises:
         ScenarioFileError: a missing or malformed file.
@@ -462,10 +464,25 @@ def _evaluate_sample(
         if shared is None:
             planner.close()
     truth = rec.truth[: n_future + 1]
+    times = np.arange(n_future + 1, dtype=np.float64) * dt
     tr = result.trajectory
-    plan_at = at_times(tr.states, tr.dt, np.arange(n_future + 1, dtype=np.float64) * dt)
+    plan_at = at_times(tr.states, tr.dt, times)
     cv = constant_velocity(ego.state, n_future, dt)
     boxes, valid = rec.others[: n_future + 1], rec.others_valid[: n_future + 1]
+    extra: dict[str, Any] = {}
+    if planner.generator is not None:
+        # the learned generator's most likely mode on its own (as proposed, not smoothed)
+        top = planner.generator.propose(
+            scene, planner.horizon, cfg.fast.dt, cfg.vehicle, 1, cfg.fast.max_decel
+        )
+        top_at = at_times(top.states[0], top.dt, times)
+        extra["l2_learned"] = l2_errors(top_at[:, :2], truth[:, :2], steps).tolist()
+        extra["collision_learned"] = collisions_within(
+            top_at, ego.length, ego.width, boxes, valid, steps
+        ).tolist()
+        extra["learned_chosen"] = result.chosen >= 0 and result.candidates.source[
+            result.chosen
+        ].startswith("learned/")
     return {
         "file": smp.file,
         "scenario_id": smp.scenario_id,
@@ -485,6 +502,7 @@ def _evaluate_sample(
         "collision_cv": collisions_within(cv, ego.length, ego.width, boxes, valid, steps).tolist(),
         "fallback": bool(result.chosen < 0),
         "plan_ms": plan_ms,
+        **extra,
     }
 
 
@@ -496,7 +514,9 @@ def summarize(rows: Iterable[dict[str, Any]], horizons_s: Sequence[float]) -> di
     out: dict[str, Any] = {"samples": len(rows), "horizons_s": list(horizons_s)}
     if not rows:
         return out
-    for who in ("planner", "cv"):
+    for who in ("planner", "cv", "learned"):
+        if f"l2_{who}" not in rows[0]:
+            continue
         l2 = np.array([r[f"l2_{who}"] for r in rows], dtype=np.float64)
         col = np.array([r[f"collision_{who}"] for r in rows], dtype=np.float64)
         out[f"l2_{who}"] = l2.mean(axis=0).tolist()
@@ -508,6 +528,8 @@ def summarize(rows: Iterable[dict[str, Any]], horizons_s: Sequence[float]) -> di
         (p / c if c > 0 else None)
         for p, c in zip(out["collision_rate_planner"], out["collision_rate_cv"], strict=True)
     ]
+    if "learned_chosen" in rows[0]:
+        out["learned_chosen"] = int(sum(r["learned_chosen"] for r in rows))
     out["fallbacks"] = int(sum(r["fallback"] for r in rows))
     out["routes_missing"] = int(sum(not r["route_found"] for r in rows))
     out["plan_ms_p50"] = float(np.median([r["plan_ms"] for r in rows]))
@@ -529,10 +551,13 @@ def run_openloop(
     stride_s: float = 2.0,
     max_samples_per_file: int | None = 20,
     progress: bool = True,
+    only: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Open-loop evaluation of every ``*.cr.xml`` under ``root`` (recursively).
 
-    Args: as :func:`evaluate_file`.
+    Args: as :func:`evaluate_file`; ``only``: evaluate just the files with these stems
+    (``DEU_..._T-1880`` of ``DEU_..._T-1880.cr.xml``), e.g. a learned model's held-out files;
+    a stem that names no file is an error.
 
     Returns:
         ``{"summary": {"all": ..., "all_within_limit": ..., <dataset>: ..., "kind:<kind>":
@@ -552,6 +577,12 @@ def run_openloop(
     files = sorted(Path(root).rglob("*.cr.xml"))
     if not files:
         raise ValueError(f"no *.cr.xml file under {root}")
+    if only is not None:
+        stems = {f.name.removesuffix(".cr.xml"): f for f in files}
+        unknown = sorted(set(only) - set(stems))
+        if unknown:
+            raise ValueError(f"only: no such file under {root}: {', '.join(unknown)}")
+        files = sorted(stems[s] for s in set(only))
     rows: list[dict[str, Any]] = []
     errors: list[dict[str, str]] = []
     for f in tqdm(files, desc="openloop", disable=not progress):
@@ -593,21 +624,23 @@ def run_openloop(
 
 def summary_table(result: dict[str, Any]) -> str:
     """A markdown table of :func:`run_openloop`'s summary: per group, mean L2 [m] and
-    collision rate at each horizon for the planner and the constant-velocity baseline."""
+    collision rate at each horizon for the planner, the learned generator's most likely mode
+    (when the planner has one) and the constant-velocity baseline."""
     groups = result["summary"]
     hs = groups["all"]["horizons_s"]
+    who = [w for w in ("planner", "learned", "cv") if f"l2_{w}" in groups["all"]]
+    names = " / ".join({"planner": "plan", "learned": "learned", "cv": "CV"}[w] for w in who)
     head = ["group", "samples"]
-    head += [f"L2 {h:g}s plan / CV" for h in hs] + [f"coll. {h:g}s plan / CV" for h in hs]
+    head += [f"L2 {h:g}s {names}" for h in hs] + [f"coll. {h:g}s {names}" for h in hs]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, s in groups.items():
         if not s["samples"]:
             lines.append(f"| {name} | 0 |" + " - |" * (2 * len(hs)))
             continue
         cells = [name, str(s["samples"])]
-        cells += [f"{p:.2f} / {c:.2f}" for p, c in zip(s["l2_planner"], s["l2_cv"], strict=True)]
+        cells += [" / ".join(f"{s[f'l2_{w}'][j]:.2f}" for w in who) for j in range(len(hs))]
         cells += [
-            f"{p:.3f} / {c:.3f}"
-            for p, c in zip(s["collision_rate_planner"], s["collision_rate_cv"], strict=True)
+            " / ".join(f"{s[f'collision_rate_{w}'][j]:.3f}" for w in who) for j in range(len(hs))
         ]
         lines.append("| " + " | ".join(cells) + " |")
     for err in result.get("errors", []):
@@ -625,12 +658,17 @@ def plot_summary(result: dict[str, Any], path: str | Path) -> Path:
     groups = {
         k: v for k, v in result["summary"].items() if v["samples"] and not k.startswith("kind:")
     }
+    if not groups:
+        raise ValueError("no samples to plot (every file failed or had no usable sample)")
     hs = result["summary"]["all"]["horizons_s"]
     fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups), 3.2), squeeze=False)
     x = np.arange(len(hs))
+    bars = [("planner", "planner"), ("learned", "learned, most likely"), ("cv", "const. velocity")]
+    bars = [(w, label) for w, label in bars if f"l2_{w}" in result["summary"]["all"]]
+    width = 0.8 / len(bars)
     for ax, (name, s) in zip(axes[0], groups.items(), strict=True):
-        ax.bar(x - 0.2, s["l2_planner"], 0.4, label="planner")
-        ax.bar(x + 0.2, s["l2_cv"], 0.4, label="const. velocity")
+        for j, (w, label) in enumerate(bars):
+            ax.bar(x + (j - (len(bars) - 1) / 2) * width, s[f"l2_{w}"], width, label=label)
         ax.set_xticks(x, [f"{h:g} s" for h in hs])
         ax.set_title(f"{name} ({s['samples']})", fontsize=9)
         ax.set_ylabel("mean L2 [m]")

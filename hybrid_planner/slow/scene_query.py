@@ -12,15 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hybrid_planner.geometry import to_frame
 from hybrid_planner.types import FloatArray, Lane, Scene, StateIdx, wrap_angle
 
 
 def to_ego_frame(scene: Scene, points: FloatArray) -> FloatArray:
     """Scene-frame points ``(..., 2)`` [m] -> ego frame ``(..., 2)`` [m]."""
     ego = scene.ego.state
-    c, s = np.cos(ego[StateIdx.YAW]), np.sin(ego[StateIdx.YAW])
-    rel = np.asarray(points, dtype=np.float64) - ego[: StateIdx.Y + 1]
-    return np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+    return to_frame(points, ego[: StateIdx.Y + 1], float(ego[StateIdx.YAW]))
 
 
 def project(polyline: FloatArray, points: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:

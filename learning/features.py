@@ -1,0 +1,281 @@
+"""A :class:`~hybrid_planner.types.Scene` as fixed-size arrays in the ego's frame.
+
+The learned fast pathway sees a scene as three sets of tokens, all in the **ego frame** (origin
+at the ego's centre, +x along its heading, +y to its left; positions divided by ``POS_SCALE``,
+speeds by ``SPEED_SCALE``):
+
+* ``ego`` ``(EGO_DIM,)``: speed, acceleration (0 and a flag when unknown), steering angle, and
+  the ego's past centre positions at ``FeatureConfig.history_s`` seconds before now
+  (interpolated from ``ego.history`` at the scene's dt, so highD's 0.2 s and SinD's 0.5 s
+  recordings give the same inputs), each with a validity flag;
+* ``agents`` ``(max_agents, AGENT_DIM)``: the nearest agents within ``radius`` (position,
+  heading as cos/sin, velocity vector, length, width, kind one-hot, position one second ago
+  with a flag), ``agents_mask`` ``(max_agents,)`` True where a row holds one;
+* ``map`` ``(max_map, MAP_DIM)``: lane centreline pieces of ``segment_length`` metres
+  (``segment_points`` points each) nearest to the ego within ``radius``, with the lane's
+  width, speed limit (and a flag where one is signed), whether the lane is on the scene's
+  route and whether an active stop line (red / yellow light, stop sign) lies on it;
+  ``map_mask`` ``(max_map,)``.
+
+The ego frame makes the features invariant to where the scene lies and how it is turned
+(tested). The same function encodes training samples and the planner's scenes: one way.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hybrid_planner.geometry import to_frame
+from hybrid_planner.types import AgentKind, Scene, wrap_angle
+
+FloatArray = NDArray[np.float64]
+
+POS_SCALE = 10.0  # [m] positions are divided by this
+SPEED_SCALE = 10.0  # [m/s] speeds (and accelerations [m/s^2]) are divided by this
+N_KINDS = len(AgentKind)
+AGENT_PAST_S = 1.0  # [s] an agent's past position this long ago is an input
+
+
+@dataclass(frozen=True, slots=True)
+class FeatureConfig:
+    """What the encoder sees (stored in every checkpoint: a model is only fed what it was
+    trained on)."""
+
+    radius: float = 60.0  # [m] agents and lane pieces farther than this are left out
+    max_agents: int = 24  # nearest agents kept
+    max_map: int = 48  # nearest lane pieces kept
+    segment_length: float = 20.0  # [m] length of a lane piece
+    segment_points: int = 8  # points per lane piece
+    history_s: tuple[float, ...] = (1.0, 0.8, 0.6, 0.4, 0.2)  # [s] before now, ego past
+
+    def __post_init__(self) -> None:
+        for name in ("radius", "segment_length"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"features.{name}: must be finite and > 0, got {v!r}")
+        for name in ("max_agents", "max_map", "segment_points"):
+            v = getattr(self, name)
+            least = 2 if name == "segment_points" else 1
+            if not isinstance(v, int) or isinstance(v, bool) or v < least:
+                raise ValueError(f"features.{name}: an int >= {least}, got {v!r}")
+        h = tuple(float(x) for x in self.history_s)
+        if not h or any(not (math.isfinite(x) and x > 0) for x in h):
+            raise ValueError(f"features.history_s: positive finite times, got {self.history_s!r}")
+        object.__setattr__(self, "history_s", h)
+
+    @property
+    def ego_dim(self) -> int:
+        return 4 + 3 * len(self.history_s)
+
+    @property
+    def agent_dim(self) -> int:
+        return 8 + N_KINDS + 3
+
+    @property
+    def map_dim(self) -> int:
+        return 2 * self.segment_points + 5
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["history_s"] = list(self.history_s)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FeatureConfig:
+        d = dict(data)
+        if "history_s" in d:
+            d["history_s"] = tuple(d["history_s"])
+        return cls(**d)
+
+
+def _past_positions(
+    history: FloatArray,
+    valid: FloatArray,
+    dt: float,
+    now_xy: FloatArray,
+    times_s: tuple[float, ...],
+) -> tuple[FloatArray, FloatArray]:
+    """Positions ``(len(times_s), 2)`` at ``times_s`` [s] before now from a history
+    ``(H, >=2)`` whose last row is one step (``dt``) before now, and their validity: linear
+    between recorded rows (now included), invalid where a needed row is missing or the time
+    is before the history."""
+    h = history.shape[0]
+    pts = np.concatenate((history[:, :2], now_xy[None]), axis=0)  # row h = now
+    ok = np.concatenate((np.asarray(valid, dtype=bool), [True]))
+    out = np.zeros((len(times_s), 2))
+    good = np.zeros(len(times_s))
+    for j, tau in enumerate(times_s):
+        u = h - tau / dt  # fractional row index
+        if u < 0.0:
+            continue
+        i0 = int(math.floor(u))
+        i1 = min(i0 + 1, h)
+        f = u - i0
+        if not (ok[i0] and ok[i1]):
+            continue
+        out[j] = pts[i0] + f * (pts[i1] - pts[i0])
+        good[j] = 1.0
+    return out, good
+
+
+def _lane_segments(
+    centerline: FloatArray, seg_len: float, n_pts: int
+) -> tuple[FloatArray, FloatArray]:
+    """A polyline cut into pieces of ``seg_len`` [m] (the last one shorter), each resampled to
+    ``n_pts`` points: ``(S, n_pts, 2)``, and the arc length of each piece's middle ``(S,)``."""
+    d = np.linalg.norm(np.diff(centerline, axis=0), axis=1)
+    keep = np.concatenate(([True], d > 1e-9))
+    c = centerline[keep]
+    s = np.concatenate(([0.0], np.cumsum(d[d > 1e-9])))
+    total = float(s[-1])
+    n_seg = max(1, math.ceil(total / seg_len - 1e-9))
+    starts = np.arange(n_seg) * seg_len
+    ends = np.minimum(starts + seg_len, total)
+    u = np.linspace(0.0, 1.0, n_pts)
+    q = starts[:, None] + u[None, :] * (ends - starts)[:, None]  # (S, n_pts)
+    pts = np.stack((np.interp(q, s, c[:, 0]), np.interp(q, s, c[:, 1])), axis=-1)
+    return pts, (starts + ends) / 2.0
+
+
+def encode_scene(scene: Scene, cfg: FeatureConfig) -> dict[str, FloatArray]:
+    """The scene's tokens (module docstring) as float32 arrays: ``ego (E,)``,
+    ``agents (max_agents, A)``, ``agents_mask (max_agents,)``, ``map (max_map, M)``,
+    ``map_mask (max_map,)``."""
+    ego = scene.ego
+    o = ego.state[:2]
+    yaw = float(ego.state[2])
+    ego_feat = np.zeros(cfg.ego_dim)
+    ego_feat[0] = ego.state[3] / SPEED_SCALE
+    ego_feat[1] = (ego.accel if ego.accel is not None else 0.0) / SPEED_SCALE
+    ego_feat[2] = 1.0 if ego.accel is not None else 0.0
+    ego_feat[3] = ego.steer
+    past, good = _past_positions(ego.history, ego.history_valid, scene.dt, o, cfg.history_s)
+    n_h = len(cfg.history_s)
+    ego_feat[4 : 4 + 2 * n_h] = (to_frame(past, o, yaw) * good[:, None]).ravel() / POS_SCALE
+    ego_feat[4 + 2 * n_h :] = good
+
+    agents = np.zeros((cfg.max_agents, cfg.agent_dim))
+    a_mask = np.zeros(cfg.max_agents, dtype=bool)
+    ag = scene.agents
+    if ag.n:
+        xy = to_frame(ag.boxes[:, :2], o, yaw)
+        dist = np.linalg.norm(xy, axis=1)
+        order = np.argsort(dist, kind="stable")
+        order = order[dist[order] <= cfg.radius][: cfg.max_agents]
+        n = order.shape[0]
+        rel_yaw = wrap_angle(ag.boxes[order, 2] - yaw)
+        v = ag.velocity[order]
+        agents[:n, 0:2] = xy[order] / POS_SCALE
+        agents[:n, 2] = np.cos(rel_yaw)
+        agents[:n, 3] = np.sin(rel_yaw)
+        agents[:n, 4] = v * np.cos(rel_yaw) / SPEED_SCALE
+        agents[:n, 5] = v * np.sin(rel_yaw) / SPEED_SCALE
+        agents[:n, 6] = ag.boxes[order, 3] / POS_SCALE
+        agents[:n, 7] = ag.boxes[order, 4] / POS_SCALE
+        kinds = np.clip(ag.kinds[order], 0, N_KINDS - 1)
+        agents[np.arange(n), 8 + kinds] = 1.0
+        # the agent's position AGENT_PAST_S ago (its history's last row is now)
+        for r, i in enumerate(order):
+            hist, ok = ag.history[i], ag.history_valid[i]
+            if hist.shape[0] < 2:
+                continue
+            p, g = _past_positions(hist[:-1], ok[:-1], scene.dt, hist[-1, :2], (AGENT_PAST_S,))
+            if g[0] and ok[-1]:
+                agents[r, 8 + N_KINDS : 10 + N_KINDS] = to_frame(p[0], o, yaw) / POS_SCALE
+                agents[r, 10 + N_KINDS] = 1.0
+        a_mask[:n] = True
+
+    route = set(scene.route)
+    stops = {sl.lane_id for sl in scene.stop_lines if sl.active}
+    feats: list[FloatArray] = []
+    dists: list[FloatArray] = []
+    for lane in scene.lanes:
+        pts, _ = _lane_segments(lane.centerline, cfg.segment_length, cfg.segment_points)
+        local = to_frame(pts, o, yaw)  # (S, P, 2)
+        d = np.linalg.norm(local, axis=-1).min(axis=1)
+        near = d <= cfg.radius
+        if not near.any():
+            continue
+        local, d = local[near], d[near]
+        width = float(np.median(np.linalg.norm(lane.left - lane.right, axis=1)))
+        limit = lane.speed_limit
+        extra = np.array(
+            [
+                width / POS_SCALE,
+                limit / SPEED_SCALE if math.isfinite(limit) else 0.0,
+                1.0 if math.isfinite(limit) else 0.0,
+                1.0 if lane.id in route else 0.0,
+                1.0 if lane.id in stops else 0.0,
+            ]
+        )
+        f = np.concatenate(
+            (local.reshape(local.shape[0], -1) / POS_SCALE, np.tile(extra, (local.shape[0], 1))),
+            axis=1,
+        )
+        feats.append(f)
+        dists.append(d)
+    map_feat = np.zeros((cfg.max_map, cfg.map_dim))
+    m_mask = np.zeros(cfg.max_map, dtype=bool)
+    if feats:
+        f_all = np.concatenate(feats)
+        d_all = np.concatenate(dists)
+        order = np.argsort(d_all, kind="stable")[: cfg.max_map]
+        map_feat[: order.shape[0]] = f_all[order]
+        m_mask[: order.shape[0]] = True
+    return {
+        "ego": ego_feat.astype(np.float32),
+        "agents": agents.astype(np.float32),
+        "agents_mask": a_mask,
+        "map": map_feat.astype(np.float32),
+        "map_mask": m_mask,
+    }
+
+
+def mirror_signs(cfg: FeatureConfig) -> dict[str, FloatArray]:
+    """Per-feature factors (+1 / -1) that mirror an encoded scene about the ego's x axis
+    (left and right swapped: every lateral position, heading sine, lateral velocity and the
+    steering angle change sign), for ``ego``, ``agents``, ``map`` and ``target`` (``(2,)``):
+    the training's augmentation (:mod:`learning.train`)."""
+    n_h = len(cfg.history_s)
+    ego = np.ones(cfg.ego_dim)
+    ego[3] = -1.0  # steering angle
+    ego[5 : 4 + 2 * n_h : 2] = -1.0  # past y
+    agents = np.ones(cfg.agent_dim)
+    agents[[1, 3, 5, 9 + N_KINDS]] = -1.0  # y, sin(yaw), v_y, past y
+    map_ = np.ones(cfg.map_dim)
+    map_[1 : 2 * cfg.segment_points : 2] = -1.0  # points' y
+    return {"ego": ego, "agents": agents, "map": map_, "target": np.array([1.0, -1.0])}
+
+
+def future_targets(
+    truth: FloatArray, dt_file: float, horizon: int, dt: float
+) -> tuple[FloatArray, FloatArray]:
+    """Recorded future centre positions in the ego frame at the planner's steps.
+
+    Args:
+        truth: ``(F+1, >=3)`` recorded centre states at ``dt_file`` [s], row 0 = now.
+        dt_file: [s] the recording's step.
+        horizon: T, the planner's number of steps.
+        dt: [s] the planner's step.
+
+    Returns:
+        ``(T, 2)`` [m] positions at ``dt, 2 dt, .., T dt`` (linear between recorded steps),
+        and ``(T,)`` their times [s].
+
+    Raises:
+        ValueError: the recording is shorter than ``T dt``.
+    """
+    truth = np.asarray(truth, dtype=np.float64)
+    t_rec = np.arange(truth.shape[0]) * dt_file
+    times = np.arange(1, horizon + 1) * dt
+    if times[-1] > t_rec[-1] + 1e-9:
+        raise ValueError(
+            f"the recording covers {t_rec[-1]:.2f} s, the planner's horizon is {times[-1]:.2f} s"
+        )
+    xy = np.stack((np.interp(times, t_rec, truth[:, 0]), np.interp(times, t_rec, truth[:, 1])), 1)
+    return to_frame(xy, truth[0, :2], float(truth[0, 2])), times
