@@ -3,21 +3,26 @@
 Usage::
 
     python -m bench.learning_bench [--data DIR] [--out out/bench] [--epochs 20] [--seed 0]
-        [--checkpoint CKPT] [--workers 2] [--variant kalman_sync]
+        [--checkpoint CKPT] [--checkpoint-conditioned CKPT] [--workers 2]
+        [--variant kalman_sync]
 
-1. **Train** (``hybrid-planner train``'s code) on the files not in
-   ``learning.dataset.HOLDOUT`` (14 of the 21), validating on the 7 held out; or, with
-   ``--checkpoint``, use a checkpoint trained before (its metadata must name the held-out
-   files it was validated on, which must be ``HOLDOUT``).
+1. **Train** two generators (``hybrid-planner train``'s code, with and without
+   ``--conditioned``) on the files not in ``learning.dataset.HOLDOUT`` (14 of the 21),
+   validating on the 7 held out; or use checkpoints trained before (their metadata must
+   name ``HOLDOUT`` as the held-out files).
 2. **Open loop** on the held-out files' recorded vehicles (``hybrid-planner openloop --only
-   holdout``): the planner without and with the learned candidates, the learned generator's
-   most likely mode on its own, and constant velocity, scored in the same run.
+   holdout``): the planner without learned candidates, with the unconditioned generator's,
+   and with the answer-conditioned generator's; each with no slow-pathway answer, and the
+   plain and the conditioned planner also with the rule-based reasoner's answer and with the
+   hindsight answer (privileged: the meta-actions the driver's future shows). The learned
+   generator's most likely mode on its own and constant velocity are scored in the same runs.
 3. **Closed loop** on the held-out scenarios (``bench.commonroad_bench``'s ``--variant``,
    default ``kalman_sync``: the slow pathway answers within the cycle, so two runs of the same
-   configuration are identical): without and with the learned candidates.
+   configuration are identical), for the three planners.
 
 Writes ``<out>/learning.json`` (everything), ``<out>/learning.md`` (the tables),
-``<out>/learning_train.png`` (training curves) and ``<out>/learning_openloop.png``.
+``<out>/learned_train.png`` / ``<out>/learned_conditioned_train.png`` (training curves) and
+``<out>/learning_openloop.png``.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ import numpy as np
 
 from bench.commonroad_bench import comfort, variant_config
 from hybrid_planner.runners.benchmark import run_benchmark
-from hybrid_planner.runners.openloop import plot_summary, run_openloop, summary_table
+from hybrid_planner.runners.openloop import plot_summary, run_openloop
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonroad"
 
@@ -56,16 +61,47 @@ def closed_loop_rows(table: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _checkpoint(
+    args: argparse.Namespace, given: str | None, name: str, conditioned: bool, files: list[Path]
+) -> tuple[Path, dict[str, Any]]:
+    """A checkpoint and its training summary: ``given`` (trained before, validated on
+    ``HOLDOUT``) or one trained now."""
+    from learning.dataset import HOLDOUT
+    from learning.model import ModelConfig
+    from learning.train import TrainConfig, load_checkpoint, train_on_files
+
+    if given:
+        ckpt = Path(given)
+        model, meta = load_checkpoint(ckpt)
+        if sorted(meta.get("holdout_files", [])) != sorted(HOLDOUT):
+            raise SystemExit(f"{ckpt} was not validated on learning.dataset.HOLDOUT")
+        if model.model_cfg.conditioned != conditioned:
+            raise SystemExit(f"{ckpt}: conditioned is {model.model_cfg.conditioned}")
+        return ckpt, meta
+    ckpt = Path(args.out) / f"{name}.pt"
+    summary = train_on_files(
+        files,
+        ckpt,
+        holdout=HOLDOUT,
+        model_cfg=ModelConfig(conditioned=conditioned),
+        train_cfg=TrainConfig(epochs=args.epochs, seed=args.seed),
+    )
+    return ckpt, summary
+
+
 def main() -> None:
     from learning.dataset import HOLDOUT
-    from learning.train import TrainConfig, load_checkpoint, plot_history, train_on_files
+    from learning.train import plot_history
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=str(DATA), help="folder with the *.cr.xml scenarios")
     ap.add_argument("--out", default="out/bench", help="output folder")
     ap.add_argument("--epochs", type=int, default=20, help="training epochs")
     ap.add_argument("--seed", type=int, default=0, help="training seed")
-    ap.add_argument("--checkpoint", help="use this checkpoint instead of training one")
+    ap.add_argument("--checkpoint", help="the unconditioned checkpoint, instead of training it")
+    ap.add_argument(
+        "--checkpoint-conditioned", help="the answer-conditioned checkpoint, instead of training it"
+    )
     ap.add_argument("--workers", type=int, default=2, help="closed-loop processes")
     ap.add_argument("--variant", default="kalman_sync", help="closed-loop planner variant")
     args = ap.parse_args()
@@ -75,38 +111,45 @@ def main() -> None:
         raise SystemExit(f"no scenarios under {args.data}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    result: dict[str, Any] = {"holdout": list(HOLDOUT), "variant": args.variant}
-    if args.checkpoint:
-        ckpt = Path(args.checkpoint)
-        _, meta = load_checkpoint(ckpt)
-        if sorted(meta.get("holdout_files", [])) != sorted(HOLDOUT):
-            raise SystemExit(f"{ckpt} was not validated on learning.dataset.HOLDOUT")
-        result["train"] = {k: v for k, v in meta.items() if k != "history"}
-        result["train"]["history"] = meta.get("history", [])
-    else:
-        ckpt = out / "learned.pt"
-        result["train"] = train_on_files(
-            files, ckpt, holdout=HOLDOUT, train_cfg=TrainConfig(epochs=args.epochs, seed=args.seed)
-        )
-    plot_history(result["train"], out / "learning_train.png")
+    result: dict[str, Any] = {"holdout": list(HOLDOUT), "variant": args.variant, "train": {}}
+    ckpts = {}
+    for name, given, cond in (
+        ("learned", args.checkpoint, False),
+        ("learned_conditioned", args.checkpoint_conditioned, True),
+    ):
+        ckpts[name], result["train"][name] = _checkpoint(args, given, name, cond, files)
+        plot_history(result["train"][name], out / f"{name}_train.png")
     base = variant_config(args.variant)
-    learned = dataclasses.replace(
-        base, learned=dataclasses.replace(base.learned, checkpoint=str(ckpt))
-    )
-    # open loop
-    ol_base = run_openloop(root, base, only=HOLDOUT)
-    ol_learned = run_openloop(root, learned, only=HOLDOUT)
-    failed = ol_base["errors"] + ol_learned["errors"]
-    if failed:  # a benchmark over fewer files than it says is no benchmark
-        raise SystemExit(
-            "open loop failed on:\n" + "\n".join(f"{e['file']}: {e['error']}" for e in failed)
+    cfgs = {"planner": base}
+    for name, ckpt in ckpts.items():
+        cfgs[f"planner_{name}"] = dataclasses.replace(
+            base, learned=dataclasses.replace(base.learned, checkpoint=str(ckpt))
         )
-    result["openloop"] = {"planner": ol_base["summary"], "planner_learned": ol_learned["summary"]}
-    plot_summary(ol_learned, out / "learning_openloop.png")
+    # open loop: (planner, answer) pairs, every one on the same samples
+    runs = [
+        ("planner", "none"),
+        ("planner", "reasoner"),
+        ("planner", "hindsight"),
+        ("planner_learned", "none"),
+        ("planner_learned_conditioned", "none"),
+        ("planner_learned_conditioned", "reasoner"),
+        ("planner_learned_conditioned", "hindsight"),
+    ]
+    ol: dict[str, Any] = {}
+    for name, answer in runs:
+        got = run_openloop(root, cfgs[name], only=HOLDOUT, answer=answer)
+        if got["errors"]:  # a benchmark over fewer files than it says is no benchmark
+            raise SystemExit(
+                "open loop failed on:\n"
+                + "\n".join(f"{e['file']}: {e['error']}" for e in got["errors"])
+            )
+        ol[f"{name}/{answer}"] = got
+    result["openloop"] = {k: v["summary"] for k, v in ol.items()}
+    plot_summary(ol["planner_learned/none"], out / "learning_openloop.png")
     # closed loop
     held = [f for f in files if f.name.removesuffix(".cr.xml") in set(HOLDOUT)]
     cl = {}
-    for name, cfg in (("planner", base), ("planner_learned", learned)):
+    for name, cfg in cfgs.items():
         table = run_benchmark(held, cfg, workers=args.workers)
         cl[name] = {
             "summary": table["summary"],
@@ -115,24 +158,49 @@ def main() -> None:
         }
     result["closed_loop"] = cl
     (out / "learning.json").write_text(json.dumps(result, indent=1, default=str))
-    md = [f"## Open loop, held-out files ({len(held)})", "", "without learned candidates:", ""]
-    md += [summary_table(ol_base), "", "with learned candidates:", "", summary_table(ol_learned)]
+    md = [f"## Open loop, held-out files ({len(held)})", ""]
+    md += [
+        "| planner | answer | samples | L2 1 / 2 / 3 s [m] | learned alone | constant velocity "
+        "| collisions within 3 s | learned chosen |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for key, got in ol.items():
+        name, answer = key.split("/")
+        s = got["summary"]["all"]
+        coll = s["collision_rate_planner"][-1]
+        md.append(
+            f"| {name} | {answer} | {s['samples']} | {_l2(s, 'planner')} | {_l2(s, 'learned')} "
+            f"| {_l2(s, 'cv')} | {coll:.3f} | {s.get('learned_chosen', '-')} |"
+        )
     md += ["", f"## Closed loop, held-out scenarios, variant {args.variant}", ""]
-    md += ["| planner | success+feasible | collision | off-road | jerk rms | lat. acc. rms |"]
-    md += ["|---|---|---|---|---|---|"]
+    md += [
+        "| planner | success+feasible | collision | off-road | jerk rms | lat. acc. rms "
+        "| cycle CPU p50 [ms] |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, c in cl.items():
         s = c["summary"]
+        cpu = s["cycle_cpu_ms_p50_median"] or float("nan")
         md.append(
             f"| {name} | {s['success_and_feasible']}/{s['scenarios']} | {s['collision']} "
             f"| {s['offroad']} | {c['comfort']['jerk_rms']:.2f} "
-            f"| {c['comfort']['lat_accel_rms']:.2f} |"
+            f"| {c['comfort']['lat_accel_rms']:.2f} | {cpu:.1f} |"
         )
-    md += ["", "| scenario | without | with |", "|---|---|---|"]
-    for scen, r0 in cl["planner"]["scenarios"].items():
-        r1 = cl["planner_learned"]["scenarios"].get(scen, {})
-        md.append(f"| {scen} | {_cell(r0)} | {_cell(r1)} |")
+    names = list(cl)
+    md += ["", "| scenario | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for scen in cl["planner"]["scenarios"]:
+        md.append(
+            f"| {scen} | "
+            + " | ".join(_cell(cl[n]["scenarios"].get(scen, {})) for n in names)
+            + " |"
+        )
     (out / "learning.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
+
+
+def _l2(summary: dict[str, Any], who: str) -> str:
+    vals = summary.get(f"l2_{who}")
+    return "-" if vals is None else " / ".join(f"{x:.2f}" for x in vals)
 
 
 def _cell(r: dict[str, Any]) -> str:

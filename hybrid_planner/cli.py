@@ -333,6 +333,7 @@ def cmd_openloop(args: argparse.Namespace) -> int:
             stride_s=args.stride,
             max_samples_per_file=args.max_samples_per_file,
             only=_only(args.only),
+            answer=args.answer,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -345,6 +346,7 @@ def cmd_openloop(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from learning.dataset import HOLDOUT, DatasetError, file_stem
+    from learning.model import ModelConfig
     from learning.train import TrainConfig, plot_history, train_on_files
 
     root = Path(args.dir)
@@ -372,6 +374,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             files,
             args.out,
             holdout=holdout,
+            model_cfg=ModelConfig(conditioned=args.conditioned),
             train_cfg=TrainConfig(epochs=args.epochs, seed=args.seed),
             stride_s=args.stride,
         )
@@ -527,6 +530,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="just these files: comma-separated stems (name without .cr.xml), or 'holdout' "
         "(the files the learned pathway's training holds out by default)",
     )
+    o.add_argument(
+        "--answer",
+        choices=("none", "reasoner", "hindsight"),
+        default="none",
+        help="slow-pathway answer per sample: none, the rule-based reasoner's, or the "
+        "meta-actions the recorded future shows (privileged)",
+    )
     o.set_defaults(func=cmd_openloop)
 
     t = sub.add_parser(
@@ -544,6 +554,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0, help="random seed")
     t.add_argument(
         "--stride", type=float, default=0.2, help="[s] between two samples of one vehicle"
+    )
+    t.add_argument(
+        "--conditioned",
+        action="store_true",
+        help="condition the generator on the slow pathway's answer (meta-actions, planning state)",
     )
     t.add_argument("--json", help="training summary and per-epoch history JSON to write")
     t.add_argument("--plot", help="PNG training curves")

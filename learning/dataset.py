@@ -89,13 +89,14 @@ class Arrays:
     def save(self, path: str | Path) -> Path:
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(
-            p,
-            file_stem=self.file,
-            obstacle_id=self.obstacle_id,
-            time_step=self.time_step,
+        arrays: dict[str, NDArray[Any]] = {
+            "file_stem": self.file,
+            "obstacle_id": self.obstacle_id,
+            "time_step": self.time_step,
             **self.data,
-        )
+        }
+        # (numpy's stub types savez_compressed's keyword arrays as its allow_pickle flag)
+        np.savez_compressed(p, **arrays)  # type: ignore[arg-type]
         return p
 
     @staticmethod

@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hybrid_planner.geometry import to_frame
-from hybrid_planner.types import AgentKind, Scene, wrap_angle
+from hybrid_planner.types import AgentKind, Lane, Scene, wrap_angle
 
 FloatArray = NDArray[np.float64]
 
@@ -95,7 +95,7 @@ class FeatureConfig:
 
 def _past_positions(
     history: FloatArray,
-    valid: FloatArray,
+    valid: NDArray[np.bool_],
     dt: float,
     now_xy: FloatArray,
     times_s: tuple[float, ...],
@@ -142,7 +142,36 @@ def _lane_segments(
     return pts, (starts + ends) / 2.0
 
 
-def encode_scene(scene: Scene, cfg: FeatureConfig) -> dict[str, FloatArray]:
+# (id(lane), segment_length, segment_points) -> (lane, pieces (S, P, 2), static (S, 3)); the
+# adapters hand the same Lane objects to every scene of a map, so a lane is cut once
+_PIECES: dict[tuple[int, float, int], tuple[Lane, FloatArray, FloatArray]] = {}
+_PIECES_MAX = 20_000
+
+
+def _lane_pieces(lane: Lane, cfg: FeatureConfig) -> tuple[FloatArray, FloatArray]:
+    """A lane's pieces ``(S, P, 2)`` (scene frame) and their static features ``(S, 3)``
+    (width / POS_SCALE, speed limit / SPEED_SCALE or 0, whether one is signed), cached per
+    Lane object (frozen: its arrays are read-only)."""
+    key = (id(lane), cfg.segment_length, cfg.segment_points)
+    hit = _PIECES.get(key)
+    if hit is not None and hit[0] is lane:
+        return hit[1], hit[2]
+    pts, _ = _lane_segments(lane.centerline, cfg.segment_length, cfg.segment_points)
+    width = float(np.median(np.linalg.norm(lane.left - lane.right, axis=1)))
+    limit = lane.speed_limit
+    row = [
+        width / POS_SCALE,
+        limit / SPEED_SCALE if math.isfinite(limit) else 0.0,
+        1.0 if math.isfinite(limit) else 0.0,
+    ]
+    static = np.tile(np.array(row), (pts.shape[0], 1))
+    if len(_PIECES) >= _PIECES_MAX:
+        _PIECES.clear()
+    _PIECES[key] = (lane, pts, static)
+    return pts, static
+
+
+def encode_scene(scene: Scene, cfg: FeatureConfig) -> dict[str, NDArray[Any]]:
     """The scene's tokens (module docstring) as float32 arrays: ``ego (E,)``,
     ``agents (max_agents, A)``, ``agents_mask (max_agents,)``, ``map (max_map, M)``,
     ``map_mask (max_map,)``."""
@@ -190,43 +219,27 @@ def encode_scene(scene: Scene, cfg: FeatureConfig) -> dict[str, FloatArray]:
                 agents[r, 10 + N_KINDS] = 1.0
         a_mask[:n] = True
 
-    route = set(scene.route)
-    stops = {sl.lane_id for sl in scene.stop_lines if sl.active}
-    feats: list[FloatArray] = []
-    dists: list[FloatArray] = []
-    for lane in scene.lanes:
-        pts, _ = _lane_segments(lane.centerline, cfg.segment_length, cfg.segment_points)
-        local = to_frame(pts, o, yaw)  # (S, P, 2)
-        d = np.linalg.norm(local, axis=-1).min(axis=1)
-        near = d <= cfg.radius
-        if not near.any():
-            continue
-        local, d = local[near], d[near]
-        width = float(np.median(np.linalg.norm(lane.left - lane.right, axis=1)))
-        limit = lane.speed_limit
-        extra = np.array(
-            [
-                width / POS_SCALE,
-                limit / SPEED_SCALE if math.isfinite(limit) else 0.0,
-                1.0 if math.isfinite(limit) else 0.0,
-                1.0 if lane.id in route else 0.0,
-                1.0 if lane.id in stops else 0.0,
-            ]
-        )
-        f = np.concatenate(
-            (local.reshape(local.shape[0], -1) / POS_SCALE, np.tile(extra, (local.shape[0], 1))),
-            axis=1,
-        )
-        feats.append(f)
-        dists.append(d)
     map_feat = np.zeros((cfg.max_map, cfg.map_dim))
     m_mask = np.zeros(cfg.max_map, dtype=bool)
-    if feats:
-        f_all = np.concatenate(feats)
-        d_all = np.concatenate(dists)
-        order = np.argsort(d_all, kind="stable")[: cfg.max_map]
-        map_feat[: order.shape[0]] = f_all[order]
-        m_mask[: order.shape[0]] = True
+    if scene.lanes:
+        pieces = [_lane_pieces(lane, cfg) for lane in scene.lanes]
+        pts = np.concatenate([p[0] for p in pieces])  # (S, P, 2) every lane's pieces
+        static = np.concatenate([p[1] for p in pieces])  # (S, 3) width, limit, has limit
+        route = set(scene.route)
+        stops = {sl.lane_id for sl in scene.stop_lines if sl.active}
+        flags = np.array(
+            [(lane.id in route, lane.id in stops) for lane in scene.lanes], dtype=np.float64
+        )
+        flags = np.repeat(flags, [p[0].shape[0] for p in pieces], axis=0)  # (S, 2)
+        local = to_frame(pts, o, yaw)
+        d = np.sqrt(np.min(np.sum(local * local, axis=-1), axis=1))
+        order = np.argsort(d, kind="stable")
+        order = order[d[order] <= cfg.radius][: cfg.max_map]
+        n = order.shape[0]
+        map_feat[:n, : 2 * cfg.segment_points] = local[order].reshape(n, -1) / POS_SCALE
+        map_feat[:n, 2 * cfg.segment_points : 2 * cfg.segment_points + 3] = static[order]
+        map_feat[:n, 2 * cfg.segment_points + 3 :] = flags[order]
+        m_mask[:n] = True
     return {
         "ego": ego_feat.astype(np.float32),
         "agents": agents.astype(np.float32),
@@ -278,4 +291,4 @@ def future_targets(
             f"the recording covers {t_rec[-1]:.2f} s, the planner's horizon is {times[-1]:.2f} s"
         )
     xy = np.stack((np.interp(times, t_rec, truth[:, 0]), np.interp(times, t_rec, truth[:, 1])), 1)
-    return to_frame(xy, truth[0, :2], float(truth[0, 2])), times
+    return to_frame(xy, truth[0, :2], float(truth[0, 2])), np.asarray(times, dtype=np.float64)

@@ -31,6 +31,7 @@ from hybrid_planner.lane_graph import LaneGraph
 from hybrid_planner.types import Feedback, MetaAction, PlanningState, Scene, wrap_angle
 
 FloatArray = NDArray[np.float64]
+F32Array = NDArray[np.float32]
 
 ACTIONS = tuple(MetaAction)  # the multi-hot's order
 STATE_NAMES = tuple(PlanningState.names())  # the planning-state vector's order
@@ -112,7 +113,7 @@ def reasoner_answer(scene: Scene) -> tuple[tuple[MetaAction, ...], dict[str, boo
 
 def encode_conditioning(
     actions: Iterable[MetaAction] | None, state: dict[str, bool] | None
-) -> dict[str, FloatArray]:
+) -> dict[str, F32Array]:
     """``meta (N_A,)``, ``state (N_P,)`` float32 and ``cond ()`` (module docstring); None for
     both: no answer (``cond`` 0, the rest zeros)."""
     meta = np.zeros(len(ACTIONS), dtype=np.float32)
@@ -124,10 +125,10 @@ def encode_conditioning(
         if k not in STATE_NAMES:
             raise ValueError(f"unknown planning-state name {k!r}; known: {STATE_NAMES}")
         vec[STATE_NAMES.index(k)] = float(bool(v))
-    return {"meta": meta, "state": vec, "cond": np.float32(1.0 if given else 0.0)}
+    return {"meta": meta, "state": vec, "cond": np.array(1.0 if given else 0.0, dtype=np.float32)}
 
 
-def feedback_conditioning(feedback: Feedback | None) -> dict[str, FloatArray]:
+def feedback_conditioning(feedback: Feedback | None) -> dict[str, F32Array]:
     """:func:`encode_conditioning` of a slow-pathway answer (None: no answer)."""
     if feedback is None:
         return encode_conditioning(None, None)

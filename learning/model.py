@@ -75,6 +75,8 @@ def _mlp(d_in: int, d: int) -> nn.Sequential:
 class TrajectoryGenerator(nn.Module):
     """See the module docstring."""
 
+    times: Tensor  # (T,) [s] the output steps' times (a buffer)
+
     def __init__(self, model_cfg: ModelConfig, feature_cfg: FeatureConfig) -> None:
         super().__init__()
         self.model_cfg = model_cfg

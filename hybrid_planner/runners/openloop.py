@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.planner import HybridPlanner
-from hybrid_planner.types import AgentKind, Agents, EgoState, Scene, wrap_angle
+from hybrid_planner.types import AgentKind, Agents, EgoState, Feedback, Scene, wrap_angle
 from solvers.collision import boxes_collide, state_boxes
 from solvers.dynamics import VehicleParams
 
@@ -58,6 +58,7 @@ VEHICLE_KINDS = (AgentKind.CAR, AgentKind.TRUCK, AgentKind.BUS, AgentKind.MOTORC
 HISTORY_LEN = 10  # recorded states the ego's history holds (the closed-loop runner's H)
 STEER_SPEED_MIN = 1.0  # [m/s] below this the steering angle is not estimated (left 0)
 CRUISE = ("current", "config")  # the planner's cruise speed per sample (evaluate_file)
+ANSWERS = ("none", "reasoner", "hindsight")  # the slow-pathway answer per sample (evaluate_file)
 CRUISE_MIN = 5.0  # [m/s] below this, cruise="current" keeps the configuration's cruise speed
 OVER_LIMIT_TOL = 0.5  # [m/s] a recorded speed this far above the signed limit is speeding
 _STEP_TOL = 1e-6  # horizons within this of a multiple of dt count as one
@@ -266,6 +267,7 @@ def evaluate_file(
     stride_s: float = 2.0,
     max_samples_per_file: int | None = 20,
     progress: bool = False,
+    answer: str = "none",
 ) -> list[dict[str, Any]]:
     """Open-loop rows (one per sample) of one CommonRoad file; see the module docstring.
 
@@ -280,6 +282,10 @@ def evaluate_file(
         stride_s: [s] time between two samples of one vehicle.
         max_samples_per_file: cap on samples (spread evenly over the file's), None: all.
         progress: a tqdm bar over the samples.
+        answer: the slow-pathway answer the planner has for the cycle (:func:`sample_feedback`):
+            ``"none"``, ``"reasoner"`` (the rule-based reasoner's, as the slow pathway would
+            send it) or ``"hindsight"`` (privileged: the meta-actions the driver's recorded
+            future shows, with the reasoner's planning state).
 
     Each row: ``file``, ``scenario_id``, ``obstacle_id``, ``time_step``, ``t``, ``dt``,
     ``kind``, ``speed`` [m/s], ``speed_limit`` [m/s] (signed limit at the vehicle, inf where
@@ -302,6 +308,8 @@ def evaluate_file(
         )
     if cruise not in CRUISE:
         raise OpenLoopOptionError(f"cruise must be one of {CRUISE}, got {cruise!r}")
+    if answer not in ANSWERS:
+        raise OpenLoopOptionError(f"answer must be one of {ANSWERS}, got {answer!r}")
     cfg = open_loop_config(config)
     if max(horizons_s) > cfg.fast.horizon_s + _STEP_TOL:
         raise OpenLoopOptionError(
@@ -316,7 +324,8 @@ def evaluate_file(
         for smp in tqdm(samples, desc=Path(path).name, disable=not progress, leave=False):
             rec = recording.build(smp, cfg.vehicle)
             if rec is not None:
-                rows.append(_evaluate_sample(rec, cfg, shared, steps))
+                fb = sample_feedback(rec, answer, cfg.slow.ttl_s)
+                rows.append(_evaluate_sample(rec, cfg, shared, steps, fb))
     finally:
         if shared is not None:
             shared.close()
@@ -439,11 +448,46 @@ class RecordedFile:
         return RecordedSample(smp, scene, kind, truth, boxes[:, keep], valid[:, keep])
 
 
+def sample_feedback(rec: RecordedSample, answer: str, ttl_s: float) -> Feedback | None:
+    """The slow-pathway answer for a sample's cycle (``evaluate_file``'s ``answer``): None
+    for ``"none"``; for ``"reasoner"`` the rule-based reasoner's answer through the slow
+    pathway's own checks (parsed, consistency-checked: None where they reject it) as it
+    would arrive; for ``"hindsight"`` the same with its meta-actions replaced by those the
+    recorded future shows (``learning.labels.hindsight_actions``, over the recording's
+    horizon, privileged) and no target speed."""
+    if answer == "none":
+        return None
+    from hybrid_planner.slow.backends.rule_based import RuleBasedBackend
+    from hybrid_planner.slow.consistency import ConsistencyError, check_consistency
+    from hybrid_planner.slow.parsing import parse_answer
+    from hybrid_planner.slow.schema import AnswerError, to_feedback
+
+    scene = rec.scene
+    try:
+        parsed = parse_answer(RuleBasedBackend().reason(scene), backend="rule_based")
+        check_consistency(parsed, scene)
+    except (AnswerError, ConsistencyError):
+        return None
+    fb = to_feedback(parsed, scene.t, ttl_s)
+    if answer == "reasoner":
+        return fb
+    from learning.labels import hindsight_actions
+
+    return replace(
+        fb,
+        meta_actions=hindsight_actions(scene, rec.truth),
+        v_target=None,
+        justification="hindsight: the meta-actions of the recorded future (privileged)",
+        source="hindsight",
+    )
+
+
 def _evaluate_sample(
     rec: RecordedSample,
     cfg: PlannerConfig,
     shared: HybridPlanner | None,
     steps: list[int],
+    feedback: Feedback | None = None,
 ) -> dict[str, Any]:
     """One sample's row (:func:`evaluate_file`)."""
     smp, scene, ego = rec.sample, rec.scene, rec.scene.ego
@@ -456,6 +500,7 @@ def _evaluate_sample(
         planner = HybridPlanner(
             replace(cfg, fast=replace(cfg.fast, desired_speed=cruise_speed(ego, cfg)))
         )
+    planner.set_feedback(feedback)
     try:
         t0 = time.perf_counter()
         result = planner.plan(scene)
@@ -473,7 +518,7 @@ def _evaluate_sample(
     if planner.generator is not None:
         # the learned generator's most likely mode on its own (as proposed, not smoothed)
         top = planner.generator.propose(
-            scene, planner.horizon, cfg.fast.dt, cfg.vehicle, 1, cfg.fast.max_decel
+            scene, planner.horizon, cfg.fast.dt, cfg.vehicle, 1, cfg.fast.max_decel, feedback
         )
         top_at = at_times(top.states[0], top.dt, times)
         extra["l2_learned"] = l2_errors(top_at[:, :2], truth[:, :2], steps).tolist()
@@ -502,6 +547,7 @@ def _evaluate_sample(
         "collision_cv": collisions_within(cv, ego.length, ego.width, boxes, valid, steps).tolist(),
         "fallback": bool(result.chosen < 0),
         "plan_ms": plan_ms,
+        "answer": None if feedback is None else [a.value for a in feedback.meta_actions],
         **extra,
     }
 
@@ -552,6 +598,7 @@ def run_openloop(
     max_samples_per_file: int | None = 20,
     progress: bool = True,
     only: Sequence[str] | None = None,
+    answer: str = "none",
 ) -> dict[str, Any]:
     """Open-loop evaluation of every ``*.cr.xml`` under ``root`` (recursively).
 
@@ -591,6 +638,7 @@ def run_openloop(
                 f,
                 config,
                 cruise=cruise,
+                answer=answer,
                 horizons_s=horizons_s,
                 stride_s=stride_s,
                 max_samples_per_file=max_samples_per_file,
@@ -619,6 +667,7 @@ def run_openloop(
         "files": len(files),
         "errors": errors,
         "cruise": cruise,
+        "answer": answer,
     }
 
 
