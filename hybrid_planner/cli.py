@@ -577,10 +577,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"hybrid-planner: error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:
-        if _is_scenario_error(exc):  # missing or malformed scenario file: one line
+        # missing or malformed scenario file, a learned checkpoint that cannot be used: one line
+        if _is_scenario_error(exc) or _is_checkpoint_error(exc):
             print(f"hybrid-planner: error: {exc}", file=sys.stderr)
             return 2
         raise
+
+
+def _is_checkpoint_error(exc: BaseException) -> bool:
+    mod = sys.modules.get("learning.train")  # loaded whenever a checkpoint was
+    return mod is not None and isinstance(exc, mod.CheckpointError)
 
 
 def _is_scenario_error(exc: BaseException) -> bool:

@@ -97,7 +97,8 @@ class Arrays:
         }
         # (numpy's stub types savez_compressed's keyword arrays as its allow_pickle flag)
         np.savez_compressed(p, **arrays)  # type: ignore[arg-type]
-        return p
+        # (numpy appends .npz to a name without it)
+        return p if p.suffix == ".npz" else p.with_name(p.name + ".npz")
 
     @staticmethod
     def load(path: str | Path) -> Arrays:
@@ -107,6 +108,8 @@ class Arrays:
             raise DatasetError(f"{path}: no such file")
         except (ValueError, OSError) as exc:
             raise DatasetError(f"{path}: not a data set ({exc})")
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise DatasetError(f"{path}: not a data set (one array, not an .npz archive)")
         missing = [k for k in (*KEYS, "file_stem", "obstacle_id", "time_step") if k not in z.files]
         if missing:
             raise DatasetError(f"{path}: missing arrays {missing}")

@@ -39,6 +39,7 @@ POS_SCALE = 10.0  # [m] positions are divided by this
 SPEED_SCALE = 10.0  # [m/s] speeds (and accelerations [m/s^2]) are divided by this
 N_KINDS = len(AgentKind)
 AGENT_PAST_S = 1.0  # [s] an agent's past position this long ago is an input
+ROW_TOL = 1e-9  # [rows] a past time this close to a recorded row is that row
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,11 +112,13 @@ def _past_positions(
     good = np.zeros(len(times_s))
     for j, tau in enumerate(times_s):
         u = h - tau / dt  # fractional row index
+        if abs(u - round(u)) < ROW_TOL:  # on a recorded row: only that row is needed
+            u = float(round(u))
         if u < 0.0:
             continue
         i0 = int(math.floor(u))
-        i1 = min(i0 + 1, h)
         f = u - i0
+        i1 = min(i0 + 1, h) if f > 0.0 else i0
         if not (ok[i0] and ok[i1]):
             continue
         out[j] = pts[i0] + f * (pts[i1] - pts[i0])
@@ -236,7 +239,9 @@ def encode_scene(scene: Scene, cfg: FeatureConfig) -> dict[str, NDArray[Any]]:
         order = np.argsort(d, kind="stable")
         order = order[d[order] <= cfg.radius][: cfg.max_map]
         n = order.shape[0]
-        map_feat[:n, : 2 * cfg.segment_points] = local[order].reshape(n, -1) / POS_SCALE
+        map_feat[:n, : 2 * cfg.segment_points] = (
+            local[order].reshape(n, 2 * cfg.segment_points) / POS_SCALE
+        )
         map_feat[:n, 2 * cfg.segment_points : 2 * cfg.segment_points + 3] = static[order]
         map_feat[:n, 2 * cfg.segment_points + 3 :] = flags[order]
         m_mask[:n] = True

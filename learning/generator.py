@@ -100,6 +100,8 @@ def tracking_rollout(
         want = np.arctan(two_l * np.sin(np.arctan2(dy, dx) - ks[2]) / np.maximum(ld, 1e-6))
         want = np.clip(np.where(ld > 0.5, want, delta), p.steer_min, p.steer_max)
         rate = np.clip((want - delta) / dt, p.steer_rate_min, p.steer_rate_max)
+        if i == t_n - 1:
+            rate = np.zeros(m)  # steering is held over the last step (Trajectory's convention)
         controls[:, i, 0] = acc
         controls[:, i, 1] = delta
         step(ks, acc, rate)

@@ -279,7 +279,11 @@ def load_checkpoint(path: str | Path) -> tuple[TrajectoryGenerator, dict[str, An
     try:
         ck = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many kinds for a file that is not its format
-        raise CheckpointError(f"{p}: not a torch checkpoint ({type(exc).__name__}: {exc})")
+        first = (str(exc).strip().splitlines() or [""])[0][:200]
+        raise CheckpointError(
+            f"{p}: not a checkpoint torch can load with weights_only=True "
+            f"({type(exc).__name__}: {first})"
+        )
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         raise CheckpointError(f"{p}: not a {FORMAT} checkpoint")
     if ck.get("version") != VERSION:

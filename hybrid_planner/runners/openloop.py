@@ -619,7 +619,8 @@ def run_openloop(
 
     Raises:
         ValueError: no scenario file under ``root``; :class:`OpenLoopOptionError` for bad
-            options (:func:`evaluate_file`).
+            options (:func:`evaluate_file`); a configuration the planner refuses (e.g. a
+            learned checkpoint that cannot be loaded: ``learning.train.CheckpointError``).
     """
     files = sorted(Path(root).rglob("*.cr.xml"))
     if not files:
@@ -630,6 +631,9 @@ def run_openloop(
         if unknown:
             raise ValueError(f"only: no such file under {root}: {', '.join(unknown)}")
         files = sorted(stems[s] for s in set(only))
+    # the configuration once, before any file: a learned checkpoint that cannot be loaded is
+    # the caller's error (raised), not every file's
+    HybridPlanner(open_loop_config(config)).close()
     rows: list[dict[str, Any]] = []
     errors: list[dict[str, str]] = []
     for f in tqdm(files, desc="openloop", disable=not progress):
