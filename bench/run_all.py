@@ -2,7 +2,8 @@
 
 Solvers (``bench.solvers_bench``), the 21 CommonRoad dev scenarios for several planner variants
 (``bench.commonroad_bench``), open loop on their recorded vehicles next to constant velocity
-(``hybrid-planner openloop``), highway-env 4 envs x 50 seeds next to IDM/MOBIL
+(``hybrid-planner openloop``), the learned fast pathway trained and measured on held-out files
+(``bench.learning_bench``), highway-env 4 envs x 50 seeds next to IDM/MOBIL
 (``bench.highway_bench``) and the slow-pathway figures (``bench.slow_bench``). Benchmarks print
 ratios against baselines measured in the same run and never assert times.
 """
@@ -32,6 +33,7 @@ STEPS = [
         "--plot",
         "out/bench/openloop.png",
     ],
+    ["bench.learning_bench", "--out", "out/bench"],
     ["bench.highway_bench", "--seeds", "0-49", "--out", "out/bench"],
     [
         "bench.highway_bench",

@@ -279,15 +279,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scenario_files(folder: str) -> tuple[Path, list[Path]]:
+    """The folder and its ``*.cr.xml`` files (recursively, sorted); CliError for a missing
+    folder or one without scenario files."""
+    root = Path(folder)
+    if not root.is_dir():
+        raise CliError(f"{folder}: no such directory")
+    files = sorted(root.rglob("*.cr.xml"))
+    if not files:
+        raise CliError(f"{folder}: no *.cr.xml scenario files found")
+    return root, files
+
+
 def cmd_benchmark(args: argparse.Namespace) -> int:
     from hybrid_planner.runners.benchmark import run_benchmark
 
-    root = Path(args.dir)
-    if not root.is_dir():
-        raise CliError(f"{args.dir}: no such directory")
-    files = sorted(root.rglob("*.cr.xml"))
-    if not files:
-        raise CliError(f"{args.dir}: no *.cr.xml scenario files found")
+    root, files = _scenario_files(args.dir)
     cfg = _config(args)
     check_output(args.json, "--json")
     check_output_dir(args.out_dir, "--out-dir")
@@ -312,11 +319,7 @@ def _only(text: str | None) -> tuple[str, ...] | None:
 def cmd_openloop(args: argparse.Namespace) -> int:
     from hybrid_planner.runners.openloop import plot_summary, run_openloop, summary_table
 
-    root = Path(args.dir)
-    if not root.is_dir():
-        raise CliError(f"{args.dir}: no such directory")
-    if not any(root.rglob("*.cr.xml")):
-        raise CliError(f"{args.dir}: no *.cr.xml scenario files found")
+    root, _ = _scenario_files(args.dir)
     try:
         horizons = [float(h) for h in args.horizons.split(",")]
     except ValueError:
@@ -349,12 +352,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from learning.model import ModelConfig
     from learning.train import TrainConfig, plot_history, train_on_files
 
-    root = Path(args.dir)
-    if not root.is_dir():
-        raise CliError(f"{args.dir}: no such directory")
-    files = sorted(root.rglob("*.cr.xml"))
-    if not files:
-        raise CliError(f"{args.dir}: no *.cr.xml scenario files found")
+    root, files = _scenario_files(args.dir)
     if args.holdout == "default":
         holdout: tuple[str, ...] = HOLDOUT
     elif args.holdout == "none":
