@@ -8,8 +8,9 @@ attends to). We have no annotated answers, so a recorded sample gets
 * **meta-actions in hindsight**, from what the driver then did over the horizon
   (:func:`hindsight_actions`): STOP (comes to a standstill), WAIT (stays standing),
   ACCELERATE / DECELERATE (speed change beyond ``SPEED_CHANGE``), TURN_LEFT / TURN_RIGHT
-  (heading change beyond ``TURN_ANGLE``), LANE_CHANGE_LEFT / _RIGHT (ends on a left / right
-  neighbour of its lane or of the lanes it follows), KEEP_LANE otherwise (no lane change and
+  (heading change beyond ``TURN_ANGLE``), LANE_CHANGE_LEFT / _RIGHT (ends on a lane to the
+  left / right of its lane or of the lanes it follows: a neighbour, a neighbour's neighbour,
+  or a successor of one), KEEP_LANE otherwise (no lane change and
   no turn). YIELD and GO_STRAIGHT are not labelled (motion alone does not tell them);
 * the **planning state** the built-in rule-based reasoner (not a VLM,
   :class:`hybrid_planner.slow.backends.rule_based.RuleBasedBackend`) gives for the scene, i.e.
@@ -37,7 +38,8 @@ ACTIONS = tuple(MetaAction)  # the multi-hot's order
 STATE_NAMES = tuple(PlanningState.names())  # the planning-state vector's order
 STANDSTILL = 0.5  # [m/s] below this the vehicle stands
 SPEED_CHANGE = 1.0  # [m/s] change over the horizon that counts as accelerating / decelerating
-TURN_ANGLE = 0.35  # [rad] (20 deg) heading change that counts as a turn
+TURN_ANGLE = 0.35  # [rad] (20 deg) heading change beyond which it is a turn
+ANGLE_TOL = 1e-9  # [rad] a change within this of TURN_ANGLE is TURN_ANGLE
 LANE_MATCH_DIST = 3.0  # [m] the end position must lie this close to a lane's centreline
 
 
@@ -63,14 +65,13 @@ def hindsight_actions(
     elif v0 - v_end > SPEED_CHANGE:
         out.append(MetaAction.DECELERATE)
     turn = float(wrap_angle(truth[-1, 2] - truth[0, 2]))
-    if turn > TURN_ANGLE:
-        out.append(MetaAction.TURN_LEFT)
-    elif turn < -TURN_ANGLE:
-        out.append(MetaAction.TURN_RIGHT)
+    turning = abs(turn) > TURN_ANGLE + ANGLE_TOL  # (wrap_angle rounds 0.35 to 0.35 + 1 ulp)
+    if turning:
+        out.append(MetaAction.TURN_LEFT if turn > 0.0 else MetaAction.TURN_RIGHT)
     change = _lane_change(scene, truth, lanes)
     if change is not None:
         out.append(change)
-    if abs(turn) <= TURN_ANGLE and change is None:
+    if not turning and change is None:
         out.append(MetaAction.KEEP_LANE)
     return tuple(out)
 
@@ -90,10 +91,18 @@ def _lane_change(scene: Scene, truth: FloatArray, lanes: LaneGraph | None) -> Me
     by_id = {lane.id: lane for lane in scene.lanes}
 
     def side(attr: str) -> set[int]:
-        ids = {getattr(by_id[c], attr) for c in chain if c in by_id} - {None}
-        # the neighbour's successors: lanelets split where the neighbour's topology changes
-        more = {s for i in ids if i in by_id for s in by_id[i].successors}
-        return {int(i) for i in ids | more}
+        # the neighbours on that side, their neighbours beyond (a change over two lanes is
+        # still one to that side) and their successors (lanelets split where a neighbour's
+        # topology changes)
+        seen: set[int] = set()
+        todo = [getattr(by_id[c], attr) for c in chain if c in by_id]
+        while todo:
+            i = todo.pop()
+            if i is None or i in seen or i not in by_id or i in chain:
+                continue
+            seen.add(int(i))
+            todo.append(getattr(by_id[i], attr))
+        return seen | {s for i in seen for s in by_id[i].successors}
 
     if end in side("left_neighbor"):
         return MetaAction.LANE_CHANGE_LEFT
