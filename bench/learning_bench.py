@@ -37,7 +37,7 @@ import numpy as np
 
 from bench.commonroad_bench import comfort, variant_config
 from hybrid_planner.runners.benchmark import run_benchmark
-from hybrid_planner.runners.openloop import plot_summary, run_openloop
+from hybrid_planner.runners.openloop import run_openloop
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonroad"
 
@@ -145,7 +145,7 @@ def main() -> None:
             )
         ol[f"{name}/{answer}"] = got
     result["openloop"] = {k: v["summary"] for k, v in ol.items()}
-    plot_summary(ol["planner_learned/none"], out / "learning_openloop.png")
+    plot_openloop(result["openloop"], out / "learning_openloop.png")
     # closed loop
     held = [f for f in files if f.name.removesuffix(".cr.xml") in set(HOLDOUT)]
     cl = {}
@@ -196,6 +196,39 @@ def main() -> None:
         )
     (out / "learning.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
+
+
+# (label, open-loop run, who in its summary) of the open-loop figure's bars
+BARS = (
+    ("planner (rule-based)", "planner/none", "planner"),
+    ("planner + learned", "planner_learned/none", "planner"),
+    ("learned alone", "planner_learned/none", "learned"),
+    ("conditioned alone, reasoner's answer", "planner_learned_conditioned/reasoner", "learned"),
+    ("conditioned alone, hindsight answer", "planner_learned_conditioned/hindsight", "learned"),
+    ("constant velocity", "planner/none", "cv"),
+)
+
+
+def plot_openloop(summaries: dict[str, Any], path: Path) -> Path:
+    """Mean L2 per horizon for ``BARS``, over all held-out samples and per data set."""
+    from hybrid_planner.viz import pyplot, save_figure
+
+    plt = pyplot()
+    groups = [g for g in ("all", "highD", "exiD", "SinD") if g in summaries["planner/none"]]
+    hs = summaries["planner/none"]["all"]["horizons_s"]
+    fig, axes = plt.subplots(1, len(groups), figsize=(3.6 * len(groups), 3.4), squeeze=False)
+    width = 0.8 / len(BARS)
+    x = np.arange(len(hs))
+    for ax, g in zip(axes[0], groups, strict=True):
+        for j, (label, run, who) in enumerate(BARS):
+            vals = summaries[run][g][f"l2_{who}"]
+            ax.bar(x + (j - (len(BARS) - 1) / 2) * width, vals, width, label=label)
+        ax.set_xticks(x, [f"{h:g} s" for h in hs])
+        ax.set_title(f"{g} ({summaries['planner/none'][g]['samples']} samples)", fontsize=9)
+        ax.set_ylabel("mean L2 [m]")
+    axes[0][0].legend(fontsize=6.5)
+    fig.suptitle("open loop on the held-out files (python -m bench.learning_bench)", fontsize=10)
+    return save_figure(fig, path)
 
 
 def _l2(summary: dict[str, Any], who: str) -> str:

@@ -129,6 +129,11 @@ class HybridPlanner:
     times each stage and never raises for solver trouble: failing candidates get a status, and
     when none is usable a braking fallback is returned with ``pathway=FALLBACK``.
 
+    Candidates: the rule-based (PDM-style) proposals, and with ``config.learned.checkpoint``
+    also the learned generator's (``learning``, docs/learning.md: loaded when the planner is
+    built, given the cycle's active slow-pathway answer), appended to them; every candidate
+    then goes through the same constraints, smoothing, collision check and ranking.
+
     Ranking (``config.ranking``): ``"reward"`` (default) ranks by the paper's reward F
     (``hybrid_planner.reward``) minus the mission terms of the first reward (at-fault
     collision, off-road, active stop line, route, goal); ``"safety_only"`` keeps only F's safety
