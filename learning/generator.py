@@ -110,6 +110,23 @@ def tracking_rollout(
     return states, controls
 
 
+@torch.no_grad()
+def _warm_up(model: TrajectoryGenerator) -> None:
+    """One call on an empty scene: torch's first call is ~0.3 s slower than the next ones, and
+    it should not be the first planning cycle's."""
+    fc = model.feature_cfg
+    batch = {
+        "ego": torch.zeros(1, fc.ego_dim),
+        "agents": torch.zeros(1, fc.max_agents, fc.agent_dim),
+        "agents_mask": torch.zeros(1, fc.max_agents, dtype=torch.bool),
+        "map": torch.zeros(1, fc.max_map, fc.map_dim),
+        "map_mask": torch.zeros(1, fc.max_map, dtype=torch.bool),
+    }
+    if model.model_cfg.conditioned:
+        batch.update({k: torch.from_numpy(v)[None] for k, v in feedback_conditioning(None).items()})
+    model(batch)
+
+
 class LearnedGenerator:
     """A trained :class:`~learning.model.TrajectoryGenerator` proposing candidates."""
 
@@ -132,6 +149,7 @@ class LearnedGenerator:
             key = None  # load_checkpoint names the problem
         if key is None or key not in _LOADED:
             model, meta = load_checkpoint(p)
+            _warm_up(model)
             if key is None:
                 return cls(model, meta)
             _LOADED[key] = (model, meta)
