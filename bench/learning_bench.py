@@ -4,7 +4,7 @@ Usage::
 
     python -m bench.learning_bench [--data DIR] [--out out/bench] [--epochs 20] [--seed 0]
         [--checkpoint CKPT] [--checkpoint-conditioned CKPT] [--workers 2]
-        [--variant kalman_sync]
+        [--variant kalman_sync] [--end-gap-check]
 
 1. **Train** two generators (``hybrid-planner train``'s code, with and without
    ``--conditioned``) on the files not in ``learning.dataset.HOLDOUT`` (14 of the 21),
@@ -104,6 +104,11 @@ def main() -> None:
     )
     ap.add_argument("--workers", type=int, default=2, help="closed-loop processes")
     ap.add_argument("--variant", default="kalman_sync", help="closed-loop planner variant")
+    ap.add_argument(
+        "--end-gap-check",
+        action="store_true",
+        help="learned.end_gap_check on: drop learned candidates ending too close to a lead",
+    )
     args = ap.parse_args()
     root = Path(args.data)
     files = sorted(root.rglob("*.cr.xml"))
@@ -111,7 +116,12 @@ def main() -> None:
         raise SystemExit(f"no scenarios under {args.data}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    result: dict[str, Any] = {"holdout": list(HOLDOUT), "variant": args.variant, "train": {}}
+    result: dict[str, Any] = {
+        "holdout": list(HOLDOUT),
+        "variant": args.variant,
+        "end_gap_check": args.end_gap_check,
+        "train": {},
+    }
     ckpts = {}
     for name, given, cond in (
         ("learned", args.checkpoint, False),
@@ -123,7 +133,10 @@ def main() -> None:
     cfgs = {"planner": base}
     for name, ckpt in ckpts.items():
         cfgs[f"planner_{name}"] = dataclasses.replace(
-            base, learned=dataclasses.replace(base.learned, checkpoint=str(ckpt))
+            base,
+            learned=dataclasses.replace(
+                base.learned, checkpoint=str(ckpt), end_gap_check=args.end_gap_check
+            ),
         )
     # open loop: (planner, answer) pairs, every one on the same samples
     runs = [

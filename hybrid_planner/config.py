@@ -201,6 +201,10 @@ class LearnedConfig:
     # loaded; 0 leaves torch's setting. One network call on one scene is ~2 ms on one thread
     # and several times slower with threads competing (benchmark workers, the slow pathway)
     torch_threads: int = 1
+    # drop learned candidates that end too close behind a lead or an active stop line
+    # (PDMProposer.ends_safe). Off by default: on the held-out files it removed one hard
+    # braking but cost success, comfort and open-loop L2 (docs/learning.md, "end-gap check")
+    end_gap_check: bool = False
 
     def __post_init__(self) -> None:
         for name, least in (("max_candidates", 1), ("torch_threads", 0)):

@@ -234,7 +234,7 @@ class HybridPlanner:
         # 2. propose
         proposal = _timed(timings, "propose", self.proposer.propose, scene, pred, lanes, feedback)
         if self.generator is not None:  # the learned fast pathway's candidates join them
-            proposal = _timed(timings, "learned", self._learned, scene, proposal, feedback)
+            proposal = _timed(timings, "learned", self._learned, scene, proposal, pred, feedback)
         # 3. constraints
         cs = _timed(timings, "constraints", self._constraints, scene, proposal, pred, feedback)
         # 4. smooth
@@ -280,7 +280,13 @@ class HybridPlanner:
             scene, proposal, candidates, ranking, uncertainty, decision, feedback, timings
         )
 
-    def _learned(self, scene: Scene, proposal: Proposal, feedback: Feedback | None) -> Proposal:
+    def _learned(
+        self, scene: Scene, proposal: Proposal, pred: Prediction, feedback: Feedback | None
+    ) -> Proposal:
+        """Stage 2b: the learned generator's candidates appended to the proposals, less those
+        that end too close behind what is ahead on their path (``PDMProposer.ends_safe``:
+        each one is ranked over its own horizon, and one that closes on a lead leaves the
+        next cycles a hard stop; the IDM proposals keep their gap by construction)."""
         cfg = self.config
         assert self.generator is not None
         extra = self.generator.propose(
@@ -292,7 +298,27 @@ class HybridPlanner:
             cfg.fast.max_decel,
             feedback,
         )
-        return with_candidates(proposal, extra)
+        if extra.k == 0:
+            return proposal
+        joined = with_candidates(proposal, extra)
+        if not cfg.learned.end_gap_check:
+            return joined
+        rows = np.arange(proposal.candidates.k, joined.candidates.k)
+        ok = self.proposer.ends_safe(scene, pred, joined, rows, feedback)
+        if ok.all():
+            return joined
+        keep = np.flatnonzero(ok)
+        if keep.size == 0:
+            return proposal
+        return with_candidates(
+            proposal,
+            Candidates(
+                extra.states[keep],
+                extra.controls[keep],
+                extra.dt,
+                tuple(extra.source[i] for i in keep),
+            ),
+        )
 
     def _constraints(
         self, scene: Scene, proposal: Proposal, pred: Prediction, feedback: Feedback | None

@@ -47,6 +47,7 @@ LOCAL_WINDOW = 12  # [points] the nearest path point is searched this far ahead 
 NO_PATH = -1  # Proposal.current_path where the current lane is not among the paths
 STOP_FACTORS = (0.0, 1.0)  # target-speed factors under STOP / YIELD / WAIT (propose) ...
 STOP_MOVING = 0.1  # [m/s] ... from this speed on (below it only the stop at once, 0)
+END_REACTION_S = 0.5  # [s] reaction time of the safe gap at a candidate's end (ends_safe)
 
 
 @dataclass(frozen=True, slots=True)
@@ -126,6 +127,41 @@ def with_candidates(proposal: Proposal, extra: Candidates) -> Proposal:
         offsets=np.concatenate((proposal.offsets, offsets)),
         target_speed=np.concatenate((proposal.target_speed, extra.states[:, -1, 3])),
     )
+
+
+def end_gap_ok(
+    s_front: FloatArray,
+    v_end: FloatArray,
+    obs_s: FloatArray,
+    obs_v: FloatArray,
+    min_gap: float,
+    reaction_s: float,
+    decel: float,
+) -> BoolArray:
+    """Whether each candidate ends where it can still stop behind what is ahead of it.
+
+    A safe-following distance in the spirit of RSS: at its last state a candidate's front must
+    be at least ``min_gap + v reaction_s + max(0, (v^2 - v_o^2) / (2 decel))`` [m] behind every
+    obstacle ahead on its path (an obstacle as fast as the ego needs the reaction distance, a
+    slower one also the difference of the braking distances at ``decel`` for both).
+
+    Args:
+        s_front: ``(K,)`` [m] arc length of each candidate's front at its last state.
+        v_end: ``(K,)`` [m/s] its speed there.
+        obs_s: ``(K, M)`` [m] arc length of the obstacles' rear ends at that time (+inf: none).
+        obs_v: ``(K, M)`` [m/s] their speed along the path.
+        min_gap: [m] standstill gap.
+        reaction_s: [s] reaction time.
+        decel: [m/s^2] braking deceleration of both (> 0).
+
+    Returns:
+        ``(K,)`` bool.
+    """
+    v = np.maximum(np.asarray(v_end, dtype=np.float64), 0.0)[:, None]
+    vo = np.maximum(np.asarray(obs_v, dtype=np.float64), 0.0)
+    need = min_gap + v * reaction_s + np.maximum(v * v - vo * vo, 0.0) / (2.0 * decel)
+    gap = np.asarray(obs_s, dtype=np.float64) - np.asarray(s_front, dtype=np.float64)[:, None]
+    return np.all(~np.isfinite(obs_s) | (gap >= need), axis=1)
 
 
 class PDMProposer:
@@ -253,6 +289,39 @@ class PDMProposer:
         return Proposal(
             cands, tuple(paths), path_index, offsets_arr, target, ego_path, current_path
         )
+
+    def ends_safe(
+        self,
+        scene: Scene,
+        prediction: Prediction,
+        proposal: Proposal,
+        rows: IntArray,
+        feedback: Feedback | None = None,
+    ) -> BoolArray:
+        """:func:`end_gap_ok` for the candidates ``rows`` of ``proposal`` against the
+        obstacles on their paths (the IDM's: predicted agents in the path, active stop lines,
+        a slow-pathway stop), with the IDM's standstill gap and comfortable deceleration and a
+        reaction time of ``END_REACTION_S``."""
+        cfg = self.config
+        out = np.ones(rows.shape[0], dtype=bool)
+        st = proposal.candidates.states
+        stop = wants_stop(feedback)
+        for j in np.unique(proposal.path_index[rows]):
+            path = proposal.paths[int(j)]
+            sel = np.flatnonzero(proposal.path_index[rows] == j)
+            stop_at = stop_distance(scene, path, prediction) if stop else None
+            obs_s, obs_v = self._obstacles(scene, prediction, path, stop_at)
+            s_end, _ = path.line.project(st[rows[sel], -1, :2])
+            out[sel] = end_gap_ok(
+                s_end + scene.ego.length / 2.0,
+                st[rows[sel], -1, StateIdx.V],
+                np.broadcast_to(obs_s[-1], (sel.shape[0], obs_s.shape[1])),
+                np.broadcast_to(obs_v[-1], (sel.shape[0], obs_v.shape[1])),
+                cfg.idm_min_gap,
+                END_REACTION_S,
+                cfg.idm_decel,
+            )
+        return out
 
     # ------------------------------------------------------------------------------------
 

@@ -167,3 +167,58 @@ def test_with_candidates_rejects_another_horizon_or_step() -> None:
         with_candidates(proposal, _cv_candidates([0.0], 30, dt))
     with pytest.raises(ValueError, match="do not match"):
         with_candidates(proposal, _cv_candidates([0.0], t_n, 0.2))
+
+
+# ------------------------------------------------------------------ the safe gap at the end
+
+
+def test_end_gap_ok_is_a_safe_following_distance() -> None:
+    from hybrid_planner.fast.pdm import end_gap_ok
+
+    inf = np.inf
+    # min_gap 2 m, reaction 0.5 s, decel 3 m/s^2; the ego ends at s_front 100 m, 10 m/s
+    s_front, v = np.array([100.0]), np.array([10.0])
+
+    def ok(obs_s: float, obs_v: float) -> bool:
+        return bool(
+            end_gap_ok(s_front, v, np.array([[obs_s]]), np.array([[obs_v]]), 2.0, 0.5, 3.0)[0]
+        )
+
+    assert ok(inf, 0.0)  # nothing ahead
+    assert ok(100.0 + 7.0, 10.0) and not ok(100.0 + 6.99, 10.0)  # as fast: 2 + 5 m
+    # standing: 2 + 5 + 100 / 6 m
+    need = 7.0 + 100.0 / 6.0
+    assert ok(100.0 + need + 1e-9, 0.0) and not ok(100.0 + need - 1e-6, 0.0)
+    assert ok(100.0 + 7.0, 12.0)  # faster than the ego: the reaction distance only
+    assert not ok(99.0, 10.0)  # already past its rear: no
+    # every obstacle counts, per candidate
+    both = end_gap_ok(
+        np.array([100.0, 0.0]),
+        np.array([10.0, 10.0]),
+        np.array([[inf, 150.0], [inf, 3.0]]),
+        np.array([[0.0, 0.0], [0.0, 10.0]]),
+        2.0,
+        0.5,
+        3.0,
+    )
+    assert both.tolist() == [True, False]
+
+
+def test_learned_candidates_ending_too_close_to_a_lead_are_dropped(tmp_path: Path) -> None:
+    """An untrained generator drives on at about the current speed; with a standing car 30 m
+    ahead every such candidate ends far too close to (or past) it and is not proposed with
+    ``learned.end_gap_check`` on (off by default)."""
+    ck = _checkpoint(tmp_path / "ck.pt")
+    scene = straight_road_scene(v=15.0, agents=[(30.0, 0.0, 0.0, 0.0)], n_lanes=1)
+    free = straight_road_scene(v=15.0, n_lanes=1)
+    cfg = _config(str(ck), max_candidates=2)
+    on = HybridPlanner(replace(cfg, learned=replace(cfg.learned, end_gap_check=True)))
+    off = HybridPlanner(cfg)  # the default: no check
+
+    def learned(planner: HybridPlanner, s: object) -> int:
+        planner.reset()
+        return sum(x.startswith("learned/") for x in planner.plan(s).candidates.source)
+
+    assert learned(on, free) == 2  # nothing ahead: both proposed
+    assert learned(on, scene) == 0
+    assert learned(off, scene) == 2
