@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from hybrid_planner.fast._ks_fast import FusedKSStep
 from hybrid_planner.geometry import from_frame
-from hybrid_planner.types import Candidates, Feedback, Scene
+from hybrid_planner.types import Candidates, Feedback, Scene, wrap_angle
 from learning.features import encode_scene
 from learning.labels import feedback_conditioning
 from learning.model import TrajectoryGenerator
@@ -102,11 +102,13 @@ def tracking_rollout(
         rate = np.clip((want - delta) / dt, p.steer_rate_min, p.steer_rate_max)
         if i == t_n - 1:
             rate = np.zeros(m)  # steering is held over the last step (Trajectory's convention)
+        # the inputs as the model applies them (engine-power limit above v_switch, ...)
+        acc, rate = step.clip_inputs(ks, acc, rate)
         controls[:, i, 0] = acc
         controls[:, i, 1] = delta
         step(ks, acc, rate)
         states[:, i + 1] = ks_to_centre_state(ks.T, p)
-    states[:, :, 2] = np.arctan2(np.sin(states[:, :, 2]), np.cos(states[:, :, 2]))
+    states[:, :, 2] = wrap_angle(states[:, :, 2])
     return states, controls
 
 
