@@ -3,9 +3,10 @@
 Solvers (``bench.solvers_bench``), the 21 CommonRoad dev scenarios for several planner variants
 (``bench.commonroad_bench``), open loop on their recorded vehicles next to constant velocity
 (``hybrid-planner openloop``), the learned fast pathway trained and measured on held-out files
-(``bench.learning_bench``), highway-env 4 envs x 50 seeds next to IDM/MOBIL
-(``bench.highway_bench``) and the slow-pathway figures (``bench.slow_bench``). Benchmarks print
-ratios against baselines measured in the same run and never assert times.
+(``bench.learning_bench``) and cross-validated over all 21 (``bench.learning_cv``), highway-env
+4 envs x 50 seeds next to IDM/MOBIL (``bench.highway_bench``) and the slow-pathway figures
+(``bench.slow_bench``). Benchmarks print ratios against baselines measured in the same run and
+never assert times.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ STEPS = [
         "out/bench/openloop.png",
     ],
     ["bench.learning_bench", "--out", "out/bench"],
+    ["bench.learning_cv", "--out", "out/bench"],
     ["bench.highway_bench", "--seeds", "0-49", "--out", "out/bench"],
     [
         "bench.highway_bench",

@@ -46,3 +46,15 @@ def test_a_given_checkpoint_must_be_validated_on_the_holdout(tmp_path: Path) -> 
     # an unconditioned checkpoint where a conditioned one is asked for
     with pytest.raises(SystemExit, match="conditioned"):
         _checkpoint(args, str(right), "learned_conditioned", True, [])
+
+
+def test_the_cross_validation_folds_partition_the_files() -> None:
+    from bench.learning_cv import FOLDS
+    from learning.dataset import file_stem
+    from tests.hybrid_planner.data_paths import data_dir, scenario_files
+
+    data_dir()  # skips without the shared data (fails under CI=true)
+    stems = sorted(file_stem(f) for f in scenario_files())
+    folded = [s for fold in FOLDS for s in fold]
+    assert sorted(folded) == stems and len(set(folded)) == len(folded)
+    assert FOLDS[0] == HOLDOUT
