@@ -61,6 +61,18 @@ def closed_loop_rows(table: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def parser(doc: str | None) -> argparse.ArgumentParser:
+    """The options the learned pathway's benchmarks share."""
+    ap = argparse.ArgumentParser(description=" ".join((doc or "").split("\n\n")[0].split()))
+    ap.add_argument("--data", default=str(DATA), help="folder with the *.cr.xml scenarios")
+    ap.add_argument("--out", default="out/bench", help="output folder")
+    ap.add_argument("--epochs", type=int, default=20, help="training epochs")
+    ap.add_argument("--seed", type=int, default=0, help="training seed")
+    ap.add_argument("--workers", type=int, default=2, help="closed-loop processes")
+    ap.add_argument("--variant", default="kalman_sync", help="closed-loop planner variant")
+    return ap
+
+
 def _checkpoint(
     args: argparse.Namespace, given: str | None, name: str, conditioned: bool, files: list[Path]
 ) -> tuple[Path, dict[str, Any]]:
@@ -93,17 +105,11 @@ def main() -> None:
     from learning.dataset import HOLDOUT
     from learning.train import plot_history
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", default=str(DATA), help="folder with the *.cr.xml scenarios")
-    ap.add_argument("--out", default="out/bench", help="output folder")
-    ap.add_argument("--epochs", type=int, default=20, help="training epochs")
-    ap.add_argument("--seed", type=int, default=0, help="training seed")
+    ap = parser(__doc__)
     ap.add_argument("--checkpoint", help="the unconditioned checkpoint, instead of training it")
     ap.add_argument(
         "--checkpoint-conditioned", help="the answer-conditioned checkpoint, instead of training it"
     )
-    ap.add_argument("--workers", type=int, default=2, help="closed-loop processes")
-    ap.add_argument("--variant", default="kalman_sync", help="closed-loop planner variant")
     ap.add_argument(
         "--end-gap-check",
         action="store_true",

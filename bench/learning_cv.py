@@ -23,30 +23,20 @@ The folds' rows are pooled: every figure is over all 21 files. Writes
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 from pathlib import Path
 from typing import Any
 
 from bench.commonroad_bench import comfort, variant_config
-from bench.learning_bench import closed_loop_rows
+from bench.learning_bench import closed_loop_rows, parser
 from hybrid_planner.runners.benchmark import run_benchmark, summarize
 from hybrid_planner.runners.openloop import HORIZONS_S, run_openloop, summary_table
 from hybrid_planner.runners.openloop import summarize as summarize_openloop
-
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "commonroad"
+from learning.dataset import HOLDOUT
 
 FOLDS: tuple[tuple[str, ...], ...] = (
-    (  # learning.dataset.HOLDOUT
-        "DEU_LocationAUpper26-1_263008_T-3083",
-        "DEU_LocationAUpper26-1_263685_T-3760",
-        "DEU_AachenBrand-1_431052_T-1127",
-        "DEU_AachenBrand-1_431880_T-1955",
-        "CHN_SIND-831_451_T-526",
-        "CHN_SIND-831_526_T-601",
-        "CHN_SIND-831_601_T-676",
-    ),
+    HOLDOUT,
     (
         "DEU_LocationALower43-1_431805_T-1880",
         "DEU_LocationAUpper26-1_261805_T-1880",
@@ -69,18 +59,10 @@ FOLDS: tuple[tuple[str, ...], ...] = (
 
 
 def main() -> None:
-    from learning.dataset import HOLDOUT, file_stem
+    from learning.dataset import file_stem
     from learning.train import TrainConfig, train_on_files
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", default=str(DATA), help="folder with the *.cr.xml scenarios")
-    ap.add_argument("--out", default="out/bench", help="output folder")
-    ap.add_argument("--epochs", type=int, default=20, help="training epochs")
-    ap.add_argument("--seed", type=int, default=0, help="training seed")
-    ap.add_argument("--workers", type=int, default=2, help="closed-loop processes")
-    ap.add_argument("--variant", default="kalman_sync", help="closed-loop planner variant")
-    args = ap.parse_args()
-    assert FOLDS[0] == HOLDOUT, "fold 0 is the default hold-out"
+    args = parser(__doc__).parse_args()
     root = Path(args.data)
     files = sorted(root.rglob("*.cr.xml"))
     stems = {file_stem(f) for f in files}
