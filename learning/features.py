@@ -288,12 +288,14 @@ def future_targets(
     Raises:
         ValueError: the recording is shorter than ``T dt``.
     """
+    from hybrid_planner.runners.openloop import at_times
+
     truth = np.asarray(truth, dtype=np.float64)
-    t_rec = np.arange(truth.shape[0]) * dt_file
-    times = np.arange(1, horizon + 1) * dt
-    if times[-1] > t_rec[-1] + 1e-9:
+    t_end = (truth.shape[0] - 1) * dt_file
+    times = np.arange(1, horizon + 1, dtype=np.float64) * dt
+    if times[-1] > t_end + 1e-9:
         raise ValueError(
-            f"the recording covers {t_rec[-1]:.2f} s, the planner's horizon is {times[-1]:.2f} s"
+            f"the recording covers {t_end:.2f} s, the planner's horizon is {times[-1]:.2f} s"
         )
-    xy = np.stack((np.interp(times, t_rec, truth[:, 0]), np.interp(times, t_rec, truth[:, 1])), 1)
-    return to_frame(xy, truth[0, :2], float(truth[0, 2])), np.asarray(times, dtype=np.float64)
+    xy = at_times(truth, dt_file, np.minimum(times, t_end))[:, :2]
+    return to_frame(xy, truth[0, :2], float(truth[0, 2])), times

@@ -256,7 +256,7 @@ def save_checkpoint(
         {
             "format": FORMAT,
             "version": VERSION,
-            "model": asdict(model.model_cfg),
+            "model": model.model_cfg.to_dict(),
             "features": model.feature_cfg.to_dict(),
             "state_dict": model.state_dict(),
             "meta": meta or {},
