@@ -61,6 +61,17 @@ def closed_loop_rows(table: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def sample_arrays(files: list[Path]) -> Any:
+    """Every training sample of ``files`` (``hybrid-planner train``'s features, horizon and
+    stride), for :func:`learning.train.train_on_files` to split by file."""
+    from learning.dataset import STRIDE_S, build_arrays
+    from learning.features import FeatureConfig
+    from learning.model import ModelConfig
+
+    mc = ModelConfig()
+    return build_arrays(files, FeatureConfig(), mc.horizon, mc.dt, stride_s=STRIDE_S)
+
+
 def parser(doc: str | None) -> argparse.ArgumentParser:
     """The options the learned pathway's benchmarks share."""
     ap = argparse.ArgumentParser(description=" ".join((doc or "").split("\n\n")[0].split()))
@@ -74,7 +85,12 @@ def parser(doc: str | None) -> argparse.ArgumentParser:
 
 
 def _checkpoint(
-    args: argparse.Namespace, given: str | None, name: str, conditioned: bool, files: list[Path]
+    args: argparse.Namespace,
+    given: str | None,
+    name: str,
+    conditioned: bool,
+    files: list[Path],
+    arrays: Any = None,
 ) -> tuple[Path, dict[str, Any]]:
     """A checkpoint and its training summary: ``given`` (trained before, validated on
     ``HOLDOUT``) or one trained now."""
@@ -97,6 +113,7 @@ def _checkpoint(
         holdout=HOLDOUT,
         model_cfg=ModelConfig(conditioned=conditioned),
         train_cfg=TrainConfig(epochs=args.epochs, seed=args.seed),
+        arrays=arrays,
     )
     return ckpt, summary
 
@@ -129,11 +146,14 @@ def main() -> None:
         "train": {},
     }
     ckpts = {}
+    arrays = None
+    if not (args.checkpoint and args.checkpoint_conditioned):  # the samples, built once
+        arrays = sample_arrays(files)
     for name, given, cond in (
         ("learned", args.checkpoint, False),
         ("learned_conditioned", args.checkpoint_conditioned, True),
     ):
-        ckpts[name], result["train"][name] = _checkpoint(args, given, name, cond, files)
+        ckpts[name], result["train"][name] = _checkpoint(args, given, name, cond, files, arrays)
         plot_history(result["train"][name], out / f"{name}_train.png")
     base = variant_config(args.variant)
     cfgs = {"planner": base}

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.commonroad_bench import comfort, variant_config
-from bench.learning_bench import closed_loop_rows, parser
+from bench.learning_bench import closed_loop_rows, parser, sample_arrays
 from hybrid_planner.runners.benchmark import run_benchmark, summarize
 from hybrid_planner.runners.openloop import HORIZONS_S, run_openloop, summary_table
 from hybrid_planner.runners.openloop import summarize as summarize_openloop
@@ -75,10 +75,15 @@ def main() -> None:
     rows: dict[str, list[dict[str, Any]]] = {"planner": [], "planner_learned": []}
     cl_rows: dict[str, list[dict[str, Any]]] = {"planner": [], "planner_learned": []}
     folds_out = []
+    arrays = sample_arrays(files)  # built once, split per fold
     for i, fold in enumerate(FOLDS):
         ckpt = out / f"learned_fold{i}.pt"
         trained = train_on_files(
-            files, ckpt, holdout=fold, train_cfg=TrainConfig(epochs=args.epochs, seed=args.seed)
+            files,
+            ckpt,
+            holdout=fold,
+            train_cfg=TrainConfig(epochs=args.epochs, seed=args.seed),
+            arrays=arrays,
         )
         learned = dataclasses.replace(
             base, learned=dataclasses.replace(base.learned, checkpoint=str(ckpt))

@@ -551,7 +551,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--epochs", type=positive_int, default=20, help="training epochs")
     t.add_argument("--seed", type=int, default=0, help="random seed")
     t.add_argument(
-        "--stride", type=float, default=0.2, help="[s] between two samples of one vehicle"
+        "--stride",
+        type=float,
+        default=0.2,  # learning.dataset.STRIDE_S (not imported: torch loads on demand)
+        help="[s] between two samples of one vehicle",
     )
     t.add_argument(
         "--conditioned",

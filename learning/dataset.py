@@ -46,6 +46,7 @@ HOLDOUT = (
     "CHN_SIND-831_526_T-601",
     "CHN_SIND-831_601_T-676",
 )
+STRIDE_S = 0.2  # [s] default time between two samples of one vehicle (every highD / exiD step)
 KEYS = (
     "ego",
     "agents",
@@ -139,7 +140,7 @@ def build_arrays(
     dt: float,
     vehicle: VehicleParams | None = None,
     *,
-    stride_s: float = 0.4,
+    stride_s: float = STRIDE_S,
     max_samples_per_file: int | None = None,
     progress: bool = True,
 ) -> Arrays:

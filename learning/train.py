@@ -27,7 +27,7 @@ import torch
 from tqdm import tqdm
 
 from hybrid_planner.types import MetaAction
-from learning.dataset import Arrays
+from learning.dataset import STRIDE_S, Arrays
 from learning.features import SPEED_SCALE, FeatureConfig, mirror_signs
 from learning.labels import ACTIONS
 from learning.model import ModelConfig, TrajectoryGenerator, wta_loss
@@ -307,8 +307,9 @@ def train_on_files(
     model_cfg: ModelConfig | None = None,
     feature_cfg: FeatureConfig | None = None,
     train_cfg: TrainConfig | None = None,
-    stride_s: float = 0.2,
+    stride_s: float = STRIDE_S,
     progress: bool = True,
+    arrays: Arrays | None = None,
 ) -> dict[str, Any]:
     """``hybrid-planner train``: samples of the files not held out
     (:func:`learning.dataset.build_arrays`), the held-out files' samples for validation, a
@@ -322,6 +323,9 @@ def train_on_files(
             ``dt`` must be the planner's: 40 steps of 0.1 s by default).
         stride_s: [s] between two samples of one vehicle.
         progress: tqdm bars.
+        arrays: the samples of ``files`` built before (:func:`learning.dataset.build_arrays`
+            with the same features, horizon and stride), split here by file: a benchmark that
+            trains several models on the same files builds them once.
 
     Returns:
         ``checkpoint``, ``train_files``, ``holdout_files``, ``train_samples``,
@@ -339,12 +343,21 @@ def train_on_files(
     tr_files, ho_files = split_files(files, holdout)
     if not tr_files:
         raise DatasetError("every file is held out: nothing to train on")
-    tr = build_arrays(tr_files, fc, mc.horizon, mc.dt, stride_s=stride_s, progress=progress)
-    ho = (
-        build_arrays(ho_files, fc, mc.horizon, mc.dt, stride_s=stride_s, progress=progress)
-        if ho_files
-        else None
-    )
+    if arrays is None:
+        tr = build_arrays(tr_files, fc, mc.horizon, mc.dt, stride_s=stride_s, progress=progress)
+        ho = (
+            build_arrays(ho_files, fc, mc.horizon, mc.dt, stride_s=stride_s, progress=progress)
+            if ho_files
+            else None
+        )
+    else:
+        stems = {file_stem(f) for f in files}
+        unknown = sorted(set(arrays.file.tolist()) - stems)
+        if unknown:
+            raise DatasetError(f"arrays: samples of files not given: {unknown}")
+        held = np.isin(arrays.file, [file_stem(f) for f in ho_files])
+        tr = arrays.subset(~held)
+        ho = arrays.subset(held) if ho_files else None
     model, history = train(tr, ho, mc, fc, train_cfg, progress=progress)
     result: dict[str, Any] = {
         "train_files": [file_stem(f) for f in tr_files],

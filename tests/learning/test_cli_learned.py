@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from hybrid_planner.cli import main
 from learning.train import load_checkpoint
@@ -174,3 +175,31 @@ def test_openloop_with_a_broken_checkpoint_is_an_error_line(
     ]
     assert main(argv) == 2
     assert "bad.pt" in _err_line(capsys)
+
+
+def test_training_on_arrays_built_before_gives_the_same_model(tmp_path: Path) -> None:
+    """``train_on_files(arrays=...)`` (the benchmarks build the samples once and split them by
+    file) trains the same weights as building the split's samples itself."""
+    from learning.dataset import build_arrays, file_stem
+    from learning.features import FeatureConfig
+    from learning.model import ModelConfig
+    from learning.train import TrainConfig, load_checkpoint, train_on_files
+
+    files = [require(_pick("SinD")), require(_pick("highD"))]
+    mc = ModelConfig(d_model=16, n_heads=2, n_layers=1, n_modes=2)
+    tc = TrainConfig(epochs=1, batch_size=64)
+    kw = {"holdout": (file_stem(files[0]),), "model_cfg": mc, "train_cfg": tc, "stride_s": 2.0}
+    a = train_on_files(files, tmp_path / "a.pt", progress=False, **kw)  # type: ignore[arg-type]
+    pre = build_arrays(files, FeatureConfig(), mc.horizon, mc.dt, stride_s=2.0, progress=False)
+    b = train_on_files(
+        files,
+        tmp_path / "b.pt",
+        progress=False,
+        arrays=pre,
+        **kw,  # type: ignore[arg-type]
+    )
+    assert (a["train_samples"], a["holdout_samples"]) == (b["train_samples"], b["holdout_samples"])
+    ma, _ = load_checkpoint(tmp_path / "a.pt")
+    mb, _ = load_checkpoint(tmp_path / "b.pt")
+    for x, y in zip(ma.state_dict().values(), mb.state_dict().values(), strict=True):
+        assert torch.equal(x, y)
