@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hybrid_planner.geometry import to_frame
+from hybrid_planner.geometry import Polyline, to_frame
 from hybrid_planner.types import AgentKind, Lane, Scene, wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -126,23 +126,16 @@ def _past_positions(
     return out, good
 
 
-def _lane_segments(
-    centerline: FloatArray, seg_len: float, n_pts: int
-) -> tuple[FloatArray, FloatArray]:
+def _lane_segments(centerline: FloatArray, seg_len: float, n_pts: int) -> FloatArray:
     """A polyline cut into pieces of ``seg_len`` [m] (the last one shorter), each resampled to
-    ``n_pts`` points: ``(S, n_pts, 2)``, and the arc length of each piece's middle ``(S,)``."""
-    d = np.linalg.norm(np.diff(centerline, axis=0), axis=1)
-    keep = np.concatenate(([True], d > 1e-9))
-    c = centerline[keep]
-    s = np.concatenate(([0.0], np.cumsum(d[d > 1e-9])))
-    total = float(s[-1])
+    ``n_pts`` points: ``(S, n_pts, 2)``."""
+    line = Polyline.from_points(centerline)
+    total = line.length
     n_seg = max(1, math.ceil(total / seg_len - 1e-9))
     starts = np.arange(n_seg) * seg_len
     ends = np.minimum(starts + seg_len, total)
     u = np.linspace(0.0, 1.0, n_pts)
-    q = starts[:, None] + u[None, :] * (ends - starts)[:, None]  # (S, n_pts)
-    pts = np.stack((np.interp(q, s, c[:, 0]), np.interp(q, s, c[:, 1])), axis=-1)
-    return pts, (starts + ends) / 2.0
+    return line.interpolate(starts[:, None] + u[None, :] * (ends - starts)[:, None])
 
 
 # (id(lane), segment_length, segment_points) -> (lane, pieces (S, P, 2), static (S, 3)); the
@@ -159,7 +152,7 @@ def _lane_pieces(lane: Lane, cfg: FeatureConfig) -> tuple[FloatArray, FloatArray
     hit = _PIECES.get(key)
     if hit is not None and hit[0] is lane:
         return hit[1], hit[2]
-    pts, _ = _lane_segments(lane.centerline, cfg.segment_length, cfg.segment_points)
+    pts = _lane_segments(lane.centerline, cfg.segment_length, cfg.segment_points)
     width = float(np.median(np.linalg.norm(lane.left - lane.right, axis=1)))
     limit = lane.speed_limit
     row = [
