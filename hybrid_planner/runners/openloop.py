@@ -80,6 +80,15 @@ class Sample:
     time_step: int
 
 
+def check_sampling(stride_s: float, max_samples: int | None) -> None:
+    """Raise :class:`OpenLoopOptionError` unless ``stride_s`` [s] is finite and > 0 and
+    ``max_samples`` is None or >= 1."""
+    if not (math.isfinite(stride_s) and stride_s > 0.0):
+        raise OpenLoopOptionError(f"stride_s must be finite and > 0, got {stride_s}")
+    if max_samples is not None and max_samples < 1:
+        raise OpenLoopOptionError(f"max_samples_per_file must be >= 1 or None, got {max_samples}")
+
+
 def horizon_steps(horizons_s: Sequence[float], dt: float) -> list[int]:
     """The horizons [s] as whole steps of ``dt`` [s].
 
@@ -300,12 +309,7 @@ def evaluate_file(
         OpenLoopOptionError: (a ValueError) horizons that are not multiples of the file's dt,
             a horizon beyond the planner's, ``stride_s`` not positive, a bad cap or cruise.
     """
-    if not (math.isfinite(stride_s) and stride_s > 0.0):
-        raise OpenLoopOptionError(f"stride_s must be finite and > 0, got {stride_s}")
-    if max_samples_per_file is not None and max_samples_per_file < 1:
-        raise OpenLoopOptionError(
-            f"max_samples_per_file must be >= 1 or None, got {max_samples_per_file}"
-        )
+    check_sampling(stride_s, max_samples_per_file)  # before the file is read
     if cruise not in CRUISE:
         raise OpenLoopOptionError(f"cruise must be one of {CRUISE}, got {cruise!r}")
     if answer not in ANSWERS:
@@ -382,11 +386,11 @@ class RecordedFile:
 
     def samples(self, stride_s: float, max_samples: int | None = None) -> list[Sample]:
         """Every vehicle's steps ``stride_s`` [s] apart (in time-step order), at most
-        ``max_samples`` of them spread evenly (None: all)."""
+        ``max_samples`` of them spread evenly (None: all); :func:`check_sampling` for bad
+        values."""
         from hybrid_planner.adapters.commonroad import agent_kind
 
-        if not (math.isfinite(stride_s) and stride_s > 0.0):
-            raise OpenLoopOptionError(f"stride_s must be finite and > 0, got {stride_s}")
+        check_sampling(stride_s, max_samples)
         stride = max(1, round(stride_s / self.dt))
         scenario = self.scenario
         out: list[Sample] = []

@@ -220,3 +220,23 @@ def test_cruise_speed_is_the_drivers_unless_standing() -> None:
     hist[:, 3] = 0.0
     standing = ol.ego_from_agent(_agents(hist), 0, 0.1, 2.5)
     assert ol.cruise_speed(standing, cfg) == cfg.fast.desired_speed
+
+
+def test_check_sampling_is_the_one_check_of_stride_and_cap() -> None:
+    ol.check_sampling(0.5, None)
+    ol.check_sampling(0.5, 1)
+    with pytest.raises(ol.OpenLoopOptionError, match="stride_s"):
+        ol.check_sampling(0.0, None)
+    with pytest.raises(ol.OpenLoopOptionError, match="stride_s"):
+        ol.check_sampling(math.nan, None)
+    with pytest.raises(ol.OpenLoopOptionError, match="max_samples_per_file"):
+        ol.check_sampling(0.5, 0)
+
+
+@pytest.mark.parametrize("path", scenario_params("SinD", first_only=True))
+def test_recorded_file_samples_reject_a_zero_cap(path: Path | None) -> None:
+    """A cap of 0 gave an empty sample list (numpy's linspace of 0 points); now an error."""
+    rec = ol.RecordedFile(require(path), 3.0)
+    assert len(rec.samples(2.0, 3)) == 3
+    with pytest.raises(ol.OpenLoopOptionError, match="max_samples_per_file"):
+        rec.samples(2.0, 0)
