@@ -53,6 +53,10 @@ def _config(args: argparse.Namespace) -> PlannerConfig:
         if not Path(args.learned).is_file():
             raise CliError(f"--learned: {args.learned}: no such checkpoint file")
         cfg = replace(cfg, learned=replace(cfg.learned, checkpoint=args.learned))
+    if getattr(args, "learned_reward", None):
+        if not Path(args.learned_reward).is_file():
+            raise CliError(f"--learned-reward: {args.learned_reward}: no such checkpoint file")
+        cfg = replace(cfg, learned=replace(cfg.learned, reward_checkpoint=args.learned_reward))
     if getattr(args, "prediction", None):
         cfg = replace(cfg, prediction=replace(cfg.prediction, method=args.prediction))
     return cfg
@@ -352,6 +356,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     from learning.model import ModelConfig
     from learning.train import TrainConfig, plot_history, train_on_files
 
+    if args.stage == "reward" and args.conditioned:
+        raise CliError("--conditioned: only for --stage generator")
+    if args.stage == "reward" and args.plot:
+        raise CliError("--plot: only for --stage generator")
     root, files = _scenario_files(args.dir)
     if args.holdout == "default":
         holdout: tuple[str, ...] = HOLDOUT
@@ -362,19 +370,23 @@ def cmd_train(args: argparse.Namespace) -> int:
         unknown = sorted(set(holdout) - {file_stem(f) for f in files})
         if unknown:
             raise CliError(f"--holdout: no such file under {args.dir}: {', '.join(unknown)}")
-    if not (math.isfinite(args.stride) and args.stride > 0):
-        raise CliError(f"--stride: must be finite and > 0, got {args.stride}")
+    stride = args.stride if args.stride is not None else STAGE_STRIDE_S[args.stage]
+    if not (math.isfinite(stride) and stride > 0):
+        raise CliError(f"--stride: must be finite and > 0, got {stride}")
+    epochs = args.epochs if args.epochs is not None else STAGE_EPOCHS[args.stage]
     check_output(args.out, "--out")
     check_output(args.json, "--json")
     check_output(args.plot, "--plot")
+    if args.stage == "reward":
+        return _train_reward(args, files, holdout, stride, epochs)
     try:
         result = train_on_files(
             files,
             args.out,
             holdout=holdout,
             model_cfg=ModelConfig(conditioned=args.conditioned),
-            train_cfg=TrainConfig(epochs=args.epochs, seed=args.seed),
-            stride_s=args.stride,
+            train_cfg=TrainConfig(epochs=epochs, seed=args.seed),
+            stride_s=stride,
         )
     except DatasetError as exc:
         raise CliError(str(exc)) from None
@@ -397,6 +409,54 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+# the defaults of ``train`` per stage (not imported: torch loads on demand):
+# learning.dataset.STRIDE_S / learning.reward_data.DEFAULT_STRIDE_S, and the epochs of
+# learning.train.TrainConfig / learning.reward_head.HeadTrainConfig
+STAGE_STRIDE_S = {"generator": 0.2, "reward": 1.0}
+STAGE_EPOCHS = {"generator": 20, "reward": 10}
+
+
+def _train_reward(
+    args: argparse.Namespace,
+    files: list[Path],
+    holdout: tuple[str, ...],
+    stride: float,
+    epochs: int,
+) -> int:
+    """``train --stage reward``: the learned reward head (learning.reward_head)."""
+    from learning.dataset import DatasetError
+    from learning.reward_head import HeadTrainConfig, train_head_on_files
+
+    try:
+        result = train_head_on_files(
+            files,
+            args.out,
+            holdout=holdout,
+            train_cfg=HeadTrainConfig(epochs=epochs, seed=args.seed),
+            stride_s=stride,
+        )
+    except DatasetError as exc:
+        raise CliError(str(exc)) from None
+    print(
+        f"trained the reward head on {result['train_samples']} samples of "
+        f"{len(result['train_files'])} files in {result['seconds']:.0f} s -> "
+        f"{result['checkpoint']}"
+    )
+    final = result["final"]
+    if final is not None:
+        nll = " / ".join(f"{final[w]['nll']:.2f}" for w in ("learned", "rule", "constant"))
+        auc = final["flags"]
+        print(
+            f"held out ({result['holdout_samples']} samples of {len(result['holdout_files'])} "
+            f"files, {final['candidates']} candidates): Laplace NLL of the hindsight log-cost "
+            f"learned / rule / constant scale {nll}; the chosen plan's scale flags a hindsight "
+            f"contact with ROC AUC {auc['learned']['contact']:.2f} (rule "
+            f"{auc['rule']['contact']:.2f}, {auc['n_contact']} contacts)"
+        )
+    _write_json(args.json, result)
+    return 0
+
+
 # ------------------------------------------------------------------------------------------
 
 
@@ -415,6 +475,12 @@ def build_parser() -> argparse.ArgumentParser:
             "--learned",
             metavar="CKPT",
             help="add the learned fast pathway's candidates (a 'train' checkpoint)",
+        )
+        sp.add_argument(
+            "--learned-reward",
+            metavar="CKPT",
+            help="the learned reward head's Laplace scale as the candidates' uncertainty "
+            "(a 'train --stage reward' checkpoint)",
         )
 
     d = sub.add_parser("demo", help="highway-env closed loop: metrics table, plot and video")
@@ -538,7 +604,9 @@ def build_parser() -> argparse.ArgumentParser:
     o.set_defaults(func=cmd_openloop)
 
     t = sub.add_parser(
-        "train", help="train the learned fast pathway on the *.cr.xml files under DIR"
+        "train",
+        help="train the learned fast pathway (generator or reward head) on the *.cr.xml files "
+        "under DIR",
     )
     t.add_argument("dir", help="folder searched recursively for *.cr.xml")
     t.add_argument("--out", required=True, help="checkpoint file to write (.pt)")
@@ -548,13 +616,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="files held out for validation: 'default' (learning.dataset.HOLDOUT), 'none', "
         "or comma-separated file stems",
     )
-    t.add_argument("--epochs", type=positive_int, default=20, help="training epochs")
+    t.add_argument(
+        "--stage",
+        choices=("generator", "reward"),
+        default="generator",
+        help="what to train: the trajectory generator (learning.train) or the reward head "
+        "with its Laplace scale (learning.reward_head)",
+    )
+    t.add_argument("--epochs", type=positive_int, help="training epochs (generator 20, reward 10)")
     t.add_argument("--seed", type=int, default=0, help="random seed")
     t.add_argument(
         "--stride",
         type=float,
-        default=0.2,  # learning.dataset.STRIDE_S (not imported: torch loads on demand)
-        help="[s] between two samples of one vehicle",
+        help="[s] between two samples of one vehicle (generator 0.2, reward 1.0)",
     )
     t.add_argument(
         "--conditioned",

@@ -192,10 +192,15 @@ class SlowConfig:
 @dataclass(frozen=True, slots=True)
 class LearnedConfig:
     """The learned fast pathway (package ``learning``, docs/learning.md): a trained generator
-    whose candidates join the rule-based proposals before smoothing. Off (no checkpoint) by
-    default; torch and the checkpoint are loaded only when one is named."""
+    whose candidates join the rule-based proposals before smoothing, and a trained reward head
+    whose Laplace scale is the candidates' uncertainty. Both off (no checkpoint) by default;
+    torch and a checkpoint are loaded only when one is named."""
 
     checkpoint: str = ""  # path of a ``hybrid-planner train`` checkpoint; "" = no learned pathway
+    # path of a ``hybrid-planner train --stage reward`` checkpoint (learning.reward_head): its
+    # Laplace scale of every candidate's reward replaces the sampled one as the uncertainty
+    # (PlanResult.uncertainty, the switch's trigger); the ranking is unchanged. "" = none
+    reward_checkpoint: str = ""
     max_candidates: int = 6  # the most likely modes proposed per cycle
     # torch's intra-op threads for the process (torch.set_num_threads) when a checkpoint is
     # loaded; 0 leaves torch's setting. One network call on one scene is ~2 ms on one thread

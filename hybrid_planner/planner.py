@@ -146,6 +146,7 @@ class HybridPlanner:
             raise ValueError(f"ranking: {self.config.ranking!r} not in {RANKINGS}")
         self.proposer = PDMProposer(self.config.fast, self.config.vehicle)
         self.generator = _make_generator(self.config)
+        self.reward_head = _make_reward_head(self.config)
         self.predictor = Predictor(self.config.prediction)
         self.smoother = (
             QPSmoother(self.config.vehicle, self.config.smoother)
@@ -157,6 +158,9 @@ class HybridPlanner:
         self.slow = _make_slow_runner(self.config) if self.config.slow.enabled else None
         self.memory = PlannerMemory()
         self._rng_seed = 0
+        # the last cycle's reward inputs (agents as predicted), e.g. to score its candidates
+        # in hindsight against what the agents then did (learning.reward_data)
+        self.last_reward_inputs: RewardInputs | None = None
 
     @property
     def horizon(self) -> int:
@@ -169,6 +173,7 @@ class HybridPlanner:
         :meth:`QPSmoother.reset`), so that a scenario plans the same after any other."""
         self.predictor.reset()
         self.memory = PlannerMemory()
+        self.last_reward_inputs = None
         for solver in (self.smoother, self.refiner):
             if isinstance(solver, QPSmoother):
                 solver.reset()
@@ -244,6 +249,7 @@ class HybridPlanner:
 
         # 5. score (the reward inputs serve the refinement's re-scoring too)
         inputs = _timed(timings, "score", self._reward_inputs, scene, proposal, pred, feedback)
+        self.last_reward_inputs = inputs
         ranking, uncertainty = _timed(
             timings,
             "score",
@@ -579,18 +585,22 @@ class HybridPlanner:
         usable = np.isin(solve_status, USABLE)
         status = np.where(usable & (first.status != CandidateStatus.OK), first.status, solve_status)
         total = np.where(usable, total, -np.inf)
-        # Laplace scale of F: analytic bound for all, sampled for the best few
-        unc = reward_uncertainty(
-            candidates.states,
-            inputs,
-            pred.cov,
-            replace(cfg.reward, uncertainty_method="analytic"),
-            np.random.default_rng(0),
-        )
-        if cfg.reward.uncertainty_method == "sampled" and usable.any():
-            top = np.argsort(-total)[: min(UNCERTAIN_TOP, int(usable.sum()))]
-            rng = np.random.default_rng(self._rng_seed + self.memory.cycle)
-            unc[top] = reward_uncertainty(candidates.states[top], inputs, pred.cov, cfg.reward, rng)
+        if self.reward_head is not None:  # the learned Laplace scale, for every candidate
+            _, unc = self.reward_head.scales(scene, candidates.states, reward, rterms)
+        else:  # Laplace scale of F: analytic bound for all, sampled for the best few
+            unc = reward_uncertainty(
+                candidates.states,
+                inputs,
+                pred.cov,
+                replace(cfg.reward, uncertainty_method="analytic"),
+                np.random.default_rng(0),
+            )
+            if cfg.reward.uncertainty_method == "sampled" and usable.any():
+                top = np.argsort(-total)[: min(UNCERTAIN_TOP, int(usable.sum()))]
+                rng = np.random.default_rng(self._rng_seed + self.memory.cycle)
+                unc[top] = reward_uncertainty(
+                    candidates.states[top], inputs, pred.cov, cfg.reward, rng
+                )
         terms = np.concatenate((first.terms, rterms), axis=1)
         chosen = int(np.argmax(total)) if usable.any() else -1
         return Ranking(total, reward, terms, status.astype(np.int64), usable, chosen), unc
@@ -786,10 +796,7 @@ def _make_generator(config: PlannerConfig) -> Any:
     from learning.train import CheckpointError
 
     gen = LearnedGenerator.from_checkpoint(config.learned.checkpoint)
-    if config.learned.torch_threads:
-        import torch
-
-        torch.set_num_threads(config.learned.torch_threads)
+    _torch_threads(config)
     mc = gen.model.model_cfg
     t_n = int(round(config.fast.horizon_s / config.fast.dt))
     if mc.horizon != t_n or not math.isclose(mc.dt, config.fast.dt, rel_tol=1e-9):
@@ -798,6 +805,40 @@ def _make_generator(config: PlannerConfig) -> Any:
             f"planner plans {t_n} steps of {config.fast.dt} s (fast.horizon_s / fast.dt)"
         )
     return gen
+
+
+def _make_reward_head(config: PlannerConfig) -> Any:
+    """The learned reward head from ``config.learned.reward_checkpoint`` (None without one;
+    ``learning`` and torch imported only here).
+
+    Raises:
+        learning.train.CheckpointError: the checkpoint cannot be loaded, or its head was
+            trained for another horizon or step than ``config.fast``'s.
+    """
+    path = config.learned.reward_checkpoint
+    if not path:
+        return None
+    from learning.reward_head import LearnedReward
+    from learning.train import CheckpointError
+
+    head = LearnedReward.from_checkpoint(path)
+    _torch_threads(config)
+    hc = head.model.cfg
+    t_n = int(round(config.fast.horizon_s / config.fast.dt))
+    if hc.horizon != t_n or not math.isclose(hc.dt, config.fast.dt, rel_tol=1e-9):
+        raise CheckpointError(
+            f"{path}: trained for {hc.horizon} steps of {hc.dt} s, the planner plans {t_n} "
+            f"steps of {config.fast.dt} s (fast.horizon_s / fast.dt)"
+        )
+    return head
+
+
+def _torch_threads(config: PlannerConfig) -> None:
+    """``config.learned.torch_threads`` applied (0: torch's setting left)."""
+    if config.learned.torch_threads:
+        import torch
+
+        torch.set_num_threads(config.learned.torch_threads)
 
 
 def _make_slow_runner(config: PlannerConfig) -> Any:

@@ -33,7 +33,7 @@ from hybrid_planner.types import Candidates, Feedback, Scene, wrap_angle
 from learning.features import encode_scene
 from learning.labels import feedback_conditioning
 from learning.model import TrajectoryGenerator
-from learning.train import load_checkpoint
+from learning.train import load_checkpoint, load_once
 from solvers.dynamics import VehicleParams, centre_state_to_ks, ks_to_centre_state
 
 FloatArray = NDArray[np.float64]
@@ -41,7 +41,6 @@ FloatArray = NDArray[np.float64]
 LOOKAHEAD_MIN = 3.0  # [m] pure-pursuit look-ahead at low speed
 LOOKAHEAD_GAIN = 0.5  # [s] look-ahead per m/s
 ACCEL_MAX = 3.0  # [m/s^2] the tracker's largest acceleration
-_LOADED: dict[tuple[str, int, int], tuple[TrajectoryGenerator, dict[str, Any]]] = {}
 
 
 def tracking_rollout(
@@ -139,24 +138,10 @@ class LearnedGenerator:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> LearnedGenerator:
-        """Load (raises :class:`learning.train.CheckpointError` with the reason). The model
-        of one file is loaded once per process and shared (it is only ever evaluated, never
-        changed): a planner per open-loop sample does not reload it. A file changed on disk
-        (size or modification time) is loaded again."""
-        p = Path(path)
-        try:
-            st = p.stat()
-            key = (str(p.resolve()), st.st_mtime_ns, st.st_size)
-        except OSError:
-            key = None  # load_checkpoint names the problem
-        if key is None or key not in _LOADED:
-            model, meta = load_checkpoint(p)
-            _warm_up(model)
-            if key is None:
-                return cls(model, meta)
-            _LOADED[key] = (model, meta)
-        model, meta = _LOADED[key]
-        return cls(model, dict(meta))
+        """Load (raises :class:`learning.train.CheckpointError` with the reason), once per
+        process and file (:func:`learning.train.load_once`)."""
+        model, meta = load_once(path, load_checkpoint, _warm_up)
+        return cls(model, meta)
 
     @torch.no_grad()
     def modes(

@@ -72,7 +72,58 @@ def _mlp(d_in: int, d: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d), nn.ReLU(), nn.Linear(d, d))
 
 
-class TrajectoryGenerator(nn.Module):
+class SceneEncoder(nn.Module):
+    """Base of the networks that encode a scene (the generator, the reward head
+    :class:`learning.reward_head.RewardHead`): :meth:`init_scene_encoder` makes the layers,
+    :meth:`encode_tokens` runs them."""
+
+    ego_enc: nn.Sequential
+    agent_enc: nn.Sequential
+    map_enc: nn.Sequential
+    type_emb: nn.Parameter
+    encoder: nn.TransformerEncoder
+    norm: nn.LayerNorm
+
+    def init_scene_encoder(
+        self, feature_cfg: FeatureConfig, d: int, n_heads: int, n_layers: int, dropout: float
+    ) -> None:
+        """One two-layer MLP per token type into ``d``, a learned type embedding, a pre-norm
+        transformer encoder."""
+        self.ego_enc = _mlp(feature_cfg.ego_dim, d)
+        self.agent_enc = _mlp(feature_cfg.agent_dim, d)
+        self.map_enc = _mlp(feature_cfg.map_dim, d)
+        self.type_emb = nn.Parameter(torch.zeros(3, d))
+        layer = nn.TransformerEncoderLayer(
+            d, n_heads, dim_feedforward=2 * d, dropout=dropout, batch_first=True, norm_first=True
+        )
+        self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+
+    def encode_tokens(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The encoded tokens ``(B, 1 + Na + Nm, d)`` (the ego's first) of a batch of scenes
+        and the padding mask ``(B, 1 + Na + Nm)`` (True: no token)."""
+        ego = batch["ego"]
+        b = ego.shape[0]
+        tok = torch.cat(
+            (
+                self.ego_enc(ego)[:, None] + self.type_emb[0],
+                self.agent_enc(batch["agents"]) + self.type_emb[1],
+                self.map_enc(batch["map"]) + self.type_emb[2],
+            ),
+            dim=1,
+        )
+        pad = torch.cat(
+            (
+                torch.zeros(b, 1, dtype=torch.bool, device=ego.device),
+                ~batch["agents_mask"].bool(),
+                ~batch["map_mask"].bool(),
+            ),
+            dim=1,
+        )
+        return self.norm(self.encoder(tok, src_key_padding_mask=pad)), pad
+
+
+class TrajectoryGenerator(SceneEncoder):
     """See the module docstring."""
 
     times: Tensor  # (T,) [s] the output steps' times (a buffer)
@@ -82,20 +133,9 @@ class TrajectoryGenerator(nn.Module):
         self.model_cfg = model_cfg
         self.feature_cfg = feature_cfg
         d = model_cfg.d_model
-        self.ego_enc = _mlp(feature_cfg.ego_dim, d)
-        self.agent_enc = _mlp(feature_cfg.agent_dim, d)
-        self.map_enc = _mlp(feature_cfg.map_dim, d)
-        self.type_emb = nn.Parameter(torch.zeros(3, d))
-        layer = nn.TransformerEncoderLayer(
-            d,
-            model_cfg.n_heads,
-            dim_feedforward=2 * d,
-            dropout=model_cfg.dropout,
-            batch_first=True,
-            norm_first=True,
+        self.init_scene_encoder(
+            feature_cfg, d, model_cfg.n_heads, model_cfg.n_layers, model_cfg.dropout
         )
-        self.encoder = nn.TransformerEncoder(layer, model_cfg.n_layers, enable_nested_tensor=False)
-        self.norm = nn.LayerNorm(d)
         self.mode_query = nn.Parameter(torch.randn(model_cfg.n_modes, d) * 0.1)
         self.cross = nn.MultiheadAttention(d, model_cfg.n_heads, batch_first=True)
         self.head = nn.Sequential(nn.Linear(2 * d, 2 * d), nn.ReLU())
@@ -120,23 +160,7 @@ class TrajectoryGenerator(nn.Module):
         ego frame and logits ``(B, n_modes)``."""
         ego = batch["ego"]
         b = ego.shape[0]
-        tok = torch.cat(
-            (
-                self.ego_enc(ego)[:, None] + self.type_emb[0],
-                self.agent_enc(batch["agents"]) + self.type_emb[1],
-                self.map_enc(batch["map"]) + self.type_emb[2],
-            ),
-            dim=1,
-        )
-        pad = torch.cat(
-            (
-                torch.zeros(b, 1, dtype=torch.bool, device=ego.device),
-                ~batch["agents_mask"].bool(),
-                ~batch["map_mask"].bool(),
-            ),
-            dim=1,
-        )
-        enc = self.norm(self.encoder(tok, src_key_padding_mask=pad))
+        enc, pad = self.encode_tokens(batch)
         ego_enc = enc[:, :1]
         q = self.mode_query[None].expand(b, -1, -1)
         if self.model_cfg.conditioned:

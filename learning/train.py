@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -89,7 +90,7 @@ def _batch(data: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.
     return {k: v[idx] for k, v in data.items()}
 
 
-def _mirrored(
+def mirrored(
     b: dict[str, torch.Tensor], signs: dict[str, torch.Tensor], which: torch.Tensor
 ) -> dict[str, torch.Tensor]:
     """The batch with the samples ``which (B,)`` mirrored left-right
@@ -220,7 +221,7 @@ def train(
             idx = perm[start : start + tc.batch_size]
             b = _batch(data, idx)
             if tc.mirror > 0.0:
-                b = _mirrored(b, signs, torch.rand(idx.shape[0], generator=gen) < tc.mirror)
+                b = mirrored(b, signs, torch.rand(idx.shape[0], generator=gen) < tc.mirror)
             if model_cfg.conditioned and tc.cond_drop > 0.0:
                 b = without_answer(b, torch.rand(idx.shape[0], generator=gen) < tc.cond_drop)
             paths, logits = model(b)
@@ -264,6 +265,36 @@ def save_checkpoint(
         p,
     )
     return p
+
+
+_LOADED: dict[tuple[str, str, int, int], tuple[Any, dict[str, Any]]] = {}
+ModelT = TypeVar("ModelT")
+
+
+def load_once(
+    path: str | Path,
+    loader: Callable[[Path], tuple[ModelT, dict[str, Any]]],
+    warm_up: Callable[[ModelT], None],
+) -> tuple[ModelT, dict[str, Any]]:
+    """``loader(path)``, once per process and file: the model is shared by every caller (it
+    is only ever evaluated, never changed; a planner per open-loop sample does not reload it)
+    and ``warm_up`` runs on it once (torch's first call is ~0.3 s slower than the next). A
+    file changed on disk (size or modification time) is loaded again. Returns the model and
+    a copy of its metadata; the loader's errors pass through."""
+    p = Path(path)
+    try:
+        st = p.stat()
+        key = (loader.__qualname__, str(p.resolve()), st.st_mtime_ns, st.st_size)
+    except OSError:
+        key = None  # the loader names the problem
+    if key is None or key not in _LOADED:
+        model, meta = loader(p)
+        warm_up(model)
+        if key is None:
+            return model, dict(meta)
+        _LOADED[key] = (model, meta)
+    model, meta = _LOADED[key]
+    return model, dict(meta)
 
 
 def load_checkpoint(path: str | Path) -> tuple[TrajectoryGenerator, dict[str, Any]]:

@@ -26,8 +26,8 @@ from learning.labels import ACTIONS, STATE_NAMES, hindsight_actions
 from learning.model import ModelConfig, TrajectoryGenerator
 from learning.train import (
     TrainConfig,
-    _mirrored,
     evaluate,
+    mirrored,
     save_checkpoint,
     to_tensors,
     train,
@@ -216,7 +216,7 @@ def test_mirrored_swaps_left_and_right_meta_actions_of_the_mirrored_samples() ->
     )
     data["meta_reasoner"] = data["meta"].flip(0).clone()
     which = torch.tensor([True, True, True, False])
-    out = _mirrored(data, _signs(), which)
+    out = mirrored(data, _signs(), which)
     for k in ("meta", "meta_reasoner"):
         for i in range(4):
             had = {a for j, a in enumerate(ACTIONS) if data[k][i, j] > 0.5}
@@ -241,7 +241,7 @@ def test_mirrored_keeps_every_unsided_meta_action() -> None:
     }
     data = _answer_batch(len(ACTIONS))
     data["meta"] = torch.eye(N_A)  # sample i: action i alone
-    out = _mirrored(data, _signs(), torch.ones(N_A, dtype=torch.bool))
+    out = mirrored(data, _signs(), torch.ones(N_A, dtype=torch.bool))
     for i, a in enumerate(ACTIONS):
         assert torch.equal(out["meta"][i], _one_hot(1, _swapped(a))[0]), a
 
@@ -249,7 +249,7 @@ def test_mirrored_keeps_every_unsided_meta_action() -> None:
 def test_mirroring_twice_is_the_identity() -> None:
     data = _answer_batch(6, seed=3)
     which = torch.tensor([True, False, True, True, False, True])
-    twice = _mirrored(_mirrored(data, _signs(), which), _signs(), which)
+    twice = mirrored(mirrored(data, _signs(), which), _signs(), which)
     assert set(twice) == set(data)
     for k in data:
         assert torch.equal(twice[k], data[k]), k

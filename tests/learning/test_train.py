@@ -18,9 +18,9 @@ from learning.train import (
     VERSION,
     CheckpointError,
     TrainConfig,
-    _mirrored,
     evaluate,
     load_checkpoint,
+    mirrored,
     save_checkpoint,
     to_tensors,
     train,
@@ -156,7 +156,7 @@ def test_mirrored_flips_only_the_chosen_samples() -> None:
     data = to_tensors(arrays.subset(np.arange(len(arrays)) < 4))
     signs = {k: torch.from_numpy(v).float() for k, v in mirror_signs(FC).items()}
     which = torch.tensor([True, False, True, False])
-    out = _mirrored(data, signs, which)
+    out = mirrored(data, signs, which)
     for k in ("ego", "agents", "map", "target"):
         torch.testing.assert_close(out[k][which], data[k][which] * signs[k])
         torch.testing.assert_close(out[k][~which], data[k][~which])
