@@ -42,6 +42,7 @@ from bench.learning_cv import FOLDS
 from hybrid_planner.runners.benchmark import run_benchmark
 
 METHODS = ("learned", "rule", "constant")
+COLORS = {"learned": "C1", "rule": "C0", "constant": "C2"}  # the same in both panels
 
 
 def _switch_counts(table: dict[str, Any]) -> dict[str, Any]:
@@ -65,7 +66,7 @@ def plot(pooled: dict[str, Any], reliability: dict[str, list[float]], path: Path
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.4))
     levels = reliability["levels"]
     for m in METHODS:
-        ax1.plot(levels, reliability[m], marker="o", ms=3, label=m)
+        ax1.plot(levels, reliability[m], marker="o", ms=3, label=m, color=COLORS[m])
     ax1.plot([0, 1], [0, 1], "k--", lw=0.8)
     ax1.set_xlabel("nominal coverage of the central interval")
     ax1.set_ylabel("empirical coverage")
@@ -75,7 +76,7 @@ def plot(pooled: dict[str, Any], reliability: dict[str, list[float]], path: Path
     names = ("contact", "worse")
     x = np.arange(len(names))
     for j, m in enumerate(("rule", "learned")):
-        ax2.bar(x + 0.35 * j, [flags[m][n] for n in names], 0.35, label=m)
+        ax2.bar(x + 0.35 * j, [flags[m][n] for n in names], 0.35, label=m, color=COLORS[m])
     ax2.axhline(0.5, color="k", lw=0.8, ls="--")
     ax2.set_xticks(x + 0.175, [f"{n} ({flags['n_' + n]})" for n in names])
     ax2.set_ylim(0.4, 1.0)

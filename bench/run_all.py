@@ -3,7 +3,9 @@
 Solvers (``bench.solvers_bench``), the 21 CommonRoad dev scenarios for several planner variants
 (``bench.commonroad_bench``), open loop on their recorded vehicles next to constant velocity
 (``hybrid-planner openloop``), the learned fast pathway trained and measured on held-out files
-(``bench.learning_bench``) and cross-validated over all 21 (``bench.learning_cv``), highway-env
+(``bench.learning_bench``) and cross-validated over all 21 (``bench.learning_cv``), the learned
+reward head's Laplace scale cross-validated against the planner's (``bench.reward_head_bench``),
+highway-env
 4 envs x 50 seeds next to IDM/MOBIL (``bench.highway_bench``) and the slow-pathway figures
 (``bench.slow_bench``). Benchmarks print ratios against baselines measured in the same run and
 never assert times.
@@ -36,6 +38,7 @@ STEPS = [
     ],
     ["bench.learning_bench", "--out", "out/bench"],
     ["bench.learning_cv", "--out", "out/bench"],
+    ["bench.reward_head_bench", "--out", "out/bench"],
     ["bench.highway_bench", "--seeds", "0-49", "--out", "out/bench"],
     [
         "bench.highway_bench",

@@ -134,6 +134,14 @@ class HybridPlanner:
     built, given the cycle's active slow-pathway answer), appended to them; every candidate
     then goes through the same constraints, smoothing, collision check and ranking.
 
+    Uncertainty (``PlanResult.uncertainty``, the switch's ``high_uncertainty`` trigger): the
+    Laplace scale of each candidate's F under the prediction's covariance
+    (:func:`hybrid_planner.reward.reward_uncertainty`), or with
+    ``config.learned.reward_checkpoint`` the learned reward head's
+    (:mod:`learning.reward_head`). After each cycle ``last_reward_inputs`` holds the cycle's
+    :class:`~hybrid_planner.reward.RewardInputs` (agents as predicted), e.g. to score its
+    candidates in hindsight.
+
     Ranking (``config.ranking``): ``"reward"`` (default) ranks by the paper's reward F
     (``hybrid_planner.reward``) minus the mission terms of the first reward (at-fault
     collision, off-road, active stop line, route, goal); ``"safety_only"`` keeps only F's safety
