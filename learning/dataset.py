@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from learning.features import FeatureConfig, encode_scene, future_targets
-from learning.labels import encode_conditioning, hindsight_actions, reasoner_answer
+from learning.labels import encode_conditioning, feedback_conditioning, hindsight_actions
 from solvers.dynamics import VehicleParams
 
 FloatArray = NDArray[np.float64]
@@ -161,7 +161,7 @@ def build_arrays(
         DatasetError: no files, or no sample in any of them.
         ScenarioFileError: a missing or malformed file.
     """
-    from hybrid_planner.runners.openloop import RecordedFile
+    from hybrid_planner.runners.openloop import RecordedFile, reasoner_feedback
 
     if not files:
         raise DatasetError("no scenario files given")
@@ -181,9 +181,13 @@ def build_arrays(
                 continue
             enc = encode_scene(rec.scene, feature_cfg)
             target, _ = future_targets(rec.truth, rec_file.dt, horizon, dt)
-            acts, state = reasoner_answer(rec.scene)
-            enc.update(encode_conditioning(hindsight_actions(rec.scene, rec.truth), state))
-            enc["meta_reasoner"] = encode_conditioning(acts, state)["meta"]
+            # the reasoner's answer as the planner gets it (parsed, checked; no answer where
+            # the checks reject it): its planning state with the hindsight meta-actions, and
+            # its own meta-actions
+            reasoner = feedback_conditioning(reasoner_feedback(rec.scene, future_s))
+            enc.update(encode_conditioning(hindsight_actions(rec.scene, rec.truth), None))
+            enc["state"] = reasoner["state"]
+            enc["meta_reasoner"] = reasoner["meta"]
             enc["target"] = target.astype(np.float32)
             for k, v in enc.items():
                 cols[k].append(v)

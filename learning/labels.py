@@ -13,8 +13,9 @@ attends to). We have no annotated answers, so a recorded sample gets
   or a successor of one), KEEP_LANE otherwise (no lane change and
   no turn). YIELD and GO_STRAIGHT are not labelled (motion alone does not tell them);
 * the **planning state** the built-in rule-based reasoner (not a VLM,
-  :class:`hybrid_planner.slow.backends.rule_based.RuleBasedBackend`) gives for the scene, i.e.
-  what the slow pathway would send at run time.
+  :class:`hybrid_planner.slow.backends.rule_based.RuleBasedBackend`) gives for the scene, as
+  the slow pathway delivers it at run time (parsed and consistency-checked:
+  :func:`hybrid_planner.runners.openloop.reasoner_feedback`).
 
 :func:`encode_conditioning` turns either (or a :class:`~hybrid_planner.types.Feedback` at
 planning time) into ``meta (N_A,)`` multi-hot over :class:`MetaAction`, ``state (N_P,)`` over
@@ -109,15 +110,6 @@ def _lane_change(scene: Scene, truth: FloatArray, lanes: LaneGraph | None) -> Me
     if end in side("right_neighbor"):
         return MetaAction.LANE_CHANGE_RIGHT
     return None
-
-
-def reasoner_answer(scene: Scene) -> tuple[tuple[MetaAction, ...], dict[str, bool]]:
-    """The rule-based reasoner's meta-actions and planning state for ``scene``."""
-    from hybrid_planner.slow.backends.rule_based import RuleBasedBackend
-
-    answer = RuleBasedBackend().reason(scene)
-    acts = tuple(MetaAction(a) for a in answer["plan"])
-    return acts, {k: bool(v) for k, v in answer["planning_state"].items()}
 
 
 def encode_conditioning(

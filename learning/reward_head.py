@@ -130,13 +130,24 @@ def candidate_features(
 
     Returns:
         Per candidate: x, y (/ ``POS_SCALE``), cos and sin of the yaw, v (/ ``SPEED_SCALE``)
-        at ``cfg.steps``, the predicted log-cost, and ``log(1 + term)`` of both agent terms.
+        at ``cfg.steps``, the predicted log-cost, and ``log(1 + term)`` of both agent terms
+        (an infinite cost or term counts as the largest float: log 710).
+
+    Raises:
+        ValueError: states of another shape or not finite, NaN terms or F.
     """
     states = np.asarray(states, dtype=np.float64)
     if states.shape[-2] != cfg.horizon + 1 or states.shape[-1] != 4:
         raise ValueError(
             f"candidate states must be (..., K, {cfg.horizon + 1}, 4), got {states.shape}"
         )
+    terms = np.asarray(agent_terms, dtype=np.float64)
+    f = np.asarray(f_pred, dtype=np.float64)
+    if not np.isfinite(states).all():
+        raise ValueError("candidate states must be finite")
+    if np.isnan(terms).any() or np.isnan(f).any():
+        raise ValueError("candidate agent terms and F must not be NaN")
+    big = np.finfo(np.float64).max  # (an overflowed exp(-d / sigma) is the largest cost)
     s = states[..., cfg.steps, :]
     per_step = np.stack(
         (
@@ -152,12 +163,12 @@ def candidate_features(
     out = np.concatenate(
         (
             per_step.reshape(*lead, -1),
-            log_cost(f_pred)[..., None],
-            np.log1p(np.maximum(np.asarray(agent_terms, dtype=np.float64), 0.0)),
+            log_cost(np.maximum(f, -big))[..., None],
+            np.log1p(np.clip(terms, 0.0, big)),
         ),
         axis=-1,
     )
-    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+    return out.astype(np.float32)
 
 
 class RewardHead(SceneEncoder):

@@ -452,6 +452,24 @@ class RecordedFile:
         return RecordedSample(smp, scene, kind, truth, boxes[:, keep], valid[:, keep])
 
 
+def reasoner_feedback(scene: Scene, ttl_s: float) -> Feedback | None:
+    """The rule-based reasoner's answer for ``scene`` as the slow pathway delivers it: parsed
+    and checked against the scene (None where the checks reject it), valid for ``ttl_s``
+    [s]. The one way the open-loop evaluation and the learned pathway's labels
+    (``learning.dataset``) get it."""
+    from hybrid_planner.slow.backends.rule_based import RuleBasedBackend
+    from hybrid_planner.slow.consistency import ConsistencyError, check_consistency
+    from hybrid_planner.slow.parsing import parse_answer
+    from hybrid_planner.slow.schema import AnswerError, to_feedback
+
+    try:
+        parsed = parse_answer(RuleBasedBackend().reason(scene), backend="rule_based")
+        check_consistency(parsed, scene)
+    except (AnswerError, ConsistencyError):
+        return None
+    return to_feedback(parsed, scene.t, ttl_s)
+
+
 def sample_feedback(rec: RecordedSample, answer: str, ttl_s: float) -> Feedback | None:
     """The slow-pathway answer for a sample's cycle (``evaluate_file``'s ``answer``): None
     for ``"none"``; for ``"reasoner"`` the rule-based reasoner's answer through the slow
@@ -461,19 +479,9 @@ def sample_feedback(rec: RecordedSample, answer: str, ttl_s: float) -> Feedback 
     horizon, privileged) and no target speed."""
     if answer == "none":
         return None
-    from hybrid_planner.slow.backends.rule_based import RuleBasedBackend
-    from hybrid_planner.slow.consistency import ConsistencyError, check_consistency
-    from hybrid_planner.slow.parsing import parse_answer
-    from hybrid_planner.slow.schema import AnswerError, to_feedback
-
     scene = rec.scene
-    try:
-        parsed = parse_answer(RuleBasedBackend().reason(scene), backend="rule_based")
-        check_consistency(parsed, scene)
-    except (AnswerError, ConsistencyError):
-        return None
-    fb = to_feedback(parsed, scene.t, ttl_s)
-    if answer == "reasoner":
+    fb = reasoner_feedback(scene, ttl_s)
+    if fb is None or answer == "reasoner":
         return fb
     from learning.labels import hindsight_actions
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from hybrid_planner.lane_graph import LaneGraph
+from hybrid_planner.runners.openloop import reasoner_feedback
 from hybrid_planner.types import Feedback, Lane, MetaAction, PlanningState, Scene
 from learning.labels import (
     ACTIONS,
@@ -20,7 +21,6 @@ from learning.labels import (
     encode_conditioning,
     feedback_conditioning,
     hindsight_actions,
-    reasoner_answer,
 )
 from tests.scenes import LANE_WIDTH, straight_road_scene
 
@@ -324,21 +324,20 @@ def test_feedback_conditioning_of_none_is_no_answer() -> None:
 # ------------------------------------------------------------------------ the reasoner
 
 
-def test_reasoner_answer_gives_meta_actions_and_every_planning_flag() -> None:
-    acts, state = reasoner_answer(straight_road_scene())
-    assert isinstance(acts, tuple) and acts
-    assert all(isinstance(a, MetaAction) for a in acts)
-    assert set(state) == set(STATE_NAMES)
-    assert all(isinstance(v, bool) for v in state.values())
-    # and it encodes
-    enc = encode_conditioning(acts, state)
-    assert float(enc["cond"]) == 1.0 and enc["meta"].sum() == len(set(acts))
+def test_reasoner_feedback_gives_meta_actions_and_every_planning_flag() -> None:
+    fb = reasoner_feedback(straight_road_scene(), 4.0)
+    assert fb is not None and fb.meta_actions
+    assert all(isinstance(a, MetaAction) for a in fb.meta_actions)
+    # and it encodes: every planning flag, the meta-actions multi-hot
+    enc = feedback_conditioning(fb)
+    assert float(enc["cond"]) == 1.0 and enc["meta"].sum() == len(set(fb.meta_actions))
+    assert enc["state"].shape == (len(STATE_NAMES),)
 
 
-def test_reasoner_answer_sees_a_red_light() -> None:
+def test_reasoner_feedback_sees_a_red_light() -> None:
     from hybrid_planner.types import TrafficLightState
 
     scene = straight_road_scene(v=10.0, light=TrafficLightState.RED, stop_x=30.0)
-    acts, state = reasoner_answer(scene)
-    assert state["red_light"]
-    assert {M.STOP, M.DECELERATE, M.WAIT} & set(acts)
+    fb = reasoner_feedback(scene, 4.0)
+    assert fb is not None and fb.planning_state.red_light
+    assert {M.STOP, M.DECELERATE, M.WAIT} & set(fb.meta_actions)

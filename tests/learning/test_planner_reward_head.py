@@ -124,6 +124,19 @@ def test_the_scene_is_encoded_once_per_scene(tmp_path: Path) -> None:
     np.testing.assert_allclose(b2, b1[:1], rtol=1e-6)
 
 
+def test_candidate_features_refuse_nan_and_bound_infinite_costs() -> None:
+    states = np.zeros((2, 41, 4))
+    terms, f = np.zeros((2, 2)), np.zeros(2)
+    bad = states.copy()
+    bad[1, 5, 0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        candidate_features(bad, terms, f, SMALL)
+    with pytest.raises(ValueError, match="NaN"):
+        candidate_features(states, np.full((2, 2), np.nan), f, SMALL)
+    huge = candidate_features(states, np.full((2, 2), np.inf), np.full(2, -np.inf), SMALL)
+    assert np.isfinite(huge).all() and huge[0, -1] == pytest.approx(math.log(np.finfo(float).max))
+
+
 def test_mirror_signs_mirror_the_candidate_features() -> None:
     rng = np.random.default_rng(0)
     states = rng.normal(size=(3, 41, 4))
