@@ -18,10 +18,10 @@ Usage::
   constant scale (fitted per fold on its training files); how well the chosen plan's scale
   flags the samples where that plan turned out badly (ROC AUC); what the corrected ranking
   would choose.
-* **Closed loop** (``bench.commonroad_bench``'s ``--variant``) on the 7 files of fold 0
-  (``learning.dataset.HOLDOUT``) with fold 0's head: the planner with its own uncertainty and
-  with the learned one (``learned.reward_checkpoint``): outcomes, comfort, slow-pathway calls
-  and the switch's reasons.
+* **Closed loop** (``bench.commonroad_bench``'s ``--variant``) on all 21 scenarios, each with
+  the head of the fold that held it out: the planner with its own uncertainty and with the
+  learned one (``learned.reward_checkpoint``): outcomes, comfort, slow-pathway calls and the
+  switch's reasons.
 
 Writes ``<out>/reward_head.json``, ``<out>/reward_head.md`` and ``<out>/reward_head.png``.
 """
@@ -39,7 +39,7 @@ import numpy as np
 from bench.commonroad_bench import comfort, variant_config
 from bench.learning_bench import closed_loop_rows, parser
 from bench.learning_cv import FOLDS
-from hybrid_planner.runners.benchmark import run_benchmark
+from hybrid_planner.runners.benchmark import run_benchmark, summarize
 
 METHODS = ("learned", "rule", "constant")
 COLORS = {"learned": "C1", "rule": "C0", "constant": "C2"}  # the same in both panels
@@ -110,7 +110,7 @@ def reliability_curve(
 
 
 def main() -> None:
-    from learning.dataset import HOLDOUT, file_stem
+    from learning.dataset import file_stem
     from learning.features import FeatureConfig
     from learning.reward_data import build_reward_arrays
     from learning.reward_head import (
@@ -208,27 +208,27 @@ def main() -> None:
     md.append(f"\n(the corrected ranking chose another candidate in {ch['changed']} samples)")
     if not args.no_closed_loop:
         base = variant_config(args.variant)
-        cfgs = {
-            "planner": base,
-            "planner_learned_uncertainty": dataclasses.replace(
-                base,
-                learned=dataclasses.replace(
-                    base.learned, reward_checkpoint=str(out / "reward_head_fold0.pt")
-                ),
-            ),
-        }
-        held = [f for f in files if file_stem(f) in set(HOLDOUT)]
+        names = ("planner", "planner_learned_uncertainty")
+        cl_rows: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
+        for i, fold in enumerate(FOLDS):  # each scenario with the head that never saw it
+            head = dataclasses.replace(
+                base.learned, reward_checkpoint=str(out / f"reward_head_fold{i}.pt")
+            )
+            cfgs = {"planner": base, names[1]: dataclasses.replace(base, learned=head)}
+            held = [f for f in files if file_stem(f) in set(fold)]
+            for name, cfg in cfgs.items():
+                cl_rows[name] += run_benchmark(held, cfg, workers=args.workers)["scenarios"]
         cl: dict[str, Any] = {}
-        for name, cfg in cfgs.items():
-            table = run_benchmark(held, cfg, workers=args.workers)
+        for name, rows_ in cl_rows.items():
+            table = {"scenarios": rows_}
             cl[name] = {
-                "summary": table["summary"],
-                "comfort": comfort(table["scenarios"]),
+                "summary": summarize(rows_, base.prediction.method)["summary"],
+                "comfort": comfort(rows_),
                 "switch": _switch_counts(table),
                 "scenarios": closed_loop_rows(table),
             }
         result["closed_loop"] = cl
-        md += ["", f"## Closed loop, held-out scenarios ({len(held)}), variant {args.variant}", ""]
+        md += ["", f"## Closed loop, all {len(files)} scenarios, variant {args.variant}", ""]
         md += [
             "| uncertainty | success+feasible | collision | jerk rms | slow calls / cycles "
             "| high_uncertainty cycles | cycle CPU p50 [ms] |",
