@@ -806,12 +806,7 @@ def _make_generator(config: PlannerConfig) -> Any:
     gen = LearnedGenerator.from_checkpoint(config.learned.checkpoint)
     _torch_threads(config)
     mc = gen.model.model_cfg
-    t_n = int(round(config.fast.horizon_s / config.fast.dt))
-    if mc.horizon != t_n or not math.isclose(mc.dt, config.fast.dt, rel_tol=1e-9):
-        raise CheckpointError(
-            f"{config.learned.checkpoint}: trained for {mc.horizon} steps of {mc.dt} s, the "
-            f"planner plans {t_n} steps of {config.fast.dt} s (fast.horizon_s / fast.dt)"
-        )
+    _check_horizon(config.learned.checkpoint, mc.horizon, mc.dt, config, CheckpointError)
     return gen
 
 
@@ -832,13 +827,21 @@ def _make_reward_head(config: PlannerConfig) -> Any:
     head = LearnedReward.from_checkpoint(path)
     _torch_threads(config)
     hc = head.model.cfg
-    t_n = int(round(config.fast.horizon_s / config.fast.dt))
-    if hc.horizon != t_n or not math.isclose(hc.dt, config.fast.dt, rel_tol=1e-9):
-        raise CheckpointError(
-            f"{path}: trained for {hc.horizon} steps of {hc.dt} s, the planner plans {t_n} "
-            f"steps of {config.fast.dt} s (fast.horizon_s / fast.dt)"
-        )
+    _check_horizon(path, hc.horizon, hc.dt, config, CheckpointError)
     return head
+
+
+def _check_horizon(
+    path: str, horizon: int, dt: float, config: PlannerConfig, error: type[Exception]
+) -> None:
+    """``error`` unless a model trained for ``horizon`` steps of ``dt`` [s] fits the
+    planner's ``fast.horizon_s`` / ``fast.dt``."""
+    t_n = int(round(config.fast.horizon_s / config.fast.dt))
+    if horizon != t_n or not math.isclose(dt, config.fast.dt, rel_tol=1e-9):
+        raise error(
+            f"{path}: trained for {horizon} steps of {dt} s, the planner plans {t_n} steps of "
+            f"{config.fast.dt} s (fast.horizon_s / fast.dt)"
+        )
 
 
 def _torch_threads(config: PlannerConfig) -> None:

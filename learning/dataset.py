@@ -88,33 +88,50 @@ class Arrays:
         )
 
     def save(self, path: str | Path) -> Path:
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        arrays: dict[str, NDArray[Any]] = {
-            "file_stem": self.file,
-            "obstacle_id": self.obstacle_id,
-            "time_step": self.time_step,
-            **self.data,
-        }
-        # (numpy's stub types savez_compressed's keyword arrays as its allow_pickle flag)
-        np.savez_compressed(p, **arrays)  # type: ignore[arg-type]
-        # (numpy appends .npz to a name without it)
-        return p if p.suffix == ".npz" else p.with_name(p.name + ".npz")
+        return save_npz(
+            path,
+            {
+                "file_stem": self.file,
+                "obstacle_id": self.obstacle_id,
+                "time_step": self.time_step,
+                **self.data,
+            },
+        )
 
     @staticmethod
     def load(path: str | Path) -> Arrays:
-        try:
-            z = np.load(Path(path), allow_pickle=False)
-        except FileNotFoundError:
-            raise DatasetError(f"{path}: no such file")
-        except (ValueError, OSError) as exc:
-            raise DatasetError(f"{path}: not a data set ({exc})")
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise DatasetError(f"{path}: not a data set (one array, not an .npz archive)")
-        missing = [k for k in (*KEYS, "file_stem", "obstacle_id", "time_step") if k not in z.files]
-        if missing:
-            raise DatasetError(f"{path}: missing arrays {missing}")
+        z = load_npz(path, (*KEYS, "file_stem", "obstacle_id", "time_step"))
         return Arrays({k: z[k] for k in KEYS}, z["file_stem"], z["obstacle_id"], z["time_step"])
+
+
+def save_npz(path: str | Path, arrays: dict[str, NDArray[Any]]) -> Path:
+    """``arrays`` as one compressed ``.npz`` (parent folders made); the path written (numpy
+    appends ``.npz`` to a name without it)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    # (numpy's stub types savez_compressed's keyword arrays as its allow_pickle flag)
+    np.savez_compressed(p, **arrays)  # type: ignore[arg-type]
+    return p if p.suffix == ".npz" else p.with_name(p.name + ".npz")
+
+
+def load_npz(path: str | Path, need: Sequence[str]) -> Any:
+    """The ``.npz`` archive at ``path`` (no pickles) holding at least the arrays ``need``.
+
+    Raises:
+        DatasetError: a missing file, not an ``.npz`` archive, or arrays missing.
+    """
+    try:
+        z = np.load(Path(path), allow_pickle=False)
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: no such file")
+    except (ValueError, OSError) as exc:
+        raise DatasetError(f"{path}: not a data set ({exc})")
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise DatasetError(f"{path}: not a data set (one array, not an .npz archive)")
+    missing = [k for k in need if k not in z.files]
+    if missing:
+        raise DatasetError(f"{path}: missing arrays {missing}")
+    return z
 
 
 def file_stem(path: str | Path) -> str:

@@ -247,6 +247,18 @@ def encode_scene(scene: Scene, cfg: FeatureConfig) -> dict[str, NDArray[Any]]:
     }
 
 
+def empty_scene(cfg: FeatureConfig) -> dict[str, NDArray[Any]]:
+    """The arrays of :func:`encode_scene` for a batch of one scene with nothing in it (no
+    history, agents or lanes), e.g. for a model's warm-up call."""
+    return {
+        "ego": np.zeros((1, cfg.ego_dim), dtype=np.float32),
+        "agents": np.zeros((1, cfg.max_agents, cfg.agent_dim), dtype=np.float32),
+        "agents_mask": np.zeros((1, cfg.max_agents), dtype=bool),
+        "map": np.zeros((1, cfg.max_map, cfg.map_dim), dtype=np.float32),
+        "map_mask": np.zeros((1, cfg.max_map), dtype=bool),
+    }
+
+
 def mirror_signs(cfg: FeatureConfig) -> dict[str, FloatArray]:
     """Per-feature factors (+1 / -1) that mirror an encoded scene about the ego's x axis
     (left and right swapped: every lateral position, heading sine, lateral velocity and the

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from hybrid_planner.fast._ks_fast import FusedKSStep
 from hybrid_planner.geometry import from_frame
 from hybrid_planner.types import Candidates, Feedback, Scene, wrap_angle
-from learning.features import encode_scene
+from learning.features import empty_scene, encode_scene
 from learning.labels import feedback_conditioning
 from learning.model import TrajectoryGenerator
 from learning.train import load_checkpoint, load_once
@@ -115,14 +115,7 @@ def tracking_rollout(
 def _warm_up(model: TrajectoryGenerator) -> None:
     """One call on an empty scene: torch's first call is ~0.3 s slower than the next ones, and
     it should not be the first planning cycle's."""
-    fc = model.feature_cfg
-    batch = {
-        "ego": torch.zeros(1, fc.ego_dim),
-        "agents": torch.zeros(1, fc.max_agents, fc.agent_dim),
-        "agents_mask": torch.zeros(1, fc.max_agents, dtype=torch.bool),
-        "map": torch.zeros(1, fc.max_map, fc.map_dim),
-        "map_mask": torch.zeros(1, fc.max_map, dtype=torch.bool),
-    }
+    batch = {k: torch.from_numpy(v) for k, v in empty_scene(model.feature_cfg).items()}
     if model.model_cfg.conditioned:
         batch.update({k: torch.from_numpy(v)[None] for k, v in feedback_conditioning(None).items()})
     model(batch)

@@ -34,7 +34,7 @@ from tqdm import tqdm
 from hybrid_planner.config import PlannerConfig
 from hybrid_planner.reward import RewardConfig, RewardInputs, RewardTerm, combine, reward_terms
 from hybrid_planner.types import wrap_angle
-from learning.dataset import DatasetError, file_stem
+from learning.dataset import DatasetError, file_stem, load_npz, save_npz
 from learning.features import FeatureConfig, encode_scene
 
 FloatArray = NDArray[np.float64]
@@ -148,38 +148,23 @@ class RewardArrays:
         )
 
     def save(self, path: str | Path) -> Path:
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        arrays: dict[str, NDArray[Any]] = {
-            "file_stem": self.file,
-            "obstacle_id": self.obstacle_id,
-            "time_step": self.time_step,
-            "chosen": self.chosen,
-            **self.data,
-        }
-        np.savez_compressed(p, **arrays)  # type: ignore[arg-type]
-        return p if p.suffix == ".npz" else p.with_name(p.name + ".npz")
+        return save_npz(
+            path,
+            {
+                "file_stem": self.file,
+                "obstacle_id": self.obstacle_id,
+                "time_step": self.time_step,
+                "chosen": self.chosen,
+                **self.data,
+            },
+        )
 
     @staticmethod
     def load(path: str | Path) -> RewardArrays:
-        try:
-            z = np.load(Path(path), allow_pickle=False)
-        except FileNotFoundError:
-            raise DatasetError(f"{path}: no such file")
-        except (ValueError, OSError) as exc:
-            raise DatasetError(f"{path}: not a data set ({exc})")
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise DatasetError(f"{path}: not a data set (one array, not an .npz archive)")
-        need = (*SCENE_KEYS, *CANDIDATE_KEYS, "file_stem", "obstacle_id", "time_step", "chosen")
-        missing = [k for k in need if k not in z.files]
-        if missing:
-            raise DatasetError(f"{path}: missing arrays {missing}")
+        keys = (*SCENE_KEYS, *CANDIDATE_KEYS)
+        z = load_npz(path, (*keys, "file_stem", "obstacle_id", "time_step", "chosen"))
         return RewardArrays(
-            {k: z[k] for k in (*SCENE_KEYS, *CANDIDATE_KEYS)},
-            z["file_stem"],
-            z["obstacle_id"],
-            z["time_step"],
-            z["chosen"],
+            {k: z[k] for k in keys}, z["file_stem"], z["obstacle_id"], z["time_step"], z["chosen"]
         )
 
 

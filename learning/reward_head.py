@@ -44,7 +44,7 @@ from tqdm import tqdm
 from hybrid_planner.reward import RewardTerm
 from hybrid_planner.types import Scene
 from learning.dataset import DatasetError, file_stem, split_files
-from learning.features import POS_SCALE, SPEED_SCALE, FeatureConfig, mirror_signs
+from learning.features import POS_SCALE, SPEED_SCALE, FeatureConfig, empty_scene, mirror_signs
 from learning.model import SceneEncoder, _mlp
 from learning.reward_data import (
     AGENT_TERMS,
@@ -54,7 +54,13 @@ from learning.reward_data import (
     RewardArrays,
     build_reward_arrays,
 )
-from learning.train import CheckpointError, mirrored
+from learning.train import (
+    CheckpointError,
+    make_optimizer,
+    mirrored,
+    optimizer_step,
+    read_checkpoint,
+)
 
 FORMAT = "hybrid-planner/reward-head"
 VERSION = 1
@@ -296,10 +302,8 @@ def train_head(
     torch.manual_seed(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
     model = RewardHead(cfg, feature_cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    steps = math.ceil(n / tc.batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt, max_lr=tc.lr, total_steps=tc.epochs * steps, pct_start=0.1
+    opt, sched = make_optimizer(
+        model, tc.lr, tc.weight_decay, tc.epochs * math.ceil(n / tc.batch_size)
     )
     data = to_batch(train_arrays, cfg)
     b_const = constant_scale(train_arrays)
@@ -320,11 +324,7 @@ def train_head(
                 b = mirrored(b, signs, torch.rand(idx.shape[0], generator=gen) < tc.mirror)
             delta, log_b = model(b)
             loss = laplace_nll_loss(b["y_true"] - b["y_pred"] - delta, log_b, b["mask"])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
-            sched.step()
+            optimizer_step(model, opt, sched, loss)
             tot += float(loss.detach()) * idx.shape[0]
         row: dict[str, Any] = {
             "epoch": epoch + 1,
@@ -524,21 +524,7 @@ def load_head(path: str | Path) -> tuple[RewardHead, dict[str, Any]]:
         CheckpointError: a missing file, not a reward-head checkpoint of this version, or
             configurations / weights that do not fit.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise CheckpointError(f"{p}: no such checkpoint file")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many kinds for a file that is not its format
-        first = (str(exc).strip().splitlines() or [""])[0][:200]
-        raise CheckpointError(
-            f"{p}: not a checkpoint torch can load with weights_only=True "
-            f"({type(exc).__name__}: {first})"
-        )
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise CheckpointError(f"{p}: not a {FORMAT} checkpoint")
-    if ck.get("version") != VERSION:
-        raise CheckpointError(f"{p}: checkpoint version {ck.get('version')}, expected {VERSION}")
+    ck = read_checkpoint(path, FORMAT, VERSION)
     try:
         cfg = RewardHeadConfig(**ck["head"])
         feature_cfg = FeatureConfig.from_dict(ck["features"])
@@ -546,7 +532,7 @@ def load_head(path: str | Path) -> tuple[RewardHead, dict[str, Any]]:
         model.load_state_dict(ck["state_dict"])
         b_const = float(ck["constant_b"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{p}: configuration or weights do not fit ({exc})")
+        raise CheckpointError(f"{path}: configuration or weights do not fit ({exc})")
     model.eval()
     meta = dict(ck.get("meta") or {})
     meta["constant_b"] = b_const
@@ -637,17 +623,9 @@ def train_head_on_files(
 @torch.no_grad()
 def _warm_up(model: RewardHead) -> None:
     """One call on an empty scene and candidate (torch's first call is the slow one)."""
-    fc = model.feature_cfg
-    model(
-        {
-            "ego": torch.zeros(1, fc.ego_dim),
-            "agents": torch.zeros(1, fc.max_agents, fc.agent_dim),
-            "agents_mask": torch.zeros(1, fc.max_agents, dtype=torch.bool),
-            "map": torch.zeros(1, fc.max_map, fc.map_dim),
-            "map_mask": torch.zeros(1, fc.max_map, dtype=torch.bool),
-            "cand": torch.zeros(1, 1, model.cfg.candidate_dim),
-        }
-    )
+    batch = {k: torch.from_numpy(v) for k, v in empty_scene(model.feature_cfg).items()}
+    batch["cand"] = torch.zeros(1, 1, model.cfg.candidate_dim)
+    model(batch)
 
 
 class LearnedReward:

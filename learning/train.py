@@ -175,6 +175,32 @@ def evaluate(
     return out
 
 
+def make_optimizer(
+    model: torch.nn.Module, lr: float, weight_decay: float, total_steps: int
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.OneCycleLR]:
+    """AdamW with a one-cycle learning-rate schedule peaking at ``lr`` over ``total_steps``
+    (a tenth of them warming up): the optimiser of every training here."""
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=lr, total_steps=total_steps, pct_start=0.1
+    )
+    return opt, sched
+
+
+def optimizer_step(
+    model: torch.nn.Module,
+    opt: torch.optim.Optimizer,
+    sched: torch.optim.lr_scheduler.OneCycleLR,
+    loss: torch.Tensor,
+) -> None:
+    """One step on ``loss``: gradients clipped to norm 5, then the schedule's next rate."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    opt.step()
+    sched.step()
+
+
 def train(
     train_arrays: Arrays,
     val_arrays: Arrays | None,
@@ -203,10 +229,8 @@ def train(
     torch.manual_seed(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
     model = TrajectoryGenerator(model_cfg, feature_cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    steps_per_epoch = math.ceil(n / tc.batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt, max_lr=tc.lr, total_steps=tc.epochs * steps_per_epoch, pct_start=0.1
+    opt, sched = make_optimizer(
+        model, tc.lr, tc.weight_decay, tc.epochs * math.ceil(n / tc.batch_size)
     )
     data = to_tensors(train_arrays)
     signs = {k: torch.from_numpy(v).float() for k, v in mirror_signs(feature_cfg).items()}
@@ -226,11 +250,7 @@ def train(
                 b = without_answer(b, torch.rand(idx.shape[0], generator=gen) < tc.cond_drop)
             paths, logits = model(b)
             loss, parts = wta_loss(paths, logits, b["target"], tc.cls_weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
-            sched.step()
+            optimizer_step(model, opt, sched, loss)
             tot += float(loss.detach()) * idx.shape[0]
             ade += parts["min_ade"] * idx.shape[0]
         row: dict[str, Any] = {
@@ -297,12 +317,12 @@ def load_once(
     return model, dict(meta)
 
 
-def load_checkpoint(path: str | Path) -> tuple[TrajectoryGenerator, dict[str, Any]]:
-    """The model (eval mode) and metadata of a :func:`save_checkpoint` file.
+def read_checkpoint(path: str | Path, fmt: str, version: int) -> dict[str, Any]:
+    """The dict of a checkpoint file of format ``fmt`` and ``version`` (loaded with
+    ``weights_only=True``: no code runs on load).
 
     Raises:
-        CheckpointError: a missing file, not a checkpoint of this format and version, or
-            configurations / weights that do not fit.
+        CheckpointError: a missing file, not a torch file, another format or version.
     """
     p = Path(path)
     if not p.is_file():
@@ -315,17 +335,28 @@ def load_checkpoint(path: str | Path) -> tuple[TrajectoryGenerator, dict[str, An
             f"{p}: not a checkpoint torch can load with weights_only=True "
             f"({type(exc).__name__}: {first})"
         )
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise CheckpointError(f"{p}: not a {FORMAT} checkpoint")
-    if ck.get("version") != VERSION:
-        raise CheckpointError(f"{p}: checkpoint version {ck.get('version')}, expected {VERSION}")
+    if not isinstance(ck, dict) or ck.get("format") != fmt:
+        raise CheckpointError(f"{p}: not a {fmt} checkpoint")
+    if ck.get("version") != version:
+        raise CheckpointError(f"{p}: checkpoint version {ck.get('version')}, expected {version}")
+    return ck
+
+
+def load_checkpoint(path: str | Path) -> tuple[TrajectoryGenerator, dict[str, Any]]:
+    """The model (eval mode) and metadata of a :func:`save_checkpoint` file.
+
+    Raises:
+        CheckpointError: a missing file, not a checkpoint of this format and version, or
+            configurations / weights that do not fit.
+    """
+    ck = read_checkpoint(path, FORMAT, VERSION)
     try:
         model_cfg = ModelConfig(**ck["model"])
         feature_cfg = FeatureConfig.from_dict(ck["features"])
         model = TrajectoryGenerator(model_cfg, feature_cfg)
         model.load_state_dict(ck["state_dict"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{p}: configuration or weights do not fit ({exc})")
+        raise CheckpointError(f"{path}: configuration or weights do not fit ({exc})")
     model.eval()
     return model, dict(ck.get("meta") or {})
 
