@@ -73,12 +73,12 @@ def plot(pooled: dict[str, Any], reliability: dict[str, list[float]], path: Path
     ax1.set_title("Laplace intervals of the hindsight log-cost", fontsize=9)
     ax1.legend(fontsize=7)
     flags = pooled["flags"]
-    names = ("contact", "worse")
+    names = ("contact_front", "contact_rear", "worse")
     x = np.arange(len(names))
     for j, m in enumerate(("rule", "learned")):
         ax2.bar(x + 0.35 * j, [flags[m][n] for n in names], 0.35, label=m, color=COLORS[m])
     ax2.axhline(0.5, color="k", lw=0.8, ls="--")
-    ax2.set_xticks(x + 0.175, [f"{n} ({flags['n_' + n]})" for n in names])
+    ax2.set_xticks(x + 0.175, [f"{n} ({flags['n_' + n]})" for n in names], fontsize=8)
     ax2.set_ylim(0.4, 1.0)
     ax2.set_ylabel("ROC AUC of the chosen plan's scale")
     ax2.legend(fontsize=7)
@@ -193,7 +193,7 @@ def main() -> None:
         "| flag (chosen plan) | events | ROC AUC rule | ROC AUC learned |",
         "|---|---|---|---|",
     ]
-    for name in ("contact", "worse"):
+    for name in ("contact", "contact_front", "contact_rear", "worse"):
         md.append(
             f"| {name} | {fl['n_' + name]} | {fl['rule'][name]:.3f} | {fl['learned'][name]:.3f} |"
         )

@@ -46,6 +46,7 @@ CANDIDATE_KEYS = (
     "cand_mask",  # (K,) a usable candidate in this slot (padded slots False)
     "agent_terms",  # (K, 2) raw collision and agent-clearance terms as predicted
     "agent_terms_true",  # (K, 2) the same against the recorded agents
+    "contact_rear",  # (K,) its first overlap with a recorded agent is with one behind the ego
     "f_pred",  # (K,) F against the predicted agents
     "f_true",  # (K,) F against the recorded agents (hindsight)
     "b_rule",  # (K,) the planner's Laplace scale of F
@@ -105,6 +106,39 @@ def hindsight_inputs(
     """``inputs`` with the agents replaced by ``boxes (T+1, M, 5)`` / ``valid (T+1, M)``
     (their ``vulnerable (M,)`` flags)."""
     return replace(inputs, agent_boxes=boxes, agent_valid=valid, agent_vulnerable=vulnerable)
+
+
+def rear_contacts(
+    states: FloatArray, length: float, width: float, boxes: FloatArray, valid: BoolArray
+) -> NDArray[np.bool_]:
+    """``(K,)``: whether each candidate's first overlap with a recorded agent (the earliest
+    step, then the nearest agent) is with one whose centre is behind the ego's, in the ego's
+    frame at that step (a follower driving into a plan slower than the recording: the
+    recorded agents do not react). False for a candidate without an overlap.
+
+    Args:
+        states: ``(K, T+1, 4)`` centre states; ``length``, ``width`` [m] the ego's box.
+        boxes, valid: ``(T+1, M, 5)`` / ``(T+1, M)`` the recorded agents
+            (:func:`recorded_boxes`).
+    """
+    from solvers.collision import boxes_collide, state_boxes
+
+    k_n = states.shape[0]
+    out = np.zeros(k_n, dtype=bool)
+    if boxes.shape[1] == 0:
+        return out
+    safe = np.where(valid[..., None], boxes, np.array([0.0, 0.0, 0.0, 1.0, 1.0]))
+    hit = boxes_collide(state_boxes(states, length, width), safe, valid)  # (K, T+1, M)
+    for k in np.flatnonzero(hit.any(axis=(1, 2))):
+        t = int(np.flatnonzero(hit[k].any(axis=1))[0])
+        ms = np.flatnonzero(hit[k, t])
+        ego = states[k, t]
+        c, s_ = math.cos(float(ego[2])), math.sin(float(ego[2]))
+        rel = boxes[t, ms, :2] - ego[:2]
+        along = c * rel[:, 0] + s_ * rel[:, 1]
+        nearest = int(np.argmin(np.hypot(rel[:, 0], rel[:, 1])))
+        out[k] = bool(along[nearest] < 0.0)
+    return out
 
 
 def rewards_in_hindsight(
@@ -247,6 +281,7 @@ def build_reward_arrays(
                 "cand_mask": np.zeros(MAX_CANDIDATES, dtype=bool),
                 "agent_terms": np.zeros((MAX_CANDIDATES, len(AGENT_TERMS))),
                 "agent_terms_true": np.zeros((MAX_CANDIDATES, len(AGENT_TERMS))),
+                "contact_rear": np.zeros(MAX_CANDIDATES, dtype=bool),
                 "f_pred": np.zeros(MAX_CANDIDATES),
                 "f_true": np.zeros(MAX_CANDIDATES),
                 "b_rule": np.zeros(MAX_CANDIDATES),
@@ -256,6 +291,9 @@ def build_reward_arrays(
             row["cand_mask"][:k] = usable[:k]
             row["agent_terms"][:k] = agent_terms[:k]
             row["agent_terms_true"][:k] = agent_true[:k]
+            row["contact_rear"][:k] = rear_contacts(
+                states[:k], scene.ego.length, scene.ego.width, boxes, valid
+            )
             row["f_pred"][:k] = f_pred[:k]
             row["f_true"][:k] = f_true[:k]
             row["b_rule"][:k] = result.uncertainty[:k]

@@ -440,23 +440,31 @@ def _auc(score: FloatArray, event: NDArray[np.bool_]) -> float:
 def flag_scores(arrays: RewardArrays, delta: FloatArray, b: FloatArray) -> dict[str, Any]:
     """How well each scale of the planner's chosen candidate flags the samples where that
     plan turned out badly (what the switch's uncertainty trigger is for): ROC AUC for a
-    hindsight contact with a recorded agent (``contact``) and for a hindsight cost more than
-    twice the predicted (``worse``), of the rule scale ``b_rule`` and of the head's scale in
-    F units (:func:`scale_in_reward_units`); ``n_contact``, ``n_worse``."""
+    hindsight contact with a recorded agent (``contact``; split by whether the first overlap
+    is with an agent ahead of or beside the ego, ``contact_front``, or behind it,
+    ``contact_rear``: :func:`learning.reward_data.rear_contacts`) and for a hindsight cost
+    more than twice the predicted (``worse``), of the rule scale ``b_rule`` and of the head's
+    scale in F units (:func:`scale_in_reward_units`); ``n_<event>`` counts each."""
     d = arrays.data
     rows = np.arange(len(arrays))
     k = np.argmax(np.where(d["cand_mask"], d["rank_score"].astype(np.float64), -np.inf), 1)
     f_pred = d["f_pred"][rows, k].astype(np.float64)
     y_gap = log_cost(d["f_true"][rows, k]) - log_cost(f_pred)
     contact = d["agent_terms_true"][rows, k, AGENT_TERMS.index(RewardTerm.COLLISION)] >= 1.0
-    worse = y_gap > math.log(2.0)
+    rear = d["contact_rear"][rows, k] & contact
+    events = {
+        "contact": contact,
+        "contact_front": contact & ~rear,
+        "contact_rear": rear,
+        "worse": y_gap > math.log(2.0),
+    }
     scales = {
         "rule": d["b_rule"][rows, k].astype(np.float64),
         "learned": scale_in_reward_units(f_pred, delta[rows, k], b[rows, k]),
     }
-    out: dict[str, Any] = {"n_contact": int(contact.sum()), "n_worse": int(worse.sum())}
+    out: dict[str, Any] = {f"n_{e}": int(v.sum()) for e, v in events.items()}
     for name, sc in scales.items():
-        out[name] = {"contact": _auc(sc, contact), "worse": _auc(sc, worse)}
+        out[name] = {e: _auc(sc, v) for e, v in events.items()}
     return out
 
 

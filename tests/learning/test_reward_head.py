@@ -22,6 +22,7 @@ from learning.reward_data import (
     RewardArrays,
     build_reward_arrays,
     hindsight_inputs,
+    rear_contacts,
     recorded_boxes,
     rewards_in_hindsight,
     to_ego_frame,
@@ -123,6 +124,29 @@ def test_an_agent_recorded_on_the_plan_lowers_the_hindsight_reward() -> None:
     assert terms_true[k, 0] >= 1.0  # contact: the raw collision term is 1 or more
 
 
+def test_rear_contacts_tell_who_was_behind() -> None:
+    # the ego drives +x at 5 m/s for 1 s; candidate 0 stops, candidate 1 keeps going
+    t = np.arange(11) * 0.1
+    states = np.zeros((3, 11, 4))
+    states[1, :, 0] = 5.0 * t
+    states[2, :, 0] = 5.0 * t
+    states[2, :, 1] = 20.0  # far from everything
+    # a follower closing from 6 m behind at 10 m/s, a parked car 8 m ahead
+    boxes = np.zeros((11, 2, 5))
+    boxes[:, 0, 0] = -6.0 + 10.0 * t
+    boxes[:, 1, 0] = 8.0
+    boxes[..., 3:] = (4.0, 1.8)
+    valid = np.ones((11, 2), dtype=bool)
+    got = rear_contacts(states, 4.0, 1.8, boxes, valid)
+    # candidate 0 (stopped) is hit from behind first; candidate 1 meets the follower too
+    # (it closes at 5 m/s) before reaching the parked car; candidate 2 touches nothing
+    np.testing.assert_array_equal(got, [True, True, False])
+    boxes[:, 0, 0] = -50.0  # no follower: candidate 1 runs into the parked car ahead
+    got = rear_contacts(states, 4.0, 1.8, boxes, valid)
+    np.testing.assert_array_equal(got, [False, False, False])
+    assert not rear_contacts(states, 4.0, 1.8, boxes[:, :0], valid[:, :0]).any()
+
+
 def test_to_ego_frame() -> None:
     origin = np.array([3.0, -2.0, 0.5 * math.pi, 7.0])
     states = np.array([[3.0, 0.0, 0.5 * math.pi + 0.1, 4.0], [4.0, -2.0, -math.pi, 1.0]])
@@ -211,6 +235,7 @@ def synthetic_reward_arrays(n: int, seed: int = 0, k: int = 4) -> RewardArrays:
             "cand_mask": mask,
             "agent_terms": np.zeros((n, k, 2), np.float32),
             "agent_terms_true": np.where(off > 2.5, 1.0, 0.0)[..., None].repeat(2, -1),
+            "contact_rear": off > 2.8,
             "f_pred": f_pred.astype(np.float32),
             "f_true": f_true.astype(np.float32),
             "b_rule": np.full((n, k), 0.5, np.float32),
