@@ -220,3 +220,38 @@ def test_train_stage_reward_refuses_generator_options(tmp_path: Path, capsys) ->
         ["demo", "--learned-reward", str(tmp_path / "missing.pt"), "--out-dir", str(tmp_path)]
     )
     assert rc == 2 and "--learned-reward" in capsys.readouterr().err
+
+
+def test_train_stage_reward_reports_the_held_out_comparison(
+    tmp_path: Path, capsys, monkeypatch
+) -> None:  # type: ignore[no-untyped-def]
+    """The summary lines with held-out files (the training itself stubbed: its result is
+    the evaluation of a fixed prediction on synthetic arrays)."""
+    import learning.reward_head as rh
+    from learning.reward_head import evaluate_predictions
+    from tests.learning.test_reward_head import synthetic_reward_arrays
+
+    arrays = synthetic_reward_arrays(12)
+    n, k = arrays.data["cand_mask"].shape
+    final = evaluate_predictions(arrays, np.zeros((n, k)), np.full((n, k), 0.5), 0.7)
+
+    def fake(files, out, **kw):  # type: ignore[no-untyped-def]
+        Path(out).write_bytes(b"")
+        return {
+            "train_samples": 30,
+            "train_files": ["a"],
+            "holdout_samples": 12,
+            "holdout_files": ["b"],
+            "seconds": 1.0,
+            "checkpoint": str(out),
+            "final": final,
+        }
+
+    monkeypatch.setattr(rh, "train_head_on_files", fake)
+    (tmp_path / "x.cr.xml").write_text("")
+    rc = main(["train", str(tmp_path), "--stage", "reward", "--out", str(tmp_path / "h.pt")])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "held out (12 samples of 1 files" in text
+    assert f"{final['learned']['nll']:.2f} / {final['rule']['nll']:.2f}" in text
+    assert "ROC AUC" in text
