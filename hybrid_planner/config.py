@@ -169,6 +169,10 @@ class SlowConfig:
     options: tuple[tuple[str, Any], ...] = ()  # keyword options of the back end
     mode: str = "async"  # "async": never blocks a cycle; "sync": answer within the cycle
     ttl_s: float = 3.0  # [s] an answer applies this long after its request
+    # [s] an answer that expires while the switch is unsure (so it is renewed at once) stays
+    # in effect until the renewal arrives, at most this long past its TTL: otherwise every
+    # renewal leaves a cycle without it (the cruise speed jumps back and forth). 0: none
+    renew_grace_s: float = 1.0
     timeout_s: float = 5.0  # [s] a back-end call may take this long
     max_scene_change: float = 50.0  # [m] answers are dropped once the ego moved this far
     feedback: str = "constraints"  # "constraints" (+ conditioning) or "conditioning" only
@@ -187,6 +191,10 @@ class SlowConfig:
         if self.cache_mode != "off" and not self.cache_path:
             raise ValueError("slow.cache_path: needed when cache_mode is record or replay")
         _positive_fields(self, "slow", "ttl_s timeout_s max_scene_change")
+        if not (math.isfinite(self.renew_grace_s) and self.renew_grace_s >= 0.0):
+            raise ValueError(
+                f"slow.renew_grace_s: must be finite and >= 0, got {self.renew_grace_s}"
+            )
 
 
 @dataclass(frozen=True, slots=True)

@@ -636,7 +636,7 @@ class HybridPlanner:
             float(uncertainty[best]) if best >= 0 else math.nan,
             self.memory.switch,
             scene.t,
-            feedback is not None,
+            feedback is not None and feedback.active(scene.t),  # (not one held for renewal)
             cfg.switch,
         )
         self.memory.switch = mem
@@ -707,12 +707,20 @@ class HybridPlanner:
             if answer is not None:
                 self.memory.feedback = answer
                 self.memory.feedback_polled = True
-            elif self.memory.feedback_polled:  # the runner dropped it (and counted why)
+            elif self.memory.feedback_polled and (
+                self.memory.feedback is None or self.memory.feedback.active(scene.t)
+            ):  # the runner dropped it within its TTL (and counted why)
                 self.memory.feedback = None
                 self.memory.feedback_polled = False
         fb = self.memory.feedback
         if fb is not None and not fb.active(scene.t):
+            # an answer the switch renews (it is unsure) holds until the renewal arrives,
+            # within the grace (slow.renew_grace_s); the switch still sees it as expired
+            grace = self.config.slow.renew_grace_s
+            if self.memory.switch.unsure and scene.t < fb.expires_at + grace:
+                return fb
             self.memory.feedback = None
+            self.memory.feedback_polled = False
             return None
         return fb
 
