@@ -24,7 +24,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -132,6 +132,32 @@ def load_npz(path: str | Path, need: Sequence[str]) -> Any:
     if missing:
         raise DatasetError(f"{path}: missing arrays {missing}")
     return z
+
+
+class _FileSplit(Protocol):
+    file: NDArray[np.str_]
+
+    def subset(self, mask: NDArray[np.bool_]) -> Any: ...
+
+
+SplitT = TypeVar("SplitT", bound=_FileSplit)
+
+
+def split_built(
+    arrays: SplitT, files: Sequence[str | Path], held_files: Sequence[str | Path]
+) -> tuple[SplitT, SplitT | None]:
+    """``(train, held_out)`` of samples built before for ``files`` (an :class:`Arrays` or a
+    :class:`learning.reward_data.RewardArrays`), split by the stems of ``held_files``;
+    ``held_out`` None when none is held out.
+
+    Raises:
+        DatasetError: samples of a file that is not among ``files``.
+    """
+    unknown = sorted(set(arrays.file.tolist()) - {file_stem(f) for f in files})
+    if unknown:
+        raise DatasetError(f"arrays: samples of files not given: {unknown}")
+    held = np.isin(arrays.file, [file_stem(f) for f in held_files])
+    return arrays.subset(~held), (arrays.subset(held) if held_files else None)
 
 
 def file_stem(path: str | Path) -> str:

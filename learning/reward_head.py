@@ -43,7 +43,7 @@ from tqdm import tqdm
 
 from hybrid_planner.reward import RewardTerm
 from hybrid_planner.types import Scene
-from learning.dataset import DatasetError, file_stem, split_files
+from learning.dataset import DatasetError, file_stem, split_built, split_files
 from learning.features import POS_SCALE, SPEED_SCALE, FeatureConfig, empty_scene, mirror_signs
 from learning.model import SceneEncoder, _mlp
 from learning.reward_data import (
@@ -605,12 +605,7 @@ def train_head_on_files(
         tr = build(tr_files)
         ho = build(ho_files) if ho_files else None
     else:
-        unknown = sorted(set(arrays.file.tolist()) - {file_stem(f) for f in files})
-        if unknown:
-            raise DatasetError(f"arrays: samples of files not given: {unknown}")
-        held = np.isin(arrays.file, [file_stem(f) for f in ho_files])
-        tr = arrays.subset(~held)
-        ho = arrays.subset(held) if ho_files else None
+        tr, ho = split_built(arrays, files, ho_files)
     model, history = train_head(tr, ho, hc, fc, tc, progress=progress)
     result: dict[str, Any] = {
         "train_files": [file_stem(f) for f in tr_files],

@@ -397,7 +397,7 @@ def train_on_files(
     Raises:
         DatasetError: no training files (every file held out) or no samples.
     """
-    from learning.dataset import DatasetError, build_arrays, file_stem, split_files
+    from learning.dataset import DatasetError, build_arrays, file_stem, split_built, split_files
 
     t0 = time.perf_counter()
     mc = model_cfg or ModelConfig()
@@ -413,13 +413,7 @@ def train_on_files(
             else None
         )
     else:
-        stems = {file_stem(f) for f in files}
-        unknown = sorted(set(arrays.file.tolist()) - stems)
-        if unknown:
-            raise DatasetError(f"arrays: samples of files not given: {unknown}")
-        held = np.isin(arrays.file, [file_stem(f) for f in ho_files])
-        tr = arrays.subset(~held)
-        ho = arrays.subset(held) if ho_files else None
+        tr, ho = split_built(arrays, files, ho_files)
     model, history = train(tr, ho, mc, fc, train_cfg, progress=progress)
     result: dict[str, Any] = {
         "train_files": [file_stem(f) for f in tr_files],
