@@ -60,6 +60,7 @@ from learning.train import (
     mirrored,
     optimizer_step,
     read_checkpoint,
+    seeded,
 )
 
 FORMAT = "hybrid-planner/reward-head"
@@ -297,10 +298,7 @@ def train_head(
     t_arr = train_arrays.data["cand_states"].shape[-2] - 1
     if t_arr != cfg.horizon:
         raise ValueError(f"candidates have {t_arr} steps, the head's horizon is {cfg.horizon}")
-    if tc.threads:
-        torch.set_num_threads(tc.threads)
-    torch.manual_seed(tc.seed)
-    gen = torch.Generator().manual_seed(tc.seed)
+    gen = seeded(tc.seed, tc.threads)
     model = RewardHead(cfg, feature_cfg)
     opt, sched = make_optimizer(
         model, tc.lr, tc.weight_decay, tc.epochs * math.ceil(n / tc.batch_size)

@@ -175,6 +175,17 @@ def evaluate(
     return out
 
 
+def seeded(seed: int, threads: int = 0) -> torch.Generator:
+    """Seed torch's global generator (the weights' initialisation) and return a generator
+    for the batches' order and augmentation, both from ``seed``; ``threads`` > 0 sets
+    torch's intra-op threads. The same data, settings and seed then give the same weights on
+    one machine."""
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
 def make_optimizer(
     model: torch.nn.Module, lr: float, weight_decay: float, total_steps: int
 ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.OneCycleLR]:
@@ -224,10 +235,7 @@ def train(
     t_arr = train_arrays.data["target"].shape[1]
     if t_arr != model_cfg.horizon:
         raise ValueError(f"targets have {t_arr} steps, the model's horizon is {model_cfg.horizon}")
-    if tc.threads:
-        torch.set_num_threads(tc.threads)
-    torch.manual_seed(tc.seed)
-    gen = torch.Generator().manual_seed(tc.seed)
+    gen = seeded(tc.seed, tc.threads)
     model = TrajectoryGenerator(model_cfg, feature_cfg)
     opt, sched = make_optimizer(
         model, tc.lr, tc.weight_decay, tc.epochs * math.ceil(n / tc.batch_size)
