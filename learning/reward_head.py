@@ -61,6 +61,7 @@ from learning.train import (
     optimizer_step,
     read_checkpoint,
     seeded,
+    write_checkpoint,
 )
 
 FORMAT = "hybrid-planner/reward-head"
@@ -506,21 +507,12 @@ def save_head(
     path: str | Path, model: RewardHead, b_const: float, meta: dict[str, Any] | None = None
 ) -> Path:
     """Write the head, its constant-scale baseline and ``meta`` (plain types) to ``path``."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(
-        {
-            "format": FORMAT,
-            "version": VERSION,
-            "head": model.cfg.to_dict(),
-            "features": model.feature_cfg.to_dict(),
-            "state_dict": model.state_dict(),
-            "constant_b": float(b_const),
-            "meta": meta or {},
-        },
-        p,
-    )
-    return p
+    configs = {
+        "head": model.cfg.to_dict(),
+        "features": model.feature_cfg.to_dict(),
+        "constant_b": float(b_const),
+    }
+    return write_checkpoint(path, FORMAT, VERSION, configs, model, meta)
 
 
 def load_head(path: str | Path) -> tuple[RewardHead, dict[str, Any]]:

@@ -279,14 +279,34 @@ def save_checkpoint(
     path: str | Path, model: TrajectoryGenerator, meta: dict[str, Any] | None = None
 ) -> Path:
     """Write ``model`` and ``meta`` (plain types only) to ``path``."""
+    return write_checkpoint(
+        path,
+        FORMAT,
+        VERSION,
+        {"model": model.model_cfg.to_dict(), "features": model.feature_cfg.to_dict()},
+        model,
+        meta,
+    )
+
+
+def write_checkpoint(
+    path: str | Path,
+    fmt: str,
+    version: int,
+    configs: dict[str, Any],
+    model: torch.nn.Module,
+    meta: dict[str, Any] | None = None,
+) -> Path:
+    """One ``torch.save`` file (parent folders made) of plain types and tensors, for
+    :func:`read_checkpoint`: ``format``, ``version``, the ``configs`` entries, the weights
+    (``state_dict``) and ``meta``."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     torch.save(
         {
-            "format": FORMAT,
-            "version": VERSION,
-            "model": model.model_cfg.to_dict(),
-            "features": model.feature_cfg.to_dict(),
+            "format": fmt,
+            "version": version,
+            **configs,
             "state_dict": model.state_dict(),
             "meta": meta or {},
         },
