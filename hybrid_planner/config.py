@@ -71,7 +71,7 @@ class FastConfig:
             " lookahead_gain lookahead_min curve_lat_accel curve_decel",
         )
         _nonnegative_fields(self, "fast", "idm_min_gap stop_margin")
-        if round(self.horizon_s / self.dt) < 1:
+        if self.steps < 1:
             raise ValueError(
                 f"fast.horizon_s: {self.horizon_s} s is less than one step of {self.dt} s"
             )
@@ -81,6 +81,11 @@ class FastConfig:
                 isinstance(v, int | float) and math.isfinite(v) for v in values
             ):
                 raise ValueError(f"fast.{name}: a non-empty tuple of finite numbers, got {values}")
+
+    @property
+    def steps(self) -> int:
+        """The planning horizon in steps, T = ``horizon_s / dt`` rounded."""
+        return int(round(self.horizon_s / self.dt))
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,10 +196,7 @@ class SlowConfig:
         if self.cache_mode != "off" and not self.cache_path:
             raise ValueError("slow.cache_path: needed when cache_mode is record or replay")
         _positive_fields(self, "slow", "ttl_s timeout_s max_scene_change")
-        if not (math.isfinite(self.renew_grace_s) and self.renew_grace_s >= 0.0):
-            raise ValueError(
-                f"slow.renew_grace_s: must be finite and >= 0, got {self.renew_grace_s}"
-            )
+        _nonnegative_fields(self, "slow", "renew_grace_s")
 
 
 @dataclass(frozen=True, slots=True)

@@ -39,7 +39,7 @@ from hybrid_planner.scene_constraints import scene_constraints, stop_line_gap
 from hybrid_planner.switching import SwitchDecision, SwitchMemory, decide
 from hybrid_planner.traffic_rules import speed_cap
 from hybrid_planner.types import (
-    AgentKind,
+    VULNERABLE_KINDS,
     Candidates,
     CandidateStatus,
     Feedback,
@@ -524,9 +524,7 @@ class HybridPlanner:
     ) -> RewardInputs:
         path = proposal.paths[proposal.ego_path]
         line = path.line
-        vulnerable = np.isin(
-            pred.kinds, [AgentKind.PEDESTRIAN, AgentKind.BICYCLE, AgentKind.MOTORCYCLE]
-        )
+        vulnerable = np.isin(pred.kinds, VULNERABLE_KINDS)
         return RewardInputs(
             ego_length=scene.ego.length,
             ego_width=scene.ego.width,
@@ -809,12 +807,11 @@ def _make_generator(config: PlannerConfig) -> Any:
     if not config.learned.checkpoint:
         return None
     from learning.generator import LearnedGenerator
-    from learning.train import CheckpointError
 
     gen = LearnedGenerator.from_checkpoint(config.learned.checkpoint)
     _torch_threads(config)
     mc = gen.model.model_cfg
-    _check_horizon(config.learned.checkpoint, mc.horizon, mc.dt, config, CheckpointError)
+    _check_horizon(config.learned.checkpoint, mc.horizon, mc.dt, config)
     return gen
 
 
@@ -830,23 +827,22 @@ def _make_reward_head(config: PlannerConfig) -> Any:
     if not path:
         return None
     from learning.reward_head import LearnedReward
-    from learning.train import CheckpointError
 
     head = LearnedReward.from_checkpoint(path)
     _torch_threads(config)
     hc = head.model.cfg
-    _check_horizon(path, hc.horizon, hc.dt, config, CheckpointError)
+    _check_horizon(path, hc.horizon, hc.dt, config)
     return head
 
 
-def _check_horizon(
-    path: str, horizon: int, dt: float, config: PlannerConfig, error: type[Exception]
-) -> None:
-    """``error`` unless a model trained for ``horizon`` steps of ``dt`` [s] fits the
-    planner's ``fast.horizon_s`` / ``fast.dt``."""
-    t_n = int(round(config.fast.horizon_s / config.fast.dt))
+def _check_horizon(path: str, horizon: int, dt: float, config: PlannerConfig) -> None:
+    """``learning.train.CheckpointError`` unless a model trained for ``horizon`` steps of
+    ``dt`` [s] fits the planner's ``fast.horizon_s`` / ``fast.dt``."""
+    from learning.train import CheckpointError
+
+    t_n = config.fast.steps
     if horizon != t_n or not math.isclose(dt, config.fast.dt, rel_tol=1e-9):
-        raise error(
+        raise CheckpointError(
             f"{path}: trained for {horizon} steps of {dt} s, the planner plans {t_n} steps of "
             f"{config.fast.dt} s (fast.horizon_s / fast.dt)"
         )

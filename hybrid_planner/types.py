@@ -65,7 +65,11 @@ class AgentKind(IntEnum):
     @property
     def vulnerable(self) -> bool:
         """Pedestrians, cyclists and motorcyclists get wider safety margins."""
-        return self in (AgentKind.PEDESTRIAN, AgentKind.BICYCLE, AgentKind.MOTORCYCLE)
+        return self in VULNERABLE_KINDS
+
+
+VULNERABLE_KINDS = (AgentKind.PEDESTRIAN, AgentKind.BICYCLE, AgentKind.MOTORCYCLE)
+"""The kinds :attr:`AgentKind.vulnerable` names (for ``np.isin`` over arrays of kinds)."""
 
 
 class TrafficLightState(StrEnum):

@@ -21,7 +21,6 @@ learns the residual ``f_true - f_pred`` and its Laplace scale. The planner's own
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -32,8 +31,9 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from hybrid_planner.config import PlannerConfig
+from hybrid_planner.geometry import to_frame
 from hybrid_planner.reward import RewardConfig, RewardInputs, RewardTerm, combine, reward_terms
-from hybrid_planner.types import wrap_angle
+from hybrid_planner.types import VULNERABLE_KINDS, wrap_angle
 from learning.dataset import DatasetError, file_stem, load_npz, save_npz
 from learning.features import FeatureConfig, encode_scene
 
@@ -132,12 +132,9 @@ def rear_contacts(
     for k in np.flatnonzero(hit.any(axis=(1, 2))):
         t = int(np.flatnonzero(hit[k].any(axis=1))[0])
         ms = np.flatnonzero(hit[k, t])
-        ego = states[k, t]
-        c, s_ = math.cos(float(ego[2])), math.sin(float(ego[2]))
-        rel = boxes[t, ms, :2] - ego[:2]
-        along = c * rel[:, 0] + s_ * rel[:, 1]
-        nearest = int(np.argmin(np.hypot(rel[:, 0], rel[:, 1])))
-        out[k] = bool(along[nearest] < 0.0)
+        local = to_frame(boxes[t, ms, :2], states[k, t, :2], float(states[k, t, 2]))
+        nearest = int(np.argmin(np.hypot(local[:, 0], local[:, 1])))
+        out[k] = bool(local[nearest, 0] < 0.0)
     return out
 
 
@@ -205,11 +202,8 @@ class RewardArrays:
 def to_ego_frame(states: FloatArray, origin: FloatArray) -> FloatArray:
     """Centre states ``(..., 4)`` in the frame of ``origin (>=3,)`` (x, y, yaw): positions
     rotated and shifted, yaw relative, speed as is."""
-    c, s = math.cos(float(origin[2])), math.sin(float(origin[2]))
     out = np.array(states, dtype=np.float64)
-    dx, dy = out[..., 0] - origin[0], out[..., 1] - origin[1]
-    out[..., 0] = c * dx + s * dy
-    out[..., 1] = -s * dx + c * dy
+    out[..., :2] = to_frame(out[..., :2], origin[:2], float(origin[2]))
     out[..., 2] = wrap_angle(out[..., 2] - origin[2])
     return out
 
@@ -238,19 +232,16 @@ def build_reward_arrays(
         DatasetError: no files, or no sample in any of them.
         ScenarioFileError: a missing or malformed file.
     """
-    from hybrid_planner.planner import HybridPlanner
-    from hybrid_planner.runners.openloop import RecordedFile, cruise_speed, open_loop_config
-    from hybrid_planner.types import AgentKind
+    from hybrid_planner.runners.openloop import RecordedFile, open_loop_config, sample_planner
 
     if not files:
         raise DatasetError("no scenario files given")
     cfg = open_loop_config(config)
-    horizon = int(round(cfg.fast.horizon_s / cfg.fast.dt))
+    horizon = cfg.fast.steps
     dt = cfg.fast.dt
     scene_cols: dict[str, list[NDArray[Any]]] = {k: [] for k in SCENE_KEYS}
     cand_cols: dict[str, list[NDArray[Any]]] = {k: [] for k in CANDIDATE_KEYS}
     meta: list[tuple[str, int, int, int]] = []
-    vuln_kinds = [AgentKind.PEDESTRIAN, AgentKind.BICYCLE, AgentKind.MOTORCYCLE]
     for f in tqdm(list(files), desc="reward samples", disable=not progress):
         rec_file = RecordedFile(f, horizon * dt)
         for smp in rec_file.samples(stride_s, max_samples_per_file):
@@ -258,9 +249,7 @@ def build_reward_arrays(
             if rec is None:
                 continue
             scene = rec.scene
-            planner = HybridPlanner(
-                replace(cfg, fast=replace(cfg.fast, desired_speed=cruise_speed(scene.ego, cfg)))
-            )
+            planner = sample_planner(cfg, scene.ego)
             try:
                 result = planner.plan(scene)
                 predicted = planner.last_reward_inputs
@@ -268,7 +257,7 @@ def build_reward_arrays(
                 planner.close()
             assert predicted is not None
             boxes, valid = recorded_boxes(rec.others, rec.others_valid, rec_file.dt, horizon, dt)
-            vulnerable = np.isin(scene.agents.kinds, vuln_kinds)
+            vulnerable = np.isin(scene.agents.kinds, VULNERABLE_KINDS)
             recorded = hindsight_inputs(predicted, boxes, valid, vulnerable)
             states = result.candidates.states
             f_pred, f_true, agent_terms, agent_true = rewards_in_hindsight(

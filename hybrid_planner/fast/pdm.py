@@ -174,7 +174,7 @@ class PDMProposer:
             raise ValueError("fast.target_speed_factors and fast.lateral_offsets must be non-empty")
         self.config = config
         self.vehicle = vehicle
-        self.horizon = int(round(config.horizon_s / config.dt))
+        self.horizon = config.steps
 
     def desired_speed(self, scene: Scene, feedback: Feedback | None) -> float:
         """Cruise speed [m/s]: the limit (or the configured speed), or the slow pathway's

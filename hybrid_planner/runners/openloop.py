@@ -245,6 +245,13 @@ def cruise_speed(ego: EgoState, config: PlannerConfig) -> float:
     return v0 if v0 >= CRUISE_MIN else float(config.fast.desired_speed)
 
 
+def sample_planner(config: PlannerConfig, ego: EgoState) -> HybridPlanner:
+    """A new planner for one sample's cycle (``cruise="current"``): ``config`` with the
+    vehicle's speed now as its cruise speed (:func:`cruise_speed`)."""
+    fast = replace(config.fast, desired_speed=cruise_speed(ego, config))
+    return HybridPlanner(replace(config, fast=fast))
+
+
 def _future_boxes(agents: Agents, n: int) -> tuple[FloatArray, BoolArray]:
     """Boxes ``(n+1, M, 5)`` and validity ``(n+1, M)`` of every agent now and at the next ``n``
     recorded steps (sizes as now)."""
@@ -508,10 +515,8 @@ def _evaluate_sample(
     if shared is not None:
         planner = shared
         planner.reset()
-    else:  # the driver's speed now as the cruise speed
-        planner = HybridPlanner(
-            replace(cfg, fast=replace(cfg.fast, desired_speed=cruise_speed(ego, cfg)))
-        )
+    else:
+        planner = sample_planner(cfg, ego)
     planner.set_feedback(feedback)
     try:
         t0 = time.perf_counter()
