@@ -352,8 +352,10 @@ def cmd_openloop(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from learning.dataset import HOLDOUT, DatasetError, file_stem
+    from learning.dataset import HOLDOUT, STRIDE_S, DatasetError, file_stem
     from learning.model import ModelConfig
+    from learning.reward_data import DEFAULT_STRIDE_S
+    from learning.reward_head import HeadTrainConfig
     from learning.train import TrainConfig, plot_history, train_on_files
 
     if args.stage == "reward" and args.conditioned:
@@ -370,10 +372,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         unknown = sorted(set(holdout) - {file_stem(f) for f in files})
         if unknown:
             raise CliError(f"--holdout: no such file under {args.dir}: {', '.join(unknown)}")
-    stride = args.stride if args.stride is not None else STAGE_STRIDE_S[args.stage]
+    reward = args.stage == "reward"
+    stride = args.stride if args.stride is not None else (DEFAULT_STRIDE_S if reward else STRIDE_S)
     if not (math.isfinite(stride) and stride > 0):
         raise CliError(f"--stride: must be finite and > 0, got {stride}")
-    epochs = args.epochs if args.epochs is not None else STAGE_EPOCHS[args.stage]
+    default_epochs = (HeadTrainConfig() if reward else TrainConfig()).epochs
+    epochs = args.epochs if args.epochs is not None else default_epochs
     check_output(args.out, "--out")
     check_output(args.json, "--json")
     check_output(args.plot, "--plot")
@@ -407,13 +411,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.plot:
         plot_history(result, args.plot)
     return 0
-
-
-# the defaults of ``train`` per stage (not imported: torch loads on demand):
-# learning.dataset.STRIDE_S / learning.reward_data.DEFAULT_STRIDE_S, and the epochs of
-# learning.train.TrainConfig / learning.reward_head.HeadTrainConfig
-STAGE_STRIDE_S = {"generator": 0.2, "reward": 1.0}
-STAGE_EPOCHS = {"generator": 20, "reward": 10}
 
 
 def _train_reward(

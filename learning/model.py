@@ -51,21 +51,33 @@ class ModelConfig:
     conditioned: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "n_modes", "d_model", "n_heads", "n_layers"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"model.{name}: a positive int, got {v!r}")
-        if self.d_model % self.n_heads:
-            raise ValueError(
-                f"model.d_model ({self.d_model}) must be a multiple of n_heads ({self.n_heads})"
-            )
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"model.dt: finite and > 0, got {self.dt!r}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"model.dropout: in [0, 1), got {self.dropout!r}")
+        check_network("model", self, ("horizon", "n_modes", "d_model", "n_heads", "n_layers"))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def check_positive_ints(prefix: str, obj: Any, names: tuple[str, ...]) -> None:
+    """ValueError ``<prefix>.<name>: a positive int`` for each of ``names`` that is not."""
+    for name in names:
+        v = getattr(obj, name)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{prefix}.{name}: a positive int, got {v!r}")
+
+
+def check_network(prefix: str, obj: Any, ints: tuple[str, ...]) -> None:
+    """The checks of a network configuration (``ModelConfig``, the reward head's): the
+    positive ints ``ints``, ``d_model`` a multiple of ``n_heads``, ``dt`` finite and > 0,
+    ``dropout`` in [0, 1)."""
+    check_positive_ints(prefix, obj, ints)
+    if obj.d_model % obj.n_heads:
+        raise ValueError(
+            f"{prefix}.d_model ({obj.d_model}) must be a multiple of n_heads ({obj.n_heads})"
+        )
+    if not (math.isfinite(obj.dt) and obj.dt > 0):
+        raise ValueError(f"{prefix}.dt: finite and > 0, got {obj.dt!r}")
+    if not 0.0 <= obj.dropout < 1.0:
+        raise ValueError(f"{prefix}.dropout: in [0, 1), got {obj.dropout!r}")
 
 
 def _mlp(d_in: int, d: int) -> nn.Sequential:

@@ -45,7 +45,7 @@ from hybrid_planner.reward import RewardTerm
 from hybrid_planner.types import Scene
 from learning.dataset import DatasetError, file_stem, split_built, split_files
 from learning.features import POS_SCALE, SPEED_SCALE, FeatureConfig, empty_scene, mirror_signs
-from learning.model import SceneEncoder, _mlp
+from learning.model import SceneEncoder, _mlp, check_network
 from learning.reward_data import (
     AGENT_TERMS,
     DEFAULT_MAX_PER_FILE,
@@ -56,11 +56,13 @@ from learning.reward_data import (
 )
 from learning.train import (
     CheckpointError,
+    check_training,
     make_optimizer,
     mirrored,
     optimizer_step,
     read_checkpoint,
     seeded,
+    tensors,
     write_checkpoint,
 )
 
@@ -85,24 +87,13 @@ class RewardHeadConfig:
     dropout: float = 0.2
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "sample_every", "d_model", "n_heads", "n_layers"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"reward_head.{name}: a positive int, got {v!r}")
+        ints = ("horizon", "sample_every", "d_model", "n_heads", "n_layers")
+        check_network("reward_head", self, ints)
         if self.sample_every > self.horizon:
             raise ValueError(
                 f"reward_head.sample_every ({self.sample_every}) exceeds the horizon "
                 f"({self.horizon})"
             )
-        if self.d_model % self.n_heads:
-            raise ValueError(
-                f"reward_head.d_model ({self.d_model}) must be a multiple of n_heads "
-                f"({self.n_heads})"
-            )
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"reward_head.dt: finite and > 0, got {self.dt!r}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"reward_head.dropout: in [0, 1), got {self.dropout!r}")
 
     @property
     def steps(self) -> list[int]:
@@ -229,10 +220,7 @@ def to_batch(arrays: RewardArrays, cfg: RewardHeadConfig) -> dict[str, Tensor]:
     ``mask``, ``y_pred``, ``y_true`` (log-costs) and ``b_rule``, ``rank_score``, ``f_pred``,
     ``f_true``."""
     d = arrays.data
-    out: dict[str, Tensor] = {}
-    for k in SCENE_KEYS:
-        t = torch.from_numpy(np.ascontiguousarray(d[k]))
-        out[k] = t.bool() if k.endswith("_mask") else t.float()
+    out = tensors(d, SCENE_KEYS)
     out["cand"] = torch.from_numpy(
         candidate_features(d["cand_states"], d["agent_terms"], d["f_pred"], cfg)
     )
@@ -257,14 +245,7 @@ class HeadTrainConfig:
     threads: int = 0  # torch.set_num_threads for the run; 0 leaves torch's setting
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.mirror <= 1.0:
-            raise ValueError(f"head_train.mirror: in [0, 1], got {self.mirror!r}")
-        for name in ("epochs", "batch_size"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"head_train.{name}: a positive int, got {v!r}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"head_train.lr: finite and > 0, got {self.lr!r}")
+        check_training("head_train", self, shares=("mirror",), nonnegative=("lr", "weight_decay"))
 
 
 def constant_scale(arrays: RewardArrays) -> float:

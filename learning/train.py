@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -31,7 +31,7 @@ from hybrid_planner.types import MetaAction
 from learning.dataset import STRIDE_S, Arrays
 from learning.features import SPEED_SCALE, FeatureConfig, mirror_signs
 from learning.labels import ACTIONS
-from learning.model import ModelConfig, TrajectoryGenerator, wta_loss
+from learning.model import ModelConfig, TrajectoryGenerator, check_positive_ints, wta_loss
 
 FORMAT = "hybrid-planner/trajectory-generator"
 _SWAP = {"LEFT": "RIGHT", "RIGHT": "LEFT"}
@@ -63,25 +63,41 @@ class TrainConfig:
     threads: int = 0  # torch CPU threads, 0: torch's default
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"train.{name}: a positive int, got {v!r}")
-        for name in ("mirror", "cond_drop"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"train.{name}: a share in [0, 1], got {v!r}")
-        for name in ("lr", "weight_decay", "cls_weight"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0) or (name == "lr" and v == 0):
-                raise ValueError(f"train.{name}: finite and >= 0 (lr > 0), got {v!r}")
+        check_training(
+            "train",
+            self,
+            shares=("mirror", "cond_drop"),
+            nonnegative=("lr", "weight_decay", "cls_weight"),
+        )
+
+
+def check_training(
+    prefix: str, obj: Any, shares: tuple[str, ...], nonnegative: tuple[str, ...]
+) -> None:
+    """The checks of an optimisation configuration (``TrainConfig``, the reward head's):
+    ``epochs`` and ``batch_size`` positive ints, the ``shares`` in [0, 1], the
+    ``nonnegative`` numbers finite and >= 0 (``lr`` > 0)."""
+    check_positive_ints(prefix, obj, ("epochs", "batch_size"))
+    for name in shares:
+        v = getattr(obj, name)
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"{prefix}.{name}: a share in [0, 1], got {v!r}")
+    for name in nonnegative:
+        v = getattr(obj, name)
+        if not (math.isfinite(v) and v >= 0) or (name == "lr" and v == 0):
+            raise ValueError(f"{prefix}.{name}: finite and >= 0 (lr > 0), got {v!r}")
 
 
 def to_tensors(arrays: Arrays) -> dict[str, torch.Tensor]:
     """The arrays as tensors (float32, masks bool)."""
+    return tensors(arrays.data, tuple(arrays.data))
+
+
+def tensors(data: dict[str, Any], keys: Sequence[str]) -> dict[str, torch.Tensor]:
+    """``data[k]`` for each of ``keys`` as a tensor: float32, bool for the ``*_mask`` keys."""
     out = {}
-    for k, v in arrays.data.items():
-        t = torch.from_numpy(np.ascontiguousarray(v))
+    for k in keys:
+        t = torch.from_numpy(np.ascontiguousarray(data[k]))
         out[k] = t.bool() if k.endswith("_mask") else t.float()
     return out
 
