@@ -191,7 +191,12 @@ class RewardHead(SceneEncoder):
         """``batch``: the scene keys of :func:`learning.features.encode_scene` with a leading
         ``(B,)``, and ``cand (B, K, candidate_dim)``."""
         enc, pad = self.encode_tokens(batch)
-        q = self.cand_enc(batch["cand"])
+        return self.score(enc, pad, batch["cand"])
+
+    def score(self, enc: Tensor, pad: Tensor, cand: Tensor) -> tuple[Tensor, Tensor]:
+        """``(delta, log_b)`` of candidates ``cand (B, K, candidate_dim)`` in scenes already
+        encoded (:meth:`encode_tokens`: ``enc``, ``pad``)."""
+        q = self.cand_enc(cand)
         att, _ = self.cross(q, enc, enc, key_padding_mask=pad, need_weights=False)
         h = torch.cat((att + q, q), dim=-1)
         out = self.out(h)
@@ -613,7 +618,7 @@ class LearnedReward:
         self.meta = meta or {}
         self.last_ms = 0.0  # the last call's network time [ms]
         self._scene: Scene | None = None  # the last scene encoded (held: its tokens are)
-        self._scene_batch: dict[str, Tensor] = {}
+        self._tokens: tuple[Tensor, Tensor] | None = None  # its encoded tokens and padding
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> LearnedReward:
@@ -631,23 +636,24 @@ class LearnedReward:
         """``(delta (K,), b (K,))`` for the candidates ``states (K, T+1, 4)`` (scene frame)
         with their predicted F ``f_pred (K,)`` and raw reward terms ``terms (K, n_terms)``
         (:func:`hybrid_planner.reward.reward_terms`, against the predicted agents): the
-        log-cost correction and the Laplace scale in F's units. The
-        scene's tokens are encoded once per scene (the refinement scores again in the same
-        cycle)."""
+        log-cost correction and the Laplace scale in F's units. The scene is encoded (its
+        features and the transformer over them) once per scene: the refinement scores again
+        in the same cycle."""
         from learning.features import encode_scene
         from learning.reward_data import to_ego_frame
 
         t0 = time.perf_counter()
-        if scene is not self._scene:
+        if self._tokens is None or scene is not self._scene:
             enc = encode_scene(scene, self.model.feature_cfg)
-            self._scene_batch = {k: torch.from_numpy(v)[None] for k, v in enc.items()}
+            self._tokens = self.model.encode_tokens(
+                {k: torch.from_numpy(v)[None] for k, v in enc.items()}
+            )
             self._scene = scene
         local = to_ego_frame(states, scene.ego.state)
-        batch = dict(self._scene_batch)
-        batch["cand"] = torch.from_numpy(
+        cand = torch.from_numpy(
             candidate_features(local, terms[:, list(AGENT_TERMS)], f_pred, self.model.cfg)
         )[None]
-        delta_t, log_b = self.model(batch)
+        delta_t, log_b = self.model.score(*self._tokens, cand)
         delta = delta_t[0].double().numpy()
         b = torch.exp(log_b[0]).double().numpy()
         self.last_ms = 1e3 * (time.perf_counter() - t0)

@@ -117,9 +117,9 @@ def test_the_scene_is_encoded_once_per_scene(tmp_path: Path) -> None:
     terms = np.zeros((3, 12))
     f = np.full(3, -2.0)
     d1, b1 = head.scales(scene, states, f, terms)
-    cached = head._scene_batch
+    cached = head._tokens
     d2, b2 = head.scales(scene, states[:1], f[:1], terms[:1])
-    assert head._scene_batch is cached
+    assert head._tokens is cached
     np.testing.assert_allclose(d2, d1[:1], rtol=1e-6)
     np.testing.assert_allclose(b2, b1[:1], rtol=1e-6)
 
