@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -90,22 +89,12 @@ def reliability_curve(
     arrays: Any, delta: np.ndarray, b: np.ndarray, b_const: np.ndarray
 ) -> dict[str, list[float]]:
     """Empirical coverage of the central intervals at 10 levels, per method."""
-    from learning.reward_head import LOG_B_MIN, log_cost
+    from learning.reward_head import coverage, method_residuals
 
-    d = arrays.data
-    mask = d["cand_mask"]
-    y_pred = log_cost(d["f_pred"])
-    resid = (log_cost(d["f_true"]) - y_pred)[mask]
-    scales = {
-        "learned": (resid - delta[mask], b[mask]),
-        "rule": (resid, (d["b_rule"] / np.exp(y_pred))[mask]),
-        "constant": (resid, np.broadcast_to(b_const[:, None], mask.shape)[mask]),
-    }
     levels = [0.1 * i for i in range(1, 10)] + [0.95]
     out: dict[str, list[float]] = {"levels": levels}
-    for m, (r, sc) in scales.items():
-        sc = np.maximum(sc, math.exp(LOG_B_MIN))
-        out[m] = [float(np.mean(np.abs(r) <= -sc * math.log(1.0 - q))) for q in levels]
+    for m, (r, sc) in method_residuals(arrays, delta, b, b_const).items():
+        out[m] = [coverage(r, sc, q) for q in levels]
     return out
 
 

@@ -335,12 +335,38 @@ def _spearman(a: FloatArray, b: FloatArray) -> float:
     return float(spearmanr(a, b).statistic)
 
 
+def coverage(resid: FloatArray, b: FloatArray, q: float) -> float:
+    """The share of ``resid`` inside the central ``q`` interval of Laplace(0, ``b``)."""
+    return float(np.mean(np.abs(resid) <= -b * math.log(1.0 - q)))
+
+
+def method_residuals(
+    arrays: RewardArrays, delta: FloatArray, b: FloatArray, b_const: Any
+) -> dict[str, tuple[FloatArray, FloatArray]]:
+    """For ``learned`` (the head's ``delta``, ``b`` ``(N, K)``), ``rule`` (the planner's
+    scale moved to log-cost by ``b / (1 + cost)``, first order; no correction) and
+    ``constant`` (``b_const``, a float or one per sample ``(N,)``; no correction): the
+    residuals of the usable candidates' hindsight log-cost and the Laplace scales the method
+    gives them (at least ``exp(LOG_B_MIN)``)."""
+    d = arrays.data
+    mask = d["cand_mask"]
+    y_pred = log_cost(d["f_pred"])
+    resid = (log_cost(d["f_true"]) - y_pred)[mask]
+    b_rule = d["b_rule"] / (1.0 + np.expm1(y_pred))
+    b_c = np.broadcast_to(np.reshape(np.asarray(b_const, dtype=np.float64), (-1, 1)), mask.shape)
+    floor = math.exp(LOG_B_MIN)
+    return {
+        "learned": (resid - delta[mask], np.maximum(b[mask], floor)),
+        "rule": (resid, np.maximum(b_rule[mask], floor)),
+        "constant": (resid, np.maximum(b_c[mask], floor)),
+    }
+
+
 def _laplace_scores(resid: FloatArray, b: FloatArray) -> dict[str, Any]:
     """NLL, MAE and interval coverages of Laplace(0, b) for the residuals ``resid``, and the
     rank correlation of ``b`` with ``|resid|``."""
-    b = np.maximum(b, math.exp(LOG_B_MIN))
     nll = math.log(2.0) + np.log(b) + np.abs(resid) / b
-    cover = {f"{q:g}": float(np.mean(np.abs(resid) <= -b * math.log(1.0 - q))) for q in COVERAGE}
+    cover = {f"{q:g}": coverage(resid, b, q) for q in COVERAGE}
     return {
         "nll": float(np.mean(nll)),
         "mae": float(np.mean(np.abs(resid))),
@@ -384,20 +410,13 @@ def evaluate_predictions(
     hindsight (``choice``, :func:`choice_scores`); how well the chosen candidate's scale
     flags plans that turned out badly (``flags``, :func:`flag_scores`); ``samples``,
     ``candidates``."""
-    d = arrays.data
-    mask = d["cand_mask"]
-    y_pred = log_cost(d["f_pred"])
-    resid = (log_cost(d["f_true"]) - y_pred)[mask]
-    b_rule = d["b_rule"] / (1.0 + np.expm1(y_pred))  # first order, to log-cost
-    b_c = np.broadcast_to(np.reshape(np.asarray(b_const, dtype=np.float64), (-1, 1)), mask.shape)
     out: dict[str, Any] = {
         "samples": len(arrays),
-        "candidates": int(mask.sum()),
-        "learned": _laplace_scores(resid - delta[mask], b[mask]),
-        "rule": _laplace_scores(resid, b_rule[mask]),
-        "constant": _laplace_scores(resid, b_c[mask]),
+        "candidates": int(arrays.data["cand_mask"].sum()),
         "constant_b": float(np.mean(b_const)),
     }
+    for method, (resid, scale) in method_residuals(arrays, delta, b, b_const).items():
+        out[method] = _laplace_scores(resid, scale)
     out["choice"] = choice_scores(arrays, delta)
     out["flags"] = flag_scores(arrays, delta, b)
     return out
