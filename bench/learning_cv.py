@@ -58,17 +58,24 @@ FOLDS: tuple[tuple[str, ...], ...] = (
 )
 
 
+def folded_files(root: Path) -> list[Path]:
+    """The ``*.cr.xml`` files under ``root`` (sorted), which ``FOLDS`` must cover exactly
+    (SystemExit otherwise: a cross-validation over other files is no cross-validation)."""
+    from learning.dataset import file_stem
+
+    files = sorted(root.rglob("*.cr.xml"))
+    if sorted(s for fold in FOLDS for s in fold) != sorted(file_stem(f) for f in files):
+        raise SystemExit(f"the folds do not cover the files under {root} exactly")
+    return files
+
+
 def main() -> None:
     from learning.dataset import file_stem
     from learning.train import TrainConfig, train_on_files
 
     args = parser(__doc__).parse_args()
     root = Path(args.data)
-    files = sorted(root.rglob("*.cr.xml"))
-    stems = {file_stem(f) for f in files}
-    folded = [s for fold in FOLDS for s in fold]
-    if sorted(folded) != sorted(stems):
-        raise SystemExit(f"the folds do not cover the files under {args.data} exactly")
+    files = folded_files(root)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = variant_config(args.variant)

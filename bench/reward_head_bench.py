@@ -37,7 +37,7 @@ import numpy as np
 
 from bench.commonroad_bench import comfort, variant_config
 from bench.learning_bench import closed_loop_rows, parser
-from bench.learning_cv import FOLDS
+from bench.learning_cv import FOLDS, folded_files
 from hybrid_planner.runners.benchmark import run_benchmark, summarize
 
 METHODS = ("learned", "rule", "constant")
@@ -115,10 +115,7 @@ def main() -> None:
     ap.set_defaults(epochs=HeadTrainConfig().epochs)
     ap.add_argument("--no-closed-loop", action="store_true", help="open loop only")
     args = ap.parse_args()
-    root = Path(args.data)
-    files = sorted(root.rglob("*.cr.xml"))
-    if sorted(s for fold in FOLDS for s in fold) != sorted(file_stem(f) for f in files):
-        raise SystemExit(f"the folds do not cover the files under {args.data} exactly")
+    files = folded_files(Path(args.data))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     arrays = build_reward_arrays(files, FeatureConfig())

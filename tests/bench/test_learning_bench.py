@@ -58,3 +58,13 @@ def test_the_cross_validation_folds_partition_the_files() -> None:
     folded = [s for fold in FOLDS for s in fold]
     assert sorted(folded) == stems and len(set(folded)) == len(folded)
     assert FOLDS[0] == HOLDOUT
+
+
+def test_folded_files_refuses_a_folder_the_folds_do_not_cover() -> None:
+    from bench.learning_cv import FOLDS, folded_files
+    from tests.hybrid_planner.data_paths import data_dir
+
+    root = data_dir()  # skips without the shared data (fails under CI=true)
+    assert len(folded_files(root)) == sum(len(f) for f in FOLDS)
+    with pytest.raises(SystemExit, match="do not cover"):
+        folded_files(root / "SinD")
