@@ -2,7 +2,8 @@
 
 N_C lateral options (the current lane's centreline with lateral offsets, the left and right
 neighbour lanes) x N_K longitudinal profiles (IDM towards several target speeds, stopping for
-leading agents, active stop lines and red lights) are forward-simulated on CommonRoad's
+leading agents, active stop lines and red lights; above a target speed the improved IDM's
+free-road term, :func:`free_road_term`) are forward-simulated on CommonRoad's
 kinematic single-track model with a pure-pursuit path tracker, all K candidates at once. Every
 proposal is kinematically feasible by construction: steering rate, steering angle, engine and
 friction-circle limits are applied at each step, and the vehicle never reverses.
@@ -162,6 +163,48 @@ def end_gap_ok(
     need = min_gap + v * reaction_s + np.maximum(v * v - vo * vo, 0.0) / (2.0 * decel)
     gap = np.asarray(obs_s, dtype=np.float64) - np.asarray(s_front, dtype=np.float64)[:, None]
     return np.all(~np.isfinite(obs_s) | (gap >= need), axis=1)
+
+
+IDM_DELTA = 4.0  # [-] the IDM's acceleration exponent
+
+
+def free_road_term(
+    v: FloatArray,
+    v_target: FloatArray,
+    v_allow: FloatArray,
+    accel: float,
+    decel: float,
+) -> FloatArray:
+    """The free-road part of the proposals' IDM, ``a_free / accel`` [-] (the IDM's acceleration
+    is ``accel (free - (s* / s)^2)``).
+
+    The IDM's ``1 - (v / v0)^4`` with ``v0 = min(v_target, v_allow)`` for the allowed speed
+    (the lanes' limits and the curves ahead, as a braking profile: the IDM tracks it closely,
+    braking hard once above it), but above the *target* speed alone (a cruise speed, a
+    slow-pathway ``v_target`` / DECELERATE, a lower target of the candidate set) the free-road
+    term of the improved IDM (Treiber & Kesting, Traffic Flow Dynamics, Springer 2013, ch. 11):
+    ``-(decel / accel) (1 - (v_target / v)^(4 accel / decel))``, i.e. at most ``decel``
+    [m/s^2] of braking however far above the target, where the IDM's term asks for more the
+    more the target drops (``accel (1 - 1.5^4) = -6.1 m/s^2`` at 1.5 times the target with
+    accel 1.5 m/s^2). Both speeds are floored at 0.1 m/s (a target of 0 is a stop, which the
+    proposer handles apart).
+
+    Args:
+        v: ``(...)`` [m/s] speed (>= 0).
+        v_target: ``(...)`` [m/s] target speed.
+        v_allow: ``(...)`` [m/s] allowed speed.
+        accel: [m/s^2] the IDM's maximum acceleration a (> 0).
+        decel: [m/s^2] its comfortable deceleration b (> 0).
+
+    Returns:
+        ``(...)`` the term, broadcast over the inputs; equal to the IDM's where ``v <= v_target``.
+    """
+    v = np.asarray(v, dtype=np.float64)
+    vt = np.maximum(np.asarray(v_target, dtype=np.float64), 0.1)
+    va = np.maximum(np.asarray(v_allow, dtype=np.float64), 0.1)
+    idm = 1.0 - (v / vt) ** IDM_DELTA
+    above = -(decel / accel) * (1.0 - (vt / np.maximum(v, 0.1)) ** (IDM_DELTA * accel / decel))
+    return np.minimum(np.where(v > vt, above, idm), 1.0 - (v / va) ** IDM_DELTA)
 
 
 class PDMProposer:
@@ -483,8 +526,12 @@ class PDMProposer:
         pad_flat = pad.reshape(2, k * n_pad)
         cs = ps[path_index]
         front_tab = (cs + p.length / 2.0).ravel()  # ego front's arc length at each path point
-        v0_tab = np.minimum(np.maximum(target, 0.0)[:, None], v_allow[path_index])  # IDM v0
-        v0_floor = np.maximum(v0_tab, 0.1).ravel()
+        # IDM v0 = min(target speed, allowed speed); the two enter the free-road term apart
+        # (free_road_term): only above the allowed speed does the IDM brake as hard as it does
+        v_allow_k = v_allow[path_index]
+        v0_tab = np.minimum(np.maximum(target, 0.0)[:, None], v_allow_k)
+        v_target_floor = np.maximum(target, 0.1)  # (K,)
+        v_allow_floor = np.maximum(v_allow_k, 0.1).ravel()
         v0_stop = (v0_tab < 0.1).ravel()
 
         ego = scene.ego
@@ -518,8 +565,10 @@ class PDMProposer:
         look_min, look_gain = c(cfg.lookahead_min), c(cfg.lookahead_gain)
         s0, headway, a_idm = c(cfg.idm_min_gap), c(cfg.idm_time_headway), c(cfg.idm_accel)
         two_sqrt_ab = c(2.0 * np.sqrt(cfg.idm_accel * cfg.idm_decel))
+        above_gain = c(cfg.idm_decel / cfg.idm_accel)
+        above_exp = c(IDM_DELTA * cfg.idm_accel / cfg.idm_decel)
         dec = c(-cfg.max_decel)
-        four = c(4.0)
+        four = c(IDM_DELTA)
         cos_sin = np.empty((2, k))
         np.cos(yaw, cos_sin[0])
         np.sin(yaw, cos_sin[1])
@@ -549,7 +598,13 @@ class PDMProposer:
             gap = gap_all.take(lead)
             v_lead = obs_v_k[i].take(lead)
             s_star = s0 + np.maximum(zero, v * headway + v * (v - v_lead) / two_sqrt_ab)
-            free = one - (v / v0_floor.take(at)) ** four
+            # (free_road_term, inlined on the loop's 0-d constants)
+            free = one - (v / v_target_floor) ** four
+            over = v > v_target_floor
+            if over.any():
+                above = -above_gain * (one - (v_target_floor / np.maximum(v, tenth)) ** above_exp)
+                np.copyto(free, above, where=over)
+            np.minimum(free, one - (v / v_allow_floor.take(at)) ** four, out=free)
             np.putmask(free, v0_stop.take(at), -v1)
             # no obstacle ahead: gap = inf and this term is exactly 0
             interaction = (s_star / np.maximum(gap, tenth)) ** two

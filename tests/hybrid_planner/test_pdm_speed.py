@@ -8,7 +8,10 @@ the inputs keeps the comparison about the simulation alone: changes to predictio
 or config defaults do not invalidate it.
 
 The file was written by ``python -m tests.hybrid_planner.test_pdm_speed`` (see ``_write``);
-regenerate it only when the proposer's behaviour is changed on purpose.
+regenerate it only when the proposer's behaviour is changed on purpose. Regenerated in round 17
+for the improved IDM's free-road term above the target speed (``free_road_term``): in the three
+scenes whose inputs were unchanged, exactly the candidates that had been faster than their
+target speed changed (19 of 70); the curve scene's stored inputs had drifted since d9b4032.
 """
 
 from __future__ import annotations
