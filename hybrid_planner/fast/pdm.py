@@ -166,6 +166,22 @@ def end_gap_ok(
 
 
 IDM_DELTA = 4.0  # [-] the IDM's acceleration exponent
+ABOVE_TARGET_MIN_SHARE = 1e-3  # [-] floor of a target's share in above_target_decel
+
+
+def above_target_decel(target: FloatArray, decel: float) -> FloatArray:
+    """``(K,)`` [m/s^2] the most a proposal brakes above its target speed when nothing else
+    asks for it (:func:`free_road_term`): ``decel / f`` with ``f`` its target speed as a share
+    of the highest of the set (floored at ``ABOVE_TARGET_MIN_SHARE``), so the candidate that
+    aims at the cruise speed slows at most at ``decel`` (``fast.idm_decel``), one aiming at
+    30 % of it at up to ``decel / 0.3``; every acceleration is then clipped to
+    ``fast.max_decel``. The set's slower targets stay its harder-braking options: with one
+    cap for all (round 17's first version) highway-env's intersection crashed more (25 vs 21
+    of 150 seeds; docs/results.md)."""
+    t = np.maximum(np.asarray(target, dtype=np.float64), 0.0)
+    top = float(t.max()) if t.size else 0.0
+    share = np.maximum(t / top, ABOVE_TARGET_MIN_SHARE) if top > 0.0 else np.ones_like(t)
+    return decel / share
 
 
 def free_road_term(
@@ -173,7 +189,7 @@ def free_road_term(
     v_target: FloatArray,
     v_allow: FloatArray,
     accel: float,
-    decel: float,
+    decel: FloatArray | float,
 ) -> FloatArray:
     """The free-road part of the proposals' IDM, ``a_free / accel`` [-] (the IDM's acceleration
     is ``accel (free - (s* / s)^2)``).
@@ -187,14 +203,15 @@ def free_road_term(
     [m/s^2] of braking however far above the target, where the IDM's term asks for more the
     more the target drops (``accel (1 - 1.5^4) = -6.1 m/s^2`` at 1.5 times the target with
     accel 1.5 m/s^2). Both speeds are floored at 0.1 m/s (a target of 0 is a stop, which the
-    proposer handles apart).
+    proposer handles apart). The proposer's ``decel`` is :func:`above_target_decel`.
 
     Args:
         v: ``(...)`` [m/s] speed (>= 0).
         v_target: ``(...)`` [m/s] target speed.
         v_allow: ``(...)`` [m/s] allowed speed.
         accel: [m/s^2] the IDM's maximum acceleration a (> 0).
-        decel: [m/s^2] its comfortable deceleration b (> 0).
+        decel: ``(...)`` or scalar [m/s^2] the most it brakes above the target (> 0; the
+            improved IDM's b).
 
     Returns:
         ``(...)`` the term, broadcast over the inputs; equal to the IDM's where ``v <= v_target``.
@@ -203,7 +220,8 @@ def free_road_term(
     vt = np.maximum(np.asarray(v_target, dtype=np.float64), 0.1)
     va = np.maximum(np.asarray(v_allow, dtype=np.float64), 0.1)
     idm = 1.0 - (v / vt) ** IDM_DELTA
-    above = -(decel / accel) * (1.0 - (vt / np.maximum(v, 0.1)) ** (IDM_DELTA * accel / decel))
+    b = np.asarray(decel, dtype=np.float64)
+    above = -(b / accel) * (1.0 - (vt / np.maximum(v, 0.1)) ** ((IDM_DELTA * accel) / b))
     return np.minimum(np.where(v > vt, above, idm), 1.0 - (v / va) ** IDM_DELTA)
 
 
@@ -531,6 +549,12 @@ class PDMProposer:
         v_allow_k = v_allow[path_index]
         v0_tab = np.minimum(np.maximum(target, 0.0)[:, None], v_allow_k)
         v_target_floor = np.maximum(target, 0.1)  # (K,)
+        # above its target speed a candidate brakes at most idm_decel / f, f its target as a
+        # share of the set's highest (free_road_term): the slower targets stay the set's
+        # harder-braking options
+        above_cap = above_target_decel(target, cfg.idm_decel)
+        above_gain = above_cap / cfg.idm_accel
+        above_exp = (IDM_DELTA * cfg.idm_accel) / above_cap
         v_allow_floor = np.maximum(v_allow_k, 0.1).ravel()
         v0_stop = (v0_tab < 0.1).ravel()
 
@@ -565,8 +589,6 @@ class PDMProposer:
         look_min, look_gain = c(cfg.lookahead_min), c(cfg.lookahead_gain)
         s0, headway, a_idm = c(cfg.idm_min_gap), c(cfg.idm_time_headway), c(cfg.idm_accel)
         two_sqrt_ab = c(2.0 * np.sqrt(cfg.idm_accel * cfg.idm_decel))
-        above_gain = c(cfg.idm_decel / cfg.idm_accel)
-        above_exp = c(IDM_DELTA * cfg.idm_accel / cfg.idm_decel)
         dec = c(-cfg.max_decel)
         four = c(IDM_DELTA)
         cos_sin = np.empty((2, k))

@@ -1,5 +1,6 @@
 """The proposals' free-road term: the IDM's below the target speed and above the allowed speed,
-the improved IDM's (at most ``idm_decel`` of braking) above the target alone."""
+the improved IDM's above the target alone (at most ``idm_decel / f`` of braking, f the target's
+share of the candidate set's highest)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,12 @@ import numpy as np
 import pytest
 
 from hybrid_planner.config import FastConfig, PlannerConfig, SlowConfig
-from hybrid_planner.fast.pdm import IDM_DELTA, free_road_term
+from hybrid_planner.fast.pdm import (
+    ABOVE_TARGET_MIN_SHARE,
+    IDM_DELTA,
+    above_target_decel,
+    free_road_term,
+)
 from hybrid_planner.lane_graph import LaneGraph
 from hybrid_planner.planner import HybridPlanner
 from hybrid_planner.prediction import Predictor
@@ -52,11 +58,23 @@ def test_speeds_are_floored_and_broadcast() -> None:
     np.testing.assert_array_equal(got, 1.0)  # standing: nothing to brake
 
 
+def test_above_target_decel_grows_as_the_target_share_falls() -> None:
+    target = np.array([0.0, 3.0, 6.0, 8.5, 10.0, 10.0])
+    got = above_target_decel(target, 3.0)
+    np.testing.assert_allclose(got, [3.0 / ABOVE_TARGET_MIN_SHARE, 10.0, 5.0, 3.0 / 0.85, 3.0, 3.0])
+    np.testing.assert_array_equal(above_target_decel(np.zeros(3), 3.0), 3.0)  # all stops
+    assert above_target_decel(np.zeros(0), 3.0).shape == (0,)
+    # a larger cap brakes harder at the same speed, a cap of b is the improved IDM's
+    v = np.array([12.0])
+    soft, hard = (free_road_term(v, 6.0, np.inf, A, b)[0] for b in (3.0, 6.0))
+    assert hard < soft < 0.0
+
+
 def test_proposals_slow_to_a_lower_target_at_most_at_idm_decel() -> None:
-    """A DECELERATE answer to 15 m/s at 25 m/s on a free road: the candidate aiming at 15 m/s
-    starts braking at the improved IDM's rate (the IDM's term would ask for 1.5 (1 - (5/3)^4)
-    = -9.8 m/s^2, clipped to ``max_decel``), and its first acceleration is the loop's inlined
-    copy of :func:`free_road_term`."""
+    """A DECELERATE answer to 15 m/s at 25 m/s on a free road: the candidates aiming at 15 m/s
+    (the set's highest target) start braking at the improved IDM's rate (the IDM's term would
+    ask for 1.5 (1 - (5/3)^4) = -9.8 m/s^2, clipped to ``max_decel``), those aiming lower
+    harder, each at the loop's inlined copy of :func:`free_road_term`."""
     scene = straight_road_scene(v=25.0)
     feedback = Feedback((MetaAction.DECELERATE,), PlanningState(), 15.0, expires_at=100.0)
     planner = HybridPlanner(PlannerConfig(slow=SlowConfig(enabled=False)))
@@ -67,12 +85,14 @@ def test_proposals_slow_to_a_lower_target_at_most_at_idm_decel() -> None:
     aim = np.flatnonzero(np.isclose(prop.target_speed, 15.0))
     assert aim.size
     cfg = planner.config.fast
+    caps = above_target_decel(prop.target_speed, cfg.idm_decel)
+    np.testing.assert_array_equal(caps[aim], cfg.idm_decel)
+    first = cfg.idm_accel * free_road_term(25.0, prop.target_speed, 30.0, cfg.idm_accel, caps)
+    moving = prop.target_speed > 0.0
+    np.testing.assert_allclose(accel[moving, 0], np.maximum(first[moving], -cfg.max_decel))
     for k in aim:
-        assert accel[k, 0] == pytest.approx(
-            cfg.idm_accel * float(free_road_term(25.0, 15.0, 30.0, cfg.idm_accel, cfg.idm_decel)),
-            abs=1e-12,
-        )
         assert np.all(accel[k] >= -cfg.idm_decel - 1e-12)
         v = prop.candidates.states[k, :, 3]
         assert np.all(np.diff(v) < 0.0) and v[-1] > 15.0
-    assert cfg.max_decel > cfg.idm_decel
+    lower = np.flatnonzero(moving & (prop.target_speed < 14.0))
+    assert lower.size and np.all(accel[lower, 0] < accel[aim[0], 0])
