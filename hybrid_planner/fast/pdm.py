@@ -166,6 +166,7 @@ def end_gap_ok(
 
 
 IDM_DELTA = 4.0  # [-] the IDM's acceleration exponent
+IDM_V0_FLOOR = 0.1  # [m/s] the least target / allowed speed the IDM divides by (below: a stop)
 ABOVE_TARGET_MIN_SHARE = 1e-3  # [-] floor of a target's share in above_target_decel
 
 
@@ -202,8 +203,8 @@ def free_road_term(
     ``-(decel / accel) (1 - (v_target / v)^(4 accel / decel))``, i.e. at most ``decel``
     [m/s^2] of braking however far above the target, where the IDM's term asks for more the
     more the target drops (``accel (1 - 1.5^4) = -6.1 m/s^2`` at 1.5 times the target with
-    accel 1.5 m/s^2). Both speeds are floored at 0.1 m/s (a target of 0 is a stop, which the
-    proposer handles apart). The proposer's ``decel`` is :func:`above_target_decel`.
+    accel 1.5 m/s^2). Both speeds are floored at ``IDM_V0_FLOOR`` (0.1 m/s; a target of 0 is a stop,
+    which the proposer handles apart). The proposer's ``decel`` is :func:`above_target_decel`.
 
     Args:
         v: ``(...)`` [m/s] speed (>= 0).
@@ -217,11 +218,11 @@ def free_road_term(
         ``(...)`` the term, broadcast over the inputs; equal to the IDM's where ``v <= v_target``.
     """
     v = np.asarray(v, dtype=np.float64)
-    vt = np.maximum(np.asarray(v_target, dtype=np.float64), 0.1)
-    va = np.maximum(np.asarray(v_allow, dtype=np.float64), 0.1)
+    vt = np.maximum(np.asarray(v_target, dtype=np.float64), IDM_V0_FLOOR)
+    va = np.maximum(np.asarray(v_allow, dtype=np.float64), IDM_V0_FLOOR)
     idm = 1.0 - (v / vt) ** IDM_DELTA
     b = np.asarray(decel, dtype=np.float64)
-    above = -(b / accel) * (1.0 - (vt / np.maximum(v, 0.1)) ** ((IDM_DELTA * accel) / b))
+    above = -(b / accel) * (1.0 - (vt / np.maximum(v, IDM_V0_FLOOR)) ** ((IDM_DELTA * accel) / b))
     return np.minimum(np.where(v > vt, above, idm), 1.0 - (v / va) ** IDM_DELTA)
 
 
@@ -548,15 +549,15 @@ class PDMProposer:
         # (free_road_term): only above the allowed speed does the IDM brake as hard as it does
         v_allow_k = v_allow[path_index]
         v0_tab = np.minimum(np.maximum(target, 0.0)[:, None], v_allow_k)
-        v_target_floor = np.maximum(target, 0.1)  # (K,)
+        v_target_floor = np.maximum(target, IDM_V0_FLOOR)  # (K,)
         # above its target speed a candidate brakes at most idm_decel / f, f its target as a
         # share of the set's highest (free_road_term): the slower targets stay the set's
         # harder-braking options
         above_cap = above_target_decel(target, cfg.idm_decel)
         above_gain = above_cap / cfg.idm_accel
         above_exp = (IDM_DELTA * cfg.idm_accel) / above_cap
-        v_allow_floor = np.maximum(v_allow_k, 0.1).ravel()
-        v0_stop = (v0_tab < 0.1).ravel()
+        v_allow_floor = np.maximum(v_allow_k, IDM_V0_FLOOR).ravel()
+        v0_stop = (v0_tab < IDM_V0_FLOOR).ravel()
 
         ego = scene.ego
         x0 = np.broadcast_to(ego.state, (k, 4))
@@ -590,7 +591,7 @@ class PDMProposer:
         s0, headway, a_idm = c(cfg.idm_min_gap), c(cfg.idm_time_headway), c(cfg.idm_accel)
         two_sqrt_ab = c(2.0 * np.sqrt(cfg.idm_accel * cfg.idm_decel))
         dec = c(-cfg.max_decel)
-        four = c(IDM_DELTA)
+        four, v0_min = c(IDM_DELTA), c(IDM_V0_FLOOR)
         cos_sin = np.empty((2, k))
         np.cos(yaw, cos_sin[0])
         np.sin(yaw, cos_sin[1])
@@ -620,11 +621,11 @@ class PDMProposer:
             gap = gap_all.take(lead)
             v_lead = obs_v_k[i].take(lead)
             s_star = s0 + np.maximum(zero, v * headway + v * (v - v_lead) / two_sqrt_ab)
-            # (free_road_term, inlined on the loop's 0-d constants)
+            # (free_road_term, inlined: the same operations on the loop's arrays)
             free = one - (v / v_target_floor) ** four
             over = v > v_target_floor
             if over.any():
-                above = -above_gain * (one - (v_target_floor / np.maximum(v, tenth)) ** above_exp)
+                above = -above_gain * (one - (v_target_floor / np.maximum(v, v0_min)) ** above_exp)
                 np.copyto(free, above, where=over)
             np.minimum(free, one - (v / v_allow_floor.take(at)) ** four, out=free)
             np.putmask(free, v0_stop.take(at), -v1)
