@@ -152,6 +152,9 @@ def summarize(rows: list[dict[str, Any]], prediction: str) -> dict[str, Any]:
         "smoothed_bound_violation_max": max(
             (r.get("smoothed_bound_violation_max", 0.0) for r in ok), default=0.0
         ),
+        "execution_lat_error_max": max(
+            (r.get("execution_lat_error_max", 0.0) for r in ok), default=0.0
+        ),
         "dt_warnings": len(dt_warned),
         "solution_errors": sum(bool(r.get("solution_error")) for r in ok),
     }

@@ -46,7 +46,7 @@ from hybrid_planner.metrics import (
     travelled,
 )
 from hybrid_planner.planner import BOUND_TOL, HybridPlanner
-from hybrid_planner.runners.executor import plan_inputs
+from hybrid_planner.runners.executor import execution_error, plan_inputs
 from hybrid_planner.types import CandidateStatus, EgoState, PlanResult
 from solvers.constraints import ConstraintSet
 from solvers.dynamics import centre_state_to_ks, ks_step, ks_to_centre_state
@@ -146,6 +146,8 @@ def run_scenario(
     plan_violation = 0.0  # largest vehicle-bound violation of a chosen plan (mixed units)
     smoothed_violation = 0.0  # the same over every candidate a solver returned
     smoothed_beyond = 0  # such candidates beyond a vehicle bound by more than BOUND_TOL
+    exec_lat: list[float] = []  # per step: |executed centre - plan at dt| across the plan [m]
+    exec_yaw: list[float] = []  # per step: |executed yaw - plan's yaw at dt| [rad]
     status_counts: dict[str, int] = {}
     chosen_counts: dict[str, int] = {}  # cycles per source of the chosen candidate
     initial_in_goal = goal_reached(problem, k0, centre[0])
@@ -203,6 +205,9 @@ def run_scenario(
                 results.append(result)
             u = plan_inputs(ks, result.trajectory, scenario.dt, params)
             ks = ks_step(ks, u, scenario.dt, params, substeps=8)
+            lat_err, yaw_err = execution_error(ks, result.trajectory, scenario.dt, params)
+            exec_lat.append(abs(lat_err))
+            exec_yaw.append(abs(yaw_err))
             inputs.append(u)
             k += 1
             c = np.concatenate((ks_to_centre_state(ks, params), ks[4:5]))
@@ -264,6 +269,11 @@ def run_scenario(
     metrics["plan_bound_violation_max"] = plan_violation
     metrics["smoothed_bound_violation_max"] = smoothed_violation
     metrics["smoothed_beyond_bounds"] = smoothed_beyond
+    # how closely the one-input-pair-per-world-step execution followed the chosen plans
+    # (runners.executor.execution_error; 0 where a plan is a linear steering ramp over the step)
+    metrics["execution_lat_error_max"] = max(exec_lat, default=0.0)
+    metrics["execution_lat_error_mean"] = float(np.mean(exec_lat)) if exec_lat else 0.0
+    metrics["execution_yaw_error_max"] = max(exec_yaw, default=0.0)
     metrics["success"] = bool(
         metrics["goal_reached"] and not metrics["collision"] and not metrics["offroad"]
     )

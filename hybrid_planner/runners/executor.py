@@ -14,8 +14,8 @@ import math
 import numpy as np
 
 from hybrid_planner.geometry import FloatArray
-from hybrid_planner.types import CtrlIdx, StateIdx, Trajectory
-from solvers.dynamics import KSIdx, VehicleParams, clip_inputs, ks_step
+from hybrid_planner.types import CtrlIdx, StateIdx, Trajectory, wrap_angle
+from solvers.dynamics import KSIdx, VehicleParams, clip_inputs, ks_step, ks_to_centre_state
 
 FRICTION_MARGIN = 0.9  # [-] executed inputs stay within this share of the friction circle
 
@@ -61,3 +61,31 @@ def execute(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehicleParams)
     if nxt[KSIdx.V] < 0.0:  # numerical guard at standstill
         nxt[KSIdx.V] = 0.0
     return nxt
+
+
+def execution_error(
+    ks_next: FloatArray, plan: Trajectory, dt_world: float, p: VehicleParams
+) -> tuple[float, float]:
+    """How far one executed world step ended from where ``plan`` is at ``dt_world``.
+
+    The executor holds one input pair per world step (:func:`plan_inputs`), so a plan that
+    steers faster than a linear ramp of the steering angle over the step (a quick lateral
+    dodge within SinD's 0.5 s steps) ends elsewhere than it planned; the next cycle plans from
+    there. Returns ``(lateral [m], yaw [rad])``: the signed offset of the executed centre to the
+    left of the plan's centre, in the plan's heading at ``dt_world``, and the executed yaw minus
+    the plan's, wrapped to (-pi, pi].
+
+    Args:
+        ks_next: ``(5,)`` KS state after the step.
+        plan: the trajectory the step followed (starting at the step's start).
+        dt_world: [s] the world's step (at most the plan's horizon, as for plan_inputs).
+        p: vehicle parameters.
+    """
+    t = np.arange(plan.horizon + 1) * plan.dt
+    st = plan.states
+    px = float(np.interp(dt_world, t, st[:, StateIdx.X]))
+    py = float(np.interp(dt_world, t, st[:, StateIdx.Y]))
+    pyaw = float(np.interp(dt_world, t, np.unwrap(st[:, StateIdx.YAW])))
+    cen = ks_to_centre_state(np.asarray(ks_next, dtype=np.float64), p)
+    lateral = -math.sin(pyaw) * (cen[0] - px) + math.cos(pyaw) * (cen[1] - py)
+    return float(lateral), float(wrap_angle(cen[2] - pyaw))

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from hybrid_planner.metrics import cycle_record, cycle_stats, json_line
-from hybrid_planner.runners.executor import plan_inputs
+from hybrid_planner.runners.executor import execution_error, plan_inputs
 from hybrid_planner.slow.scene_query import project
 from hybrid_planner.types import Candidates, CandidateStatus, Pathway, PlanResult, Trajectory
 from hybrid_planner.viz import save_video
-from solvers.dynamics import VehicleParams
+from solvers.dynamics import VehicleParams, ks_rollout, ks_step, ks_to_centre_state
 
 
 def _fallback_result() -> PlanResult:
@@ -65,6 +65,50 @@ def test_the_executor_rejects_a_bad_world_step_or_a_plan_too_short() -> None:
     with pytest.raises(ValueError, match="less than the world step"):
         plan_inputs(ks, plan, 0.5, p)
     assert plan_inputs(ks, plan, 0.2, p)[0] == pytest.approx(-3.0)
+
+
+def _plan_from_rates(ks0: np.ndarray, u: np.ndarray, dt: float, p: VehicleParams) -> Trajectory:
+    """The plan a KS rollout of ``u`` (accel, steering rate) is: centre states, angles."""
+    ks = ks_rollout(ks0[None], u[None], dt, p)[0]
+    return Trajectory(ks_to_centre_state(ks, p), np.column_stack((u[:, 0], ks[:-1, 4])), dt)
+
+
+def test_execution_error_is_zero_for_a_plan_the_step_can_follow() -> None:
+    """A plan with one steering rate and acceleration over the world step is what the executor
+    holds: it ends where the plan is (to the integrators' difference)."""
+    p = VehicleParams()
+    ks0 = np.array([3.0, -2.0, 0.4, 9.0, 0.01])
+    plan = _plan_from_rates(ks0, np.tile([0.8, 0.05], (20, 1)), 0.1, p)
+    nxt = ks_step(ks0, plan_inputs(ks0, plan, 0.5, p), 0.5, p, substeps=8)
+    lat, yaw = execution_error(nxt, plan, 0.5, p)
+    assert abs(lat) < 1e-5 and abs(yaw) < 1e-6
+
+
+def test_execution_error_of_a_quick_dodge_at_a_long_world_step() -> None:
+    """A dodge to the left that steers hard in its first 0.2 s and back by 0.5 s is executed as
+    a linear ramp to its 0.5 s angle: the ego ends to the right of the plan, turned less."""
+    p = VehicleParams()
+    ks0 = np.array([0.0, 0.0, 0.0, 9.0, 0.0])
+    rates = np.array([0.35, 0.35, -0.1, -0.1, -0.1] + [0.0] * 15)
+    plan = _plan_from_rates(ks0, np.column_stack((np.zeros(20), rates)), 0.1, p)
+    nxt = ks_step(ks0, plan_inputs(ks0, plan, 0.5, p), 0.5, p, substeps=8)
+    lat, yaw = execution_error(nxt, plan, 0.5, p)
+    assert lat < -0.02 and yaw < -0.02
+    # at a world step equal to the plan's step the plan is followed exactly
+    nxt1 = ks_step(ks0, plan_inputs(ks0, plan, 0.1, p), 0.1, p, substeps=8)
+    assert abs(execution_error(nxt1, plan, 0.1, p)[0]) < 1e-5
+
+
+def test_execution_error_wraps_the_yaw() -> None:
+    """A plan heading just below +pi and an ego just above -pi differ by a small angle."""
+    p = VehicleParams()
+    ks0 = np.array([0.0, 0.0, np.pi - 1e-3, 5.0, 0.0])
+    plan = _plan_from_rates(ks0, np.zeros((10, 2)), 0.1, p)
+    ego = ks0 + np.array([0.0, 0.0, 2e-3 - 2.0 * np.pi, 0.0, 0.0])
+    ego = ks_step(ego, np.zeros(2), 0.5, p, substeps=8)
+    lat, yaw = execution_error(ego, plan, 0.5, p)
+    assert yaw == pytest.approx(2e-3, abs=1e-9)
+    assert abs(lat) < 0.02
 
 
 def test_gif_frames_last_one_period(tmp_path: Path) -> None:
