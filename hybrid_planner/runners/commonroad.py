@@ -46,7 +46,7 @@ from hybrid_planner.metrics import (
     travelled,
 )
 from hybrid_planner.planner import BOUND_TOL, HybridPlanner
-from hybrid_planner.runners.executor import execution_error, plan_inputs
+from hybrid_planner.runners.executor import EXEC_SUBSTEPS, execution_error, plan_inputs
 from hybrid_planner.types import CandidateStatus, EgoState, PlanResult
 from solvers.constraints import ConstraintSet
 from solvers.dynamics import centre_state_to_ks, ks_step, ks_to_centre_state
@@ -204,7 +204,7 @@ def run_scenario(
             if keep_results:
                 results.append(result)
             u = plan_inputs(ks, result.trajectory, scenario.dt, params)
-            ks = ks_step(ks, u, scenario.dt, params, substeps=8)
+            ks = ks_step(ks, u, scenario.dt, params, substeps=EXEC_SUBSTEPS)
             lat_err, yaw_err = execution_error(ks, result.trajectory, scenario.dt, params)
             exec_lat.append(abs(lat_err))
             exec_yaw.append(abs(yaw_err))

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from hybrid_planner.metrics import cycle_record, cycle_stats, json_line
-from hybrid_planner.runners.executor import execution_error, plan_inputs
+from hybrid_planner.runners.executor import (
+    EXEC_SUBSTEPS,
+    HEADING_MIN_SPEED,
+    execution_error,
+    plan_inputs,
+)
 from hybrid_planner.slow.scene_query import project
 from hybrid_planner.types import Candidates, CandidateStatus, Pathway, PlanResult, Trajectory
 from hybrid_planner.viz import save_video
@@ -84,19 +89,63 @@ def test_execution_error_is_zero_for_a_plan_the_step_can_follow() -> None:
     assert abs(lat) < 1e-5 and abs(yaw) < 1e-6
 
 
-def test_execution_error_of_a_quick_dodge_at_a_long_world_step() -> None:
-    """A dodge to the left that steers hard in its first 0.2 s and back by 0.5 s is executed as
-    a linear ramp to its 0.5 s angle: the ego ends to the right of the plan, turned less."""
+def _dodge_plan(p: VehicleParams, v0: float = 9.0) -> tuple[np.ndarray, Trajectory]:
+    """A dodge to the left that steers hard in its first 0.2 s and back by 0.5 s."""
+    ks0 = np.array([0.0, 0.0, 0.0, v0, 0.0])
+    rates = np.array([0.35, 0.35, -0.1, -0.1, -0.1] + [0.0] * 15)
+    return ks0, _plan_from_rates(ks0, np.column_stack((np.zeros(20), rates)), 0.1, p)
+
+
+def test_a_quick_dodge_at_a_long_world_step_ends_with_the_plans_heading() -> None:
+    """One input pair cannot follow a plan that steers hard and back within the world step: the
+    executor's rate reaches the plan's heading at the step's end (to 1e-6 rad), and the step ends
+    4 cm to the right of the plan. The angle rule it replaced (a ramp to the plan's angle at 0.5
+    s) ended 18 cm to the right, turned 0.047 rad less."""
+    p = VehicleParams()
+    ks0, plan = _dodge_plan(p)
+    nxt = ks_step(ks0, plan_inputs(ks0, plan, 0.5, p), 0.5, p, substeps=EXEC_SUBSTEPS)
+    lat, yaw = execution_error(nxt, plan, 0.5, p)
+    assert abs(yaw) < 1e-6 and -0.05 < lat < -0.03
+    steer_end = np.interp(0.5, np.arange(21) * 0.1, np.append(plan.controls[:, 1], 0.0))
+    ramp = np.array([0.0, (steer_end - ks0[4]) / 0.5])
+    lat_a, yaw_a = execution_error(ks_step(ks0, ramp, 0.5, p, substeps=8), plan, 0.5, p)
+    assert lat_a < -0.15 and yaw_a < -0.04  # (what the angle rule did)
+    # at a world step equal to the plan's step the plan is followed exactly
+    nxt1 = ks_step(ks0, plan_inputs(ks0, plan, 0.1, p), 0.1, p, substeps=EXEC_SUBSTEPS)
+    assert np.max(np.abs(execution_error(nxt1, plan, 0.1, p))) < 1e-5
+
+
+def test_the_executor_keeps_the_limits_when_the_plans_heading_is_out_of_reach() -> None:
+    """A plan heading 1 rad off after 0.5 s at 9 m/s cannot be reached: the executed rate is
+    the steering limit's, and the angle stays within the steering limits."""
     p = VehicleParams()
     ks0 = np.array([0.0, 0.0, 0.0, 9.0, 0.0])
-    rates = np.array([0.35, 0.35, -0.1, -0.1, -0.1] + [0.0] * 15)
-    plan = _plan_from_rates(ks0, np.column_stack((np.zeros(20), rates)), 0.1, p)
-    nxt = ks_step(ks0, plan_inputs(ks0, plan, 0.5, p), 0.5, p, substeps=8)
-    lat, yaw = execution_error(nxt, plan, 0.5, p)
-    assert lat < -0.02 and yaw < -0.02
-    # at a world step equal to the plan's step the plan is followed exactly
-    nxt1 = ks_step(ks0, plan_inputs(ks0, plan, 0.1, p), 0.1, p, substeps=8)
-    assert abs(execution_error(nxt1, plan, 0.1, p)[0]) < 1e-5
+    plan = _plan_from_rates(ks0, np.zeros((20, 2)), 0.1, p)
+    turned = np.array(plan.states)
+    turned[1:, 2] = 1.0
+    for sign in (1.0, -1.0):
+        far = Trajectory(turned * np.array([1.0, 1.0, sign, 1.0]), plan.controls, 0.1)
+        u = plan_inputs(ks0, far, 0.5, p)
+        nxt = ks_step(ks0, u, 0.5, p, substeps=EXEC_SUBSTEPS)
+        assert p.steer_min - 1e-9 <= nxt[4] <= p.steer_max + 1e-9
+        assert sign * u[1] > 0.0
+        assert sign * execution_error(nxt, far, 0.5, p)[1] < -0.5  # turned less than planned
+    # the limit is the angle's: the largest rate that keeps it, not the rate limit
+    assert plan_inputs(ks0, Trajectory(turned, plan.controls, 0.1), 0.5, p)[1] == pytest.approx(
+        min(0.999 * p.steer_rate_max, p.steer_max / 0.5)
+    )
+
+
+def test_near_standstill_the_executor_reaches_the_plans_steering_angle() -> None:
+    """At 0.3 m/s the heading barely answers the steering (a root would need any rate): below
+    HEADING_MIN_SPEED the rate reaches the plan's angle at the step's end, as CommonRoad's
+    checker can reconstruct."""
+    p = VehicleParams()
+    ks0 = np.array([0.0, 0.0, 0.0, 0.3, 0.0])
+    plan = _plan_from_rates(ks0, np.tile([0.0, 0.2], (20, 1)), 0.1, p)
+    u = plan_inputs(ks0, plan, 0.5, p)
+    assert u[1] == pytest.approx(0.2, rel=1e-9)
+    assert HEADING_MIN_SPEED > 0.3
 
 
 def test_execution_error_wraps_the_yaw() -> None:
