@@ -31,7 +31,8 @@ FRICTION_MARGIN = 0.9  # [-] executed inputs stay within this share of the frict
 HEADING_MIN_SPEED = 0.5  # [m/s] below this speed at the start or the end of a step, the heading
 # barely answers the steering: the steering rate then reaches the plan's steering angle instead
 EXEC_SUBSTEPS = 8  # RK4 sub-steps of an executed world step
-HEADING_TOL = 1e-7  # [rad] the executed heading meets the plan's to this (Brent's method)
+HEADING_TOL = 1e-9  # [rad/s] Brent's method stops when the steering rate is known to this
+_GAUSS = np.polynomial.legendre.leggauss(8)  # nodes and weights on [-1, 1]
 
 
 def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehicleParams) -> FloatArray:
@@ -97,12 +98,24 @@ def _heading_rate(
     r_lo: float,
     r_hi: float,
 ) -> float:
-    """The steering rate in ``[r_lo, r_hi]`` whose step ends with the plan's heading."""
+    """The steering rate in ``[r_lo, r_hi]`` whose step ends with the plan's heading.
+
+    With the inputs held, the KS yaw rate is ``(v0 + a t) tan(delta0 + r t) / l_wb`` (the rate
+    range keeps the angle within its limits), so the heading gained over the step is a 1-D
+    integral, taken by Gauss-Legendre quadrature (``_GAUSS`` nodes: ~1e-12 rad here, the
+    executed RK4 step agrees to ~1e-9 rad) and increasing in ``r``; Brent's method finds the
+    rate (~0.1 ms, against ~1 ms for one executed RK4 step).
+    """
+    u0 = clip_inputs(ks, np.array([accel, 0.0]), p)  # (the acceleration as CommonRoad clips it)
     yaw_plan = float(np.interp(dt_world, t, np.unwrap(plan.states[:, StateIdx.YAW])))
+    want = float(wrap_angle(yaw_plan - float(ks[KSIdx.YAW])))
+    nodes, weights = _GAUSS
+    tq = 0.5 * dt_world * (nodes + 1.0)
+    speed_w = 0.5 * dt_world * weights * np.maximum(ks[KSIdx.V] + u0[0] * tq, 0.0) / p.wheelbase
+    steer0 = float(ks[KSIdx.STEER])
 
     def miss(rate: float) -> float:
-        nxt = ks_step(ks, np.array([accel, rate]), dt_world, p, substeps=EXEC_SUBSTEPS)
-        return float(wrap_angle(nxt[KSIdx.YAW] - yaw_plan))
+        return float(speed_w @ np.tan(steer0 + rate * tq)) - want
 
     lo, hi = miss(r_lo), miss(r_hi)
     if lo >= 0.0:
