@@ -13,7 +13,7 @@ proposal that steers into a lateral offset within the first 0.2 s), and matching
 then leaves the executed step off the planned path. On the 21 CommonRoad dev scenarios the
 executed steps ended up to 0.29 m across the plan (SinD, 0.5 s steps; mean 0.04 m) with the
 angle rule and up to 0.07 m (mean 0.016 m) with the heading rule, whose heading error is 0
-(docs/results.md, "Executor").
+(docs/results.md, "Rerun after round 19's executor").
 """
 
 from __future__ import annotations
@@ -42,8 +42,9 @@ def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehiclePar
     ``FRICTION_MARGIN`` of the friction circle at the step's start); the steering rate is the
     one whose constant value over the step ends the step with the plan's heading at
     ``dt_world`` (the yaw at the step's end grows monotonically with the rate, so it is found
-    by Brent's method between the rate limits, narrowed so that the angle stays within the
-    steering limits; where the plan's heading is out of reach, the limit nearest to it). Below
+    by Brent's method, :func:`_heading_rate`, between the rate limits, narrowed so that the
+    angle stays within the steering limits; where the plan's heading is out of reach, the limit
+    nearest to it). Below
     ``HEADING_MIN_SPEED`` at the step's start or end the rate reaches the plan's steering angle
     at ``dt_world`` instead. The result is clipped as CommonRoad clips inputs.
 
@@ -79,7 +80,7 @@ def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehiclePar
     accel = float(np.clip(accel, -a_lim, a_lim))
     r_lo, r_hi = 0.999 * p.steer_rate_min, 0.999 * p.steer_rate_max
     if min(v, v + accel * dt_world) >= HEADING_MIN_SPEED:
-        # (an angle that starts beyond a steering limit is CommonRoad's to clip: not narrowed)
+        # (an angle that starts beyond a limit may not go further, but need not come back)
         r_lo = max(r_lo, min((p.steer_min - steer0) / dt_world, 0.0))
         r_hi = min(r_hi, max((p.steer_max - steer0) / dt_world, 0.0))
         rate = _heading_rate(ks, accel, plan, t, dt_world, p, r_lo, r_hi)

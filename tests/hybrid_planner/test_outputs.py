@@ -115,6 +115,25 @@ def test_a_quick_dodge_at_a_long_world_step_ends_with_the_plans_heading() -> Non
     assert np.max(np.abs(execution_error(nxt1, plan, 0.1, p))) < 1e-5
 
 
+@pytest.mark.parametrize("seed", range(8))
+def test_the_executed_step_ends_with_the_plans_heading_on_random_plans(seed: int) -> None:
+    """The rate comes from a quadrature of the KS yaw rate; the executed RK4 step (which the
+    solution holds) ends with the plan's heading to 1e-7 rad wherever the rate is not at a
+    limit, at the world steps of the data (0.2 s, 0.5 s), braking or accelerating."""
+    p = VehicleParams()
+    rng = np.random.default_rng(seed)
+    for _ in range(20):
+        ks0 = np.array([0.0, 0.0, rng.uniform(-3.0, 3.0), rng.uniform(1.0, 30.0), 0.0])
+        ks0[4] = rng.uniform(-0.3, 0.3) * min(1.0, 5.0 / ks0[3])
+        u = np.column_stack((rng.uniform(-2.0, 2.0, 20), rng.uniform(-0.2, 0.2, 20)))
+        plan = _plan_from_rates(ks0, u, 0.1, p)
+        for dt_world in (0.2, 0.5):
+            inp = plan_inputs(ks0, plan, dt_world, p)
+            nxt = ks_step(ks0, inp, dt_world, p, substeps=EXEC_SUBSTEPS)
+            at_limit = abs(abs(inp[1]) - 0.999 * p.steer_rate_max) < 1e-9
+            assert at_limit or abs(execution_error(nxt, plan, dt_world, p)[1]) < 1e-7
+
+
 def test_the_executor_keeps_the_limits_when_the_plans_heading_is_out_of_reach() -> None:
     """A plan heading 1 rad off after 0.5 s at 9 m/s cannot be reached: the executed rate is
     the steering limit's, and the angle stays within the steering limits."""
