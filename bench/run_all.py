@@ -1,7 +1,8 @@
 """``make bench``: every benchmark, one after the other; tables land in ``out/bench/``.
 
 Solvers (``bench.solvers_bench``), the 21 CommonRoad dev scenarios for several planner variants
-(``bench.commonroad_bench``), open loop on their recorded vehicles next to constant velocity
+(``bench.commonroad_bench``) and their comfort with and without the solver stage
+(``bench.stage_comfort``), open loop on their recorded vehicles next to constant velocity
 (``hybrid-planner openloop``), the learned fast pathway trained and measured on held-out files
 (``bench.learning_bench``) and cross-validated over all 21 (``bench.learning_cv``), the learned
 reward head's Laplace scale cross-validated against the planner's (``bench.reward_head_bench``),
@@ -23,9 +24,19 @@ STEPS = [
         "bench.commonroad_bench",
         "--variants",
         "kalman,recorded,kalman_safety,kalman_fastonly,kalman_first,kalman_raw,kalman_smoothed,"
-        "kalman_fastonly_raw,kalman_fastonly_smoothed,recorded_smoothed,kalman_fastonly_refinednlp",
+        "kalman_fastonly_raw,kalman_fastonly_smoothed,recorded_smoothed,kalman_fastonly_refinednlp,"
+        "kalman_raw_sync,kalman_sync",
         "--out",
         "out/bench",
+    ],
+    [
+        "bench.stage_comfort",
+        "--runs",
+        "out/bench",
+        "--labels",
+        "make bench",
+        "--out",
+        "out/bench/stage_comfort.png",
     ],
     [
         "hybrid_planner.cli",
