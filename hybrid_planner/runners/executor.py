@@ -44,9 +44,9 @@ def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehiclePar
     ``dt_world`` (the yaw at the step's end grows monotonically with the rate, so it is found
     by Brent's method, :func:`_heading_rate`, between the rate limits, narrowed so that the
     angle stays within the steering limits; where the plan's heading is out of reach, the limit
-    nearest to it). Below
-    ``HEADING_MIN_SPEED`` at the step's start or end the rate reaches the plan's steering angle
-    at ``dt_world`` instead. The result is clipped as CommonRoad clips inputs.
+    nearest to it). Below ``HEADING_MIN_SPEED`` at the step's start or end the rate reaches the
+    plan's steering angle at ``dt_world`` instead. The result is clipped as CommonRoad clips
+    inputs.
 
     Args:
         ks: ``(5,)`` current KS state (rear axle, see ``solvers.dynamics``).
@@ -65,9 +65,7 @@ def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehiclePar
             f"step of {dt_world:.3g} s"
         )
     t: FloatArray = np.arange(plan.horizon + 1, dtype=np.float64) * float(plan.dt)
-    steer = np.append(plan.controls[:, CtrlIdx.STEER], plan.controls[-1, CtrlIdx.STEER])
     v_next = float(np.interp(dt_world, t, plan.states[:, StateIdx.V]))
-    steer_next = float(np.interp(dt_world, t, steer))
     v = float(ks[KSIdx.V])
     accel = (v_next - v) / dt_world
     accel = max(accel, -v / dt_world)  # never reverse
@@ -85,6 +83,8 @@ def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehiclePar
         r_hi = min(r_hi, max((p.steer_max - steer0) / dt_world, 0.0))
         rate = _heading_rate(ks, accel, plan, t, dt_world, p, r_lo, r_hi)
     else:
+        steer = np.append(plan.controls[:, CtrlIdx.STEER], plan.controls[-1, CtrlIdx.STEER])
+        steer_next = float(np.interp(dt_world, t, steer))
         rate = float(np.clip((steer_next - steer0) / dt_world, r_lo, r_hi))
     return clip_inputs(ks, np.array([accel, rate]), p)
 
