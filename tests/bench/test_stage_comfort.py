@@ -44,3 +44,19 @@ def test_a_missing_run_says_what_to_do(tmp_path: Path) -> None:
         paired(tmp_path, *PAIRS[0][:2], "jerk_rms")
     with pytest.raises(SystemExit, match="one label per run"):
         main(["--runs", str(tmp_path), "--labels", "a", "b", "--out", str(tmp_path / "f.png")])
+
+
+def test_make_bench_runs_the_variants_the_figure_needs() -> None:
+    """``make bench`` draws the figure from its own CommonRoad run: every variant of PAIRS must
+    be in that run, which must come before the figure's step."""
+    import importlib
+
+    from bench.run_all import STEPS
+
+    for step in STEPS:
+        importlib.import_module(step[0])
+    names = [s[0] for s in STEPS]
+    cr = STEPS[names.index("bench.commonroad_bench")]
+    variants = cr[cr.index("--variants") + 1].split(",")
+    assert all(v in variants for pair in PAIRS for v in pair[:2])
+    assert names.index("bench.commonroad_bench") < names.index("bench.stage_comfort")
