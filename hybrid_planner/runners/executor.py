@@ -35,6 +35,23 @@ HEADING_TOL = 1e-9  # [rad/s] Brent's method stops when the steering rate is kno
 _GAUSS = np.polynomial.legendre.leggauss(8)  # nodes and weights on [-1, 1]
 
 
+def _plan_at(plan: Trajectory, t_s: float) -> tuple[FloatArray, FloatArray]:
+    """The plan's step times ``(T+1,)`` [s] and its centre state ``(4,)`` x, y, yaw (unwrapped
+    from its first state's), v interpolated at ``t_s`` [s]."""
+    t: FloatArray = np.arange(plan.horizon + 1, dtype=np.float64) * float(plan.dt)
+    st = plan.states
+    yaw = np.unwrap(st[:, StateIdx.YAW])
+    at = np.array(
+        [
+            np.interp(t_s, t, st[:, StateIdx.X]),
+            np.interp(t_s, t, st[:, StateIdx.Y]),
+            np.interp(t_s, t, yaw),
+            np.interp(t_s, t, st[:, StateIdx.V]),
+        ]
+    )
+    return t, at
+
+
 def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehicleParams) -> FloatArray:
     """Inputs ``(2,)`` [accel, steering rate] that follow ``plan`` over one world step.
 
@@ -64,8 +81,8 @@ def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehiclePar
             f"plan_inputs: the plan covers {plan.horizon * plan.dt:.3g} s, less than the world "
             f"step of {dt_world:.3g} s"
         )
-    t: FloatArray = np.arange(plan.horizon + 1, dtype=np.float64) * float(plan.dt)
-    v_next = float(np.interp(dt_world, t, plan.states[:, StateIdx.V]))
+    t, at = _plan_at(plan, dt_world)
+    v_next = float(at[StateIdx.V])
     v = float(ks[KSIdx.V])
     accel = (v_next - v) / dt_world
     accel = max(accel, -v / dt_world)  # never reverse
@@ -81,7 +98,7 @@ def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehiclePar
         # (an angle that starts beyond a limit may not go further, but need not come back)
         r_lo = max(r_lo, min((p.steer_min - steer0) / dt_world, 0.0))
         r_hi = min(r_hi, max((p.steer_max - steer0) / dt_world, 0.0))
-        rate = _heading_rate(ks, accel, plan, t, dt_world, p, r_lo, r_hi)
+        rate = _heading_rate(ks, accel, float(at[StateIdx.YAW]), dt_world, p, r_lo, r_hi)
     else:
         steer = np.append(plan.controls[:, CtrlIdx.STEER], plan.controls[-1, CtrlIdx.STEER])
         steer_next = float(np.interp(dt_world, t, steer))
@@ -92,14 +109,13 @@ def plan_inputs(ks: FloatArray, plan: Trajectory, dt_world: float, p: VehiclePar
 def _heading_rate(
     ks: FloatArray,
     accel: float,
-    plan: Trajectory,
-    t: FloatArray,
+    yaw_plan: float,
     dt_world: float,
     p: VehicleParams,
     r_lo: float,
     r_hi: float,
 ) -> float:
-    """The steering rate in ``[r_lo, r_hi]`` whose step ends with the plan's heading.
+    """The steering rate in ``[r_lo, r_hi]`` whose step ends with heading ``yaw_plan`` [rad].
 
     With the inputs held, the KS yaw rate is ``(v0 + a t) tan(delta0 + r t) / l_wb`` (the rate
     range keeps the angle within its limits), so the heading gained over the step is a 1-D
@@ -108,7 +124,6 @@ def _heading_rate(
     rate (~0.1 ms, against ~1 ms for one executed RK4 step).
     """
     u0 = clip_inputs(ks, np.array([accel, 0.0]), p)  # (the acceleration as CommonRoad clips it)
-    yaw_plan = float(np.interp(dt_world, t, np.unwrap(plan.states[:, StateIdx.YAW])))
     want = float(wrap_angle(yaw_plan - float(ks[KSIdx.YAW])))
     nodes, weights = _GAUSS
     tq = 0.5 * dt_world * (nodes + 1.0)
@@ -140,12 +155,12 @@ def execution_error(
 ) -> tuple[float, float]:
     """How far one executed world step ended from where ``plan`` is at ``dt_world``.
 
-    The executor holds one input pair per world step (:func:`plan_inputs`), so a plan that
-    steers faster than a linear ramp of the steering angle over the step (a quick lateral
-    dodge within SinD's 0.5 s steps) ends elsewhere than it planned; the next cycle plans from
-    there. Returns ``(lateral [m], yaw [rad])``: the signed offset of the executed centre to the
-    left of the plan's centre, in the plan's heading at ``dt_world``, and the executed yaw minus
-    the plan's, wrapped to (-pi, pi].
+    The executor holds one input pair per world step (:func:`plan_inputs`) that ends the step
+    with the plan's heading, so a plan that steers faster than a linear ramp of the steering
+    angle over the step (a quick lateral dodge within SinD's 0.5 s steps) ends a little beside
+    its path; the next cycle plans from there. Returns ``(lateral [m], yaw [rad])``: the signed
+    offset of the executed centre to the left of the plan's centre, in the plan's heading at
+    ``dt_world``, and the executed yaw minus the plan's, wrapped to (-pi, pi].
 
     Args:
         ks_next: ``(5,)`` KS state after the step.
@@ -153,11 +168,8 @@ def execution_error(
         dt_world: [s] the world's step (at most the plan's horizon, as for plan_inputs).
         p: vehicle parameters.
     """
-    t = np.arange(plan.horizon + 1) * plan.dt
-    st = plan.states
-    px = float(np.interp(dt_world, t, st[:, StateIdx.X]))
-    py = float(np.interp(dt_world, t, st[:, StateIdx.Y]))
-    pyaw = float(np.interp(dt_world, t, np.unwrap(st[:, StateIdx.YAW])))
+    _, at = _plan_at(plan, dt_world)
+    px, py, pyaw = (float(x) for x in at[:3])
     cen = ks_to_centre_state(np.asarray(ks_next, dtype=np.float64), p)
     lateral = -math.sin(pyaw) * (cen[0] - px) + math.cos(pyaw) * (cen[1] - py)
     return float(lateral), float(wrap_angle(cen[2] - pyaw))

@@ -113,9 +113,10 @@ def test_commonroad_run_writes_solution_and_metrics(tmp_path: Path) -> None:
     # the solver stage is part of every cycle's time
     assert 0.0 < m["solver_stage_ms_p50"] <= m["cycle_ms_max"]
     assert m["solver_stage_ms_p50"] <= m["solver_stage_ms_p95"]
-    # the executed 0.5 s steps end near, not on, the chosen plans (one input pair per step)
-    assert 0.0 <= m["execution_lat_error_mean"] <= m["execution_lat_error_max"] < 1.0
-    assert 0.0 < m["execution_yaw_error_max"] < 0.3
+    # the executed 0.5 s steps end near, not on, the chosen plans (one input pair per step),
+    # with the plans' heading (the ego never drops below HEADING_MIN_SPEED here)
+    assert 0.0 < m["execution_lat_error_mean"] <= m["execution_lat_error_max"] < 0.1
+    assert m["execution_yaw_error_max"] < 1e-6
     assert sol.is_file() and (tmp_path / "run.png").stat().st_size > 10_000
 
 
