@@ -315,10 +315,9 @@ class NLPRefiner:
         if time_budget_s is not None:
             budget = min(budget, max(float(time_budget_s), 0.0))
         built.callback.deadline = time.perf_counter() + budget
-        built.callback.stopped = False
+        guess: dict[str, FloatArray] = {}
+        tol = self.config.active_tol
         try:
-            guess: dict[str, FloatArray] = {}
-            tol = self.config.active_tol
             if tol is not None and self.config.solver == "sqpmethod":
                 # qrqp starts from the warm start's active rows instead of none: from none it
                 # takes ~50 iterations (a factorisation each) per QP of this problem
@@ -327,13 +326,51 @@ class NLPRefiner:
                     "lam_g0": initial_multipliers(g0, built.lbg, built.ubg, tol),
                     "lam_x0": initial_multipliers(x_init, lbx, ubx, tol),
                 }
-            sol = built.solver(
-                x0=x_init, p=par, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg, **guess
-            )
-            stats = built.solver.stats()
-            z = np.asarray(sol["x"]).ravel()
+            z, stats, status, stopped = self._solve_nlp(built, x_init, par, lbx, ubx, guess)
+            n_it = int(stats.get("iter_count", 0))
+            # the guessed active set can stall sqpmethod on a feasible problem (seen: a
+            # reference 0.4 m/s^3 beyond a jerk bound at 3 m/s, INFEASIBLE after 2 iterations,
+            # SOLVED in 3 without the guess): once more without it in the budget left, kept
+            # only if it solves (an infeasible problem stalls either way and stays INFEASIBLE)
+            stalled = "search_direction" in str(stats.get("return_status", "")).lower()
+            left = built.callback.deadline - time.perf_counter()
+            if guess and stalled and status != SolveStatus.SOLVED and not stopped and left > 0:
+                again = self._solve_nlp(built, x_init, par, lbx, ubx, {})
+                n_it += int(again[1].get("iter_count", 0))
+                if again[2] == SolveStatus.SOLVED:
+                    z, stats, status, stopped = again
         except RuntimeError:
             return self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
+        ns = lay["ns"]
+        u = z[ns : ns + 2 * t_n].reshape(1, t_n, 2)
+        x_nlp = z[:ns].reshape(1, t_n + 1, 5)
+        if status == SolveStatus.NON_FINITE:
+            u = u_w
+        # the budget stopped it: our callback, or IPOPT's max_wall_time (set to the budget)
+        timed_out = stopped or "wall" in str(stats.get("return_status", "")).lower()
+        return self._finish(
+            u, x_nlp, status, n_it, timed_out, ks0, dt, constraints, t_start, origin
+        )
+
+    # ------------------------------------------------------------------ helpers
+
+    def _solve_nlp(
+        self,
+        built: Any,
+        x_init: FloatArray,
+        par: FloatArray,
+        lbx: FloatArray,
+        ubx: FloatArray,
+        guess: dict[str, FloatArray],
+    ) -> tuple[FloatArray, dict[str, Any], SolveStatus, bool]:
+        """One solve from ``x_init``: the iterate, the solver's stats, its status and whether
+        the budget's callback stopped it. RuntimeError (CasADi) passes through."""
+        built.callback.stopped = False
+        sol = built.solver(
+            x0=x_init, p=par, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg, **guess
+        )
+        stats = built.solver.stats()
+        z = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
         violation = float(
             max(
@@ -341,20 +378,8 @@ class NLPRefiner:
                 np.max(np.maximum(lbx - z, z - ubx), initial=0.0),
             )
         )
-        status = self._status(stats, built.callback.stopped, z, violation, self.config.tol)
-        ns = lay["ns"]
-        u = z[ns : ns + 2 * t_n].reshape(1, t_n, 2)
-        x_nlp = z[:ns].reshape(1, t_n + 1, 5)
-        if status == SolveStatus.NON_FINITE:
-            u = u_w
-        n_it = int(stats.get("iter_count", 0))
-        # the budget stopped it: our callback, or IPOPT's max_wall_time (set to the budget)
-        timed_out = built.callback.stopped or "wall" in str(stats.get("return_status", "")).lower()
-        return self._finish(
-            u, x_nlp, status, n_it, timed_out, ks0, dt, constraints, t_start, origin
-        )
-
-    # ------------------------------------------------------------------ helpers
+        stopped = bool(built.callback.stopped)
+        return z, stats, self._status(stats, stopped, z, violation, self.config.tol), stopped
 
     def _finish(
         self,

@@ -323,6 +323,9 @@ def test_refiner_circle_at_curvature_limit_stays_feasible(solver: str) -> None:
     scene=st.booleans(),
 )
 @example(seed=117, v0=3.0, share=1.0, scene=False)  # (sqpmethod: gap 1.1e-6)
+# (sqpmethod stalled from its guessed active set: the reference is 0.4 m/s^3 beyond the jerk
+# bound; INFEASIBLE after 2 iterations before the retry without the guess)
+@example(seed=578, v0=3.0, share=0.0, scene=True)
 def test_property_refiner_feasible_references(
     solver: str, seed: int, v0: float, share: float, scene: bool
 ) -> None:
