@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 FloatArray = NDArray[np.float64]
 
@@ -57,6 +58,9 @@ def check_polyline(ref_xy: FloatArray, name: str) -> FloatArray:
     return ref
 
 
+_BLOCK = 8  # [-] consecutive segments per bounding box of the nearest-segment search
+
+
 @dataclass(frozen=True, slots=True)
 class PolylineFrame:
     """Segment data of a polyline ``(P, 2)`` that every projection onto it needs.
@@ -65,20 +69,16 @@ class PolylineFrame:
         seg_len: ``(P-1,)`` segment lengths [m].
         tangent: ``(P-1, 2)`` unit segment tangents.
         cum: ``(P,)`` arc length [m] at the vertices (0 at the first).
-        mid: ``(P-1, 2)`` segment midpoints [m].
+        block_lo: ``(B, 2)`` lower corners [m] of the bounding boxes of the segments
+            ``b _BLOCK .. (b + 1) _BLOCK - 1`` (B = ceil((P-1) / _BLOCK)).
+        block_hi: ``(B, 2)`` their upper corners [m].
     """
 
     seg_len: FloatArray
     tangent: FloatArray
     cum: FloatArray
-    mid: FloatArray
-    _tree: list[Any] = field(default_factory=list, repr=False, compare=False)
-
-    def tree(self) -> Any:
-        """KD-tree (``scipy.spatial.cKDTree``) over the segment midpoints, built on first use."""
-        if not self._tree:
-            self._tree.append(cKDTree(self.mid))
-        return self._tree[0]
+    block_lo: FloatArray
+    block_hi: FloatArray
 
 
 def polyline_frame(ref_xy: FloatArray, validate: bool = True) -> PolylineFrame:
@@ -90,11 +90,19 @@ def polyline_frame(ref_xy: FloatArray, validate: bool = True) -> PolylineFrame:
         ref_xy = check_polyline(ref_xy, "ref_xy")
     seg = np.diff(ref_xy, axis=0)
     seg_len = np.linalg.norm(seg, axis=1)
+    n_seg = seg_len.shape[0]
+    starts = np.arange(0, n_seg, _BLOCK)
+    # block b covers the vertices b _BLOCK .. min((b + 1) _BLOCK, P - 1)
     return PolylineFrame(
         seg_len,
         seg / seg_len[:, None],
         np.concatenate(([0.0], np.cumsum(seg_len))),
-        ref_xy[:-1] + 0.5 * seg,
+        np.minimum.reduceat(ref_xy[:-1], starts, axis=0).clip(
+            max=ref_xy[np.minimum(starts + _BLOCK, n_seg)]
+        ),
+        np.maximum.reduceat(ref_xy[:-1], starts, axis=0).clip(
+            min=ref_xy[np.minimum(starts + _BLOCK, n_seg)]
+        ),
     )
 
 
@@ -105,11 +113,10 @@ def project_to_polyline(
 
     The nearest segment (clamped distance; ties to the lower index) is chosen; on the first and
     last segment the foot point may lie on the extension, so arc length and offset stay
-    continuous beyond the ends. Only the segments that can be nearest to some point are tested
-    (:func:`_segment_window`: an exact prune; on a long polyline that the points span, where
-    that prune fails, :func:`_tree_nearest`: a KD-tree search with an exact check). Either way
-    the result is that of testing every segment. ``frame``: the polyline's
-    :func:`polyline_frame`, when the caller keeps it (it also keeps the KD-tree).
+    continuous beyond the ends. The result is that of testing every segment
+    (:func:`_project_kernel`, compiled, tests only the segments whose block's bounding box is
+    near enough to matter). ``frame``: the polyline's :func:`polyline_frame`, when the caller
+    keeps it.
     """
     if frame is None:
         ref_xy = check_polyline(ref_xy, "ref_xy")
@@ -119,50 +126,18 @@ def project_to_polyline(
     pts = np.asarray(pts, dtype=np.float64)
     if pts.ndim < 1 or pts.shape[-1] != 2:
         raise ValueError(f"pts must have shape (..., 2), got {pts.shape}")
-    seg_len, tang, cum = fr.seg_len, fr.tangent, fr.cum
-    flat = pts.reshape(-1, 2)
-    n_idx = np.arange(flat.shape[0])
-    win, pre = _segment_window(ref_xy, seg_len, tang, flat)
-    if pre is None and win.size >= _TREE_MIN_SEGMENTS and np.all(np.isfinite(flat)):
-        # a long polyline that the points span: the segments near each point's nearest
-        # midpoint (KD-tree), checked exactly (:func:`_tree_nearest`)
-        tj, j = _tree_nearest(ref_xy, fr, flat)
-    elif pre is None:
-        t, d2 = _segment_distances(ref_xy[win], seg_len[win], tang[win], flat)
-        j_win = np.argmin(d2, axis=1)
-        tj, j = t[n_idx, j_win], win[j_win]
-    else:
-        # the window's distances that the prune computed already (``near``, with each point's
-        # nearest of them) and the rest; the nearest over both, ties to the lower segment
-        # index (as one argmin over the sorted window)
-        near, t_near, j1, d_best = pre
-        tj, j = t_near[n_idx, j1], near[j1]
-        rest = np.ones(seg_len.shape[0], dtype=bool)
-        rest[near] = False
-        extra = win[rest[win]]
-        if extra.size:
-            t2, d2 = _segment_distances(ref_xy[extra], seg_len[extra], tang[extra], flat)
-            j2 = np.argmin(d2, axis=1)
-            d2_best, k2 = d2[n_idx, j2], extra[j2]
-            other = (d2_best < d_best) | ((d2_best == d_best) & (k2 < j))
-            tj = np.where(other, t2[n_idx, j2], tj)
-            j = np.where(other, k2, j)
-    last = seg_len.shape[0] - 1
-    lo = np.where(j == 0, -np.inf, 0.0)
-    hi = np.where(j == last, np.inf, seg_len[j])
-    tj = np.clip(tj, lo, hi)
-    tg = tang[j]
-    # (components: reductions over a last axis of length 2 are slow)
-    tx, ty = tg[:, 0], tg[:, 1]
-    nm = np.empty_like(tg)
-    np.negative(ty, out=nm[:, 0])
-    nm[:, 1] = tx
-    foot = ref_xy[j] + tj[:, None] * tg
-    d = (flat[:, 0] - foot[:, 0]) * nm[:, 0]
-    d += (flat[:, 1] - foot[:, 1]) * nm[:, 1]
     shape = pts.shape[:-1]
+    s, d, tg, nm, foot = _project_kernel(
+        np.ascontiguousarray(ref_xy, dtype=np.float64),
+        fr.seg_len,
+        fr.tangent,
+        fr.cum,
+        fr.block_lo,
+        fr.block_hi,
+        np.ascontiguousarray(pts.reshape(-1, 2)),
+    )
     return Projection(
-        s=(cum[j] + tj).reshape(shape),
+        s=s.reshape(shape),
         d=d.reshape(shape),
         tangent=tg.reshape(*shape, 2),
         normal=nm.reshape(*shape, 2),
@@ -170,144 +145,104 @@ def project_to_polyline(
     )
 
 
-def _segment_distances(
-    start: FloatArray, seg_len: FloatArray, tang: FloatArray, flat: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """Along-segment coordinate ``t (N, S)`` [m] (unclamped) and squared distance ``(N, S)``
-    [m^2] to the clamped foot point of points ``flat (N, 2)`` against segments given by their
-    start points ``(S, 2)``, lengths ``(S,)`` and unit tangents ``(S, 2)``, the same for every
-    point, or ``(N, S, 2)``, ``(N, S)``, ``(N, S, 2)``: S segments per point."""
-    if start.ndim == 2:  # (the same segments for every point)
-        start, seg_len, tang = start[None], seg_len[None], tang[None]
-    # (N, S) components kept apart: cheaper than (N, S, 2) arrays and einsum
-    rx = flat[:, 0, None] - start[..., 0]
-    ry = flat[:, 1, None] - start[..., 1]
-    t = rx * tang[..., 0]
-    t += ry * tang[..., 1]
-    t_cl = np.clip(t, 0.0, seg_len)
-    rx -= t_cl * tang[..., 0]
-    ry -= t_cl * tang[..., 1]
-    rx *= rx
-    ry *= ry
-    rx += ry
-    return t, rx
+_SEARCH_SLACK = 1e-6  # [m] rounding allowance of the search's bound comparison
 
 
-_WINDOW_MIN_SEGMENTS = 24  # below this many segments every one is tested
-_WINDOW_SLACK = 1e-6  # [m] rounding allowance of the prune's bound comparison
-_TREE_MIN_SEGMENTS = 48  # from this many segments a failed prune uses the KD-tree search
-_TREE_KNN = 8  # the segments of this many nearest midpoints are tested first
-_TREE_WINDOWS = (2, 8)  # segments tested either side of the one with the nearest midpoint
-_TREE_SLACK = 1e-6  # [m] rounding allowance of the KD-tree search's ball
-_TREE_SURE = 1e-9  # [m] a window segment within the ball by less than this counts as unsure
+@numba.njit(cache=True, inline="always")
+def _segment_distance(
+    ref: FloatArray, seg_len: FloatArray, tang: FloatArray, j: int, px: float, py: float
+) -> tuple[float, float]:
+    """Along-segment coordinate ``t`` [m] (unclamped) of the point (px, py) on segment ``j``
+    and its squared distance [m^2] to the clamped foot point."""
+    rx = px - ref[j, 0]
+    ry = py - ref[j, 1]
+    t = rx * tang[j, 0]
+    t += ry * tang[j, 1]
+    t_cl = t if t != t else min(max(t, 0.0), seg_len[j])  # (np.clip's rule: NaN stays NaN)
+    rx -= t_cl * tang[j, 0]
+    ry -= t_cl * tang[j, 1]
+    return t, rx * rx + ry * ry
 
 
-def _tree_nearest(
-    ref_xy: FloatArray, fr: PolylineFrame, flat: FloatArray
-) -> tuple[FloatArray, NDArray[np.int64]]:
-    """Nearest segment ``j (N,)`` of finite points ``flat (N, 2)`` and their ``t`` along it,
-    as testing every segment gives them (ties to the lower index), in ~O(N log P).
+@numba.njit(cache=True)
+def _project_kernel(
+    ref: FloatArray,
+    seg_len: FloatArray,
+    tang: FloatArray,
+    cum: FloatArray,
+    block_lo: FloatArray,
+    block_hi: FloatArray,
+    flat: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`project_to_polyline` of points ``flat (N, 2)`` (compiled: numba): arc length,
+    offset, tangent, normal and foot point as flat arrays.
 
-    A segment j can only be as near as the nearest ``d`` among tested ones if ``|p - mid_j| -
-    len_j / 2 <= d``, i.e. if its midpoint lies in the ball of radius ``r = d + max len / 2``
-    (plus a rounding allowance). First the segments of each point's ``_TREE_KNN`` nearest
-    midpoints (KD-tree) are tested: where the farthest of those midpoints lies outside the
-    ball, their nearest is the nearest (on the planner's corridors, resampled at 1 m, that
-    decides nearly every point in one query). For the other points, the segments W of a
-    window of ``2 w + 1`` around the nearest midpoint are tested: where the ball holds no
-    midpoint but those of W that are surely inside it (counted by the KD-tree,
-    ``query_ball_point(..., return_length=True)``), W's nearest is the nearest. The other
-    points try the next, wider window of ``_TREE_WINDOWS``, then every segment.
+    Per point: the segment of the previous point (trajectories come in order) and then the
+    block of ``_BLOCK`` segments with the nearest bounding box give a first distance; every
+    other block whose box is nearer than the nearest segment so far (plus a rounding
+    allowance) is searched. A
+    segment of a farther block cannot be nearer nor tie, so the choice is that of testing
+    every segment, ties to the lower index. A point that is not finite tests every segment
+    with ``np.argmin``'s rule (the first NaN, else the first minimum).
     """
-    seg_len, tang, mid = fr.seg_len, fr.tangent, fr.mid
+    n_pts = flat.shape[0]
     n_seg = seg_len.shape[0]
-    half_max = 0.5 * float(seg_len.max())
-    tree = fr.tree()
-    j = np.empty(flat.shape[0], dtype=np.int64)
-    tj = np.empty(flat.shape[0])
-    # first the segments of each point's _TREE_KNN nearest midpoints (sorted, so that ties go
-    # to the lower index): every other segment's midpoint is at least as far as the farthest
-    # of them, so where that is farther than d + max len / 2 their nearest is the nearest
-    n_nn = min(_TREE_KNN, n_seg)
-    d_nn, cand = tree.query(flat, k=n_nn)
-    cand = np.sort(cand, axis=1)
-    t, d2 = _segment_distances(ref_xy[cand], seg_len[cand], tang[cand], flat)
-    k = np.argmin(d2, axis=1)
-    n_idx = np.arange(flat.shape[0])
-    ok = np.sqrt(d2[n_idx, k]) + half_max + _TREE_SLACK < d_nn[:, -1]
-    if n_nn == n_seg:
-        ok[:] = True
-    j[ok], tj[ok] = cand[ok, k[ok]], t[ok, k[ok]]
-    todo = np.flatnonzero(~ok)
-    if todo.size == 0:
-        return tj, j
-    j0 = np.empty(flat.shape[0], dtype=np.int64)  # nearest midpoint (rows ``todo`` only)
-    j0[todo] = tree.query(flat[todo])[1]
-    for w in _TREE_WINDOWS:
-        n_win = min(2 * w + 1, n_seg)
-        cand = np.clip(j0[todo] - w, 0, n_seg - n_win)[:, None] + np.arange(n_win)  # sorted
-        pts = flat[todo]
-        t, d2 = _segment_distances(ref_xy[cand], seg_len[cand], tang[cand], pts)
-        k = np.argmin(d2, axis=1)
-        n_idx = np.arange(todo.size)
-        radius = np.sqrt(d2[n_idx, k]) + half_max + _TREE_SLACK
-        to_mid = np.hypot(pts[:, 0, None] - mid[cand, 0], pts[:, 1, None] - mid[cand, 1])
-        sure = np.count_nonzero(to_mid <= radius[:, None] - _TREE_SURE, axis=1)
-        ok = tree.query_ball_point(pts, radius, return_length=True) == sure
-        done = todo[ok]
-        j[done], tj[done] = cand[n_idx[ok], k[ok]], t[n_idx[ok], k[ok]]
-        todo = todo[~ok]
-        if todo.size == 0:
-            return tj, j
-    t_all, d2_all = _segment_distances(ref_xy[:-1], seg_len, tang, flat[todo])
-    j_all = np.argmin(d2_all, axis=1)
-    j[todo], tj[todo] = j_all, t_all[np.arange(todo.size), j_all]
-    return tj, j
-
-
-def _segment_window(
-    ref_xy: FloatArray, seg_len: FloatArray, tang: FloatArray, flat: FloatArray
-) -> tuple[
-    NDArray[np.int64],
-    tuple[NDArray[np.int64], FloatArray, NDArray[np.int64], FloatArray] | None,
-]:
-    """Indices (sorted) of the segments that can be the nearest one of some point of ``flat``,
-    and the distances the prune computed on the way (None when it computed none): the
-    segments ``near``, the points' ``t`` to them as :func:`_segment_distances` gives it, and
-    each point's nearest of them (index into ``near``, first on ties) with its squared
-    distance.
-
-    Exact prune: with B the bounding box of the points, the distance from any point to segment
-    j is at least LB_j, the distance between B and the segment's bounding box; and every point
-    is at most UB from the polyline, UB being the largest distance of a point to the segments
-    that overlap B (or, when none does, to the one nearest B). A segment with LB_j > UB can
-    never be a point's nearest, nor tie with it. Short polylines, points that are not finite,
-    or points whose box overlaps most segments test every segment.
-    """
-    n_seg = seg_len.shape[0]
-    every = np.arange(n_seg)
-    if n_seg < _WINDOW_MIN_SEGMENTS or flat.shape[0] == 0:
-        return every, None
-    px, py = flat[:, 0], flat[:, 1]
-    q_lo = np.array((px.min(), py.min()))
-    q_hi = np.array((px.max(), py.max()))
-    if not (np.all(np.isfinite(q_lo)) and np.all(np.isfinite(q_hi))):  # (NaN / inf points)
-        return every, None
-    s_lo = np.minimum(ref_xy[:-1], ref_xy[1:])
-    s_hi = np.maximum(ref_xy[:-1], ref_xy[1:])
-    gap = np.maximum(np.maximum(s_lo - q_hi, q_lo - s_hi), 0.0)  # (P-1, 2)
-    lower = np.hypot(gap[:, 0], gap[:, 1])
-    near = np.flatnonzero(lower == 0.0)
-    if 2 * near.size > n_seg:  # the points span most of the polyline: a prune would not pay
-        return every, None
-    if near.size == 0:
-        near = np.array([int(np.argmin(lower))])
-    t, d2 = _segment_distances(ref_xy[near], seg_len[near], tang[near], flat)
-    j1 = np.argmin(d2, axis=1)
-    d_best = d2[np.arange(flat.shape[0]), j1]
-    upper = float(np.sqrt(d_best.max()))
-    win = np.flatnonzero(lower <= upper + _WINDOW_SLACK)
-    return win, (near, t, j1, d_best)
+    last = n_seg - 1
+    s_out = np.empty(n_pts)
+    d_out = np.empty(n_pts)
+    tg_out = np.empty((n_pts, 2))
+    nm_out = np.empty((n_pts, 2))
+    foot_out = np.empty((n_pts, 2))
+    n_blk = block_lo.shape[0]
+    gap2 = np.empty(n_blk)
+    guess = 0
+    for p in range(n_pts):
+        px, py = flat[p, 0], flat[p, 1]
+        if math.isfinite(px) and math.isfinite(py):
+            best_t, best_d2 = _segment_distance(ref, seg_len, tang, guess, px, py)
+            best_j = guess
+            # squared distances to the blocks' boxes; the nearest block is searched first
+            near_b = 0
+            for b in range(n_blk):
+                gx = max(max(block_lo[b, 0] - px, px - block_hi[b, 0]), 0.0)
+                gy = max(max(block_lo[b, 1] - py, py - block_hi[b, 1]), 0.0)
+                gap2[b] = gx * gx + gy * gy
+                if gap2[b] < gap2[near_b]:
+                    near_b = b
+            for i in range(n_blk + 1):
+                b = near_b if i == 0 else i - 1
+                if (i > 0 and b == near_b) or gap2[b] > (math.sqrt(best_d2) + _SEARCH_SLACK) ** 2:
+                    continue  # (squared: the allowance covers the rounding)
+                for j in range(b * _BLOCK, min((b + 1) * _BLOCK, n_seg)):
+                    t, d2 = _segment_distance(ref, seg_len, tang, j, px, py)
+                    if d2 < best_d2 or (d2 == best_d2 and j < best_j):
+                        best_t, best_d2, best_j = t, d2, j
+        else:  # np.argmin over every segment: the first NaN, else the first minimum
+            best_t, best_d2 = _segment_distance(ref, seg_len, tang, 0, px, py)
+            best_j = 0
+            for j in range(1, n_seg):
+                if best_d2 != best_d2:
+                    break
+                t, d2 = _segment_distance(ref, seg_len, tang, j, px, py)
+                if d2 < best_d2 or d2 != d2:
+                    best_t, best_d2, best_j = t, d2, j
+        guess = best_j
+        j = best_j
+        # (np.clip's rule: NaN stays NaN; the first and last segments extend beyond the ends)
+        lo = -np.inf if j == 0 else 0.0
+        hi = np.inf if j == last else seg_len[j]
+        tj = best_t if best_t != best_t else min(max(best_t, lo), hi)
+        tx, ty = tang[j, 0], tang[j, 1]
+        fx = ref[j, 0] + tj * tx
+        fy = ref[j, 1] + tj * ty
+        dd = (px - fx) * -ty
+        dd += (py - fy) * tx
+        s_out[p] = cum[j] + tj
+        d_out[p] = dd
+        tg_out[p, 0], tg_out[p, 1] = tx, ty
+        nm_out[p, 0], nm_out[p, 1] = -ty, tx
+        foot_out[p, 0], foot_out[p, 1] = fx, fy
+    return s_out, d_out, tg_out, nm_out, foot_out
 
 
 def interp_along(

@@ -37,10 +37,12 @@ is far from all of them.
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
@@ -67,8 +69,6 @@ from solvers.dynamics import (
     steer_rates,
 )
 from solvers.geometry import (
-    closest_from_offsets,
-    offset_box_distance,
     project_to_polyline,
     wrap_angle,
 )
@@ -623,6 +623,183 @@ def _disc_geometry(length: float, width: float) -> tuple[FloatArray, float]:
     """Three discs covering an ``length x width`` box: centre offsets (3,) [m], radius [m]."""
     offsets = np.array([-length / 3.0, 0.0, length / 3.0])
     return offsets, float(np.hypot(length / 6.0, width / 2.0))
+
+
+@numba.njit(cache=True)
+def _keepout_kernel(
+    cen: FloatArray,
+    rear: FloatArray,
+    psi: FloatArray,
+    c_psi: FloatArray,
+    s_psi: FloatArray,
+    boxes: FloatArray,
+    cb: FloatArray,
+    sb: FloatArray,
+    valid: NDArray[np.bool_],
+    offsets: FloatArray,
+    b_rear: float,
+    need: float,
+    act_thr: float,
+    max_push: float,
+    n_slots: int,
+) -> tuple[FloatArray, FloatArray]:
+    """The keep-out rows of :meth:`QPSmoother._keepout_rows` (compiled: numba).
+
+    Inputs at states 1..T of K candidates: centres ``cen (K, T, 2)``, rear axles ``rear (K, T,
+    2)``, yaws ``psi (K, T)`` with their cosines / sines; agents ``boxes (T, M, 5)`` with the
+    cosines / sines of their yaws ``cb``, ``sb (T, M)`` and ``valid (T, M)``; the three disc
+    offsets from the centre (:func:`_disc_geometry`), the rear-axle distance b, ``need`` =
+    disc radius + margin, ``act_thr`` = need + the activation distance.
+
+    Per candidate and step, among the pairs (disc, agent): an agent pre-filter over all
+    candidates (an agent whose box stays farther than ``act_thr`` from the bounding box of the
+    candidates' discs at every step can only give inactive rows, so dropping it changes no
+    row), then the ``n_slots + 1`` kept agents whose centres are nearest (distance minus half
+    diagonal), their exact disc-to-box distances, and the ``n_slots`` nearest pairs (ties to
+    the lower pair index, disc-major). A pair nearer than ``act_thr`` gets the half-plane
+    through the nearest box point, linearised in (x, y, psi) of the rear axle:
+    ``n . (disc(s) - foot) + slack >= min(need, d + max_push)``; the others a zero row without
+    a lower bound. The arithmetic is that of :func:`closest_from_offsets` term by term (no
+    fused multiply-adds), so the rows equal the numpy formulation's bit for bit.
+    """
+    k_n, t_n = psi.shape
+    m_all = boxes.shape[1]
+    vals = np.zeros((k_n, t_n, n_slots, 4))
+    vals[..., 3] = 1.0  # the slack's coefficient
+    lo_out = np.full((k_n, t_n, n_slots), -np.inf)
+    max_off = 0.0
+    for d in range(3):
+        max_off = max(max_off, abs(offsets[d]))
+    # agent pre-filter: lower bound on the distance from each box to the bounding box of all
+    # candidates' centres, minus the box's half diagonal and the largest disc offset
+    reach = np.zeros(m_all, dtype=np.bool_)
+    half_diag = np.empty((t_n, m_all))
+    for t in range(t_n):
+        x_lo = x_hi = cen[0, t, 0]
+        y_lo = y_hi = cen[0, t, 1]
+        for k in range(1, k_n):
+            x_lo = min(x_lo, cen[k, t, 0])
+            x_hi = max(x_hi, cen[k, t, 0])
+            y_lo = min(y_lo, cen[k, t, 1])
+            y_hi = max(y_hi, cen[k, t, 1])
+        for m in range(m_all):
+            hd = 0.5 * math.hypot(boxes[t, m, 3], boxes[t, m, 4])
+            half_diag[t, m] = hd
+            if valid[t, m] and not reach[m]:
+                ox = max(max(x_lo - boxes[t, m, 0], boxes[t, m, 0] - x_hi), 0.0)
+                oy = max(max(y_lo - boxes[t, m, 1], boxes[t, m, 1] - y_hi), 0.0)
+                reach[m] = math.hypot(ox, oy) - hd - max_off < act_thr
+    keep = np.flatnonzero(reach)
+    m_k = keep.size
+    if m_k == 0:
+        return vals, lo_out
+    n_near = min(m_k, n_slots + 1)
+    n_pair = 3 * n_near
+    n_take = min(n_slots, n_pair)
+    near = np.empty(n_near, dtype=np.int64)
+    near_gap = np.empty(n_near)
+    dist = np.empty(n_pair)
+    order = np.empty(n_pair, dtype=np.int64)
+    for k in range(k_n):
+        for t in range(t_n):
+            cx, cy = cen[k, t, 0], cen[k, t, 1]
+            cp, sp = c_psi[k, t], s_psi[k, t]
+            if m_k > n_near:  # the n_near nearest centres (a sorted buffer)
+                n_buf = 0
+                for j in range(m_k):
+                    m = keep[j]
+                    gap = np.inf
+                    if valid[t, m]:
+                        gap = math.hypot(cx - boxes[t, m, 0], cy - boxes[t, m, 1])
+                        gap -= half_diag[t, m]
+                    if n_buf == n_near and not gap < near_gap[n_near - 1]:
+                        continue
+                    i = n_buf if n_buf < n_near else n_near - 1
+                    while i > 0 and near_gap[i - 1] > gap:
+                        near_gap[i], near[i] = near_gap[i - 1], near[i - 1]
+                        i -= 1
+                    near_gap[i], near[i] = gap, m
+                    n_buf = min(n_buf + 1, n_near)
+            else:
+                near[:] = keep[:n_near]
+            # exact distances of every disc / near agent pair (pair index d * n_near + i)
+            for d in range(3):
+                px = offsets[d] * cp + cx
+                py = offsets[d] * sp + cy
+                for i in range(n_near):
+                    m = near[i]
+                    dist[d * n_near + i] = (
+                        _box_distance(
+                            px - boxes[t, m, 0],
+                            py - boxes[t, m, 1],
+                            cb[t, m],
+                            sb[t, m],
+                            0.5 * boxes[t, m, 3],
+                            0.5 * boxes[t, m, 4],
+                        )
+                        if valid[t, m]
+                        else np.inf
+                    )
+            for i in range(n_pair):  # stable insertion sort of the few pairs by distance
+                v = i
+                j = i - 1
+                while j >= 0 and dist[order[j]] > dist[v]:
+                    order[j + 1] = order[j]
+                    j -= 1
+                order[j + 1] = v
+            for sl in range(n_take):
+                pair = order[sl]
+                dp = dist[pair]
+                if not dp < act_thr:
+                    continue  # (the remaining pairs are farther: inactive too)
+                d, i = divmod(pair, n_near)
+                m = near[i]
+                px = offsets[d] * cp + cx
+                py = offsets[d] * sp + cy
+                c, s = cb[t, m], sb[t, m]
+                bx, by = boxes[t, m, 0], boxes[t, m, 1]
+                hl, hw = 0.5 * boxes[t, m, 3], 0.5 * boxes[t, m, 4]
+                lx = c * (px - bx) + s * (py - by)
+                ly = -s * (px - bx) + c * (py - by)
+                qx = min(max(lx, -hl), hl)
+                qy = min(max(ly, -hw), hw)
+                ex, ey = lx - qx, ly - qy
+                out_d = math.hypot(ex, ey)
+                if out_d > 0.0:
+                    nlx, nly = ex / out_d, ey / out_d
+                elif hl - abs(lx) <= hw - abs(ly):  # inside: the nearest face
+                    nlx, nly = (1.0 if lx >= 0.0 else -1.0), 0.0
+                    qx = nlx * hl
+                else:
+                    nlx, nly = 0.0, (1.0 if ly >= 0.0 else -1.0)
+                    qy = nly * hw
+                nx, ny = c * nlx - s * nly, s * nlx + c * nly
+                fx, fy = bx + c * qx - s * qy, by + s * qx + c * qy
+                lever = b_rear + offsets[d]  # rear axle to disc centre [m]
+                g = nx * (lever * -sp) + ny * (lever * cp)
+                # n . (disc(s) - foot) >= need  with  disc(s) ~ disc_bar + d/d(x,y,psi) delta;
+                # at most max_push more distance than the nominal has: a candidate that drives
+                # into an agent is the collision check's and the reward's business, and a
+                # bigger step would leave the region where the linearisation holds
+                lin = (
+                    (nx * (px - fx) + ny * (py - fy))
+                    - (nx * rear[k, t, 0] + ny * rear[k, t, 1])
+                    - g * psi[k, t]
+                )
+                vals[k, t, sl, 0], vals[k, t, sl, 1], vals[k, t, sl, 2] = nx, ny, g
+                lo_out[k, t, sl] = min(need, dp + max_push) - lin
+    return vals, lo_out
+
+
+@numba.njit(cache=True, inline="always")
+def _box_distance(dx: float, dy: float, c: float, s: float, hl: float, hw: float) -> float:
+    """:func:`offset_box_distance` of one point (compiled; the same arithmetic)."""
+    lx = c * dx + s * dy
+    ly = -s * dx + c * dy
+    out_d = math.hypot(lx - min(max(lx, -hl), hl), ly - min(max(ly, -hw), hw))
+    if out_d > 0.0:
+        return out_d
+    return -min(hl - abs(lx), hw - abs(ly))
 
 
 def _step_offsets(
@@ -1921,108 +2098,31 @@ class QPSmoother:
     ) -> tuple[FloatArray, FloatArray]:
         """Half-plane rows ``(K, T, slots, 4)`` on (x, y, psi, slack) and lower bounds
         ``(K, T, slots)``; ``c_psi``/``s_psi`` are cos/sin of ``psi_s``. A slot without a close
-        pair is a zero row on (x, y, psi) with no lower bound."""
+        pair is a zero row on (x, y, psi) with no lower bound. The work is
+        :func:`_keepout_kernel`'s (compiled)."""
         ko = cs.keep_out
         assert ko is not None
-        k_n, t_n = psi_s.shape
         offsets, radius = _disc_geometry(ko.ego_length, ko.ego_width)
-        # the disc centres as components (x|y, disc, K, T): the long axis last
-        discs = np.empty((2, 3, k_n, t_n))
-        np.multiply(offsets[:, None, None], c_psi, out=discs[0])
-        discs[0] += cen_s[..., 0]
-        np.multiply(offsets[:, None, None], s_psi, out=discs[1])
-        discs[1] += cen_s[..., 1]
-        vals = np.zeros((k_n, t_n, n_slots, 4))
-        vals[..., 3] = 1.0  # the slack's coefficient
-        lo_out = np.full((k_n, t_n, n_slots), -_INF)
-        boxes_all = ko.agent_boxes[1:]  # (T, M, 5) at states 1..T
-        valid_all = ko.valid[1:]
+        boxes = np.ascontiguousarray(ko.agent_boxes[1:])  # (T, M, 5) at states 1..T
         need = radius + ko.margin
-        # agent pre-filter: an agent whose box stays farther than need + activation from every
-        # disc at every step can only ever give inactive rows; it ranks behind every agent that
-        # can give an active one, so dropping it changes no row. Lower bound per step: distance
-        # from the box centre to the bounding box of all candidates' centres, minus the box's
-        # half diagonal and the disc offset.
-        half_diag = 0.5 * np.hypot(boxes_all[..., 3], boxes_all[..., 4])  # (T, M)
-        c_lo = cen_s.min(axis=0)[:, None, :]  # (T, 1, 2)
-        c_hi = cen_s.max(axis=0)[:, None, :]
-        out = np.maximum(np.maximum(c_lo - boxes_all[..., :2], boxes_all[..., :2] - c_hi), 0.0)
-        lower = np.hypot(out[..., 0], out[..., 1]) - half_diag - np.abs(offsets).max()
-        reach = valid_all & (lower < need + self.config.keepout_activation)
-        keep_m = np.flatnonzero(np.any(reach, axis=0))
-        if keep_m.size == 0:
-            return vals, lo_out
-        boxes_all = boxes_all[:, keep_m]
-        valid_all = valid_all[:, keep_m]
-        half_diag = half_diag[:, keep_m]
-        # the agents' trigonometry once per box, not per candidate
-        cb_all, sb_all = np.cos(boxes_all[..., 2]), np.sin(boxes_all[..., 2])  # (T, M')
-        # pre-filter: the few agents whose centres are nearest (exact distances only for them);
-        # the agents as components (field, agent, K|1, T)
-        n_near = min(boxes_all.shape[1], n_slots + 1)
-        if boxes_all.shape[1] > n_near:
-            dxy = cen_s[:, :, None, :] - boxes_all[None, :, :, :2]
-            gap = np.hypot(dxy[..., 0], dxy[..., 1]) - half_diag[None]
-            gap = np.where(valid_all[None], gap, _INF)
-            near = np.argpartition(gap, n_near - 1, axis=-1)[..., :n_near]  # (K, T, n_near)
-            near = np.moveaxis(near, 2, 0)  # (n_near, K, T)
-            t_idx = np.arange(t_n)
-            box_c = np.moveaxis(boxes_all[t_idx, near], 3, 0)  # (5, n_near, K, T)
-            valid = valid_all[t_idx, near]
-            cb, sb = cb_all[t_idx, near], sb_all[t_idx, near]
-        else:
-            box_c = boxes_all.transpose(2, 1, 0)[:, :, None, :]  # (5, M', 1, T)
-            valid = valid_all.T[:, None, :]
-            cb, sb = cb_all.T[:, None, :], sb_all.T[:, None, :]
-        m_n = n_near
-        # distances of every disc/agent pair, directions only for the pairs that get a row
-        dist = offset_box_distance(
-            discs[0][:, None] - box_c[0],
-            discs[1][:, None] - box_c[1],
-            cb,
-            sb,
-            0.5 * box_c[3],
-            0.5 * box_c[4],
-        )  # (3, n_near, K, T)
-        dist = np.where(valid, dist, _INF).reshape(3 * m_n, k_n, t_n)  # pair = disc m_n + agent
-        n_take = min(n_slots, 3 * m_n)
-        pick = np.argsort(dist, axis=0)[:n_take]  # (n_take, K, T)
-        kk = np.arange(k_n)[:, None]
-        tt = np.arange(t_n)[None, :]
-        d_pick = dist[pick, kk, tt]
-        disc_idx, agent_idx = np.divmod(pick, m_n)
-        px, py = discs[0][disc_idx, kk, tt], discs[1][disc_idx, kk, tt]
-        shape_c = (m_n, k_n, t_n)
-        box = np.broadcast_to(box_c, (5, *shape_c))[:, agent_idx, kk, tt]  # (5, n_take, K, T)
-        _, nx, ny, fx, fy = closest_from_offsets(
-            px - box[0],
-            py - box[1],
-            np.broadcast_to(cb, shape_c)[agent_idx, kk, tt],
-            np.broadcast_to(sb, shape_c)[agent_idx, kk, tt],
-            0.5 * box[3],
-            0.5 * box[4],
-            box[0],
-            box[1],
-        )  # (n_take, K, T)
-        lever = self.params.b + offsets[disc_idx]  # rear axle to disc centre [m]
-        g = nx * (lever * -s_psi) + ny * (lever * c_psi)
-        # n . (disc(s) - foot) >= need  with  disc(s) ~ disc_bar + d/d(x,y,psi) * delta
-        lin_const = (
-            (nx * (px - fx) + ny * (py - fy))
-            - (nx * rear_s[..., 0] + ny * rear_s[..., 1])
-            - g * psi_s
+        cfg = self.config
+        return _keepout_kernel(
+            np.ascontiguousarray(cen_s),
+            np.ascontiguousarray(rear_s),
+            np.ascontiguousarray(psi_s),
+            np.ascontiguousarray(c_psi),
+            np.ascontiguousarray(s_psi),
+            boxes,
+            np.cos(boxes[..., 2]),
+            np.sin(boxes[..., 2]),
+            np.ascontiguousarray(ko.valid[1:]),
+            offsets,
+            self.params.b,
+            need,
+            need + cfg.keepout_activation,
+            cfg.keepout_max_push,
+            n_slots,
         )
-        # demand at most keepout_max_push more distance than the nominal has: a candidate that
-        # drives into an agent is the collision check's and the reward's business, and a
-        # bigger step would leave the region where the linearisation holds
-        lo = np.minimum(need, d_pick + self.config.keepout_max_push) - lin_const
-        act = d_pick < need + self.config.keepout_activation
-        dst = vals[:, :, :n_take].transpose(3, 2, 0, 1)  # (4, n_take, K, T) view
-        np.copyto(dst[0], nx, where=act)
-        np.copyto(dst[1], ny, where=act)
-        np.copyto(dst[2], g, where=act)
-        np.copyto(lo_out[:, :, :n_take].transpose(2, 0, 1), lo, where=act)
-        return vals, lo_out
 
     # ------------------------------------------------------------------ solvers
 

@@ -1,8 +1,6 @@
-"""Polyline projection: the pruned search against testing every segment."""
+"""Polyline projection: the compiled search against testing every segment."""
 
 from __future__ import annotations
-
-from unittest import mock
 
 import numpy as np
 import pytest
@@ -32,12 +30,35 @@ def brute_force_s(ref: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def every_segment(ref: np.ndarray, pts: np.ndarray) -> geometry.Projection:
-    """``project_to_polyline`` with neither the prune nor the KD-tree search."""
-    with (
-        mock.patch.object(geometry, "_WINDOW_MIN_SEGMENTS", 10**9),
-        mock.patch.object(geometry, "_TREE_MIN_SEGMENTS", 10**9),
-    ):
-        return project_to_polyline(ref, pts)
+    """``project_to_polyline`` by testing every segment in numpy: the same arithmetic as the
+    compiled search (so the same values, bit for bit), ties to the lower index (np.argmin)."""
+    fr = geometry.polyline_frame(ref)
+    seg_len, tang = fr.seg_len, fr.tangent
+    flat = pts.reshape(-1, 2)
+    rx = flat[:, 0, None] - ref[None, :-1, 0]
+    ry = flat[:, 1, None] - ref[None, :-1, 1]
+    t = rx * tang[:, 0]
+    t += ry * tang[:, 1]
+    t_cl = np.clip(t, 0.0, seg_len)
+    rx -= t_cl * tang[:, 0]
+    ry -= t_cl * tang[:, 1]
+    j = np.argmin(rx * rx + ry * ry, axis=1)
+    tj = t[np.arange(flat.shape[0]), j]
+    last = seg_len.shape[0] - 1
+    tj = np.clip(tj, np.where(j == 0, -np.inf, 0.0), np.where(j == last, np.inf, seg_len[j]))
+    tg = tang[j]
+    nm = np.stack((-tg[:, 1], tg[:, 0]), axis=-1)
+    foot = ref[j] + tj[:, None] * tg
+    d = (flat[:, 0] - foot[:, 0]) * nm[:, 0]
+    d += (flat[:, 1] - foot[:, 1]) * nm[:, 1]
+    shape = pts.shape[:-1]
+    return geometry.Projection(
+        s=(fr.cum[j] + tj).reshape(shape),
+        d=d.reshape(shape),
+        tangent=tg.reshape(*shape, 2),
+        normal=nm.reshape(*shape, 2),
+        foot=foot.reshape(*shape, 2),
+    )
 
 
 @settings(max_examples=60, deadline=None)
@@ -81,11 +102,12 @@ def test_pruned_projection_equals_testing_every_segment(
     n_vertices=st.integers(49, 400),
     spread=st.sampled_from([0.5, 4.0, 30.0, 300.0]),
 )
-def test_kdtree_projection_equals_testing_every_segment(
+def test_projection_on_long_polylines_equals_testing_every_segment(
     seed: int, kind: str, n_vertices: int, spread: float
 ) -> None:
-    # long polylines that the points span (the prune fails): the KD-tree search must pick the
-    # segment that testing every segment picks, ties included
+    # long polylines that the points span, in no order (the previous point's segment is no
+    # guide): the block search must pick the segment that testing every segment picks, ties
+    # included
     rng = np.random.default_rng(seed)
     if kind == "walk":  # self-crossing, kinked
         ref = np.cumsum(rng.normal(0.0, 1.5, (n_vertices, 2)), axis=0)
@@ -114,16 +136,7 @@ def test_kdtree_projection_equals_testing_every_segment(
     pts[0, 10:20] = 0.5 * (ref[:-1] + ref[1:])[rng.integers(ref.shape[0] - 1, size=10)]
     if kind == "hairpin":
         pts[1, :, 1] = 1.5  # halfway between the legs
-    seen: list[int] = []
-    real = geometry._tree_nearest
-
-    def spy(*args: object) -> object:
-        seen.append(1)
-        return real(*args)  # type: ignore[arg-type]
-
-    with mock.patch.object(geometry, "_tree_nearest", spy):
-        proj = project_to_polyline(ref, pts)
-    assert seen  # the KD-tree search ran
+    proj = project_to_polyline(ref, pts)
     every = every_segment(ref, pts)
     for name in ("s", "d", "tangent", "normal", "foot"):
         np.testing.assert_array_equal(getattr(proj, name), getattr(every, name), err_msg=name)
@@ -137,9 +150,14 @@ def test_long_polyline_far_points_and_nan() -> None:
     np.testing.assert_allclose(proj.d, [[2.0, -1.0, 3.0, -50.0]])
     with_nan = pts.copy()
     with_nan[0, 1] = np.nan
-    proj = project_to_polyline(ref, with_nan)  # no prune (the box of the points is NaN)
+    with_nan[0, 3, 0] = np.inf
+    with np.errstate(invalid="ignore"):  # (numpy's reference on the inf point)
+        every = every_segment(ref, with_nan)
+    proj = project_to_polyline(ref, with_nan)  # (the others as without them)
     assert np.isnan(proj.s[0, 1])
-    np.testing.assert_allclose(proj.s[0, [0, 2, 3]], [110.0, 550.0, 300.0])
+    np.testing.assert_allclose(proj.s[0, [0, 2]], [110.0, 550.0])
+    for name in ("s", "d", "tangent", "normal", "foot"):  # np.argmin's rule on NaN and inf
+        np.testing.assert_array_equal(getattr(proj, name), getattr(every, name), err_msg=name)
 
 
 def test_offset_box_distance_equals_box_closest_point() -> None:

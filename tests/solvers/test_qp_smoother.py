@@ -24,10 +24,16 @@ from solvers.dynamics import (
     ks_to_centre_state,
     steer_rates,
 )
-from solvers.geometry import project_to_polyline, wrap_angle
+from solvers.geometry import (
+    closest_from_offsets,
+    offset_box_distance,
+    project_to_polyline,
+    wrap_angle,
+)
 from solvers.qp_smoother import (
     QPSmoother,
     SmootherConfig,
+    _disc_geometry,
     first_copies,
     hold_at_stop_line,
     shift_controls,
@@ -739,6 +745,96 @@ def test_keepout_agent_prefilter_changes_no_row() -> None:
     assert np.isfinite(l2).sum() > 0
     np.testing.assert_array_equal(c1, c2)
     np.testing.assert_array_equal(l1, l2)
+
+
+def keepout_rows_reference(
+    ko: KeepOut, rear: np.ndarray, psi: np.ndarray, cen: np.ndarray, n_slots: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The keep-out rows as their docstring states them, one candidate and step at a time in
+    numpy with geometry's box functions (the compiled kernel must give the same bits)."""
+    k_n, t_n = psi.shape
+    offsets, radius = _disc_geometry(ko.ego_length, ko.ego_width)
+    need = radius + ko.margin
+    act = need + SmootherConfig().keepout_activation
+    push = SmootherConfig().keepout_max_push
+    boxes, valid = ko.agent_boxes[1:], ko.valid[1:]
+    half_diag = 0.5 * np.hypot(boxes[..., 3], boxes[..., 4])
+    vals = np.zeros((k_n, t_n, n_slots, 4))
+    vals[..., 3] = 1.0
+    lo = np.full((k_n, t_n, n_slots), -np.inf)
+    # agents that come within act of the candidates' bounding box at some step
+    box_lo, box_hi = cen.min(axis=0), cen.max(axis=0)  # (T, 2)
+    out = np.maximum(
+        np.maximum(box_lo[:, None] - boxes[..., :2], boxes[..., :2] - box_hi[:, None]), 0.0
+    )
+    lower = np.hypot(out[..., 0], out[..., 1]) - half_diag - np.abs(offsets).max()
+    kept = np.flatnonzero(np.any(valid & (lower < act), axis=0))
+    for k in range(k_n):
+        for t in range(t_n):
+            c, s = np.cos(boxes[t, kept, 2]), np.sin(boxes[t, kept, 2])
+            gap = np.hypot(*(cen[k, t] - boxes[t, kept, :2]).T) - half_diag[t, kept]
+            gap = np.where(valid[t, kept], gap, np.inf)
+            near = np.argsort(gap, kind="stable")[: n_slots + 1]  # (the nearest centres)
+            discs = cen[k, t] + offsets[:, None] * np.array([np.cos(psi[k, t]), np.sin(psi[k, t])])
+            args = [a[near] for a in (c, s, 0.5 * boxes[t, kept, 3], 0.5 * boxes[t, kept, 4])]
+            bx, by = boxes[t, kept[near], 0], boxes[t, kept[near], 1]
+            pairs = [(d, i) for d in range(3) for i in range(near.size)]
+            dist = np.array(
+                [
+                    offset_box_distance(
+                        discs[d, 0] - bx[i], discs[d, 1] - by[i], *(a[i] for a in args)
+                    )
+                    if valid[t, kept[near[i]]]
+                    else np.inf
+                    for d, i in pairs
+                ]
+            )
+            for slot, pair in enumerate(np.argsort(dist, kind="stable")[:n_slots]):
+                if not dist[pair] < act:
+                    continue
+                d, i = pairs[pair]
+                px, py = discs[d]
+                _, nx, ny, fx, fy = closest_from_offsets(
+                    px - bx[i], py - by[i], *(a[i] for a in args), bx[i], by[i]
+                )
+                lever = P.b + offsets[d]
+                g = nx * (lever * -np.sin(psi[k, t])) + ny * (lever * np.cos(psi[k, t]))
+                lin = (nx * (px - fx) + ny * (py - fy)) - (nx * rear[k, t, 0] + ny * rear[k, t, 1])
+                lin -= g * psi[k, t]
+                vals[k, t, slot, :3] = nx, ny, g
+                lo[k, t, slot] = min(need, dist[pair] + push) - lin
+    return vals, lo
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_keepout_rows_equal_the_reference(seed: int) -> None:
+    # random candidates among random agents: inside boxes, invalid agents, fewer agents than
+    # slots and many more (the nearest-centre pre-selection)
+    rng = np.random.default_rng(seed)
+    k_n, t_n, m_n = 4, 7, [1, 2, 5, 12, 30, 3][seed]
+    psi = rng.uniform(-np.pi, np.pi, (k_n, t_n))
+    cen = rng.uniform(-8.0, 8.0, (k_n, t_n, 2))
+    rear = cen - P.b * np.stack((np.cos(psi), np.sin(psi)), axis=-1)
+    boxes = np.concatenate(
+        (
+            rng.uniform(-10.0, 10.0, (t_n + 1, m_n, 2)),
+            rng.uniform(-np.pi, np.pi, (t_n + 1, m_n, 1)),
+            rng.uniform(1.0, 6.0, (t_n + 1, m_n, 1)),
+            rng.uniform(1.0, 3.0, (t_n + 1, m_n, 1)),
+        ),
+        axis=-1,
+    )
+    boxes[1:, 0, :2] = cen[0, :, :] + 0.2  # a centre inside an agent's box
+    ko = KeepOut(boxes, rng.random((t_n + 1, m_n)) < 0.8, margin=0.3)
+    sm = QPSmoother(P)
+    for n_slots in (1, 3, 5):
+        got = sm._keepout_rows(
+            ConstraintSet(keep_out=ko), rear, psi, cen, n_slots, np.cos(psi), np.sin(psi)
+        )
+        want = keepout_rows_reference(ko, rear, psi, cen, n_slots)
+        assert np.isfinite(want[1]).any()
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
 
 
 # ------------------------------------------------------------------ accel0 (jerk continuity)
