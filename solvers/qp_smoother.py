@@ -802,6 +802,152 @@ def _box_distance(dx: float, dy: float, c: float, s: float, hl: float, hw: float
     return -min(hl - abs(lx), hw - abs(ly))
 
 
+@numba.njit(cache=True)
+def _vehicle_rows_kernel(
+    a_mat: FloatArray,
+    b_mat: FloatArray,
+    v_bar: FloatArray,
+    d_bar: FloatArray,
+    tan_d: FloatArray,
+    cos_d: FloatArray,
+    veh: FloatArray,
+    lim: FloatArray,
+) -> tuple[FloatArray, ...]:
+    """Values and bounds of the rows that only involve the vehicle (compiled: numba): the
+    dynamics' Jacobian values, the input and state bounds (with the trust region), and the
+    linearised lateral-acceleration and friction-diamond rows, at the nominal speeds ``v_bar``
+    and steering angles ``d_bar (K, T+1)`` with ``tan_d``, ``cos_d (K, T)`` of ``d_bar[:,
+    :-1]`` (numpy's, as the rows had them). ``veh`` holds the vehicle's limits and ``lim``
+    those of the constraint set, absent ones as +-inf (:func:`_row_limits` builds both).
+    Term by term the arithmetic of the numpy formulation it replaced (no fused multiply-adds):
+    the same values, bit for bit.
+
+    Returns ``v_dyn (K, T, NX + 21)``, input bounds ``(K, 2 T)`` lower, upper (accel, rate
+    interleaved), state bounds ``(K, 2 T)`` (speed, angle at states 1..T), lateral rows
+    ``(K, T, 2)`` (on v, delta) with bounds ``(K, T)``, friction rows ``(K, T, 2, 3)`` (on a, v,
+    delta; + and - the lateral part) with bounds ``(K, T, 2)``.
+    """
+    k_n, t_n = tan_d.shape
+    a_max, v_switch, rate_min, rate_max = veh[0], veh[1], veh[2], veh[3]
+    v_min, v_max, steer_min, steer_max = veh[4], veh[5], veh[6], veh[7]
+    l_wb, margin, window = veh[8], veh[9], veh[10]
+    a_min_c, a_max_c, vs_c, rate_min_c, rate_max_c = lim[0], lim[1], lim[2], lim[3], lim[4]
+    a0_lo, a0_hi, sp_min, sp_max, term_min, term_max = (
+        lim[5],
+        lim[6],
+        lim[7],
+        lim[8],
+        lim[9],
+        lim[10],
+    )
+    steer_min_c, steer_max_c, trust_v, trust_d = lim[11], lim[12], lim[13], lim[14]
+    a_lat, a_fric = lim[15], lim[16]
+    n_a, n_b = _A_PATTERN[0].size, _B_PATTERN[0].size
+    v_dyn = np.empty((k_n, t_n, NX + n_a + n_b))
+    in_lo = np.empty((k_n, 2 * t_n))
+    in_hi = np.empty((k_n, 2 * t_n))
+    st_lo = np.empty((k_n, 2 * t_n))
+    st_hi = np.empty((k_n, 2 * t_n))
+    lat_v = np.empty((k_n, t_n, 2))
+    lat_lo = np.empty((k_n, t_n))
+    lat_hi = np.empty((k_n, t_n))
+    fr_v = np.empty((k_n, t_n, 2, 3))
+    fr_lo = np.empty((k_n, t_n, 2))
+    fr_hi = np.empty((k_n, t_n, 2))
+    ar, ac = _A_PATTERN
+    br, bc = _B_PATTERN
+    for k in range(k_n):
+        for t in range(t_n):
+            for i in range(NX):
+                v_dyn[k, t, i] = 1.0
+            for i in range(n_a):
+                v_dyn[k, t, NX + i] = -a_mat[k, t, ar[i], ac[i]]
+            for i in range(n_b):
+                v_dyn[k, t, NX + n_a + i] = -b_mat[k, t, br[i], bc[i]]
+            # inputs (the last steering rate is 0: the angle is held over the last step)
+            v = v_bar[k, t]
+            a_lo = max(-a_max, a_min_c)
+            a_hi = a_max * v_switch / max(v, 1e-9) if v > v_switch else a_max
+            if vs_c == vs_c:  # (NaN: no engine limit in the constraint's bound)
+                a_hi = min(a_hi, a_max_c * vs_c / max(v, 1e-9) if v > vs_c else a_max_c)
+            else:
+                a_hi = min(a_hi, a_max_c)
+            if t == 0:
+                a_lo, a_hi = max(a_lo, a0_lo), min(a_hi, a0_hi)
+            r_lo, r_hi = max(rate_min, rate_min_c), min(rate_max, rate_max_c)
+            if t == t_n - 1:
+                r_lo = r_hi = 0.0
+            in_lo[k, 2 * t], in_lo[k, 2 * t + 1] = a_lo, r_lo
+            in_hi[k, 2 * t], in_hi[k, 2 * t + 1] = a_hi, r_hi
+            # speed and steering angle at state t + 1, within the trust region of the nominal
+            v_lo, v_hi = max(v_min, sp_min), min(v_max, sp_max)
+            if t == t_n - 1:
+                v_lo, v_hi = max(v_lo, term_min), min(v_hi, term_max)
+            d_lo, d_hi = max(steer_min, steer_min_c), min(steer_max, steer_max_c)
+            vn, dn = v_bar[k, t + 1], d_bar[k, t + 1]
+            v_lo = max(v_lo, min(vn - trust_v, v_hi))
+            v_hi = min(v_hi, max(vn + trust_v, v_lo))
+            d_lo = max(d_lo, min(dn - trust_d, d_hi))
+            d_hi = min(d_hi, max(dn + trust_d, d_lo))
+            st_lo[k, 2 * t], st_lo[k, 2 * t + 1] = v_lo, d_lo
+            st_hi[k, 2 * t], st_hi[k, 2 * t + 1] = v_hi, d_hi
+            # lateral acceleration ay = v^2 tan(delta) / l ~ ay_const + cv v + cd delta; the
+            # rows are tightened by up to the margin, never by more than the nominal's own
+            # lateral acceleration; at the start (v_0, delta_0 fixed) a bound at or beyond it
+            # leaves a_0 a window instead of making every QP infeasible
+            db = d_bar[k, t]
+            ay = v * v * tan_d[k, t] / l_wb
+            cv = 2.0 * v * tan_d[k, t] / l_wb
+            cd = v * v / (l_wb * (cos_d[k, t] * cos_d[k, t]))
+            ay_c = ay - cv * v - cd * db
+            tight = min(margin, abs(ay))
+            a_lat_t = max(a_lat - tight, 0.0)
+            a_fr_t = max(a_fric - tight, 0.0)
+            if t == 0:
+                floor = abs(ay) + window
+                a_lat_t, a_fr_t = max(a_lat_t, floor), max(a_fr_t, floor)
+            lat_v[k, t, 0], lat_v[k, t, 1] = cv, cd
+            lat_lo[k, t], lat_hi[k, t] = -a_lat_t - ay_c, a_lat_t - ay_c
+            for j in range(2):  # friction diamond |a| + |ay| <= a_max as a +- ay
+                sgn = 1.0 if j == 0 else -1.0
+                fr_v[k, t, j, 0], fr_v[k, t, j, 1], fr_v[k, t, j, 2] = 1.0, sgn * cv, sgn * cd
+                const = sgn * ay_c
+                fr_lo[k, t, j], fr_hi[k, t, j] = -a_fr_t - const, a_fr_t - const
+    return v_dyn, in_lo, in_hi, st_lo, st_hi, lat_v, lat_lo, lat_hi, fr_v, fr_lo, fr_hi
+
+
+def _row_limits(
+    cs: ConstraintSet | None, accel0: float | None, dt: float, cfg: SmootherConfig
+) -> FloatArray:
+    """The constraint set's limits for :func:`_vehicle_rows_kernel` (absent ones +-inf, no
+    engine limit NaN; the lateral and friction bounds 1 when absent: their rows are then only
+    a pattern)."""
+    inf = np.inf
+    lim = np.array([-inf, inf, np.nan, -inf, inf, -inf, inf, -inf, inf, -inf, inf, -inf, inf,
+                    cfg.trust_v, cfg.trust_steer, 1.0, 1.0])  # fmt: skip
+    if cs is None:
+        return lim
+    if cs.accel is not None:
+        vs = cs.accel.v_switch
+        lim[0:3] = cs.accel.a_min, cs.accel.a_max, np.nan if vs is None else vs
+    if cs.steer_rate is not None:
+        lim[3:5] = cs.steer_rate.rate_min, cs.steer_rate.rate_max
+    if cs.jerk is not None and accel0 is not None:
+        # first-step jerk (a_0 - accel0)/dt in [j_min, j_max], merged into a_0's row
+        lim[5:7] = accel0 + cs.jerk.j_min * dt, accel0 + cs.jerk.j_max * dt
+    if cs.speed is not None:
+        lim[7:9] = cs.speed.v_min, cs.speed.v_max
+    if cs.terminal is not None:
+        lim[9:11] = cs.terminal.v_min, cs.terminal.v_max
+    if cs.steer is not None:
+        lim[11:13] = cs.steer.steer_min, cs.steer.steer_max
+    if cs.lateral_accel is not None:
+        lim[15] = cs.lateral_accel.a_lat_max
+    if cs.friction is not None:
+        lim[16] = cs.friction.a_max
+    return lim
+
+
 def _step_offsets(
     nxt: FloatArray, a_mat: FloatArray, b_mat: FloatArray, s_bar: FloatArray, u_bar: FloatArray
 ) -> FloatArray:
@@ -919,6 +1065,12 @@ class QPSmoother:
         self.params = params
         self.config = config if config is not None else SmootherConfig()
         self._cache: dict[tuple[Any, ...], _Structure] = {}
+        p = params
+        # the vehicle's limits as _vehicle_rows_kernel reads them
+        self._veh = np.array(
+            [p.a_max, p.v_switch, p.steer_rate_min, p.steer_rate_max, p.v_min, p.v_max,
+             p.steer_min, p.steer_max, p.wheelbase, self.config.accel_margin, _START_WINDOW]
+        )  # fmt: skip
         self._settings = osqp_settings(
             {
                 "verbose": False,
@@ -1850,81 +2002,22 @@ class QPSmoother:
         ix, ix_vals = _indices(lay)  # row / column patterns (constant per layout)
         blk.add(*ix["init"], 1.0, ks0, ks0, NX)
 
+        # 2.-7. the rows of the vehicle alone (compiled: _vehicle_rows_kernel)
+        db = d_bar[:, :-1]
+        v_dyn, in_lo, in_hi, st_lo, st_hi, lat_v, lat_lo, lat_hi, fr_v, fr_lo, fr_hi = (
+            _vehicle_rows_kernel(
+                a_mat, b_mat, v_bar, d_bar, np.tan(db), np.cos(db), self._veh,
+                _row_limits(cs, accel0, dt, self.config),
+            )
+        )  # fmt: skip
         # 2. dynamics: s_i+1 - A s_i - B u_i = c_i (only the structural non-zeros of A, B)
-        ar, ac = _A_PATTERN
-        br, bc = _B_PATTERN
-        v_dyn = np.empty((k_n, t_n, NX + ar.size + br.size))
-        v_dyn[..., :NX] = 1.0
-        np.negative(a_mat[:, :, ar, ac], out=v_dyn[..., NX : NX + ar.size])
-        np.negative(b_mat[:, :, br, bc], out=v_dyn[..., NX + ar.size :])
-        blk.add(
-            *ix["dyn"],
-            v_dyn.reshape(k_n, -1),
-            aff.reshape(k_n, -1),
-            aff.reshape(k_n, -1),
-            NX * t_n,
-        )
-
+        aff_rows = aff.reshape(k_n, -1)
+        blk.add(*ix["dyn"], v_dyn.reshape(k_n, -1), aff_rows, aff_rows, NX * t_n)
         # 3. input bounds (the last steering rate is 0: the angle is held over the last step)
-        a_lo = np.full((k_n, t_n), -p.a_max)
-        a_hi = np.where(
-            v_bar[:, :-1] > p.v_switch,
-            p.a_max * p.v_switch / np.maximum(v_bar[:, :-1], 1e-9),
-            p.a_max,
-        )
-        r_lo = np.full((k_n, t_n), p.steer_rate_min)
-        r_hi = np.full((k_n, t_n), p.steer_rate_max)
-        if cs is not None:
-            if cs.accel is not None:
-                a_lo = np.maximum(a_lo, cs.accel.a_min)
-                a_hi = np.minimum(a_hi, cs.accel.upper(v_bar[:, :-1]))
-            if cs.steer_rate is not None:
-                r_lo = np.maximum(r_lo, cs.steer_rate.rate_min)
-                r_hi = np.minimum(r_hi, cs.steer_rate.rate_max)
-            if cs.jerk is not None and accel0 is not None:
-                # first-step jerk (a_0 - accel0)/dt in [j_min, j_max], merged into a_0's row
-                a_lo[:, 0] = np.maximum(a_lo[:, 0], accel0 + cs.jerk.j_min * dt)
-                a_hi[:, 0] = np.minimum(a_hi[:, 0], accel0 + cs.jerk.j_max * dt)
-        r_lo[:, -1] = 0.0
-        r_hi[:, -1] = 0.0
-        n_u = NU * t_n
-        blk.add(
-            *ix["inputs"],
-            1.0,
-            np.stack((a_lo, r_lo), axis=-1).reshape(k_n, -1),
-            np.stack((a_hi, r_hi), axis=-1).reshape(k_n, -1),
-            n_u,
-        )
-
-        # 4. state bounds on v and delta at states 1..T
-        v_lo = np.full((k_n, t_n), p.v_min)
-        v_hi = np.full((k_n, t_n), p.v_max)
-        d_lo = np.full((k_n, t_n), p.steer_min)
-        d_hi = np.full((k_n, t_n), p.steer_max)
-        if cs is not None:
-            if cs.speed is not None:
-                v_lo = np.maximum(v_lo, cs.speed.v_min)
-                v_hi = np.minimum(v_hi, cs.speed.v_max)
-            if cs.terminal is not None:
-                v_lo[:, -1] = np.maximum(v_lo[:, -1], cs.terminal.v_min)
-                v_hi[:, -1] = np.minimum(v_hi[:, -1], cs.terminal.v_max)
-            if cs.steer is not None:
-                d_lo = np.maximum(d_lo, cs.steer.steer_min)
-                d_hi = np.minimum(d_hi, cs.steer.steer_max)
-        if cs is not None:
-            # trust region around the nominal: keeps the linearisation valid for big corrections
-            tv, td = self.config.trust_v, self.config.trust_steer
-            v_lo = np.maximum(v_lo, np.minimum(v_bar[:, 1:] - tv, v_hi))
-            v_hi = np.minimum(v_hi, np.maximum(v_bar[:, 1:] + tv, v_lo))
-            d_lo = np.maximum(d_lo, np.minimum(d_bar[:, 1:] - td, d_hi))
-            d_hi = np.minimum(d_hi, np.maximum(d_bar[:, 1:] + td, d_lo))
-        blk.add(
-            *ix["states"],
-            1.0,
-            np.stack((v_lo, d_lo), axis=-1).reshape(k_n, -1),
-            np.stack((v_hi, d_hi), axis=-1).reshape(k_n, -1),
-            2 * t_n,
-        )
+        blk.add(*ix["inputs"], 1.0, in_lo, in_hi, NU * t_n)
+        # 4. state bounds on v and delta at states 1..T, within a trust region around the
+        # nominal (keeps the linearisation valid for big corrections)
+        blk.add(*ix["states"], 1.0, st_lo, st_hi, 2 * t_n)
 
         # 4b. speed limit (soft: the ego may start above it): v_i - sv_i <= limit_i
         if lay.has_vlim:
@@ -1945,49 +2038,17 @@ class QPSmoother:
             jl, jh = (cs.jerk.j_min, cs.jerk.j_max) if cs is not None and cs.jerk else (-1, 1)
             blk.add(*ix["jerk"], ix_vals["jerk"], jl * dt, jh * dt, t_n - 1)
 
-        # lateral acceleration linearisation ay = v^2 tan(delta) / l at states 0..T-1
-        vb, db = v_bar[:, :-1], d_bar[:, :-1]
-        ay_bar = lateral_accel(vb, db, p.wheelbase)
-        cv = 2.0 * vb * np.tan(db) / p.wheelbase
-        cd = vb**2 / (p.wheelbase * np.cos(db) ** 2)
-        ay_const = ay_bar - cv * vb - cd * db  # ay ~ ay_const + cv v + cd delta
-        # the rows below are tightened by up to accel_margin, never by more than the nominal's
-        # own lateral acceleration: the linearisation error comes from the lateral part, and
-        # on a straight the diamond then stays the acceleration bound it was
-        tight = np.minimum(self.config.accel_margin, np.abs(ay_bar))
-        # the start's lateral acceleration is given (v_0 and delta_0 are fixed): where it is at
-        # or beyond a (tightened) bound, the first step's rows leave a_0 +-_START_WINDOW instead
-        # of making every QP infeasible
-        start_floor = np.abs(ay_bar[:, 0]) + _START_WINDOW
-
-        # 6. lateral acceleration bound
+        # 6. lateral acceleration bound (linearised, tightened by up to accel_margin)
         if lay.has_lat:
-            a_lat = cs.lateral_accel.a_lat_max if cs is not None and cs.lateral_accel else 1.0
-            a_lat_t = np.maximum(a_lat - tight, 0.0)
-            a_lat_t[:, 0] = np.maximum(a_lat_t[:, 0], start_floor)
-            blk.add(
-                *ix["lat"],
-                np.stack((cv, cd), -1).reshape(k_n, -1),
-                -a_lat_t - ay_const,
-                a_lat_t - ay_const,
-                t_n,
-            )
+            blk.add(*ix["lat"], lat_v.reshape(k_n, -1), lat_lo, lat_hi, t_n)
 
         # 7. friction diamond |a| + |ay| <= a_max  as  a +- ay in [-a_max, a_max]
         if lay.has_fric:
-            am = cs.friction.a_max if cs is not None and cs.friction else 1.0
-            am_t = np.maximum(am - tight, 0.0)[..., None]
-            am_t[:, 0, 0] = np.maximum(am_t[:, 0, 0], start_floor)
-            sgn = np.array([1.0, -1.0])
-            vals = np.stack(
-                (np.ones((k_n, t_n, 2)), sgn * cv[..., None], sgn * cd[..., None]), axis=-1
-            )
-            const = sgn * ay_const[..., None]
             blk.add(
                 *ix["fric"],
-                vals.reshape(k_n, -1),
-                (-am_t - const).reshape(k_n, -1),
-                (am_t - const).reshape(k_n, -1),
+                fr_v.reshape(k_n, -1),
+                fr_lo.reshape(k_n, -1),
+                fr_hi.reshape(k_n, -1),
                 2 * t_n,
             )
 

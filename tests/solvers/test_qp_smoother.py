@@ -34,6 +34,8 @@ from solvers.qp_smoother import (
     QPSmoother,
     SmootherConfig,
     _disc_geometry,
+    _row_limits,
+    _vehicle_rows_kernel,
     first_copies,
     hold_at_stop_line,
     shift_controls,
@@ -835,6 +837,50 @@ def test_keepout_rows_equal_the_reference(seed: int) -> None:
         assert np.isfinite(want[1]).any()
         np.testing.assert_array_equal(got[0], want[0])
         np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_vehicle_rows_linearise_the_lateral_acceleration_and_engine_limit() -> None:
+    # the compiled rows at random nominals: lateral acceleration and friction rows are the
+    # first-order expansion of v^2 tan(delta) / l_wb about the nominal, tightened by at most
+    # accel_margin; the acceleration bound is the engine limit a_max v_switch / v above v_switch
+    rng = np.random.default_rng(3)
+    k_n, t_n = 3, 6
+    v = rng.uniform(0.0, 25.0, (k_n, t_n + 1))
+    d = rng.uniform(-0.3, 0.3, (k_n, t_n + 1))
+    a_mat, b_mat = rng.normal(size=(k_n, t_n, 5, 5)), rng.normal(size=(k_n, t_n, 5, 2))
+    sm = QPSmoother(P)
+    cs = ConstraintSet.from_vehicle(P).with_(lateral_accel=LateralAccelBound(3.0, P.wheelbase))
+    lim = _row_limits(cs, None, DT, sm.config)
+    out = _vehicle_rows_kernel(
+        a_mat, b_mat, v, d, np.tan(d[:, :-1]), np.cos(d[:, :-1]), sm._veh, lim
+    )
+    v_dyn, in_lo, in_hi, st_lo, st_hi, lat_v, lat_lo, lat_hi, fr_v, fr_lo, fr_hi = out
+    np.testing.assert_array_equal(
+        v_dyn[..., 5:18],
+        -a_mat[
+            :, :, [0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 3, 4], [0, 2, 3, 4, 1, 2, 3, 4, 2, 3, 4, 3, 4]
+        ],
+    )
+    vb, db = v[:, :-1], d[:, :-1]
+    ay = vb**2 * np.tan(db) / P.wheelbase
+    ay_const = -0.5 * (lat_lo + lat_hi)  # the rows' constant term
+    np.testing.assert_allclose(lat_v[..., 0] * vb + lat_v[..., 1] * db + ay_const, ay, atol=1e-9)
+    # a small step: first order (the error is quadratic in the step)
+    dv, dd = 1e-4, 1e-5
+    ay_step = (vb + dv) ** 2 * np.tan(db + dd) / P.wheelbase
+    lin = lat_v[..., 0] * (vb + dv) + lat_v[..., 1] * (db + dd) + ay_const
+    assert np.abs(lin - ay_step).max() < 1e-6
+    half = 0.5 * (lat_hi - lat_lo)
+    tight = np.minimum(sm.config.accel_margin, np.abs(ay))
+    np.testing.assert_allclose(half[:, 1:], 3.0 - tight[:, 1:], atol=1e-12)
+    assert np.all(half[:, 0] >= np.abs(ay[:, 0]))  # the start's window
+    np.testing.assert_allclose(fr_v[..., 0, 1:], lat_v, atol=0.0)
+    np.testing.assert_allclose(fr_v[..., 1, 1:], -lat_v, atol=0.0)
+    engine = np.where(vb > P.v_switch, P.a_max * P.v_switch / np.maximum(vb, 1e-9), P.a_max)
+    np.testing.assert_allclose(in_hi[:, 0::2], np.minimum(engine, cs.accel.upper(vb)))
+    np.testing.assert_array_equal(in_lo[:, -1], 0.0)  # the last steering rate
+    np.testing.assert_array_equal(in_hi[:, -1], 0.0)
+    assert np.all(st_lo <= st_hi)
 
 
 # ------------------------------------------------------------------ accel0 (jerk continuity)
