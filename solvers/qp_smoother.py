@@ -485,7 +485,6 @@ class _Structure:
     m: int
     p_triu: sp.csc_matrix
     p_full: sp.csc_matrix
-    row_sum: sp.csr_matrix  # (m, nnz): sums CSC values into their rows (A z for the checks)
     n_slack_rows: int  # the last rows: slack >= 0
     exact_rows: NDArray[np.bool_]  # (m,) rows with constant coefficients and no slack: linear
     # in the variables themselves (bounds on inputs, speed and steering angle; jerk), so met at
@@ -508,27 +507,19 @@ class _Structure:
 _SCALE_MIN, _SCALE_MAX = 1e-4, 1e4  # OSQP's MIN_SCALING / MAX_SCALING
 
 
-def _limit_scaling(v: FloatArray) -> FloatArray:
-    """OSQP's ``limit_scaling``: a norm below 1e-4 counts as 1 (nothing to equilibrate), one
-    above 1e4 is capped."""
-    return np.minimum(np.where(v < _SCALE_MIN, 1.0, v), _SCALE_MAX)
-
-
 @dataclass(frozen=True, slots=True)
 class _RuizIndex:
     """Index arrays of :func:`ruiz_scaling` for one structure, the KKT values kept in KKT
-    column order (P's, then A's CSC values, grouped by column)."""
+    column order (P's, then A's CSC values, grouped by column); a segment's end is the next
+    one's start (the last one's, the end of its values)."""
 
     left: IntArray  # per KKT value: its factor's index into concat(c d (n,), e (m,))
     right: IntArray  # per KKT value: its column (into d)
-    starts: IntArray  # (n,) column starts (reduceat indices)
-    empty_cols: IntArray  # columns without values
+    starts: IntArray  # (n,) column starts
     row_pos: IntArray  # A's values in row-major order, as positions in KKT order
     row_starts: IntArray  # (m,) row starts in that order
-    empty_rows: IntArray
     p_pos: IntArray  # P's values (p_full order), as positions in KKT order
     p_starts: IntArray  # (n,) p_full column starts
-    empty_p: IntArray
 
 
 def _ruiz_index(struct: _Structure) -> _RuizIndex:
@@ -539,33 +530,12 @@ def _ruiz_index(struct: _Structure) -> _RuizIndex:
         right = np.concatenate((struct.p_full_cols, struct.csc_cols))[order]
         inv = np.empty_like(order)
         inv[order] = np.arange(order.size)
-
-        def starts(indptr: IntArray) -> tuple[IntArray, IntArray]:
-            return indptr[:-1].copy(), np.flatnonzero(indptr[1:] == indptr[:-1])
-
-        k_st, k_em = starts(struct.kkt_indptr)
-        r_st, r_em = starts(struct.a_csr_indptr)
-        p_st, p_em = starts(struct.p_full.indptr.astype(np.int64))
         struct.ruiz = _RuizIndex(
-            left, right, k_st, k_em, inv[n_p + struct.a_csr_order], r_st, r_em,
-            inv[:n_p], p_st, p_em,
+            left, right, struct.kkt_indptr[:-1].copy(), inv[n_p + struct.a_csr_order],
+            struct.a_csr_indptr[:-1].copy(), inv[:n_p],
+            struct.p_full.indptr[:-1].astype(np.int64),
         )  # fmt: skip
     return struct.ruiz
-
-
-def _max_at(buf: FloatArray, starts: IntArray, empty: IntArray) -> FloatArray:
-    """``(S,)`` largest value of each segment ``starts[s]:starts[s+1]`` (the last one to the
-    end) of the non-negative values ``buf[:-1]`` (columns of a CSC / rows of a CSR matrix), 0
-    for the ``empty`` segments; ``buf`` ends in a 0 pad (a valid start for empty segments)."""
-    out = np.maximum.reduceat(buf, starts)
-    if empty.size:
-        out[empty] = 0.0
-    return out
-
-
-def _limit(v: float) -> float:
-    """:func:`_limit_scaling` of one value."""
-    return 1.0 if v < _SCALE_MIN else min(v, _SCALE_MAX)
 
 
 def ruiz_scaling(
@@ -590,32 +560,199 @@ def ruiz_scaling(
         ``d`` ``(n,)``, ``e`` ``(m,)``, ``c``, all positive.
     """
     ix = _ruiz_index(struct)
-    d = np.ones(struct.layout.n)
-    e = np.ones(struct.m)
-    c = 1.0
-    p_rows, p_cols = struct.p_full_rows, struct.p_full_cols
-    # the KKT magnitudes in KKT column order; buffers with a 0 pad for reduceat
+    # the KKT magnitudes in KKT column order
     kkt_abs = np.concatenate((np.abs(struct.p_full.data), a_abs))[struct.kkt_col_order]
-    kkt = np.zeros(kkt_abs.size + 1)
-    rows = np.zeros(ix.row_pos.size + 1)
-    p_s = np.zeros(ix.p_pos.size + 1)
+    return _ruiz_kernel(
+        kkt_abs, ix.left, ix.right, ix.starts, ix.row_pos, ix.row_starts, ix.p_pos,
+        ix.p_starts, struct.p_full_rows, struct.p_full_cols, np.ascontiguousarray(q_abs),
+        struct.m, n_iter,
+    )  # fmt: skip
+
+
+@numba.njit(cache=True, inline="always")
+def _seg_max(buf: FloatArray, starts: IntArray, s: int) -> float:
+    """Largest of the non-negative ``buf[starts[s]:starts[s+1]]`` (the last segment to the
+    end), 0 for an empty one; NaN if one is NaN (as ``np.maximum.reduceat``)."""
+    end = starts[s + 1] if s + 1 < starts.size else buf.size
+    out = 0.0
+    for i in range(starts[s], end):
+        v = buf[i]
+        if v > out or v != v:
+            out = v
+            if v != v:
+                break
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _limit_one(v: float) -> float:
+    """OSQP's ``limit_scaling`` of one value: a norm below 1e-4 counts as 1 (nothing to
+    equilibrate), one above 1e4 is capped; NaN stays NaN."""
+    return 1.0 if v < _SCALE_MIN else (v if v != v else min(v, _SCALE_MAX))
+
+
+@numba.njit(cache=True, inline="always")
+def _block_sum(a: FloatArray, lo: int, n: int) -> float:
+    """numpy's pairwise summation of a block of ``n <= 128`` values (eight accumulators)."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r = a[lo : lo + 8].copy()
+    i = 8
+    while i < n - (n % 8):
+        for j in range(8):
+            r[j] += a[lo + i + j]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True)
+def _pairwise_sum(a: FloatArray) -> float:
+    """``a.sum()`` as numpy sums (pairwise: halves rounded to multiples of 8 down to blocks of
+    at most 128, :func:`_block_sum`), so the same bits. Its recursion is walked with explicit
+    stacks (numba's cached code of a recursive function crashes when loaded)."""
+    frames = np.empty((64, 3), dtype=np.int64)  # (start, length, halves summed yet)
+    vals = np.empty(64)
+    n_f, n_v = 1, 0
+    frames[0, 0], frames[0, 1], frames[0, 2] = 0, a.size, 0
+    while n_f:
+        n_f -= 1
+        lo, n, done = frames[n_f, 0], frames[n_f, 1], frames[n_f, 2]
+        if n <= 128:
+            vals[n_v] = _block_sum(a, lo, n)
+            n_v += 1
+        elif done:
+            n_v -= 1
+            vals[n_v - 1] += vals[n_v]
+        else:
+            n2 = n // 2
+            n2 -= n2 % 8
+            frames[n_f, 2] = 1  # (this frame again, after both halves)
+            frames[n_f + 1, 0], frames[n_f + 1, 1], frames[n_f + 1, 2] = lo + n2, n - n2, 0
+            frames[n_f + 2, 0], frames[n_f + 2, 1], frames[n_f + 2, 2] = lo, n2, 0
+            n_f += 3
+    return vals[0]
+
+
+@numba.njit(cache=True)
+def _rows_met_kernel(
+    vals: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    s_bar: FloatArray,
+    u_bar: FloatArray,
+    csc_cols: IntArray,
+    row_order: IntArray,
+    row_indptr: IntArray,
+    exact_rows: NDArray[np.bool_],
+    n_chk: int,
+    margin: float,
+) -> NDArray[np.bool_]:
+    """:meth:`QPSmoother._rows_met` (compiled: numba): per candidate, ``A z`` of the nominal
+    ``z = (s_bar, u_bar, 0)`` row by row (the CSC values ``vals (K, nnz)`` of each row in
+    ``row_order``, summed in that order from 0, as scipy's CSR product did, so the same
+    bits), checked against ``lo``/``hi (K, m)`` on the first ``n_chk`` rows."""
+    k_n = vals.shape[0]
+    n_s = s_bar.shape[1] * s_bar.shape[2]
+    n_u = u_bar.shape[1] * u_bar.shape[2]
+    s_flat = s_bar.reshape(k_n, n_s)
+    u_flat = u_bar.reshape(k_n, n_u)
+    met = np.ones(k_n, dtype=np.bool_)
+    for k in range(k_n):
+        still = True
+        for t in range(1, s_bar.shape[1]):
+            if abs(s_bar[k, t, 3]) > 1e-9:  # (speed: KSIdx.V)
+                still = False
+                break
+        for r in range(n_chk):
+            az = 0.0
+            for i in range(row_indptr[r], row_indptr[r + 1]):
+                pos = row_order[i]
+                col = csc_cols[pos]
+                if col < n_s:
+                    zc = s_flat[k, col]
+                elif col < n_s + n_u:
+                    zc = u_flat[k, col - n_s]
+                else:
+                    zc = 0.0
+                az += vals[k, pos] * zc
+            lo_r, hi_r = lo[k, r], hi[k, r]
+            if lo_r == hi_r:
+                ok = abs(az - lo_r) <= 1e-9 * (1.0 + abs(lo_r))
+            else:
+                mg = -1e-9 if still and exact_rows[r] else margin
+                ok = (az >= lo_r + mg) and (az <= hi_r - mg)
+            if not ok:
+                met[k] = False
+                break
+    return met
+
+
+@numba.njit(cache=True)
+def _ruiz_kernel(
+    kkt_abs: FloatArray,
+    left: IntArray,
+    right: IntArray,
+    starts: IntArray,
+    row_pos: IntArray,
+    row_starts: IntArray,
+    p_pos: IntArray,
+    p_starts: IntArray,
+    p_rows: IntArray,
+    p_cols: IntArray,
+    q_abs: FloatArray,
+    m: int,
+    n_iter: int,
+) -> tuple[FloatArray, FloatArray, float]:
+    """The passes of :func:`ruiz_scaling` (compiled: numba; its index arrays are
+    :class:`_RuizIndex`'s): per pass the columns of ``|[[c D P D, (E A D)^T], [E A D, 0]]|``
+    (KKT values ``kkt_abs`` in column order) scaled by one over the square roots of their
+    largest values, the rows of A by theirs, then the cost by one over ``max(mean column
+    maximum of c D P D, c |D q|_inf)``. Term by term the arithmetic of the numpy formulation
+    it replaced (the mean by numpy's pairwise sum): the same scaling, bit for bit."""
+    n = starts.size
+    d = np.ones(n)
+    e = np.ones(m)
+    c = 1.0
+    kkt = np.empty(kkt_abs.size)
+    rows = np.empty(row_pos.size)
+    p_s = np.empty(p_pos.size)
+    d_step = np.empty(n)
+    col_max = np.empty(n)
     for _ in range(n_iter):
-        # the scaled magnitudes |E A D| and |c D P D|, column by column
-        fac = np.concatenate((c * d, e))[ix.left]
-        fac *= d[ix.right]
-        np.multiply(kkt_abs, fac, out=kkt[:-1])
-        col = _max_at(kkt, ix.starts, ix.empty_cols)
-        np.take(kkt, ix.row_pos, out=rows[:-1])
-        row = _max_at(rows, ix.row_starts, ix.empty_rows)
-        d_step = 1.0 / np.sqrt(_limit_scaling(col))
-        d *= d_step
-        e /= np.sqrt(_limit_scaling(row))
+        for i in range(kkt.size):  # the scaled magnitudes |E A D| and |c D P D|
+            li = left[i]
+            f = c * d[li] if li < n else e[li - n]
+            kkt[i] = kkt_abs[i] * (f * d[right[i]])
+        for j in range(n):
+            d_step[j] = 1.0 / math.sqrt(_limit_one(_seg_max(kkt, starts, j)))
+        for i in range(rows.size):
+            rows[i] = kkt[row_pos[i]]
+        for r in range(m):
+            e[r] /= math.sqrt(_limit_one(_seg_max(rows, row_starts, r)))
+        for j in range(n):
+            d[j] *= d_step[j]
         # cost normalisation on the re-scaled P and q
-        np.take(kkt, ix.p_pos, out=p_s[:-1])
-        p_s[:-1] *= d_step[p_rows] * d_step[p_cols]
-        cost = float(_max_at(p_s, ix.p_starts, ix.empty_p).mean())
-        q_norm = _limit(c * float(np.max(d * q_abs)))
-        c /= _limit(max(cost, q_norm))
+        for i in range(p_s.size):
+            p_s[i] = kkt[p_pos[i]] * (d_step[p_rows[i]] * d_step[p_cols[i]])
+        for j in range(n):
+            col_max[j] = _seg_max(p_s, p_starts, j)
+        cost = _pairwise_sum(col_max) / n
+        q_max = -np.inf
+        for j in range(n):
+            v = d[j] * q_abs[j]
+            if v > q_max or v != v:
+                q_max = v
+                if v != v:
+                    break
+        q_norm = _limit_one(c * q_max)
+        c /= _limit_one(max(cost, q_norm))
     return d, e, c
 
 
@@ -1698,23 +1835,12 @@ class QPSmoother:
         v >= 0, and no QP can move it (the others keep the margin: one that brakes to a stop
         on that row gets the QP's jerk smoothing). With :meth:`_tracks_reference` this is the
         no-correction shortcut: such a candidate is returned unchanged."""
-        n_chk = struct.m - struct.n_slack_rows  # slack >= 0 rows hold with zero slack
-        k_n = s_bar.shape[0]
-        still = np.all(np.abs(s_bar[:, 1:, KSIdx.V]) <= 1e-9, axis=1)  # (K,)
-        margin = np.where(
-            still[:, None] & struct.exact_rows[None, :n_chk], -1e-9, self.config.skip_margin
-        )
-        z = np.zeros((k_n, struct.layout.n))
-        z[:, : struct.layout.ns] = s_bar.reshape(k_n, -1)
-        z[:, struct.layout.ns : struct.layout.ns + u_bar[0].size] = u_bar.reshape(k_n, -1)
-        az = (struct.row_sum @ (vals * z[:, struct.csc_cols]).T).T  # (K, m)
-        az, lo, hi = az[:, :n_chk], lo[:, :n_chk], hi[:, :n_chk]
-        eq = lo == hi
-        with np.errstate(invalid="ignore"):
-            eq_ok = np.where(eq, np.abs(az - lo) <= 1e-9 * (1.0 + np.abs(lo)), True)
-            in_ok = (az >= lo + margin) & (az <= hi - margin)
-        met: NDArray[np.bool_] = np.all(np.where(eq, eq_ok, in_ok), axis=1)
-        return met
+        return _rows_met_kernel(
+            vals, lo, hi, np.ascontiguousarray(s_bar), np.ascontiguousarray(u_bar),
+            struct.csc_cols, struct.a_csr_order, struct.a_csr_indptr, struct.exact_rows,
+            struct.m - struct.n_slack_rows,  # (slack >= 0 rows hold with zero slack)
+            self.config.skip_margin,
+        )  # fmt: skip
 
     # ------------------------------------------------------------------ structure
 
@@ -1778,9 +1904,6 @@ class QPSmoother:
         p_full = self._p_matrix(layout, dt)
         p_triu = sp.triu(p_full, format="csc")
         p_triu.sort_indices()
-        row_sum = sp.csr_matrix(
-            (np.ones(rows.size), (a_indices, np.arange(rows.size))), shape=(m, rows.size)
-        )
         a_csr_order = np.argsort(a_indices, kind="stable").astype(np.int64)
         a_csr_indptr = np.concatenate(([0], np.cumsum(np.bincount(a_indices, minlength=m))))
         n_fixed = layout.ns + NU * layout.t
@@ -1806,7 +1929,6 @@ class QPSmoother:
             m=m,
             p_triu=p_triu,
             p_full=p_full,
-            row_sum=row_sum,
             n_slack_rows=layout.n - n_fixed,
             exact_rows=per_row == 0,
             a_csr_order=a_csr_order,

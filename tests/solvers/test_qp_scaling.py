@@ -23,7 +23,8 @@ from solvers.geometry import polyline_frame
 from solvers.qp_smoother import (
     QPSmoother,
     SmootherConfig,
-    _max_at,
+    _pairwise_sum,
+    _seg_max,
     _Structure,
     ruiz_scaling,
 )
@@ -54,13 +55,22 @@ def scene() -> tuple[np.ndarray, float, np.ndarray, np.ndarray, ConstraintSet]:
 
 def test_segment_max_matches_a_loop_with_empty_segments() -> None:
     rng = np.random.default_rng(0)
-    indptr = np.array([0, 0, 2, 2, 5, 9, 9])  # empty first, middle and last segments
-    empty = np.flatnonzero(indptr[1:] == indptr[:-1])
+    starts = np.array([0, 0, 2, 2, 5, 9])  # empty first, middle and last segments (of 9)
     for v in rng.uniform(0.0, 5.0, (3, 9)):
-        out = _max_at(np.append(v, 0.0), indptr[:-1], empty)
-        for s in range(len(indptr) - 1):
-            a, b = indptr[s], indptr[s + 1]
-            assert out[s] == (v[a:b].max() if b > a else 0.0)
+        ends = np.append(starts[1:], v.size)
+        for s, (a, b) in enumerate(zip(starts, ends, strict=True)):
+            assert _seg_max(v, starts, s) == (v[a:b].max() if b > a else 0.0)
+    v[4] = np.nan
+    assert np.isnan(_seg_max(v, starts, 3))  # (as np.maximum.reduceat)
+
+
+@pytest.mark.parametrize("n", [1, 7, 8, 9, 127, 128, 129, 300, 1000, 4099])
+def test_pairwise_sum_is_numpys_sum_bit_for_bit(n: int) -> None:
+    # the cost normalisation's mean is numpy's: the compiled scaling must sum the same way
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        v = rng.random(n) * 10.0 ** rng.uniform(-6.0, 6.0, n)
+        assert _pairwise_sum(v) == v.sum()
 
 
 def _structure_and_qp(sm: QPSmoother, cs: ConstraintSet) -> tuple[_Structure, dict[str, Any]]:
