@@ -1085,14 +1085,60 @@ def _row_limits(
     return lim
 
 
+@numba.njit(cache=True)
 def _step_offsets(
     nxt: FloatArray, a_mat: FloatArray, b_mat: FloatArray, s_bar: FloatArray, u_bar: FloatArray
 ) -> FloatArray:
     """Offsets ``c_i = next_i - A_i s_i - B_i u_i`` ``(K, T, 5)`` of the linearised step model
-    about the nominal states ``s_bar (K, T+1, 5)`` and inputs ``u_bar (K, T, 2)``."""
-    aff = nxt - np.einsum("ktij,ktj->kti", a_mat, s_bar[:, :-1])
-    aff -= np.einsum("ktij,ktj->kti", b_mat, u_bar)
-    return aff
+    about the nominal states ``s_bar (K, T+1, 5)`` and inputs ``u_bar (K, T, 2)`` (compiled:
+    numba). The products are summed as the numpy build measured sums them in ``np.einsum``
+    (two lanes: even terms, odd terms, then the lanes), so the offsets are those of the numpy
+    formulation it replaced, bit for bit, on that build."""
+    k_n, t_n = u_bar.shape[0], u_bar.shape[1]
+    out = np.empty((k_n, t_n, NX))
+    for k in range(k_n):
+        for t in range(t_n):
+            for i in range(NX):
+                a = a_mat[k, t, i]
+                s = s_bar[k, t]
+                a_s = ((a[0] * s[0] + a[2] * s[2]) + a[4] * s[4]) + (a[1] * s[1] + a[3] * s[3])
+                b_u = b_mat[k, t, i, 0] * u_bar[k, t, 0] + b_mat[k, t, i, 1] * u_bar[k, t, 1]
+                out[k, t, i] = (nxt[k, t, i] - a_s) - b_u
+    return out
+
+
+@numba.njit(cache=True)
+def _linear_prediction(
+    ks0: FloatArray, a_mat: FloatArray, b_mat: FloatArray, aff: FloatArray, u: FloatArray
+) -> FloatArray:
+    """States ``(K, T+1, 5)`` of the linearised model s_i+1 = A_i s_i + B_i u_i + c_i from
+    ``ks0`` (compiled: numba). The KS step Jacobians are lower-triangular in the order (v,
+    delta) -> yaw -> (x, y) with a unit diagonal (``_A_PATTERN``), so each component is a
+    cumulative sum of its increments, added to the start after summing (the order of the numpy
+    formulation it replaced: the same bits)."""
+    k_n, t_n = u.shape[0], u.shape[1]
+    out = np.empty((k_n, t_n + 1, NX))
+    x, y, yaw, v, d = 0, 1, 2, 3, 4  # (KSIdx)
+    for k in range(k_n):
+        out[k, 0] = ks0[k]
+        acc = np.zeros(NX)  # cumulative sums of the increments
+        for t in range(t_n):
+            a, b = a_mat[k, t], b_mat[k, t]
+            bu = np.empty(NX)
+            for i in range(NX):
+                bu[i] = (b[i, 0] * u[k, t, 0] + b[i, 1] * u[k, t, 1]) + aff[k, t, i]
+            vs, ds, ys = out[k, t, v], out[k, t, d], out[k, t, yaw]
+            inc_yaw = (a[yaw, v] * vs + a[yaw, d] * ds) + bu[yaw]
+            inc_x = ((a[x, yaw] * ys + a[x, v] * vs) + a[x, d] * ds) + bu[x]
+            inc_y = ((a[y, yaw] * ys + a[y, v] * vs) + a[y, d] * ds) + bu[y]
+            acc[v] = bu[v] if t == 0 else acc[v] + bu[v]
+            acc[d] = bu[d] if t == 0 else acc[d] + bu[d]
+            acc[yaw] = inc_yaw if t == 0 else acc[yaw] + inc_yaw
+            acc[x] = inc_x if t == 0 else acc[x] + inc_x
+            acc[y] = inc_y if t == 0 else acc[y] + inc_y
+            for i in range(NX):
+                out[k, t + 1, i] = acc[i] + ks0[k, i]
+    return out
 
 
 @functools.lru_cache(maxsize=64)
@@ -1649,11 +1695,9 @@ class QPSmoother:
                         u_lin = u_cand.copy()
                         u_lin[..., 0][raised] = u_roll[..., 0][raised]
                 if sel.all():
-                    s_lin = self._linear_prediction(ks0[upd], a_mat, b_mat, aff, u_lin)
+                    s_lin = _linear_prediction(ks0[upd], a_mat, b_mat, aff, u_lin)
                 else:
-                    s_lin = self._linear_prediction(
-                        ks0[upd], a_mat[sel], b_mat[sel], aff[sel], u_lin
-                    )
+                    s_lin = _linear_prediction(ks0[upd], a_mat[sel], b_mat[sel], aff[sel], u_lin)
                 # (a_mat / b_mat may be views of lin: written only now)
                 if lin_upd is not None:
                     if upd.size == k_n:
@@ -2044,38 +2088,6 @@ class QPSmoother:
         if n_sl:
             q[:, layout.n - n_sl :] = cfg.w_slack_l1
         return np.ascontiguousarray(q)
-
-    def _linear_prediction(
-        self,
-        ks0: FloatArray,
-        a_mat: FloatArray,
-        b_mat: FloatArray,
-        aff: FloatArray,
-        u: FloatArray,
-    ) -> FloatArray:
-        """States ``(K, T+1, 5)`` of the linearised model s_i+1 = A_i s_i + B_i u_i + c_i from
-        ``ks0``. The KS step Jacobians are lower-triangular in the order (v, delta) -> yaw ->
-        (x, y) with a unit diagonal (``_A_PATTERN``), so the recursion is one cumulative sum
-        per component instead of T matrix products."""
-        k_n, t_n = u.shape[:2]
-        out = np.empty((k_n, t_n + 1, NX))
-        out[:, 0] = ks0
-        bu = np.einsum("ktij,ktj->kti", b_mat, u) + aff  # (K, T, 5)
-        x, y, yaw, v, d = KSIdx.X, KSIdx.Y, KSIdx.YAW, KSIdx.V, KSIdx.STEER
-        for j in (v, d):
-            np.cumsum(bu[:, :, j], axis=1, out=out[:, 1:, j])
-            out[:, 1:, j] += ks0[:, None, j]
-        vs, ds = out[:, :-1, v], out[:, :-1, d]  # at the start of each step
-        inc = a_mat[..., yaw, v] * vs + a_mat[..., yaw, d] * ds + bu[..., yaw]
-        np.cumsum(inc, axis=1, out=out[:, 1:, yaw])
-        out[:, 1:, yaw] += ks0[:, None, yaw]
-        ys = out[:, :-1, yaw]
-        for j in (x, y):
-            inc = a_mat[..., j, yaw] * ys + a_mat[..., j, v] * vs + a_mat[..., j, d] * ds
-            inc += bu[..., j]
-            np.cumsum(inc, axis=1, out=out[:, 1:, j])
-            out[:, 1:, j] += ks0[:, None, j]
-        return out
 
     def _constraint_values(
         self,

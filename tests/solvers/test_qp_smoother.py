@@ -21,6 +21,7 @@ from solvers.dynamics import (
     VehicleParams,
     centre_state_to_ks,
     ks_rollout,
+    ks_rollout_linearised,
     ks_to_centre_state,
     steer_rates,
 )
@@ -34,7 +35,9 @@ from solvers.qp_smoother import (
     QPSmoother,
     SmootherConfig,
     _disc_geometry,
+    _linear_prediction,
     _row_limits,
+    _step_offsets,
     _vehicle_rows_kernel,
     first_copies,
     hold_at_stop_line,
@@ -881,6 +884,33 @@ def test_vehicle_rows_linearise_the_lateral_acceleration_and_engine_limit() -> N
     np.testing.assert_array_equal(in_lo[:, -1], 0.0)  # the last steering rate
     np.testing.assert_array_equal(in_hi[:, -1], 0.0)
     assert np.all(st_lo <= st_hi)
+
+
+def test_linear_prediction_and_step_offsets_are_the_linear_model() -> None:
+    # the compiled recursion against the plain matrix recursion s_i+1 = A_i s_i + B_i u_i + c_i,
+    # with Jacobians of the KS structure (unit diagonal, lower-triangular in (v, delta) -> yaw
+    # -> (x, y)) from a real linearisation
+    x0, s0, ref_s, ref_c = feasible_reference(11, k=3, v0=9.0)
+    ks0 = centre_state_to_ks(ref_s[:, 0], np.full(3, s0), P)
+    u = np.stack((ref_c[..., 0], steer_rates(ref_c[..., 1], DT)), axis=-1)
+    s_bar, u_bar, nxt, a_mat, b_mat = ks_rollout_linearised(ks0, u, DT, P)
+    aff = _step_offsets(nxt, a_mat, b_mat, s_bar, u_bar)
+    want = nxt - np.einsum("ktij,ktj->kti", a_mat, s_bar[:, :-1])
+    want -= np.einsum("ktij,ktj->kti", b_mat, u_bar)
+    np.testing.assert_allclose(aff, want, rtol=0.0, atol=1e-9)
+    rng = np.random.default_rng(2)
+    du = u_bar + rng.normal(0.0, 0.1, u_bar.shape)
+    got = _linear_prediction(ks0, a_mat, b_mat, aff, du)
+    s = ks0.copy()
+    for t in range(du.shape[1]):
+        np.testing.assert_allclose(got[:, t], s, rtol=0.0, atol=1e-9)
+        s = np.einsum("kij,kj->ki", a_mat[:, t], s) + np.einsum("kij,kj->ki", b_mat[:, t], du[:, t])
+        s += aff[:, t]
+    np.testing.assert_allclose(got[:, -1], s, rtol=0.0, atol=1e-9)
+    # about the nominal itself the prediction is the rollout's next states
+    np.testing.assert_allclose(
+        _linear_prediction(ks0, a_mat, b_mat, aff, u_bar)[:, 1:], nxt, atol=1e-9
+    )
 
 
 # ------------------------------------------------------------------ accel0 (jerk continuity)
