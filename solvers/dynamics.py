@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any, NamedTuple
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -562,38 +563,120 @@ def _rollout_clip(
     ``bounded``: :func:`_sequential_clip` instead."""
     if bounded:
         return _sequential_clip(ks0, u, dt, p, v_floor, steer_box)
+    pre, uc, vd0, converged = _clip_kernel(
+        np.ascontiguousarray(ks0, dtype=np.float64),
+        np.ascontiguousarray(u, dtype=np.float64),
+        float(dt),
+        np.array(
+            [
+                p.a_max,
+                p.v_switch,
+                p.steer_rate_min,
+                p.steer_rate_max,
+                p.steer_min,
+                p.steer_max,
+                p.v_min,
+                p.v_max,
+            ]
+        ),  # fmt: skip
+        np.nan if v_floor is None else float(v_floor),
+        steer_box,
+    )
+    return pre, uc, vd0, bool(converged)
+
+
+@numba.njit(cache=True, inline="always")
+def _np_max(a: float, b: float) -> float:
+    """``np.maximum`` of two floats (NaN wins; of two equal zeros the first)."""
+    return a if (a >= b or a != a) else b
+
+
+@numba.njit(cache=True, inline="always")
+def _np_min(a: float, b: float) -> float:
+    """``np.minimum`` of two floats (NaN wins; of two equal zeros the first)."""
+    return a if (a <= b or a != a) else b
+
+
+@numba.njit(cache=True)
+def _clip_kernel(
+    ks0: FloatArray,
+    u: FloatArray,
+    dt: float,
+    lim: FloatArray,
+    v_floor: float,
+    steer_box: bool,
+) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
+    """The clipping fixed point of :func:`_rollout_clip` (compiled: numba): ``lim`` = (a_max,
+    v_switch, steering-rate min / max, steering-angle min / max, v_min, v_max), ``v_floor`` NaN
+    for none. Per pass, the speed and steering at every step start under the current inputs
+    (cumulative sums, scaled by dt, plus the start: numpy's order), then :func:`clip_inputs`'
+    rules, ``steer_box`` and ``v_floor`` on the raw inputs there, with numpy's NaN and
+    signed-zero rules (:func:`_np_max`): the same bits as the numpy formulation it replaced."""
+    a_max, v_switch, rate_min, rate_max = lim[0], lim[1], lim[2], lim[3]
+    steer_min, steer_max, v_min, v_max = lim[4], lim[5], lim[6], lim[7]
     k_n, t_n = u.shape[0], u.shape[1]
-    # channel-first (2, K, T) copies: accel and steering-rate rows are contiguous
-    u_raw = np.ascontiguousarray(u.transpose(2, 0, 1), dtype=np.float64)
+    u_raw = np.empty((2, k_n, t_n))
+    for k in range(k_n):
+        for t in range(t_n):
+            u_raw[0, k, t], u_raw[1, k, t] = u[k, t, 0], u[k, t, 1]
     uc = u_raw.copy()
-    vd0 = np.ascontiguousarray(ks0[:, KSIdx.V : KSIdx.STEER + 1].T)  # (2, K) speed, steering
-    # speed and steering at the start of every step under the inputs uc, (2, K, T)
-    pre = np.empty((2, k_n, t_n))
-    pre[:, :, :1] = vd0[:, :, None]  # (T = 0: nothing)
-    v_pre, d_pre = pre[0], pre[1]
-
-    def pre_step_states() -> None:
-        np.cumsum(uc[:, :, :-1], axis=2, out=pre[:, :, 1:])
-        pre[:, :, 1:] *= dt
-        pre[:, :, 1:] += vd0[:, :, None]
-
-    # clipping fixed point: clip the raw inputs at the states the current inputs reach, until
-    # the clipped inputs do not change
     new = np.empty_like(uc)
+    vd0 = np.empty((2, k_n))
+    vd0[0], vd0[1] = ks0[:, 3], ks0[:, 4]  # (KSIdx.V, KSIdx.STEER)
+    pre = np.empty((2, k_n, t_n))
     converged = False
     for _ in range(t_n + 1):
-        pre_step_states()
-        _clip_accel_rate(v_pre, d_pre, u_raw[0], u_raw[1], p, out=new)
-        if steer_box:
-            _steer_box_clip(d_pre, new[1], dt, p)
-        if v_floor is not None:
-            _floor_clip(v_pre, new[0], v_floor, dt)
-        if (new == uc).all():
+        # speed and steering at the step starts under uc: cumsum(uc[..., :-1]) * dt + start
+        for c in range(2):
+            for k in range(k_n):
+                pre[c, k, 0] = vd0[c, k]
+                acc = 0.0
+                for t in range(1, t_n):
+                    acc = uc[c, k, t - 1] if t == 1 else acc + uc[c, k, t - 1]
+                    pre[c, k, t] = acc * dt + vd0[c, k]
+        same = True
+        for k in range(k_n):
+            for t in range(t_n):
+                v, d = pre[0, k, t], pre[1, k, t]
+                acc_in, rate = u_raw[0, k, t], u_raw[1, k, t]
+                # clip_inputs: the steering rate within its limits, 0 towards a reached angle
+                # limit; the acceleration 0 beyond a reached speed limit, within the braking
+                # limit and the engine-power limit
+                rate = _np_min(_np_max(rate, rate_min), rate_max)
+                if (d <= steer_min + LIMIT_TOL and rate <= 0.0) or (
+                    d >= steer_max - LIMIT_TOL and rate >= 0.0
+                ):
+                    rate = 0.0
+                pos_limit = a_max * v_switch / _np_max(v, 1e-9) if v > v_switch else a_max
+                if (v <= v_min + LIMIT_TOL and acc_in <= 0.0) or (
+                    v >= v_max - LIMIT_TOL and acc_in >= 0.0
+                ):
+                    acc_in = 0.0
+                acc_c = _np_min(_np_max(acc_in, -a_max), pos_limit)
+                if steer_box:
+                    inside = d >= steer_min and d <= steer_max
+                    r_hi = (steer_max - d) / dt if inside else np.inf
+                    r_lo = (steer_min - d) / dt if inside else -np.inf
+                    rate = _np_min(_np_max(rate, r_lo), r_hi)
+                if v_floor == v_floor:
+                    floor_acc = (v_floor - v) / dt if v >= v_floor - V_FLOOR_TOL else -np.inf
+                    acc_c = _np_max(acc_c, floor_acc)
+                new[0, k, t], new[1, k, t] = acc_c, rate
+                if not (acc_c == uc[0, k, t] and rate == uc[1, k, t]):
+                    same = False
+        if same:
             converged = True
             break
         uc, new = new, uc
     else:
-        pre_step_states()  # (pre was computed from the inputs before the last pass)
+        # (pre was computed from the inputs before the last pass)
+        for c in range(2):
+            for k in range(k_n):
+                pre[c, k, 0] = vd0[c, k]
+                acc = 0.0
+                for t in range(1, t_n):
+                    acc = uc[c, k, t - 1] if t == 1 else acc + uc[c, k, t - 1]
+                    pre[c, k, t] = acc * dt + vd0[c, k]
     return pre, uc, vd0, converged
 
 

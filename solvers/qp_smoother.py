@@ -1119,12 +1119,12 @@ def _linear_prediction(
     k_n, t_n = u.shape[0], u.shape[1]
     out = np.empty((k_n, t_n + 1, NX))
     x, y, yaw, v, d = 0, 1, 2, 3, 4  # (KSIdx)
+    acc = np.empty(NX)  # cumulative sums of the increments
+    bu = np.empty(NX)
     for k in range(k_n):
         out[k, 0] = ks0[k]
-        acc = np.zeros(NX)  # cumulative sums of the increments
         for t in range(t_n):
             a, b = a_mat[k, t], b_mat[k, t]
-            bu = np.empty(NX)
             for i in range(NX):
                 bu[i] = (b[i, 0] * u[k, t, 0] + b[i, 1] * u[k, t, 1]) + aff[k, t, i]
             vs, ds, ys = out[k, t, v], out[k, t, d], out[k, t, yaw]
