@@ -41,7 +41,7 @@ from solvers.collision import boxes_collide, signed_distance, state_boxes
 from solvers.constraints import ConstraintSet, Corridor, JerkBounds, KeepOut, SpeedLimit
 from solvers.dynamics import KSIdx, VehicleParams, centre_state_to_ks, ks_step, ks_to_centre_state
 from solvers.geometry import project_to_polyline, wrap_angle
-from solvers.qp_smoother import QPSmoother, SmootherConfig, shift_controls
+from solvers.qp_smoother import QPSmoother, SmootherConfig, shift_controls, warm_up_kernels
 from solvers.status import SolveStatus
 
 DT = 0.1
@@ -378,6 +378,7 @@ def _recording(calls: list[tuple[Any, ...]]) -> Iterator[None]:
     smoothing stage; its refinement re-solves one) as ``(params, config, args, kwargs)``,
     without a ``time_budget_s`` (a replay does the whole work of the call, so that its QPs are
     those of the set-up pass)."""
+    warm_up_kernels()  # (before patching: its own small smoothing calls are not the planner's)
     real = QPSmoother.smooth
 
     def smooth(self: QPSmoother, *args: Any, **kwargs: Any) -> Any:

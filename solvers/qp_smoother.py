@@ -54,7 +54,16 @@ from solvers._osqp_compat import (
     osqp_status,
     osqp_update,
 )
-from solvers.constraints import ConstraintSet, StopLine, check_trajectories
+from solvers.constraints import (
+    ConstraintSet,
+    Corridor,
+    JerkBounds,
+    KeepOut,
+    LateralAccelBound,
+    SpeedLimit,
+    StopLine,
+    check_trajectories,
+)
 from solvers.dynamics import (
     V_FLOOR_TOL,
     KSIdx,
@@ -1236,6 +1245,44 @@ def _indices(lay: _Layout) -> tuple[dict[str, tuple[IntArray, IntArray]], dict[s
     return ix, vals
 
 
+_KERNELS_READY: list[bool] = []  # (set once per process by warm_up_kernels)
+
+
+def warm_up_kernels() -> None:
+    """Load the compiled kernels (numba) into this process by smoothing a small problem that
+    uses every kind of row, once per process: the first time after installing, numba compiles
+    and caches them (~11 s on the bench's VM), later it loads them (~0.3 s). The
+    :class:`QPSmoother` constructor calls it, so that no planning cycle, and no time budget,
+    pays for it."""
+    if _KERNELS_READY:
+        return
+    _KERNELS_READY.append(True)
+    p = VehicleParams()
+    k_n, t_n, dt = 3, 6, 0.1
+    t = np.arange(t_n + 1) * dt
+    ref_s = np.zeros((k_n, t_n + 1, 4))
+    ref_s[..., 0] = 10.0 * t
+    ref_s[..., 1] = np.array([-0.3, 0.0, 0.4])[:, None] * t  # (off their rollouts: QPs)
+    ref_s[..., 3] = 10.0
+    ref_c = np.zeros((k_n, t_n, 2))
+    boxes = np.zeros((t_n + 1, 2, 5))
+    boxes[:, :, 0] = np.array([9.0, 40.0]) + 8.0 * t[:, None]
+    boxes[:, :, 1] = (1.5, 0.0)
+    boxes[:, :, 3:] = (4.5, 1.9)
+    road = np.stack((np.linspace(-5.0, 60.0, 14), np.zeros(14)), axis=-1)
+    cs = ConstraintSet.from_vehicle(p).with_(
+        jerk=JerkBounds(),
+        lateral_accel=LateralAccelBound(3.0, p.wheelbase),
+        speed_limit=SpeedLimit(13.0),
+        corridor=Corridor(road, np.full(14, 3.0), np.full(14, -3.0)),
+        stop_line=StopLine(road, 50.0),
+        keep_out=KeepOut(boxes, np.ones((t_n + 1, 2), dtype=bool), margin=0.3),
+    )
+    sm = QPSmoother(p)  # (its call of this function returns at once: the flag is set)
+    first = sm.smooth(ref_s[0, 0], 0.0, ref_s, ref_c, dt, cs, accel0=0.0)
+    sm.smooth(ref_s[0, 1], 0.0, ref_s, ref_c, dt, cs, warm_controls=shift_controls(first.controls))
+
+
 class QPSmoother:
     """Batched OSQP LTV-QP smoother; see the module docstring for the problem.
 
@@ -1249,6 +1296,7 @@ class QPSmoother:
         self.config = config if config is not None else SmootherConfig()
         self._cache: dict[tuple[Any, ...], _Structure] = {}
         p = params
+        warm_up_kernels()
         # the vehicle's limits as _vehicle_rows_kernel reads them
         self._veh = np.array(
             [p.a_max, p.v_switch, p.steer_rate_min, p.steer_rate_max, p.v_min, p.v_max,

@@ -1229,3 +1229,38 @@ def test_time_budget_stops_starting_qps_in_the_given_order(
         QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs, time_budget_s=float("nan"))
     with pytest.raises(ValueError, match="time_budget_s"):
         QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs, time_budget_s=-1.0)
+
+
+def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
+    # the constructor's warm-up must leave nothing to compile or load for a planning cycle: a
+    # smoothing call with every kind of row (and a warm-started one) adds no kernel signature
+    import solvers.dynamics as dyn
+    import solvers.geometry as geo
+    import solvers.qp_smoother as qps
+
+    kernels = [
+        qps._keepout_kernel,
+        qps._vehicle_rows_kernel,
+        qps._ruiz_kernel,
+        qps._rows_met_kernel,
+        qps._step_offsets,
+        qps._linear_prediction,
+        geo._project_kernel,
+        dyn._clip_kernel,
+    ]
+    QPSmoother(P)  # (warms up, once per process)
+    before = [len(k.signatures) for k in kernels]
+    assert min(before) >= 1
+    x0, ref_s, ref_c, cs = keep_out_case()
+    lane = np.stack((np.linspace(-10.0, 120.0, 40), np.zeros(40)), axis=-1)
+    cs = cs.with_(
+        corridor=Corridor(lane, np.full(40, 4.0), np.full(40, -4.0)),
+        speed_limit=SpeedLimit(20.0),
+        jerk=JerkBounds(),
+        lateral_accel=LateralAccelBound(3.0, P.wheelbase),
+    )
+    sm = QPSmoother(P)
+    res = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs, accel0=0.0)
+    sm.smooth(res.states[0, 1], float(res.controls[0, 1, 1]), ref_s, ref_c, DT, cs,
+              warm_controls=shift_controls(res.controls))  # fmt: skip
+    assert [len(k.signatures) for k in kernels] == before
