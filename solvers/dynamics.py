@@ -597,6 +597,19 @@ def _np_min(a: float, b: float) -> float:
     return a if (a <= b or a != a) else b
 
 
+@numba.njit(cache=True, inline="always")
+def _pre_step_states(pre: FloatArray, uc: FloatArray, vd0: FloatArray, dt: float) -> None:
+    """Speed and steering ``pre (2, K, T)`` at the step starts under the inputs ``uc (2, K, T)``
+    from ``vd0 (2, K)``: ``cumsum(uc[..., :-1]) * dt + vd0``, in numpy's order."""
+    for c in range(2):
+        for k in range(pre.shape[1]):
+            pre[c, k, 0] = vd0[c, k]
+            acc = 0.0
+            for t in range(1, pre.shape[2]):
+                acc = uc[c, k, t - 1] if t == 1 else acc + uc[c, k, t - 1]
+                pre[c, k, t] = acc * dt + vd0[c, k]
+
+
 @numba.njit(cache=True)
 def _clip_kernel(
     ks0: FloatArray,
@@ -626,14 +639,7 @@ def _clip_kernel(
     pre = np.empty((2, k_n, t_n))
     converged = False
     for _ in range(t_n + 1):
-        # speed and steering at the step starts under uc: cumsum(uc[..., :-1]) * dt + start
-        for c in range(2):
-            for k in range(k_n):
-                pre[c, k, 0] = vd0[c, k]
-                acc = 0.0
-                for t in range(1, t_n):
-                    acc = uc[c, k, t - 1] if t == 1 else acc + uc[c, k, t - 1]
-                    pre[c, k, t] = acc * dt + vd0[c, k]
+        _pre_step_states(pre, uc, vd0, dt)  # under the current inputs
         same = True
         for k in range(k_n):
             for t in range(t_n):
@@ -669,14 +675,7 @@ def _clip_kernel(
             break
         uc, new = new, uc
     else:
-        # (pre was computed from the inputs before the last pass)
-        for c in range(2):
-            for k in range(k_n):
-                pre[c, k, 0] = vd0[c, k]
-                acc = 0.0
-                for t in range(1, t_n):
-                    acc = uc[c, k, t - 1] if t == 1 else acc + uc[c, k, t - 1]
-                    pre[c, k, t] = acc * dt + vd0[c, k]
+        _pre_step_states(pre, uc, vd0, dt)  # (pre was from the inputs before the last pass)
     return pre, uc, vd0, converged
 
 
