@@ -268,22 +268,6 @@ def _box_frame(
     return lx, ly, qx, qy, ex, ey, np.hypot(ex, ey)
 
 
-def offset_box_distance(
-    dx: FloatArray, dy: FloatArray, c: FloatArray, s: FloatArray, hl: FloatArray, hw: FloatArray
-) -> FloatArray:
-    """The signed distance of :func:`box_closest_point` (the same arithmetic, so the same
-    values) from component arrays: point minus box centre ``dx, dy`` [m], the boxes' yaw
-    cosine and sine, half length and half width [m], all broadcast together. For callers
-    that rank many pairs and need directions for a few: laid out with the long axis last,
-    the components are much faster than ``(..., 2)`` / ``(..., 5)`` arrays with a short
-    last broadcast axis."""
-    lx, ly, _, _, _, _, out_d = _box_frame(dx, dy, c, s, hl, hw)
-    inside = out_d <= 0.0
-    if not inside.any():
-        return out_d
-    return np.where(inside, -np.minimum(hl - np.abs(lx), hw - np.abs(ly)), out_d)
-
-
 def box_closest_point(
     pts: FloatArray,
     boxes: FloatArray,
@@ -320,8 +304,9 @@ def closest_from_offsets(
     bx: FloatArray,
     by: FloatArray,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """:func:`box_closest_point` from component arrays (as :func:`offset_box_distance`, plus
-    the box centres ``bx, by``): distance, normal x, y and foot point x, y, each shaped like
+    """:func:`box_closest_point` from component arrays (point minus box centre ``dx, dy``
+    [m], the boxes' yaw cosine and sine, half length and width [m], and the box centres ``bx,
+    by``, all broadcast together): distance, normal x, y and foot point x, y, each shaped like
     the broadcast inputs (the same arithmetic, so the same values)."""
     lx, ly, qx, qy, ex, ey, out_d = _box_frame(dx, dy, c, s, hl, hw)
     inside = out_d <= 0.0

@@ -939,7 +939,8 @@ def _keepout_kernel(
 
 @numba.njit(cache=True, inline="always")
 def _box_distance(dx: float, dy: float, c: float, s: float, hl: float, hw: float) -> float:
-    """:func:`offset_box_distance` of one point (compiled; the same arithmetic)."""
+    """The signed distance of :func:`closest_from_offsets` for one point (compiled; the same
+    arithmetic)."""
     lx = c * dx + s * dy
     ly = -s * dx + c * dy
     out_d = math.hypot(lx - min(max(lx, -hl), hl), ly - min(max(ly, -hw), hw))

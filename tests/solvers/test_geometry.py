@@ -160,41 +160,6 @@ def test_long_polyline_far_points_and_nan() -> None:
         np.testing.assert_array_equal(getattr(proj, name), getattr(every, name), err_msg=name)
 
 
-def test_offset_box_distance_equals_box_closest_point() -> None:
-    # the keep-out ranking uses the component form: the same values, inside points included
-    rng = np.random.default_rng(4)
-    pts = rng.uniform(-6.0, 6.0, (7, 9, 2))
-    boxes = np.concatenate(
-        (rng.uniform(-2.0, 2.0, (7, 9, 2)), rng.uniform(-np.pi, np.pi, (7, 9, 1))), axis=-1
-    )
-    boxes = np.concatenate((boxes, rng.uniform(1.0, 5.0, (7, 9, 2))), axis=-1)
-    pts[0] = boxes[0, :, :2]  # box centres: inside
-    dist, _, _ = geometry.box_closest_point(pts, boxes)
-    assert np.any(dist < 0.0) and np.any(dist > 0.0)
-    c, s = np.cos(boxes[..., 2]), np.sin(boxes[..., 2])
-    comp = geometry.offset_box_distance(
-        pts[..., 0] - boxes[..., 0],
-        pts[..., 1] - boxes[..., 1],
-        c,
-        s,
-        0.5 * boxes[..., 3],
-        0.5 * boxes[..., 4],
-    )
-    np.testing.assert_array_equal(comp, dist)
-    outside = dist > 0.0
-    np.testing.assert_array_equal(
-        geometry.offset_box_distance(
-            (pts[..., 0] - boxes[..., 0])[outside],
-            (pts[..., 1] - boxes[..., 1])[outside],
-            c[outside],
-            s[outside],
-            0.5 * boxes[..., 3][outside],
-            0.5 * boxes[..., 4][outside],
-        ),
-        dist[outside],
-    )
-
-
 @pytest.mark.parametrize(
     ("ref", "match"),
     [

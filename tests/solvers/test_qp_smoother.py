@@ -27,7 +27,6 @@ from solvers.dynamics import (
 )
 from solvers.geometry import (
     closest_from_offsets,
-    offset_box_distance,
     project_to_polyline,
     wrap_angle,
 )
@@ -786,9 +785,9 @@ def keepout_rows_reference(
             pairs = [(d, i) for d in range(3) for i in range(near.size)]
             dist = np.array(
                 [
-                    offset_box_distance(
-                        discs[d, 0] - bx[i], discs[d, 1] - by[i], *(a[i] for a in args)
-                    )
+                    closest_from_offsets(
+                        discs[d, 0] - bx[i], discs[d, 1] - by[i], *(a[i] for a in args), 0.0, 0.0
+                    )[0]
                     if valid[t, kept[near[i]]]
                     else np.inf
                     for d, i in pairs
