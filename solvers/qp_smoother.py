@@ -676,7 +676,7 @@ def _rows_met_kernel(
     for k in range(k_n):
         still = True
         for t in range(1, s_bar.shape[1]):
-            if abs(s_bar[k, t, 3]) > 1e-9:  # (speed: KSIdx.V)
+            if not abs(s_bar[k, t, 3]) <= 1e-9:  # (speed: KSIdx.V; NaN: not still)
                 still = False
                 break
         for r in range(n_chk):
