@@ -113,6 +113,48 @@ def test_ruiz_scaling_equilibrates_the_kkt_columns() -> None:
     )
 
 
+def dense_ruiz(
+    p_full: np.ndarray, a: np.ndarray, q: np.ndarray, n_iter: int
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """OSQP's modified Ruiz equilibration (``scale_data``) on dense matrices, as written in its
+    paper: per pass D, E from the KKT columns' infinity norms, then the cost factor."""
+    n, m = p_full.shape[0], a.shape[0]
+
+    def lim(v: Any) -> Any:  # (a norm below 1e-4 counts as 1, one above 1e4 is capped)
+        return np.minimum(np.where(v < 1e-4, 1.0, v), 1e4)
+
+    d, e, c = np.ones(n), np.ones(m), 1.0
+    for _ in range(n_iter):
+        p_s = c * d[:, None] * p_full * d[None, :]
+        a_s = e[:, None] * a * d[None, :]
+        col = np.maximum(np.abs(p_s).max(axis=0), np.abs(a_s).max(axis=0))
+        row = np.abs(a_s).max(axis=1)
+        d_step = 1.0 / np.sqrt(lim(col))
+        d, e = d * d_step, e / np.sqrt(lim(row))
+        p_s = c * d[:, None] * p_full * d[None, :]
+        cost = float(np.abs(p_s).max(axis=0).mean())
+        q_norm = float(lim(c * np.max(d * q)))
+        c /= float(lim(max(cost, q_norm)))
+    return d, e, c
+
+
+def test_ruiz_scaling_equals_a_dense_implementation() -> None:
+    # the compiled passes against the textbook form on dense matrices (another summation order:
+    # equal to rounding)
+    cs = scene()[-1]
+    sm = QPSmoother(P, SmootherConfig(scaling_iter=0))
+    struct, qp = _structure_and_qp(sm, cs)
+    a = sp.csc_matrix(
+        (qp["Ax"], struct.a_indices, struct.a_indptr), shape=(struct.m, struct.layout.n)
+    ).toarray()
+    for n_iter in (1, 4, 10):
+        got = ruiz_scaling(struct, np.abs(qp["Ax"]), np.abs(qp["q"]), n_iter)
+        want = dense_ruiz(struct.p_full.toarray(), a, np.abs(qp["q"]), n_iter)
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-12)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-12)
+        assert got[2] == pytest.approx(want[2], rel=1e-12)
+
+
 def test_equilibrated_and_raw_qps_have_the_same_solution() -> None:
     # one QP per candidate, solved tightly: the result must not depend on the scaling
     # (x = D x', the duals kept in scaled units, the free rows as zero rows, P updated)
