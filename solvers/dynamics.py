@@ -29,6 +29,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from solvers.geometry import np_max, np_min
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
@@ -586,18 +588,6 @@ def _rollout_clip(
 
 
 @numba.njit(cache=True, inline="always")
-def _np_max(a: float, b: float) -> float:
-    """``np.maximum`` of two floats (NaN wins; of two equal zeros the first)."""
-    return a if (a >= b or a != a) else b
-
-
-@numba.njit(cache=True, inline="always")
-def _np_min(a: float, b: float) -> float:
-    """``np.minimum`` of two floats (NaN wins; of two equal zeros the first)."""
-    return a if (a <= b or a != a) else b
-
-
-@numba.njit(cache=True, inline="always")
 def _pre_step_states(pre: FloatArray, uc: FloatArray, vd0: FloatArray, dt: float) -> None:
     """Speed and steering ``pre (2, K, T)`` at the step starts under the inputs ``uc (2, K, T)``
     from ``vd0 (2, K)``: ``cumsum(uc[..., :-1]) * dt + vd0``, in numpy's order."""
@@ -624,7 +614,8 @@ def _clip_kernel(
     for none. Per pass, the speed and steering at every step start under the current inputs
     (cumulative sums, scaled by dt, plus the start: numpy's order), then :func:`clip_inputs`'
     rules, ``steer_box`` and ``v_floor`` on the raw inputs there, with numpy's NaN and
-    signed-zero rules (:func:`_np_max`): the same bits as the numpy formulation it replaced."""
+    signed-zero rules (:func:`solvers.geometry.np_max`): the same bits as the numpy
+    formulation it replaced."""
     a_max, v_switch, rate_min, rate_max = lim[0], lim[1], lim[2], lim[3]
     steer_min, steer_max, v_min, v_max = lim[4], lim[5], lim[6], lim[7]
     k_n, t_n = u.shape[0], u.shape[1]
@@ -648,25 +639,25 @@ def _clip_kernel(
                 # clip_inputs: the steering rate within its limits, 0 towards a reached angle
                 # limit; the acceleration 0 beyond a reached speed limit, within the braking
                 # limit and the engine-power limit
-                rate = _np_min(_np_max(rate, rate_min), rate_max)
+                rate = np_min(np_max(rate, rate_min), rate_max)
                 if (d <= steer_min + LIMIT_TOL and rate <= 0.0) or (
                     d >= steer_max - LIMIT_TOL and rate >= 0.0
                 ):
                     rate = 0.0
-                pos_limit = a_max * v_switch / _np_max(v, 1e-9) if v > v_switch else a_max
+                pos_limit = a_max * v_switch / np_max(v, 1e-9) if v > v_switch else a_max
                 if (v <= v_min + LIMIT_TOL and acc_in <= 0.0) or (
                     v >= v_max - LIMIT_TOL and acc_in >= 0.0
                 ):
                     acc_in = 0.0
-                acc_c = _np_min(_np_max(acc_in, -a_max), pos_limit)
+                acc_c = np_min(np_max(acc_in, -a_max), pos_limit)
                 if steer_box:
                     inside = d >= steer_min and d <= steer_max
                     r_hi = (steer_max - d) / dt if inside else np.inf
                     r_lo = (steer_min - d) / dt if inside else -np.inf
-                    rate = _np_min(_np_max(rate, r_lo), r_hi)
+                    rate = np_min(np_max(rate, r_lo), r_hi)
                 if v_floor == v_floor:
                     floor_acc = (v_floor - v) / dt if v >= v_floor - V_FLOOR_TOL else -np.inf
-                    acc_c = _np_max(acc_c, floor_acc)
+                    acc_c = np_max(acc_c, floor_acc)
                 new[0, k, t], new[1, k, t] = acc_c, rate
                 if not (acc_c == uc[0, k, t] and rate == uc[1, k, t]):
                     same = False

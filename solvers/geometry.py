@@ -58,6 +58,19 @@ def check_polyline(ref_xy: FloatArray, name: str) -> FloatArray:
     return ref
 
 
+@numba.njit(cache=True, inline="always")
+def np_max(a: float, b: float) -> float:
+    """``np.maximum`` of two floats in compiled code (NaN wins; of two equal zeros the first),
+    for kernels that must give numpy's bits."""
+    return a if (a >= b or a != a) else b
+
+
+@numba.njit(cache=True, inline="always")
+def np_min(a: float, b: float) -> float:
+    """``np.minimum`` of two floats in compiled code (NaN wins; of two equal zeros the first)."""
+    return a if (a <= b or a != a) else b
+
+
 _BLOCK = 8  # [-] consecutive segments per bounding box of the nearest-segment search
 
 
@@ -158,7 +171,7 @@ def _segment_distance(
     ry = py - ref[j, 1]
     t = rx * tang[j, 0]
     t += ry * tang[j, 1]
-    t_cl = t if t != t else min(max(t, 0.0), seg_len[j])  # (np.clip's rule: NaN stays NaN)
+    t_cl = np_min(np_max(t, 0.0), seg_len[j])  # (np.clip)
     rx -= t_cl * tang[j, 0]
     ry -= t_cl * tang[j, 1]
     return t, rx * rx + ry * ry
@@ -228,10 +241,10 @@ def _project_kernel(
                     best_t, best_d2, best_j = t, d2, j
         guess = best_j
         j = best_j
-        # (np.clip's rule: NaN stays NaN; the first and last segments extend beyond the ends)
+        # (np.clip; the first and last segments extend beyond the ends)
         lo = -np.inf if j == 0 else 0.0
         hi = np.inf if j == last else seg_len[j]
-        tj = best_t if best_t != best_t else min(max(best_t, lo), hi)
+        tj = np_min(np_max(best_t, lo), hi)
         tx, ty = tang[j, 0], tang[j, 1]
         fx = ref[j, 0] + tj * tx
         fy = ref[j, 1] + tj * ty
