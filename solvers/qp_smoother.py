@@ -1151,6 +1151,73 @@ def _linear_prediction(
     return out
 
 
+@numba.njit(cache=True)
+def _solver_qps(
+    vals: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    q: FloatArray,
+    a_rows: IntArray,
+    a_fac: FloatArray,
+    e: FloatArray,
+    cd: FloatArray,
+    d: FloatArray,
+    scaled: bool,
+    s_bar: FloatArray,
+    u_bar: FloatArray,
+    slacks: FloatArray,
+    has_slacks: NDArray[np.bool_],
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The QPs of one SQP iteration as the solver gets them (compiled: numba): ``(ax, lo_s,
+    hi_s, q_s, z0)`` from the constraint values ``vals (K, nnz)`` (CSC order, rows
+    ``a_rows``), bounds ``lo``/``hi (K, m)`` and costs ``q (K, n)``.
+
+    With ``scaled`` (the OSQP back end) in the equilibrated units: values ``vals a_fac``, bounds
+    ``lo e``, ``hi e``, costs ``cd q``; a row with no bound on either side there (a keep-out
+    slot without a close pair) becomes a zero row with the bounds ``-+_FREE_BOUND`` (OSQP then
+    never changes the row's type between solves of a slot, which would cost a second
+    refactorisation). Primal warm starts ``z0 (K, n)``: the nominal's states ``s_bar`` and inputs
+    ``u_bar``, the slot's last slacks ``slacks`` where ``has_slacks``, else 0 (divided by ``d``
+    when scaled). Element by element the operations of the numpy formulation it replaced, so
+    the same bits."""
+    k_n, nnz = vals.shape
+    m, n = lo.shape[1], q.shape[1]
+    n_s = s_bar.shape[1] * s_bar.shape[2]
+    n_fix = n_s + u_bar.shape[1] * u_bar.shape[2]
+    ax = np.empty((k_n, nnz))
+    lo_s = np.empty((k_n, m))
+    hi_s = np.empty((k_n, m))
+    q_s = np.empty((k_n, n))
+    z0 = np.zeros((k_n, n))
+    free = np.zeros(m, dtype=np.bool_)
+    for k in range(k_n):
+        for r in range(m):
+            if scaled:
+                lo_r, hi_r = lo[k, r] * e[r], hi[k, r] * e[r]
+                free[r] = lo_r == -np.inf and hi_r == np.inf
+                lo_s[k, r] = -_FREE_BOUND if free[r] else lo_r
+                hi_s[k, r] = _FREE_BOUND if free[r] else hi_r
+            else:
+                lo_s[k, r], hi_s[k, r] = lo[k, r], hi[k, r]
+        for i in range(nnz):
+            if scaled:
+                ax[k, i] = 0.0 if free[a_rows[i]] else vals[k, i] * a_fac[i]
+            else:
+                ax[k, i] = vals[k, i]
+        s_flat = s_bar[k].ravel()
+        u_flat = u_bar[k].ravel()
+        for i in range(n):
+            q_s[k, i] = cd[i] * q[k, i] if scaled else q[k, i]
+            if i < n_s:
+                z = s_flat[i]
+            elif i < n_fix:
+                z = u_flat[i - n_s]
+            else:
+                z = slacks[k, i] if has_slacks[k] else 0.0
+            z0[k, i] = z / d[i] if scaled else z
+    return ax, lo_s, hi_s, q_s, z0
+
+
 @functools.lru_cache(maxsize=64)
 def _indices(lay: _Layout) -> tuple[dict[str, tuple[IntArray, IntArray]], dict[str, FloatArray]]:
     """Local (row, column) index arrays of every constraint block of ``lay`` (and the values
@@ -1572,8 +1639,6 @@ class QPSmoother:
             # crossed bounds (e.g. a first-step jerk window from accel0 outside the
             # acceleration limits): infeasible without calling the solver (OSQP rejects l > u)
             crossed = np.any(lo > hi, axis=1)
-            # the QPs as the solver gets them (``vals`` is already in its CSC order)
-            q_s, ax, lo_s, hi_s, px = q_vec[idx], vals, lo, hi, None
             if use_scaling:
                 if scale is None and np.any(solve & ~crossed):
                     # from the largest magnitudes over the candidates solved first (every
@@ -1595,28 +1660,27 @@ class QPSmoother:
                     p_val = (c1 * struct.p_triu.data) * d1[struct.p_triu_rows]
                     scale = (d1, e1, c1, a_fac, p_val * d1[struct.p_triu_cols])
                     y_fac = c1 / e1  # scaled duals y' = c y / E
-            if scale is not None:  # (only ever set for the OSQP back end)
-                dd, ee, cc, a_fac, px = scale
-                q_s = (cc * dd) * q_s
-                ax = vals * a_fac
-                lo_s, hi_s = lo * ee, hi * ee
-                # rows without bounds (keep-out slots without a close pair) as zero rows with
-                # finite bounds: the same problem, but OSQP's constraint types (loose /
-                # inequality) then never change between solves of a slot, and each change
-                # costs a second refactorisation in update()
-                free = (lo_s == -_INF) & (hi_s == _INF)
-                if free.any():
-                    np.copyto(ax, 0.0, where=free[:, struct.a_indices])
-                    lo_s[free], hi_s[free] = -_FREE_BOUND, _FREE_BOUND
-            # primal warm starts: the nominal's states and inputs, the slot's last slacks
-            z_all = np.zeros((idx.size, layout.n))
-            z_all[:, : layout.ns] = sb.reshape(idx.size, -1)
-            z_all[:, layout.ns : n_fixed] = ub.reshape(idx.size, -1)
-            again = has_primal[idx]
-            if np.any(again):
-                z_all[again, n_fixed:] = primals[idx[again], n_fixed:]
-            if scale is not None:
-                z_all /= scale[0]
+            # the QPs as the solver gets them (``vals`` is already in its CSC order), in the
+            # equilibrated units when scaled, with the primal warm starts: the nominal's
+            # states and inputs, the slot's last slacks
+            px = None if scale is None else scale[4]
+            none = np.empty(0)  # (the factors when not scaled: not read)
+            ax, lo_s, hi_s, q_s, z_all = _solver_qps(
+                vals,
+                lo,
+                hi,
+                q_vec[idx],
+                struct.a_indices,
+                none if scale is None else scale[3],
+                none if scale is None else scale[1],
+                none if scale is None else scale[2] * scale[0],
+                none if scale is None else scale[0],
+                scale is not None,
+                sb,
+                ub,
+                primals[idx],
+                has_primal[idx],
+            )
             eps = None
             if cfg.eps_first is not None and it == 0 and n_iter > 1:
                 eps = cfg.eps_first

@@ -25,6 +25,7 @@ from solvers.qp_smoother import (
     SmootherConfig,
     _pairwise_sum,
     _seg_max,
+    _solver_qps,
     _Structure,
     ruiz_scaling,
 )
@@ -233,3 +234,74 @@ def test_smoothing_does_not_depend_on_the_map_origin() -> None:
     # the same); solved in map coordinates the QPs stopped earlier and the gap was 1e-2 to 0.3 m
     np.testing.assert_allclose(far.states, _shift(base.states, o), atol=5e-3)
     np.testing.assert_allclose(far.controls, base.controls, atol=5e-3)
+
+
+def _solver_qps_numpy(vals, lo, hi, q, a_rows, scale, s_bar, u_bar, slacks, has_slacks):
+    """The numpy formulation ``_solver_qps`` replaced (round 21), kept as its reference."""
+    k_n, n = q.shape
+    n_s, n_fix = s_bar[0].size, s_bar[0].size + u_bar[0].size
+    q_s, ax, lo_s, hi_s = q, vals, lo, hi
+    if scale is not None:
+        dd, ee, cc, a_fac = scale
+        q_s = (cc * dd) * q_s
+        ax = vals * a_fac
+        lo_s, hi_s = lo * ee, hi * ee
+        free = (lo_s == -np.inf) & (hi_s == np.inf)
+        if free.any():
+            np.copyto(ax, 0.0, where=free[:, a_rows])
+            lo_s[free], hi_s[free] = -1e20, 1e20
+    z = np.zeros((k_n, n))
+    z[:, :n_s] = s_bar.reshape(k_n, -1)
+    z[:, n_s:n_fix] = u_bar.reshape(k_n, -1)
+    if np.any(has_slacks):
+        z[has_slacks, n_fix:] = slacks[has_slacks, n_fix:]
+    if scale is not None:
+        z /= scale[0]
+    return ax, lo_s, hi_s, q_s, z
+
+
+@pytest.mark.parametrize("scaled", [True, False])
+def test_solver_qps_kernel_is_the_numpy_formulation_bit_for_bit(scaled: bool) -> None:
+    # free rows (no bound on either side) become zero rows with +-1e20 bounds when scaled;
+    # one-sided, crossed, NaN and signed-zero entries pass through as numpy computes them
+    rng = np.random.default_rng(4)
+    k_n, t_n, m, nnz = 5, 6, 40, 120
+    n = 5 * (t_n + 1) + 2 * t_n + 7
+    a_rows = np.sort(rng.integers(0, m, nnz))
+    for _ in range(20):
+        vals = rng.normal(0.0, 3.0, (k_n, nnz))
+        vals[rng.random((k_n, nnz)) < 0.1] = -0.0
+        lo = rng.normal(-1.0, 2.0, (k_n, m))
+        hi = lo + rng.uniform(-0.5, 3.0, (k_n, m))  # (some crossed)
+        lo[rng.random((k_n, m)) < 0.3] = -np.inf
+        hi[rng.random((k_n, m)) < 0.3] = np.inf
+        lo[0, 3] = np.nan
+        q = rng.normal(0.0, 10.0, (k_n, n))
+        s_bar = rng.normal(0.0, 5.0, (k_n, t_n + 1, 5))
+        u_bar = rng.normal(0.0, 1.0, (k_n, t_n, 2))
+        slacks = rng.uniform(0.0, 2.0, (k_n, n))
+        has = rng.random(k_n) < 0.5
+        scale = None
+        if scaled:
+            scale = (
+                rng.uniform(1e-3, 1e3, n),
+                rng.uniform(1.0, 1e3, m),
+                float(rng.uniform(1e-3, 1.0)),
+                rng.uniform(1e-4, 1e4, nnz),
+            )
+        want = _solver_qps_numpy(
+            vals, lo.copy(), hi.copy(), q, a_rows, scale, s_bar, u_bar, slacks, has
+        )
+        none = np.empty(0)
+        got = _solver_qps(
+            vals, lo, hi, q, a_rows,
+            none if scale is None else scale[3],
+            none if scale is None else scale[1],
+            none if scale is None else scale[2] * scale[0],
+            none if scale is None else scale[0],
+            scaled, s_bar, u_bar, slacks, has,
+        )  # fmt: skip
+        for w, g in zip(want, got, strict=True):
+            assert g.shape == w.shape
+            assert np.array_equal(g, w, equal_nan=True)
+            assert np.array_equal(np.signbit(g), np.signbit(w))

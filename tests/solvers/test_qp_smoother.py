@@ -1244,6 +1244,7 @@ def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
         qps._rows_met_kernel,
         qps._step_offsets,
         qps._linear_prediction,
+        qps._solver_qps,
         geo._project_kernel,
         dyn._clip_kernel,
     ]
