@@ -34,7 +34,7 @@ from learning.features import empty_scene, encode_scene
 from learning.labels import feedback_conditioning
 from learning.model import TrajectoryGenerator
 from learning.train import load_checkpoint, load_once
-from solvers.dynamics import VehicleParams, centre_state_to_ks, ks_to_centre_state
+from solvers.dynamics import VehicleParams, centre_state_to_ks, clip_accel_rate, ks_to_centre_state
 
 FloatArray = NDArray[np.float64]
 
@@ -102,7 +102,7 @@ def tracking_rollout(
         if i == t_n - 1:
             rate = np.zeros(m)  # steering is held over the last step (Trajectory's convention)
         # the inputs as the model applies them (engine-power limit above v_switch, ...)
-        acc, rate = step.clip_inputs(ks, acc, rate)
+        acc, rate = clip_accel_rate(ks[3], ks[4], acc, rate, p)
         controls[:, i, 0] = acc
         controls[:, i, 1] = delta
         step(ks, acc, rate)

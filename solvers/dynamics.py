@@ -177,22 +177,134 @@ def clip_inputs(ks: FloatArray, u: FloatArray, p: VehicleParams) -> FloatArray:
     Mirrors ``vehiclemodels.utils.steering_constraints`` / ``acceleration_constraints``, with
     one difference: an angle or speed within :data:`LIMIT_TOL` of its limit counts as at it
     (CommonRoad compares exactly), so that the sequential and the closed-form rollout, which
-    round it differently, take the same branch.
+    round it differently, take the same branch. ``ks (..., 5)`` and ``u`` broadcast against
+    each other. The rules are :func:`_clip_rule`'s (the one implementation every rollout,
+    linearisation and the planner's proposer use).
     """
-    steer = ks[..., KSIdx.STEER]
-    v = ks[..., KSIdx.V]
-    rate = np.clip(u[..., KSInputIdx.STEER_RATE], p.steer_rate_min, p.steer_rate_max)
-    at_limit = ((steer <= p.steer_min + LIMIT_TOL) & (rate <= 0.0)) | (
-        (steer >= p.steer_max - LIMIT_TOL) & (rate >= 0.0)
+    ks = np.asarray(ks, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    v, steer, acc, rate = np.broadcast_arrays(
+        ks[..., KSIdx.V],
+        ks[..., KSIdx.STEER],
+        u[..., KSInputIdx.ACCEL],
+        u[..., KSInputIdx.STEER_RATE],
     )
-    rate = np.where(at_limit, 0.0, rate)
-    with np.errstate(divide="ignore"):
-        pos_limit = np.where(v > p.v_switch, p.a_max * p.v_switch / np.maximum(v, 1e-9), p.a_max)
-    acc = u[..., KSInputIdx.ACCEL]
-    acc = np.where((v <= p.v_min + LIMIT_TOL) & (acc <= 0.0), 0.0, acc)
-    acc = np.where((v >= p.v_max - LIMIT_TOL) & (acc >= 0.0), 0.0, acc)
-    acc = np.clip(acc, -p.a_max, pos_limit)
-    return np.stack((acc, rate), axis=-1)
+    out = np.empty((*v.shape, 2))
+    acc_c, rate_c = clip_accel_rate(v.ravel(), steer.ravel(), acc.ravel(), rate.ravel(), p)
+    out[..., 0] = acc_c.reshape(v.shape)
+    out[..., 1] = rate_c.reshape(v.shape)
+    return out
+
+
+def clip_limits(p: VehicleParams) -> FloatArray:
+    """The limits :func:`_clip_rule` reads, ``(8,)``: a_max, v_switch, steering-rate min / max,
+    steering-angle min / max, v_min, v_max."""
+    return np.array(
+        [
+            p.a_max,
+            p.v_switch,
+            p.steer_rate_min,
+            p.steer_rate_max,
+            p.steer_min,
+            p.steer_max,
+            p.v_min,
+            p.v_max,
+        ]
+    )  # fmt: skip
+
+
+def clip_accel_rate(
+    v: FloatArray, steer: FloatArray, acc: FloatArray, rate: FloatArray, p: VehicleParams
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`clip_inputs` on separate ``(N,)`` speed, steering, accel and rate arrays (e.g.
+    states stored component-major): the clipped accel and rate as new ``(N,)`` arrays."""
+    args = []
+    for x in (v, steer, acc, rate):
+        a = np.ascontiguousarray(x, dtype=np.float64).ravel()
+        args.append(a if a.flags.writeable else a.copy())  # (one compiled signature)
+    n = args[0].size
+    if any(x.size != n for x in args[1:]):
+        raise ValueError("clip_accel_rate: v, steer, acc and rate must have the same size")
+    acc_c, rate_c = np.empty(n), np.empty(n)
+    v_a, d_a, a_a, r_a = args
+    _clip_arrays(v_a, d_a, a_a, r_a, clip_limits(p), acc_c, rate_c)
+    return acc_c, rate_c
+
+
+@numba.njit(cache=True, inline="always")
+def _clip_rule(v: float, d: float, acc: float, rate: float, lim: FloatArray) -> tuple[float, float]:
+    """CommonRoad's input constraints for one step start (speed ``v``, steering ``d``) and raw
+    inputs, with :data:`LIMIT_TOL`; ``lim`` as :func:`clip_limits`. The steering rate within
+    its limits and 0 towards a reached angle limit; the acceleration 0 beyond a reached speed
+    limit, then within the braking limit and the engine-power limit ``a_max v_switch / v``
+    above v_switch. numpy's NaN and signed-zero rules (:func:`solvers.geometry.np_max`): the
+    bits of ``np.clip`` / ``np.where`` on arrays."""
+    a_max, v_switch, rate_min, rate_max = lim[0], lim[1], lim[2], lim[3]
+    steer_min, steer_max, v_min, v_max = lim[4], lim[5], lim[6], lim[7]
+    rate = np_min(np_max(rate, rate_min), rate_max)
+    if (d <= steer_min + LIMIT_TOL and rate <= 0.0) or (d >= steer_max - LIMIT_TOL and rate >= 0.0):
+        rate = 0.0
+    # (the divisor is >= 1e-9: no division by zero)
+    pos_limit = a_max * v_switch / np_max(v, 1e-9) if v > v_switch else a_max
+    if (v <= v_min + LIMIT_TOL and acc <= 0.0) or (v >= v_max - LIMIT_TOL and acc >= 0.0):
+        acc = 0.0
+    return np_min(np_max(acc, -a_max), pos_limit), rate
+
+
+@numba.njit(cache=True, inline="always")
+def _steer_box_rule(d: float, rate: float, lim: FloatArray, dt: float) -> float:
+    """``steer_box``: the steering ``rate`` limited so that an angle ``d`` inside the angle
+    limits stays inside at the end of the step (CommonRoad's clip lets it overshoot once)."""
+    steer_min, steer_max = lim[4], lim[5]
+    inside = d >= steer_min and d <= steer_max
+    r_hi = (steer_max - d) / dt if inside else np.inf
+    r_lo = (steer_min - d) / dt if inside else -np.inf
+    return np_min(np_max(rate, r_lo), r_hi)
+
+
+@numba.njit(cache=True, inline="always")
+def _floor_rule(v: float, acc: float, v_floor: float, dt: float) -> float:
+    """``v_floor``: the acceleration raised so that a speed ``v`` at or above the floor does not
+    end the step below it. A step that ended exactly at the floor can leave ``v`` a rounding
+    error below it (cumulative sums): it still counts as at the floor, else the car reverses."""
+    floor_acc = (v_floor - v) / dt if v >= v_floor - V_FLOOR_TOL else -np.inf
+    return np_max(acc, floor_acc)
+
+
+@numba.njit(cache=True)
+def _clip_arrays(
+    v: FloatArray,
+    d: FloatArray,
+    acc: FloatArray,
+    rate: FloatArray,
+    lim: FloatArray,
+    acc_out: FloatArray,
+    rate_out: FloatArray,
+) -> None:
+    """:func:`_clip_rule` over ``(N,)`` arrays (C-contiguous), into ``acc_out`` / ``rate_out``
+    (which may be ``acc`` / ``rate`` themselves)."""
+    for i in range(v.size):
+        acc_out[i], rate_out[i] = _clip_rule(v[i], d[i], acc[i], rate[i], lim)
+
+
+@numba.njit(cache=True)
+def _box_floor_arrays(
+    v: FloatArray,
+    d: FloatArray,
+    acc: FloatArray,
+    rate: FloatArray,
+    lim: FloatArray,
+    dt: float,
+    v_floor: float,
+    steer_box: bool,
+) -> None:
+    """In place over ``(N,)`` arrays (C-contiguous): :func:`_floor_rule` on ``acc`` (unless
+    ``v_floor`` is NaN) and, with ``steer_box``, :func:`_steer_box_rule` on ``rate``."""
+    for i in range(v.size):
+        if v_floor == v_floor:
+            acc[i] = _floor_rule(v[i], acc[i], v_floor, dt)
+        if steer_box:
+            rate[i] = _steer_box_rule(d[i], rate[i], lim, dt)
 
 
 def ks_derivative(ks: FloatArray, u: FloatArray, p: VehicleParams) -> FloatArray:
@@ -385,36 +497,6 @@ def ks_step_linearised(
     return x, sens[..., :, :5], sens[..., :, 5:]
 
 
-def _clip_accel_rate(
-    v: FloatArray,
-    steer: FloatArray,
-    acc: FloatArray,
-    rate: FloatArray,
-    p: VehicleParams,
-    out: FloatArray,
-) -> None:
-    """:func:`clip_inputs` on separate speed, steering, accel and rate arrays, written to
-    ``out[0]`` (accel) and ``out[1]`` (rate): the same operations, so the same result, without
-    building state and input arrays (``np.clip(x, lo, hi)`` is ``minimum(maximum(x, lo), hi)``).
-    The angle- and speed-limit rules are skipped when no angle / speed is at its limit (they
-    would change nothing)."""
-    rate_c = out[1]
-    np.maximum(rate, p.steer_rate_min, out=rate_c)
-    np.minimum(rate_c, p.steer_rate_max, out=rate_c)
-    lo, hi = steer <= p.steer_min + LIMIT_TOL, steer >= p.steer_max - LIMIT_TOL
-    if lo.any() or hi.any():
-        np.putmask(rate_c, (lo & (rate_c <= 0.0)) | (hi & (rate_c >= 0.0)), 0.0)
-    # (the divisor is >= 1e-9: no division by zero to silence)
-    pos_limit = np.where(v > p.v_switch, p.a_max * p.v_switch / np.maximum(v, 1e-9), p.a_max)
-    lo, hi = v <= p.v_min + LIMIT_TOL, v >= p.v_max - LIMIT_TOL
-    if lo.any() or hi.any():
-        # clip_inputs' two "no further acceleration at the speed limit" rules in one mask (they
-        # cannot both apply, and where one applies acc = 0 already satisfies the other)
-        acc = np.where((lo & (acc <= 0.0)) | (hi & (acc >= 0.0)), 0.0, acc)
-    np.maximum(acc, -p.a_max, out=out[0])
-    np.minimum(out[0], pos_limit, out=out[0])
-
-
 def _one_plus_cos_sin(cs: FloatArray) -> None:
     """In place on ``cs (2, ...)`` holding half-angles ``a`` in ``cs[1]``: ``cs[0] = 1 + cos(2a)``,
     ``cs[1] = sin(2a)``.
@@ -531,24 +613,6 @@ class _RolloutStages(NamedTuple):
     lin_half: FloatArray | None
 
 
-def _steer_box_clip(steer: FloatArray, rate: FloatArray, dt: float, p: VehicleParams) -> None:
-    """``steer_box``: in place, the steering ``rate`` limited so that an angle ``steer`` inside
-    ``[steer_min, steer_max]`` stays inside at the end of the step."""
-    inside = (steer >= p.steer_min) & (steer <= p.steer_max)
-    r_hi = np.where(inside, (p.steer_max - steer) / dt, np.inf)
-    r_lo = np.where(inside, (p.steer_min - steer) / dt, -np.inf)
-    np.minimum(np.maximum(rate, r_lo), r_hi, out=rate)
-
-
-def _floor_clip(v: FloatArray, acc: FloatArray, v_floor: float, dt: float) -> None:
-    """``v_floor``: in place, the acceleration raised so that a speed ``v`` at or above the
-    floor does not end the step below it. A step that ended exactly at the floor can leave
-    ``v`` a rounding error below it (cumulative sums): it still counts as at the floor, else
-    the car reverses."""
-    floor_acc = np.where(v >= v_floor - V_FLOOR_TOL, (v_floor - v) / dt, -np.inf)
-    np.maximum(acc, floor_acc, out=acc)
-
-
 def _rollout_clip(
     ks0: FloatArray,
     u: FloatArray,
@@ -569,18 +633,7 @@ def _rollout_clip(
         np.ascontiguousarray(ks0, dtype=np.float64),
         np.ascontiguousarray(u, dtype=np.float64),
         float(dt),
-        np.array(
-            [
-                p.a_max,
-                p.v_switch,
-                p.steer_rate_min,
-                p.steer_rate_max,
-                p.steer_min,
-                p.steer_max,
-                p.v_min,
-                p.v_max,
-            ]
-        ),  # fmt: skip
+        clip_limits(p),
         np.nan if v_floor is None else float(v_floor),
         steer_box,
     )
@@ -609,15 +662,11 @@ def _clip_kernel(
     v_floor: float,
     steer_box: bool,
 ) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
-    """The clipping fixed point of :func:`_rollout_clip` (compiled: numba): ``lim`` = (a_max,
-    v_switch, steering-rate min / max, steering-angle min / max, v_min, v_max), ``v_floor`` NaN
-    for none. Per pass, the speed and steering at every step start under the current inputs
-    (cumulative sums, scaled by dt, plus the start: numpy's order), then :func:`clip_inputs`'
-    rules, ``steer_box`` and ``v_floor`` on the raw inputs there, with numpy's NaN and
-    signed-zero rules (:func:`solvers.geometry.np_max`): the same bits as the numpy
-    formulation it replaced."""
-    a_max, v_switch, rate_min, rate_max = lim[0], lim[1], lim[2], lim[3]
-    steer_min, steer_max, v_min, v_max = lim[4], lim[5], lim[6], lim[7]
+    """The clipping fixed point of :func:`_rollout_clip` (compiled: numba): ``lim`` as
+    :func:`clip_limits`, ``v_floor`` NaN for none. Per pass, the speed and steering at every
+    step start under the current inputs (cumulative sums, scaled by dt, plus the start: numpy's
+    order), then :func:`_clip_rule`, ``steer_box`` (:func:`_steer_box_rule`) and ``v_floor``
+    (:func:`_floor_rule`) on the raw inputs there."""
     k_n, t_n = u.shape[0], u.shape[1]
     u_raw = np.empty((2, k_n, t_n))
     for k in range(k_n):
@@ -635,29 +684,11 @@ def _clip_kernel(
         for k in range(k_n):
             for t in range(t_n):
                 v, d = pre[0, k, t], pre[1, k, t]
-                acc_in, rate = u_raw[0, k, t], u_raw[1, k, t]
-                # clip_inputs: the steering rate within its limits, 0 towards a reached angle
-                # limit; the acceleration 0 beyond a reached speed limit, within the braking
-                # limit and the engine-power limit
-                rate = np_min(np_max(rate, rate_min), rate_max)
-                if (d <= steer_min + LIMIT_TOL and rate <= 0.0) or (
-                    d >= steer_max - LIMIT_TOL and rate >= 0.0
-                ):
-                    rate = 0.0
-                pos_limit = a_max * v_switch / np_max(v, 1e-9) if v > v_switch else a_max
-                if (v <= v_min + LIMIT_TOL and acc_in <= 0.0) or (
-                    v >= v_max - LIMIT_TOL and acc_in >= 0.0
-                ):
-                    acc_in = 0.0
-                acc_c = np_min(np_max(acc_in, -a_max), pos_limit)
+                acc_c, rate = _clip_rule(v, d, u_raw[0, k, t], u_raw[1, k, t], lim)
                 if steer_box:
-                    inside = d >= steer_min and d <= steer_max
-                    r_hi = (steer_max - d) / dt if inside else np.inf
-                    r_lo = (steer_min - d) / dt if inside else -np.inf
-                    rate = np_min(np_max(rate, r_lo), r_hi)
+                    rate = _steer_box_rule(d, rate, lim, dt)
                 if v_floor == v_floor:
-                    floor_acc = (v_floor - v) / dt if v >= v_floor - V_FLOOR_TOL else -np.inf
-                    acc_c = np_max(acc_c, floor_acc)
+                    acc_c = _floor_rule(v, acc_c, v_floor, dt)
                 new[0, k, t], new[1, k, t] = acc_c, rate
                 if not (acc_c == uc[0, k, t] and rate == uc[1, k, t]):
                     same = False
@@ -693,11 +724,13 @@ def _sequential_clip(
     pre = np.empty((2, k_n, t_n))
     pre[:, :, :1] = vd0[:, :, None]  # (T = 0: nothing)
     tan_max = p.a_max * p.wheelbase  # |v^2 tan(delta)| on the circle with no acceleration
+    lim = clip_limits(p)
     step = np.empty((2, k_n))
+    v, d = np.empty(k_n), np.empty(k_n)  # (contiguous copies of the step start)
     for i in range(t_n):
-        v, d = pre[0, :, i], pre[1, :, i]
-        _clip_accel_rate(v, d, u_raw[0, :, i], u_raw[1, :, i], p, out=step)
+        v[:], d[:] = pre[0, :, i], pre[1, :, i]
         acc, rate = step
+        _clip_arrays(v, d, u_raw[0, :, i].copy(), u_raw[1, :, i].copy(), lim, acc, rate)
         budget = np.sqrt(np.maximum(p.a_max**2 - lateral_accel(v, d, p.wheelbase) ** 2, 0.0))
         np.minimum(np.maximum(acc, -budget), budget, out=acc)
         # no faster than the speed at which the angle the rate limits leave reachable by the
@@ -712,10 +745,9 @@ def _sequential_clip(
         # the same in reverse, towards -v_cap and v_min)
         np.minimum(acc, np.maximum((np.minimum(v_cap, p.v_max) - v) / dt, 0.0), out=acc)
         np.maximum(acc, np.minimum((np.maximum(-v_cap, p.v_min) - v) / dt, 0.0), out=acc)
-        if v_floor is not None:
-            _floor_clip(v, acc, v_floor, dt)
-        if steer_box:
-            _steer_box_clip(d, rate, dt, p)
+        _box_floor_arrays(
+            v, d, acc, rate, lim, dt, np.nan if v_floor is None else float(v_floor), steer_box
+        )
         if i + 1 < t_n:
             v_next = v + acc * dt
             d_lim = np.arctan(tan_max / np.maximum(v_next**2, 1e-9))
@@ -903,7 +935,9 @@ def ks_linearise(
     m = x0.shape[1]
     base = np.empty((2, 2, m))  # (v, delta) x (value at the step start, clipped rate)
     base[:, 0] = x0[KSIdx.V : KSIdx.STEER + 1]
-    _clip_accel_rate(x0[KSIdx.V], x0[KSIdx.STEER], u0[0], u0[1], p, out=base[:, 1])
+    _clip_arrays(
+        x0[KSIdx.V], x0[KSIdx.STEER], u0[0], u0[1], clip_limits(p), base[0, 1], base[1, 1]
+    )  # (rows of C-contiguous arrays: contiguous)
     ar = base[:, 1]  # (accel, steering rate)
 
     # v and delta on the grid of _RK4Grid, (2, 2n+1, M); there the yaw rate

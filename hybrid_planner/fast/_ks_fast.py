@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from hybrid_planner.geometry import FloatArray
-from solvers.dynamics import VehicleParams
+from solvers.dynamics import VehicleParams, clip_accel_rate
 
 
 class FusedKSStep:
@@ -35,49 +35,13 @@ class FusedKSStep:
         self._c_stage = np.array([[0.0], [0.5 * h], [0.5 * h], [h]])
         self._h6 = h / 6.0
         self._wb = p.wheelbase
-        # upper acceleration limit above v_switch: a_max v_switch / v (engine power)
-        self._a_power = p.a_max * p.v_switch
         self._kk = np.empty((5, 4, k))  # derivatives: component x stage x K
         self._yaws = np.empty((4, k))
-        self._range = np.empty((3, k))  # steer, v, accel: for the clipping short cuts
-
-    def clip_inputs(
-        self, s: FloatArray, acc: FloatArray, rate: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        """:func:`solvers.dynamics.clip_inputs` for ``(5, K)`` states, same values.
-
-        The branches that cannot change any entry of this batch (decided from the batch's
-        minimum and maximum steering, speed and acceleration) are skipped.
-        """
-        p = self.p
-        steer, v = s[4], s[3]
-        r = np.minimum(np.maximum(rate, p.steer_rate_min), p.steer_rate_max)
-        rng = self._range
-        rng[0] = steer
-        rng[1] = v
-        rng[2] = acc
-        (d_lo, v_lo, a_lo) = np.minimum.reduce(rng, axis=1).tolist()
-        (d_hi, v_hi, a_hi) = np.maximum.reduce(rng, axis=1).tolist()
-        if d_lo <= p.steer_min or d_hi >= p.steer_max:
-            at_limit = ((steer <= p.steer_min) & (r <= 0.0)) | ((steer >= p.steer_max) & (r >= 0.0))
-            r = np.where(at_limit, 0.0, r)
-        a = acc
-        if v_lo <= p.v_min:
-            a = np.where((v <= p.v_min) & (a <= 0.0), 0.0, a)
-        if v_hi >= p.v_max:
-            a = np.where((v >= p.v_max) & (a >= 0.0), 0.0, a)
-        # every entry's upper limit is >= min(a_max, a_power / v_hi) (division is monotone)
-        if v_hi > p.v_switch and a_hi > min(p.a_max, self._a_power / max(v_hi, 1e-9)):
-            pos_limit = np.where(v > p.v_switch, self._a_power / np.maximum(v, 1e-9), p.a_max)
-            a = np.minimum(np.maximum(a, -p.a_max), pos_limit)
-        elif a_lo < -p.a_max or a_hi > p.a_max:
-            a = np.minimum(np.maximum(a, -p.a_max), p.a_max)
-        return a, r
 
     def __call__(self, s: FloatArray, acc: FloatArray, rate: FloatArray) -> None:
         """Advance ``s (5, K)`` in place by one step under ``acc (K,)`` [m/s^2] and
         ``rate (K,)`` [rad/s] (clipped here as ``ks_step`` does)."""
-        a, r = self.clip_inputs(s, acc, rate)
+        a, r = clip_accel_rate(s[3], s[4], acc, rate, self.p)  # (CommonRoad's input rules)
         kk, yaws, c = self._kk, self._yaws, self._c_stage
         vs = c * a + s[3]  # (4, K) v of the stages
         # yaw rates of the stages, v tan(delta) / l_wb (stage 3's equals stage 2's)

@@ -230,10 +230,19 @@ def test_fused_ks_step_matches_ks_step(seed: int) -> None:
         ks[:, KSIdx.V] = rng.uniform(0.0, p.v_switch, k)
         ks[:, KSIdx.STEER] = rng.uniform(-0.5, 0.5, k)
         u[:, 0] = rng.uniform(-p.a_max, p.a_max, k)
-    expected = ks_step(ks, u, 0.1, p, substeps=1)
-    s = np.ascontiguousarray(ks.T)
-    FusedKSStep(k, 0.1, p)(s, u[:, 0].copy(), u[:, 1].copy())
+    if seed == 1:  # within LIMIT_TOL of a limit (counts as at it), and a NaN input in the batch
+        ks[8:10, KSIdx.STEER] = (p.steer_max - 5e-10, p.steer_min + 5e-10)
+        ks[10, KSIdx.V] = p.v_max - 5e-10
+        u[8:11] = ((0.0, 0.2), (0.0, -0.2), (1.0, 0.0))
+        u[11, 0] = np.nan
+    with np.errstate(invalid="ignore"):
+        expected = ks_step(ks, u, 0.1, p, substeps=1)
+        s = np.ascontiguousarray(ks.T)
+        FusedKSStep(k, 0.1, p)(s, u[:, 0].copy(), u[:, 1].copy())
     np.testing.assert_array_equal(s.T, expected)
+    if seed == 1:  # the rate and the acceleration were held at the limits
+        np.testing.assert_array_equal(s[4, 8:10], ks[8:10, KSIdx.STEER])
+        assert s[3, 10] == ks[10, KSIdx.V]
 
 
 if __name__ == "__main__":

@@ -11,11 +11,13 @@ from hypothesis import strategies as st
 
 from solvers.constraints import ConstraintSet
 from solvers.dynamics import (
+    LIMIT_TOL,
     V_FLOOR_TOL,
     FloatArray,
     KSIdx,
     KSInputIdx,
     VehicleParams,
+    clip_accel_rate,
     clip_inputs,
     ks_linearise,
     ks_rollout,
@@ -271,6 +273,69 @@ def random_case(
 
 
 @settings(max_examples=20, deadline=None)
+def _clip_inputs_numpy(ks: FloatArray, u: FloatArray, p: VehicleParams) -> FloatArray:
+    """CommonRoad's input constraints (with LIMIT_TOL) as numpy array operations: the
+    formulation clip_inputs had before its rules were compiled (round 22), kept as the
+    reference."""
+    steer, v = ks[..., KSIdx.STEER], ks[..., KSIdx.V]
+    rate = np.clip(u[..., KSInputIdx.STEER_RATE], p.steer_rate_min, p.steer_rate_max)
+    at_limit = ((steer <= p.steer_min + LIMIT_TOL) & (rate <= 0.0)) | (
+        (steer >= p.steer_max - LIMIT_TOL) & (rate >= 0.0)
+    )
+    rate = np.where(at_limit, 0.0, rate)
+    pos_limit = np.where(v > p.v_switch, p.a_max * p.v_switch / np.maximum(v, 1e-9), p.a_max)
+    acc = u[..., KSInputIdx.ACCEL]
+    acc = np.where((v <= p.v_min + LIMIT_TOL) & (acc <= 0.0), 0.0, acc)
+    acc = np.where((v >= p.v_max - LIMIT_TOL) & (acc >= 0.0), 0.0, acc)
+    return np.stack((np.clip(acc, -p.a_max, pos_limit), rate), axis=-1)
+
+
+def _edge_inputs(rng: np.random.Generator, n: int) -> tuple[FloatArray, FloatArray]:
+    """KS states ``(n, 5)`` and inputs ``(n, 2)`` at and around every limit of the clipping
+    rules, with NaN, infinities and signed zeros."""
+    p = P
+    tol = 0.5 * LIMIT_TOL
+    pick = lambda vals, m: rng.choice(np.array(vals, dtype=np.float64), size=m)  # noqa: E731
+    v = pick([p.v_switch, p.v_max, p.v_max - tol, p.v_max - 3 * LIMIT_TOL, p.v_min,
+              p.v_min + tol, 0.0, -0.0, 1e-12, np.nan, np.inf, 25.0, 3.0, -5.0], n)  # fmt: skip
+    d = pick([p.steer_max, p.steer_min, p.steer_max - tol, p.steer_min + tol,
+              p.steer_max - 3 * LIMIT_TOL, 0.0, -0.0, np.nan, 1.2, -0.3], n)  # fmt: skip
+    a = pick([0.0, -0.0, np.nan, p.a_max, -p.a_max, 20.0, -20.0, 3.0, np.inf], n)
+    r = pick([0.0, -0.0, np.nan, p.steer_rate_max, p.steer_rate_min, 0.9, -0.9, 0.1], n)
+    ks = np.zeros((n, 5))
+    ks[:, KSIdx.V], ks[:, KSIdx.STEER] = v, d
+    return ks, np.stack((a, r), axis=-1)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_clip_inputs_is_the_numpy_formulation_bit_for_bit(seed: int) -> None:
+    # the compiled rule (_clip_rule, used by every rollout, linearisation and the proposer)
+    # gives numpy's bits, NaN and the sign of zeros included, at and around every limit
+    rng = np.random.default_rng(seed)
+    ks, u = _edge_inputs(rng, 400)
+    with np.errstate(invalid="ignore"):
+        expected = _clip_inputs_numpy(ks, u, P)
+    got = clip_inputs(ks, u, P)
+    np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(expected))
+    acc, rate = clip_accel_rate(ks[:, KSIdx.V], ks[:, KSIdx.STEER], u[:, 0], u[:, 1], P)
+    np.testing.assert_array_equal(np.stack((acc, rate), axis=-1), got)
+    # batch shapes broadcast as numpy's would: one input for every state, (2, 200) states
+    one = clip_inputs(ks, u[0], P)
+    np.testing.assert_array_equal(one, _clip_inputs_numpy(ks, np.broadcast_to(u[0], u.shape), P))
+    np.testing.assert_array_equal(clip_inputs(ks.reshape(2, 200, 5), u.reshape(2, 200, 2), P),
+                                  got.reshape(2, 200, 2))  # fmt: skip
+
+
+def test_clip_accel_rate_rejects_mismatched_sizes_and_leaves_its_inputs() -> None:
+    v = np.full(3, 30.0)
+    acc = np.full(3, 9.0)
+    acc_c, _ = clip_accel_rate(v, np.zeros(3), acc, np.zeros(3), P)
+    assert np.all(acc_c < 9.0) and np.all(acc == 9.0)  # (the engine limit at 30 m/s)
+    with pytest.raises(ValueError, match="same size"):
+        clip_accel_rate(v, np.zeros(2), acc, np.zeros(3), P)
+
+
 @given(seed=st.integers(0, 2**31 - 1), dt=st.sampled_from([0.05, 0.1, 0.2]))
 def test_fast_rollout_matches_sequential(seed: int, dt: float) -> None:
     # inputs beyond every limit exercise the clipping fixed point

@@ -1247,6 +1247,8 @@ def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
         qps._solver_qps,
         geo._project_kernel,
         dyn._clip_kernel,
+        dyn._clip_arrays,
+        dyn._box_floor_arrays,
     ]
     QPSmoother(P)  # (warms up, once per process)
     before = [len(k.signatures) for k in kernels]
@@ -1263,4 +1265,11 @@ def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
     res = sm.smooth(x0, 0.0, ref_s, ref_c, DT, cs, accel0=0.0)
     sm.smooth(res.states[0, 1], float(res.controls[0, 1, 1]), ref_s, ref_c, DT, cs,
               warm_controls=shift_controls(res.controls))  # fmt: skip
+    # the clipping outside the rollouts' fixed point: linearisation, last resort, proposer's
+    ks0 = np.broadcast_to(np.array([0.0, 0.0, 0.0, 12.0, 0.1]), (4, 5))
+    u = np.full((4, 8, 2), 0.3)
+    dyn.ks_linearise(ks0, u[:, 0], DT, P)
+    dyn.ks_rollout_fast(ks0, u, DT, P, v_floor=0.0, steer_box=True, bounded=True)
+    dyn.clip_inputs(ks0, u[:, 0], P)
+    dyn.clip_accel_rate(ks0[:, 3], ks0[:, 4], u[:, 0, 0], u[:, 0, 1], P)  # (read-only views)
     assert [len(k.signatures) for k in kernels] == before
