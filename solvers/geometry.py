@@ -101,22 +101,45 @@ def polyline_frame(ref_xy: FloatArray, validate: bool = True) -> PolylineFrame:
     zero-length segment); False for one the caller has checked (or moved rigidly)."""
     if validate:
         ref_xy = check_polyline(ref_xy, "ref_xy")
-    seg = np.diff(ref_xy, axis=0)
-    seg_len = np.linalg.norm(seg, axis=1)
-    n_seg = seg_len.shape[0]
-    starts = np.arange(0, n_seg, _BLOCK)
-    # block b covers the vertices b _BLOCK .. min((b + 1) _BLOCK, P - 1)
-    return PolylineFrame(
-        seg_len,
-        seg / seg_len[:, None],
-        np.concatenate(([0.0], np.cumsum(seg_len))),
-        np.minimum.reduceat(ref_xy[:-1], starts, axis=0).clip(
-            max=ref_xy[np.minimum(starts + _BLOCK, n_seg)]
-        ),
-        np.maximum.reduceat(ref_xy[:-1], starts, axis=0).clip(
-            min=ref_xy[np.minimum(starts + _BLOCK, n_seg)]
-        ),
-    )
+    ref = np.ascontiguousarray(ref_xy, dtype=np.float64)
+    if not ref.flags.writeable:  # (a read-only array would be another compiled signature)
+        ref = ref.copy()
+    return PolylineFrame(*_frame_kernel(ref, _BLOCK))
+
+
+@numba.njit(cache=True)
+def _frame_kernel(
+    ref_xy: FloatArray, block: int
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The arrays of :class:`PolylineFrame` (compiled): segment lengths ``sqrt(dx^2 + dy^2)``,
+    unit tangents, the cumulated arc length in order, and per block of ``block`` segments the
+    bounding box of its vertices (its first ``block`` start points and the end point of its
+    last segment). The operations of the numpy formulation it replaced (``np.linalg.norm``'s
+    sum of squares, ``cumsum``, ``minimum.reduceat`` + ``clip``), so its bits."""
+    n_seg = ref_xy.shape[0] - 1
+    seg_len = np.empty(n_seg)
+    tangent = np.empty((n_seg, 2))
+    cum = np.empty(n_seg + 1)
+    cum[0] = 0.0
+    for i in range(n_seg):
+        dx = ref_xy[i + 1, 0] - ref_xy[i, 0]
+        dy = ref_xy[i + 1, 1] - ref_xy[i, 1]
+        seg_len[i] = math.sqrt(dx * dx + dy * dy)
+        tangent[i, 0] = dx / seg_len[i]
+        tangent[i, 1] = dy / seg_len[i]
+        cum[i + 1] = seg_len[i] if i == 0 else cum[i] + seg_len[i]
+    n_blk = (n_seg + block - 1) // block
+    lo = np.empty((n_blk, 2))
+    hi = np.empty((n_blk, 2))
+    for b in range(n_blk):
+        first, last = b * block, min((b + 1) * block, n_seg)  # vertices first .. last
+        for c in range(2):
+            v_lo = v_hi = ref_xy[first, c]
+            for i in range(first + 1, last + 1):
+                v_lo = min(v_lo, ref_xy[i, c])
+                v_hi = max(v_hi, ref_xy[i, c])
+            lo[b, c], hi[b, c] = v_lo, v_hi
+    return seg_len, tangent, cum, lo, hi
 
 
 def project_to_polyline(

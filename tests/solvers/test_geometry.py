@@ -175,3 +175,40 @@ def test_projection_onto_a_bad_polyline_says_so(ref: np.ndarray, match: str) -> 
         project_to_polyline(ref, np.zeros((3, 2)))
     with pytest.raises(ValueError, match=match):
         geometry.interp_along(ref, np.zeros(ref.shape[0]), np.zeros(3))
+
+
+def _frame_numpy(ref_xy: np.ndarray) -> tuple[np.ndarray, ...]:
+    """polyline_frame's numpy formulation before it was compiled (round 22): the reference."""
+    seg = np.diff(ref_xy, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    n_seg = seg_len.shape[0]
+    starts = np.arange(0, n_seg, geometry._BLOCK)
+    end = ref_xy[np.minimum(starts + geometry._BLOCK, n_seg)]
+    return (
+        seg_len,
+        seg / seg_len[:, None],
+        np.concatenate(([0.0], np.cumsum(seg_len))),
+        np.minimum.reduceat(ref_xy[:-1], starts, axis=0).clip(max=end),
+        np.maximum.reduceat(ref_xy[:-1], starts, axis=0).clip(min=end),
+    )
+
+
+@pytest.mark.parametrize("n", [2, 3, 8, 9, 10, 17, 206, 1001])
+def test_polyline_frame_is_the_numpy_formulation_bit_for_bit(n: int) -> None:
+    rng = np.random.default_rng(n)
+    # a winding road far from the origin (map coordinates), and one with repeated x
+    ref = np.cumsum(rng.normal(0.0, 1.0, (n, 2)), axis=0) + (4.3e5, -5.2e6)
+    ref2 = ref.copy()
+    ref2[:, 0] = np.round(ref2[:, 0])
+    ref2[:, 1] = np.arange(n, dtype=float)
+    for r in (ref, ref2):
+        got = geometry.polyline_frame(r)
+        for a, b in zip(
+            (got.seg_len, got.tangent, got.cum, got.block_lo, got.block_hi),
+            _frame_numpy(r),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(a, b)
+    r = ref.copy()
+    r.flags.writeable = False  # (read-only input: copied, the same result)
+    np.testing.assert_array_equal(geometry.polyline_frame(r).cum, _frame_numpy(ref)[2])

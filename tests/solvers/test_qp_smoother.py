@@ -1246,6 +1246,7 @@ def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
         qps._linear_prediction,
         qps._solver_qps,
         geo._project_kernel,
+        geo._frame_kernel,
         dyn._clip_kernel,
         dyn._clip_arrays,
         dyn._box_floor_arrays,
