@@ -1371,6 +1371,10 @@ class QPSmoother:
         self.params = params
         self.config = config if config is not None else SmootherConfig()
         self._cache: dict[tuple[Any, ...], _Structure] = {}
+        # the keep-out's agent-box arrays of the KeepOut last assembled (_keepout_rows)
+        self._boxes_of: (
+            tuple[KeepOut, tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]] | None
+        ) = None
         p = params
         warm_up_kernels()
         # the vehicle's limits as _vehicle_rows_kernel reads them
@@ -2419,7 +2423,17 @@ class QPSmoother:
         ko = cs.keep_out
         assert ko is not None
         offsets, radius = _disc_geometry(ko.ego_length, ko.ego_width)
-        boxes = np.ascontiguousarray(ko.agent_boxes[1:])  # (T, M, 5) at states 1..T
+        if self._boxes_of is None or self._boxes_of[0] is not ko:
+            # the agents' boxes at states 1..T (T, M, 5), their yaws' cos / sin and validity:
+            # the same for every assembly of a call (kept with the call's KeepOut, so the
+            # identity test cannot meet a reused id)
+            boxes = np.ascontiguousarray(ko.agent_boxes[1:])
+            self._boxes_of = (
+                ko,
+                (boxes, np.cos(boxes[..., 2]), np.sin(boxes[..., 2]),
+                 np.ascontiguousarray(ko.valid[1:])),
+            )  # fmt: skip
+        boxes, c_box, s_box, valid = self._boxes_of[1]
         need = radius + ko.margin
         cfg = self.config
         return _keepout_kernel(
@@ -2429,9 +2443,9 @@ class QPSmoother:
             np.ascontiguousarray(c_psi),
             np.ascontiguousarray(s_psi),
             boxes,
-            np.cos(boxes[..., 2]),
-            np.sin(boxes[..., 2]),
-            np.ascontiguousarray(ko.valid[1:]),
+            c_box,
+            s_box,
+            valid,
             offsets,
             self.params.b,
             need,
