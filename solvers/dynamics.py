@@ -196,7 +196,7 @@ def clip_inputs(ks: FloatArray, u: FloatArray, p: VehicleParams) -> FloatArray:
     return out
 
 
-def clip_limits(p: VehicleParams) -> FloatArray:
+def _clip_limits(p: VehicleParams) -> FloatArray:
     """The limits :func:`_clip_rule` reads, ``(8,)``: a_max, v_switch, steering-rate min / max,
     steering-angle min / max, v_min, v_max."""
     return np.array(
@@ -227,14 +227,14 @@ def clip_accel_rate(
         raise ValueError("clip_accel_rate: v, steer, acc and rate must have the same size")
     acc_c, rate_c = np.empty(n), np.empty(n)
     v_a, d_a, a_a, r_a = args
-    _clip_arrays(v_a, d_a, a_a, r_a, clip_limits(p), acc_c, rate_c)
+    _clip_arrays(v_a, d_a, a_a, r_a, _clip_limits(p), acc_c, rate_c)
     return acc_c, rate_c
 
 
 @numba.njit(cache=True, inline="always")
 def _clip_rule(v: float, d: float, acc: float, rate: float, lim: FloatArray) -> tuple[float, float]:
     """CommonRoad's input constraints for one step start (speed ``v``, steering ``d``) and raw
-    inputs, with :data:`LIMIT_TOL`; ``lim`` as :func:`clip_limits`. The steering rate within
+    inputs, with :data:`LIMIT_TOL`; ``lim`` as :func:`_clip_limits`. The steering rate within
     its limits and 0 towards a reached angle limit; the acceleration 0 beyond a reached speed
     limit, then within the braking limit and the engine-power limit ``a_max v_switch / v``
     above v_switch. numpy's NaN and signed-zero rules (:func:`solvers.geometry.np_max`): the
@@ -633,7 +633,7 @@ def _rollout_clip(
         np.ascontiguousarray(ks0, dtype=np.float64),
         np.ascontiguousarray(u, dtype=np.float64),
         float(dt),
-        clip_limits(p),
+        _clip_limits(p),
         np.nan if v_floor is None else float(v_floor),
         steer_box,
     )
@@ -663,7 +663,7 @@ def _clip_kernel(
     steer_box: bool,
 ) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
     """The clipping fixed point of :func:`_rollout_clip` (compiled: numba): ``lim`` as
-    :func:`clip_limits`, ``v_floor`` NaN for none. Per pass, the speed and steering at every
+    :func:`_clip_limits`, ``v_floor`` NaN for none. Per pass, the speed and steering at every
     step start under the current inputs (cumulative sums, scaled by dt, plus the start: numpy's
     order), then :func:`_clip_rule`, ``steer_box`` (:func:`_steer_box_rule`) and ``v_floor``
     (:func:`_floor_rule`) on the raw inputs there."""
@@ -724,7 +724,7 @@ def _sequential_clip(
     pre = np.empty((2, k_n, t_n))
     pre[:, :, :1] = vd0[:, :, None]  # (T = 0: nothing)
     tan_max = p.a_max * p.wheelbase  # |v^2 tan(delta)| on the circle with no acceleration
-    lim = clip_limits(p)
+    lim = _clip_limits(p)
     step = np.empty((2, k_n))
     v, d = np.empty(k_n), np.empty(k_n)  # (contiguous copies of the step start)
     for i in range(t_n):
@@ -936,7 +936,7 @@ def ks_linearise(
     base = np.empty((2, 2, m))  # (v, delta) x (value at the step start, clipped rate)
     base[:, 0] = x0[KSIdx.V : KSIdx.STEER + 1]
     _clip_arrays(
-        x0[KSIdx.V], x0[KSIdx.STEER], u0[0], u0[1], clip_limits(p), base[0, 1], base[1, 1]
+        x0[KSIdx.V], x0[KSIdx.STEER], u0[0], u0[1], _clip_limits(p), base[0, 1], base[1, 1]
     )  # (rows of C-contiguous arrays: contiguous)
     ar = base[:, 1]  # (accel, steering rate)
 
