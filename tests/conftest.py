@@ -20,6 +20,16 @@ if os.environ.get("CI", "").lower() == "true":
     settings.load_profile("ci")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_kernels() -> None:
+    """numba's kernels compiled (the first run after installing, ~10 s) or loaded from its cache
+    once, before any test: otherwise the first test to call one pays for it, and a hypothesis
+    test's deadline (200 ms) fails on it (a single test file run on a fresh clone)."""
+    from solvers.qp_smoother import warm_up_kernels
+
+    warm_up_kernels()
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
