@@ -55,7 +55,7 @@ from hybrid_planner.types import (
 from solvers.constraints import ConstraintSet, Corridor
 from solvers.fallback import max_brake_trajectory
 from solvers.nlp_refiner import NLPRefiner, RefinerConfig
-from solvers.qp_smoother import QPSmoother
+from solvers.qp_smoother import QPSmoother, warm_up_kernels
 
 R = TypeVar("R")
 # candidates whose smoothing gave one of these may be chosen
@@ -152,6 +152,11 @@ class HybridPlanner:
         self.config = config or PlannerConfig()
         if self.config.ranking not in RANKINGS:
             raise ValueError(f"ranking: {self.config.ranking!r} not in {RANKINGS}")
+        # numba's kernels (the proposer's input clipping, every projection, the solver stage)
+        # are loaded now, once per process, in every configuration: not in the first cycle
+        # (~0.15 s when cached; the QPSmoother constructor does it too, but a configuration
+        # without the solver stage builds none)
+        warm_up_kernels()
         self.proposer = PDMProposer(self.config.fast, self.config.vehicle)
         self.generator = _make_generator(self.config)
         self.reward_head = _make_reward_head(self.config)

@@ -445,3 +445,29 @@ def test_a_scene_earlier_than_the_last_cycle_starts_a_new_scenario() -> None:
         finally:
             fresh.close()
         np.testing.assert_allclose(res.trajectory.states, expected.trajectory.states, atol=1e-9)
+
+
+def test_a_planner_without_solver_stage_loads_the_compiled_kernels_at_construction() -> None:
+    """The proposer's input clipping and the projections are numba kernels: a new process's
+    planner must load them when it is built, not in its first cycle, also when no QPSmoother
+    is built (smoothing and refinement off). In a subprocess: this one has them loaded."""
+    import subprocess
+    import sys
+
+    code = (
+        "import dataclasses\n"
+        "import solvers.dynamics as dyn, solvers.geometry as geo\n"
+        "from hybrid_planner.config import PlannerConfig\n"
+        "from hybrid_planner.planner import HybridPlanner\n"
+        "cfg = PlannerConfig()\n"
+        "cfg = dataclasses.replace(cfg, smoothing=dataclasses.replace(\n"
+        "    cfg.smoothing, enabled=False, refine_top=0))\n"
+        "assert not dyn._clip_arrays.signatures\n"
+        "planner = HybridPlanner(cfg)\n"
+        "assert planner.smoother is None\n"
+        "print(len(dyn._clip_arrays.signatures), len(geo._project_kernel.signatures))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300
+    )
+    assert out.stdout.split() == ["1", "1"], out.stdout + out.stderr
