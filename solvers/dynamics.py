@@ -216,18 +216,26 @@ def _clip_limits(p: VehicleParams) -> FloatArray:
 def clip_accel_rate(
     v: FloatArray, steer: FloatArray, acc: FloatArray, rate: FloatArray, p: VehicleParams
 ) -> tuple[FloatArray, FloatArray]:
-    """:func:`clip_inputs` on separate ``(N,)`` speed, steering, accel and rate arrays (e.g.
-    states stored component-major): the clipped accel and rate as new ``(N,)`` arrays."""
-    args = []
-    for x in (v, steer, acc, rate):
-        a = np.ascontiguousarray(x, dtype=np.float64).ravel()
-        args.append(a if a.flags.writeable else a.copy())  # (one compiled signature)
-    n = args[0].size
-    if any(x.size != n for x in args[1:]):
-        raise ValueError("clip_accel_rate: v, steer, acc and rate must have the same size")
-    acc_c, rate_c = np.empty(n), np.empty(n)
-    v_a, d_a, a_a, r_a = args
-    _clip_arrays(v_a, d_a, a_a, r_a, _clip_limits(p), acc_c, rate_c)
+    """:func:`clip_inputs` on separate speed, steering, accel and rate arrays of one shape (e.g.
+    states stored component-major): the clipped accel and rate as new arrays of that shape.
+
+    Raises:
+        ValueError: if the four shapes differ.
+    """
+    arrays = [np.asarray(x, dtype=np.float64) for x in (v, steer, acc, rate)]
+    shape = arrays[0].shape
+    if any(x.shape != shape for x in arrays[1:]):
+        raise ValueError(
+            "clip_accel_rate: v, steer, acc and rate must have the same shape, got "
+            + ", ".join(str(x.shape) for x in arrays)
+        )
+    flat = []
+    for x in arrays:
+        a = np.ascontiguousarray(x).ravel()
+        flat.append(a if a.flags.writeable else a.copy())  # (one compiled signature)
+    acc_c, rate_c = np.empty(shape), np.empty(shape)
+    v_a, d_a, a_a, r_a = flat
+    _clip_arrays(v_a, d_a, a_a, r_a, _clip_limits(p), acc_c.reshape(-1), rate_c.reshape(-1))
     return acc_c, rate_c
 
 

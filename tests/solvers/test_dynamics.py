@@ -327,13 +327,17 @@ def test_clip_inputs_is_the_numpy_formulation_bit_for_bit(seed: int) -> None:
                                   got.reshape(2, 200, 2))  # fmt: skip
 
 
-def test_clip_accel_rate_rejects_mismatched_sizes_and_leaves_its_inputs() -> None:
-    v = np.full(3, 30.0)
-    acc = np.full(3, 9.0)
-    acc_c, _ = clip_accel_rate(v, np.zeros(3), acc, np.zeros(3), P)
+def test_clip_accel_rate_keeps_the_shape_rejects_mismatches_and_leaves_its_inputs() -> None:
+    v = np.full((2, 3), 30.0)
+    acc = np.full((2, 3), 9.0)
+    acc_c, rate_c = clip_accel_rate(v, np.zeros((2, 3)), acc, np.full((2, 3), 0.9), P)
+    assert acc_c.shape == rate_c.shape == (2, 3)
     assert np.all(acc_c < 9.0) and np.all(acc == 9.0)  # (the engine limit at 30 m/s)
-    with pytest.raises(ValueError, match="same size"):
-        clip_accel_rate(v, np.zeros(2), acc, np.zeros(3), P)
+    np.testing.assert_array_equal(rate_c, P.steer_rate_max)
+    empty = clip_accel_rate(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), P)
+    assert empty[0].shape == (0,)
+    with pytest.raises(ValueError, match="same shape"):
+        clip_accel_rate(v, np.zeros(6), acc, np.zeros((2, 3)), P)
 
 
 @given(seed=st.integers(0, 2**31 - 1), dt=st.sampled_from([0.05, 0.1, 0.2]))
