@@ -29,7 +29,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from solvers.geometry import np_max, np_min
+from solvers.geometry import kernel_array, np_max, np_min
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -189,11 +189,7 @@ def clip_inputs(ks: FloatArray, u: FloatArray, p: VehicleParams) -> FloatArray:
         u[..., KSInputIdx.ACCEL],
         u[..., KSInputIdx.STEER_RATE],
     )
-    out = np.empty((*v.shape, 2))
-    acc_c, rate_c = clip_accel_rate(v.ravel(), steer.ravel(), acc.ravel(), rate.ravel(), p)
-    out[..., 0] = acc_c.reshape(v.shape)
-    out[..., 1] = rate_c.reshape(v.shape)
-    return out
+    return np.stack(clip_accel_rate(v, steer, acc, rate, p), axis=-1)
 
 
 def _clip_limits(p: VehicleParams) -> FloatArray:
@@ -229,12 +225,8 @@ def clip_accel_rate(
             "clip_accel_rate: v, steer, acc and rate must have the same shape, got "
             + ", ".join(str(x.shape) for x in arrays)
         )
-    flat = []
-    for x in arrays:
-        a = np.ascontiguousarray(x).ravel()
-        flat.append(a if a.flags.writeable else a.copy())  # (one compiled signature)
+    v_a, d_a, a_a, r_a = (kernel_array(x).ravel() for x in arrays)
     acc_c, rate_c = np.empty(shape), np.empty(shape)
-    v_a, d_a, a_a, r_a = flat
     _clip_arrays(v_a, d_a, a_a, r_a, _clip_limits(p), acc_c.reshape(-1), rate_c.reshape(-1))
     return acc_c, rate_c
 
@@ -638,8 +630,8 @@ def _rollout_clip(
     if bounded:
         return _sequential_clip(ks0, u, dt, p, v_floor, steer_box)
     pre, uc, vd0, converged = _clip_kernel(
-        np.ascontiguousarray(ks0, dtype=np.float64),
-        np.ascontiguousarray(u, dtype=np.float64),
+        kernel_array(ks0),
+        kernel_array(u),
         float(dt),
         _clip_limits(p),
         np.nan if v_floor is None else float(v_floor),

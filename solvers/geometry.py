@@ -71,6 +71,15 @@ def np_min(a: float, b: float) -> float:
     return a if (a <= b or a != a) else b
 
 
+def kernel_array(x: Any) -> FloatArray:
+    """``x`` as the compiled kernels take it: a C-contiguous, writeable float64 array (a view
+    where ``x`` is one, else a copy). numba compiles one machine-code version per argument
+    type, and a read-only or strided array is another type: passed as it is, it would compile
+    a new version (seconds) inside a planning cycle."""
+    a = np.ascontiguousarray(x, dtype=np.float64)
+    return a if a.flags.writeable else a.copy()
+
+
 _BLOCK = 8  # [-] consecutive segments per bounding box of the nearest-segment search
 
 
@@ -101,10 +110,7 @@ def polyline_frame(ref_xy: FloatArray, validate: bool = True) -> PolylineFrame:
     zero-length segment); False for one the caller has checked (or moved rigidly)."""
     if validate:
         ref_xy = check_polyline(ref_xy, "ref_xy")
-    ref = np.ascontiguousarray(ref_xy, dtype=np.float64)
-    if not ref.flags.writeable:  # (a read-only array would be another compiled signature)
-        ref = ref.copy()
-    return PolylineFrame(*_frame_kernel(ref, _BLOCK))
+    return PolylineFrame(*_frame_kernel(kernel_array(ref_xy), _BLOCK))
 
 
 @numba.njit(cache=True)
@@ -164,13 +170,13 @@ def project_to_polyline(
         raise ValueError(f"pts must have shape (..., 2), got {pts.shape}")
     shape = pts.shape[:-1]
     s, d, tg, nm, foot = _project_kernel(
-        np.ascontiguousarray(ref_xy, dtype=np.float64),
+        kernel_array(ref_xy),
         fr.seg_len,
         fr.tangent,
         fr.cum,
         fr.block_lo,
         fr.block_hi,
-        np.ascontiguousarray(pts.reshape(-1, 2)),
+        kernel_array(pts.reshape(-1, 2)),
     )
     return Projection(
         s=s.reshape(shape),

@@ -70,7 +70,6 @@ from solvers.dynamics import (
     VehicleParams,
     centre_state_to_ks,
     centre_to_rear,
-    clip_accel_rate,
     ks_linearise,
     ks_rollout_fast,
     ks_rollout_linearised,
@@ -1351,12 +1350,11 @@ def warm_up_kernels() -> None:
     first = sm.smooth(ref_s[0, 0], 0.0, ref_s, ref_c, dt, cs, accel0=0.0)
     sm.smooth(ref_s[0, 1], 0.0, ref_s, ref_c, dt, cs, warm_controls=shift_controls(first.controls))
     # the input clipping outside the rollouts' fixed point, which those calls need not reach:
-    # the linearisation's, the last resort's step by step (clip_to_vehicle_bounds), the
-    # component-array form (the planner's proposer)
+    # the linearisation's (the kernel the proposer's clip_accel_rate also calls) and the last
+    # resort's step by step (clip_to_vehicle_bounds)
     ks0 = centre_state_to_ks(ref_s[:, 0], np.zeros(k_n), p)
     ks_linearise(ks0, ref_c[:, 0], dt, p)
     ks_rollout_fast(ks0, ref_c, dt, p, v_floor=0.0, steer_box=True, bounded=True)
-    clip_accel_rate(ks0[:, KSIdx.V], ks0[:, KSIdx.STEER], ref_c[:, 0, 0], ref_c[:, 0, 1], p)
 
 
 class QPSmoother:

@@ -1273,4 +1273,11 @@ def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
     dyn.ks_rollout_fast(ks0, u, DT, P, v_floor=0.0, steer_box=True, bounded=True)
     dyn.clip_inputs(ks0, u[:, 0], P)
     dyn.clip_accel_rate(ks0[:, 3], ks0[:, 4], u[:, 0, 0], u[:, 0, 1], P)  # (read-only views)
+    # read-only inputs (another numba type) at the other entry points: no new compilation
+    u.flags.writeable = False
+    dyn.ks_rollout_fast(ks0, u, DT, P)
+    dyn.ks_rollout_linearised(ks0, u, DT, P)
+    lane.flags.writeable = False
+    geo.project_to_polyline(lane, np.broadcast_to(np.array([3.0, 1.0]), (5, 2)))
+    geo.polyline_frame(lane)
     assert [len(k.signatures) for k in kernels] == before
