@@ -19,11 +19,10 @@ delta [rad] and inputs ``(..., 2)`` = accel [m/s^2], steering rate [rad/s].
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, NamedTuple
+from typing import Any
 
 import numba
 import numpy as np
@@ -497,120 +496,244 @@ def ks_step_linearised(
     return x, sens[..., :, :5], sens[..., :, 5:]
 
 
-def _one_plus_cos_sin(cs: FloatArray) -> None:
-    """In place on ``cs (2, ...)`` holding half-angles ``a`` in ``cs[1]``: ``cs[0] = 1 + cos(2a)``,
-    ``cs[1] = sin(2a)``.
-
-    Evaluated through the half-angle tangent ``t = tan(a)``: ``1 + cos = 2 / (1 + t^2)``,
-    ``sin = t (1 + cos)``. In the numpy build measured (2.4, x86-64) float64 ``tan`` is
-    SIMD-vectorised while ``cos`` and ``sin`` are not (about 3 ns against 15-25 ns per element),
-    and they are most of the work of the KS rollout. Equal to ``np.cos`` / ``np.sin`` to ~3e-16
-    absolute for every angle (t stays finite: no double lies on an odd multiple of pi / 2). A
-    caller that needs ``cos`` subtracts the 1, best after weighting (absolute accuracy:
-    ``1 + cos <= 2``).
-    """
-    np.tan(cs[1], out=cs[1])
-    np.multiply(cs[1], cs[1], out=cs[0])
-    cs[0] += 1.0
-    np.divide(2.0, cs[0], out=cs[0])
-    cs[1] *= cs[0]
-
-
-# RK4 stages of one sub-step [t_j, t_j + h] for x' = v cos(psi), y' = v sin(psi), yaw' = g(t):
+# The closed-form KS steps (compiled: numba). Within a step v and delta are linear in time and
+# yaw' = g = v tan(delta) / l_wb depends on neither the position nor the yaw, so every RK4 stage
+# of ks_step is known once the (clipped) inputs are: v and delta on the half-sub-step grid
+# t_i = i h/2 (i = 0..2n, the times of all stages), g there, the yaw at every stage from g,
+# then x and y from the stage yaws. RK4 stages of sub-step j, [t_j, t_j + h]:
 # k1 at (t_j, psi_j), k2 at (t_j + h/2, psi_j + h/2 g(t_j)),
 # k3 at (t_j + h/2, psi_j + h/2 g(t_j + h/2)), k4 at (t_j + h, psi_j + h g(t_j + h/2)),
 # weights (1, 2, 2, 1) / 6; the yaw itself gets Simpson's rule
-# psi_{j+1} = psi_j + h/6 (g(t_j) + 4 g(t_j + h/2) + g(t_j + h)).
-_RK4_W = np.array([1.0, 2.0, 2.0, 1.0])
-_RK4_T = np.array([0, 1, 1, 2])  # k1..k4 are evaluated at t_j + _RK4_T h/2
-_DIAG5 = np.arange(5)
+# psi_j+1 = psi_j + h/6 (g(t_j) + 4 g(t_j + h/2) + g(t_j + h)).
+# cos and sin of the stage yaws come from the tangent of their halves, t = tan(psi / 2):
+# 1 + cos = 2 / (1 + t^2), sin = t (1 + cos), equal to np.cos / np.sin to ~3e-16 absolute for
+# every angle (t stays finite: no double lies on an odd multiple of pi / 2). The tangents are
+# numpy's (`np.tan` between the kernels): in the numpy build measured (2.4, x86-64, AVX-512)
+# float64 tan is SIMD-vectorised, about 3 ns per element against 15-25 ns for a scalar libm
+# cos, sin or tan in a kernel, and they are most of the arithmetic. Columns are steps
+# (M = K T, k-major: column m = k T + t); a rollout ("chained") starts each step where the
+# previous one ended, a linearisation every step at its own state.
+
+_RK4_W = (1.0, 2.0, 2.0, 1.0)
+_RK4_GRID = (0, 1, 1, 2)  # stage s of sub-step j is evaluated at grid index 2 j + _RK4_GRID[s]
 
 
-@dataclass(frozen=True, slots=True)
-class _RK4Grid:
-    """Constants of one step of ``n`` RK4 sub-steps of length ``h`` as small matrices.
-
-    Within a step v and delta are linear in time, so everything the RK4 stages need is known on
-    the half-sub-step grid ``t_i = i h/2``, i = 0..2n (the times of all stages): with
-    ``z (2n+2, M)`` = the yaw rate g at the grid points and, last row, the yaw at the step
-    start, the yaw increment over the step is ``simpson @ z[:-1]`` and the yaws of the 4n
-    stages (row ``s n + j``: stage s = k1..k4 of sub-step j) are ``yaw_w @ z``. Applying these
-    to a whole batch of steps (the columns) replaces loops over sub-steps and stages by one
-    matrix product each.
-    """
-
-    lin: FloatArray  # (2n+1, 2) rows (1, t_i): a linear function on the grid, lin @ (x0, rate)
-    t_grid: FloatArray  # (2n+1,) [s] t_i
-    simpson: FloatArray  # (2n+1,) [s] Simpson's rule over the sub-steps, summed
-    yaw_w: FloatArray  # (4n, 2n+2) [s | 1] stage yaws from (g on the grid, initial yaw)
-    yaw_w_t: FloatArray  # (2n+2, 4n) its transpose (C order)
-    half_yaw_w: FloatArray  # (4n, 2n+2) yaw_w / 2 (exact)
-    w_sel: FloatArray  # (4n, 2n+1) RK4 weight w_s at the grid index of every stage's time
-    w_grid: FloatArray  # (2n+1,) column sums of w_sel: sum_stages w v = w_grid @ v
-    w_t: FloatArray  # (2, 4n) rows w_s, w_s t_s
+@numba.njit(cache=True)
+def _grid_kernel(vd: FloatArray, ar: FloatArray, h: float, n: int) -> tuple[FloatArray, FloatArray]:
+    """Speed and steering angle ``(M, 2n+1)`` each on the grid of every step from its start
+    ``vd (2, M)`` and its inputs ``ar (2, M)`` (accel, steering rate)."""
+    m_n = vd.shape[1]
+    vg = np.empty((m_n, 2 * n + 1))
+    dg = np.empty((m_n, 2 * n + 1))
+    for m in range(m_n):
+        for i in range(2 * n + 1):
+            t = i * (0.5 * h)
+            vg[m, i] = vd[0, m] + t * ar[0, m]
+            dg[m, i] = vd[1, m] + t * ar[1, m]
+    return vg, dg
 
 
-@functools.lru_cache(maxsize=32)
-def _rk4_grid(n: int, h: float) -> _RK4Grid:
-    """:class:`_RK4Grid` for ``n`` sub-steps of ``h`` [s] (cached; the arrays are read-only)."""
+@numba.njit(cache=True)
+def _yaw_kernel(
+    vg: FloatArray,
+    tan_d: FloatArray,
+    yaw0: FloatArray,
+    t_n: int,
+    chained: bool,
+    h: float,
+    n: int,
+    l_wb: float,
+) -> tuple[FloatArray, FloatArray]:
+    """Half the stage yaws ``(M, 4n)`` (stage s of sub-step j at 4 j + s) and the yaw at every
+    step's end ``(M,)``, from the grid's speeds ``vg`` and ``tan_d = tan(delta)``; a step starts
+    at ``yaw0[m]``, or, ``chained``, at the previous step's end (``yaw0[k]`` for row k's
+    first)."""
+    m_n = vg.shape[0]
     k6 = h / 6.0
-    j = np.arange(n)
-    sub = np.zeros((n, 2 * n + 1))  # yaw increment of every sub-step
-    sub[j, 2 * j] = k6
-    sub[j, 2 * j + 1] = 4.0 * k6
-    sub[j, 2 * j + 2] = k6
-    stage = np.zeros((4, n, 2 * n + 2))
-    stage[:, 1:, :-1] = np.cumsum(sub, axis=0)[:-1]  # yaw at the start of sub-step j
-    stage[1, j, 2 * j] += 0.5 * h  # k2: + h/2 g(t_j)
-    stage[2, j, 2 * j + 1] += 0.5 * h  # k3: + h/2 g(t_j + h/2)
-    stage[3, j, 2 * j + 1] += h  # k4: + h g(t_j + h/2)
-    stage[..., -1] = 1.0  # + the yaw at the step start
-    yaw_w = stage.reshape(4 * n, 2 * n + 2)
-    t_grid = np.arange(2 * n + 1, dtype=np.float64) * (0.5 * h)
-    i_stage = (_RK4_T[:, None] + 2 * j).ravel()
-    w_stage = np.repeat(_RK4_W, n)
-    w_sel = np.zeros((4 * n, 2 * n + 1))
-    w_sel[np.arange(4 * n), i_stage] = w_stage
-    grid = _RK4Grid(
-        lin=np.column_stack((np.ones(2 * n + 1), t_grid)),
-        t_grid=t_grid,
-        simpson=sub.sum(axis=0),
-        yaw_w=yaw_w,
-        yaw_w_t=np.ascontiguousarray(yaw_w.T),
-        half_yaw_w=0.5 * yaw_w,
-        w_sel=w_sel,
-        w_grid=w_sel.sum(axis=0),
-        w_t=np.stack((w_stage, w_stage * t_grid[i_stage])),
-    )
-    for arr in (
-        grid.lin,
-        grid.t_grid,
-        grid.simpson,
-        grid.yaw_w,
-        grid.yaw_w_t,
-        grid.half_yaw_w,
-        grid.w_sel,
-        grid.w_grid,
-        grid.w_t,
-    ):
-        arr.flags.writeable = False
-    return grid
+    half = np.empty((m_n, 4 * n))
+    end = np.empty(m_n)
+    for m in range(m_n):
+        if not chained:
+            psi = yaw0[m]
+        elif m % t_n == 0:
+            psi = yaw0[m // t_n]
+        else:
+            psi = end[m - 1]
+        g0 = vg[m, 0] * tan_d[m, 0] / l_wb
+        for j in range(n):
+            g1 = vg[m, 2 * j + 1] * tan_d[m, 2 * j + 1] / l_wb
+            g2 = vg[m, 2 * j + 2] * tan_d[m, 2 * j + 2] / l_wb
+            half[m, 4 * j] = 0.5 * psi
+            half[m, 4 * j + 1] = 0.5 * (psi + 0.5 * h * g0)
+            half[m, 4 * j + 2] = 0.5 * (psi + 0.5 * h * g1)
+            half[m, 4 * j + 3] = 0.5 * (psi + h * g1)
+            psi = psi + k6 * (g0 + 4.0 * g1 + g2)
+            g0 = g2
+        end[m] = psi
+    return half, end
 
 
-class _RolloutStages(NamedTuple):
-    """What :func:`_rollout_states` computed on the way, for :func:`ks_rollout_linearised`; one
-    column per step (M = K T, step-major within a rollout)."""
+@numba.njit(cache=True)
+def _position_kernel(
+    s0: FloatArray,
+    vd: FloatArray,
+    ar: FloatArray,
+    vg: FloatArray,
+    tan_d: FloatArray,
+    tan_h: FloatArray,
+    end: FloatArray,
+    t_n: int,
+    chained: bool,
+    dt: float,
+    h: float,
+    n: int,
+    l_wb: float,
+    states: FloatArray,
+    nxt: FloatArray,
+    a_out: FloatArray,
+    b_out: FloatArray,
+) -> None:
+    """The position at every step's end and, with ``nxt`` of M rows, the step's linearisation.
 
-    states: FloatArray  # (K, T+1, 5)
-    vd: FloatArray  # (2, 2n+1, M) v, delta on the grid of _RK4Grid
-    tan_d: FloatArray  # (2n+1, M) tan(delta) there
-    cs: FloatArray  # (2, 4n, M) (1 + cos, sin) of the stage yaws
-    wv: FloatArray  # (4n, M) RK4 weight times speed of every stage
-    # with lin_yaws: ks_linearise's yaw increments (M,), and where (flat indices into
-    # (4n, M)) and to what its halved stage yaws differ from the rollout's
-    lin_dyaw: FloatArray | None
-    lin_flip: IntArray | None
-    lin_half: FloatArray | None
+    ``s0``: the start states ``(M, 5)``, or, ``chained``, the rollouts' initial states
+    ``(K, 5)``; ``tan_h``: tan of :func:`_yaw_kernel`'s half stage yaws. Chained, the rollouts
+    go to ``states (K, T+1, 5)`` (speed and steering as ``cumsum(inputs) dt + start``). With
+    ``nxt (M, 5)``, ``a_out (M, 5, 5)``, ``b_out (M, 5, 2)`` (zero rows: not wanted) the state
+    after each step and its derivatives with respect to the step's start state and inputs
+    (z = v, delta, accel, rate by the chain rule through the stages: d (w v cos psi_s) / dz =
+    w cos psi_s dv_s/dz - w v sin psi_s dpsi_s/dz, with dv_s/dz = (1, 0, t_s, 0)).
+    """
+    k6 = h / 6.0
+    want_lin = nxt.shape[0] > 0
+    if chained:
+        for k in range(s0.shape[0]):
+            for c in range(5):
+                states[k, 0, c] = s0[k, c]
+    dg = np.empty((3, 4))  # d g / dz at the sub-step's three grid points
+    x = y = acc_v = acc_d = 0.0
+    for m in range(vd.shape[1]):
+        t = m % t_n
+        if not chained:
+            x, y = s0[m, 0], s0[m, 1]
+        elif t == 0:
+            k = m // t_n
+            x, y = s0[k, 0], s0[k, 1]
+        sx = sy = 0.0  # sum over the stages of w v (cos, sin)
+        jx0 = jx1 = jx2 = jx3 = 0.0  # d/dz of sx
+        jy0 = jy1 = jy2 = jy3 = 0.0
+        dp0 = dp1 = dp2 = dp3 = 0.0  # d psi / dz at the sub-step's start
+        for j in range(n):
+            if want_lin:
+                for q in range(3):
+                    i = 2 * j + q
+                    ti = i * (0.5 * h)
+                    g_v = tan_d[m, i] / l_wb
+                    g_d = vg[m, i] * (1.0 + tan_d[m, i] * tan_d[m, i]) / l_wb
+                    dg[q, 0] = g_v
+                    dg[q, 1] = g_d
+                    dg[q, 2] = ti * g_v
+                    dg[q, 3] = ti * g_d
+            for s in range(4):
+                i = 2 * j + _RK4_GRID[s]
+                th = tan_h[m, 4 * j + s]
+                opc = 2.0 / (1.0 + th * th)
+                sn = th * opc
+                cs = opc - 1.0
+                w = _RK4_W[s]
+                wv = w * vg[m, i]
+                sx += wv * cs
+                sy += wv * sn
+                if want_lin:
+                    d0, d1, d2, d3 = dp0, dp1, dp2, dp3
+                    if s > 0:  # psi_s = psi_j + hs g(grid point q)
+                        hs = 0.5 * h if s < 3 else h
+                        q = 0 if s == 1 else 1
+                        d0 += hs * dg[q, 0]
+                        d1 += hs * dg[q, 1]
+                        d2 += hs * dg[q, 2]
+                        d3 += hs * dg[q, 3]
+                    ts = i * (0.5 * h)
+                    jx0 += w * cs - wv * sn * d0
+                    jx1 -= wv * sn * d1
+                    jx2 += w * cs * ts - wv * sn * d2
+                    jx3 -= wv * sn * d3
+                    jy0 += w * sn + wv * cs * d0
+                    jy1 += wv * cs * d1
+                    jy2 += w * sn * ts + wv * cs * d2
+                    jy3 += wv * cs * d3
+            if want_lin:
+                dp0 += k6 * (dg[0, 0] + 4.0 * dg[1, 0] + dg[2, 0])
+                dp1 += k6 * (dg[0, 1] + 4.0 * dg[1, 1] + dg[2, 1])
+                dp2 += k6 * (dg[0, 2] + 4.0 * dg[1, 2] + dg[2, 2])
+                dp3 += k6 * (dg[0, 3] + 4.0 * dg[1, 3] + dg[2, 3])
+        dx = k6 * sx
+        dy = k6 * sy
+        x += dx
+        y += dy
+        if chained:
+            k = m // t_n
+            acc_v = ar[0, m] if t == 0 else acc_v + ar[0, m]
+            acc_d = ar[1, m] if t == 0 else acc_d + ar[1, m]
+            states[k, t + 1, 0] = x
+            states[k, t + 1, 1] = y
+            states[k, t + 1, 2] = end[m]
+            states[k, t + 1, 3] = acc_v * dt + s0[k, 3]
+            states[k, t + 1, 4] = acc_d * dt + s0[k, 4]
+        if want_lin:
+            nxt[m, 0] = x
+            nxt[m, 1] = y
+            nxt[m, 2] = end[m]
+            nxt[m, 3] = vd[0, m] + dt * ar[0, m]
+            nxt[m, 4] = vd[1, m] + dt * ar[1, m]
+            a = a_out[m]
+            a[:, :] = 0.0
+            for c in range(5):
+                a[c, c] = 1.0
+            a[0, 2], a[0, 3], a[0, 4] = -dy, k6 * jx0, k6 * jx1
+            a[1, 2], a[1, 3], a[1, 4] = dx, k6 * jy0, k6 * jy1
+            a[2, 3], a[2, 4] = dp0, dp1
+            b = b_out[m]
+            b[:, :] = 0.0
+            b[0, 0], b[0, 1] = k6 * jx2, k6 * jx3
+            b[1, 0], b[1, 1] = k6 * jy2, k6 * jy3
+            b[2, 0], b[2, 1] = dp2, dp3
+            b[3, 0] = dt
+            b[4, 1] = dt
+
+
+def _ks_steps(
+    s0: FloatArray,
+    vd: FloatArray,
+    ar: FloatArray,
+    dt: float,
+    n: int,
+    l_wb: float,
+    t_n: int,
+    chained: bool,
+    want_lin: bool,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The KS steps of the columns ``vd``/``ar (2, M)`` (start speed and steering; clipped
+    accel and steering rate) from ``s0`` (:func:`_position_kernel`), ``n`` RK4 sub-steps:
+    ``(states, next, A, B)``, the rollouts ``(K, T+1, 5)`` if ``chained`` (else empty) and the
+    linearisation ``(M, 5)``, ``(M, 5, 5)``, ``(M, 5, 2)`` if ``want_lin`` (else empty)."""
+    h = dt / n
+    m_n = vd.shape[1]
+    vg, dg = _grid_kernel(vd, ar, h, n)
+    tan_d = np.tan(dg, out=dg)
+    yaw0 = np.ascontiguousarray(s0[:, KSIdx.YAW])
+    half, end = _yaw_kernel(vg, tan_d, yaw0, max(t_n, 1), chained, h, n, l_wb)
+    tan_h = np.tan(half, out=half)
+    k_n = s0.shape[0] if chained else 0
+    states = np.empty((k_n, t_n + 1, 5))
+    m_lin = m_n if want_lin else 0
+    nxt = np.empty((m_lin, 5))
+    a_out = np.empty((m_lin, 5, 5))
+    b_out = np.empty((m_lin, 5, 2))
+    _position_kernel(
+        s0, vd, ar, vg, tan_d, tan_h, end, max(t_n, 1), chained, dt, h, n, l_wb,
+        states, nxt, a_out, b_out,
+    )  # fmt: skip
+    return states, nxt, a_out, b_out
 
 
 def _rollout_clip(
@@ -759,92 +882,6 @@ def _sequential_clip(
     return pre, uc, vd0, True
 
 
-def _rollout_states(
-    ks0: FloatArray,
-    pre: FloatArray,
-    uc: FloatArray,
-    vd0: FloatArray,
-    dt: float,
-    p: VehicleParams,
-    substeps: int,
-    tan_out: FloatArray | None = None,
-    lin_yaws: bool = False,
-    cs_out: FloatArray | None = None,
-) -> _RolloutStages:
-    """The states of :func:`ks_rollout_fast` from the output of :func:`_rollout_clip`, and the
-    stage quantities computed for them.
-
-    ``tan_d`` is written to ``tan_out`` if given (otherwise it is overwritten, and the returned
-    ``tan_d`` holds the yaw rates). With ``lin_yaws`` (and ``tan_out``), the yaw increments
-    and stage yaws :func:`ks_linearise` computes about the result are compared to the
-    rollout's: its yaw rates ``v (tan / l_wb)`` can round differently from ``(v tan) / l_wb``.
-    ``cs`` is written to ``cs_out`` (C-contiguous ``(2, 4n, M)``) if given.
-    """
-    k_n, t_n = uc.shape[1], uc.shape[2]
-    n = substeps
-    h = dt / n
-    # With the speed and steering at every step start known, the steps are independent but for
-    # their initial yaw: as columns (M = K T) they go through the RK4 stages at once with the
-    # matrices of _RK4Grid. The yaw increments only depend on v and delta; cumulated over the
-    # steps they give the step-start yaws, and from those the stage yaws and x, y.
-    rk = _rk4_grid(n, h)
-    m = k_n * t_n
-    base = np.empty((2, 2, m))  # (v, delta) x (value at the step start, rate)
-    base[:, 0] = pre.reshape(2, m)
-    base[:, 1] = uc.reshape(2, m)
-    vd = np.matmul(rk.lin, base)  # (2, 2n+1, M) v, delta on the grid
-    z = np.empty((2 * n + 2, m))  # yaw rate on the grid; last row: yaw at the step start
-    g = z[:-1]
-    tan_d = g if tan_out is None else tan_out
-    np.tan(vd[1], out=tan_d)
-    np.multiply(tan_d, vd[0], out=g)
-    g /= p.wheelbase
-    yaw0 = ks0[:, KSIdx.YAW]
-    yaw_end = np.cumsum(np.matmul(rk.simpson, g).reshape(k_n, t_n), axis=1)  # (K, T)
-    yaw_end += yaw0[:, None]
-    yaw_start = z[-1].reshape(k_n, t_n)
-    yaw_start[:, :1] = yaw0[:, None]
-    yaw_start[:, 1:] = yaw_end[:, :-1]
-    lin_dyaw = lin_flip = lin_half = None
-    half_l = None
-    if lin_yaws:
-        # (the operations of ks_linearise: g[1] = tan / l_wb, g[0] = v g[1], dyaw = simpson @ g
-        # and half_yaw_w @ (g[0], yaw0), on arrays of the same layout)
-        zl = np.empty((2 * n + 2, m))
-        np.divide(tan_d, p.wheelbase, out=zl[:-1])
-        np.multiply(vd[0], zl[:-1], out=zl[:-1])
-        zl[-1] = z[-1]
-        lin_dyaw = np.matmul(rk.simpson, zl[:-1])
-        half_l = np.matmul(rk.half_yaw_w, zl)
-        del zl
-    # half the stage yaws (halving is exact), where _one_plus_cos_sin expects them: (2, 4n, M)
-    cs = np.empty((2, 4 * n, m)) if cs_out is None else cs_out
-    np.matmul(rk.half_yaw_w, z, out=cs[1])
-    if half_l is not None:
-        lin_flip = np.flatnonzero(half_l != cs[1])
-        lin_half = half_l.ravel()[lin_flip]
-        del half_l
-    _one_plus_cos_sin(cs)
-    # x and y increments of every step: h/6 sum_stages w v (cos, sin)(yaw_s), (2, M)
-    wv = np.matmul(rk.w_sel, vd[0])
-    dxy = np.einsum("csm,sm->cm", cs, wv)
-    dxy[0] -= np.matmul(rk.w_grid, vd[0])  # (1 + cos) -> cos
-    dxy *= h / 6.0
-
-    # the states after every step, assembled channel-first (5, K, T), then (K, T+1, 5)
-    out_t = np.empty((5, k_n, t_n))
-    np.cumsum(dxy.reshape(2, k_n, t_n), axis=2, out=out_t[0:2])
-    out_t[0:2] += ks0.T[KSIdx.X : KSIdx.Y + 1, :, None]
-    out_t[KSIdx.YAW] = yaw_end
-    np.cumsum(uc, axis=2, out=out_t[KSIdx.V :])
-    out_t[KSIdx.V :] *= dt
-    out_t[KSIdx.V :] += vd0[:, :, None]
-    out = np.empty((k_n, t_n + 1, 5))
-    out[:, 0] = ks0
-    out[:, 1:] = out_t.transpose(1, 2, 0)
-    return _RolloutStages(out, vd, tan_d, cs, wv, lin_dyaw, lin_flip, lin_half)
-
-
 def ks_rollout_fast(
     ks0: FloatArray,
     u: FloatArray,
@@ -859,9 +896,10 @@ def ks_rollout_fast(
 
     In the KS model v and delta have constant derivatives over a step and yaw' does not depend
     on the position or yaw, so every RK4 stage of :func:`ks_step` is known in closed form once the
-    (clipped) inputs are: the rollout becomes cumulative sums over the sub-step grid. Clipping
-    depends on the state, so it is iterated to its fixed point (usually one pass), which is the
-    sequential result. Agrees with :func:`ks_rollout` to rounding (~1e-12).
+    (clipped) inputs are (compiled: :func:`_ks_steps`). Clipping depends on the state, so it is
+    iterated to its fixed point (usually one pass), which is the sequential result. Agrees with
+    :func:`ks_rollout` to rounding (~1e-12). Each rollout is computed on its own: a candidate's
+    result does not depend on the others in the batch, bit for bit.
 
     Args:
         ks0: ``(K, 5)`` initial KS states.
@@ -896,9 +934,19 @@ def ks_rollout_fast(
     """
     check_step_args(dt, substeps, v_floor)
     ks0, u = check_rollout_args(ks0, u)
-    pre, uc, vd0, _ = _rollout_clip(ks0, u, dt, p, v_floor, steer_box, bounded)
-    out = _rollout_states(ks0, pre, uc, vd0, dt, p, substeps).states
-    return out, np.ascontiguousarray(uc.transpose(1, 2, 0))
+    pre, uc, _, _ = _rollout_clip(ks0, u, dt, p, v_floor, steer_box, bounded)
+    states = _ks_steps(
+        kernel_array(ks0),
+        pre.reshape(2, -1),
+        uc.reshape(2, -1),
+        dt,
+        substeps,
+        p.wheelbase,
+        u.shape[1],
+        chained=True,
+        want_lin=False,
+    )[0]
+    return states, np.ascontiguousarray(uc.transpose(1, 2, 0))
 
 
 def ks_linearise(
@@ -908,8 +956,9 @@ def ks_linearise(
 
     Uses the structure exploited by :func:`ks_rollout_fast` (v and delta linear in time within a
     step, yaw' independent of position and yaw): the RK4 stages and their gradients with respect
-    to (yaw, v, delta, accel, steering rate) are written out directly, which is several times
-    faster than propagating 5x7 sensitivities through every stage.
+    to (yaw, v, delta, accel, steering rate) are written out directly (compiled:
+    :func:`_ks_steps`), which is many times faster than propagating 5x7 sensitivities through
+    every stage. Each step is computed on its own (no dependence on the batch).
 
     Args:
         ks: ``(..., 5)`` KS states at the start of the steps.
@@ -924,116 +973,15 @@ def ks_linearise(
     check_step_args(dt, substeps)
     ks, u = check_ks_batch(ks, u)
     lead = ks.shape[:-1]
-    n = substeps
-    h = dt / n
-    k6 = h / 6.0
-    l_wb = p.wheelbase
-    rk = _rk4_grid(n, h)
-    # one column per (batched) step
-    x0 = np.ascontiguousarray(ks.reshape(-1, 5).T)  # (5, M)
+    s0 = kernel_array(ks.reshape(-1, 5))  # one column per (batched) step
+    vd = np.ascontiguousarray(s0[:, KSIdx.V : KSIdx.STEER + 1].T)  # (2, M)
     u0 = np.ascontiguousarray(u.reshape(-1, 2).T)  # (2, M)
-    m = x0.shape[1]
-    base = np.empty((2, 2, m))  # (v, delta) x (value at the step start, clipped rate)
-    base[:, 0] = x0[KSIdx.V : KSIdx.STEER + 1]
-    _clip_arrays(
-        x0[KSIdx.V], x0[KSIdx.STEER], u0[0], u0[1], _clip_limits(p), base[0, 1], base[1, 1]
-    )  # (rows of C-contiguous arrays: contiguous)
-    ar = base[:, 1]  # (accel, steering rate)
-
-    # v and delta on the grid of _RK4Grid, (2, 2n+1, M); there the yaw rate
-    # g = v tan(delta) / l_wb and its gradient w.r.t. q = (v, delta, a, r):
-    # gq = (g, dg/dv, dg/ddelta, dg/da, dg/dr), (5, 2n+2, M), the last row being the
-    # initial yaw and its gradient w.r.t. q (0), as _RK4Grid.yaw_w expects
-    vd = np.matmul(rk.lin, base)
-    tan_d = np.tan(vd[1])
-    gq = np.empty((5, 2 * n + 2, m))
-    g = gq[:, :-1]
-    np.divide(tan_d, l_wb, out=g[1])
-    np.multiply(vd[0], g[1], out=g[0])
-    np.multiply(tan_d, tan_d, out=tan_d)
-    tan_d += 1.0
-    np.multiply(vd[0], tan_d, out=g[2])
-    g[2] /= l_wb  # v / (l_wb cos^2(delta))
-    np.multiply(g[1:3], rk.t_grid[:, None], out=g[3:5])  # dv/da = ddelta/dr = t
-    gq[0, -1] = x0[KSIdx.YAW]
-    gq[1:, -1] = 0.0
-    # yaw increment over the step and its gradient w.r.t. q, (5, M)
-    dyaw = np.matmul(rk.simpson, g)
-    # (cos, sin) of the stage yaws, from their halves, (2, 4n, M)
-    cs = np.empty((2, 4 * n, m))
-    np.matmul(rk.half_yaw_w, gq[0], out=cs[1])
-    _one_plus_cos_sin(cs)
-    cs[0] -= 1.0
-    vcs = cs * np.matmul(rk.w_sel, vd[0])  # w v (cos, sin) of every stage
-
-    # x_next = x0 + h/6 sum_stages w v cos(yaw_s) (y likewise with sin); by the chain rule
-    # d/dz of a stage term is w cos dv_s/dz - w v sin dyaw_s/dz for z = (yaw0, v, delta, a, r),
-    # with dv_s/dz = (0, 1, 0, t_s, 0) and dyaw_s/dz = yaw_w @ dgq/dz. The second part is
-    # contracted in reverse order, first yaw_w^T with the stage terms, (2, 2n+2, M), then with
-    # the gradients on the grid (the last row, the initial yaw, has d/dyaw0 = 1): no
-    # (5, 4n, M) array of stage-yaw gradients is formed.
-    back = np.matmul(rk.yaw_w_t, vcs)
-    e = np.empty((2, 5, m))  # sum_stages w v (cos, sin) dyaw_s/dz
-    e[:, 0] = back[:, -1]
-    np.einsum("cim,zim->czm", back[:, :-1], g[1:], out=e[:, 1:])
-    jac = np.empty((2, 5, m))  # d (x, y)_next / dz
-    np.negative(e[1], out=jac[0])
-    jac[1] = e[0]
-    wt = np.matmul(rk.w_t, cs)  # (2, 2, M): sum_stages w (cos, sin), w t_s (cos, sin)
-    jac[:, 1] += wt[:, 0]
-    jac[:, 3] += wt[:, 1]
-    jac *= k6
-
-    # assembled channel-first ((5, M), (5, 5, M), (5, 2, M)), transposed once at the end;
-    # e[:, 0] = sum_stages w v (cos, sin) (the yaw_w column of the initial yaw is all ones)
-    nxt = np.empty((5, m))
-    np.multiply(k6, e[:, 0], out=nxt[0:2])
-    nxt[KSIdx.YAW] = dyaw[0]
-    np.multiply(dt, ar, out=nxt[KSIdx.V :])
-    nxt += x0
-    a_t = np.zeros((5, 5, m))
-    a_t[_DIAG5, _DIAG5] = 1.0
-    a_t[0:2, KSIdx.YAW :] = jac[:, 0:3]
-    a_t[KSIdx.YAW, KSIdx.V :] = dyaw[1:3]
-    b_t = np.zeros((5, 2, m))
-    b_t[0:2] = jac[:, 3:5]
-    b_t[KSIdx.YAW] = dyaw[3:5]
-    b_t[KSIdx.V, KSInputIdx.ACCEL] = dt
-    b_t[KSIdx.STEER, KSInputIdx.STEER_RATE] = dt
-    return (
-        np.ascontiguousarray(nxt.T).reshape(*lead, 5),
-        np.ascontiguousarray(a_t.transpose(2, 0, 1)).reshape(*lead, 5, 5),
-        np.ascontiguousarray(b_t.transpose(2, 0, 1)).reshape(*lead, 5, 2),
+    ar = np.empty_like(u0)  # the inputs clipped at the states
+    _clip_arrays(vd[0], vd[1], u0[0], u0[1], _clip_limits(p), ar[0], ar[1])
+    _, nxt, a_mat, b_mat = _ks_steps(
+        s0, vd, ar, dt, substeps, p.wheelbase, 1, chained=False, want_lin=True
     )
-
-
-@dataclass(frozen=True, slots=True)
-class _LinConsts:
-    """Constant matrices of :func:`ks_rollout_linearised` for ``n`` sub-steps of a step ``dt``
-    [s] and the wheelbase ``l_wb`` [m] (read-only; the grid is that of :class:`_RK4Grid`)."""
-
-    w_t: FloatArray  # (2, 4n) k6 (w_s, w_s t_s), k6 = h / 6
-    sign_k6: FloatArray  # (2, 1) (-k6, k6)
-    grid_w: FloatArray  # (2, 1, 2, 2n+1) -+k6 (1, t_i) / l_wb for the x and y rows
-    simpson_w: FloatArray  # (2, 2n+1) (1, t_i) simpson_i / l_wb: the same for the yaw increment
-
-
-@functools.lru_cache(maxsize=32)
-def _lin_consts(n: int, dt: float, l_wb: float) -> _LinConsts:
-    """:class:`_LinConsts` (cached)."""
-    h = dt / n
-    k6 = h / 6.0
-    rk = _rk4_grid(n, h)
-    lin_t = rk.lin.T / l_wb  # rows 1 / l_wb, t_i / l_wb
-    consts = _LinConsts(
-        w_t=k6 * rk.w_t,
-        sign_k6=np.array([[-k6], [k6]]),
-        grid_w=np.stack((-k6 * lin_t, k6 * lin_t))[:, None],
-        simpson_w=lin_t * rk.simpson,
-    )
-    for arr in (consts.w_t, consts.sign_k6, consts.grid_w, consts.simpson_w):
-        arr.flags.writeable = False
-    return consts
+    return nxt.reshape(*lead, 5), a_mat.reshape(*lead, 5, 5), b_mat.reshape(*lead, 5, 2)
 
 
 def _floor_keeps_clip(v_floor: float, dt: float, p: VehicleParams) -> bool:
@@ -1068,20 +1016,12 @@ def ks_rollout_linearised(
         states, u_clipped = ks_rollout_fast(ks0, u, dt, p, substeps, v_floor, steer_box)
         nxt, a_mat, b_mat = ks_linearise(states[:, :-1], u_clipped, dt, p, substeps)
 
-    returns, in less time (measured: 1.3x at K T = 540 when neither pays page faults, up to
-    1.7x when the two calls do; 1.75-1.85x at K T = 3000, where fewer large temporaries also
-    mean fewer page faults): the linearisation reuses the rollout's RK4 stages (speeds and
-    steering angles on the sub-step grid, tan of the angles, cos / sin of the stage yaws) and
-    only adds the gradients.
-
-    * ``states`` and ``u_clipped`` are bit-identical to ks_rollout_fast's (the same code
-      computes them).
-    * ``nxt`` is bit-identical to ks_linearise's: its operations are repeated on the same
-      bits. ks_linearise's yaw rates ``v (tan / l_wb)`` round differently from the rollout's
-      ``(v tan) / l_wb``, and so, now and then (~1 % of them), its stage yaws: there its
-      cos / sin are recomputed.
-    * ``A`` and ``B`` agree with ks_linearise's to rounding (the gradient sums are taken in
-      another order): ~1e-15 relative, <= 1.1e-14 absolute on the edge cases of the tests.
+    returns, bit for bit, in less time: the two share the rollout's RK4 stages (speeds and
+    steering angles on the sub-step grid, tan of the angles, the stage yaws' half-angle
+    tangents), computed once. Every step goes through the same operations on the same bits in
+    both (:func:`_ks_steps`, chained or not), so ``next`` is also bit-identical to
+    ``states[:, 1:]`` in x, y and yaw (v and delta: ``start + dt input`` in ``next``,
+    ``cumsum(inputs) dt + initial`` in ``states``, equal to rounding).
 
     ks_linearise clips its inputs at the states it is given. At the rollout's own step-start
     states the rollout's clipped inputs are a fixed point of that clip (rate bounds, angle
@@ -1102,7 +1042,7 @@ def ks_rollout_linearised(
 
     Returns:
         ``states (K, T+1, 5)`` and ``u_clipped (K, T, 2)`` as ks_rollout_fast; ``next (K, T, 5)``
-        (one step from every step-start state: to rounding, but not bitwise, ``states[:, 1:]``),
+        (one step from every step-start state),
         ``A (K, T, 5, 5)`` = d next / d states[:, :-1] and ``B (K, T, 5, 2)`` =
         d next / d u_clipped, as ks_linearise (all C-contiguous).
 
@@ -1112,101 +1052,25 @@ def ks_rollout_linearised(
     check_step_args(dt, substeps, v_floor)
     ks0, u = check_rollout_args(ks0, u)
     k_n, t_n = u.shape[0], u.shape[1]
-    n = substeps
-    h = dt / n
-    k6 = h / 6.0
-    m = k_n * t_n
-    l_wb = p.wheelbase
-    pre, uc, vd0, converged = _rollout_clip(ks0, u, dt, p, v_floor, steer_box)
-    if not (converged and m > 0 and (v_floor is None or _floor_keeps_clip(v_floor, dt, p))):
-        states = _rollout_states(ks0, pre, uc, vd0, dt, p, n).states
-        u_clipped = np.ascontiguousarray(uc.transpose(1, 2, 0))
+    pre, uc, _, converged = _rollout_clip(ks0, u, dt, p, v_floor, steer_box)
+    if not (converged and k_n * t_n > 0 and (v_floor is None or _floor_keeps_clip(v_floor, dt, p))):
+        states, u_clipped = ks_rollout_fast(ks0, u, dt, p, substeps, v_floor, steer_box)
         return (states, u_clipped, *ks_linearise(states[:, :-1], u_clipped, dt, p, substeps))
-
-    # q = (tan(delta), v (1 + tan^2(delta))) on the grid: l_wb times d g / d (v, delta) of the
-    # yaw rate g = v tan(delta) / l_wb (the 1 / l_wb is in the weights of _LinConsts)
-    q = np.empty((2, 2 * n + 1, m))
-    # the rollout's (1 + cos, sin) of the stage yaws, (2, 4n, M), and later the products of
-    # the gradients, (2, 2, 2n+1, M), in one buffer
-    buf = np.empty((8 * n + 4) * m)
-    st = _rollout_states(
-        ks0,
-        pre,
-        uc,
-        vd0,
+    states, nxt, a_mat, b_mat = _ks_steps(
+        kernel_array(ks0),
+        pre.reshape(2, -1),
+        uc.reshape(2, -1),
         dt,
-        p,
-        n,
-        tan_out=q[0],
-        lin_yaws=True,
-        cs_out=buf[: 8 * n * m].reshape(2, 4 * n, m),
+        substeps,
+        p.wheelbase,
+        t_n,
+        chained=True,
+        want_lin=True,
     )
-    states = st.states
-    u_clipped = np.ascontiguousarray(uc.transpose(1, 2, 0))
-    rk = _rk4_grid(n, h)
-    c = _lin_consts(n, dt, l_wb)
-    # (large temporaries are released early and reused: at K T ~ 3000 their page faults cost
-    # more than the arithmetic)
-    cs, wv, dyaw0, flip, half_l = st.cs, st.wv, st.lin_dyaw, st.lin_flip, st.lin_half
-    np.multiply(q[0], q[0], out=q[1])
-    q[1] += 1.0
-    q[1] *= st.vd[0]
-    del st
-    assert dyaw0 is not None and flip is not None and half_l is not None
-    if flip.size:
-        # (1 + cos, sin) of ks_linearise's stage yaws where they differ from the rollout's,
-        # by the operations of _one_plus_cos_sin
-        tan_h = np.tan(half_l)
-        opc = np.multiply(tan_h, tan_h)
-        opc += 1.0
-        np.divide(2.0, opc, out=opc)
-        np.put(cs[0], flip, opc)
-        np.put(cs[1], flip, tan_h * opc)
-
-    # d (x, y)_next / dz for z = (yaw0, v, delta, a, r), as ks_linearise: k6 sum_stages of
-    # w (cos, sin) dv_s/dz + w v (-sin, cos) dyaw_s/dz, with dv_s/dz = (0, 1, 0, t_s, 0) and
-    # dyaw_s/dz = yaw_w @ (dg/dz on the grid, d yaw0/dz), contracted in reverse order
-    cs[0] -= 1.0  # (1 + cos, sin) -> (cos, sin)
-    wt = np.matmul(c.w_t, cs)  # (2, 2, M): k6 sum_stages w (cos, sin) (1, t_s)
-    cs *= wv  # w v (cos, sin) of every stage
-    del wv
-    back = np.matmul(rk.yaw_w_t, cs)  # (2, 2n+2, M); last row: the yaw0 column
-    # jac: rows x, y, yaw of next, columns z in the order (yaw0, v, a, delta, r), i.e.
-    # 1 + 2 zq + w for zq = (v, delta) and w = (1, t); the x row is built from the sin terms
-    jac = np.empty((3, 5, m))  # (jac[2, 0] = 1 is not stored)
-    np.multiply(back[::-1, -1], c.sign_k6, out=jac[0:2, 0])
-    # dg/dzq = (q_zq / l_wb) (1, t) on the grid: sum_i back_i q_i with the weights
-    # -+k6 (1, t_i) / l_wb for the x and y rows (cs is no longer needed: its buffer takes the
-    # products)
-    del cs
-    prod = buf[: 2 * q.size].reshape(2, *q.shape)
-    np.multiply(back[::-1, None, :-1], q, out=prod)
-    np.matmul(c.grid_w, prod, out=jac[0:2, 1:].reshape(2, 2, 2, m))
-    del prod, buf
-    jac[0:2, 1:3] += wt
-    np.matmul(c.simpson_w, q, out=jac[2, 1:].reshape(2, 2, m))
-    del q
-
-    # assembled channel-first, then transposed (a contiguous copy each: cheaper than strided
-    # writes with inner loops of 2 to 5 elements)
-    lead = (k_n, t_n)
-    nxt_t = np.empty((5, m))  # next - start
-    np.multiply(k6, back[:, -1], out=nxt_t[0:2])
-    del back
-    nxt_t[KSIdx.YAW] = dyaw0
-    np.multiply(dt, uc.reshape(2, m), out=nxt_t[KSIdx.V :])
-    nxt = np.ascontiguousarray(nxt_t.T).reshape(*lead, 5)
-    del nxt_t
-    nxt += states[:, :-1]
-    a_t = np.zeros((5, 5, m))
-    a_t.reshape(25, m)[::6] = 1.0  # the diagonal
-    a_t[0:2, KSIdx.YAW] = jac[0:2, 0]
-    a_t[0:3, KSIdx.V :] = jac[:, 1::2]
-    a_mat = np.ascontiguousarray(a_t.transpose(2, 0, 1)).reshape(*lead, 5, 5)
-    del a_t
-    b_t = np.zeros((5, 2, m))
-    b_t[0:3] = jac[:, 2::2]
-    del jac
-    b_t.reshape(10, m)[6::3] = dt  # (v, accel) and (delta, steering rate)
-    b_mat = np.ascontiguousarray(b_t.transpose(2, 0, 1)).reshape(*lead, 5, 2)
-    return states, u_clipped, nxt, a_mat, b_mat
+    return (
+        states,
+        np.ascontiguousarray(uc.transpose(1, 2, 0)),
+        nxt.reshape(k_n, t_n, 5),
+        a_mat.reshape(k_n, t_n, 5, 5),
+        b_mat.reshape(k_n, t_n, 5, 2),
+    )

@@ -665,9 +665,9 @@ def assert_fused_matches(
     steer_box: bool = False,
     p: VehicleParams = P,
 ) -> tuple[np.ndarray, ...]:
-    """The rollout and the applied inputs are computed by the same code as ks_rollout_fast:
-    bit-identical. next, A and B to 1e-13 (next also to one ulp, for positions beyond 512 m;
-    observed: next bit-identical, A and B <= 1.1e-14)."""
+    """Every step goes through the same compiled operations on the same bits in the fused call
+    and in the two calls (_ks_steps, chained or not): all five outputs bit-identical; and the
+    fused ``next`` is the rollout's next state in x, y and yaw, bit for bit."""
     got = ks_rollout_linearised(ks0, u, dt, p, substeps, v_floor=v_floor, steer_box=steer_box)
     ref = two_calls(ks0, u, dt, substeps, v_floor, steer_box, p)
     assert len(got) == 5
@@ -675,12 +675,8 @@ def assert_fused_matches(
         assert g.shape == r.shape
         assert g.dtype == r.dtype
         assert g.flags.c_contiguous
-    np.testing.assert_array_equal(got[0], ref[0])
-    np.testing.assert_array_equal(got[1], ref[1])
-    nxt_tol = np.maximum(1e-13, np.spacing(np.abs(ref[2])))
-    assert_same(got[2], ref[2], atol=nxt_tol)
-    assert_same(got[3], ref[3], atol=1e-13)
-    assert_same(got[4], ref[4], atol=1e-13)
+        np.testing.assert_array_equal(g, r)
+    np.testing.assert_array_equal(got[2][..., :3], got[0][:, 1:, :3])
     return got
 
 
@@ -704,6 +700,26 @@ def test_rollout_linearised_matches_the_two_calls_realistic(k: int, t: int) -> N
         ks0, u = realistic_case(100 + seed, k, t)
         for dt in (0.1, 0.2):
             assert_fused_matches(ks0, u, dt, v_floor=0.0, steer_box=True)
+
+
+def test_rollouts_and_linearisations_do_not_depend_on_the_batch() -> None:
+    # each rollout and each step is computed on its own (compiled, one column at a time): a
+    # candidate rolled out alone, or in another batch, gets the same bits
+    ks0, u = realistic_case(7, 12, 30)
+    ks0[3], u[3] = edge_case(8, 1, 30)[0][0], edge_case(8, 1, 30)[1][0]
+    full = ks_rollout_linearised(ks0, u, 0.1, P, v_floor=0.0, steer_box=True)
+    fast = ks_rollout_fast(ks0, u, 0.1, P, v_floor=0.0, steer_box=True)
+    lin = ks_linearise(full[0][:, :-1], full[1], 0.1, P)
+    for sub in ([5], [3, 0, 11], [11, 10, 9, 8, 7, 6]):
+        part = ks_rollout_linearised(ks0[sub], u[sub], 0.1, P, v_floor=0.0, steer_box=True)
+        for g, r in zip(part, full, strict=True):
+            np.testing.assert_array_equal(g, r[sub])
+        for g, r in zip(ks_rollout_fast(ks0[sub], u[sub], 0.1, P, v_floor=0.0, steer_box=True),
+                        fast, strict=True):  # fmt: skip
+            np.testing.assert_array_equal(g, r[sub])
+        steps = ks_linearise(full[0][sub, 4], full[1][sub, 4], 0.1, P)  # one step of each
+        for g, r in zip(steps, lin, strict=True):
+            np.testing.assert_array_equal(g, r[sub, 4])
 
 
 @settings(max_examples=60, deadline=None)

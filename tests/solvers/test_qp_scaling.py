@@ -222,18 +222,29 @@ def test_translated_constraints_evaluate_alike() -> None:
 
 def test_smoothing_does_not_depend_on_the_map_origin() -> None:
     # map coordinates of hundreds of metres (highD, exiD) must not loosen the QPs: the
-    # smoother solves in the frame of the start position
+    # smoother solves in the frame of the start position. (The first 2 s, as in the test
+    # above: later the other candidates run up to 16 m off the corridor, where two of its
+    # segments can be equally near and rounding picks either; such a flip moved candidate 1's
+    # result by 0.47 m at (3000, -2000) m.)
     x0, s0, ref_s, ref_c, cs = scene()
+    ref_s, ref_c = ref_s[:, :21], ref_c[:, :20]
+    assert cs.keep_out is not None
+    boxes = cs.keep_out.agent_boxes[:21]
+    cs = cs.with_(keep_out=KeepOut(boxes, np.ones((21, 1), dtype=bool), margin=0.3))
     base = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs)
-    o = np.array([3000.0, -2000.0])
-    far = QPSmoother(P).smooth(_shift(x0, o), s0, _shift(ref_s, o), ref_c, DT, cs.translated(-o))
-    np.testing.assert_array_equal(far.status, base.status)
-    np.testing.assert_array_equal(far.qp_iterations, base.qp_iterations)
-    # the inputs differ by rounding (1e-13 at 3000 m), which ADMM's path turns into up to
-    # 2e-3 on the hardest candidate (within OSQP's tolerance; the iteration counts above are
-    # the same); solved in map coordinates the QPs stopped earlier and the gap was 1e-2 to 0.3 m
-    np.testing.assert_allclose(far.states, _shift(base.states, o), atol=5e-3)
-    np.testing.assert_allclose(far.controls, base.controls, atol=5e-3)
+    origins = ((3000.0, -2000.0), (-5000.0, 7000.0), (812.5, -344.25))
+    for o in map(np.array, origins):
+        far = QPSmoother(P).smooth(
+            _shift(x0, o), s0, _shift(ref_s, o), ref_c, DT, cs.translated(-o)
+        )
+        np.testing.assert_array_equal(far.status, base.status)
+        np.testing.assert_array_equal(far.qp_iterations, base.qp_iterations)
+        # the inputs differ by rounding (~1e-13 at 3000 m), which ADMM's path turns into up to
+        # 3e-4 m on the hardest candidate (within OSQP's tolerance; the iteration counts above
+        # are the same); solved in map coordinates the QPs stopped earlier and the gap was 1e-2
+        # to 0.3 m
+        np.testing.assert_allclose(far.states, _shift(base.states, o), atol=2e-3)
+        np.testing.assert_allclose(far.controls, base.controls, atol=2e-3)
 
 
 def _solver_qps_numpy(vals, lo, hi, q, a_rows, scale, s_bar, u_bar, slacks, has_slacks):

@@ -1248,6 +1248,9 @@ def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
         geo._project_kernel,
         geo._frame_kernel,
         dyn._clip_kernel,
+        dyn._grid_kernel,
+        dyn._yaw_kernel,
+        dyn._position_kernel,
         dyn._clip_arrays,
         dyn._box_floor_arrays,
     ]
