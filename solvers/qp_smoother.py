@@ -78,6 +78,8 @@ from solvers.dynamics import (
     steer_rates,
 )
 from solvers.geometry import (
+    _project_kernel,
+    kernel_array,
     project_to_polyline,
     wrap_angle,
 )
@@ -771,6 +773,25 @@ def _disc_geometry(length: float, width: float) -> tuple[FloatArray, float]:
     return offsets, float(np.hypot(length / 6.0, width / 2.0))
 
 
+def _polyline_args(
+    ref_xy: FloatArray, frame: Any
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """A polyline and its frame as :func:`~solvers.geometry._project_kernel` takes them."""
+    return (
+        kernel_array(ref_xy), frame.seg_len, frame.tangent, frame.cum, frame.block_lo,
+        frame.block_hi,
+    )  # fmt: skip
+
+
+# the arguments of _position_rows_kernel for a row kind that is absent (of the right types)
+_NO_CORRIDOR = (np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(2), np.zeros(2),
+                np.zeros(2))  # fmt: skip
+_NO_STOP = (np.zeros(0), np.zeros((0, 2)))
+_NO_AGENTS = (np.zeros((1, 0, 5)), np.zeros((1, 0)), np.zeros((1, 0)),
+              np.zeros((1, 0), dtype=np.bool_), np.zeros(3))  # fmt: skip
+_NO_TERMINAL = np.zeros(3)
+
+
 @numba.njit(cache=True)
 def _keepout_kernel(
     cen: FloatArray,
@@ -789,7 +810,7 @@ def _keepout_kernel(
     max_push: float,
     n_slots: int,
 ) -> tuple[FloatArray, FloatArray]:
-    """The keep-out rows of :meth:`QPSmoother._keepout_rows` (compiled: numba).
+    """The keep-out rows of :func:`_position_rows_kernel` (compiled: numba).
 
     Inputs at states 1..T of K candidates: centres ``cen (K, T, 2)``, rear axles ``rear (K, T,
     2)``, yaws ``psi (K, T)`` with their cosines / sines; agents ``boxes (T, M, 5)`` with the
@@ -935,6 +956,144 @@ def _keepout_kernel(
                 vals[k, t, sl, 0], vals[k, t, sl, 1], vals[k, t, sl, 2] = nx, ny, g
                 lo_out[k, t, sl] = min(need, dp + max_push) - lin
     return vals, lo_out
+
+
+@numba.njit(cache=True)
+def _line_coeffs(
+    nx: float,
+    ny: float,
+    cx: float,
+    cy: float,
+    rx: float,
+    ry: float,
+    psi: float,
+    dcx: float,
+    dcy: float,
+) -> tuple[float, float]:
+    """The row ``(nx, ny) . c(s)`` linearised on (x, y, psi) of the rear axle: its psi
+    coefficient ``g = n . dc/dpsi`` and the constant ``n . c_bar - n . rear_bar - g psi_bar``
+    (the coefficients on x, y are nx, ny), at the centre ``c_bar = (cx, cy)``."""
+    g = nx * dcx + ny * dcy
+    const = nx * cx + ny * cy
+    const -= nx * rx + ny * ry
+    const -= g * psi
+    return g, const
+
+
+@numba.njit(cache=True)
+def _centres_kernel(
+    s_bar: FloatArray, b_rear: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """At states 1..T of the nominals ``s_bar (K, T+1, 5)``: the centres ``c = rear + b (cos
+    psi, sin psi)`` ``(K, T, 2)``, the rear axles ``(K, T, 2)``, the yaws and their cos / sin
+    ``(K, T)`` (compiled: numba; numpy's arithmetic, bit for bit)."""
+    k_n, t_n = s_bar.shape[0], s_bar.shape[1] - 1
+    cen = np.empty((k_n, t_n, 2))
+    rear = np.empty((k_n, t_n, 2))
+    psi = np.empty((k_n, t_n))
+    c_psi = np.empty((k_n, t_n))
+    s_psi = np.empty((k_n, t_n))
+    for k in range(k_n):
+        for t in range(t_n):
+            yaw = s_bar[k, t + 1, 2]
+            c, s = np.cos(yaw), np.sin(yaw)
+            rear[k, t, 0], rear[k, t, 1] = s_bar[k, t + 1, 0], s_bar[k, t + 1, 1]
+            cen[k, t, 0] = rear[k, t, 0] + b_rear * c
+            cen[k, t, 1] = rear[k, t, 1] + b_rear * s
+            psi[k, t], c_psi[k, t], s_psi[k, t] = yaw, c, s
+    return cen, rear, psi, c_psi, s_psi
+
+
+@numba.njit(cache=True)
+def _position_rows_kernel(
+    frame: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
+    b_rear: float,
+    corr: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
+    stop: tuple[FloatArray, FloatArray],
+    s_lim: float,
+    keep: tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_], FloatArray],
+    keep_par: tuple[float, float, float, int],
+    term: FloatArray,
+    flags: tuple[bool, bool, bool, bool],
+) -> tuple[FloatArray, ...]:
+    """The rows on the centre position (compiled: numba): corridor, stop line, keep-out and
+    terminal box, linearised on (x, y, psi) of the rear axle at the nominals' states 1..T.
+
+    ``frame``: :func:`_centres_kernel`'s output. ``corr``: the centres' projections onto the
+    corridor's polyline (arc length ``(N,)``, normal and foot point ``(N, 2)``, N = K T) and
+    the polyline's vertex arc lengths with its (right, left) offsets; ``stop``: the
+    projections onto the stop line's (arc length, tangent), ``s_lim`` the rows' limit;
+    ``keep``: the agents' boxes, their yaws' cos / sin, validity and the disc offsets,
+    ``keep_par`` = (need, activation threshold, largest push, slots) as
+    :func:`_keepout_kernel` takes them; ``term`` = (x, y, tolerance); ``flags``: which of the
+    four are present (the others get placeholders and return empty arrays).
+
+    Returns ``corridor values (K, T, 2, 4)`` (lower and upper row on x, y, psi and the slack),
+    bounds ``(K, T, 2)`` each; ``stop values (K, T, 3)``, upper bounds ``(K, T)``; ``keep-out
+    values (K, T, slots, 4)``, lower bounds ``(K, T, slots)``; ``terminal values (K, 4)`` (on
+    x, psi, y, psi), bounds ``(K, 2)`` each. Term by term the arithmetic of the numpy
+    formulation it replaced (no fused multiply-adds): the same values, bit for bit.
+    """
+    has_corr, has_stop, has_keep, has_term = flags
+    cen, rear, psi, c_psi, s_psi = frame
+    k_n, t_n = psi.shape
+    n_c = k_n if has_corr else 0
+    c_vals = np.zeros((n_c, t_n, 2, 4))
+    c_lo = np.empty((n_c, t_n, 2))
+    c_hi = np.empty((n_c, t_n, 2))
+    if has_corr:
+        s_proj, nrm, foot, cum, right, left = corr
+        off_lo = np.interp(s_proj, cum, right)
+        off_hi = np.interp(s_proj, cum, left)
+        for k in range(k_n):
+            for t in range(t_n):
+                i = k * t_n + t
+                nx, ny = nrm[i, 0], nrm[i, 1]
+                g, const = _line_coeffs(
+                    nx, ny, cen[k, t, 0], cen[k, t, 1], rear[k, t, 0], rear[k, t, 1],
+                    psi[k, t], b_rear * -s_psi[k, t], b_rear * c_psi[k, t],
+                )  # fmt: skip
+                const -= nx * foot[i, 0] + ny * foot[i, 1]
+                for r in range(2):
+                    c_vals[k, t, r, 0], c_vals[k, t, r, 1], c_vals[k, t, r, 2] = nx, ny, g
+                c_vals[k, t, 0, 3], c_vals[k, t, 1, 3] = 1.0, -1.0  # the slack's
+                c_lo[k, t, 0], c_hi[k, t, 0] = off_lo[i] - const, np.inf
+                c_lo[k, t, 1], c_hi[k, t, 1] = -np.inf, off_hi[i] - const
+    n_s = k_n if has_stop else 0
+    s_vals = np.zeros((n_s, t_n, 3))
+    s_hi = np.empty((n_s, t_n))
+    if has_stop:
+        s_arc, tang = stop
+        for k in range(k_n):
+            for t in range(t_n):
+                i = k * t_n + t
+                tx, ty = tang[i, 0], tang[i, 1]
+                g, const = _line_coeffs(
+                    tx, ty, cen[k, t, 0], cen[k, t, 1], rear[k, t, 0], rear[k, t, 1],
+                    psi[k, t], b_rear * -s_psi[k, t], b_rear * c_psi[k, t],
+                )  # fmt: skip
+                const += s_arc[i]
+                const -= tx * cen[k, t, 0] + ty * cen[k, t, 1]
+                s_vals[k, t, 0], s_vals[k, t, 1], s_vals[k, t, 2] = tx, ty, g
+                s_hi[k, t] = s_lim - const
+    if has_keep:
+        k_vals, k_lo = _keepout_kernel(cen, rear, psi, c_psi, s_psi, *keep, b_rear, *keep_par)
+    else:
+        k_vals, k_lo = np.zeros((0, t_n, 1, 4)), np.empty((0, t_n, 1))
+    n_t = k_n if has_term else 0
+    t_vals = np.empty((n_t, 4))
+    t_lo = np.empty((n_t, 2))
+    t_hi = np.empty((n_t, 2))
+    if has_term:
+        x, y, tol = term[0], term[1], term[2]
+        for k in range(k_n):
+            g0, g1 = b_rear * -s_psi[k, t_n - 1], b_rear * c_psi[k, t_n - 1]
+            const0 = cen[k, t_n - 1, 0] - rear[k, t_n - 1, 0] - g0 * psi[k, t_n - 1]
+            const1 = cen[k, t_n - 1, 1] - rear[k, t_n - 1, 1] - g1 * psi[k, t_n - 1]
+            t_vals[k, 0], t_vals[k, 1], t_vals[k, 2], t_vals[k, 3] = 1.0, g0, 1.0, g1
+            t_lo[k, 0], t_lo[k, 1] = x - tol - const0, y - tol - const1
+            t_hi[k, 0], t_hi[k, 1] = x + tol - const0, y + tol - const1
+    return c_vals, c_lo, c_hi, s_vals, s_hi, k_vals, k_lo, t_vals, t_lo, t_hi
 
 
 @numba.njit(cache=True, inline="always")
@@ -1369,7 +1528,7 @@ class QPSmoother:
         self.params = params
         self.config = config if config is not None else SmootherConfig()
         self._cache: dict[tuple[Any, ...], _Structure] = {}
-        # the keep-out's agent-box arrays of the KeepOut last assembled (_keepout_rows)
+        # the keep-out's agent-box arrays of the KeepOut last assembled (_position_rows)
         self._boxes_of: (
             tuple[KeepOut, tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]] | None
         ) = None
@@ -2247,13 +2406,11 @@ class QPSmoother:
     ) -> _Blocks:
         """All constraint rows. With ``cs=None`` only the pattern matters (dummy values);
         with ``struct`` the values go straight into its CSC order."""
-        p = self.params
         k_n = s_bar.shape[0]
         t_n = lay.t
         blk = _Blocks(k_n, struct)
         v_bar = s_bar[..., KSIdx.V]
         d_bar = s_bar[..., KSIdx.STEER]
-        psi_bar = s_bar[..., KSIdx.YAW]
 
         # 1. initial state
         ix, ix_vals = _indices(lay)  # row / column patterns (constant per layout)
@@ -2309,94 +2466,30 @@ class QPSmoother:
                 2 * t_n,
             )
 
-        # centre position linearisation at states 1..T:  c = rear + b (cos psi, sin psi)
-        # (for the position rows 8-11 only)
+        # 8.-11. the rows on the centre position c = rear + b (cos psi, sin psi), linearised
+        # at states 1..T (compiled: _position_rows_kernel): corridor (soft: lo <= d + sc,
+        # d - sc <= hi), stop line (hard, linearised arc length: s_bar + t . (c - c_bar) <=
+        # s_stop), keep-out (soft: disc-to-box distance (linearised) + sk >= radius + margin),
+        # terminal centre position box
         if lay.has_corr or lay.has_stop or lay.has_keep or lay.has_term_xy:
-            psi_s = psi_bar[:, 1:]
-            rear_s = s_bar[:, 1:, :2]
-            c_psi, s_psi = np.cos(psi_s), np.sin(psi_s)
-            cen_s = rear_s + p.b * np.stack((c_psi, s_psi), axis=-1)
-            dcen_x, dcen_y = p.b * -s_psi, p.b * c_psi  # d c / d psi
-
-        def line_row(nx: FloatArray, ny: FloatArray, out: FloatArray) -> FloatArray:
-            """Coefficients of (nx, ny) . c(s) on (x, y, psi), written to ``out[..., :3]``
-            (K, T, ..., 4), and the constant term (K, T) nrm . c_bar - coeffs . (x_bar, y_bar,
-            psi_bar) (components: reductions over a last axis of length 2 are slow)."""
-            g = nx * dcen_x + ny * dcen_y
-            for i, v in enumerate((nx, ny, g)):
-                np.copyto(out[..., i], v.reshape(*v.shape, *(1,) * (out.ndim - 3)))
-            const = nx * cen_s[..., 0] + ny * cen_s[..., 1]
-            const -= nx * rear_s[..., 0] + ny * rear_s[..., 1]
-            const -= g * psi_s
-            return const
-
-        # 8. corridor (soft): lo <= d + sc,  d - sc <= hi
-        if lay.has_corr:
-            vals = np.zeros((k_n, t_n, 2, 4))
-            vals[..., 0, 3], vals[..., 1, 3] = 1.0, -1.0  # the slack's coefficients
-            if cs is not None and cs.corridor is not None:
-                c_lo, c_hi, proj = cs.corridor.bounds_at(cen_s)
-                nx, ny = proj.normal[..., 0], proj.normal[..., 1]
-                const = line_row(nx, ny, vals)
-                const -= nx * proj.foot[..., 0] + ny * proj.foot[..., 1]
-            else:
-                const = np.zeros((k_n, t_n))
-                c_lo, c_hi = np.zeros((k_n, t_n)), np.zeros((k_n, t_n))
-            lo = np.empty((k_n, t_n, 2))
-            hi = np.empty((k_n, t_n, 2))
-            np.subtract(c_lo, const, out=lo[..., 0])
-            np.subtract(c_hi, const, out=hi[..., 1])
-            lo[..., 1], hi[..., 0] = -_INF, _INF
-            blk.add(
-                *ix["corr"],
-                vals.reshape(k_n, -1),
-                lo.reshape(k_n, -1),
-                hi.reshape(k_n, -1),
-                2 * t_n,
+            c_v, c_lo, c_hi, s_v, s_hi, k_v, k_lo, t_v, t_lo, t_hi = self._position_rows(
+                lay, cs, ks0, s_bar
             )
-
-        # 9. stop line (hard, linearised arc length): s_bar + t . (c - c_bar) <= s_stop
-        if lay.has_stop:
-            coef = np.zeros((k_n, t_n, 3))
-            if cs is not None and cs.stop_line is not None:
-                sl = cs.stop_line
-                proj = project_to_polyline(sl.ref_xy, cen_s, sl.frame)
-                tx, ty = proj.tangent[..., 0], proj.tangent[..., 1]
-                const = line_row(tx, ty, coef)
-                const += proj.s
-                const -= tx * cen_s[..., 0] + ty * cen_s[..., 1]
-                # the margin (solver tolerance) never asks for going back: an ego that starts
-                # within it of the line (stopped there) may stay or creep up to the line (a
-                # limit exactly at the start would leave only v = 0, a set without interior on
-                # which ADMM stalls); one already past the line has no feasible QP
-                cen0 = ks_to_centre_state(ks0[0], p)  # every candidate starts there
-                s_lim = np.full(k_n, self._stop_limit(sl, cen0)[0])
-            else:
-                const = np.zeros((k_n, t_n))
-                s_lim = np.zeros(k_n)
-            blk.add(*ix["stop"], coef.reshape(k_n, -1), -_INF, s_lim[:, None] - const, t_n)
-
-        # 10. keep-out (soft): disc-to-box distance (linearised) + sk >= radius + margin
-        if lay.has_keep:
-            n_sl = lay.slots
-            if cs is not None and cs.keep_out is not None:
-                vals, lo = self._keepout_rows(cs, rear_s, psi_s, cen_s, n_sl, c_psi, s_psi)
-            else:
-                vals, lo = np.zeros((k_n, t_n, n_sl, 4)), np.full((k_n, t_n, n_sl), -_INF)
-                vals[..., 3] = 1.0
-            blk.add(*ix["keep"], vals.reshape(k_n, -1), lo.reshape(k_n, -1), _INF, t_n * n_sl)
-
-        # 11. terminal centre position box
-        if lay.has_term_xy:
-            if cs is not None and cs.terminal is not None and cs.terminal.xy is not None:
-                tol = cs.terminal.xy_tol
-                xy = np.asarray(cs.terminal.xy, dtype=np.float64)
-            else:
-                tol, xy = 1.0, np.zeros(2)
-            g = np.stack((dcen_x[:, -1], dcen_y[:, -1]), axis=-1)  # (K, 2)
-            vals = np.stack((np.ones(k_n), g[:, 0], np.ones(k_n), g[:, 1]), axis=-1)
-            const = cen_s[:, -1] - rear_s[:, -1] - g * psi_s[:, -1, None]
-            blk.add(*ix["term"], vals, xy - tol - const, xy + tol - const, 2)
+            if lay.has_corr:
+                blk.add(
+                    *ix["corr"],
+                    c_v.reshape(k_n, -1),
+                    c_lo.reshape(k_n, -1),
+                    c_hi.reshape(k_n, -1),
+                    2 * t_n,
+                )
+            if lay.has_stop:
+                blk.add(*ix["stop"], s_v.reshape(k_n, -1), -_INF, s_hi, t_n)
+            if lay.has_keep:
+                n_sl = lay.slots
+                blk.add(*ix["keep"], k_v.reshape(k_n, -1), k_lo.reshape(k_n, -1), _INF, t_n * n_sl)
+            if lay.has_term_xy:
+                blk.add(*ix["term"], t_v, t_lo, t_hi, 2)
 
         # 12. slack >= 0
         n_slack = lay.n - lay.ns - NU * t_n
@@ -2404,55 +2497,65 @@ class QPSmoother:
             blk.add(*ix["slack"], 1.0, 0.0, _INF, n_slack)
         return blk
 
-    def _keepout_rows(
-        self,
-        cs: ConstraintSet,
-        rear_s: FloatArray,
-        psi_s: FloatArray,
-        cen_s: FloatArray,
-        n_slots: int,
-        c_psi: FloatArray,
-        s_psi: FloatArray,
-    ) -> tuple[FloatArray, FloatArray]:
-        """Half-plane rows ``(K, T, slots, 4)`` on (x, y, psi, slack) and lower bounds
-        ``(K, T, slots)``; ``c_psi``/``s_psi`` are cos/sin of ``psi_s``. A slot without a close
-        pair is a zero row on (x, y, psi) with no lower bound. The work is
-        :func:`_keepout_kernel`'s (compiled)."""
-        ko = cs.keep_out
-        assert ko is not None
-        offsets, radius = _disc_geometry(ko.ego_length, ko.ego_width)
-        if self._boxes_of is None or self._boxes_of[0] is not ko:
-            # the agents' boxes at states 1..T (T, M, 5), their yaws' cos / sin and validity:
-            # the same for every assembly of a call (kept with the call's KeepOut, so the
-            # identity test cannot meet a reused id)
-            boxes = np.ascontiguousarray(ko.agent_boxes[1:])
-            self._boxes_of = (
-                ko,
-                (boxes, np.cos(boxes[..., 2]), np.sin(boxes[..., 2]),
-                 np.ascontiguousarray(ko.valid[1:])),
+    def _position_rows(
+        self, lay: _Layout, cs: ConstraintSet | None, ks0: FloatArray, s_bar: FloatArray
+    ) -> tuple[FloatArray, ...]:
+        """The values and bounds of :func:`_position_rows_kernel` for the rows of ``lay`` at
+        the nominals ``s_bar (K, T+1, 5)``; without ``cs`` (the pattern) zeros of those
+        shapes. The keep-out's agent-box arrays (cos/sin of the yaws, contiguous copies) are
+        derived once per call's translated KeepOut (``_boxes_of``)."""
+        k_n, t_n = s_bar.shape[0], lay.t
+        n_sl = lay.slots
+        if cs is None:
+            return (
+                np.zeros((k_n, t_n, 2, 4)), np.zeros((k_n, t_n, 2)), np.zeros((k_n, t_n, 2)),
+                np.zeros((k_n, t_n, 3)), np.zeros((k_n, t_n)),
+                np.zeros((k_n, t_n, n_sl, 4)), np.zeros((k_n, t_n, n_sl)),
+                np.zeros((k_n, 4)), np.zeros((k_n, 2)), np.zeros((k_n, 2)),
             )  # fmt: skip
-        boxes, c_box, s_box, valid = self._boxes_of[1]
-        need = radius + ko.margin
-        cfg = self.config
-        return _keepout_kernel(
-            np.ascontiguousarray(cen_s),
-            np.ascontiguousarray(rear_s),
-            np.ascontiguousarray(psi_s),
-            np.ascontiguousarray(c_psi),
-            np.ascontiguousarray(s_psi),
-            boxes,
-            c_box,
-            s_box,
-            valid,
-            offsets,
-            self.params.b,
-            need,
-            need + cfg.keepout_activation,
-            cfg.keepout_max_push,
-            n_slots,
-        )
-
-    # ------------------------------------------------------------------ solvers
+        frame = _centres_kernel(s_bar, self.params.b)
+        flat = frame[0].reshape(-1, 2)
+        corr = _NO_CORRIDOR
+        if lay.has_corr:
+            co = cs.corridor
+            assert co is not None
+            s_c, _, _, nrm, foot = _project_kernel(*_polyline_args(co.ref_xy, co.frame), flat)
+            corr = (s_c, nrm, foot, co.frame.cum, co.right_offset, co.left_offset)
+        stop, s_lim = _NO_STOP, 0.0
+        if lay.has_stop:
+            sl = cs.stop_line
+            assert sl is not None
+            s_s, _, tang, _, _ = _project_kernel(*_polyline_args(sl.ref_xy, sl.frame), flat)
+            stop = (s_s, tang)
+            # the margin (solver tolerance) never asks for going back: an ego that starts
+            # within it of the line (stopped there) may stay or creep up to the line (a
+            # limit exactly at the start would leave only v = 0, a set without interior on
+            # which ADMM stalls); one already past the line has no feasible QP
+            s_lim = self._stop_limit(sl, ks_to_centre_state(ks0[0], self.params))[0]
+        keep, keep_par = _NO_AGENTS, (0.0, 0.0, 0.0, n_sl)
+        if lay.has_keep:
+            ko = cs.keep_out
+            assert ko is not None
+            offsets, radius = _disc_geometry(ko.ego_length, ko.ego_width)
+            if self._boxes_of is None or self._boxes_of[0] is not ko:
+                boxes = np.ascontiguousarray(ko.agent_boxes[1:])
+                self._boxes_of = (
+                    ko,
+                    (boxes, np.cos(boxes[..., 2]), np.sin(boxes[..., 2]),
+                     np.ascontiguousarray(ko.valid[1:])),
+                )  # fmt: skip
+            keep = (*self._boxes_of[1], offsets)
+            need = radius + ko.margin
+            cfg = self.config
+            keep_par = (need, need + cfg.keepout_activation, cfg.keepout_max_push, n_sl)
+        term = _NO_TERMINAL
+        if lay.has_term_xy:
+            assert cs.terminal is not None and cs.terminal.xy is not None
+            term = np.array([*cs.terminal.xy, cs.terminal.xy_tol], dtype=np.float64)
+        return _position_rows_kernel(
+            frame, self.params.b, corr, stop, s_lim, keep, keep_par, term,
+            (lay.has_corr, lay.has_stop, lay.has_keep, lay.has_term_xy),
+        )  # fmt: skip
 
     def _solve_one(
         self,

@@ -741,14 +741,25 @@ def test_keepout_agent_prefilter_changes_no_row() -> None:
     only = KeepOut(near, valid[:, :4], margin=0.3)
     sm = QPSmoother(P)
     psi = ref_s[:, 1:, 2]
-    cen = ref_s[:, 1:, :2]
-    rear = cen - P.b * np.stack((np.cos(psi), np.sin(psi)), axis=-1)
-    trig = (np.cos(psi), np.sin(psi))
-    c1, l1 = sm._keepout_rows(ConstraintSet(keep_out=both), rear, psi, cen, 3, *trig)
-    c2, l2 = sm._keepout_rows(ConstraintSet(keep_out=only), rear, psi, cen, 3, *trig)
+    rear = ref_s[:, 1:, :2] - P.b * np.stack((np.cos(psi), np.sin(psi)), axis=-1)
+    c1, l1 = keepout_rows(sm, both, rear, psi)
+    c2, l2 = keepout_rows(sm, only, rear, psi)
     assert np.isfinite(l2).sum() > 0
     np.testing.assert_array_equal(c1, c2)
     np.testing.assert_array_equal(l1, l2)
+
+
+def keepout_rows(
+    sm: QPSmoother, ko: KeepOut, rear: np.ndarray, psi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The smoother's keep-out rows ``(K, T, slots, 4)`` and lower bounds at nominals whose
+    states 1..T have rear axles ``rear (K, T, 2)`` and yaws ``psi (K, T)``."""
+    k_n, t_n = psi.shape
+    s_bar = np.zeros((k_n, t_n + 1, 5))
+    s_bar[:, 1:, :2], s_bar[:, 1:, 2] = rear, psi
+    cs = ConstraintSet(keep_out=ko)
+    rows = sm._position_rows(sm._layout(t_n, cs), cs, s_bar[:, 0], s_bar)
+    return rows[5], rows[6]
 
 
 def keepout_rows_reference(
@@ -830,11 +841,10 @@ def test_keepout_rows_equal_the_reference(seed: int) -> None:
     )
     boxes[1:, 0, :2] = cen[0, :, :] + 0.2  # a centre inside an agent's box
     ko = KeepOut(boxes, rng.random((t_n + 1, m_n)) < 0.8, margin=0.3)
-    sm = QPSmoother(P)
+    cen = rear + P.b * np.stack((np.cos(psi), np.sin(psi)), axis=-1)  # (the smoother's)
     for n_slots in (1, 3, 5):
-        got = sm._keepout_rows(
-            ConstraintSet(keep_out=ko), rear, psi, cen, n_slots, np.cos(psi), np.sin(psi)
-        )
+        sm = QPSmoother(P, SmootherConfig(keepout_slots=n_slots))
+        got = keepout_rows(sm, ko, rear, psi)
         want = keepout_rows_reference(ko, rear, psi, cen, n_slots)
         assert np.isfinite(want[1]).any()
         np.testing.assert_array_equal(got[0], want[0])
@@ -1238,7 +1248,8 @@ def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
     import solvers.qp_smoother as qps
 
     kernels = [
-        qps._keepout_kernel,
+        qps._centres_kernel,
+        qps._position_rows_kernel,  # (_keepout_kernel is compiled into it)
         qps._vehicle_rows_kernel,
         qps._ruiz_kernel,
         qps._rows_met_kernel,
