@@ -1053,9 +1053,9 @@ def ks_rollout_linearised(
     ks0, u = check_rollout_args(ks0, u)
     k_n, t_n = u.shape[0], u.shape[1]
     pre, uc, _, converged = _rollout_clip(ks0, u, dt, p, v_floor, steer_box)
-    if not (converged and k_n * t_n > 0 and (v_floor is None or _floor_keeps_clip(v_floor, dt, p))):
-        states, u_clipped = ks_rollout_fast(ks0, u, dt, p, substeps, v_floor, steer_box)
-        return (states, u_clipped, *ks_linearise(states[:, :-1], u_clipped, dt, p, substeps))
+    # (where the rollout's clipped inputs need not be a fixed point of ks_linearise's clip: the
+    # rollout, then ks_linearise itself)
+    fused = converged and k_n * t_n > 0 and (v_floor is None or _floor_keeps_clip(v_floor, dt, p))
     states, nxt, a_mat, b_mat = _ks_steps(
         kernel_array(ks0),
         pre.reshape(2, -1),
@@ -1065,11 +1065,14 @@ def ks_rollout_linearised(
         p.wheelbase,
         t_n,
         chained=True,
-        want_lin=True,
+        want_lin=fused,
     )
+    u_clipped = np.ascontiguousarray(uc.transpose(1, 2, 0))
+    if not fused:
+        return (states, u_clipped, *ks_linearise(states[:, :-1], u_clipped, dt, p, substeps))
     return (
         states,
-        np.ascontiguousarray(uc.transpose(1, 2, 0)),
+        u_clipped,
         nxt.reshape(k_n, t_n, 5),
         a_mat.reshape(k_n, t_n, 5, 5),
         b_mat.reshape(k_n, t_n, 5, 2),
