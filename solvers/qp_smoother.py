@@ -1727,10 +1727,14 @@ class QPSmoother:
         unchanged = np.zeros(k_n, dtype=bool)
         clipped = np.zeros(k_n, dtype=bool)
         over_budget = np.zeros(k_n, dtype=bool)
-        if warm is not None and cfg.skip_feasible and np.any(active):
+        idx = np.flatnonzero(active)
+        if warm is not None and cfg.skip_feasible and idx.size:
             # the same shortcut as without a warm start (the result must not depend on it):
-            # check the reference's own rollout, then start the others from the warm start
-            idx = np.flatnonzero(active)
+            # check the reference's own rollout, then start the others from the warm start. A
+            # reference that does not start at x0 is not its own rollout from there: only the
+            # others are rolled out (each on its own, so with the bits of the whole batch)
+            idx = idx[self._starts_at(x0f, ref_s[idx])]
+        if warm is not None and cfg.skip_feasible and idx.size:
             r_bar, ur_bar = ks_rollout_fast(
                 ks0[idx],
                 self._nominal_inputs(ref_c[idx], steer0f, dt),
@@ -2127,6 +2131,15 @@ class QPSmoother:
                 vehicle_bound_excess(s_bar[idx], u_bar[idx], self.params, v_floor) > cfg.repair_tol
             )
         return out
+
+    def _starts_at(self, x0: FloatArray, ref_s: FloatArray) -> NDArray[np.bool_]:
+        """``(K,)`` bool: the references ``ref_s (K, T+1, 4)`` start at the centre state ``x0
+        (4,)`` within ``skip_ref_tol`` (+1e-9 for the rollout's rear-axle round trip): those
+        that do not cannot pass :meth:`_tracks_reference`, whose rollouts start at ``x0``."""
+        err = np.abs(ref_s[:, 0] - x0)
+        err[:, 2] = np.abs(wrap_angle(ref_s[:, 0, 2] - x0[2]))
+        ok: NDArray[np.bool_] = err.max(axis=1) <= self.config.skip_ref_tol + 1e-9
+        return ok
 
     def _tracks_reference(
         self, s_bar: FloatArray, u_bar: FloatArray, ref_s: FloatArray, ref_c: FloatArray

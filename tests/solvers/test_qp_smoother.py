@@ -659,6 +659,23 @@ def test_feasible_rollout_reference_returned_unchanged() -> None:
     np.testing.assert_allclose(warm.states, res.states, atol=1e-12)
 
 
+def test_warm_shortcut_skips_only_references_that_do_not_start_at_x0() -> None:
+    # with a warm start the shortcut rolls out only the references that start at x0 (within
+    # skip_ref_tol): one 1e-3 m off there is smoothed; one 5e-5 m off is still its own rollout
+    # to the tolerance and kept; the kept ones get the bits of the call without a warm start
+    x0, s0, ref_s, ref_c = feasible_reference(4, k=4, v0=12.0)
+    ref_s = ref_s.copy()
+    ref_s[1, 0, 1] += 1e-3
+    ref_s[3, 0, 0] += 5e-5
+    cs = ConstraintSet.from_vehicle(P)
+    cold = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs)
+    warm = QPSmoother(P).smooth(x0, s0, ref_s, ref_c, DT, cs, warm_controls=ref_c[::-1].copy())
+    assert cold.unchanged.tolist() == [True, False, True, True]
+    np.testing.assert_array_equal(warm.unchanged, cold.unchanged)
+    np.testing.assert_array_equal(warm.states[warm.unchanged], cold.states[cold.unchanged])
+    assert warm.iterations[1] >= 1
+
+
 @pytest.mark.parametrize("backend", QP_BACKENDS)
 def test_straight_reference_unchanged_without_qp(backend: str) -> None:
     x0, ref_s, ref_c = straight(15.0)
