@@ -297,27 +297,33 @@ class SmoothResult:
 def first_copies(arrays: list[FloatArray], usable: NDArray[np.bool_]) -> IntArray:
     """``(K,)``: for each candidate ``k`` with ``usable[k]``, the first usable candidate whose
     rows ``a[k]`` of every array in ``arrays`` (each ``(K, ...)``) equal its own
-    (``np.array_equal``), if that is an earlier one; else -1. (A weighted sum of each row of
-    every array, the same operations for every row, finds the candidates that can be equal;
-    only those are compared.)"""
+    (``np.array_equal``) and that is no copy itself, if that is an earlier one; else -1
+    (compiled: :func:`_first_copies_kernel`, on the arrays' rows side by side)."""
     k_n = usable.shape[0]
+    if np.count_nonzero(usable) < 2:
+        return np.full(k_n, -1, dtype=np.int64)
+    rows = np.concatenate([np.asarray(a, dtype=np.float64).reshape(k_n, -1) for a in arrays], 1)
+    return _first_copies_kernel(rows, np.ascontiguousarray(usable, dtype=np.bool_))
+
+
+@numba.njit(cache=True)
+def _first_copies_kernel(rows: FloatArray, usable: NDArray[np.bool_]) -> IntArray:
+    """:func:`first_copies` on the rows ``(K, N)`` (element by element ``==``, so NaN equals
+    nothing and -0.0 equals 0.0, as ``np.array_equal``; the first difference ends a pair)."""
+    k_n, n = rows.shape
     out = np.full(k_n, -1, dtype=np.int64)
-    idx = np.flatnonzero(usable)
-    if idx.size < 2:
-        return out
-    keys = np.empty((idx.size, len(arrays)))
-    for col, a in enumerate(arrays):
-        flat = (a if idx.size == k_n else a[idx]).reshape(idx.size, -1)
-        keys[:, col] = (flat * np.linspace(1.0, 2.0, flat.shape[1])).sum(axis=1)  # not BLAS
-    same = (keys[:, None, :] == keys[None, :, :]).all(axis=2)
-    np.fill_diagonal(same, False)
-    if not same.any():
-        return out  # no two keys alike: no two candidates alike
-    for pos in range(1, idx.size):
-        k = int(idx[pos])
-        for q in np.flatnonzero(same[pos, :pos]).tolist():
-            j = int(idx[q])
-            if out[j] < 0 and all(np.array_equal(a[j], a[k]) for a in arrays):
+    for k in range(k_n):
+        if not usable[k]:
+            continue
+        for j in range(k):
+            if not usable[j] or out[j] >= 0:
+                continue
+            same = True
+            for i in range(n):
+                if rows[j, i] != rows[k, i]:
+                    same = False
+                    break
+            if same:
                 out[k] = j
                 break
     return out

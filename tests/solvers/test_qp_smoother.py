@@ -528,6 +528,12 @@ def test_first_copies_finds_identical_rows_only() -> None:
     usable[1] = False  # an unusable candidate is nobody's original: 5 copies 3
     np.testing.assert_array_equal(first_copies([a, b], usable), [-1, -1, -1, -1, -1, 3, -1])
     assert np.all(first_copies([a[:1], b[:1]], usable[:1]) == -1)
+    # NaN equals nothing (np.array_equal), -0.0 equals 0.0
+    a[2, 0, 0], a[6, 0, 0], b[2], b[6] = np.nan, np.nan, 0.0, -0.0
+    usable[:] = True
+    np.testing.assert_array_equal(first_copies([a, b], usable), [-1, -1, -1, 1, -1, 1, -1])
+    a[2, 0, 0] = a[6, 0, 0] = 1.5
+    np.testing.assert_array_equal(first_copies([a, b], usable), [-1, -1, -1, 1, -1, 1, 2])
 
 
 @pytest.mark.parametrize("backend", QP_BACKENDS)
@@ -1267,6 +1273,7 @@ def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
     kernels = [
         qps._centres_kernel,
         qps._position_rows_kernel,  # (_keepout_kernel is compiled into it)
+        qps._first_copies_kernel,
         qps._vehicle_rows_kernel,
         qps._ruiz_kernel,
         qps._rows_met_kernel,
