@@ -964,25 +964,24 @@ def _keepout_kernel(
     return vals, lo_out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _line_coeffs(
+    frame: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
+    b_rear: float,
+    k: int,
+    t: int,
     nx: float,
     ny: float,
-    cx: float,
-    cy: float,
-    rx: float,
-    ry: float,
-    psi: float,
-    dcx: float,
-    dcy: float,
 ) -> tuple[float, float]:
-    """The row ``(nx, ny) . c(s)`` linearised on (x, y, psi) of the rear axle: its psi
-    coefficient ``g = n . dc/dpsi`` and the constant ``n . c_bar - n . rear_bar - g psi_bar``
-    (the coefficients on x, y are nx, ny), at the centre ``c_bar = (cx, cy)``."""
-    g = nx * dcx + ny * dcy
-    const = nx * cx + ny * cy
-    const -= nx * rx + ny * ry
-    const -= g * psi
+    """The row ``(nx, ny) . c(s)`` at candidate k's state t + 1 (``frame``:
+    :func:`_centres_kernel`'s output) linearised on (x, y, psi) of the rear axle: its psi
+    coefficient ``g = n . dc/dpsi`` (dc/dpsi = b (-sin psi, cos psi)) and the constant
+    ``n . c_bar - n . rear_bar - g psi_bar`` (the coefficients on x, y are nx, ny)."""
+    cen, rear, psi, c_psi, s_psi = frame
+    g = nx * (b_rear * -s_psi[k, t]) + ny * (b_rear * c_psi[k, t])
+    const = nx * cen[k, t, 0] + ny * cen[k, t, 1]
+    const -= nx * rear[k, t, 0] + ny * rear[k, t, 1]
+    const -= g * psi[k, t]
     return g, const
 
 
@@ -1055,10 +1054,7 @@ def _position_rows_kernel(
             for t in range(t_n):
                 i = k * t_n + t
                 nx, ny = nrm[i, 0], nrm[i, 1]
-                g, const = _line_coeffs(
-                    nx, ny, cen[k, t, 0], cen[k, t, 1], rear[k, t, 0], rear[k, t, 1],
-                    psi[k, t], b_rear * -s_psi[k, t], b_rear * c_psi[k, t],
-                )  # fmt: skip
+                g, const = _line_coeffs(frame, b_rear, k, t, nx, ny)
                 const -= nx * foot[i, 0] + ny * foot[i, 1]
                 for r in range(2):
                     c_vals[k, t, r, 0], c_vals[k, t, r, 1], c_vals[k, t, r, 2] = nx, ny, g
@@ -1074,10 +1070,7 @@ def _position_rows_kernel(
             for t in range(t_n):
                 i = k * t_n + t
                 tx, ty = tang[i, 0], tang[i, 1]
-                g, const = _line_coeffs(
-                    tx, ty, cen[k, t, 0], cen[k, t, 1], rear[k, t, 0], rear[k, t, 1],
-                    psi[k, t], b_rear * -s_psi[k, t], b_rear * c_psi[k, t],
-                )  # fmt: skip
+                g, const = _line_coeffs(frame, b_rear, k, t, tx, ty)
                 const += s_arc[i]
                 const -= tx * cen[k, t, 0] + ty * cen[k, t, 1]
                 s_vals[k, t, 0], s_vals[k, t, 1], s_vals[k, t, 2] = tx, ty, g
