@@ -69,7 +69,6 @@ from solvers.dynamics import (
     KSIdx,
     VehicleParams,
     centre_state_to_ks,
-    centre_to_rear,
     ks_linearise,
     ks_rollout_fast,
     ks_rollout_linearised,
@@ -1515,6 +1514,94 @@ def warm_up_kernels() -> None:
     ks_rollout_fast(ks0, ref_c, dt, p, v_floor=0.0, steer_box=True, bounded=True)
 
 
+@numba.njit(cache=True, inline="always")
+def _np_mod(a: float, b: float) -> float:
+    """``np.mod(a, b)`` for floats (numpy's ``npy_divmod``: the remainder with the sign of b,
+    +-0 with b's sign)."""
+    m = np.fmod(a, b)
+    if m != 0.0:  # (NaN too, as numpy's C)
+        if (b < 0.0) != (m < 0.0):
+            m += b
+    else:
+        m = math.copysign(0.0, b)
+    return m
+
+
+@numba.njit(cache=True)
+def _cost_kernel(
+    ref_s: FloatArray,
+    ref_c: FloatArray,
+    yaw0: float,
+    b_rear: float,
+    p_indptr: IntArray,
+    p_indices: IntArray,
+    p_data: FloatArray,
+    n: int,
+    w_acc2: float,
+    has_a0: bool,
+    a0_term: float,
+    n_sl: int,
+    w_l1: float,
+) -> FloatArray:
+    """The linear costs ``(K, n)`` of :meth:`QPSmoother._q` (compiled: numba): the targets z_ref
+    (states ``x, y`` of the rear axle ``c - b (cos, sin)(psi_ref)``, the yaw unwrapped as
+    ``np.unwrap`` and shifted by ``2 pi round((yaw0 - yaw_0) / 2 pi)``, v, the angles with the
+    last held; the accelerations), ``q = -P z_ref`` with P ``(n, n)`` in CSC summed as scipy's
+    ``csc_matvecs`` (column by column), the accelerations' entries replaced by ``w_acc2 a``
+    (``w_acc2 = -2 w_accel``), ``a0_term`` taken off the first one with ``has_a0`` and the
+    ``n_sl`` slacks' costs ``w_l1``. numpy's and scipy's arithmetic in their order: the same
+    bits."""
+    k_n, t1 = ref_s.shape[0], ref_s.shape[1]
+    t_n = t1 - 1
+    ns = 5 * t1
+    period = 2.0 * np.pi
+    half = period / 2.0
+    z = np.zeros((n, k_n))  # z_ref transposed, C order (what scipy multiplies)
+    yaw = np.empty(t1)
+    for k in range(k_n):
+        # np.unwrap(ref_s[k, :, 2]) (discont = period / 2)
+        yaw[0] = ref_s[k, 0, 2]
+        acc = 0.0
+        for t in range(1, t1):
+            dd = ref_s[k, t, 2] - ref_s[k, t - 1, 2]
+            ddmod = _np_mod(dd - -half, period) + -half
+            if ddmod == -half and dd > 0.0:
+                ddmod = half
+            corr = ddmod - dd
+            if abs(dd) < half:
+                corr = 0.0
+            acc = corr if t == 1 else acc + corr
+            yaw[t] = ref_s[k, t, 2] + acc
+        shift = 2.0 * np.pi * np.rint((yaw0 - yaw[0]) / (2.0 * np.pi))
+        for t in range(t1):
+            psi = ref_s[k, t, 2]
+            z[5 * t, k] = ref_s[k, t, 0] - b_rear * np.cos(psi)
+            z[5 * t + 1, k] = ref_s[k, t, 1] - b_rear * np.sin(psi)
+            z[5 * t + 2, k] = yaw[t] + shift
+            z[5 * t + 3, k] = ref_s[k, t, 3]
+            z[5 * t + 4, k] = ref_c[k, min(t, t_n - 1), 1]
+        for t in range(t_n):
+            z[ns + 2 * t, k] = ref_c[k, t, 0]
+    pz = np.zeros((n, k_n))
+    for j in range(n):
+        for ii in range(p_indptr[j], p_indptr[j + 1]):
+            i = p_indices[ii]
+            a = p_data[ii]
+            for v in range(k_n):
+                pz[i, v] += a * z[j, v]
+    q = np.empty((k_n, n))
+    for k in range(k_n):
+        for i in range(n):
+            q[k, i] = -pz[i, k]
+        for t in range(t_n):
+            q[k, ns + 2 * t] = w_acc2 * ref_c[k, t, 0]
+        if has_a0:
+            q[k, ns] -= a0_term
+        for i in range(n - n_sl, n):
+            q[k, i] = w_l1
+    return q
+
+
 class QPSmoother:
     """Batched OSQP LTV-QP smoother; see the module docstring for the problem.
 
@@ -1694,7 +1781,6 @@ class QPSmoother:
             crossing &= finite
             if crossing.any():
                 tracked = held
-        targets = self._targets(x0f, tracked, ref_c)
         v_floor = None
         if constraints.speed is not None and constraints.speed.v_min >= 0.0:
             v_floor = constraints.speed.v_min
@@ -1766,7 +1852,7 @@ class QPSmoother:
         use_scaling = cfg.backend == "osqp"
         scale: tuple[FloatArray, FloatArray, float, FloatArray, FloatArray] | None = None
         y_fac: FloatArray | None = None  # with ``scale``: the duals' factors
-        q_vec = self._q(layout, targets, struct, dt, a0f)
+        q_vec = self._q(layout, x0f, tracked, ref_c, struct, dt, a0f)
         self.last_qp = []
         n_fixed = layout.ns + NU * t_n
         usable = (SolveStatus.SOLVED, SolveStatus.INACCURATE, SolveStatus.MAX_ITER)
@@ -2335,53 +2421,30 @@ class QPSmoother:
 
     # ------------------------------------------------------------------ data
 
-    def _targets(self, x0: FloatArray, ref_s: FloatArray, ref_c: FloatArray) -> dict[str, Any]:
-        """Tracking targets in KS coordinates: rear-axle position, unwrapped yaw, speed, angle."""
-        p = self.params
-        yaw = np.unwrap(ref_s[..., 2], axis=1)
-        yaw += 2.0 * np.pi * np.round((x0[2] - yaw[:, :1]) / (2.0 * np.pi))
-        rear = centre_to_rear(ref_s[..., :2], ref_s[..., 2], p.b)
-        steer = np.concatenate((ref_c[..., 1], ref_c[:, -1:, 1]), axis=1)  # (K, T+1)
-        return {
-            "rear": rear,
-            "yaw": yaw,
-            "v": ref_s[..., 3],
-            "steer": steer,
-            "accel": ref_c[..., 0],
-        }
-
     def _q(
         self,
         layout: _Layout,
-        tg: dict[str, Any],
+        x0: FloatArray,
+        ref_s: FloatArray,
+        ref_c: FloatArray,
         struct: _Structure,
         dt: float,
         accel0: float | None,
     ) -> FloatArray:
+        """The QPs' linear costs ``(K, n)`` for tracking the references (:func:`_cost_kernel`):
+        centre states ``ref_s (K, T+1, 4)`` as KS targets (rear axle, yaw unwrapped along the
+        reference and shifted by whole turns to the start's ``x0[2]``, speed, angle; the last
+        angle held), accelerations ``ref_c[..., 0]``."""
         cfg = self.config
-        k_n = tg["v"].shape[0]
         t_n = layout.t
-        z_ref = np.zeros((k_n, layout.n))
-        s_ref = np.zeros((k_n, t_n + 1, NX))
-        s_ref[..., KSIdx.X] = tg["rear"][..., 0]
-        s_ref[..., KSIdx.Y] = tg["rear"][..., 1]
-        s_ref[..., KSIdx.YAW] = tg["yaw"]
-        s_ref[..., KSIdx.V] = tg["v"]
-        s_ref[..., KSIdx.STEER] = tg["steer"]
-        z_ref[:, : layout.ns] = s_ref.reshape(k_n, -1)
-        z_ref[:, layout.u(np.arange(t_n), 0)] = tg["accel"]
-        # q = -P z_ref for the tracking part (the jerk/rate parts have zero targets except accel)
-        q = -(struct.p_full @ z_ref.T).T
-        # the difference terms should not pull toward the reference accel differences: remove
-        # their contribution by using only the diagonal accel weight for the accel target
-        acc_idx = layout.u(np.arange(t_n), 0)
-        q[:, acc_idx] = -2.0 * cfg.w_accel * tg["accel"]
-        if accel0 is not None and layout.has_a0:
-            q[:, layout.u(0, 0)] -= 2.0 * cfg.w_jerk / dt**2 * accel0
-        n_sl = layout.n - layout.ns - NU * t_n
-        if n_sl:
-            q[:, layout.n - n_sl :] = cfg.w_slack_l1
-        return np.ascontiguousarray(q)
+        has_a0 = accel0 is not None and layout.has_a0
+        a0_term = 2.0 * cfg.w_jerk / dt**2 * accel0 if has_a0 and accel0 is not None else 0.0
+        p = struct.p_full
+        return _cost_kernel(
+            kernel_array(ref_s), kernel_array(ref_c), float(x0[2]), self.params.b, p.indptr,
+            p.indices, p.data, layout.n, -2.0 * cfg.w_accel, has_a0, a0_term,
+            layout.n - layout.ns - NU * t_n, cfg.w_slack_l1,
+        )  # fmt: skip
 
     def _constraint_values(
         self,

@@ -1,13 +1,14 @@
-"""The smoother's rows on the centre position (corridor, stop line, keep-out, terminal box):
-the compiled kernel against the numpy formulation it replaced (round 23), bit for bit."""
+"""The smoother's compiled QP data against the numpy formulations they replaced (round 23),
+bit for bit: the rows on the centre position (corridor, stop line, keep-out, terminal box) and
+the linear costs of tracking the references."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from solvers.constraints import ConstraintSet, Corridor, KeepOut, StopLine, Terminal
-from solvers.dynamics import VehicleParams, ks_to_centre_state
+from solvers.constraints import ConstraintSet, Corridor, JerkBounds, KeepOut, StopLine, Terminal
+from solvers.dynamics import VehicleParams, centre_to_rear, ks_to_centre_state
 from solvers.geometry import interp_along, project_to_polyline
 from solvers.qp_smoother import QPSmoother, _disc_geometry, _keepout_kernel
 
@@ -132,3 +133,67 @@ def test_position_rows_kernel_is_the_numpy_formulation_bit_for_bit(k_n: int, t_n
 
 def _fields(lay: object) -> tuple[bool, bool, bool, bool]:
     return (lay.has_corr, lay.has_stop, lay.has_keep, lay.has_term_xy)  # type: ignore[attr-defined]
+
+
+def _q_numpy(
+    sm: QPSmoother,
+    lay: object,
+    x0: np.ndarray,
+    ref_s: np.ndarray,
+    ref_c: np.ndarray,
+    struct: object,
+    dt: float,
+    accel0: float | None,
+) -> np.ndarray:
+    """The numpy formulation of ``QPSmoother._q`` (with its ``_targets``) before round 23."""
+    cfg = sm.config
+    yaw = np.unwrap(ref_s[..., 2], axis=1)
+    yaw += 2.0 * np.pi * np.round((x0[2] - yaw[:, :1]) / (2.0 * np.pi))
+    rear = centre_to_rear(ref_s[..., :2], ref_s[..., 2], P.b)
+    steer = np.concatenate((ref_c[..., 1], ref_c[:, -1:, 1]), axis=1)
+    k_n, t_n = ref_c.shape[0], ref_c.shape[1]
+    n, ns = lay.n, lay.ns  # type: ignore[attr-defined]
+    z_ref = np.zeros((k_n, n))
+    s_ref = np.zeros((k_n, t_n + 1, 5))
+    s_ref[..., 0], s_ref[..., 1], s_ref[..., 2] = rear[..., 0], rear[..., 1], yaw
+    s_ref[..., 3], s_ref[..., 4] = ref_s[..., 3], steer
+    z_ref[:, :ns] = s_ref.reshape(k_n, -1)
+    acc_idx = ns + 2 * np.arange(t_n)
+    z_ref[:, acc_idx] = ref_c[..., 0]
+    q = -(struct.p_full @ z_ref.T).T  # type: ignore[attr-defined]
+    q[:, acc_idx] = -2.0 * cfg.w_accel * ref_c[..., 0]
+    if accel0 is not None and lay.has_a0:  # type: ignore[attr-defined]
+        q[:, ns] -= 2.0 * cfg.w_jerk / dt**2 * accel0
+    n_sl = n - ns - 2 * t_n
+    if n_sl:
+        q[:, n - n_sl :] = cfg.w_slack_l1
+    return np.ascontiguousarray(q)
+
+
+@pytest.mark.parametrize(("k_n", "t_n"), [(1, 1), (5, 12), (18, 30)])
+def test_cost_kernel_is_the_numpy_formulation_bit_for_bit(k_n: int, t_n: int) -> None:
+    # yaws that cross +-pi (np.unwrap's turns, its boundary case of exactly pi), starts whole
+    # turns away, with and without a first-step jerk term and slack variables
+    sm = QPSmoother(P)
+    dt = 0.1
+    rng = np.random.default_rng(k_n * 100 + t_n)
+    for trial in range(8):
+        ks0, s_bar, cs = _case(trial, k_n, t_n)
+        ref_s = np.concatenate((s_bar[..., :2], s_bar[..., 2:4]), axis=-1).copy()
+        ref_s[..., 2] = np.pi - 0.3 + rng.normal(0.0, 0.4, (k_n, t_n + 1)).cumsum(axis=1)
+        ref_s[..., 2] = (ref_s[..., 2] + np.pi) % (2.0 * np.pi) - np.pi  # (wrapped)
+        if t_n > 1:
+            ref_s[0, 1, 2] = ref_s[0, 0, 2] + np.pi  # a step of exactly pi
+        ref_c = rng.normal(0.0, 1.0, (k_n, t_n, 2))
+        x0 = ref_s[0, 0].copy()
+        x0[2] += 2.0 * np.pi * rng.integers(-3, 4)
+        for c, accel0 in (
+            (ConstraintSet.from_vehicle(P), None),
+            (cs.with_(jerk=JerkBounds()), 0.7),
+            (ConstraintSet.from_vehicle(P).with_(jerk=JerkBounds()), -1.3),
+        ):
+            lay = sm._layout(t_n, c, accel0 is not None)
+            struct = sm._structure(lay, dt, k_n)
+            got = sm._q(lay, x0, ref_s, ref_c, struct, dt, accel0)
+            want = _q_numpy(sm, lay, x0, ref_s, ref_c, struct, dt, accel0)
+            np.testing.assert_array_equal(got, want)
