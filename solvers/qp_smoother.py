@@ -426,6 +426,15 @@ class _Layout:
         return self.ns + NU * self.t + self.n_corr + self.n_keep + np.asarray(i) - 1
 
 
+@numba.njit(cache=True)
+def _scatter_columns(out: FloatArray, dest: IntArray, vals: FloatArray) -> None:
+    """``out[:, dest] = vals`` for ``vals (K, len(dest))`` (compiled: numba; a plain copy, so the
+    same values as numpy's fancy assignment, in half its time at the assemblies' sizes)."""
+    for k in range(out.shape[0]):
+        for i in range(dest.size):
+            out[k, dest[i]] = vals[k, i]
+
+
 class _Blocks:
     """Accumulates constraint rows.
 
@@ -460,7 +469,7 @@ class _Blocks:
         if st is not None:
             b = self.n_blocks
             if not st.block_const[b]:
-                self.ax[:, st.block_dest[b]] = vals
+                _scatter_columns(self.ax, st.block_dest[b], np.ascontiguousarray(vals))
             self.lo_out[:, self.m : self.m + n_rows] = lo
             self.hi_out[:, self.m : self.m + n_rows] = hi
             self.m += n_rows

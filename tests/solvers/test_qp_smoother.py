@@ -1275,6 +1275,7 @@ def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
         qps._position_rows_kernel,  # (_keepout_kernel is compiled into it)
         qps._first_copies_kernel,
         qps._cost_kernel,
+        qps._scatter_columns,
         qps._vehicle_rows_kernel,
         qps._ruiz_kernel,
         qps._rows_met_kernel,
