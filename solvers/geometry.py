@@ -169,21 +169,30 @@ def project_to_polyline(
     if pts.ndim < 1 or pts.shape[-1] != 2:
         raise ValueError(f"pts must have shape (..., 2), got {pts.shape}")
     shape = pts.shape[:-1]
-    s, d, tg, nm, foot = _project_kernel(
-        kernel_array(ref_xy),
-        fr.seg_len,
-        fr.tangent,
-        fr.cum,
-        fr.block_lo,
-        fr.block_hi,
-        kernel_array(pts.reshape(-1, 2)),
-    )
+    s, d, tg, nm, foot = project_flat(ref_xy, fr, pts.reshape(-1, 2))
     return Projection(
         s=s.reshape(shape),
         d=d.reshape(shape),
         tangent=tg.reshape(*shape, 2),
         normal=nm.reshape(*shape, 2),
         foot=foot.reshape(*shape, 2),
+    )
+
+
+def project_flat(
+    ref_xy: FloatArray, frame: PolylineFrame, flat: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`project_to_polyline` of points ``flat (N, 2)`` onto a checked polyline with its
+    frame, as flat arrays: arc length ``(N,)``, offset ``(N,)``, tangent, normal and foot point
+    ``(N, 2)`` (no checks, no reshaping: for callers that hold both, e.g. the smoother)."""
+    return _project_kernel(
+        kernel_array(ref_xy),
+        frame.seg_len,
+        frame.tangent,
+        frame.cum,
+        frame.block_lo,
+        frame.block_hi,
+        kernel_array(flat),
     )
 
 

@@ -77,8 +77,8 @@ from solvers.dynamics import (
     steer_rates,
 )
 from solvers.geometry import (
-    _project_kernel,
     kernel_array,
+    project_flat,
     project_to_polyline,
     wrap_angle,
 )
@@ -785,16 +785,6 @@ def _disc_geometry(length: float, width: float) -> tuple[FloatArray, float]:
     """Three discs covering an ``length x width`` box: centre offsets (3,) [m], radius [m]."""
     offsets = np.array([-length / 3.0, 0.0, length / 3.0])
     return offsets, float(np.hypot(length / 6.0, width / 2.0))
-
-
-def _polyline_args(
-    ref_xy: FloatArray, frame: Any
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """A polyline and its frame as :func:`~solvers.geometry._project_kernel` takes them."""
-    return (
-        kernel_array(ref_xy), frame.seg_len, frame.tangent, frame.cum, frame.block_lo,
-        frame.block_hi,
-    )  # fmt: skip
 
 
 # the arguments of _position_rows_kernel for a row kind that is absent (of the right types)
@@ -1821,38 +1811,38 @@ class QPSmoother:
         unchanged = np.zeros(k_n, dtype=bool)
         clipped = np.zeros(k_n, dtype=bool)
         over_budget = np.zeros(k_n, dtype=bool)
-        idx = np.flatnonzero(active)
-        if warm is not None and cfg.skip_feasible and idx.size:
+        if warm is not None and cfg.skip_feasible and np.any(active):
             # the same shortcut as without a warm start (the result must not depend on it):
             # check the reference's own rollout, then start the others from the warm start. A
             # reference that does not start at x0 is not its own rollout from there: only the
             # others are rolled out (each on its own, so with the bits of the whole batch)
+            idx = np.flatnonzero(active)
             idx = idx[self._starts_at(x0f, ref_s[idx])]
-        if warm is not None and cfg.skip_feasible and idx.size:
-            r_bar, ur_bar = ks_rollout_fast(
-                ks0[idx],
-                self._nominal_inputs(ref_c[idx], steer0f, dt),
-                dt,
-                p,
-                v_floor=v_floor,
-                steer_box=True,
-            )
-            close = self._tracks_reference(r_bar, ur_bar, ref_s[idx], ref_c[idx])
-            # only references whose rollout reproduces them can be kept: linearise just those
-            sel = np.flatnonzero(close)
-            if sel.size:
-                r_bar, ur_bar, idx = r_bar[sel], ur_bar[sel], idx[sel]
-                nxt, a_mat, b_mat = ks_linearise(r_bar[:, :-1], ur_bar, dt, p)
-                aff = _step_offsets(nxt, a_mat, b_mat, r_bar, ur_bar)
-                vals, lo, hi = self._constraint_values(
-                    struct, constraints, ks0[idx], r_bar, ur_bar, a_mat, b_mat, aff, dt, a0f
+            if idx.size:
+                r_bar, ur_bar = ks_rollout_fast(
+                    ks0[idx],
+                    self._nominal_inputs(ref_c[idx], steer0f, dt),
+                    dt,
+                    p,
+                    v_floor=v_floor,
+                    steer_box=True,
                 )
-                keep = self._rows_met(struct, vals, lo, hi, r_bar, ur_bar)
-                kept = idx[keep]
-                s_bar[kept], u_bar[kept] = r_bar[keep], ur_bar[keep]
-                unchanged[kept] = True
-                active[kept] = False
-                lin_ok[kept] = False
+                close = self._tracks_reference(r_bar, ur_bar, ref_s[idx], ref_c[idx])
+                # only references whose rollout reproduces them can be kept: linearise just those
+                sel = np.flatnonzero(close)
+                if sel.size:
+                    r_bar, ur_bar, idx = r_bar[sel], ur_bar[sel], idx[sel]
+                    nxt, a_mat, b_mat = ks_linearise(r_bar[:, :-1], ur_bar, dt, p)
+                    aff = _step_offsets(nxt, a_mat, b_mat, r_bar, ur_bar)
+                    vals, lo, hi = self._constraint_values(
+                        struct, constraints, ks0[idx], r_bar, ur_bar, a_mat, b_mat, aff, dt, a0f
+                    )
+                    keep = self._rows_met(struct, vals, lo, hi, r_bar, ur_bar)
+                    kept = idx[keep]
+                    s_bar[kept], u_bar[kept] = r_bar[keep], ur_bar[keep]
+                    unchanged[kept] = True
+                    active[kept] = False
+                    lin_ok[kept] = False
         duals: list[FloatArray | None] = [None] * k_n  # (in the scaled QP's units)
         primals = np.zeros((k_n, struct.layout.n))  # the slots' last iterates (unscaled)
         has_primal = np.zeros(k_n, dtype=bool)
@@ -2603,13 +2593,13 @@ class QPSmoother:
         if lay.has_corr:
             co = cs.corridor
             assert co is not None
-            s_c, _, _, nrm, foot = _project_kernel(*_polyline_args(co.ref_xy, co.frame), flat)
+            s_c, _, _, nrm, foot = project_flat(co.ref_xy, co.frame, flat)
             corr = (s_c, nrm, foot, co.frame.cum, co.right_offset, co.left_offset)
         stop, s_lim = _NO_STOP, 0.0
         if lay.has_stop:
             sl = cs.stop_line
             assert sl is not None
-            s_s, _, tang, _, _ = _project_kernel(*_polyline_args(sl.ref_xy, sl.frame), flat)
+            s_s, _, tang, _, _ = project_flat(sl.ref_xy, sl.frame, flat)
             stop = (s_s, tang)
             # the margin (solver tolerance) never asks for going back: an ego that starts
             # within it of the line (stopped there) may stay or creep up to the line (a
@@ -2622,6 +2612,9 @@ class QPSmoother:
             assert ko is not None
             offsets, radius = _disc_geometry(ko.ego_length, ko.ego_width)
             if self._boxes_of is None or self._boxes_of[0] is not ko:
+                # the agents' boxes at states 1..T (T, M, 5), their yaws' cos / sin and
+                # validity: the same for every assembly of a call (kept with the call's
+                # KeepOut, so the identity test cannot meet a reused id)
                 boxes = np.ascontiguousarray(ko.agent_boxes[1:])
                 self._boxes_of = (
                     ko,
