@@ -744,15 +744,14 @@ def _rollout_clip(
     v_floor: float | None,
     steer_box: bool,
     bounded: bool = False,
-) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
-    """The input clipping of :func:`ks_rollout_fast`: ``(pre, uc, vd0, converged)`` with the speed
+) -> tuple[FloatArray, FloatArray, bool]:
+    """The input clipping of :func:`ks_rollout_fast`: ``(pre, uc, converged)`` with the speed
     and steering at every step start ``pre (2, K, T)``, the clipped inputs ``uc (2, K, T)``
-    (accel, steering rate), the initial speed and steering ``vd0 (2, K)``, and whether the
-    fixed point was reached (it always is within T passes unless an input or state is NaN);
-    ``bounded``: :func:`_sequential_clip` instead."""
+    (accel, steering rate), and whether the fixed point was reached (it always is within T
+    passes unless an input or state is NaN); ``bounded``: :func:`_sequential_clip` instead."""
     if bounded:
         return _sequential_clip(ks0, u, dt, p, v_floor, steer_box)
-    pre, uc, vd0, converged = _clip_kernel(
+    pre, uc, converged = _clip_kernel(
         kernel_array(ks0),
         kernel_array(u),
         float(dt),
@@ -760,7 +759,7 @@ def _rollout_clip(
         np.nan if v_floor is None else float(v_floor),
         steer_box,
     )
-    return pre, uc, vd0, bool(converged)
+    return pre, uc, bool(converged)
 
 
 @numba.njit(cache=True, inline="always")
@@ -784,7 +783,7 @@ def _clip_kernel(
     lim: FloatArray,
     v_floor: float,
     steer_box: bool,
-) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
+) -> tuple[FloatArray, FloatArray, bool]:
     """The clipping fixed point of :func:`_rollout_clip` (compiled: numba): ``lim`` as
     :func:`_clip_limits`, ``v_floor`` NaN for none. Per pass, the speed and steering at every
     step start under the current inputs (cumulative sums, scaled by dt, plus the start: numpy's
@@ -821,7 +820,7 @@ def _clip_kernel(
         uc, new = new, uc
     else:
         _pre_step_states(pre, uc, vd0, dt)  # (pre was from the inputs before the last pass)
-    return pre, uc, vd0, converged
+    return pre, uc, converged
 
 
 def _sequential_clip(
@@ -831,7 +830,7 @@ def _sequential_clip(
     p: VehicleParams,
     v_floor: float | None,
     steer_box: bool,
-) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
+) -> tuple[FloatArray, FloatArray, bool]:
     """:func:`_rollout_clip` with the rules of ``ks_rollout_fast(bounded=True)``, step by step
     (the friction rule couples a step's acceleration and the next step's steering, so the
     all-steps fixed point need not settle):
@@ -879,7 +878,7 @@ def _sequential_clip(
             pre[0, :, i + 1] = v_next
             pre[1, :, i + 1] = d + rate * dt
         uc[:, :, i] = step
-    return pre, uc, vd0, True
+    return pre, uc, True
 
 
 def ks_rollout_fast(
@@ -934,7 +933,7 @@ def ks_rollout_fast(
     """
     check_step_args(dt, substeps, v_floor)
     ks0, u = check_rollout_args(ks0, u)
-    pre, uc, _, _ = _rollout_clip(ks0, u, dt, p, v_floor, steer_box, bounded)
+    pre, uc, _ = _rollout_clip(ks0, u, dt, p, v_floor, steer_box, bounded)
     states = _ks_steps(
         kernel_array(ks0),
         pre.reshape(2, -1),
@@ -1052,7 +1051,7 @@ def ks_rollout_linearised(
     check_step_args(dt, substeps, v_floor)
     ks0, u = check_rollout_args(ks0, u)
     k_n, t_n = u.shape[0], u.shape[1]
-    pre, uc, _, converged = _rollout_clip(ks0, u, dt, p, v_floor, steer_box)
+    pre, uc, converged = _rollout_clip(ks0, u, dt, p, v_floor, steer_box)
     # (where the rollout's clipped inputs need not be a fixed point of ks_linearise's clip: the
     # rollout, then ks_linearise itself)
     fused = converged and k_n * t_n > 0 and (v_floor is None or _floor_keeps_clip(v_floor, dt, p))
