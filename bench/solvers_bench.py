@@ -17,6 +17,9 @@ K=18/T=30 and K=20/T=40 (references that are exact KS rollouts, :func:`make_roll
   the data is absent);
 * the smoother's per-candidate time against the CasADi refiner (sqpmethod+qrqp and IPOPT) and
   the qpsolvers back ends on the same candidates;
+* how far the smoother's answers are from exact ones (the same SQP with exact QP solves, and
+  the nonlinear problem's optimum) per OSQP tolerance and SQP iterations, with the cost of each
+  (:func:`bench_accuracy`);
 * numpy separating-axis collision against python-fcl on the same K x T x M boxes.
 
 Ratios are against baselines measured in the same run; no wall-clock time is asserted.
@@ -601,6 +604,123 @@ def bench_backends(repeats: int, k: int = 18, t: int = 30) -> dict[str, Any]:
     return out
 
 
+#: OSQP tolerance (eps_abs = eps_rel), SQP iterations and OSQP iteration cap of
+#: :func:`bench_accuracy`; the first is the default configuration (tighter tolerances get a
+#: higher cap: at the default 200 they end MAX_ITER instead)
+ACCURACY_SETTINGS: tuple[tuple[float, int, int], ...] = (
+    (1e-4, 2, 200),
+    (1e-5, 2, 1000),
+    (1e-6, 2, 4000),
+    (1e-4, 3, 200),
+    (1e-5, 3, 1000),
+    (1e-6, 3, 4000),
+)
+
+
+def _gap_stats(gaps: list[float]) -> dict[str, float | int]:
+    """Median, p90 and max of per-candidate gaps [m] (nan for none)."""
+    if not gaps:
+        return {"n": 0, "median_m": float("nan"), "p90_m": float("nan"), "max_m": float("nan")}
+    a = np.asarray(gaps)
+    return {
+        "n": int(a.size),
+        "median_m": float(np.median(a)),
+        "p90_m": float(np.percentile(a, 90)),
+        "max_m": float(a.max()),
+    }
+
+
+def bench_accuracy(
+    k: int = 18,
+    t: int = 30,
+    repeats: int = 3,
+    settings: tuple[tuple[float, int, int], ...] = ACCURACY_SETTINGS,
+) -> dict[str, Any]:
+    """How far the smoother's answers are from exact ones, per OSQP tolerance and SQP iterations.
+
+    Every candidate of the K/T scene (:func:`make_scene`), as a new smoother's first call, with
+    OSQP at eps_abs = eps_rel = ``eps``, ``n_sqp`` SQP iterations and ``max_iter`` OSQP
+    iterations per QP, against two references:
+
+    * the same smoother with exact QP solves (back end ``qpsolvers:clarabel``, an interior-point
+      method, where installed; else OSQP at 1e-9): the error of OSQP's tolerance alone;
+    * the optimum of the nonlinear problem (the IPOPT refiner at tol 1e-8, warm-started from the
+      exact-QP answer with 3 SQP iterations; candidates it does not solve are left out): the
+      error of stopping the SQP after ``n_sqp`` iterations as well. The smoother caps the
+      keep-out's demanded distance gain per SQP iteration (``keepout_max_push``), so candidates
+      driving into an agent are far from it after 2-3 iterations: a p90 / max in metres is that,
+      not the tolerance.
+
+    Per setting: the largest state difference [m, rad, m/s] per candidate (median, p90, max),
+    OSQP iterations summed, statuses, and the call's median time (``repeats`` calls, each after
+    :meth:`QPSmoother.reset`) with its ratio to the first setting's, measured in the same run.
+    """
+    from solvers.nlp_refiner import NLPRefiner, RefinerConfig
+
+    sc = make_scene(k, t, 50)
+    p, cs, x0, s0 = sc["params"], sc["constraints"], sc["x0"], sc["steer0"]
+    args = (x0, s0, sc["ref_states"], sc["ref_controls"], DT, cs)
+    exact_backend = "qpsolvers:clarabel" if find_spec("clarabel") is not None else None
+
+    def exact_cfg(n_sqp: int) -> SmootherConfig:
+        if exact_backend is not None:
+            return SmootherConfig(n_sqp_iter=n_sqp, backend=exact_backend)
+        return SmootherConfig(n_sqp_iter=n_sqp, eps_abs=1e-9, eps_rel=1e-9, max_iter=100_000)
+
+    exact = {n: QPSmoother(p, exact_cfg(n)).smooth(*args) for n in sorted({s[1] for s in settings})}
+    best = exact[3] if 3 in exact else exact[max(exact)]
+    ipopt = NLPRefiner(p, RefinerConfig(solver="ipopt", time_budget_s=10.0, tol=1e-8))
+    nlp = [
+        ipopt.refine(
+            x0, s0, args[2][i : i + 1], args[3][i : i + 1], DT, cs,
+            warm=(best.states[i : i + 1], best.controls[i : i + 1]),
+        )
+        for i in range(k)
+    ]  # fmt: skip
+    nlp_ok = [i for i in range(k) if nlp[i].status[0] == SolveStatus.SOLVED]
+
+    def to_nlp(states: np.ndarray) -> dict[str, float | int]:
+        return _gap_stats([float(np.abs(states[i] - nlp[i].states[0]).max()) for i in nlp_ok])
+
+    out: dict[str, Any] = {
+        "K": k,
+        "T": t,
+        "exact_qp_backend": exact_backend or "osqp eps 1e-9",
+        "nlp_solved": len(nlp_ok),
+        # the SQP's own error: exact QPs, n_sqp iterations, against the NLP optimum
+        "exact_qp_gap_to_nlp_optimum": {str(n): to_nlp(r.states) for n, r in exact.items()},
+        "settings": [],
+    }
+    base_ms = None
+    default = SmootherConfig()
+    for eps, n_sqp, max_iter in settings:
+        cfg = SmootherConfig(n_sqp_iter=n_sqp, eps_abs=eps, eps_rel=eps, max_iter=max_iter)
+        sm = QPSmoother(p, cfg)
+        res = sm.smooth(*args)
+        times = []
+        for _ in range(repeats):
+            sm.reset()
+            times += _time(lambda sm=sm: sm.smooth(*args), 1)
+        st = _stats(times)
+        base_ms = st["median_ms"] if base_ms is None else base_ms
+        gap_qp = np.abs(res.states - exact[n_sqp].states).max(axis=(1, 2))
+        out["settings"].append(
+            {
+                "eps": eps,
+                "n_sqp_iter": n_sqp,
+                "max_iter": max_iter,
+                "default": cfg == default,
+                "osqp_iterations": int(res.qp_iterations.sum()),
+                "status_counts": np.bincount(res.status, minlength=5).tolist(),
+                "gap_to_exact_qp": _gap_stats(gap_qp.tolist()),
+                "gap_to_nlp_optimum": to_nlp(res.states),
+                "call": st,
+                "time_ratio_vs_first": st["median_ms"] / base_ms,
+            }
+        )
+    return out
+
+
 def _collision_case(k: int, t: int, repeats: int) -> dict[str, Any]:
     sc = make_scene(k, t, 50)
     boxes = state_boxes(sc["ref_states"], sc["params"].length, sc["params"].width)
@@ -626,6 +746,10 @@ def _collision_case(k: int, t: int, repeats: int) -> dict[str, Any]:
 def bench_collision(repeats: int) -> dict[str, Any]:
     """numpy SAT vs python-fcl on the same K x (T+1) x M box pairs."""
     return {f"K{k}_T{t}": _collision_case(k, t, repeats) for k, t in ((18, 30), (60, 50))}
+
+
+def _gaps(g: dict[str, float | int]) -> str:
+    return f"{g['median_m']:.1e} / {g['p90_m']:.1e} / {g['max_m']:.1e}"
 
 
 def _print(results: dict[str, Any]) -> None:
@@ -698,6 +822,23 @@ def _print(results: dict[str, Any]) -> None:
                 f" {r['sum_ms']:.0f} ms | statuses {r['status_counts']} | SQP its"
                 f" {r['sqp_iterations']} | gap to IPOPT {r['max_state_gap_to_ipopt']:.1e}"
             )
+    for acc in results["accuracy"]:
+        ex = acc["exact_qp_gap_to_nlp_optimum"]
+        print(
+            f"accuracy (K={acc['K']} T={acc['T']}, first call; state gap per candidate, median /"
+            f" p90 / max [m]; exact QPs: {acc['exact_qp_backend']}; NLP optimum: IPOPT, solved"
+            f" {acc['nlp_solved']}/{acc['K']}):"
+        )
+        for n, g in ex.items():
+            print(f"  exact QPs, {n} SQP its: to NLP {_gaps(g)}")
+        for r in acc["settings"]:
+            print(
+                f"  eps {r['eps']:.0e}, {r['n_sqp_iter']} SQP its, cap {r['max_iter']}"
+                f"{' (default)' if r['default'] else ''}: to exact QPs"
+                f" {_gaps(r['gap_to_exact_qp'])} | to NLP {_gaps(r['gap_to_nlp_optimum'])} |"
+                f" {r['osqp_iterations']} OSQP its, statuses {r['status_counts']} |"
+                f" {r['call']['median_ms']:.1f} ms ({r['time_ratio_vs_first']:.2f}x)"
+            )
     for name, r in results["collision"].items():
         print(
             f"collision {name} ({r['pairs']} pairs): numpy {r['numpy_collide']['median_ms']:.2f}"
@@ -724,11 +865,12 @@ STAGE_CASES = (
 def plot_results(results: dict[str, Any], path: Path) -> Path:
     """The figure of one run: stage vs bare-solve medians per case with the paired ratio (the
     issue's 1.5x and 12 ms marked), per-candidate back ends relative to OSQP for both scenes,
-    and numpy vs python-fcl collision. Returns the path written (PNG)."""
+    numpy vs python-fcl collision, and the accuracy per OSQP tolerance / SQP iterations
+    against its cost (:func:`bench_accuracy`). Returns the path written (PNG)."""
     from hybrid_planner.viz import pyplot, save_figure
 
     plt = pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(17, 5.2), gridspec_kw={"width_ratios": [3, 2, 1]})
+    fig, axes = plt.subplots(1, 4, figsize=(22, 5.2), gridspec_kw={"width_ratios": [3, 2, 1, 1.6]})
     ax = axes[0]
     cases = [(k, label) for k, label in STAGE_CASES if k in results]
     y = np.arange(len(cases))
@@ -770,6 +912,18 @@ def plot_results(results: dict[str, Any], path: Path) -> Path:
     ax.set_yticks(yc, labels)
     ax.invert_yaxis()
     ax.set_xlabel("collision check [ms]")
+    ax.legend(fontsize=8)
+    ax = axes[3]
+    for acc in results["accuracy"]:
+        rows = acc["settings"]
+        xs = [r["time_ratio_vs_first"] for r in rows]
+        ys = [r["gap_to_nlp_optimum"]["median_m"] for r in rows]
+        ax.plot(xs, ys, "o", label=f"K={acc['K']} T={acc['T']}")
+        for r, xv, yv in zip(rows, xs, ys, strict=True):
+            ax.annotate(f"{r['eps']:.0e}/{r['n_sqp_iter']}", (xv, yv), fontsize=7)
+    ax.set_yscale("log")
+    ax.set_xlabel("first-call time, x the default (eps 1e-4 / 2 SQP its)")
+    ax.set_ylabel("median state gap to the NLP optimum [m]")
     ax.legend(fontsize=8)
     fig.suptitle(
         "python -m bench.solvers_bench (one run; ratios against baselines of the same run)"
@@ -838,6 +992,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "backends": bench_backends(max(3, rep // 3)),
         "backends_K60_T50": bench_backends(max(3, rep // 6), 60, 50),
         "refiner_settings": bench_refiner_settings(),
+        "accuracy": [bench_accuracy(18, 30, max(3, rep // 10)), bench_accuracy(60, 50, 3)],
         "collision": bench_collision(rep),
     }
     _print(results)

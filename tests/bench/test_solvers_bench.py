@@ -68,6 +68,23 @@ def test_refiner_settings_case_runs_every_setting() -> None:
     assert default["status_counts"][0] == 3 and default["max_state_gap_to_ipopt"] < 1e-4
 
 
+def test_accuracy_case_measures_the_gaps_to_exact_answers() -> None:
+    out = solvers_bench.bench_accuracy(4, 12, 1, ((1e-4, 2, 200), (1e-8, 3, 100_000)))
+    assert out["K"] == 4 and out["nlp_solved"] == 4
+    default, tight = out["settings"]
+    assert default["default"] and not tight["default"]
+    assert sum(default["status_counts"]) == 4 and default["osqp_iterations"] > 0
+    # OSQP at 1e-8 gives the exact QPs' answers; 3 SQP iterations of them come close to the
+    # NLP optimum on these candidates, closer than the default's 2 at 1e-4
+    assert tight["gap_to_exact_qp"]["max_m"] < 1e-5
+    assert tight["gap_to_nlp_optimum"]["median_m"] < default["gap_to_nlp_optimum"]["median_m"]
+    assert tight["osqp_iterations"] > default["osqp_iterations"]
+    assert default["time_ratio_vs_first"] == 1.0
+    for r in out["settings"]:
+        g = r["gap_to_exact_qp"]
+        assert g["n"] == 4 and 0.0 <= g["median_m"] <= g["p90_m"] <= g["max_m"]
+
+
 def test_plot_results_writes_the_figure(tmp_path: Path) -> None:
     # the figure make bench writes beside the JSON (out/bench/solvers.png), from the same dict
     stage = solvers_bench.bench_stage(4, 10, 5, 3)
@@ -80,6 +97,7 @@ def test_plot_results_writes_the_figure(tmp_path: Path) -> None:
         "backends": be,
         "backends_K60_T50": {**be, "K": 60, "T": 50},
         "collision": {"K18_T30": col},
+        "accuracy": [solvers_bench.bench_accuracy(3, 10, 1, ((1e-4, 2, 200), (1e-6, 3, 4000)))],
     }
     out = solvers_bench.plot_results(results, tmp_path / "solvers.png")
     assert out.is_file() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
