@@ -140,12 +140,14 @@ class SmootherConfig:
     trust_steer: float = 0.15  # [rad] per-iteration trust region on the steering angle
     eps_abs: float = 1e-4  # OSQP absolute tolerance (checked on the equilibrated QP, whose
     # rows are never scaled down, so a hard row's violation stays within it in its own units)
-    eps_rel: float = 1e-4  # OSQP relative tolerance
+    eps_rel: float = 1e-4  # OSQP relative tolerance (relative to the largest row value and
+    # linear cost: absolute positions and the slacks' L1 weight here, so eps bounds no state
+    # error; the defaults end ~1 mm from the NLP optimum: docs/solvers.md, "Accuracy")
     eps_first: float | None = None  # OSQP eps_abs/eps_rel of the first SQP iteration when
     # another one follows (its QP only gives the next linearisation point; the tight one then
-    # always follows); None: eps_* throughout. 1e-3 saves a third of the OSQP iterations of
-    # the bench's K=18/T=30 scene but turns 2-3 of its 60 K=60/T=50 candidates INACCURATE
-    # (residual 5e-4 -> 2-4e-3), so it is off by default
+    # always follows); None: eps_* throughout. 1e-3 saves 6-16 % of the OSQP iterations of
+    # the bench's K=18/T=30 calls (11-31 % at K=60/T=50) but turns up to 9 of the 60 K=60
+    # candidates INACCURATE and moves SOLVED ones by up to 6 cm (round 25), so it is off
     check_termination: int = 10  # OSQP: check convergence every this many iterations
     max_iter: int = 200  # OSQP iterations per QP (real-time cap; beyond it: MAX_ITER status)
     rho: float = 0.1  # OSQP initial step size
