@@ -645,11 +645,11 @@ def bench_accuracy(
     * the same smoother with exact QP solves (back end ``qpsolvers:clarabel``, an interior-point
       method, where installed; else OSQP at 1e-9): the error of OSQP's tolerance alone;
     * the optimum of the nonlinear problem (the IPOPT refiner at tol 1e-8, warm-started from the
-      exact-QP answer with 3 SQP iterations; candidates it does not solve are left out): the
-      error of stopping the SQP after ``n_sqp`` iterations as well. The smoother caps the
-      keep-out's demanded distance gain per SQP iteration (``keepout_max_push``), so candidates
-      driving into an agent are far from it after 2-3 iterations: a p90 / max in metres is that,
-      not the tolerance.
+      exact-QP answer with the most SQP iterations of ``settings``, 3 by default; candidates it
+      does not solve are left out): the error of stopping the SQP after ``n_sqp`` iterations
+      as well. The smoother caps the keep-out's demanded distance gain per SQP iteration
+      (``keepout_max_push``), so candidates driving into an agent are far from it after 2-3
+      iterations: a p90 / max in metres is that, not the tolerance.
 
     Per setting: the largest state difference [m, rad, m/s] per candidate (median, p90, max),
     OSQP iterations summed, statuses, and the call's median time (``repeats`` calls, each after
@@ -668,7 +668,7 @@ def bench_accuracy(
         return SmootherConfig(n_sqp_iter=n_sqp, eps_abs=1e-9, eps_rel=1e-9, max_iter=100_000)
 
     exact = {n: QPSmoother(p, exact_cfg(n)).smooth(*args) for n in sorted({s[1] for s in settings})}
-    best = exact[3] if 3 in exact else exact[max(exact)]
+    best = exact[max(exact)]  # the most SQP iterations: the closest to the NLP optimum
     ipopt = NLPRefiner(p, RefinerConfig(solver="ipopt", time_budget_s=10.0, tol=1e-8))
     nlp = [
         ipopt.refine(
