@@ -38,7 +38,11 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -95,6 +99,10 @@ _FREE_BOUND = 1e20  # a bound OSQP treats as finite (its "loose" rows are beyond
 # of one with an IntEnum member ~50x slower than with an int (~5 us each)
 _SOLVED, _INACCURATE, _INFEASIBLE, _MAX_ITER, _NON_FINITE = (int(s) for s in SolveStatus)
 _now = time.perf_counter  # the clock of the time budget (a module attribute, for tests)
+# one QP's (status, primal, dual, OSQP iterations)
+_QPResult = tuple[SolveStatus, FloatArray | None, FloatArray | None, int]
+# one QP to solve: (slot, q, l, u, A's values, primal and dual warm starts)
+_QPJob = tuple[int, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
 _START_WINDOW = 1e-3  # [m/s^2] a_0's window when the start's lateral acceleration leaves none
 # structural non-zeros (row, col) of the KS step Jacobians A (5x5) and B (5x2)
 _A_PATTERN = (
@@ -174,6 +182,11 @@ class SmootherConfig:
     # (a candidate standing still meets the rows linear in the variables themselves, e.g.
     # v >= 0, only to 1e-9)
     backend: str = "osqp"  # "osqp" or "qpsolvers:<name>" (e.g. "qpsolvers:proxqp")
+    threads: int = 1  # [-] threads for the QPs of one SQP iteration (OSQP releases the GIL
+    # while it iterates, and every candidate slot has its own solver, so the results are the
+    # same for any count, bit for bit, unless a time budget cuts the call; the matrix updates
+    # and the Python between the solves stay on one thread). 1: a plain loop, no pool. More
+    # than the free cores only adds switching; osqp back end only
     osqp_extra: tuple[tuple[str, Any], ...] = field(default=())  # more OSQP settings
 
     def __post_init__(self) -> None:
@@ -203,6 +216,7 @@ class SmootherConfig:
             "max_iter",
             "check_termination",
             "scaling_iter",
+            "threads",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | np.integer):
@@ -240,6 +254,13 @@ class SmootherConfig:
             raise ValueError(
                 "SmootherConfig.osqp_extra may not set 'scaling': the smoother equilibrates the "
                 "QPs itself (SmootherConfig.scaling_iter) and keeps OSQP's scaling off"
+            )
+        if not 1 <= self.threads <= 256:
+            raise ValueError(f"SmootherConfig.threads must be in 1..256, got {self.threads}")
+        if self.threads > 1 and self.backend != "osqp":
+            raise ValueError(
+                "SmootherConfig.threads > 1 needs backend='osqp' (the qpsolvers back ends are "
+                "cross-checks and are not known to release the GIL)"
             )
         if not (self.backend == "osqp" or self.backend.startswith("qpsolvers:")):
             raise ValueError(
@@ -1649,6 +1670,7 @@ class QPSmoother:
         #: index, q, l, u, Ax, Px: None for the structure's, x0, y0, eps: the OSQP eps_abs =
         #: eps_rel it was solved with, None for the configured ones), in solve order
         self.last_qp: list[dict[str, Any]] = []
+        self._pool: ThreadPoolExecutor | None = None  # (SmootherConfig.threads > 1, on use)
 
     # ------------------------------------------------------------------ public API
 
@@ -1957,46 +1979,55 @@ class QPSmoother:
             done_it: list[int] = []
             started: list[int] = []  # (their iteration counts grow by one after the loop)
             solve_l = solve_j.tolist()
-            for pos, j in enumerate(solve_l):
+            # each QP's dual warm start: its own iterate's, or the slot's last duals (last
+            # cycle's candidate in that slot) in this call's scaling (y' = c y / E: each call
+            # has its own equilibration), or zeros
+            y_starts: list[FloatArray | None] = []
+            for j in solve_l:
                 k = idx_l[j]
-                if deadline is not None and _now() > deadline:
-                    # no QP starts after the budget: this candidate and those after it stop
-                    # where they are (MAX_ITER if they got no QP)
-                    out_of_time = True
-                    left = idx[solve_l[pos:]]
-                    over_budget[left] = True
-                    active[left] = False
-                    status[left[iters[left] == 0]] = _MAX_ITER
-                    break
+                y0, last = duals[k], struct.last_duals[k]
+                if y0 is None and cfg.reuse_duals and last is not None:
+                    y0 = last if y_fac is None else last * y_fac
+                y_starts.append(None if crossed_l[j] else np.zeros(struct.m) if y0 is None else y0)
+
+            jobs = [
+                None if y0 is None else (idx_l[j], q_s[j], lo_s[j], hi_s[j], ax[j], z_all[j], y0)
+                for j, y0 in zip(solve_l, y_starts, strict=True)
+            ]
+            keys = ("k", "q", "l", "u", "Ax", "x0", "y0")
+            recorded = [  # (copied before the solves: the warm starts are the solver's)
+                None if job is None else {**dict(zip(keys, job, strict=True)), "Px": px, "eps": eps}
+                for job in (jobs if self.record_qps else [])
+            ]
+            for rec in recorded:
+                if rec is not None:
+                    rec["x0"] = rec["x0"].copy()
+            # no QP starts after the budget: the candidates from the first late one on stop
+            # where they are (MAX_ITER if they got no QP)
+            solved, n_started = self._run_qps(
+                functools.partial(self._solve_job, struct, eps, px), jobs, deadline
+            )
+            if n_started < len(solve_l):
+                out_of_time = True
+                left = idx[solve_l[n_started:]]
+                over_budget[left] = True
+                active[left] = False
+                status[left[iters[left] == 0]] = _MAX_ITER
+            for pos in range(n_started):
+                j = solve_l[pos]
+                k = idx_l[j]
                 started.append(k)
                 if crossed_l[j]:
                     status[k] = _INFEASIBLE
                     active[k] = False
                     continue
-                y0, last = duals[k], struct.last_duals[k]
-                if y0 is None and cfg.reuse_duals and last is not None:
-                    # the slot's last duals (last cycle's candidate in that slot), in this
-                    # call's scaling (y' = c y / E): each call has its own equilibration
-                    y0 = last if y_fac is None else last * y_fac
-                if y0 is None:
-                    y0 = np.zeros(struct.m)
                 if self.record_qps:
-                    self.last_qp.append(
-                        {
-                            "k": k,
-                            "q": q_s[j],
-                            "l": lo_s[j],
-                            "u": hi_s[j],
-                            "Ax": ax[j],
-                            "Px": px,
-                            "x0": z_all[j].copy(),
-                            "y0": y0,
-                            "eps": eps,
-                        }
-                    )
-                st, z, y, n_it = self._solve_one(
-                    struct, k, q_s[j], lo_s[j], hi_s[j], ax[j], z_all[j], y0, eps, px
-                )
+                    rec = recorded[pos]
+                    assert rec is not None
+                    self.last_qp.append(rec)
+                result = solved[pos]
+                assert result is not None
+                st, z, y, n_it = result
                 done_j.append(j)
                 done_st.append(int(st))
                 done_it.append(n_it)
@@ -2635,6 +2666,67 @@ class QPSmoother:
             frame, self.params.b, corr, stop, s_lim, keep, keep_par, term,
             (lay.has_corr, lay.has_stop, lay.has_keep, lay.has_term_xy),
         )  # fmt: skip
+
+    def _run_qps(
+        self,
+        solve: Callable[[_QPJob], _QPResult],
+        jobs: list[_QPJob | None],
+        deadline: float | None,
+    ) -> tuple[list[_QPResult | None], int]:
+        """``solve(job)`` for each job that is not None, in list order, on
+        ``SmootherConfig.threads`` threads (this one and ``threads - 1`` pool workers, each
+        taking the next job when it is free). A job that is not reached before ``deadline``
+        is not started, nor is any after it. Returns the results (None where not run) and
+        the number of jobs started (the ones before the first late one; a None job counts as
+        started). Each job must touch only its own candidate slot: OSQP releases the GIL
+        while it iterates, and the slots' solvers are separate objects, so the results do not
+        depend on the threads."""
+        n = len(jobs)
+        out: list[_QPResult | None] = [None] * n
+        threads = min(self.config.threads, n - jobs.count(None))
+        if threads <= 1:
+            for pos in range(n):
+                if deadline is not None and _now() > deadline:
+                    return out, pos
+                job = jobs[pos]
+                if job is not None:
+                    out[pos] = solve(job)
+            return out, n
+        lock = threading.Lock()
+        state = [0, n]  # the next position to take, the first late one (n: none)
+
+        def work() -> None:
+            while True:
+                with lock:  # take positions in order; the deadline is read under the lock
+                    pos = state[0]
+                    if pos >= state[1]:
+                        return
+                    if deadline is not None and _now() > deadline:
+                        state[1] = pos
+                        return
+                    state[0] = pos + 1
+                job = jobs[pos]
+                if job is not None:
+                    out[pos] = solve(job)
+
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(
+                max_workers=self.config.threads - 1, thread_name_prefix="qp-smoother"
+            )
+        helpers = [self._pool.submit(work) for _ in range(threads - 1)]
+        try:
+            work()
+        finally:
+            futures_wait(helpers)
+        for h in helpers:
+            h.result()  # a helper's exception, re-raised here
+        return out, state[1]
+
+    def _solve_job(
+        self, struct: _Structure, eps: float | None, px: FloatArray | None, job: _QPJob
+    ) -> _QPResult:
+        k, q, lo, hi, ax, z_init, y_init = job
+        return self._solve_one(struct, k, q, lo, hi, ax, z_init, y_init, eps, px)
 
     def _solve_one(
         self,

@@ -33,6 +33,7 @@ from solvers.geometry import (
 from solvers.qp_smoother import (
     QPSmoother,
     SmootherConfig,
+    SmoothResult,
     _disc_geometry,
     _linear_prediction,
     _row_limits,
@@ -1261,6 +1262,103 @@ def test_time_budget_stops_starting_qps_in_the_given_order(
         QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs, time_budget_s=float("nan"))
     with pytest.raises(ValueError, match="time_budget_s"):
         QPSmoother(P, cfg).smooth(x0, s0, ref_s, ref_c, DT, cs, time_budget_s=-1.0)
+
+
+def _sampled_scene() -> tuple[dict[str, object], dict[str, object]]:
+    """The bench's sampled K=12/T=30 scene (lane changes, agents ahead: every candidate needs
+    QPs, some with active keep-out rows) and its warm-started next cycle."""
+    from bench.solvers_bench import DT as BENCH_DT
+    from bench.solvers_bench import make_scene, next_cycle
+
+    sc = make_scene(12, 30, 20)
+    first = QPSmoother(sc["params"]).smooth(
+        sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], BENCH_DT, sc["constraints"]
+    )
+    return sc, next_cycle(sc, first, follow=6)
+
+
+def _smooth_scene(sm: QPSmoother, sc: dict[str, object], **kw: object) -> SmoothResult:
+    from bench.solvers_bench import DT as BENCH_DT
+
+    warm = {"warm_controls": sc["warm_controls"]} if "warm_controls" in sc else {}
+    return sm.smooth(
+        sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], BENCH_DT,  # type: ignore[arg-type]
+        sc["constraints"], **warm, **kw,  # type: ignore[arg-type]
+    )  # fmt: skip
+
+
+_RESULT_FIELDS = (
+    "states", "controls", "status", "dynamics_residual", "iterations", "qp_iterations",
+    "unchanged", "clipped", "duplicate_of", "over_budget",
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_threads_give_the_same_bits(threads: int) -> None:
+    # the QPs of an SQP iteration on several threads: every slot keeps its own solver (and its
+    # adapted rho and duals), so a first call, the repeated call and the warm-started next
+    # cycle come out bit for bit as on one thread
+    cold, warm = _sampled_scene()
+    one, many = QPSmoother(P), QPSmoother(P, SmootherConfig(threads=threads))
+    for sc in (cold, cold, warm):
+        a, b = _smooth_scene(one, sc), _smooth_scene(many, sc)
+        assert a.qp_iterations.sum() > 0 and not a.unchanged.all()
+        for name in _RESULT_FIELDS:
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_threads_keep_the_time_budget_and_order(monkeypatch: pytest.MonkeyPatch) -> None:
+    import solvers.qp_smoother as qs
+
+    cold, _ = _sampled_scene()
+    order = np.arange(12)[::-1].copy()
+    # no budget left: no QP on any thread
+    none = _smooth_scene(QPSmoother(P, SmootherConfig(threads=2)), cold, time_budget_s=0.0)
+    assert none.over_budget.all() and np.all(none.iterations == 0)
+    assert np.all(none.status == SolveStatus.MAX_ITER)
+    # a clock of 1 s per reading: the threads read it in the order the QPs start (under their
+    # lock), so the same QPs start as on one thread (the first 6 in ``order``)
+    results = []
+    for threads in (1, 2):
+        monkeypatch.setattr(qs, "_now", _Clock())
+        sm = QPSmoother(P, SmootherConfig(threads=threads))
+        results.append(_smooth_scene(sm, cold, time_budget_s=6.5, order=order))
+    a, b = results
+    np.testing.assert_array_equal(a.iterations, [0] * 6 + [1] * 6)
+    for name in _RESULT_FIELDS:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_a_threads_error_reaches_the_caller(monkeypatch: pytest.MonkeyPatch) -> None:
+    cold, _ = _sampled_scene()
+    sm = QPSmoother(P, SmootherConfig(threads=2))
+    real = QPSmoother._solve_one
+    seen: list[int] = []
+
+    def failing(self: QPSmoother, struct: object, k: int, *args: object) -> object:
+        seen.append(k)
+        if k == 7:
+            raise RuntimeError("slot 7 failed")
+        return real(self, struct, k, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(QPSmoother, "_solve_one", failing)
+    with pytest.raises(RuntimeError, match="slot 7 failed"):
+        _smooth_scene(sm, cold)
+    assert 7 in seen
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"threads": 0}, "threads"),
+        ({"threads": 1.5}, "threads"),
+        ({"threads": True}, "threads"),
+        ({"threads": 2, "backend": "qpsolvers:piqp"}, "threads > 1 needs backend='osqp'"),
+    ],
+)
+def test_bad_threads_raise(kwargs: dict[str, object], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        SmootherConfig(**kwargs)  # type: ignore[arg-type]
 
 
 def test_warm_up_loads_every_kernel_the_smoother_uses() -> None:
