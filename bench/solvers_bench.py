@@ -20,7 +20,8 @@ K=18/T=30 and K=20/T=40 (references that are exact KS rollouts, :func:`make_roll
 * how far the smoother's answers are from exact ones (the same SQP with exact QP solves, and
   the nonlinear problem's optimum) per OSQP tolerance and SQP iterations, with the cost of each
   (:func:`bench_accuracy`);
-* numpy separating-axis collision against python-fcl on the same K x T x M boxes.
+* numpy separating-axis collision against python-fcl on the same K x T x M boxes;
+* the stage on one thread against two (``SmootherConfig.threads``, :func:`bench_threads`).
 
 Ratios are against baselines measured in the same run; no wall-clock time is asserted.
 """
@@ -314,9 +315,7 @@ def bench_stage(
     agents, valid = sc["agents"], sc["valid"]
     fresh = sm.reset if first_call else (lambda: None)
 
-    def stage() -> None:
-        res = sm.smooth(*args, **kwargs)
-        boxes_collide(state_boxes(res.states, p.length, p.width), agents, valid)
+    stage = _stage_call(sm, sc)
 
     # the QPs of one call, replayed on the same (already set up) OSQP objects
     sm.record_qps = True
@@ -373,6 +372,67 @@ def bench_stage(
         "ratio_paired_stage_vs_bare_update_solve": _paired_ratio(stage_t, bare_us),
         "ratio_paired_quartiles": _paired_quartiles(stage_t, bare_us),
     }
+
+
+def _stage_call(sm: QPSmoother, sc: dict[str, Any]) -> Callable[[], Any]:
+    """One call of the stage on scene ``sc`` (warm-started when it has ``warm_controls``):
+    ``sm.smooth`` + ``boxes_collide`` against its agents; returns the smoother's result."""
+    kw = {"warm_controls": sc["warm_controls"]} if "warm_controls" in sc else {}
+    args = (sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], DT, sc["constraints"])
+    p = sc["params"]
+
+    def stage() -> Any:
+        res = sm.smooth(*args, **kw)
+        boxes_collide(state_boxes(res.states, p.length, p.width), sc["agents"], sc["valid"])
+        return res
+
+    return stage
+
+
+def bench_threads(
+    repeats: int,
+    threads: int = 2,
+    cases: tuple[tuple[int, int, int], ...] = ((18, 30, 50), (60, 50, 50)),
+) -> dict[str, Any]:
+    """The stage (smooth + collision) on one thread against ``threads``
+    (``SmootherConfig.threads``: the OSQP solves of an SQP iteration in parallel), for the
+    sampled scenes' repeated call and warm cycle at K=18/T=30 and K=60/T=50: medians, p95, the
+    paired ratio (``threads`` / one, back to back) and whether the outputs are the same bits.
+    The matrix updates and the Python stay on one thread, so the gain is at most the solves'
+    share; the issue's 10 Hz aim is for one core, so the other cases use one thread.
+    ``cases``: (K, T, M agents); K above 20 gets a third of the repetitions."""
+    out: dict[str, Any] = {"threads": threads, "cpus": __import__("os").cpu_count()}
+    fields = ("states", "controls", "status", "qp_iterations", "dynamics_residual")
+    for k, t, m in cases:
+        reps = repeats if k <= 20 else max(3, repeats // 3)
+        for warm in (False, True):
+            sc = make_scene(k, t, m)
+            p = sc["params"]
+            smoothers = [QPSmoother(p), QPSmoother(p, SmootherConfig(threads=threads))]
+            calls = []
+            for sm in smoothers:
+                one = sc
+                if warm:
+                    first = sm.smooth(
+                        sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], DT,
+                        sc["constraints"],
+                    )  # fmt: skip
+                    one = next_cycle(sc, first, follow=k // 2)
+                calls.append(_stage_call(sm, one))
+            res = [c() for c in calls]  # (set-up, excluded)
+            same = all(np.array_equal(getattr(res[0], f), getattr(res[1], f)) for f in fields)
+            t_one: list[float] = []
+            t_many: list[float] = []
+            for _ in range(reps):  # interleaved, as the stage / bare pairs
+                t_one += _time(calls[0], 1)
+                t_many += _time(calls[1], 1)
+            out[f"K{k}_T{t}_{'warm' if warm else 'repeated'}"] = {
+                "one_thread": _stats(t_one),
+                "threads": _stats(t_many),
+                "ratio_paired_threads_vs_one": _paired_ratio(t_many, t_one),
+                "same_results": bool(same),
+            }
+    return out
 
 
 @contextmanager
@@ -839,6 +899,15 @@ def _print(results: dict[str, Any]) -> None:
                 f" {r['osqp_iterations']} OSQP its, statuses {r['status_counts']} |"
                 f" {r['call']['median_ms']:.1f} ms ({r['time_ratio_vs_first']:.2f}x)"
             )
+    th = results["threads"]
+    for name, r in th.items():
+        if isinstance(r, dict):
+            print(
+                f"threads {name}: stage median {r['one_thread']['median_ms']:.2f} ms on one"
+                f" thread, {r['threads']['median_ms']:.2f} ms on {th['threads']} (paired"
+                f" {x(r['ratio_paired_threads_vs_one'])}; {th['cpus']} CPUs) | same results"
+                f" {r['same_results']}"
+            )
     for name, r in results["collision"].items():
         print(
             f"collision {name} ({r['pairs']} pairs): numpy {r['numpy_collide']['median_ms']:.2f}"
@@ -870,7 +939,9 @@ def plot_results(results: dict[str, Any], path: Path) -> Path:
     from hybrid_planner.viz import pyplot, save_figure
 
     plt = pyplot()
-    fig, axes = plt.subplots(1, 4, figsize=(22, 5.2), gridspec_kw={"width_ratios": [3, 2, 1, 1.6]})
+    fig, axes = plt.subplots(
+        1, 5, figsize=(27, 5.2), gridspec_kw={"width_ratios": [3, 2, 1, 1.6, 1.6]}
+    )
     ax = axes[0]
     cases = [(k, label) for k, label in STAGE_CASES if k in results]
     y = np.arange(len(cases))
@@ -924,6 +995,23 @@ def plot_results(results: dict[str, Any], path: Path) -> Path:
     ax.set_yscale("log")
     ax.set_xlabel("first-call time, x the default (eps 1e-4 / 2 SQP its)")
     ax.set_ylabel("median state gap to the NLP optimum [m]")
+    ax.legend(fontsize=8)
+    ax = axes[4]
+    th = results["threads"]
+    names = [n for n, r in th.items() if isinstance(r, dict)]
+    yt = np.arange(len(names))
+    ax.barh(yt + 0.2, [th[n]["one_thread"]["median_ms"] for n in names], 0.4, label="1 thread")
+    many = [th[n]["threads"]["median_ms"] for n in names]
+    ax.barh(yt - 0.2, many, 0.4, label=f"{th['threads']} threads")
+    for i, n in enumerate(names):
+        r = th[n]["ratio_paired_threads_vs_one"]
+        if r is not None:
+            ax.text(many[i] * 1.08, yt[i] - 0.2, f"{r:.2f}x", va="center", fontsize=8)
+    ax.axvline(12.0, color="k", ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_yticks(yt, [n.replace("_", " ") for n in names])
+    ax.invert_yaxis()
+    ax.set_xlabel(f"stage median [ms] ({th['cpus']} CPUs; paired ratio to 1 thread)")
     ax.legend(fontsize=8)
     fig.suptitle(
         "python -m bench.solvers_bench (one run; ratios against baselines of the same run)"
@@ -994,6 +1082,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "refiner_settings": bench_refiner_settings(),
         "accuracy": [bench_accuracy(18, 30, max(3, rep // 10)), bench_accuracy(60, 50, 3)],
         "collision": bench_collision(rep),
+        "threads": bench_threads(rep),
     }
     _print(results)
     path = Path(ns.json)

@@ -98,6 +98,17 @@ def test_plot_results_writes_the_figure(tmp_path: Path) -> None:
         "backends_K60_T50": {**be, "K": 60, "T": 50},
         "collision": {"K18_T30": col},
         "accuracy": [solvers_bench.bench_accuracy(3, 10, 1, ((1e-4, 2, 200), (1e-6, 3, 4000)))],
+        "threads": solvers_bench.bench_threads(3, cases=((4, 10, 5),)),
     }
     out = solvers_bench.plot_results(results, tmp_path / "solvers.png")
     assert out.is_file() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_threads_case_compares_one_thread_with_two() -> None:
+    out = solvers_bench.bench_threads(3, cases=((6, 20, 10),))
+    assert out["threads"] == 2 and set(out) == {"threads", "cpus", "K6_T20_repeated", "K6_T20_warm"}
+    for name in ("K6_T20_repeated", "K6_T20_warm"):
+        r = out[name]
+        assert r["same_results"]  # (SmootherConfig.threads gives the same bits)
+        assert r["one_thread"]["n"] == 3 and r["threads"]["median_ms"] > 0.0
+        assert r["ratio_paired_threads_vs_one"] is not None
