@@ -1008,10 +1008,9 @@ def plot_results(results: dict[str, Any], path: Path) -> Path:
         if r is not None:
             ax.text(many[i] * 1.08, yt[i] - 0.2, f"{r:.2f}x", va="center", fontsize=8)
     ax.axvline(12.0, color="k", ls=":", lw=1)
-    ax.set_xscale("log")
     ax.set_yticks(yt, [n.replace("_", " ") for n in names])
     ax.invert_yaxis()
-    ax.set_xlabel(f"stage median [ms] ({th['cpus']} CPUs; paired ratio to 1 thread)")
+    ax.set_xlabel(f"stage median [ms], {th['cpus']} CPUs (paired: x 1 thread)")
     ax.legend(fontsize=8)
     fig.suptitle(
         "python -m bench.solvers_bench (one run; ratios against baselines of the same run)"
