@@ -112,3 +112,22 @@ def test_threads_case_compares_one_thread_with_two() -> None:
         assert r["same_results"]  # (SmootherConfig.threads gives the same bits)
         assert r["one_thread"]["n"] == 3 and r["threads"]["median_ms"] > 0.0
         assert r["ratio_paired_threads_vs_one"] is not None
+
+
+def test_recorded_planner_calls_give_the_same_bits_on_two_threads() -> None:
+    # the planner's own smoothing calls (closed loop on highD: corridor, speed limit, keep-out,
+    # accel0, warm starts), replayed in order on one smoother per thread count
+    from dataclasses import replace
+
+    calls = solvers_bench.record_planner_calls([data_dir() / solvers_bench.RECORDED[0]], steps=4)
+    assert len(calls) == 4
+    params, config = calls[0][0], calls[0][1]
+    one = QPSmoother(params, config)
+    two = QPSmoother(params, replace(config, threads=2))
+    solved = 0
+    for _params, _config, args, kwargs in calls:
+        a, b = one.smooth(*args, **kwargs), two.smooth(*args, **kwargs)
+        solved += int(a.qp_iterations.sum() > 0)
+        for name in ("states", "controls", "status", "qp_iterations", "dynamics_residual"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert solved >= 2  # (calls that solved QPs, not only shortcuts)
