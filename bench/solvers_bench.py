@@ -304,10 +304,7 @@ def bench_stage(
     p = sc["params"]
     sm = QPSmoother(p, config)
     if warm:
-        first = sm.smooth(
-            sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], DT, sc["constraints"]
-        )
-        sc = next_cycle(sc, first, follow=k // 2)
+        sc = _warm_cycle(sm, sc)
     cs = sc["constraints"]
     args = (sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], DT, cs)
     kwargs = {"warm_controls": sc["warm_controls"]} if warm else {}
@@ -374,6 +371,15 @@ def bench_stage(
     }
 
 
+def _warm_cycle(sm: QPSmoother, sc: dict[str, Any]) -> dict[str, Any]:
+    """The next cycle of scene ``sc`` after ``sm`` smoothed it (:func:`next_cycle`, the ego
+    having followed the middle candidate)."""
+    first = sm.smooth(
+        sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], DT, sc["constraints"]
+    )
+    return next_cycle(sc, first, follow=sc["ref_states"].shape[0] // 2)
+
+
 def _stage_call(sm: QPSmoother, sc: dict[str, Any]) -> Callable[[], Any]:
     """One call of the stage on scene ``sc`` (warm-started when it has ``warm_controls``):
     ``sm.smooth`` + ``boxes_collide`` against its agents; returns the smoother's result."""
@@ -409,16 +415,7 @@ def bench_threads(
             sc = make_scene(k, t, m)
             p = sc["params"]
             smoothers = [QPSmoother(p), QPSmoother(p, SmootherConfig(threads=threads))]
-            calls = []
-            for sm in smoothers:
-                one = sc
-                if warm:
-                    first = sm.smooth(
-                        sc["x0"], sc["steer0"], sc["ref_states"], sc["ref_controls"], DT,
-                        sc["constraints"],
-                    )  # fmt: skip
-                    one = next_cycle(sc, first, follow=k // 2)
-                calls.append(_stage_call(sm, one))
+            calls = [_stage_call(sm, _warm_cycle(sm, sc) if warm else sc) for sm in smoothers]
             res = [c() for c in calls]  # (set-up, excluded)
             same = all(np.array_equal(getattr(res[0], f), getattr(res[1], f)) for f in fields)
             t_one: list[float] = []

@@ -1979,29 +1979,36 @@ class QPSmoother:
             done_it: list[int] = []
             started: list[int] = []  # (their iteration counts grow by one after the loop)
             solve_l = solve_j.tolist()
-            # each QP's dual warm start: its own iterate's, or the slot's last duals (last
-            # cycle's candidate in that slot) in this call's scaling (y' = c y / E: each call
-            # has its own equilibration), or zeros
-            y_starts: list[FloatArray | None] = []
+            # one job per QP (None: crossed bounds, no QP), its dual warm start its own
+            # iterate's, or the slot's last duals (last cycle's candidate in that slot) in this
+            # call's scaling (y' = c y / E: each call has its own equilibration), or zeros
+            jobs: list[_QPJob | None] = []
             for j in solve_l:
                 k = idx_l[j]
+                if crossed_l[j]:
+                    jobs.append(None)
+                    continue
                 y0, last = duals[k], struct.last_duals[k]
                 if y0 is None and cfg.reuse_duals and last is not None:
                     y0 = last if y_fac is None else last * y_fac
-                y_starts.append(None if crossed_l[j] else np.zeros(struct.m) if y0 is None else y0)
-
-            jobs = [
-                None if y0 is None else (idx_l[j], q_s[j], lo_s[j], hi_s[j], ax[j], z_all[j], y0)
-                for j, y0 in zip(solve_l, y_starts, strict=True)
-            ]
-            keys = ("k", "q", "l", "u", "Ax", "x0", "y0")
-            recorded = [  # (copied before the solves: the warm starts are the solver's)
-                None if job is None else {**dict(zip(keys, job, strict=True)), "Px": px, "eps": eps}
+                y0 = np.zeros(struct.m) if y0 is None else y0
+                jobs.append((k, q_s[j], lo_s[j], hi_s[j], ax[j], z_all[j], y0))
+            recorded = [  # (the primal warm start copied before the solves)
+                None
+                if job is None
+                else {
+                    "k": job[0],
+                    "q": job[1],
+                    "l": job[2],
+                    "u": job[3],
+                    "Ax": job[4],
+                    "Px": px,
+                    "x0": job[5].copy(),
+                    "y0": job[6],
+                    "eps": eps,
+                }
                 for job in (jobs if self.record_qps else [])
             ]
-            for rec in recorded:
-                if rec is not None:
-                    rec["x0"] = rec["x0"].copy()
             # no QP starts after the budget: the candidates from the first late one on stop
             # where they are (MAX_ITER if they got no QP)
             solved, n_started = self._run_qps(
