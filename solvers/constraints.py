@@ -537,6 +537,52 @@ class ConstraintSet:
             out = np.maximum(out, v.max(axis=1))
         return out
 
+    def hard_excess(
+        self, states: FloatArray, controls: FloatArray, dt: float, accel0: float | None = None
+    ) -> FloatArray:
+        """Largest excess ``(K,)`` of the hard constraints (every field but the soft
+        ``corridor``, ``speed_limit`` and ``keep_out``, and ``extra``), in the units of the
+        solvers' rows (0 = all met). It leaves out what a trajectory's start fixes: the
+        speed at state 0, the steering angle and lateral acceleration at step 0 (the friction
+        circle there counts only beyond the start's own lateral part, as
+        ``qp_smoother.vehicle_bound_excess`` counts it). Jerk is counted as the change of
+        acceleration over a step, ``max(0, |a_i+1 - a_i| beyond j dt)`` [m/s^2]; with
+        ``accel0`` (the acceleration before the plan, the solvers' argument of that name) its
+        first step ``a_0 - accel0`` is one of them. The solvers hold a SOLVED result to this
+        within ``SmootherConfig.repair_tol``."""
+        s, c = check_trajectories(states, controls)
+        if not dt > 0.0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        out = np.zeros(s.shape[0])
+
+        def worst(v: FloatArray) -> None:
+            np.maximum(out, v.max(axis=1, initial=0.0), out=out)
+
+        if self.speed is not None:
+            worst(self.speed.evaluate(s, c, dt)[:, 1:])
+        if self.accel is not None:
+            worst(self.accel.evaluate(s, c, dt))
+        if self.steer is not None:
+            worst(self.steer.evaluate(s, c, dt)[:, 1:])
+        if self.steer_rate is not None:
+            worst(self.steer_rate.evaluate(s, c, dt))
+        if self.jerk is not None:
+            worst(self.jerk.evaluate(s, c, dt) * dt)
+            if accel0 is not None:
+                j0 = (c[:, :1, 0] - accel0) / dt
+                worst((_pos(self.jerk.j_min - j0) + _pos(j0 - self.jerk.j_max)) * dt)
+        if self.lateral_accel is not None:
+            worst(self.lateral_accel.evaluate(s, c, dt)[:, 1:])
+        if self.friction is not None:
+            fr = self.friction
+            worst(fr.evaluate(s, c, dt)[:, 1:])
+            ay0 = lateral_accel(s[:, :1, 3], c[:, :1, 1], fr.wheelbase)
+            worst(_pos(np.hypot(c[:, :1, 0], ay0) - np.maximum(fr.a_max, np.abs(ay0))))
+        for con in (self.stop_line, self.terminal):
+            if con is not None:
+                worst(con.evaluate(s, c, dt)[:, 1:])
+        return out
+
 
 # (ConstraintSet's fields and their types, for its check)
 _FIELD_TYPES: tuple[tuple[str, type], ...] = (

@@ -48,6 +48,7 @@ from solvers.qp_smoother import (
     _disc_geometry,
     check_call,
     clip_to_vehicle_bounds,
+    solved_excess,
     start_steer_ok,
 )
 from solvers.status import SolveStatus
@@ -300,8 +301,9 @@ class NLPRefiner:
             # bounds that exclude each other (e.g. SpeedBounds above the vehicle's v_max):
             # INFEASIBLE before the solver (CasADi rejects lb > ub), as the smoother; the warm
             # start's rollout, clipped to the vehicle bounds like any unconverged iterate
+            infeasible = SolveStatus.INFEASIBLE
             return self._finish(
-                u_w, None, SolveStatus.INFEASIBLE, 0, False, ks0, dt, constraints, t_start, origin
+                u_w, None, infeasible, 0, False, ks0, dt, constraints, t_start, origin, accel0
             )
         x_init = np.clip(x_init, lbx, ubx)
         if lay["n_slack"]:
@@ -349,7 +351,7 @@ class NLPRefiner:
         # the budget stopped it: our callback, or IPOPT's max_wall_time (set to the budget)
         timed_out = stopped or "wall" in str(stats.get("return_status", "")).lower()
         return self._finish(
-            u, x_nlp, status, n_it, timed_out, ks0, dt, constraints, t_start, origin
+            u, x_nlp, status, n_it, timed_out, ks0, dt, constraints, t_start, origin, accel0
         )
 
     # ------------------------------------------------------------------ helpers
@@ -393,10 +395,13 @@ class NLPRefiner:
         constraints: ConstraintSet,
         t_start: float,
         origin: FloatArray,
+        accel0: float | None,
     ) -> SmoothResult:
         """The result of inputs ``u (1, T, 2)`` (the iterate's, or the warm start's): their
         rollout, clipped to the vehicle bounds unless NON_FINITE; ``x_nlp (1, T+1, 5)``: the
-        NLP's states, for the multiple-shooting gap (None: no solve, gap 0)."""
+        NLP's states, for the multiple-shooting gap (None: no solve, gap 0). A SOLVED one
+        beyond a hard constraint by more than ``repair_tol`` (``ConstraintSet.hard_excess``,
+        e.g. within the NLP's tolerance only) is INACCURATE, as in the smoother."""
         p = self.params
         u = u.copy()
         u[:, -1, 1] = 0.0
@@ -422,6 +427,12 @@ class NLPRefiner:
             clipped = bool(clip[0])
             resid += float(change[0])
             if clipped and status == SolveStatus.SOLVED:
+                status = SolveStatus.INACCURATE
+        if status == SolveStatus.SOLVED:
+            centre = ks_to_centre_state(s_roll, p)
+            controls = np.stack((u_roll[..., 0], s_roll[:, :-1, KSIdx.STEER]), axis=-1)
+            excess = solved_excess(constraints, p, centre, controls, dt, accel0)
+            if excess[0] > self.config.weights.repair_tol:
                 status = SolveStatus.INACCURATE
         return self._result(
             s_roll, u_roll, status, resid, n_it, t_start, origin, clipped, timed_out
@@ -575,6 +586,7 @@ class NLPRefiner:
             "aref": ca.SX.sym("aref", t_n),
             # [accel0, on (1/0), jerk0_min, jerk0_max]: continuity with the previous input
             "a0": ca.SX.sym("a0", 4),
+            "eng": ca.SX.sym("eng", 1),  # the engine limit's a_max v_switch [m^2/s^3]
         }
         if has_vlim:
             pars["vlim"] = ca.SX.sym("vlim", t_n)
@@ -632,8 +644,9 @@ class NLPRefiner:
 
         add(X[:, 1:] - step(X[:, :-1], U), 0.0, 0.0)
         v_st, d_st = X[3, :-1], X[4, :-1]
-        # engine limit a v <= a_max v_switch (with a <= a_max a bound: exact for v >= 0)
-        add(U[0, :] * v_st, -np.inf, p.a_max * p.v_switch)
+        # engine limit a v <= a_max v_switch, the vehicle's or the set's AccelBounds' if lower
+        # (with a <= a_max a bound: exact for v >= 0)
+        add(U[0, :] * v_st - pars["eng"], -np.inf, 0.0)
         ay = v_st**2 * ca.tan(d_st) / l_wb
         if has_fric:
             add(U[0, :] ** 2 + ay**2 - pars["amax"] ** 2, -np.inf, 0.0)
@@ -775,6 +788,12 @@ class NLPRefiner:
         else:
             j0 = (cs.jerk.j_min, cs.jerk.j_max)
         vals["a0"] = np.array([accel0 or 0.0, float(accel0 is not None), *j0])
+        eng = p.a_max * p.v_switch
+        if cs.accel is not None and cs.accel.v_switch is not None and cs.accel.a_max > 0.0:
+            # (before round 28 the set's own engine limit was left out: AccelBounds(-3, 4.7,
+            # v_switch=7.3) let a refined 2.2 m/s^2 at 38 m/s through as SOLVED, 1.3 beyond)
+            eng = min(eng, cs.accel.a_max * cs.accel.v_switch)
+        vals["eng"] = np.array([eng])
         sizes = lay["sizes"]
         psi = s_w[1:, 2]
         cen_w = s_w[1:, :2] + p.b * np.stack((np.cos(psi), np.sin(psi)), axis=-1)

@@ -26,7 +26,10 @@ for all its candidates) and keeps OSQP's scaling off, since osqp 0.6 recomputes 
 every matrix update. After each QP the inputs are rolled out through the nonlinear model (clipped
 as CommonRoad's checker does), so the returned states are exactly the KS rollout of the
 returned controls; the *dynamics residual* is the largest gap between the linearised model's
-prediction for those inputs and that rollout.
+prediction for those inputs and that rollout. A candidate is SOLVED only if its last QP was,
+its residual is at most ``residual_tol`` and its returned trajectory meets every hard
+constraint of the set within ``repair_tol`` (:func:`solved_excess`); OSQP meets the rows only
+to its tolerance, which is relative to the largest row.
 
 Candidates that pass an active stop line are tracked only up to it (:func:`hold_at_stop_line`),
 and a first linearisation point that passes it is replaced by braking to it: the hard stop-line
@@ -142,7 +145,9 @@ class SmootherConfig:
     # leave its rollout beyond them; the next QP is linearised at that rollout (exact rows).
     # Also for a candidate that passes an active stop line (it starts from braking to the
     # line, far from its solution: hold_at_stop_line)
-    repair_tol: float = 1e-4  # [m/s, m/s^2, rad, rad/s] bound violation that triggers a repair
+    repair_tol: float = 1e-4  # [m/s, m/s^2, rad, rad/s] bound violation that triggers a repair;
+    # also the tolerance of SOLVED: a result beyond a hard constraint of the set by more
+    # (ConstraintSet.hard_excess, in the rows' units) is INACCURATE
     trust_v: float = np.inf  # [m/s] per-iteration trust region on the speed (off: it would
     # make stop lines / terminal speeds infeasible in the first iteration)
     trust_steer: float = 0.15  # [rad] per-iteration trust region on the steering angle
@@ -2151,9 +2156,16 @@ class QPSmoother:
         solved_like = (status == _SOLVED) & ((residual > cfg.residual_tol) | clipped)
         status[solved_like] = _INACCURATE
         centre = ks_to_centre_state(s_bar, p)
+        controls = np.stack((u_bar[..., 0], s_bar[:, :-1, KSIdx.STEER]), axis=-1)
+        # SOLVED also means that the returned trajectory meets the hard constraints (the QP
+        # meets its rows only to OSQP's tolerance, and the rollout's clipping, e.g. to the
+        # engine limit at the rollout's speed, can move a row beyond its bound)
+        sol = np.flatnonzero((status == _SOLVED) & ~unchanged)
+        if sol.size:
+            excess = solved_excess(constraints, p, centre[sol], controls[sol], dt, a0f)
+            status[sol[excess > cfg.repair_tol]] = _INACCURATE
         centre[..., :2] += origin
         centre[..., 2] = wrap_angle(centre[..., 2])
-        controls = np.stack((u_bar[..., 0], s_bar[:, :-1, KSIdx.STEER]), axis=-1)
         return SmoothResult(
             states=centre,
             controls=controls,
@@ -2947,6 +2959,33 @@ def vehicle_bound_excess(
     v_lo = params.v_min if v_floor is None else 0.0
     speed = np.maximum(v[:, 1:] - params.v_max, v_lo - v[:, 1:])
     return np.maximum(fric.max(axis=1, initial=0.0), speed.max(axis=1, initial=0.0))
+
+
+@functools.lru_cache(maxsize=16)
+def _vehicle_set(params: VehicleParams) -> ConstraintSet:
+    return ConstraintSet.from_vehicle(params)
+
+
+def solved_excess(
+    cs: ConstraintSet,
+    params: VehicleParams,
+    states: FloatArray,
+    controls: FloatArray,
+    dt: float,
+    accel0: float | None,
+) -> FloatArray:
+    """``(K,)`` :meth:`ConstraintSet.hard_excess` of the centre trajectories ``states (K, T+1,
+    4)`` / ``controls (K, T, 2)`` that both solvers return, without the set's bounds that are
+    the vehicle's own (those of ``ConstraintSet.from_vehicle(params)``): their rollouts keep
+    those to ``repair_tol`` already (the rollout's clipping, :func:`clip_to_vehicle_bounds`).
+    A SOLVED result is beyond none of the others by more than ``repair_tol``."""
+    own = _vehicle_set(params)
+    drop = {
+        name: None
+        for name in ("speed", "accel", "steer", "steer_rate", "friction")
+        if getattr(cs, name) is not None and getattr(cs, name) == getattr(own, name)
+    }
+    return (cs.with_(**drop) if drop else cs).hard_excess(states, controls, dt, accel0)
 
 
 def clip_to_vehicle_bounds(

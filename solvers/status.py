@@ -8,10 +8,14 @@ from enum import IntEnum
 class SolveStatus(IntEnum):
     """Outcome of one candidate's solve. The numbers are stable (the planner maps them 1:1).
 
-    SOLVED: the QP/NLP converged and the returned rollout meets the hard bounds.
+    SOLVED: the QP/NLP converged and the returned rollout meets every hard constraint of the
+        set within ``SmootherConfig.repair_tol`` (``ConstraintSet.hard_excess``, in the units
+        of the solvers' rows; since round 28, before which the solvers' tolerances could leave
+        a SOLVED result up to ~4e-2 beyond).
     INACCURATE: the solver stopped at reduced accuracy, or the dynamics residual of the last
-        linearisation is above the configured tolerance; the trajectory is still the rollout of
-        the returned controls and usable with care.
+        linearisation is above the configured tolerance, or the rollout is beyond a hard
+        constraint by more than ``repair_tol`` (e.g. met to the solver's tolerance only); the
+        trajectory is still the rollout of the returned controls and usable with care.
     INFEASIBLE: the hard constraints cannot be met (primal infeasible); the returned trajectory
         is the last linearisation point, not a solution.
     MAX_ITER: the solver hit its iteration or time budget.

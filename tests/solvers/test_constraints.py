@@ -103,6 +103,60 @@ def test_constraint_set_from_vehicle() -> None:
     assert cs2.max_violation(s, c, DT)[0] == pytest.approx(5.0)
 
 
+def test_hard_excess_counts_the_hard_constraints_in_the_rows_units() -> None:
+    s, c = traj(10.0)
+    cs = ConstraintSet.from_vehicle(P).with_(
+        jerk=JerkBounds(-8.0, 8.0),
+        lateral_accel=LateralAccelBound(5.0, P.wheelbase),
+        # the soft ones are not counted, however far off
+        speed_limit=SpeedLimit(1.0),
+        corridor=Corridor(np.array([[-5.0, 20.0], [20.0, 20.0]]), np.ones(2), -np.ones(2)),
+    )
+    assert cs.hard_excess(s, c, DT).tolist() == [0.0]
+    # jerk as the change of acceleration over a step: 2 m/s^3 beyond over 0.1 s = 0.2 m/s^2
+    c[0, 5, 0] = 1.0
+    assert cs.hard_excess(s, c, DT)[0] == pytest.approx(0.2)
+    # with accel0, the first step's change from it too: (1 - (-0.5)) / 0.1 = 15 m/s^3, 7 beyond
+    c[0, 5, 0] = 0.0
+    c[0, 0, 0] = 1.0
+    assert cs.hard_excess(s, c, DT)[0] == pytest.approx(0.2)  # (a_1 - a_0: -10 m/s^3)
+    assert cs.hard_excess(s, c, DT, accel0=-0.5)[0] == pytest.approx(0.7)
+    # the engine limit of AccelBounds (a <= a_max v_switch / v above v_switch)
+    c[0, 0, 0] = 0.0
+    c[0, 3:5, 0] = 9.0  # 9 - 11.5 * 7.319 / 10 = 0.583 beyond (no jerk bound in this set)
+    cs_acc = ConstraintSet.from_vehicle(P)
+    assert cs_acc.hard_excess(s, c, DT)[0] == pytest.approx(9.0 - 11.5 * P.v_switch / 10.0)
+    # stop line [m] and terminal [m/s]
+    c[0, 3:5, 0] = 0.0
+    ref = np.array([[-5.0, 0.0], [20.0, 0.0]])
+    cs_line = ConstraintSet(stop_line=StopLine(ref, 13.0), terminal=Terminal(v_max=9.5))
+    assert cs_line.hard_excess(s, c, DT)[0] == pytest.approx(2.0)  # 15 m along, 13 allowed
+    assert ConstraintSet(terminal=Terminal(v_max=9.5)).hard_excess(s, c, DT)[0] == 0.5
+
+
+def test_hard_excess_leaves_out_what_the_start_fixes() -> None:
+    s, c = traj(10.0)
+    s[0, 0, 3] = 14.0  # the start's speed beyond SpeedBounds(0, 12): given
+    c[0, 0, 1] = 0.6  # its steering angle beyond SteerBounds(-0.5, 0.5): given
+    cs = ConstraintSet(
+        speed=SpeedBounds(0.0, 12.0),
+        steer=SteerBounds(-0.5, 0.5),
+        lateral_accel=LateralAccelBound(1.0, P.wheelbase),  # 10^2 tan(0.6) / l at step 0: given
+    )
+    assert cs.hard_excess(s, c, DT)[0] == 0.0
+    s[0, 1, 3] = 12.5  # at state 1 it counts
+    assert cs.hard_excess(s, c, DT)[0] == pytest.approx(0.5)
+    # the friction circle at step 0 only beyond the start's own lateral part
+    s, c = traj(10.0)
+    c[0, 0, 1] = np.arctan(12.0 * P.wheelbase / 100.0)  # 12 m/s^2 lateral, beyond a_max
+    fr = ConstraintSet(friction=FrictionCircle(P.a_max, P.wheelbase))
+    assert fr.hard_excess(s, c, DT)[0] == pytest.approx(0.0, abs=1e-12)
+    c[0, 0, 0] = 5.0
+    assert fr.hard_excess(s, c, DT)[0] == pytest.approx(np.hypot(5.0, 12.0) - 12.0)
+    with pytest.raises(ValueError, match="dt"):
+        fr.hard_excess(s, c, 0.0)
+
+
 @pytest.mark.parametrize(
     ("build", "field"),
     [

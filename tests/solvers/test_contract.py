@@ -10,7 +10,11 @@ horizons; the smoother also with warm starts and time budgets. Whatever the case
 * returns the documented shapes, finite states, a status per candidate,
 * returns states that are the KS rollout of the returned controls from exactly x0 / steer0,
 * returns every candidate but a NON_FINITE one within the vehicle's bounds (from a start whose
-  own lateral acceleration is within them: a start beyond a bound is given).
+  own lateral acceleration is within them: a start beyond a bound is given),
+* returns a SOLVED candidate only within every hard constraint of the set
+  (``ConstraintSet.hard_excess`` at most ``repair_tol``; round 28: before, the QP's tolerance
+  or the rollout's clipping to the engine limit left SOLVED ones beyond jerk, acceleration,
+  lateral-acceleration, stop-line or terminal bounds by up to 4e-2 in the rows' units).
 """
 
 from __future__ import annotations
@@ -21,12 +25,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from solvers.constraints import (
+    AccelBounds,
     ConstraintSet,
     Corridor,
     JerkBounds,
     KeepOut,
     LateralAccelBound,
+    SpeedBounds,
     SpeedLimit,
+    SteerRateBounds,
     StopLine,
     Terminal,
 )
@@ -60,6 +67,14 @@ def random_constraints(
     lane = x0[:2] + np.outer(np.linspace(-20.0, 200.0, int(rng.integers(2, 60))), fwd)
     if rng.random() < 0.3:  # a bend
         lane[:, 1] += rng.normal(0.0, 20.0) * np.linspace(0.0, 1.0, len(lane)) ** 2
+    if rng.random() < 0.2:  # bounds tighter than the vehicle's (kept by the QP's rows alone)
+        kw["speed"] = SpeedBounds(0.0, rng.uniform(2.0, 40.0))
+    if rng.random() < 0.2:
+        v_switch = P.v_switch if rng.random() < 0.5 else None
+        kw["accel"] = AccelBounds(-rng.uniform(0.5, 10.0), rng.uniform(0.5, 8.0), v_switch)
+    if rng.random() < 0.2:
+        rate = rng.uniform(0.05, 0.4)
+        kw["steer_rate"] = SteerRateBounds(-rate, rate)
     if rng.random() < 0.5:
         kw["jerk"] = JerkBounds(-rng.uniform(0.1, 10.0), rng.uniform(0.1, 10.0))
     if rng.random() < 0.5:
@@ -163,6 +178,15 @@ def assert_contract(res: SmoothResult, call: dict[str, object]) -> None:
     ):
         viol = VEHICLE.max_violation(res.states[ok], res.controls[ok], dt)
         assert viol.max() < 1e-4, (viol.max(), res.status)
+    # SOLVED: within every hard constraint of the set
+    sol = res.status == SolveStatus.SOLVED
+    if sol.any():
+        cs = call["cs"]
+        assert isinstance(cs, ConstraintSet)
+        accel0 = call["accel0"]
+        assert accel0 is None or isinstance(accel0, float)
+        excess = cs.hard_excess(res.states[sol], res.controls[sol], dt, accel0)
+        assert excess.max() <= 1e-4, (excess, res.status)
 
 
 _SMOOTHERS: dict[int, QPSmoother] = {}

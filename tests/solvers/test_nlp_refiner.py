@@ -8,7 +8,13 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from solvers.constraints import ConstraintSet, JerkBounds, LateralAccelBound, StopLine
+from solvers.constraints import (
+    AccelBounds,
+    ConstraintSet,
+    JerkBounds,
+    LateralAccelBound,
+    StopLine,
+)
 from solvers.dynamics import VehicleParams, centre_state_to_ks, ks_rollout, ks_to_centre_state
 from solvers.geometry import project_to_polyline, wrap_angle
 from solvers.nlp_refiner import NLPRefiner, RefinerConfig
@@ -89,6 +95,30 @@ def test_accel0_continuity_and_first_step_jerk_bound() -> None:
     assert ref.refine(x0, s0, ref_s, ref_c, DT, cs, accel0=float("nan")).status[0] == (
         SolveStatus.NON_FINITE
     )
+
+
+@pytest.mark.parametrize("solver", ["sqpmethod", "ipopt"])
+def test_the_sets_own_engine_limit_holds(solver: str) -> None:
+    # AccelBounds with v_switch tighter than the vehicle's: a <= 4.65 * 7.319 / v above
+    # 7.319 m/s, 0.9 m/s^2 at 37.9 m/s. Before round 28 the refiner imposed the vehicle's
+    # engine limit only (11.5 * 7.319 / v = 2.2 m/s^2 there) and returned SOLVED 1.3 beyond
+    # (found by the contract test's generator, seed 57)
+    v0, t = 37.9, 10
+    x0 = np.array([0.0, 0.0, 0.0, v0])
+    x = v0 * np.arange(t + 1) * DT + 0.5 * 2.0 * (np.arange(t + 1) * DT) ** 2
+    v = v0 + 2.0 * np.arange(t + 1) * DT  # the reference accelerates at 2 m/s^2
+    ref_s = np.stack((x, np.zeros(t + 1), np.zeros(t + 1), v), axis=-1)[None]
+    ref_c = np.stack((np.full(t, 2.0), np.zeros(t)), axis=-1)[None]
+    acc = AccelBounds(-2.9, 4.65, v_switch=7.319)
+    cs = ConstraintSet.from_vehicle(P).with_(accel=acc)
+    res = NLPRefiner(P, RefinerConfig(solver=solver, time_budget_s=5.0)).refine(
+        x0, 0.0, ref_s, ref_c, DT, cs
+    )
+    assert res.status[0] == SolveStatus.SOLVED
+    limit = acc.upper(res.states[0, :-1, 3])
+    assert np.all(res.controls[0, :, 0] <= limit + 1e-6), res.controls[0, :, 0] - limit
+    assert res.controls[0, 0, 0] > 0.8  # on the limit, not below it
+    assert cs.hard_excess(res.states, res.controls, DT)[0] <= 1e-4
 
 
 def test_a_stalled_solve_is_inaccurate_when_its_iterate_is_feasible() -> None:

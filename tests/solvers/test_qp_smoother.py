@@ -986,6 +986,30 @@ def test_accel0_first_step_jerk_within_bound(backend: str) -> None:
     assert np.all(near.unchanged)
 
 
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_solved_means_within_every_hard_constraint(backend: str) -> None:
+    # from standstill a reference accelerating at 8 m/s^2 runs into the engine limit, whose
+    # fall with the speed is steeper than the -2 m/s^3 jerk bound: the QP's jerk rows become
+    # active. OSQP meets them to its tolerance only (relative to the largest row): its result
+    # is 1.1e-3 m/s^2 per step beyond (0.011 m/s^3), with a dynamics residual of 1e-14. That
+    # was SOLVED before round 28; SOLVED now also means ConstraintSet.hard_excess <= repair_tol
+    # on the returned trajectory (the exact QP solvers of qpsolvers meet the rows and stay SOLVED)
+    t = 30
+    v = np.minimum(8.0 * np.arange(t + 1) * DT, 40.0)
+    x = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * DT)))
+    ref_s = np.stack((x, np.zeros_like(x), np.zeros_like(x), v), axis=-1)[None]
+    ref_c = np.stack((np.diff(v) / DT, np.zeros(t)), axis=-1)[None]
+    cs = ConstraintSet.from_vehicle(P).with_(jerk=JerkBounds(-2.0, 5.0))
+    res = smoother(backend).smooth(np.zeros(4), 0.0, ref_s, ref_c, DT, cs)
+    excess = cs.hard_excess(res.states, res.controls, DT)[0]
+    assert res.dynamics_residual[0] < 1e-6 and not res.clipped[0]
+    if backend == "osqp":
+        assert res.status[0] == SolveStatus.INACCURATE and 1e-4 < excess < 1e-2, excess
+    else:
+        assert res.status[0] == SolveStatus.SOLVED and excess <= 1e-4, excess
+    np.testing.assert_allclose(res.states, rollout_of(np.zeros(4), 0.0, res.controls), atol=1e-9)
+
+
 def test_accel0_none_changes_nothing() -> None:
     x0, s0, ref_s, ref_c = feasible_reference(9, k=3, v0=12.0)
     ref_s = ref_s.copy()
