@@ -297,6 +297,7 @@ class NLPRefiner:
         par = self._parameters(lay, constraints, ks0, x0a, ref_s[0], ref_c[0], s_w[0], dt, accel0)
         x_init = np.concatenate((s_w[0].ravel(), u_w[0].ravel(), np.zeros(lay["n_slack"])))
         lbx, ubx = self._var_bounds(lay, constraints, ks0, s_w[0], dt)
+        ubg = self._upper_bounds(built, constraints)
         if np.any(lbx > ubx):
             # bounds that exclude each other (e.g. SpeedBounds above the vehicle's v_max):
             # INFEASIBLE before the solver (CasADi rejects lb > ub), as the smoother; the warm
@@ -325,10 +326,10 @@ class NLPRefiner:
                 # takes ~50 iterations (a factorisation each) per QP of this problem
                 g0 = np.asarray(built.g_fun(x_init, par)).ravel()
                 guess = {
-                    "lam_g0": initial_multipliers(g0, built.lbg, built.ubg, tol),
+                    "lam_g0": initial_multipliers(g0, built.lbg, ubg, tol),
                     "lam_x0": initial_multipliers(x_init, lbx, ubx, tol),
                 }
-            z, stats, status, stopped = self._solve_nlp(built, x_init, par, lbx, ubx, guess)
+            z, stats, status, stopped = self._solve_nlp(built, x_init, par, lbx, ubx, guess, ubg)
             n_it = int(stats.get("iter_count", 0))
             # the guessed active set can stall sqpmethod on a feasible problem (seen: a
             # reference 0.4 m/s^3 beyond a jerk bound at 3 m/s, INFEASIBLE after 2 iterations,
@@ -337,7 +338,7 @@ class NLPRefiner:
             stalled = "search_direction" in str(stats.get("return_status", "")).lower()
             left = built.callback.deadline - time.perf_counter()
             if guess and stalled and status != SolveStatus.SOLVED and not stopped and left > 0:
-                again = self._solve_nlp(built, x_init, par, lbx, ubx, {})
+                again = self._solve_nlp(built, x_init, par, lbx, ubx, {}, ubg)
                 n_it += int(again[1].get("iter_count", 0))
                 if again[2] == SolveStatus.SOLVED:
                     z, stats, status, stopped = again
@@ -364,19 +365,18 @@ class NLPRefiner:
         lbx: FloatArray,
         ubx: FloatArray,
         guess: dict[str, FloatArray],
+        ubg: FloatArray,
     ) -> tuple[FloatArray, dict[str, Any], SolveStatus, bool]:
         """One solve from ``x_init``: the iterate, the solver's stats, its status and whether
         the budget's callback stopped it. RuntimeError (CasADi) passes through."""
         built.callback.stopped = False
-        sol = built.solver(
-            x0=x_init, p=par, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg, **guess
-        )
+        sol = built.solver(x0=x_init, p=par, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=ubg, **guess)
         stats = built.solver.stats()
         z = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
         violation = float(
             max(
-                np.max(np.maximum(built.lbg - g, g - built.ubg), initial=0.0),
+                np.max(np.maximum(built.lbg - g, g - ubg), initial=0.0),
                 np.max(np.maximum(lbx - z, z - ubx), initial=0.0),
             )
         )
@@ -586,7 +586,6 @@ class NLPRefiner:
             "aref": ca.SX.sym("aref", t_n),
             # [accel0, on (1/0), jerk0_min, jerk0_max]: continuity with the previous input
             "a0": ca.SX.sym("a0", 4),
-            "eng": ca.SX.sym("eng", 1),  # the engine limit's a_max v_switch [m^2/s^3]
         }
         if has_vlim:
             pars["vlim"] = ca.SX.sym("vlim", t_n)
@@ -644,9 +643,10 @@ class NLPRefiner:
 
         add(X[:, 1:] - step(X[:, :-1], U), 0.0, 0.0)
         v_st, d_st = X[3, :-1], X[4, :-1]
-        # engine limit a v <= a_max v_switch, the vehicle's or the set's AccelBounds' if lower
-        # (with a <= a_max a bound: exact for v >= 0)
-        add(U[0, :] * v_st - pars["eng"], -np.inf, 0.0)
+        # engine limit a v <= a_max v_switch (with a <= a_max a bound: exact for v >= 0); the
+        # bound is the vehicle's here, a tighter AccelBounds' per call (_upper_bounds)
+        eng_at = sum(b.size for b in ubg)
+        add(U[0, :] * v_st, -np.inf, p.a_max * p.v_switch)
         ay = v_st**2 * ca.tan(d_st) / l_wb
         if has_fric:
             add(U[0, :] ** 2 + ay**2 - pars["amax"] ** 2, -np.inf, 0.0)
@@ -750,6 +750,7 @@ class NLPRefiner:
             "n_corr": n_corr,
             "n_keep": n_keep,
             "n_vlim": n_vlim,
+            "eng_rows": slice(eng_at, eng_at + t_n),
         }
         return _Built(
             solver,
@@ -788,12 +789,6 @@ class NLPRefiner:
         else:
             j0 = (cs.jerk.j_min, cs.jerk.j_max)
         vals["a0"] = np.array([accel0 or 0.0, float(accel0 is not None), *j0])
-        eng = p.a_max * p.v_switch
-        if cs.accel is not None and cs.accel.v_switch is not None and cs.accel.a_max > 0.0:
-            # (before round 28 the set's own engine limit was left out: AccelBounds(-3, 4.7,
-            # v_switch=7.3) let a refined 2.2 m/s^2 at 38 m/s through as SOLVED, 1.3 beyond)
-            eng = min(eng, cs.accel.a_max * cs.accel.v_switch)
-        vals["eng"] = np.array([eng])
         sizes = lay["sizes"]
         psi = s_w[1:, 2]
         cen_w = s_w[1:, :2] + p.b * np.stack((np.cos(psi), np.sin(psi)), axis=-1)
@@ -835,6 +830,22 @@ class NLPRefiner:
         # FrictionCircle, Terminal.xy_tol: "no bound") becomes the finite stand-in of an
         # absent one: inf in a row gave inf - inf, and CasADi stopped at the first evaluation
         return np.clip(vec, -_BIG, _BIG)
+
+    def _upper_bounds(self, built: _Built, cs: ConstraintSet) -> FloatArray:
+        """The rows' upper bounds for ``cs``: the structure's, with the engine limit's rows at
+        a tighter ``AccelBounds``' ``a_max v_switch`` (before round 28 only the vehicle's was
+        imposed: ``AccelBounds(-2.9, 4.65, v_switch=7.319)`` let a refined 2.2 m/s^2 at 37.9
+        m/s through as SOLVED, where 0.9 is allowed)."""
+        acc = cs.accel
+        if acc is None or acc.v_switch is None:
+            return built.ubg
+        eng = acc.a_max * acc.v_switch
+        # (a_max <= 0: the bound a <= a_max alone is the tighter one)
+        if not 0.0 < eng < self.params.a_max * self.params.v_switch:
+            return built.ubg
+        ubg = built.ubg.copy()
+        ubg[built.layout["eng_rows"]] = eng
+        return ubg
 
     def _keepout_params(self, cs: ConstraintSet, s_w: FloatArray, n_slots: int) -> dict[str, Any]:
         ko = cs.keep_out

@@ -102,7 +102,7 @@ def test_the_sets_own_engine_limit_holds(solver: str) -> None:
     # AccelBounds with v_switch tighter than the vehicle's: a <= 4.65 * 7.319 / v above
     # 7.319 m/s, 0.9 m/s^2 at 37.9 m/s. Before round 28 the refiner imposed the vehicle's
     # engine limit only (11.5 * 7.319 / v = 2.2 m/s^2 there) and returned SOLVED 1.3 beyond
-    # (found by the contract test's generator, seed 57)
+    # (found by a random probe of the public API)
     v0, t = 37.9, 10
     x0 = np.array([0.0, 0.0, 0.0, v0])
     x = v0 * np.arange(t + 1) * DT + 0.5 * 2.0 * (np.arange(t + 1) * DT) ** 2
