@@ -195,7 +195,9 @@ def boxes_collide(
         hi = np.fmax.reduce(ego[..., :2] + r_e[..., None], axis=0)
         gap = np.maximum(lo[:, None] - agents[..., :2], agents[..., :2] - hi[:, None])
         np.maximum(gap, 0.0, out=gap)
-        near = valid & (gap[..., 0] ** 2 + gap[..., 1] ** 2 < r_a**2)  # (T, M)
+        # (<=, as below: a point agent, r_a = 0, inside that box is near; the narrow phase
+        # decides touching pairs)
+        near = valid & (gap[..., 0] ** 2 + gap[..., 1] ** 2 <= r_a**2)  # (T, M)
         t_n, m_n = np.nonzero(near)
         if t_n.size == 0:
             return out
@@ -206,7 +208,7 @@ def boxes_collide(
         dy *= dy
         dx += dy
         reach *= reach
-        k_i, p_i = np.nonzero(dx < reach)
+        k_i, p_i = np.nonzero(dx <= reach)
         if k_i.size:
             t_i, m_i = t_n[p_i], m_n[p_i]
             overlap = _box_pair_distance(_parts(ego[k_i, t_i]), _parts(agents[t_i, m_i]), False)
@@ -321,7 +323,13 @@ def _fcl_distance(ego: FloatArray, agents: FloatArray, valid: BoolArray) -> Floa
 
     k_n, t_n, _ = ego.shape
     out = np.full((k_n, t_n, agents.shape[1]), np.inf)
-    req = fcl.DistanceRequest(enable_signed_distance=True)
+    # fcl's signed distance (GJK + EPA through libccd) throws a C++ std::logic_error on some
+    # touching boxes, which python-fcl does not catch: the process aborted (round 28; fcl
+    # issues #319, #390). So the depth of an overlapping pair comes from the box-box
+    # collision test's contact (the exact SAT depth, as the numpy back end's), and the gap of
+    # a separated one from the unsigned distance (0 for touching ones).
+    col_req = fcl.CollisionRequest(enable_contact=True, num_max_contacts=1)
+    req = fcl.DistanceRequest(enable_signed_distance=False)
     for t in range(t_n):
         idx = np.flatnonzero(valid[t])
         agent_objs = [_fcl_object(agents[t, m], 0) for m in idx]
@@ -331,5 +339,9 @@ def _fcl_distance(ego: FloatArray, agents: FloatArray, valid: BoolArray) -> Floa
                 continue
             eo = _fcl_object(ego[k, t], 0)
             for m, ao in zip(idx, agent_objs, strict=True):
-                out[k, t, m] = fcl.distance(eo, ao, req, fcl.DistanceResult())
+                hit = fcl.CollisionResult()
+                if fcl.collide(eo, ao, col_req, hit) > 0:
+                    out[k, t, m] = -hit.contacts[0].penetration_depth
+                else:  # (the unsigned distance is -1 for boxes in contact: touching ones)
+                    out[k, t, m] = max(fcl.distance(eo, ao, req, fcl.DistanceResult()), 0.0)
     return out

@@ -250,6 +250,36 @@ def test_broad_phase_circles_just_touching() -> None:
     assert boxes_collide(ego, agent, np.ones((1, 1), dtype=bool))[0, 0, 0]
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_point_agent_inside_the_ego_collides(backend: str) -> None:
+    # a zero-size agent box (a point) inside the ego: signed distance -1 (to the long sides),
+    # so a collision; the broad phase's strict circle test had dropped it (r = 0, round 28)
+    ego = one([0.0, 0.0, 0.0, 4.0, 2.0])[None, None]
+    point = one([0.5, 0.0, 0.0, 0.0, 0.0])[None, None]
+    valid = np.ones((1, 1), dtype=bool)
+    assert boxes_collide(ego, point, valid, backend=backend)[0, 0, 0]
+    assert signed_distance(ego, point, valid, backend=backend)[0, 0, 0] == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_touching_boxes_have_distance_zero(backend: str) -> None:
+    # fcl's signed distance (libccd EPA) threw an uncaught C++ std::logic_error on this pair,
+    # which aborted the process (round 28, found by a random probe): two boxes of the same
+    # heading end to end, touching to rounding; and a 1.3 m box whose side touches another's
+    ego = one([1.6993930875147907, 6.101397663382079, -3.08266152459903, 8.427160241221682,
+               0.7796158348815807])[None, None]  # fmt: skip
+    agent = one([-4.610990350656838, 5.729088548479863, -3.08266152459903, 4.215553583553449,
+                 0.5])[None, None]  # fmt: skip
+    valid = np.ones((1, 1), dtype=bool)
+    assert abs(signed_distance(ego, agent, valid, backend=backend)[0, 0, 0]) < 1e-9
+    ego = one([0.0, 0.0, 0.0, 1.9, 1.3])[None, None]
+    side = one([0.4, -(0.65 + 0.2), 0.0, 3.8, 0.4])[None, None]
+    assert abs(signed_distance(ego, side, valid, backend=backend)[0, 0, 0]) < 1e-9
+    assert not boxes_collide(ego, side, valid)[0, 0, 0]  # (touching: no overlap)
+    side[..., 1] += 1e-3  # 1 mm into the ego
+    assert signed_distance(ego, side, valid, backend=backend)[0, 0, 0] == pytest.approx(-1e-3)
+
+
 def test_candidate_with_nan_states_hides_no_other_collision() -> None:
     # the per-step broad phase spans all candidates; one with NaN states must not shrink it
     ego = np.array([[[0.0, 0.0, 0.0, 4.0, 2.0]], [[np.nan, np.nan, 0.0, 4.0, 2.0]]])
