@@ -266,15 +266,16 @@ def test_touching_boxes_have_distance_zero(backend: str) -> None:
     # fcl's signed distance (libccd EPA) threw an uncaught C++ std::logic_error on this pair,
     # which aborted the process (round 28, found by a random probe): two boxes of the same
     # heading end to end, touching to rounding; and a 1.3 m box whose side touches another's
+    # (1e-8: fcl's box-box test reports contacts from a depth of ~5e-9 on)
     ego = one([1.6993930875147907, 6.101397663382079, -3.08266152459903, 8.427160241221682,
                0.7796158348815807])[None, None]  # fmt: skip
     agent = one([-4.610990350656838, 5.729088548479863, -3.08266152459903, 4.215553583553449,
                  0.5])[None, None]  # fmt: skip
     valid = np.ones((1, 1), dtype=bool)
-    assert abs(signed_distance(ego, agent, valid, backend=backend)[0, 0, 0]) < 1e-9
+    assert abs(signed_distance(ego, agent, valid, backend=backend)[0, 0, 0]) < 1e-8
     ego = one([0.0, 0.0, 0.0, 1.9, 1.3])[None, None]
     side = one([0.4, -(0.65 + 0.2), 0.0, 3.8, 0.4])[None, None]
-    assert abs(signed_distance(ego, side, valid, backend=backend)[0, 0, 0]) < 1e-9
+    assert abs(signed_distance(ego, side, valid, backend=backend)[0, 0, 0]) < 1e-8
     assert not boxes_collide(ego, side, valid)[0, 0, 0]  # (touching: no overlap)
     side[..., 1] += 1e-3  # 1 mm into the ego
     assert signed_distance(ego, side, valid, backend=backend)[0, 0, 0] == pytest.approx(-1e-3)
