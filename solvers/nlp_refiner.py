@@ -24,7 +24,7 @@ the smoother's last resort), so either solver's output, NON_FINITE aside, is wit
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
@@ -46,8 +46,10 @@ from solvers.qp_smoother import (
     SmootherConfig,
     SmoothResult,
     _disc_geometry,
+    braking_to_line,
     check_call,
     clip_to_vehicle_bounds,
+    hold_at_stop_line,
     solved_excess,
     start_steer_ok,
 )
@@ -247,8 +249,51 @@ class NLPRefiner:
             Every result but a NON_FINITE one is within the vehicle's bounds (speed, steering
             angle and rate, acceleration with the engine limit, friction circle): an iterate
             beyond them (one the solver did not converge on) comes back as the rollout of its
-            inputs clipped to them (``clipped``), as the smoother's last resort does.
+            inputs clipped to them (``clipped``), as the smoother's last resort does. A solve
+            that converged but whose result is beyond a hard constraint (the lines and
+            half-planes taken at the warm start, e.g. a stop line on a bend) is solved once
+            more from that result, within the budget left, and that one is kept if SOLVED.
         """
+        res, converged, deadline = self._refine(
+            x0, steer0, ref_states, ref_controls, dt, constraints, warm, accel0, time_budget_s,
+            True,
+        )  # fmt: skip
+        # (converged, not clipped, yet INACCURATE: beyond a hard constraint, see _finish)
+        beyond = converged and res.status[0] == SolveStatus.INACCURATE and not res.clipped[0]
+        left = deadline - time.perf_counter()
+        if not beyond or left <= 0.0:
+            return res
+        again, _, _ = self._refine(
+            x0, steer0, ref_states, ref_controls, dt, constraints,
+            (res.states, res.controls), accel0, left, False,
+        )  # fmt: skip
+        if again.status[0] != SolveStatus.SOLVED:
+            return res
+        return replace(
+            again,
+            iterations=again.iterations + res.iterations,
+            qp_iterations=again.qp_iterations + res.qp_iterations,
+            solve_time_s=res.solve_time_s + again.solve_time_s,
+        )
+
+    def _refine(
+        self,
+        x0: FloatArray,
+        steer0: float,
+        ref_states: FloatArray,
+        ref_controls: FloatArray,
+        dt: float,
+        constraints: ConstraintSet,
+        warm: tuple[FloatArray, FloatArray] | None,
+        accel0: float | None,
+        time_budget_s: float | None,
+        brake_warm: bool,
+    ) -> tuple[SmoothResult, bool, float]:
+        """:meth:`refine`'s one solve: the result, whether the solver converged (its own
+        status SOLVED, before the check of the result against the hard constraints) and the
+        call's deadline (``time.perf_counter`` time). ``brake_warm``: a warm start through the
+        active stop line is replaced by braking to it (not for the second solve, which is
+        linearised at the first one's result on purpose)."""
         t_start = time.perf_counter()
         p = self.params
         # (the smoother's checks: ValueError on misuse)
@@ -264,12 +309,14 @@ class NLPRefiner:
             if warm_s.shape != ref_s.shape:
                 raise ValueError(f"warm states must have shape {ref_s.shape}, got {warm_s.shape}")
         if accel0 is not None and not np.isfinite(accel0):
-            return self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
+            failed = self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
+            return failed, False, t_start
         t_n = ref_c.shape[1]
         arrays = (x0a, ref_s, ref_c, warm_s, warm_c)
         # (a start steering at or beyond +-pi/2 is NON_FINITE, as in the smoother)
         if not (all(np.all(np.isfinite(a)) for a in arrays) and start_steer_ok(steer0)):
-            return self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
+            failed = self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
+            return failed, False, t_start
         # solved in the frame of the start position, as the smoother does (sqpmethod's steps
         # became "too small" for its tolerance at map coordinates of hundreds of metres);
         # results are moved back
@@ -294,6 +341,21 @@ class NLPRefiner:
         u_w = np.stack((warm_c[0, :, 0], steer_rates(ang, dt)), axis=-1)[None]
         u_w[:, -1, 1] = 0.0
         s_w, u_w = ks_rollout_fast(ks0[None], u_w, dt, p)
+        sl = constraints.stop_line
+        if sl is not None and sl.active:
+            # as in the smoother: a reference that passes the active stop line is tracked only
+            # up to it, and a warm start that passes it is replaced by braking to it with the
+            # same steering. The line's row is linearised at the warm start (arc length along
+            # its tangent), which beyond the line on a bend is far off, and a reference beyond
+            # the line pulls the solution along it: before round 28 a reference through a line
+            # on a 15-40 m bend ended up to 15 m past it
+            ref_s = hold_at_stop_line(ref_s, sl)[0]
+            cen_w = ks_to_centre_state(s_w[0], p)[:, :2]
+            if brake_warm and np.any(project_to_polyline(sl.ref_xy, cen_w, sl.frame).s > sl.s_stop):
+                a_stop = braking_to_line(constraints, x0a, p, self.config.weights.hard_margin)
+                if a_stop is not None:
+                    u_w[..., 0] = a_stop
+                    s_w, u_w = ks_rollout_fast(ks0[None], u_w, dt, p)
         par = self._parameters(lay, constraints, ks0, x0a, ref_s[0], ref_c[0], s_w[0], dt, accel0)
         x_init = np.concatenate((s_w[0].ravel(), u_w[0].ravel(), np.zeros(lay["n_slack"])))
         lbx, ubx = self._var_bounds(lay, constraints, ks0, s_w[0], dt)
@@ -303,9 +365,10 @@ class NLPRefiner:
             # INFEASIBLE before the solver (CasADi rejects lb > ub), as the smoother; the warm
             # start's rollout, clipped to the vehicle bounds like any unconverged iterate
             infeasible = SolveStatus.INFEASIBLE
-            return self._finish(
+            out = self._finish(
                 u_w, None, infeasible, 0, False, ks0, dt, constraints, t_start, origin, accel0
             )
+            return out, False, t_start
         x_init = np.clip(x_init, lbx, ubx)
         if lay["n_slack"]:
             # slacks that meet the soft rows at the warm start (with zero slacks the keep-out
@@ -343,7 +406,8 @@ class NLPRefiner:
                 if again[2] == SolveStatus.SOLVED:
                     z, stats, status, stopped = again
         except RuntimeError:
-            return self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
+            failed = self._failed(x0a, steer0, ref_c, dt, SolveStatus.NON_FINITE, t_start)
+            return failed, False, t_start
         ns = lay["ns"]
         u = z[ns : ns + 2 * t_n].reshape(1, t_n, 2)
         x_nlp = z[:ns].reshape(1, t_n + 1, 5)
@@ -351,9 +415,10 @@ class NLPRefiner:
             u = u_w
         # the budget stopped it: our callback, or IPOPT's max_wall_time (set to the budget)
         timed_out = stopped or "wall" in str(stats.get("return_status", "")).lower()
-        return self._finish(
+        out = self._finish(
             u, x_nlp, status, n_it, timed_out, ks0, dt, constraints, t_start, origin, accel0
         )
+        return out, status == SolveStatus.SOLVED, built.callback.deadline
 
     # ------------------------------------------------------------------ helpers
 

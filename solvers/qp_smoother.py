@@ -401,6 +401,35 @@ def hold_at_stop_line(
     return held, crossing
 
 
+def stop_limit(sl: StopLine, x0: FloatArray, hard_margin: float) -> tuple[float, float]:
+    """The stop-line row's limit on the centre's arc length [m] for a start at centre state
+    ``x0 (4,)``, and the start's arc length [m]: the line less ``hard_margin`` (solver
+    tolerance), but never behind the start (see the stop-line rows)."""
+    s0 = float(project_to_polyline(sl.ref_xy, x0[None, :2], sl.frame).s[0])
+    return max(sl.s_stop - hard_margin, min(s0 + hard_margin, sl.s_stop)), s0
+
+
+def braking_to_line(
+    cs: ConstraintSet, x0: FloatArray, params: VehicleParams, hard_margin: float
+) -> float | None:
+    """[m/s^2] the constant acceleration that stops the start's speed (centre state ``x0
+    (4,)``) at the limit of the stop-line rows of ``cs`` (:func:`stop_limit`); None where that
+    takes more braking than the acceleration bounds allow (the vehicle's ``a_max``,
+    ``cs.accel``). Both solvers start a nominal that passes the line from it."""
+    assert cs.stop_line is not None
+    s_lim, s0 = stop_limit(cs.stop_line, x0, hard_margin)
+    v0 = max(float(x0[3]), 0.0)
+    gap = s_lim - s0
+    brake = params.a_max
+    if cs.accel is not None:
+        brake = min(brake, -cs.accel.a_min)
+    if v0 == 0.0:
+        return 0.0
+    if not gap > 0.0 or 0.5 * v0 * v0 / gap > brake:
+        return None
+    return -0.5 * v0 * v0 / gap
+
+
 # --------------------------------------------------------------------------- problem layout
 
 
@@ -1817,7 +1846,9 @@ class QPSmoother:
         braked = crossing  # (the reference's rollout passes where the reference does)
         if warm is not None:
             braked = self._passes_line(constraints, ks0, warm, steer0f, dt, v_floor) & finite
-        a_stop = self._braking_to(constraints, x0f) if braked.any() else None
+        a_stop = None
+        if braked.any():
+            a_stop = braking_to_line(constraints, x0f, p, cfg.hard_margin)
         if a_stop is not None:
             base = base.copy()
             base[braked, :, 0] = a_stop
@@ -2205,31 +2236,6 @@ class QPSmoother:
         cen = ks_to_centre_state(s_nom, self.params)[..., :2]
         s_cen = project_to_polyline(sl.ref_xy, cen, sl.frame).s
         return np.asarray(np.any(s_cen > sl.s_stop, axis=1))
-
-    def _stop_limit(self, sl: StopLine, x0: FloatArray) -> tuple[float, float]:
-        """The stop-line row's limit on the centre's arc length [m] for a start at centre
-        state ``x0 (4,)``, and the start's arc length [m]: the line less ``hard_margin``
-        (solver tolerance), but never behind the start (see the stop-line rows)."""
-        s0 = float(project_to_polyline(sl.ref_xy, x0[None, :2], sl.frame).s[0])
-        margin = self.config.hard_margin
-        return max(sl.s_stop - margin, min(s0 + margin, sl.s_stop)), s0
-
-    def _braking_to(self, cs: ConstraintSet, x0: FloatArray) -> float | None:
-        """[m/s^2] the constant acceleration that stops the start's speed (centre state ``x0
-        (4,)``) at the limit of the stop-line rows of ``cs``; None where that takes more
-        braking than the acceleration bounds allow (the vehicle's ``a_max``, ``cs.accel``)."""
-        assert cs.stop_line is not None
-        s_lim, s0 = self._stop_limit(cs.stop_line, x0)
-        v0 = max(float(x0[3]), 0.0)
-        gap = s_lim - s0
-        brake = self.params.a_max
-        if cs.accel is not None:
-            brake = min(brake, -cs.accel.a_min)
-        if v0 == 0.0:
-            return 0.0
-        if not gap > 0.0 or 0.5 * v0 * v0 / gap > brake:
-            return None
-        return -0.5 * v0 * v0 / gap
 
     def _nominal_inputs(self, controls: FloatArray, steer0: float, dt: float) -> FloatArray:
         """KS inputs ``(K, T, 2)`` (accel, steering rate) that replay ``controls`` (accel,
@@ -2657,7 +2663,8 @@ class QPSmoother:
             # within it of the line (stopped there) may stay or creep up to the line (a
             # limit exactly at the start would leave only v = 0, a set without interior on
             # which ADMM stalls); one already past the line has no feasible QP
-            s_lim = self._stop_limit(sl, ks_to_centre_state(ks0[0], self.params))[0]
+            x0c = ks_to_centre_state(ks0[0], self.params)
+            s_lim = stop_limit(sl, x0c, self.config.hard_margin)[0]
         keep, keep_par = _NO_AGENTS, (0.0, 0.0, 0.0, n_sl)
         if lay.has_keep:
             ko = cs.keep_out

@@ -121,6 +121,37 @@ def test_the_sets_own_engine_limit_holds(solver: str) -> None:
     assert cs.hard_excess(res.states, res.controls, DT)[0] <= 1e-4
 
 
+@pytest.mark.parametrize("solver", ["sqpmethod", "ipopt"])
+@pytest.mark.parametrize(
+    ("radius", "v0", "dt", "s_stop"), [(15.0, 8.0, 0.1, 30.0), (25.0, 12.0, 0.5, 20.0)]
+)
+def test_a_stop_line_on_a_bend_holds(
+    solver: str, radius: float, v0: float, dt: float, s_stop: float
+) -> None:
+    # a reference through an active stop line on a bend, the refiner warm-started from it.
+    # The line's row is the arc length linearised at the warm start. Until round 28 the
+    # refiner linearised at the reference itself, far round the bend beyond the line, and
+    # tracked it there: SOLVED results up to 15 m past the line (52 m for IPOPT). Now, as in
+    # the smoother, the reference is held at the line, a warm start through it brakes to it,
+    # and a converged result still beyond it (the linearisation at the braking warm start)
+    # is solved once more from itself
+    t = int(round(4.0 / dt)) if dt < 0.5 else 10
+    th = np.linspace(0.0, 3.0, 200)
+    lane = np.stack((radius * np.sin(th), radius * (1.0 - np.cos(th))), axis=-1)
+    ang = v0 * np.arange(t + 1) * dt / radius
+    ref_s = np.stack(
+        (radius * np.sin(ang), radius * (1.0 - np.cos(ang)), ang, np.full(t + 1, v0)), axis=-1
+    )[None]
+    ref_c = np.stack((np.zeros(t), np.full(t, np.arctan(P.wheelbase / radius))), axis=-1)[None]
+    cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, s_stop))
+    res = NLPRefiner(P, RefinerConfig(solver=solver, time_budget_s=5.0)).refine(
+        ref_s[0, 0], float(ref_c[0, 0, 1]), ref_s, ref_c, dt, cs
+    )
+    assert res.status[0] == SolveStatus.SOLVED
+    assert project_to_polyline(lane, res.states[0, :, :2]).s.max() <= s_stop + 1e-4
+    assert cs.hard_excess(res.states, res.controls, dt)[0] <= 1e-4
+
+
 def test_a_stalled_solve_is_inaccurate_when_its_iterate_is_feasible() -> None:
     # sqpmethod's "Search_Direction_Becomes_Too_Small" (seen on bench candidates whose warm
     # start differs by rounding): the iterate is kept; it is INACCURATE when it meets the
@@ -375,14 +406,16 @@ def test_property_refiner_feasible_references(
 def test_refiner_infeasible_problem_returns_status(solver: str) -> None:
     # the smoother's infeasible case (a stop line 5 m ahead at 25 m/s): a status, never an
     # exception. sqpmethod stalls at an iterate beyond the line (INFEASIBLE, ~20 iterations);
-    # IPOPT does not certify it within its 10 x max_iter iterations (MAX_ITER, ~0.6 s here;
-    # in the planner its 30 ms budget stops it first, also MAX_ITER)
+    # IPOPT did not certify it within its 10 x max_iter iterations (MAX_ITER) until round 28,
+    # when the reference began to be tracked only up to the line (as the smoother tracks it):
+    # now its restoration phase fails (INFEASIBLE). In the planner its 30 ms budget may stop
+    # it first (MAX_ITER)
     x0, ref_s, ref_c = straight(25.0, k=1)
     fwd = np.array([np.cos(x0[2]), np.sin(x0[2])])
     lane = x0[:2] + np.outer(np.array([0.0, 100.0]), fwd)
     cs = ConstraintSet.from_vehicle(P).with_(stop_line=StopLine(lane, 5.0))
     out = refiner(solver).refine(x0, 0.0, ref_s, ref_c, DT, cs)
-    expected = {"sqpmethod": (SolveStatus.INFEASIBLE,), "ipopt": (SolveStatus.MAX_ITER,)}
+    expected = {"sqpmethod": (SolveStatus.INFEASIBLE,), "ipopt": (SolveStatus.INFEASIBLE,)}
     assert out.status[0] in expected[solver], out.status
     assert np.all(np.isfinite(out.states))
     np.testing.assert_allclose(out.states, rollout_of(x0, 0.0, out.controls), atol=1e-9)

@@ -10,7 +10,7 @@ import pytest
 from solvers.constraints import ConstraintSet, Corridor, JerkBounds, KeepOut, StopLine, Terminal
 from solvers.dynamics import VehicleParams, centre_to_rear, ks_to_centre_state
 from solvers.geometry import interp_along, project_to_polyline
-from solvers.qp_smoother import QPSmoother, _disc_geometry, _keepout_kernel
+from solvers.qp_smoother import QPSmoother, _disc_geometry, _keepout_kernel, stop_limit
 
 P = VehicleParams()
 
@@ -60,7 +60,8 @@ def _position_rows_numpy(
         const = line_row(tx, ty, coef)
         const += proj.s
         const -= tx * cen_s[..., 0] + ty * cen_s[..., 1]
-        s_lim = np.full(k_n, sm._stop_limit(sl, ks_to_centre_state(ks0[0], P))[0])
+        x0c = ks_to_centre_state(ks0[0], P)
+        s_lim = np.full(k_n, stop_limit(sl, x0c, sm.config.hard_margin)[0])
         out["stop"] = (coef, s_lim[:, None] - const)
     if cs.keep_out is not None:
         ko = cs.keep_out
