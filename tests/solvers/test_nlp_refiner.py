@@ -131,7 +131,7 @@ def test_a_stop_line_on_a_bend_holds(
     # a reference through an active stop line on a bend, the refiner warm-started from it.
     # The line's row is the arc length linearised at the warm start. Until round 28 the
     # refiner linearised at the reference itself, far round the bend beyond the line, and
-    # tracked it there: SOLVED results up to 15 m past the line (52 m for IPOPT). Now, as in
+    # tracked it there: SOLVED results up to 15 m past the line. Now, as in
     # the smoother, the reference is held at the line, a warm start through it brakes to it,
     # and a converged result still beyond it (the linearisation at the braking warm start)
     # is solved once more from itself
