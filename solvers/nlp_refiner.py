@@ -50,6 +50,7 @@ from solvers.qp_smoother import (
     check_call,
     clip_to_vehicle_bounds,
     hold_at_stop_line,
+    passes_stop_line,
     solved_excess,
     start_steer_ok,
 )
@@ -350,8 +351,7 @@ class NLPRefiner:
             # the line pulls the solution along it: before round 28 a reference through a line
             # on a 15-40 m bend ended up to 15 m past it
             ref_s = hold_at_stop_line(ref_s, sl)[0]
-            cen_w = ks_to_centre_state(s_w[0], p)[:, :2]
-            if brake_warm and np.any(project_to_polyline(sl.ref_xy, cen_w, sl.frame).s > sl.s_stop):
+            if brake_warm and passes_stop_line(sl, ks_to_centre_state(s_w, p)[..., :2])[0]:
                 a_stop = braking_to_line(constraints, x0a, p, self.config.weights.hard_margin)
                 if a_stop is not None:
                     u_w[..., 0] = a_stop

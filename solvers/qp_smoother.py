@@ -401,6 +401,16 @@ def hold_at_stop_line(
     return held, crossing
 
 
+def passes_stop_line(sl: StopLine, centre_xy: FloatArray) -> NDArray[np.bool_]:
+    """``(K,)`` bool: the centre positions ``centre_xy (K, T+1, 2)`` [m] of a trajectory go
+    past the stop line ``sl`` (its arc length beyond ``s_stop``; all False when inactive).
+    Both solvers replace a first nominal that does by braking to the line."""
+    if not sl.active:
+        return np.zeros(centre_xy.shape[0], dtype=bool)
+    s_cen = project_to_polyline(sl.ref_xy, centre_xy, sl.frame).s
+    return np.asarray(np.any(s_cen > sl.s_stop, axis=1))
+
+
 def stop_limit(sl: StopLine, x0: FloatArray, hard_margin: float) -> tuple[float, float]:
     """The stop-line row's limit on the centre's arc length [m] for a start at centre state
     ``x0 (4,)``, and the start's arc length [m]: the line less ``hard_margin`` (solver
@@ -2233,9 +2243,7 @@ class QPSmoother:
             v_floor=v_floor,
             steer_box=True,
         )
-        cen = ks_to_centre_state(s_nom, self.params)[..., :2]
-        s_cen = project_to_polyline(sl.ref_xy, cen, sl.frame).s
-        return np.asarray(np.any(s_cen > sl.s_stop, axis=1))
+        return passes_stop_line(sl, ks_to_centre_state(s_nom, self.params)[..., :2])
 
     def _nominal_inputs(self, controls: FloatArray, steer0: float, dt: float) -> FloatArray:
         """KS inputs ``(K, T, 2)`` (accel, steering rate) that replay ``controls`` (accel,
